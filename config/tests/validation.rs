@@ -1,0 +1,241 @@
+//! Each invalid value gives its own named error; unknown keys and bad types are refused.
+
+use dlo_config::{Config, ConfigError, Profile, SIM_PROFILE, UR5E_PROFILE};
+
+fn with(edit: &str, replacement: &str) -> String {
+    assert!(SIM_PROFILE.contains(edit), "profile has no line {edit:?}");
+    SIM_PROFILE.replacen(edit, replacement, 1)
+}
+
+fn violations_of(text: &str) -> Vec<String> {
+    match Config::from_toml_str(text, "test.toml") {
+        Err(ConfigError::Invalid { violations, .. }) => {
+            violations.iter().map(|v| v.to_string()).collect()
+        }
+        other => panic!("expected a validation error, got {other:?}"),
+    }
+}
+
+fn parse_error_of(text: &str) -> String {
+    match Config::from_toml_str(text, "test.toml") {
+        Err(e @ ConfigError::Parse { .. }) => e.to_string(),
+        other => panic!("expected a parse error, got {other:?}"),
+    }
+}
+
+#[test]
+fn builtin_sim_profile_is_valid() {
+    let c = Config::builtin(Profile::Sim);
+    assert_eq!(c.violations(), vec![]);
+    assert_eq!(c.servo.period_s, 0.002);
+}
+
+#[test]
+fn builtin_ur5e_profile_needs_a_host_and_is_valid_with_one() {
+    let mut c = Config::builtin(Profile::Ur5e);
+    let v = c.violations();
+    assert_eq!(v.len(), 1, "{v:?}");
+    assert_eq!(v[0].key, "robot.host");
+    assert!(v[0].to_string().contains("--robot-ip"));
+    c.robot.host = "10.0.0.2".into();
+    assert_eq!(c.violations(), vec![]);
+    assert!(UR5E_PROFILE.contains("kind = \"ur5e\""));
+}
+
+#[test]
+fn velocity_above_ur5e_maximum_is_named_with_source() {
+    let text = with(
+        "velocity = [3.1415, 3.1415, 3.1415,",
+        "velocity = [3.1415, 3.1415, 4.0,",
+    );
+    let v = violations_of(&text);
+    assert_eq!(v.len(), 1, "{v:?}");
+    assert!(
+        v[0].starts_with(
+            "servo.limits.velocity[2] = 4 rad/s exceeds the UR5e maximum of 3.1416 rad/s"
+        ),
+        "{}",
+        v[0]
+    );
+    assert!(v[0].contains("180°/s"), "{}", v[0]);
+}
+
+#[test]
+fn non_positive_and_non_finite_limits_are_refused() {
+    let v = violations_of(&with("acceleration = [5.0,", "acceleration = [0.0,"));
+    assert_eq!(
+        v,
+        vec!["servo.limits.acceleration[0] = 0 rad/s² must be greater than 0 rad/s²".to_string()]
+    );
+    let v = violations_of(&with("jerk = [100.0, 100.0,", "jerk = [100.0, nan,"));
+    assert_eq!(v.len(), 1);
+    assert!(
+        v[0].starts_with("servo.limits.jerk[1] = NaN rad/s³ is not a finite number"),
+        "{}",
+        v[0]
+    );
+    let v = violations_of(&with("jerk = [100.0, 100.0,", "jerk = [100.0, inf,"));
+    assert!(
+        v[0].starts_with("servo.limits.jerk[1] = inf rad/s³ is not a finite number"),
+        "{}",
+        v[0]
+    );
+}
+
+#[test]
+fn position_box_looser_than_ur5e_or_empty_is_refused() {
+    let v = violations_of(&with("position_max = [6.2831,", "position_max = [7.0,"));
+    assert!(
+        v[0].starts_with(
+            "servo.limits.position_max[0] = 7 rad exceeds the UR5e range of 6.2832 rad"
+        ),
+        "{}",
+        v[0]
+    );
+    let v = violations_of(&with("position_min = [-6.2831,", "position_min = [6.5,"));
+    assert!(
+        v.iter()
+            .any(|s| s.starts_with("servo.limits.position_min[0] = 6.5 rad exceeds")),
+        "{v:?}"
+    );
+    assert!(
+        v.iter()
+            .any(|s| s.contains("must be greater than servo.limits.position_min[0]")),
+        "{v:?}"
+    );
+}
+
+#[test]
+fn period_must_be_a_controller_period() {
+    let v = violations_of(&with("period_s = 0.002", "period_s = 0.004"));
+    assert_eq!(v.len(), 1, "{v:?}");
+    assert!(
+        v[0].contains("is not a UR controller period: use 0.002 (e-Series, 500 Hz) or 0.008"),
+        "{}",
+        v[0]
+    );
+}
+
+#[test]
+fn every_servo_scalar_has_its_own_error() {
+    for (line, bad, key) in [
+        (
+            "commit_horizon_s = 0.02",
+            "commit_horizon_s = 0.0001",
+            "servo.commit_horizon_s",
+        ),
+        (
+            "starvation_timeout_s = 1.0",
+            "starvation_timeout_s = -1.0",
+            "servo.starvation_timeout_s",
+        ),
+        (
+            "max_tracking_deviation_rad = 0.25",
+            "max_tracking_deviation_rad = 3.0",
+            "servo.max_tracking_deviation_rad",
+        ),
+        (
+            "max_chunk_start_deviation_rad = 0.15",
+            "max_chunk_start_deviation_rad = 0.0",
+            "servo.max_chunk_start_deviation_rad",
+        ),
+        (
+            "max_chunk_age_s = 0.5",
+            "max_chunk_age_s = 60.0",
+            "servo.max_chunk_age_s",
+        ),
+        (
+            "max_clock_skew_s = 0.01",
+            "max_clock_skew_s = -0.01",
+            "servo.max_clock_skew_s",
+        ),
+        (
+            "chunk_ring_capacity = 4",
+            "chunk_ring_capacity = 0",
+            "servo.chunk_ring_capacity",
+        ),
+        (
+            "gripper_rate = 2.0",
+            "gripper_rate = 0.0",
+            "servo.limits.gripper_rate",
+        ),
+        (
+            "fifo_priority = 80",
+            "fifo_priority = 120",
+            "rt.fifo_priority",
+        ),
+        (
+            "min = [-0.95, -0.95, 0.0]",
+            "min = [-0.95, 1.0, 0.0]",
+            "servo.workspace.max[1]",
+        ),
+        (
+            "tool_offset = [0.0, 0.0, 0.15]",
+            "tool_offset = [0.0, 0.0, 2.0]",
+            "servo.workspace.tool_offset[2]",
+        ),
+    ] {
+        let v = violations_of(&with(line, bad));
+        assert_eq!(v.len(), 1, "{bad}: {v:?}");
+        assert!(v[0].starts_with(&format!("{key} = ")), "{bad}: {}", v[0]);
+    }
+}
+
+#[test]
+fn all_violations_are_reported_together() {
+    let text = with(
+        "velocity = [3.1415, 3.1415, 3.1415,",
+        "velocity = [9.0, 9.0, 3.1415,",
+    );
+    let text = text.replacen("period_s = 0.002", "period_s = 0.001", 1);
+    let e = Config::from_toml_str(&text, "run.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(e.starts_with("run.toml: 3 invalid value(s):"), "{e}");
+}
+
+#[test]
+fn unknown_keys_are_refused_in_every_table() {
+    for (anchor, extra, key) in [
+        ("[robot]\n", "[robot]\nspeed = 1\n", "speed"),
+        ("[servo]\n", "[servo]\nperiod = 0.002\n", "period"),
+        (
+            "[servo.limits]\n",
+            "[servo.limits]\nvelocty = [1.0]\n",
+            "velocty",
+        ),
+        (
+            "[servo.workspace]",
+            "[servo.workspace]\nmargin = 0.1\n",
+            "margin",
+        ),
+        ("[rt]\n", "[rt]\npriority = 3\n", "priority"),
+    ] {
+        let e = parse_error_of(&SIM_PROFILE.replacen(anchor, extra, 1));
+        assert!(e.contains("unknown field") && e.contains(key), "{key}: {e}");
+    }
+    let e = parse_error_of(&format!("{SIM_PROFILE}\n[extra]\nx = 1\n"));
+    assert!(e.contains("unknown field") && e.contains("extra"), "{e}");
+}
+
+#[test]
+fn wrong_types_and_lengths_are_refused_with_the_key() {
+    let e = parse_error_of(&with(
+        "velocity = [3.1415, 3.1415, 3.1415, 3.1415, 3.1415, 3.1415]",
+        "velocity = [3.0, 3.0]",
+    ));
+    assert!(e.contains("velocity"), "{e}");
+    let e = parse_error_of(&with("kind = \"sim\"", "kind = \"ur10\""));
+    assert!(e.contains("ur10") && e.contains("sim"), "{e}");
+}
+
+#[test]
+fn missing_file_names_the_path_and_the_fix() {
+    let e = Config::from_file(std::path::Path::new("/nonexistent/run.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("/nonexistent/run.toml") && e.contains("--config"),
+        "{e}"
+    );
+}
