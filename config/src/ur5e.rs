@@ -37,3 +37,9 @@ pub const PERIOD_CB3: f64 = 0.008;
 
 /// Reach of the UR5e from the shoulder axis, metres (datasheet: 850 mm).
 pub const REACH: f64 = 0.85;
+
+/// Smallest configurable acceleration limit, rad/s²: the servo's worst-case braking look-ahead
+/// grows as 1/acceleration, and this keeps it bounded (a π rad/s stop in at most 6.3 s).
+pub const ACCELERATION_MIN: f64 = 0.5;
+/// Smallest configurable jerk limit, rad/s³, for the same reason as [`ACCELERATION_MIN`].
+pub const JERK_MIN: f64 = 10.0;

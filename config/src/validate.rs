@@ -88,11 +88,12 @@ impl Checker {
         key: &str,
         values: &[f64; ur5e::JOINTS],
         unit: &str,
+        low: (f64, bool),
         high: f64,
         source: &str,
     ) {
         for (i, &v) in values.iter().enumerate() {
-            self.range(format!("{key}[{i}]"), v, unit, (0.0, false), high, source);
+            self.range(format!("{key}[{i}]"), v, unit, low, high, source);
         }
     }
 }
@@ -238,6 +239,7 @@ pub(crate) fn check(config: &Config) -> Vec<Violation> {
         "servo.limits.velocity",
         &l.velocity,
         "rad/s",
+        (0.0, false),
         ur5e::VELOCITY_MAX,
         &format!("UR5e maximum|{}", ur5e::VELOCITY_SOURCE),
     );
@@ -245,6 +247,7 @@ pub(crate) fn check(config: &Config) -> Vec<Violation> {
         "servo.limits.acceleration",
         &l.acceleration,
         "rad/s²",
+        (ur5e::ACCELERATION_MIN, true),
         ur5e::ACCELERATION_MAX,
         &format!("maximum|{}", ur5e::ACCELERATION_SOURCE),
     );
@@ -252,6 +255,7 @@ pub(crate) fn check(config: &Config) -> Vec<Violation> {
         "servo.limits.jerk",
         &l.jerk,
         "rad/s³",
+        (ur5e::JERK_MIN, true),
         ur5e::JERK_MAX,
         &format!("maximum|{}", ur5e::JERK_SOURCE),
     );
