@@ -65,7 +65,12 @@ fn non_positive_and_non_finite_limits_are_refused() {
     let v = violations_of(&with("acceleration = [5.0,", "acceleration = [0.0,"));
     assert_eq!(
         v,
-        vec!["servo.limits.acceleration[0] = 0 rad/s² must be greater than 0 rad/s²".to_string()]
+        vec!["servo.limits.acceleration[0] = 0 rad/s² must be at least 0.5 rad/s²".to_string()]
+    );
+    let v = violations_of(&with("velocity = [3.1415,", "velocity = [-1.0,"));
+    assert_eq!(
+        v,
+        vec!["servo.limits.velocity[0] = -1 rad/s must be greater than 0 rad/s".to_string()]
     );
     let v = violations_of(&with("jerk = [100.0, 100.0,", "jerk = [100.0, nan,"));
     assert_eq!(v.len(), 1);
