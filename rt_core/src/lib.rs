@@ -17,4 +17,9 @@ pub const JOINTS: usize = 6;
 /// Joint values of the arm, base to wrist 3.
 pub type Joints = [f64; JOINTS];
 pub mod chunk;
+pub mod rings;
+pub mod robot;
+pub mod servo;
+pub mod telemetry;
+pub mod tracking;
 pub mod trajectory;

@@ -79,7 +79,6 @@ pub struct Waypoint {
 pub struct Reference {
     segs: Box<[Segment; MAX_SEGMENTS]>,
     len: usize,
-    cursor: usize,
     grip_t: [f64; MAX_KNOTS],
     grip_v: [f64; MAX_KNOTS],
     grip_len: usize,
@@ -97,7 +96,6 @@ impl Reference {
         Self {
             segs: Box::new([EMPTY; MAX_SEGMENTS]),
             len: 0,
-            cursor: 0,
             grip_t: [0.0; MAX_KNOTS],
             grip_v: [0.0; MAX_KNOTS],
             grip_len: 0,
@@ -107,7 +105,6 @@ impl Reference {
     /// Forgets everything (the servo then holds or brakes on its own).
     pub fn clear(&mut self) {
         self.len = 0;
-        self.cursor = 0;
         self.grip_len = 0;
     }
 
@@ -121,18 +118,15 @@ impl Reference {
         (self.len > 0).then(|| self.segs[self.len - 1].t1)
     }
 
-    /// Evaluates the reference at `t` (moves a cursor; amortised O(1) for increasing `t`).
-    pub fn sample(&mut self, t: f64) -> Option<RefSample> {
+    /// Evaluates the reference at `t` (binary search over the segments).
+    pub fn sample(&self, t: f64) -> Option<RefSample> {
         if self.len == 0 {
             return None;
         }
-        if self.cursor >= self.len || t < self.segs[self.cursor].t0 {
-            self.cursor = 0;
-        }
-        while self.cursor + 1 < self.len && t >= self.segs[self.cursor].t1 {
-            self.cursor += 1;
-        }
-        let seg = &self.segs[self.cursor];
+        let k = self.segs[..self.len]
+            .partition_point(|s| s.t1 <= t)
+            .min(self.len - 1);
+        let seg = &self.segs[k];
         let last = self.segs[self.len - 1];
         let mut out = RefSample {
             gripper: self.gripper_at(t),
@@ -198,7 +192,6 @@ impl Reference {
         }
         if n == 0 {
             self.len = kept;
-            self.cursor = 0;
             return;
         }
         let mut x = [0.0; MAX_KNOTS];
@@ -236,7 +229,6 @@ impl Reference {
             first.c[i] = quintic(start.q[i], start.v[i], start.a[i], q1, v1, a1, hk);
         }
         self.len = kept + n;
-        self.cursor = 0;
         self.grip_t[0] = start.t;
         self.grip_v[0] = start.gripper;
         for (k, w) in waypoints[..n].iter().enumerate() {

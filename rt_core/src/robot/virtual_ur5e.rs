@@ -1,0 +1,179 @@
+//! A virtual UR5e: the joints follow `servoj` targets with the controller's lag, on a virtual
+//! clock that advances one controller period per cycle, with faults that tests can inject.
+//!
+//! The joint model is `servoj`'s observable behaviour (rt.md §2.1): the arm tracks the streamed
+//! target with a first-order lag of about the lookahead time, and never faster than π rad/s. Like
+//! the real controller it enforces its safety limits: a target step that needs more than the
+//! UR5e's joint speed (plus its 1.15°/s tolerance) raises a protective stop.
+
+use std::f64::consts::PI;
+
+use super::{BackendError, RobotBackend};
+use crate::servo::{OutputMode, RobotFeedback, RobotSafety, ServoOutput};
+use crate::{JOINTS, Joints};
+
+/// UR5e joint speed limit with the safety system's tolerance (1.15°/s), rad/s.
+const SPEED_LIMIT: f64 = PI + 1.15 * PI / 180.0;
+
+/// Faults a test can inject.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum InjectedFault {
+    /// The controller raises a protective stop.
+    ProtectiveStop,
+    /// The emergency stop button is pressed.
+    EmergencyStop,
+    /// The program is stopped (dashboard `stop`).
+    ProgramStopped,
+    /// The connection drops.
+    Disconnect,
+    /// The arm is blocked: it stops following targets.
+    Blocked,
+    /// The next `n` controller cycles pass without a servo tick (host overrun).
+    SkipCycles(u32),
+    /// The next measurement reports NaN on a joint.
+    NanMeasurement(usize),
+}
+
+/// The virtual robot.
+#[derive(Debug, Clone)]
+pub struct VirtualUr5e {
+    period: f64,
+    t: f64,
+    q: Joints,
+    qd: Joints,
+    target: Option<Joints>,
+    lag: f64,
+    safety: RobotSafety,
+    blocked: bool,
+    skip: u32,
+    nan_joint: Option<usize>,
+    /// Protective stops raised by the robot's own safety check (not injected).
+    pub safety_violations: u64,
+    /// Cycles in which a motion target was received.
+    pub targets_received: u64,
+}
+
+impl VirtualUr5e {
+    /// A robot at `q`, at rest, program running, clock at `t0`.
+    pub fn new(q: Joints, period: f64, t0: f64) -> Self {
+        Self {
+            period,
+            t: t0,
+            q,
+            qd: [0.0; JOINTS],
+            target: None,
+            lag: 0.03,
+            safety: RobotSafety::OK,
+            blocked: false,
+            skip: 0,
+            nan_joint: None,
+            safety_violations: 0,
+            targets_received: 0,
+        }
+    }
+
+    /// The UR5e's usual home pose (arm up, tool down).
+    pub fn home() -> Joints {
+        [0.0, -PI / 2.0, PI / 2.0, -PI / 2.0, -PI / 2.0, 0.0]
+    }
+
+    /// Sets the `servoj` lag (lookahead time), s.
+    pub fn with_lag(mut self, lag: f64) -> Self {
+        self.lag = lag.max(self.period);
+        self
+    }
+
+    /// Injects a fault, effective from the next cycle.
+    pub fn inject(&mut self, fault: InjectedFault) {
+        match fault {
+            InjectedFault::ProtectiveStop => self.safety.protective_stop = true,
+            InjectedFault::EmergencyStop => self.safety.emergency_stop = true,
+            InjectedFault::ProgramStopped => self.safety.program_running = false,
+            InjectedFault::Disconnect => self.safety.connected = false,
+            InjectedFault::Blocked => self.blocked = true,
+            InjectedFault::SkipCycles(n) => self.skip += n,
+            InjectedFault::NanMeasurement(j) => self.nan_joint = Some(j.min(JOINTS - 1)),
+        }
+    }
+
+    /// Clears every injected fault and stop (unlock protective stop, release e-stop, play).
+    pub fn recover(&mut self) {
+        self.safety = RobotSafety::OK;
+        self.blocked = false;
+        self.target = None;
+    }
+
+    /// Robot time, s.
+    pub fn time(&self) -> f64 {
+        self.t
+    }
+
+    /// Measured joint positions.
+    pub fn q(&self) -> Joints {
+        self.q
+    }
+
+    /// Safety state.
+    pub fn safety(&self) -> RobotSafety {
+        self.safety
+    }
+
+    /// Advances the joints by one controller period.
+    fn step(&mut self) {
+        self.t += self.period;
+        let moving = self.safety.problem().is_none() && !self.blocked;
+        let alpha = 1.0 - (-self.period / self.lag).exp();
+        for i in 0..JOINTS {
+            let old = self.q[i];
+            if let (true, Some(target)) = (moving, self.target) {
+                let step = ((target[i] - old) * alpha).clamp(-PI * self.period, PI * self.period);
+                self.q[i] = old + step;
+            }
+            self.qd[i] = (self.q[i] - old) / self.period;
+        }
+    }
+}
+
+impl RobotBackend for VirtualUr5e {
+    fn receive(&mut self) -> Result<RobotFeedback, BackendError> {
+        for _ in 0..self.skip {
+            self.step();
+        }
+        self.skip = 0;
+        self.step();
+        let mut q = self.q;
+        if let Some(j) = self.nan_joint.take() {
+            q[j] = f64::NAN;
+        }
+        Ok(RobotFeedback {
+            t: self.t,
+            q,
+            qd: self.qd,
+            safety: self.safety,
+        })
+    }
+
+    fn send(&mut self, out: &ServoOutput) -> Result<(), BackendError> {
+        if !self.safety.connected {
+            return Err(BackendError::Disconnected("virtual robot disconnected"));
+        }
+        match out.mode {
+            OutputMode::Servo if self.safety.problem().is_none() => {
+                if let Some(prev) = self.target {
+                    let too_fast = (0..JOINTS)
+                        .any(|i| !((out.q[i] - prev[i]).abs() / self.period <= SPEED_LIMIT));
+                    if too_fast {
+                        self.safety_violations += 1;
+                        self.safety.protective_stop = true;
+                        return Ok(());
+                    }
+                }
+                self.target = Some(out.q);
+                self.targets_received += 1;
+            }
+            OutputMode::Servo => {}
+            OutputMode::Stop | OutputMode::Idle => self.target = None,
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,54 @@
+//! The tracker: the jerk that would bring the commanded state onto the reference.
+//!
+//! A cascade (position → velocity → acceleration → jerk) with feed-forward of the reference's own
+//! derivatives, each stage saturated at its limit, so a large error never winds up: the position
+//! stage asks for at most the speed from which half the acceleration limit can still stop on the
+//! target (`√(a_max·|e|)`). What the tracker asks is only a wish; the limiter decides.
+
+use crate::limiter::axis::{AxisLimits, AxisState};
+
+/// Cascade gains, 1/s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackingGains {
+    /// Position error → velocity.
+    pub position: f64,
+    /// Velocity error → acceleration.
+    pub velocity: f64,
+    /// Acceleration error → jerk.
+    pub acceleration: f64,
+}
+
+impl Default for TrackingGains {
+    /// Bandwidths 12, 40 and 120 rad/s: separated by ~3× per stage, well inside 500 Hz.
+    fn default() -> Self {
+        Self {
+            position: 12.0,
+            velocity: 40.0,
+            acceleration: 120.0,
+        }
+    }
+}
+
+/// Reference position and derivatives of one joint at one instant.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RefPoint {
+    /// Position, rad.
+    pub q: f64,
+    /// Velocity, rad/s.
+    pub v: f64,
+    /// Acceleration, rad/s².
+    pub a: f64,
+    /// Jerk, rad/s³.
+    pub j: f64,
+}
+
+/// The wished jerk for one joint.
+#[inline]
+pub fn wished_jerk(s: &AxisState, r: &RefPoint, l: &AxisLimits, g: &TrackingGains) -> f64 {
+    let e = r.q - s.q;
+    let stop_speed = (l.a_max * e.abs()).sqrt();
+    let v_fb = (g.position * e).clamp(-stop_speed, stop_speed);
+    let v_des = (r.v + v_fb).clamp(-l.v_max, l.v_max);
+    let a_des = (r.a + g.velocity * (v_des - s.v)).clamp(-l.a_max, l.a_max);
+    r.j + g.acceleration * (a_des - s.a)
+}
