@@ -438,6 +438,9 @@ impl Servo {
         self.jerk = [0.0; JOINTS];
         self.fault = None;
         self.starving_since = None;
+        // Arming is an explicit operator action that starts a new stream (a restarted worker
+        // numbers from 1 again); the flush above already dropped everything queued before it.
+        self.last_seq = None;
         self.set_state(now, ServoState::Holding);
     }
 

@@ -250,3 +250,19 @@ pub fn wave_source(t0: f64) -> impl FnMut(f64, &Joints) -> Option<Chunk> {
         Some(chunk_from(seq, now, 0.05, 16, &f))
     }
 }
+
+/// Like [`wave_source`], but each chunk is shifted to start at the servo's commanded pose, as a
+/// policy conditioned on the current observation would.
+pub fn relative_wave_source(t0: f64, first_seq: u64) -> impl FnMut(f64, &Joints) -> Option<Chunk> {
+    let f = wave(t0);
+    let mut seq = first_seq - 1;
+    move |now, pose| {
+        seq += 1;
+        let here = f(now);
+        let pose = *pose;
+        Some(chunk_from(seq, now, 0.05, 16, |t| {
+            let q = f(t);
+            std::array::from_fn(|i| q[i] + pose[i] - here[i])
+        }))
+    }
+}
