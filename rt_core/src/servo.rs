@@ -417,6 +417,13 @@ impl Servo {
             s.rings
                 .publish_event(ServoEvent::ArmRefused { t: now, reason })
         };
+        if matches!(
+            self.state,
+            ServoState::Holding | ServoState::Tracking | ServoState::Stopping
+        ) {
+            // Reseeding a moving command from the measured pose would be a jump.
+            return refuse(self, ArmRefusal::AlreadyArmed);
+        }
         if let Some(cause) = fb.safety.problem() {
             return refuse(self, ArmRefusal::RobotNotReady(cause));
         }

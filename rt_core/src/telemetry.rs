@@ -146,6 +146,9 @@ pub enum ServoEvent {
 /// Why an arm request was refused.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum ArmRefusal {
+    /// The servo is armed already (holding, tracking or stopping).
+    #[error("already armed")]
+    AlreadyArmed,
     /// The measured pose cannot be held (outside a box, or not finite).
     #[error("{0}")]
     Pose(crate::limiter::PoseError),

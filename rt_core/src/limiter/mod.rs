@@ -28,8 +28,9 @@ impl ActiveLimits {
     pub const ACCELERATION: u8 = 2;
     /// The velocity limit clipped the wish.
     pub const VELOCITY: u8 = 4;
-    /// Braking ahead of the joint position box shaped the command.
-    pub const POSITION: u8 = 8;
+    /// Planning the braking ahead (to stay inside the position box, or under the velocity
+    /// limit once the acceleration is turned round) shaped the command.
+    pub const AHEAD: u8 = 8;
     /// Braking ahead of the TCP workspace box shaped the command.
     pub const WORKSPACE: u8 = 16;
 
@@ -218,7 +219,7 @@ impl Limiter {
                 jerk[i] = j;
                 continue;
             }
-            active |= ActiveLimits::POSITION;
+            active |= ActiveLimits::AHEAD;
             // Bisect on the blend between braking (lo, acceptable) and the wish (hi, not).
             let (mut lo, mut hi) = (0.0f64, 1.0f64);
             let mut best = (braking.next[i], jb);

@@ -163,7 +163,7 @@ impl Harness {
                     let fd_j = (a - ptel.cmd_a[i]) / h;
                     assert!(
                         (fd_v - v).abs() < 1e-9,
-                        "joint {i}: Δq/h = {fd_v} but v = {v} at t={}",
+                        "joint {i}: Δq/h = {fd_v} but v = {v} at t={}\nprev {ptel:?}\nnow {tel:?}",
                         tel.t
                     );
                     assert!(
