@@ -19,6 +19,7 @@ pub type Joints = [f64; JOINTS];
 pub mod chunk;
 pub mod rings;
 pub mod robot;
+pub mod rt_thread;
 pub mod servo;
 pub mod telemetry;
 pub mod tracking;

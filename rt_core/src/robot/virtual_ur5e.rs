@@ -47,6 +47,9 @@ pub struct VirtualUr5e {
     blocked: bool,
     skip: u32,
     nan_joint: Option<usize>,
+    /// Monotonic time (ns) the virtual clock started at, when it follows the wall clock.
+    wall_start: Option<u64>,
+    t0: f64,
     /// Protective stops raised by the robot's own safety check (not injected).
     pub safety_violations: u64,
     /// Cycles in which a motion target was received.
@@ -67,6 +70,8 @@ impl VirtualUr5e {
             blocked: false,
             skip: 0,
             nan_joint: None,
+            wall_start: None,
+            t0,
             safety_violations: 0,
             targets_received: 0,
         }
@@ -80,6 +85,15 @@ impl VirtualUr5e {
     /// Sets the `servoj` lag (lookahead time), s.
     pub fn with_lag(mut self, lag: f64) -> Self {
         self.lag = lag.max(self.period);
+        self
+    }
+
+    /// Makes the virtual clock follow the host's monotonic clock from now on: each `receive`
+    /// advances the joints by as many controller periods as have really passed (at least one), so
+    /// a host that overruns sees the robot's timestamps jump, as with a real controller.
+    pub fn follow_wall_clock(mut self) -> Self {
+        self.wall_start = Some(crate::rt_thread::now_ns());
+        self.t0 = self.t;
         self
     }
 
@@ -141,6 +155,12 @@ impl RobotBackend for VirtualUr5e {
         }
         self.skip = 0;
         self.step();
+        if let Some(start) = self.wall_start {
+            let real = self.t0 + (crate::rt_thread::now_ns() - start) as f64 * 1e-9;
+            while self.t + 0.5 * self.period < real {
+                self.step();
+            }
+        }
         let mut q = self.q;
         if let Some(j) = self.nan_joint.take() {
             q[j] = f64::NAN;
