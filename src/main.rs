@@ -1,1 +1,83 @@
-fn main() {}
+//! `dlo-servo`: safe real-time servoing of a UR5e with a learned policy.
+//!
+//! Commands: `run` (the servo loop against the simulated UR5e by default) and `bench servo`
+//! (RT thread jitter next to cyclictest). Exit codes: 0 success, 1 the run ended on a fault,
+//! 2 refused before any motion (bad configuration, unsupported robot).
+
+mod bench;
+mod run;
+mod scripted;
+mod signals;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Command line.
+#[derive(Debug, Parser)]
+#[command(
+    name = "dlo-servo",
+    version,
+    about = "Safe real-time servoing of a UR5e for deformable linear objects"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the servo loop (default: the simulated UR5e with the built-in sim profile).
+    Run(run::RunArgs),
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchWhat,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchWhat {
+    /// Period jitter of the RT servo thread with and without SCHED_FIFO, the other core loaded,
+    /// next to cyclictest under the same load.
+    Servo(bench::ServoBenchArgs),
+}
+
+/// Loads the configuration: a file, or the built-in sim profile.
+pub fn load_config(
+    path: Option<&PathBuf>,
+    robot_ip: Option<&str>,
+) -> Result<dlo_config::Config, String> {
+    let (mut config, origin) = match path {
+        Some(p) => (
+            dlo_config::Config::load(p).map_err(|e| e.to_string())?,
+            p.display().to_string(),
+        ),
+        None => (
+            dlo_config::Config::builtin(dlo_config::Profile::Sim),
+            "built-in profile config/sim.toml".to_string(),
+        ),
+    };
+    if let Some(ip) = robot_ip {
+        config.robot.host = ip.to_string();
+    }
+    config.validate(&origin).map_err(|e| e.to_string())?;
+    Ok(config)
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Run(args) => run::run(args),
+        Command::Bench {
+            what: BenchWhat::Servo(args),
+        } => bench::servo(args),
+    }
+}

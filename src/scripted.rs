@@ -1,0 +1,95 @@
+//! A scripted chunk source that stands in for the ML worker until it is wired in: every 100 ms
+//! it reads the servo's latest status and sends a 16-action chunk (Δ = 50 ms) of one smooth wave,
+//! validated like any worker's chunk. The wave is anchored where the arm holds when tracking
+//! (re)starts, and then followed as one absolute trajectory, as a policy's targets would be.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::Duration;
+
+use rt_core::chunk::{self, ACTION_DIM, Chunk, ChunkRules};
+use rt_core::limiter::Limits;
+use rt_core::rings::WorkerRings;
+use rt_core::telemetry::{ServoState, ServoStatus};
+use rt_core::{JOINTS, Joints};
+
+/// Counters of the scripted source.
+#[derive(Debug, Default)]
+pub struct SourceStats {
+    /// Chunks sent.
+    pub sent: AtomicU64,
+    /// Chunks refused by validation (never sent).
+    pub invalid: AtomicU64,
+    /// Chunks refused by a full ring.
+    pub ring_full: AtomicU64,
+}
+
+/// The wave's offset from its anchor at time `t`, rad.
+fn wave(t: f64) -> Joints {
+    std::array::from_fn(|i| {
+        let w = 0.9 + 0.25 * i as f64;
+        0.25 * (w * t).sin()
+    })
+}
+
+fn make_chunk(seq: u64, status: &ServoStatus, anchor: &Joints, dt: f64) -> Chunk {
+    let mut rows = [[0.0; ACTION_DIM]; 16];
+    for (k, row) in rows.iter_mut().enumerate() {
+        let t = status.t + (k as f64 + 1.0) * dt;
+        let d = wave(t);
+        for i in 0..JOINTS {
+            row[i] = anchor[i] + d[i];
+        }
+        row[JOINTS] = 0.5 + 0.4 * (0.5 * t).sin();
+    }
+    Chunk::from_actions(seq, status.t, dt, &rows).expect("16 actions of 7 values")
+}
+
+/// Runs the source until `stop` is set.
+pub fn spawn(
+    mut rings: WorkerRings,
+    rules: ChunkRules,
+    limits: Limits,
+    stop: Arc<AtomicBool>,
+    stats: Arc<SourceStats>,
+) -> std::thread::JoinHandle<()> {
+    std::thread::Builder::new()
+        .name("dlo-servo-source".into())
+        .spawn(move || {
+            let mut seq = 0;
+            let mut latest: Option<ServoStatus> = None;
+            let mut anchor: Option<Joints> = None;
+            while !stop.load(Ordering::Relaxed) {
+                if let Some(s) = rings.latest_status() {
+                    latest = Some(s);
+                }
+                if let Some(status) = latest.filter(|s| {
+                    matches!(
+                        s.state,
+                        ServoState::Holding | ServoState::Tracking | ServoState::Stopping
+                    )
+                }) {
+                    if status.state != ServoState::Tracking || anchor.is_none() {
+                        // (Re)start: the wave passes through the held pose now.
+                        let d = wave(status.t);
+                        anchor = Some(std::array::from_fn(|i| status.cmd_q[i] - d[i]));
+                    }
+                    let Some(anchor) = anchor else { continue };
+                    seq += 1;
+                    let c = make_chunk(seq, &status, &anchor, 0.05);
+                    match chunk::validate(&c, &rules, &limits, status.t, &status.cmd_q) {
+                        Ok(()) => match rings.chunks.send(c) {
+                            Ok(()) => stats.sent.fetch_add(1, Ordering::Relaxed),
+                            Err(_) => stats.ring_full.fetch_add(1, Ordering::Relaxed),
+                        },
+                        Err(e) => {
+                            tracing::warn!("scripted source: chunk {seq} invalid: {e}");
+                            stats.invalid.fetch_add(1, Ordering::Relaxed)
+                        }
+                    };
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        })
+        .expect("spawn source thread")
+}
