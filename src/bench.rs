@@ -211,10 +211,10 @@ fn cyclictest(seconds: f64, cpu: usize) -> Result<Row, String> {
         let mut it = line.split_whitespace();
         match (it.next(), it.next()) {
             (Some(us), Some(n)) if !us.starts_with('#') => {
-                if let (Ok(us), Ok(n)) = (us.parse::<u64>(), n.parse::<u64>()) {
-                    if n > 0 {
-                        let _ = h.record_n(us.max(1), n);
-                    }
+                if let (Ok(us), Ok(n)) = (us.parse::<u64>(), n.parse::<u64>())
+                    && n > 0
+                {
+                    let _ = h.record_n(us.max(1), n);
                 }
             }
             _ => {}

@@ -71,7 +71,7 @@ impl Chunk {
                 expected: ACTION_DIM,
             });
         }
-        if flat.len() % dim != 0 {
+        if !flat.len().is_multiple_of(dim) {
             return Err(ChunkError::RaggedActions {
                 values: flat.len(),
                 dim,

@@ -122,6 +122,8 @@ pub struct ChunkSender {
 impl ChunkSender {
     /// Queues a chunk without blocking; when the ring is full the chunk is refused, handed back
     /// and counted, and the chunks already queued stay.
+    // The chunk comes back by value on purpose: no heap on either path, and the caller may retry.
+    #[allow(clippy::result_large_err)]
     pub fn send(&mut self, chunk: Chunk) -> Result<(), ChunkRingFull> {
         self.inner.try_push(chunk).map_err(|chunk| {
             self.drops.chunks_refused.fetch_add(1, Ordering::Relaxed);

@@ -306,21 +306,20 @@ impl Servo {
         if self.state == ServoState::Tracking {
             match self.reference.sample(t_next) {
                 Some(r) if !r.exhausted => {
-                    let mut wish = [0.0; JOINTS];
-                    for i in 0..JOINTS {
+                    let wish: Joints = std::array::from_fn(|i| {
                         let p = RefPoint {
                             q: r.q[i],
                             v: r.v[i],
                             a: r.a[i],
                             j: r.j[i],
                         };
-                        wish[i] = wished_jerk(
+                        wished_jerk(
                             &self.cmd[i],
                             &p,
                             &self.params.limits.axes[i],
                             &self.params.gains,
-                        );
-                    }
+                        )
+                    });
                     self.ref_q = r.q;
                     let step = self.limiter.limit(&self.cmd, &wish);
                     self.cmd = step.next;
@@ -430,7 +429,8 @@ impl Servo {
         if let Err(e) = self.limiter.check_pose(&fb.q) {
             return refuse(self, ArmRefusal::Pose(e));
         }
-        if let Some(joint) = (0..JOINTS).find(|&i| !(fb.qd[i].abs() <= self.params.rearm_max_speed))
+        if let Some(joint) =
+            (0..JOINTS).find(|&i| fb.qd[i].is_nan() || fb.qd[i].abs() > self.params.rearm_max_speed)
         {
             return refuse(
                 self,
@@ -514,10 +514,10 @@ impl Servo {
                 Err(error) => self.reject(now, chunk.seq, error),
             }
         }
-        if let Some(chunk) = pending {
-            if let Err(error) = self.splice(now, &chunk) {
-                self.reject(now, chunk.seq, error);
-            }
+        if let Some(chunk) = pending
+            && let Err(error) = self.splice(now, &chunk)
+        {
+            self.reject(now, chunk.seq, error);
         }
     }
 

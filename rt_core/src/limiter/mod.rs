@@ -293,10 +293,10 @@ impl Limiter {
             if s.iter().all(AxisState::is_rest) {
                 return true;
             }
-            for i in 0..JOINTS {
-                let n = axis::brake_step(s[i], &lim.axes[i], h);
-                moved += self.lever_arms[i] * (n.q - s[i].q).abs();
-                s[i] = n;
+            for ((si, l), arm) in s.iter_mut().zip(&lim.axes).zip(&self.lever_arms) {
+                let n = axis::brake_step(*si, l, h);
+                moved += arm * (n.q - si.q).abs();
+                *si = n;
             }
             if moved >= margin {
                 let q: [f64; JOINTS] = std::array::from_fn(|i| s[i].q);

@@ -180,8 +180,10 @@ impl RobotBackend for VirtualUr5e {
         match out.mode {
             OutputMode::Servo if self.safety.problem().is_none() => {
                 if let Some(prev) = self.target {
-                    let too_fast = (0..JOINTS)
-                        .any(|i| !((out.q[i] - prev[i]).abs() / self.period <= SPEED_LIMIT));
+                    let too_fast = (0..JOINTS).any(|i| {
+                        let speed = (out.q[i] - prev[i]).abs() / self.period;
+                        speed.is_nan() || speed > SPEED_LIMIT
+                    });
                     if too_fast {
                         self.safety_violations += 1;
                         self.safety.protective_stop = true;

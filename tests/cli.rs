@@ -1,0 +1,55 @@
+//! The binary end to end: the embedded default runs and stops cleanly; bad configuration and an
+//! unsupported robot are refused before any motion, with the key and the fix named.
+
+use std::process::Command;
+
+fn dlo_servo() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dlo-servo"))
+}
+
+#[test]
+fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
+    let out = dlo_servo().args(["run", "--duration", "2"]).env("RUST_LOG", "warn").output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "exit {:?}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("faults           none"), "{stdout}");
+    assert!(stdout.contains("servo state      Holding"), "braked to a hold at the end: {stdout}");
+    let accepted: u64 = stdout
+        .lines()
+        .find_map(|l| l.split("accepted ").nth(1))
+        .and_then(|s| s.split(',').next())
+        .and_then(|s| s.trim().parse().ok())
+        .expect("summary has an accepted count");
+    assert!(accepted >= 10, "{stdout}");
+}
+
+#[test]
+fn invalid_config_is_refused_before_motion_with_the_key_named() {
+    let dir = std::env::temp_dir().join(format!("dlo-servo-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("fast.toml");
+    let text = dlo_config::SIM_PROFILE.replacen("velocity = [3.1415, 3.1415, 3.1415,", "velocity = [3.1415, 3.1415, 4.0,", 1);
+    std::fs::write(&path, text).unwrap();
+    let out = dlo_servo().args(["run", "--duration", "1", "--config"]).arg(&path).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("servo.limits.velocity[2] = 4 rad/s exceeds the UR5e maximum of 3.1416 rad/s"), "{stderr}");
+    assert!(out.stdout.is_empty(), "nothing ran");
+
+    let out = dlo_servo().args(["run", "--config", "/nonexistent.toml"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.toml"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn real_robot_profile_is_refused_until_the_rtde_backend_exists() {
+    let root = env!("CARGO_MANIFEST_DIR");
+    let out = dlo_servo()
+        .args(["run", "--robot-ip", "127.0.0.1", "--config"])
+        .arg(format!("{root}/config/ur5e.toml"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("Nothing moved"));
+}
