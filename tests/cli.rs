@@ -9,11 +9,23 @@ fn dlo_servo() -> Command {
 
 #[test]
 fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
-    let out = dlo_servo().args(["run", "--duration", "2"]).env("RUST_LOG", "warn").output().unwrap();
+    let out = dlo_servo()
+        .args(["run", "--duration", "2"])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "exit {:?}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "exit {:?}\n{stdout}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(stdout.contains("faults           none"), "{stdout}");
-    assert!(stdout.contains("servo state      Holding"), "braked to a hold at the end: {stdout}");
+    assert!(
+        stdout.contains("servo state      Holding"),
+        "braked to a hold at the end: {stdout}"
+    );
     let accepted: u64 = stdout
         .lines()
         .find_map(|l| l.split("accepted ").nth(1))
@@ -28,15 +40,31 @@ fn invalid_config_is_refused_before_motion_with_the_key_named() {
     let dir = std::env::temp_dir().join(format!("dlo-servo-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("fast.toml");
-    let text = dlo_config::SIM_PROFILE.replacen("velocity = [3.1415, 3.1415, 3.1415,", "velocity = [3.1415, 3.1415, 4.0,", 1);
+    let text = dlo_config::SIM_PROFILE.replacen(
+        "velocity = [3.1415, 3.1415, 3.1415,",
+        "velocity = [3.1415, 3.1415, 4.0,",
+        1,
+    );
     std::fs::write(&path, text).unwrap();
-    let out = dlo_servo().args(["run", "--duration", "1", "--config"]).arg(&path).output().unwrap();
+    let out = dlo_servo()
+        .args(["run", "--duration", "1", "--config"])
+        .arg(&path)
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("servo.limits.velocity[2] = 4 rad/s exceeds the UR5e maximum of 3.1416 rad/s"), "{stderr}");
+    assert!(
+        stderr.contains(
+            "servo.limits.velocity[2] = 4 rad/s exceeds the UR5e maximum of 3.1416 rad/s"
+        ),
+        "{stderr}"
+    );
     assert!(out.stdout.is_empty(), "nothing ran");
 
-    let out = dlo_servo().args(["run", "--config", "/nonexistent.toml"]).output().unwrap();
+    let out = dlo_servo()
+        .args(["run", "--config", "/nonexistent.toml"])
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.toml"));
     std::fs::remove_dir_all(&dir).ok();
