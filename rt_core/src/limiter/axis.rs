@@ -185,7 +185,7 @@ mod tests {
         AxisLimits {
             q_min: -3.0,
             q_max: 3.0,
-            v_max: 3.14,
+            v_max: 3.0,
             a_max: 5.0,
             j_max: 100.0,
         }

@@ -156,8 +156,10 @@ impl Harness {
                 tel.t
             );
             assert_eq!(out.q[i], q);
-            if let Some((pout, ptel)) = &self.prev {
-                if pout.mode == OutputMode::Servo {
+            if let Some((pout, ptel)) = &self.prev
+                && pout.mode == OutputMode::Servo
+            {
+                {
                     let fd_v = (q - ptel.cmd_q[i]) / h;
                     let fd_a = (v - ptel.cmd_v[i]) / h;
                     let fd_j = (a - ptel.cmd_a[i]) / h;
