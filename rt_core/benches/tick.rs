@@ -29,7 +29,37 @@ struct Bench {
 
 impl Bench {
     fn new() -> Self {
-        let config = Config::builtin(Profile::Sim);
+        Self::with_config(Config::builtin(Profile::Sim))
+    }
+
+    /// Boxes drawn tight around home (±0.05 rad per joint, ±3 cm for the TCP), so that the
+    /// chunk (which sweeps 0.05–0.1 rad) drives the command into them: every tick plans braking.
+    fn at_the_boxes() -> Self {
+        let mut config = Config::builtin(Profile::Sim);
+        let home = VirtualUr5e::home();
+        for i in 0..JOINTS {
+            config.servo.limits.position_min[i] = home[i] - 0.05;
+            config.servo.limits.position_max[i] = home[i] + 0.05;
+        }
+        let tcp =
+            rt_core::kinematics::Ur5eKinematics::new(config.servo.workspace.tool_offset).tcp(&home);
+        for k in 0..3 {
+            config.servo.workspace.min[k] = tcp[k] - 0.03;
+            config.servo.workspace.max[k] = tcp[k] + 0.03;
+        }
+        let mut b = Self::with_config(config);
+        // A chunk that swings between the walls every 50 ms (2 rad/s: valid, but only the
+        // braking look-ahead keeps the command inside).
+        for k in 0..16 {
+            let sign = if k % 2 == 0 { -1.0 } else { 1.0 };
+            for i in 0..JOINTS {
+                b.template.actions[k][i] = home[i] + sign * 0.045;
+            }
+        }
+        b
+    }
+
+    fn with_config(config: Config) -> Self {
         let rings = Rings::new(RingSizes::with_chunks(4));
         let mut servo = Servo::new(ServoParams::from_config(&config.servo), rings.servo);
         let mut robot = VirtualUr5e::new(VirtualUr5e::home(), 0.002, 0.0);
@@ -44,7 +74,8 @@ impl Bench {
             .map(|k| {
                 let mut r = [0.5; ACTION_DIM];
                 for i in 0..JOINTS {
-                    r[i] = home[i] + 0.05 * ((k as f64 + 1.0) / 16.0) * (1.0 + 0.1 * i as f64);
+                    r[i] = home[i]
+                        + 0.049 * ((k as f64 + 1.0) / 16.0) * (1.0 + 0.1 * i as f64).min(1.0);
                 }
                 r
             })
@@ -99,12 +130,27 @@ fn criterion_ticks(c: &mut Criterion) {
             b.tick()
         })
     });
+    let mut near = Bench::at_the_boxes();
+    c.bench_function("tick/at_the_boxes", |bench| {
+        bench.iter(|| {
+            near.queue_chunk();
+            near.tick()
+        })
+    });
 }
 
 /// Per-tick percentiles, the figure the goal names (p99 < 5 µs).
 fn percentiles() {
-    for (name, splice) in [("tracking", false), ("with splice", true)] {
-        let mut b = Bench::new();
+    for (name, splice, near) in [
+        ("tracking", false, false),
+        ("with splice", true, false),
+        ("at the boxes", true, true),
+    ] {
+        let mut b = if near {
+            Bench::at_the_boxes()
+        } else {
+            Bench::new()
+        };
         b.queue_chunk();
         let mut h = Histogram::<u64>::new_with_bounds(1, 10_000_000, 3).unwrap();
         for k in 0..110_000 {
@@ -118,8 +164,9 @@ fn percentiles() {
                 h.record(dt.max(1)).unwrap();
             }
         }
+        let limited = b.servo.counters().limited_ticks;
         println!(
-            "tick {name:<12} (receive + tick + send + ring drains), 100k ticks: p50 {:.2} µs, p99 {:.2} µs, p99.9 {:.2} µs, max {:.1} µs",
+            "tick {name:<12} [limited {limited}] (receive + tick + send + ring drains), 100k ticks: p50 {:.2} µs, p99 {:.2} µs, p99.9 {:.2} µs, max {:.1} µs",
             h.value_at_quantile(0.5) as f64 / 1e3,
             h.value_at_quantile(0.99) as f64 / 1e3,
             h.value_at_quantile(0.999) as f64 / 1e3,
