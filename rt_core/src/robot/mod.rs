@@ -2,6 +2,7 @@
 //! virtual UR5e (a deterministic simulated controller on a virtual clock, for tests and benches).
 //! The RTDE client and the simulated controller on loopback come with the RTDE work.
 
+pub mod rtde;
 pub mod virtual_ur5e;
 
 use crate::servo::{RobotFeedback, ServoOutput};
