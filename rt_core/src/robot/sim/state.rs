@@ -1,0 +1,900 @@
+//! The simulated controller's state and its 500 Hz step: joint dynamics (`servoj` with lookahead
+//! and gain, `stopj`, `movej`, `speedj`), the UR5e safety model, and the two programs it runs
+//! natively: our servo program and ur_rtde's `rtde_control` script (its register handshake).
+
+use std::f64::consts::PI;
+
+use crate::kinematics::Ur5eKinematics;
+use crate::robot::urscript::{self, ServoProgramParams};
+use crate::{JOINTS, Joints};
+
+/// `robot_mode` values (rt.md §1.6).
+pub mod robot_mode {
+    /// POWER_OFF.
+    pub const POWER_OFF: i32 = 3;
+    /// IDLE (powered, brakes on).
+    pub const IDLE: i32 = 5;
+    /// RUNNING.
+    pub const RUNNING: i32 = 7;
+}
+
+/// `safety_mode` values.
+pub mod safety_mode {
+    /// NORMAL.
+    pub const NORMAL: i32 = 1;
+    /// PROTECTIVE_STOP.
+    pub const PROTECTIVE_STOP: i32 = 3;
+    /// ROBOT_EMERGENCY_STOP.
+    pub const ROBOT_EMERGENCY_STOP: i32 = 7;
+}
+
+/// `runtime_state` values.
+pub mod runtime_state {
+    /// STOPPED.
+    pub const STOPPED: u32 = 1;
+    /// PLAYING.
+    pub const PLAYING: u32 = 2;
+    /// PAUSED.
+    pub const PAUSED: u32 = 4;
+}
+
+/// UR5e joint speed limit plus the safety system's tolerance (1.15°/s), rad/s.
+pub const SPEED_LIMIT: f64 = PI + 1.15 * PI / 180.0;
+/// Joint position range, rad.
+pub const POSITION_LIMIT: f64 = 2.0 * PI;
+/// A protective stop can be unlocked this long after it happened, s.
+pub const UNLOCK_DELAY: f64 = 5.0;
+
+/// What a joint motion generator does this step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Motion {
+    /// Holding still.
+    Still,
+    /// `servoj` towards a target.
+    Servo {
+        target: Joints,
+        lookahead: f64,
+        gain: f64,
+    },
+    /// `speedj` at a velocity.
+    Speed { qd: Joints, acceleration: f64 },
+    /// `movej` to a target with a speed and acceleration.
+    Move {
+        target: Joints,
+        speed: f64,
+        acceleration: f64,
+    },
+    /// `stopj`: decelerating.
+    Stop { acceleration: f64 },
+}
+
+/// Our servo program's runtime state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct DloServo {
+    params: ServoProgramParams,
+    last_seq: i32,
+    target: Joints,
+    prev: Joints,
+    missed: u32,
+    started: bool,
+}
+
+/// ur_rtde's control script's runtime state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct UrRtde {
+    offset_int: usize,
+    offset_double: usize,
+    /// A non-real-time command is executing.
+    busy: Option<i32>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Program {
+    None,
+    DloServo(DloServo),
+    UrRtde(UrRtde),
+}
+
+/// What a script upload did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ScriptVerdict {
+    /// Our servo program is running.
+    DloServoStarted,
+    /// ur_rtde's control script is running.
+    UrRtdeStarted,
+    /// The text is not a program this simulator runs; the message is what a controller would say.
+    Rejected(String),
+}
+
+/// RTDE-visible registers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Registers {
+    /// `*_int_register_0..47`.
+    pub int: [i32; 48],
+    /// `*_double_register_0..47`.
+    pub double: [f64; 48],
+    /// `*_bit_register_64..127` (bit k = register 64 + k).
+    pub bits: u64,
+}
+
+impl Default for Registers {
+    fn default() -> Self {
+        Self {
+            int: [0; 48],
+            double: [0.0; 48],
+            bits: 0,
+        }
+    }
+}
+
+/// The simulated Robotiq gripper.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gripper {
+    /// Activated.
+    pub active: bool,
+    /// Go-to flag.
+    pub go: bool,
+    /// Requested position 0–255.
+    pub target: u8,
+    /// Position 0–255 (continuous).
+    pub position: f64,
+    /// Speed 0–255.
+    pub speed: u8,
+    /// Force 0–255.
+    pub force: u8,
+}
+
+/// Everything the controller knows, stepped at 500 Hz.
+#[derive(Debug, Clone)]
+pub struct SimState {
+    /// Control steps since start.
+    pub step: u64,
+    /// Seconds since start (`timestamp`).
+    pub t: f64,
+    /// Step period, s.
+    pub period: f64,
+    /// Actual joint positions.
+    pub q: Joints,
+    /// Actual joint velocities.
+    pub qd: Joints,
+    /// Actual joint accelerations.
+    pub qdd: Joints,
+    /// Target positions of the motion generator.
+    pub target_q: Joints,
+    /// `robot_mode`.
+    pub robot_mode: i32,
+    /// `safety_mode`.
+    pub safety_mode: i32,
+    /// When the current protective stop happened.
+    pub protective_since: Option<f64>,
+    /// `runtime_state`.
+    pub runtime_state: u32,
+    /// Input registers (written by RTDE clients).
+    pub inputs: Registers,
+    /// Output registers (written by the program).
+    pub outputs: Registers,
+    /// `speed_scaling` × slider.
+    pub speed_slider: f64,
+    /// Robotiq gripper.
+    pub gripper: Gripper,
+    /// RTDE watchdog of the running program: (input int register, minimum Hz).
+    pub watchdog: Option<(usize, f64)>,
+    /// Time each input int register was last written by a client.
+    pub input_int_written: [f64; 48],
+    /// Messages of the program and the safety system, newest last (bounded).
+    pub log: Vec<String>,
+    /// Name of the running or last program.
+    pub program_name: &'static str,
+    motion: Motion,
+    program: Program,
+    kin: Ur5eKinematics,
+}
+
+impl SimState {
+    /// A powered, running, idle UR5e at `q`.
+    pub fn new(q: Joints, period: f64) -> Self {
+        Self {
+            step: 0,
+            t: 0.0,
+            period,
+            q,
+            qd: [0.0; JOINTS],
+            qdd: [0.0; JOINTS],
+            target_q: q,
+            robot_mode: robot_mode::RUNNING,
+            safety_mode: safety_mode::NORMAL,
+            protective_since: None,
+            runtime_state: runtime_state::STOPPED,
+            inputs: Registers::default(),
+            outputs: Registers::default(),
+            speed_slider: 1.0,
+            gripper: Gripper {
+                active: false,
+                go: false,
+                target: 0,
+                position: 0.0,
+                speed: 255,
+                force: 100,
+            },
+            watchdog: None,
+            input_int_written: [0.0; 48],
+            log: Vec::new(),
+            program_name: "<unnamed>",
+            motion: Motion::Still,
+            program: Program::None,
+            kin: Ur5eKinematics::new([0.0; 3]),
+        }
+    }
+
+    fn note(&mut self, msg: String) {
+        if self.log.len() >= 256 {
+            self.log.remove(0);
+        }
+        self.log.push(msg);
+    }
+
+    /// TCP pose `[x, y, z, rx, ry, rz]` (flange; rotation vector).
+    pub fn tcp_pose(&self) -> [f64; 6] {
+        let frames = self.kin.link_frames(&self.q);
+        let f = frames[JOINTS - 1];
+        let r = f.rotation.scaled_axis();
+        [
+            f.translation.x,
+            f.translation.y,
+            f.translation.z,
+            r.x,
+            r.y,
+            r.z,
+        ]
+    }
+
+    /// `robot_status_bits`: bit 0 power on, bit 1 program running.
+    pub fn robot_status_bits(&self) -> u32 {
+        let power = (self.robot_mode != robot_mode::POWER_OFF) as u32;
+        let running = (self.runtime_state == runtime_state::PLAYING) as u32;
+        power | running << 1
+    }
+
+    /// `safety_status_bits`: bit 0 normal, 2 protective stop, 6 robot e-stop, 7 e-stopped,
+    /// 10 stopped due to safety.
+    pub fn safety_status_bits(&self) -> u32 {
+        match self.safety_mode {
+            safety_mode::NORMAL => 1,
+            safety_mode::PROTECTIVE_STOP => 1 << 2 | 1 << 10,
+            safety_mode::ROBOT_EMERGENCY_STOP => 1 << 6 | 1 << 7 | 1 << 10,
+            _ => 1 << 10,
+        }
+    }
+
+    /// The program is running.
+    pub fn program_running(&self) -> bool {
+        self.runtime_state == runtime_state::PLAYING
+    }
+
+    /// Stops the running program (dashboard `stop`, watchdog, script `halt`).
+    pub fn stop_program(&mut self, why: &str) {
+        if self.runtime_state == runtime_state::PLAYING {
+            self.note(format!("program {} stopped: {why}", self.program_name));
+        }
+        self.runtime_state = runtime_state::STOPPED;
+        if let Program::DloServo(_) = self.program {
+            self.outputs.int[urscript::OUT_STATE] = 0;
+        }
+        self.program = Program::None;
+        self.watchdog = None;
+        if !matches!(self.motion, Motion::Still) {
+            self.motion = Motion::Stop { acceleration: 4.0 };
+        }
+    }
+
+    /// Raises a protective stop (the safety system's reaction to a violation, or injected).
+    pub fn protective_stop(&mut self, why: &str) {
+        if self.safety_mode == safety_mode::NORMAL {
+            self.note(format!("protective stop: {why}"));
+            self.safety_mode = safety_mode::PROTECTIVE_STOP;
+            self.protective_since = Some(self.t);
+            self.stop_program("protective stop");
+            // Stop category 2 within the UR5e's 50 ms stopping time: modelled as an immediate halt.
+            self.qd = [0.0; JOINTS];
+            self.motion = Motion::Still;
+            self.target_q = self.q;
+        }
+    }
+
+    /// Emergency stop pressed (`true`) or released (`false`).
+    pub fn emergency_stop(&mut self, pressed: bool) {
+        if pressed {
+            self.note("emergency stop".into());
+            self.safety_mode = safety_mode::ROBOT_EMERGENCY_STOP;
+            self.stop_program("emergency stop");
+            self.qd = [0.0; JOINTS];
+            self.motion = Motion::Still;
+            self.robot_mode = robot_mode::POWER_OFF;
+        } else if self.safety_mode == safety_mode::ROBOT_EMERGENCY_STOP {
+            self.safety_mode = safety_mode::NORMAL;
+        }
+    }
+
+    /// Accepts a script sent to a script port.
+    pub fn upload_script(&mut self, text: &str) -> ScriptVerdict {
+        let first = text
+            .lines()
+            .find(|l| !l.trim().is_empty())
+            .unwrap_or("")
+            .trim();
+        if self.safety_mode != safety_mode::NORMAL || self.robot_mode != robot_mode::RUNNING {
+            return ScriptVerdict::Rejected(format!(
+                "Robot not ready: robot mode {}, safety mode {}; the program was not started",
+                self.robot_mode, self.safety_mode
+            ));
+        }
+        if let Some(params) = ServoProgramParams::parse(text) {
+            self.stop_program("replaced by a new program");
+            self.program = Program::DloServo(DloServo {
+                params,
+                last_seq: self.inputs.int[urscript::IN_SEQ],
+                target: self.q,
+                prev: self.q,
+                missed: 0,
+                started: false,
+            });
+            self.outputs.int[urscript::OUT_STATE] = 1;
+            self.watchdog = Some((urscript::IN_SEQ, params.watchdog_hz));
+            self.input_int_written[urscript::IN_SEQ] = self.t;
+            self.runtime_state = runtime_state::PLAYING;
+            self.program_name = "dlo_servo";
+            self.motion = Motion::Still;
+            self.note("dlo-servo servo program started".into());
+            ScriptVerdict::DloServoStarted
+        } else if first == "def rtde_control():" {
+            let offset = |key: &str| {
+                text.lines()
+                    .find_map(|l| {
+                        l.trim()
+                            .strip_prefix(key)?
+                            .trim()
+                            .strip_prefix('=')?
+                            .trim()
+                            .parse::<usize>()
+                            .ok()
+                    })
+                    .filter(|&o| o == 24)
+                    .unwrap_or(0)
+            };
+            self.stop_program("replaced by a new program");
+            let prog = UrRtde {
+                offset_int: offset("reg_offset_int"),
+                offset_double: offset("reg_offset_float"),
+                busy: None,
+            };
+            // What the script's start-up writes: reset_async_progress() and signal_ready().
+            self.outputs.int[2 + prog.offset_int] = 65536;
+            self.outputs.int[prog.offset_int] = 1;
+            self.program = Program::UrRtde(prog);
+            self.runtime_state = runtime_state::PLAYING;
+            self.program_name = "rtde_control";
+            self.motion = Motion::Still;
+            self.note("RTDE Control Script Loaded (simulated)".into());
+            ScriptVerdict::UrRtdeStarted
+        } else if first.starts_with("def ") || first.starts_with("sec ") {
+            ScriptVerdict::Rejected(format!(
+                "Compile error: this simulated controller runs only the dlo-servo servo program and ur_rtde's rtde_control script, not `{first}`"
+            ))
+        } else {
+            ScriptVerdict::Rejected(
+                "syntax_error_on_line:1: script must start with `def name():`".into(),
+            )
+        }
+    }
+
+    /// Dashboard `unlock protective stop`.
+    pub fn unlock_protective_stop(&mut self) -> Result<(), String> {
+        match self.protective_since {
+            Some(since) if self.safety_mode == safety_mode::PROTECTIVE_STOP => {
+                if self.t - since < UNLOCK_DELAY {
+                    Err("Cannot unlock protective stop until 5s after occurrence. Always inspect cause of protective stop before unlocking".into())
+                } else {
+                    self.safety_mode = safety_mode::NORMAL;
+                    self.protective_since = None;
+                    Ok(())
+                }
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// One 500 Hz control step.
+    pub fn advance(&mut self) {
+        self.step += 1;
+        self.t = self.step as f64 * self.period;
+        self.check_watchdog();
+        self.run_program();
+        self.move_joints();
+        self.move_gripper();
+    }
+
+    fn check_watchdog(&mut self) {
+        if let Some((reg, hz)) = self.watchdog
+            && self.program_running()
+            && self.t - self.input_int_written[reg] > 1.0 / hz
+        {
+            self.stop_program("RTDE watchdog: input_int_register not updated");
+        }
+    }
+
+    fn run_program(&mut self) {
+        match self.program {
+            Program::None => {}
+            Program::DloServo(mut p) => {
+                if self.inputs.int[urscript::IN_MODE] == urscript::MODE_STOP {
+                    let a = p.params.stop_acceleration;
+                    self.stop_program("stop requested by the host");
+                    self.motion = Motion::Stop { acceleration: a };
+                    return;
+                }
+                let seq = self.inputs.int[urscript::IN_SEQ];
+                if seq != p.last_seq {
+                    p.last_seq = seq;
+                    p.prev = p.target;
+                    p.target = std::array::from_fn(|i| self.inputs.double[urscript::IN_Q + i]);
+                    p.missed = 0;
+                    p.started = true;
+                    self.outputs.int[urscript::OUT_ECHO] = seq;
+                } else if p.started {
+                    p.missed += 1;
+                    if p.missed > p.params.max_missed {
+                        let a = p.params.stop_acceleration;
+                        self.stop_program("no new target from the host");
+                        self.motion = Motion::Stop { acceleration: a };
+                        return;
+                    }
+                    let step: Joints = std::array::from_fn(|i| p.target[i] - p.prev[i]);
+                    p.prev = p.target;
+                    p.target = std::array::from_fn(|i| p.target[i] + step[i]);
+                }
+                if p.started {
+                    self.servo_to(p.target, p.params.lookahead, p.params.gain);
+                }
+                if self.program_running() {
+                    self.program = Program::DloServo(p);
+                }
+            }
+            Program::UrRtde(p) => self.run_ur_rtde(p),
+        }
+    }
+
+    /// Starts or updates `servoj`; a target the UR5e cannot reach in one step at its speed limit
+    /// is a safety violation.
+    fn servo_to(&mut self, target: Joints, lookahead: f64, gain: f64) {
+        let prev = match self.motion {
+            Motion::Servo { target, .. } => target,
+            _ => self.q,
+        };
+        if let Some(i) = (0..JOINTS).find(|&i| {
+            !target[i].is_finite() || (target[i] - prev[i]).abs() / self.period > SPEED_LIMIT
+        }) {
+            self.protective_stop(&format!(
+                "joint {i} servoj target needs more than the joint speed limit"
+            ));
+            return;
+        }
+        self.motion = Motion::Servo {
+            target,
+            lookahead: lookahead.clamp(0.03, 0.2),
+            gain: gain.clamp(100.0, 2000.0),
+        };
+    }
+
+    fn run_ur_rtde(&mut self, mut p: UrRtde) {
+        let (oi, od) = (p.offset_int, p.offset_double);
+        let cmd = self.inputs.int[oi];
+        let dbl = |k: usize| self.inputs.double[od + k];
+        let q6: Joints = std::array::from_fn(|i| self.inputs.double[od + i]);
+        const READY: i32 = 1;
+        const DONE: i32 = 2;
+        match cmd {
+            0 => {
+                p.busy = None;
+                self.outputs.int[oi] = READY;
+            }
+            11 => {
+                // servoJ: q, speed, acceleration, time, lookahead, gain.
+                self.servo_to(q6, dbl(9), dbl(10));
+                self.outputs.int[oi] = READY;
+            }
+            9 => {
+                self.motion = Motion::Speed {
+                    qd: q6,
+                    acceleration: dbl(6).max(0.1),
+                };
+                self.outputs.int[oi] = READY;
+            }
+            255 => {
+                self.stop_program("stopScript");
+                return;
+            }
+            99 => self.outputs.int[oi] = READY,
+            1 | 15 | 16 => {
+                if p.busy.is_none() {
+                    p.busy = Some(cmd);
+                    self.outputs.int[oi] = 0;
+                    self.motion = match cmd {
+                        1 => Motion::Move {
+                            target: q6,
+                            speed: dbl(6).clamp(0.01, PI),
+                            acceleration: dbl(7).clamp(0.01, 40.0),
+                        },
+                        _ => Motion::Stop {
+                            acceleration: dbl(0).clamp(0.1, 40.0),
+                        },
+                    };
+                } else if matches!(self.motion, Motion::Still) {
+                    self.outputs.int[oi] = DONE;
+                }
+            }
+            other => {
+                if p.busy != Some(other) {
+                    p.busy = Some(other);
+                    self.note(format!(
+                        "ur_rtde command {other} is not simulated; reported done"
+                    ));
+                }
+                self.outputs.int[oi] = DONE;
+            }
+        }
+        if self.program_running() {
+            self.program = Program::UrRtde(p);
+        }
+    }
+
+    fn move_joints(&mut self) {
+        let h = self.period;
+        let old_qd = self.qd;
+        let scale = self.speed_slider.clamp(0.0, 1.0);
+        match self.motion {
+            Motion::Still => self.qd = [0.0; JOINTS],
+            Motion::Servo {
+                target,
+                lookahead,
+                gain,
+            } => {
+                // servoj: first-order lag of about the lookahead time, faster with more gain.
+                let tau = (lookahead * 300.0 / gain.max(1.0))
+                    .clamp(h, 0.2)
+                    .max(lookahead * 0.5);
+                let alpha = 1.0 - (-h / tau).exp();
+                for i in 0..JOINTS {
+                    let step =
+                        ((target[i] - self.q[i]) * alpha).clamp(-PI * h * scale, PI * h * scale);
+                    self.qd[i] = step / h;
+                }
+                self.target_q = target;
+            }
+            Motion::Speed { qd, acceleration } => {
+                for i in 0..JOINTS {
+                    let dv =
+                        (qd[i] * scale - self.qd[i]).clamp(-acceleration * h, acceleration * h);
+                    self.qd[i] = (self.qd[i] + dv).clamp(-PI, PI);
+                }
+            }
+            Motion::Move {
+                target,
+                speed,
+                acceleration,
+            } => {
+                let mut done = true;
+                for i in 0..JOINTS {
+                    let e = target[i] - self.q[i];
+                    let brake = (2.0 * acceleration * e.abs()).sqrt();
+                    let v_des = e.signum() * (speed * scale).min(brake).min(e.abs() / h);
+                    let dv = (v_des - self.qd[i]).clamp(-acceleration * h, acceleration * h);
+                    self.qd[i] += dv;
+                    if e.abs() > 1e-6 || self.qd[i].abs() > 1e-6 {
+                        done = false;
+                    }
+                }
+                self.target_q = target;
+                if done {
+                    self.qd = [0.0; JOINTS];
+                    self.motion = Motion::Still;
+                }
+            }
+            Motion::Stop { acceleration } => {
+                let mut still = true;
+                for i in 0..JOINTS {
+                    let v = self.qd[i];
+                    let dv = acceleration * h;
+                    self.qd[i] = if v.abs() <= dv {
+                        0.0
+                    } else {
+                        v - dv * v.signum()
+                    };
+                    still &= self.qd[i] == 0.0;
+                }
+                if still {
+                    self.motion = Motion::Still;
+                }
+            }
+        }
+        for i in 0..JOINTS {
+            self.q[i] += self.qd[i] * h;
+            self.qdd[i] = (self.qd[i] - old_qd[i]) / h;
+        }
+        if let Some(i) = (0..JOINTS).find(|&i| self.q[i].abs() > POSITION_LIMIT) {
+            self.protective_stop(&format!("joint {i} position limit"));
+        }
+        if matches!(self.motion, Motion::Still | Motion::Stop { .. }) {
+            self.target_q = self.q;
+        }
+    }
+
+    fn move_gripper(&mut self) {
+        let g = &mut self.gripper;
+        if g.active && g.go {
+            // Full stroke (255) in 0.7 s at full speed, like a 2F-85.
+            let rate = 255.0 / 0.7 * (0.2 + 0.8 * g.speed as f64 / 255.0) * self.period;
+            let e = g.target as f64 - g.position;
+            g.position += e.clamp(-rate, rate);
+        }
+    }
+
+    /// Handles one Robotiq socket command line; returns the reply line.
+    pub fn gripper_command(&mut self, line: &str) -> String {
+        let mut it = line.split_whitespace();
+        let g = &mut self.gripper;
+        match (
+            it.next(),
+            it.next(),
+            it.next().and_then(|v| v.parse::<u32>().ok()),
+        ) {
+            (Some("SET"), Some(var), Some(v)) => {
+                let v8 = v.min(255) as u8;
+                match var {
+                    "ACT" => {
+                        g.active = v != 0;
+                        if !g.active {
+                            g.go = false;
+                        }
+                    }
+                    "GTO" => g.go = v != 0,
+                    "POS" => g.target = v8,
+                    "SPE" => g.speed = v8,
+                    "FOR" => g.force = v8,
+                    _ => return "?".into(),
+                }
+                "ack".into()
+            }
+            (Some("GET"), Some(var), None) => {
+                let value = match var {
+                    "ACT" => g.active as u32,
+                    "GTO" => g.go as u32,
+                    "STA" => {
+                        if g.active {
+                            3
+                        } else {
+                            0
+                        }
+                    }
+                    "POS" => g.position.round() as u32,
+                    "PRE" => g.target as u32,
+                    "SPE" => g.speed as u32,
+                    "FOR" => g.force as u32,
+                    "OBJ" => {
+                        if (g.position - g.target as f64).abs() < 0.5 {
+                            3
+                        } else {
+                            0
+                        }
+                    }
+                    "FLT" => 0,
+                    _ => return "?".into(),
+                };
+                format!("{var} {value}")
+            }
+            _ => "?".into(),
+        }
+    }
+
+    /// Handles one dashboard command; returns the reply line (`None`: close the connection).
+    pub fn dashboard_command(&mut self, line: &str) -> Option<String> {
+        let cmd = line.trim();
+        let mode_name = |m: i32| match m {
+            robot_mode::POWER_OFF => "POWER_OFF",
+            robot_mode::IDLE => "IDLE",
+            robot_mode::RUNNING => "RUNNING",
+            _ => "UNKNOWN",
+        };
+        let safety_name = |m: i32| match m {
+            safety_mode::NORMAL => "NORMAL",
+            safety_mode::PROTECTIVE_STOP => "PROTECTIVE_STOP",
+            safety_mode::ROBOT_EMERGENCY_STOP => "ROBOT_EMERGENCY_STOP",
+            _ => "UNDEFINED",
+        };
+        Some(match cmd {
+            "quit" => return None,
+            "power on" => {
+                if self.safety_mode == safety_mode::ROBOT_EMERGENCY_STOP {
+                    "Powering on failed: emergency stop is active".into()
+                } else {
+                    if self.robot_mode == robot_mode::POWER_OFF {
+                        self.robot_mode = robot_mode::IDLE;
+                    }
+                    "Powering on".into()
+                }
+            }
+            "power off" => {
+                self.stop_program("power off");
+                self.robot_mode = robot_mode::POWER_OFF;
+                "Powering off".into()
+            }
+            "brake release" => {
+                if self.robot_mode == robot_mode::IDLE {
+                    self.robot_mode = robot_mode::RUNNING;
+                }
+                "Brake releasing".into()
+            }
+            "play" => {
+                if self.program_running() {
+                    "Starting program".into()
+                } else {
+                    "Failed to execute: play".into()
+                }
+            }
+            "stop" => {
+                self.stop_program("dashboard stop");
+                "Stopped".into()
+            }
+            "pause" => "Pausing program".into(),
+            "unlock protective stop" => match self.unlock_protective_stop() {
+                Ok(()) => "Protective stop releasing".into(),
+                Err(e) => e,
+            },
+            "close safety popup" => "closing safety popup".into(),
+            "close popup" => "closing popup".into(),
+            "robotmode" => format!("Robotmode: {}", mode_name(self.robot_mode)),
+            "safetymode" => format!("Safetymode: {}", safety_name(self.safety_mode)),
+            "safetystatus" => format!("Safetystatus: {}", safety_name(self.safety_mode)),
+            "programState" => {
+                let state = if self.program_running() {
+                    "PLAYING"
+                } else {
+                    "STOPPED"
+                };
+                format!("{state} {}", self.program_name)
+            }
+            "running" => format!("Program running: {}", self.program_running()),
+            "PolyscopeVersion" => "URSoftware 5.15.0.1 (Jan 01 2025)".into(),
+            "version" => "5.15.0.1".into(),
+            "get serial number" => "20235500001".into(),
+            "get robot model" => "UR5".into(),
+            "is in remote control" => "true".into(),
+            "isProgramSaved" => format!("true {}", self.program_name),
+            "get loaded program" => format!("Loaded program: {}", self.program_name),
+            _ if cmd.starts_with("load ") => format!("Loading program: {}", &cmd[5..]),
+            _ => format!("could not understand: '{cmd}'"),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const HOME: Joints = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0];
+
+    /// Writes the six targets: home, with joint 0 at `q0`.
+    fn targets(s: &mut SimState, q0: f64) {
+        for i in 0..JOINTS {
+            s.inputs.double[urscript::IN_Q + i] = HOME[i];
+        }
+        s.inputs.double[urscript::IN_Q] = q0;
+    }
+
+    fn running_servo() -> SimState {
+        let mut s = SimState::new(HOME, 0.002);
+        let v = s.upload_script(&ServoProgramParams::default().render());
+        assert_eq!(v, ScriptVerdict::DloServoStarted);
+        s
+    }
+
+    #[test]
+    fn servo_program_follows_targets_and_echoes_the_counter() {
+        let mut s = running_servo();
+        for k in 1..=500 {
+            s.inputs.int[urscript::IN_SEQ] = k;
+            s.input_int_written[urscript::IN_SEQ] = s.t;
+            targets(&mut s, 0.1 * (k as f64 / 500.0));
+            s.advance();
+        }
+        assert!(s.program_running());
+        assert_eq!(s.outputs.int[urscript::OUT_ECHO], 500);
+        assert!((s.q[0] - 0.1).abs() < 0.01, "{}", s.q[0]);
+    }
+
+    #[test]
+    fn servo_program_stops_by_itself_when_the_host_goes_quiet() {
+        let mut s = running_servo();
+        for k in 1..=100 {
+            s.inputs.int[urscript::IN_SEQ] = k;
+            s.input_int_written[urscript::IN_SEQ] = s.t;
+            targets(&mut s, 0.002 * k as f64);
+            s.advance();
+        }
+        // Host silent (but its RTDE packages keep arriving): dead-reckon max_missed steps, then stop.
+        let mut stopped_after = None;
+        for n in 1..=300 {
+            s.input_int_written[urscript::IN_SEQ] = s.t;
+            s.advance();
+            if !s.program_running() && stopped_after.is_none() {
+                stopped_after = Some(n);
+            }
+        }
+        assert_eq!(stopped_after, Some(11));
+        // stopj(4) from about 1 rad/s takes 0.25 s.
+        assert!(
+            s.qd.iter().all(|v| *v == 0.0),
+            "stopj brought the arm to rest: {:?}",
+            s.qd
+        );
+        assert_eq!(s.outputs.int[urscript::OUT_STATE], 0);
+    }
+
+    #[test]
+    fn watchdog_stops_the_program_when_no_packages_arrive() {
+        let mut s = running_servo();
+        for _ in 0..30 {
+            s.advance();
+        }
+        assert!(!s.program_running());
+        assert!(s.log.iter().any(|l| l.contains("watchdog")));
+    }
+
+    #[test]
+    fn speed_violation_is_a_protective_stop_unlockable_after_5s() {
+        let mut s = running_servo();
+        s.inputs.int[urscript::IN_SEQ] = 1;
+        targets(&mut s, 0.5); // 0.5 rad in one 2 ms step
+        s.input_int_written[urscript::IN_SEQ] = s.t;
+        s.advance();
+        assert_eq!(s.safety_mode, safety_mode::PROTECTIVE_STOP);
+        assert!(!s.program_running());
+        assert!(
+            s.dashboard_command("unlock protective stop")
+                .unwrap()
+                .starts_with("Cannot unlock")
+        );
+        for _ in 0..2500 {
+            s.advance();
+        }
+        assert_eq!(
+            s.dashboard_command("unlock protective stop").unwrap(),
+            "Protective stop releasing"
+        );
+        assert_eq!(s.safety_mode, safety_mode::NORMAL);
+    }
+
+    #[test]
+    fn other_scripts_get_a_controller_error() {
+        let mut s = SimState::new([0.0; 6], 0.002);
+        match s.upload_script("def my_prog():\n  movej([0,0,0,0,0,0])\nend\n") {
+            ScriptVerdict::Rejected(msg) => assert!(msg.contains("Compile error"), "{msg}"),
+            other => panic!("{other:?}"),
+        }
+        assert!(!s.program_running());
+    }
+
+    #[test]
+    fn gripper_socket_commands() {
+        let mut s = SimState::new([0.0; 6], 0.002);
+        assert_eq!(s.gripper_command("SET ACT 1"), "ack");
+        assert_eq!(s.gripper_command("GET STA"), "STA 3");
+        assert_eq!(s.gripper_command("SET POS 200"), "ack");
+        assert_eq!(s.gripper_command("SET GTO 1"), "ack");
+        for _ in 0..500 {
+            s.advance();
+        }
+        assert_eq!(s.gripper_command("GET POS"), "POS 200");
+        assert_eq!(s.gripper_command("GET OBJ"), "OBJ 3");
+        assert_eq!(s.gripper_command("FOO"), "?");
+    }
+}
