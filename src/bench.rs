@@ -15,7 +15,7 @@ use rt_core::robot::virtual_ur5e::VirtualUr5e;
 use rt_core::rt_thread::{self, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
 
-use crate::scripted::{self, SourceStats};
+use rt_core::scripted::{self, SourceStats};
 
 /// Arguments of `bench servo`.
 #[derive(Debug, clap::Args)]

@@ -6,7 +6,6 @@
 
 mod bench;
 mod run;
-mod scripted;
 mod signals;
 
 use std::path::PathBuf;

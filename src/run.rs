@@ -17,8 +17,8 @@ use rt_core::rt_thread::{self, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
 use rt_core::telemetry::{ServoEvent, ServoState};
 
-use crate::scripted::{self, SourceStats};
 use crate::signals;
+use rt_core::scripted::{self, SourceStats};
 
 /// Arguments of `run`.
 #[derive(Debug, clap::Args)]

@@ -20,6 +20,7 @@ pub mod chunk;
 pub mod rings;
 pub mod robot;
 pub mod rt_thread;
+pub mod scripted;
 pub mod servo;
 pub mod telemetry;
 pub mod tracking;

@@ -3,6 +3,7 @@
 //! The RTDE client and the simulated controller on loopback come with the RTDE work.
 
 pub mod rtde;
+pub mod rtde_backend;
 pub mod sim;
 pub mod urscript;
 pub mod virtual_ur5e;

@@ -141,6 +141,9 @@ pub enum RtdeError {
     /// The peer closed the connection.
     #[error("connection closed by the peer")]
     Closed,
+    /// Nothing arrived within the socket's read timeout.
+    #[error("no data within the read timeout")]
+    Timeout,
     /// An I/O error.
     #[error("i/o error: {0}")]
     Io(String),

@@ -144,6 +144,41 @@ pub struct Gripper {
     pub force: u8,
 }
 
+/// What one control step publishes: everything an RTDE output can carry.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Snapshot {
+    /// Control step.
+    pub step: u64,
+    /// `timestamp`, s.
+    pub t: f64,
+    /// `actual_q`.
+    pub q: Joints,
+    /// `actual_qd`.
+    pub qd: Joints,
+    /// Joint accelerations.
+    pub qdd: Joints,
+    /// `target_q`.
+    pub target_q: Joints,
+    /// Flange pose.
+    pub tcp: [f64; 6],
+    /// `robot_mode`.
+    pub robot_mode: i32,
+    /// `safety_mode`.
+    pub safety_mode: i32,
+    /// `runtime_state`.
+    pub runtime_state: u32,
+    /// `robot_status_bits`.
+    pub robot_status_bits: u32,
+    /// `safety_status_bits`.
+    pub safety_status_bits: u32,
+    /// `speed_scaling`.
+    pub speed_scaling: f64,
+    /// Input registers.
+    pub inputs: Registers,
+    /// Output registers.
+    pub outputs: Registers,
+}
+
 /// Everything the controller knows, stepped at 500 Hz.
 #[derive(Debug, Clone)]
 pub struct SimState {
@@ -231,6 +266,27 @@ impl SimState {
             self.log.remove(0);
         }
         self.log.push(msg);
+    }
+
+    /// What this step publishes.
+    pub fn snapshot(&self) -> Snapshot {
+        Snapshot {
+            step: self.step,
+            t: self.t,
+            q: self.q,
+            qd: self.qd,
+            qdd: self.qdd,
+            target_q: self.target_q,
+            tcp: self.tcp_pose(),
+            robot_mode: self.robot_mode,
+            safety_mode: self.safety_mode,
+            runtime_state: self.runtime_state,
+            robot_status_bits: self.robot_status_bits(),
+            safety_status_bits: self.safety_status_bits(),
+            speed_scaling: self.speed_slider,
+            inputs: self.inputs,
+            outputs: self.outputs,
+        }
     }
 
     /// TCP pose `[x, y, z, rx, ry, rz]` (flange; rotation vector).
@@ -426,7 +482,7 @@ impl SimState {
         match self.program {
             Program::None => {}
             Program::DloServo(mut p) => {
-                if self.inputs.int[urscript::IN_MODE] == urscript::MODE_STOP {
+                if p.started && self.inputs.int[urscript::IN_MODE] == urscript::MODE_STOP {
                     let a = p.params.stop_acceleration;
                     self.stop_program("stop requested by the host");
                     self.motion = Motion::Stop { acceleration: a };

@@ -1,4 +1,5 @@
-//! A scripted chunk source that stands in for the ML worker until it is wired in: every 100 ms
+//! A scripted chunk source, for runs and tests without the ML worker (and for the fault suite):
+//! every 100 ms
 //! it reads the servo's latest status and sends a 16-action chunk (Δ = 50 ms) of one smooth wave,
 //! validated like any worker's chunk. The wave is anchored where the arm holds when tracking
 //! (re)starts, and then followed as one absolute trajectory, as a policy's targets would be.
@@ -7,11 +8,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
-use rt_core::chunk::{self, ACTION_DIM, Chunk, ChunkRules};
-use rt_core::limiter::Limits;
-use rt_core::rings::WorkerRings;
-use rt_core::telemetry::{ServoState, ServoStatus};
-use rt_core::{JOINTS, Joints};
+use crate::chunk::{self, ACTION_DIM, Chunk, ChunkRules};
+use crate::limiter::Limits;
+use crate::rings::WorkerRings;
+use crate::telemetry::{ServoState, ServoStatus};
+use crate::{JOINTS, Joints};
 
 /// Counters of the scripted source.
 #[derive(Debug, Default)]

@@ -1,0 +1,228 @@
+//! The servo's robot backend over RTDE: our servo program on the controller, targets and a
+//! sequence counter in input registers 24–47, the controller's 500 Hz output package as the
+//! servo's clock, and the program's echo of the counter for the round-trip time.
+
+use std::io::Write;
+use std::net::{IpAddr, SocketAddr, TcpStream};
+use std::time::Duration;
+
+use hdrhistogram::Histogram;
+
+use super::rtde::client::RtdeClient;
+use super::rtde::codec::RtdeError;
+use super::rtde::types::Value;
+use super::sim::Ports;
+use super::urscript::{self, ServoProgramParams};
+use super::{BackendError, RobotBackend};
+use crate::JOINTS;
+use crate::rt_thread::now_ns;
+use crate::servo::{OutputMode, RobotFeedback, RobotSafety, ServoOutput};
+
+/// The output recipe the servo reads every cycle.
+pub const OUTPUTS: [&str; 12] = [
+    "timestamp",
+    "actual_q",
+    "actual_qd",
+    "target_q",
+    "robot_mode",
+    "safety_mode",
+    "runtime_state",
+    "robot_status_bits",
+    "safety_status_bits",
+    "speed_scaling",
+    "output_int_register_24",
+    "output_int_register_25",
+];
+
+/// The input recipe the servo writes every cycle.
+pub const INPUTS: [&str; 8] = [
+    "input_int_register_24",
+    "input_int_register_25",
+    "input_double_register_24",
+    "input_double_register_25",
+    "input_double_register_26",
+    "input_double_register_27",
+    "input_double_register_28",
+    "input_double_register_29",
+];
+
+/// How to reach the controller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RtdeBackendConfig {
+    /// Controller address.
+    pub host: IpAddr,
+    /// Its ports.
+    pub ports: Ports,
+    /// Servo program parameters.
+    pub program: ServoProgramParams,
+    /// Output frequency, Hz (500 on e-Series, 125 on CB3).
+    pub frequency: f64,
+    /// Longest wait for a package before the link counts as lost.
+    pub read_timeout: Duration,
+}
+
+impl RtdeBackendConfig {
+    /// Defaults for a controller at `host`: 500 Hz, 100 ms read timeout.
+    pub fn new(host: IpAddr, ports: Ports) -> Self {
+        Self {
+            host,
+            ports,
+            program: ServoProgramParams::default(),
+            frequency: 500.0,
+            read_timeout: Duration::from_millis(100),
+        }
+    }
+}
+
+/// Uploads our servo program on the secondary interface.
+pub fn upload_program(host: IpAddr, port: u16, params: &ServoProgramParams) -> std::io::Result<()> {
+    let mut s = TcpStream::connect_timeout(&SocketAddr::new(host, port), Duration::from_secs(2))?;
+    s.write_all(params.render().as_bytes())?;
+    s.flush()
+}
+
+/// Positions of the output fields.
+const T: usize = 0;
+const Q: usize = 1;
+const QD: usize = 2;
+const SAFETY_MODE: usize = 5;
+const RUNTIME: usize = 6;
+const SAFETY_BITS: usize = 8;
+const ECHO: usize = 10;
+const PROGRAM: usize = 11;
+
+/// The RTDE backend.
+pub struct RtdeBackend {
+    client: RtdeClient,
+    config: RtdeBackendConfig,
+    in_id: u8,
+    inputs: [Value; 8],
+    seq: i32,
+    sent_at: Box<[u64; 1024]>,
+    last_echo: i32,
+    /// Command-to-echo round trip, ns.
+    pub round_trip: Histogram<u64>,
+    /// Packages received.
+    pub packages: u64,
+}
+
+impl RtdeBackend {
+    /// Connects, sets up the recipes, starts the stream and uploads the servo program.
+    pub fn connect(config: RtdeBackendConfig) -> Result<Self, RtdeError> {
+        let addr = SocketAddr::new(config.host, config.ports.rtde);
+        let mut client = RtdeClient::connect(addr, Duration::from_secs(2), config.read_timeout)?;
+        client.negotiate()?;
+        let version = client.controller_version()?;
+        let frequency = if version.major <= 3 {
+            config.frequency.min(125.0)
+        } else {
+            config.frequency
+        };
+        client.setup_outputs(&OUTPUTS, frequency)?;
+        let in_id = client.setup_inputs(&INPUTS)?;
+        let mut backend = Self {
+            client,
+            config,
+            in_id,
+            inputs: [
+                Value::Int32(0),
+                Value::Int32(urscript::MODE_SERVO),
+                Value::Double(0.0),
+                Value::Double(0.0),
+                Value::Double(0.0),
+                Value::Double(0.0),
+                Value::Double(0.0),
+                Value::Double(0.0),
+            ],
+            seq: 0,
+            sent_at: Box::new([0; 1024]),
+            last_echo: 0,
+            round_trip: Histogram::new_with_bounds(1_000, 10_000_000_000, 3).expect("bounds"),
+            packages: 0,
+        };
+        backend.client.start()?;
+        // Stream the (unchanging) counter before the program starts, so its watchdog is fed.
+        let values = backend.client.receive()?.to_vec();
+        backend.seq = values[ECHO].as_i64().unwrap_or(0) as i32;
+        backend.inputs[0] = Value::Int32(backend.seq);
+        backend.client.send(backend.in_id, &backend.inputs)?;
+        backend.start_program()?;
+        Ok(backend)
+    }
+
+    /// (Re-)uploads the servo program and waits up to 2 s for it to report running.
+    pub fn start_program(&mut self) -> Result<(), RtdeError> {
+        self.inputs[1] = Value::Int32(urscript::MODE_SERVO);
+        upload_program(
+            self.config.host,
+            self.config.ports.secondary,
+            &self.config.program,
+        )
+        .map_err(|e| RtdeError::Io(format!("cannot upload the servo program: {e}")))?;
+        for _ in 0..1000 {
+            let v = self.client.receive()?;
+            let running = v[RUNTIME].as_i64() == Some(2) && v[PROGRAM].as_i64() == Some(1);
+            self.client.send(self.in_id, &self.inputs)?;
+            if running {
+                return Ok(());
+            }
+        }
+        Err(RtdeError::Io("the servo program did not start within 2 s (is the robot in remote control and out of any stop?)".into()))
+    }
+}
+
+impl RobotBackend for RtdeBackend {
+    fn receive(&mut self) -> Result<RobotFeedback, BackendError> {
+        let v = self.client.receive().map_err(|e| match e {
+            RtdeError::Timeout => BackendError::Timeout {
+                waited_ms: self.config.read_timeout.as_secs_f64() * 1e3,
+            },
+            RtdeError::Closed => {
+                BackendError::Disconnected("the controller closed the RTDE connection")
+            }
+            _ => BackendError::Disconnected("RTDE stream corrupt"),
+        })?;
+        self.packages += 1;
+        let q = v[Q].as_vec6().unwrap_or([f64::NAN; JOINTS]);
+        let qd = v[QD].as_vec6().unwrap_or([f64::NAN; JOINTS]);
+        let safety_mode = v[SAFETY_MODE].as_i64().unwrap_or(0);
+        let bits = v[SAFETY_BITS].as_i64().unwrap_or(0);
+        let safety = RobotSafety {
+            protective_stop: safety_mode == 3 || bits & (1 << 2) != 0,
+            emergency_stop: matches!(safety_mode, 6 | 7) || bits & (1 << 6 | 1 << 7) != 0,
+            program_running: v[RUNTIME].as_i64() == Some(2) && v[PROGRAM].as_i64() == Some(1),
+            connected: true,
+        };
+        let echo = v[ECHO].as_i64().unwrap_or(0) as i32;
+        let t = v[T].as_f64().unwrap_or(f64::NAN);
+        if echo != self.last_echo {
+            self.last_echo = echo;
+            let sent = self.sent_at[echo as usize & 1023];
+            if sent != 0 {
+                let _ = self
+                    .round_trip
+                    .record((now_ns() - sent).clamp(1_000, 10_000_000_000));
+            }
+        }
+        Ok(RobotFeedback { t, q, qd, safety })
+    }
+
+    fn send(&mut self, out: &ServoOutput) -> Result<(), BackendError> {
+        match out.mode {
+            OutputMode::Servo => {
+                self.seq = self.seq.wrapping_add(1);
+                self.inputs[0] = Value::Int32(self.seq);
+                self.inputs[1] = Value::Int32(urscript::MODE_SERVO);
+                for i in 0..JOINTS {
+                    self.inputs[2 + i] = Value::Double(out.q[i]);
+                }
+                self.sent_at[self.seq as usize & 1023] = now_ns();
+            }
+            OutputMode::Idle => self.inputs[1] = Value::Int32(urscript::MODE_SERVO),
+            OutputMode::Stop => self.inputs[1] = Value::Int32(urscript::MODE_STOP),
+        }
+        self.client
+            .send(self.in_id, &self.inputs)
+            .map_err(|_| BackendError::Disconnected("cannot write to the RTDE connection"))
+    }
+}

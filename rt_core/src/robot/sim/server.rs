@@ -1,0 +1,716 @@
+//! The simulated controller's network side: RTDE (30004), dashboard (29999), script ports
+//! (30001–30003) and the Robotiq gripper socket (63352), all bound to loopback unless another
+//! address is given, shifted together by a port offset; plus the 500 Hz clock thread and the
+//! fault-injection API.
+
+use std::collections::HashMap;
+use std::io::{BufRead, BufReader, Write};
+use std::net::{IpAddr, Ipv4Addr, SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use hdrhistogram::Histogram;
+
+use super::outputs::{OutField, apply_input};
+use super::state::{ScriptVerdict, SimState, Snapshot};
+use crate::Joints;
+use crate::robot::rtde::codec::{
+    ClientPackage, ControllerPackage, FrameReader, PROTOCOL_V2, Recipe, RtdeError, UrVersion,
+};
+use crate::robot::rtde::fields;
+use crate::robot::rtde::types::Value;
+use crate::rt_thread::{now_ns, sleep_until};
+
+/// Where and how the simulator runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimOptions {
+    /// Address to bind (loopback unless given explicitly).
+    pub bind: IpAddr,
+    /// Added to every port.
+    pub port_offset: u16,
+    /// Starting joint positions.
+    pub initial_q: Joints,
+    /// Control period, s.
+    pub period: f64,
+    /// Controller version reported to `v` (5.15 gives ur_rtde its small recipes).
+    pub version: UrVersion,
+    /// SCHED_FIFO priority of the clock thread, if permitted.
+    pub clock_fifo_priority: i32,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        Self {
+            bind: IpAddr::V4(Ipv4Addr::LOCALHOST),
+            port_offset: 0,
+            initial_q: crate::robot::virtual_ur5e::VirtualUr5e::home(),
+            period: 0.002,
+            version: UrVersion {
+                major: 5,
+                minor: 15,
+                bugfix: 0,
+                build: 1,
+            },
+            clock_fifo_priority: 0,
+        }
+    }
+}
+
+/// The controller's ports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Ports {
+    /// RTDE.
+    pub rtde: u16,
+    /// Dashboard server.
+    pub dashboard: u16,
+    /// Primary interface (script).
+    pub primary: u16,
+    /// Secondary interface (script).
+    pub secondary: u16,
+    /// Real-time interface (script).
+    pub realtime: u16,
+    /// Robotiq gripper socket.
+    pub gripper: u16,
+}
+
+impl Ports {
+    /// The standard ports shifted by `offset`.
+    pub fn with_offset(offset: u16) -> Self {
+        Self {
+            rtde: 30004 + offset,
+            dashboard: 29999 + offset,
+            primary: 30001 + offset,
+            secondary: 30002 + offset,
+            realtime: 30003 + offset,
+            gripper: 63352u16.wrapping_add(offset),
+        }
+    }
+}
+
+/// Faults the simulator can inject.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SimFault {
+    /// Delay every output package by this long.
+    DelayOutputs(Duration),
+    /// Drop the next `n` output packages of every connection.
+    DropOutputs(u32),
+    /// Stop (`true`) or restart the controller clock: no steps, no packages.
+    FreezeClock(bool),
+    /// Close every RTDE, dashboard and gripper connection.
+    DropConnections,
+    /// Raise a protective stop.
+    ProtectiveStop,
+    /// Press (`true`) or release the emergency stop.
+    EmergencyStop(bool),
+    /// Stop the program (as dashboard `stop`).
+    StopProgram,
+    /// Slow network: sleep this long before every package write.
+    SlowNetwork(Duration),
+    /// Clear delay, drop and slow-network faults.
+    ClearNetwork,
+}
+
+#[derive(Debug, Default, Clone, Copy)]
+struct Net {
+    delay: Duration,
+    drop: u32,
+    slow: Duration,
+}
+
+/// Steps of published snapshots kept for writers that wake late.
+const HISTORY: usize = 64;
+
+struct Shared {
+    state: Mutex<SimState>,
+    history: Mutex<std::collections::VecDeque<Snapshot>>,
+    clock: Mutex<u64>,
+    tick: Condvar,
+    stop: AtomicBool,
+    frozen: AtomicBool,
+    epoch: AtomicU64,
+    net: Mutex<Net>,
+    owners: Mutex<HashMap<String, u64>>,
+    next_conn: AtomicU64,
+    period_error: Mutex<Histogram<u64>>,
+    version: UrVersion,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// A running simulated UR5e controller. Dropping it shuts it down.
+pub struct SimController {
+    shared: Arc<Shared>,
+    threads: Vec<JoinHandle<()>>,
+    ports: Ports,
+    bind: IpAddr,
+}
+
+impl SimController {
+    /// Binds every port and starts the clock. Fails when a port is taken.
+    pub fn start(opts: SimOptions) -> std::io::Result<Self> {
+        let ports = Ports::with_offset(opts.port_offset);
+        let listen = |port: u16| -> std::io::Result<TcpListener> {
+            let l = TcpListener::bind(SocketAddr::new(opts.bind, port))
+                .map_err(|e| std::io::Error::new(e.kind(), format!("port {port}: {e}")))?;
+            l.set_nonblocking(true)?;
+            Ok(l)
+        };
+        let rtde = listen(ports.rtde)?;
+        let dashboard = listen(ports.dashboard)?;
+        let scripts = [
+            listen(ports.primary)?,
+            listen(ports.secondary)?,
+            listen(ports.realtime)?,
+        ];
+        let gripper = listen(ports.gripper)?;
+        let shared = Arc::new(Shared {
+            state: Mutex::new(SimState::new(opts.initial_q, opts.period)),
+            history: Mutex::new(std::collections::VecDeque::with_capacity(HISTORY)),
+            clock: Mutex::new(0),
+            tick: Condvar::new(),
+            stop: AtomicBool::new(false),
+            frozen: AtomicBool::new(false),
+            epoch: AtomicU64::new(0),
+            net: Mutex::new(Net::default()),
+            owners: Mutex::new(HashMap::new()),
+            next_conn: AtomicU64::new(1),
+            period_error: Mutex::new(
+                Histogram::new_with_bounds(1, 1_000_000_000, 3).expect("bounds"),
+            ),
+            version: opts.version,
+        });
+        let mut threads = Vec::new();
+        let spawn = |name: &str, f: Box<dyn FnOnce() + Send>| {
+            std::thread::Builder::new()
+                .name(format!("sim-{name}"))
+                .spawn(f)
+                .expect("spawn simulator thread")
+        };
+        {
+            let s = shared.clone();
+            let prio = opts.clock_fifo_priority;
+            threads.push(spawn("clock", Box::new(move || clock_loop(&s, prio))));
+        }
+        threads.push(accept_loop(&shared, rtde, "rtde", rtde_connection));
+        threads.push(accept_loop(
+            &shared,
+            dashboard,
+            "dashboard",
+            dashboard_connection,
+        ));
+        for (l, name) in scripts
+            .into_iter()
+            .zip(["primary", "secondary", "realtime"])
+        {
+            threads.push(accept_loop(&shared, l, name, script_connection));
+        }
+        threads.push(accept_loop(&shared, gripper, "gripper", gripper_connection));
+        Ok(Self {
+            shared,
+            threads,
+            ports,
+            bind: opts.bind,
+        })
+    }
+
+    /// The ports in use.
+    pub fn ports(&self) -> Ports {
+        self.ports
+    }
+
+    /// Address of a port on the bound interface.
+    pub fn addr(&self, port: u16) -> SocketAddr {
+        SocketAddr::new(self.bind, port)
+    }
+
+    /// Injects a fault.
+    pub fn inject(&self, fault: SimFault) {
+        match fault {
+            SimFault::DelayOutputs(d) => lock(&self.shared.net).delay = d,
+            SimFault::DropOutputs(n) => lock(&self.shared.net).drop = n,
+            SimFault::SlowNetwork(d) => lock(&self.shared.net).slow = d,
+            SimFault::ClearNetwork => *lock(&self.shared.net) = Net::default(),
+            SimFault::FreezeClock(f) => self.shared.frozen.store(f, Ordering::SeqCst),
+            SimFault::DropConnections => {
+                self.shared.epoch.fetch_add(1, Ordering::SeqCst);
+            }
+            SimFault::ProtectiveStop => lock(&self.shared.state).protective_stop("injected"),
+            SimFault::EmergencyStop(p) => lock(&self.shared.state).emergency_stop(p),
+            SimFault::StopProgram => lock(&self.shared.state).stop_program("injected stop"),
+        }
+    }
+
+    /// Runs `f` on the simulation state (for tests and tools).
+    pub fn with_state<R>(&self, f: impl FnOnce(&mut SimState) -> R) -> R {
+        f(&mut lock(&self.shared.state))
+    }
+
+    /// The clock's period error so far (|period − nominal|, ns).
+    pub fn period_error(&self) -> Histogram<u64> {
+        lock(&self.shared.period_error).clone()
+    }
+
+    /// Stops every thread and closes every socket.
+    pub fn shutdown(mut self) {
+        self.stop_threads();
+    }
+
+    fn stop_threads(&mut self) {
+        self.shared.stop.store(true, Ordering::SeqCst);
+        self.shared.tick.notify_all();
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for SimController {
+    fn drop(&mut self) {
+        self.stop_threads();
+    }
+}
+
+fn clock_loop(s: &Shared, fifo_priority: i32) {
+    if fifo_priority > 0 {
+        let settings = crate::rt_thread::RtSettings {
+            period_ns: 0,
+            fifo_priority,
+            cpu: None,
+            lock_memory: false,
+            hold_dma_latency: false,
+            clocking: crate::rt_thread::Clocking::Deadline,
+        };
+        let _ = crate::rt_thread::prepare_current_thread(&settings);
+    }
+    let period_ns = (lock(&s.state).period * 1e9).round() as u64;
+    let mut next = now_ns();
+    let mut last: Option<u64> = None;
+    while !s.stop.load(Ordering::Relaxed) {
+        next += period_ns;
+        sleep_until(next);
+        let now = now_ns();
+        if let Some(prev) = last {
+            let err = (now - prev).abs_diff(period_ns).max(1);
+            let _ = lock(&s.period_error).record(err.min(1_000_000_000));
+        }
+        last = Some(now);
+        if now > next + 10 * period_ns {
+            // The host stalled; a controller keeps its own time, so skip rather than burst.
+            next = now;
+        }
+        if s.frozen.load(Ordering::Relaxed) {
+            continue;
+        }
+        let snap = {
+            let mut st = lock(&s.state);
+            st.advance();
+            st.snapshot()
+        };
+        {
+            let mut h = lock(&s.history);
+            if h.len() == HISTORY {
+                h.pop_front();
+            }
+            h.push_back(snap);
+        }
+        *lock(&s.clock) = snap.step;
+        s.tick.notify_all();
+    }
+}
+
+type Handler = fn(Arc<Shared>, TcpStream);
+
+fn accept_loop(
+    shared: &Arc<Shared>,
+    listener: TcpListener,
+    name: &str,
+    handler: Handler,
+) -> JoinHandle<()> {
+    let s = shared.clone();
+    std::thread::Builder::new()
+        .name(format!("sim-{name}-accept"))
+        .spawn(move || {
+            let mut conns = Vec::new();
+            while !s.stop.load(Ordering::Relaxed) {
+                match listener.accept() {
+                    Ok((stream, _)) => {
+                        let _ = stream.set_nonblocking(false);
+                        let _ = stream.set_nodelay(true);
+                        let _ = stream.set_read_timeout(Some(Duration::from_millis(50)));
+                        let s2 = s.clone();
+                        conns.push(std::thread::spawn(move || handler(s2, stream)));
+                    }
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                        std::thread::sleep(Duration::from_millis(10))
+                    }
+                    Err(_) => std::thread::sleep(Duration::from_millis(10)),
+                }
+                conns.retain(|c: &JoinHandle<()>| !c.is_finished());
+            }
+            for c in conns {
+                let _ = c.join();
+            }
+        })
+        .expect("spawn accept thread")
+}
+
+/// Whether a connection opened at `epoch` must close (shutdown or injected drop).
+fn must_close(s: &Shared, epoch: u64) -> bool {
+    s.stop.load(Ordering::Relaxed) || s.epoch.load(Ordering::Relaxed) != epoch
+}
+
+/// Per-connection RTDE output stream.
+struct Stream {
+    recipe: Option<(Recipe, Vec<OutField>, f64)>,
+    started: bool,
+}
+
+fn rtde_connection(s: Arc<Shared>, stream: TcpStream) {
+    let conn = s.next_conn.fetch_add(1, Ordering::Relaxed);
+    let epoch = s.epoch.load(Ordering::Relaxed);
+    let writer = Arc::new(Mutex::new(match stream.try_clone() {
+        Ok(w) => w,
+        Err(_) => return,
+    }));
+    let out = Arc::new(Mutex::new(Stream {
+        recipe: None,
+        started: false,
+    }));
+    let alive = Arc::new(AtomicBool::new(true));
+    let version = Arc::new(AtomicU64::new(PROTOCOL_V2 as u64));
+    let streamer = {
+        let (s, writer, out, alive, version) = (
+            s.clone(),
+            writer.clone(),
+            out.clone(),
+            alive.clone(),
+            version.clone(),
+        );
+        std::thread::spawn(move || stream_outputs(&s, &writer, &out, &alive, &version, epoch))
+    };
+    let mut reader = FrameReader::new();
+    let mut src = stream;
+    let mut inputs: Vec<Recipe> = Vec::new();
+    let mut in_values: Vec<Value> = Vec::new();
+    let mut reply = Vec::with_capacity(4096);
+    while alive.load(Ordering::Relaxed) && !must_close(&s, epoch) {
+        let v = version.load(Ordering::Relaxed) as u16;
+        let (t, payload) = match reader.read_package(&mut src) {
+            Ok(p) => p,
+            Err(RtdeError::Timeout) => continue,
+            Err(_) => break,
+        };
+        let pkg = match ClientPackage::decode(t, payload, v) {
+            Ok(p) => p,
+            Err(e) => {
+                lock(&s.state)
+                    .log
+                    .push(format!("rtde connection {conn}: {e}"));
+                continue;
+            }
+        };
+        reply.clear();
+        let answer = match pkg {
+            ClientPackage::RequestProtocolVersion(req) => {
+                let ok = req == 1 || req == 2;
+                if ok {
+                    version.store(req as u64, Ordering::Relaxed);
+                }
+                Some(ControllerPackage::ProtocolVersionAccepted(ok))
+            }
+            ClientPackage::GetUrcontrolVersion => {
+                Some(ControllerPackage::UrcontrolVersion(s.version))
+            }
+            ClientPackage::Text(m) => {
+                lock(&s.state)
+                    .log
+                    .push(format!("rtde client {conn}: {}", m.message));
+                None
+            }
+            ClientPackage::SetupOutputs { frequency, names } => {
+                let freq = frequency.unwrap_or(500.0);
+                let resolved: Vec<Option<(OutField, crate::robot::rtde::types::RtdeType)>> =
+                    names.iter().map(|n| OutField::resolve(n)).collect();
+                let valid_freq = freq.is_finite() && (1.0..=500.0).contains(&freq);
+                let types: Vec<String> = resolved
+                    .iter()
+                    .map(|r| match r {
+                        Some((_, t)) if valid_freq => t.name().to_string(),
+                        _ => "NOT_FOUND".to_string(),
+                    })
+                    .collect();
+                let mut o = lock(&out);
+                let all = valid_freq && resolved.iter().all(Option::is_some);
+                let id = if all {
+                    let fields: Vec<OutField> =
+                        resolved.iter().map(|r| r.expect("checked").0).collect();
+                    let tys = resolved.iter().map(|r| r.expect("checked").1).collect();
+                    o.recipe = Some((Recipe::new(1, names.clone(), tys), fields, freq));
+                    1
+                } else {
+                    0
+                };
+                Some(ControllerPackage::SetupOutputsReply {
+                    recipe_id: Some(id),
+                    types,
+                })
+            }
+            ClientPackage::SetupInputs { names } => {
+                let mut owners = lock(&s.owners);
+                let types: Vec<String> = names
+                    .iter()
+                    .map(|n| match fields::input_type(n) {
+                        None => "NOT_FOUND".to_string(),
+                        Some(_) if owners.get(n).is_some_and(|&c| c != conn) => {
+                            "IN_USE".to_string()
+                        }
+                        Some(t) => t.name().to_string(),
+                    })
+                    .collect();
+                let ok = types.iter().all(|t| t != "NOT_FOUND" && t != "IN_USE");
+                let id = if ok {
+                    for n in &names {
+                        owners.insert(n.clone(), conn);
+                    }
+                    let id = (inputs.len() + 1).min(255) as u8;
+                    let tys = names
+                        .iter()
+                        .map(|n| fields::input_type(n).expect("checked"))
+                        .collect();
+                    inputs.push(Recipe::new(id, names.clone(), tys));
+                    in_values.resize(in_values.len().max(names.len()), Value::Bool(false));
+                    id
+                } else {
+                    0
+                };
+                Some(ControllerPackage::SetupInputsReply {
+                    recipe_id: Some(id),
+                    types,
+                })
+            }
+            ClientPackage::Start => {
+                lock(&out).started = true;
+                Some(ControllerPackage::StartAccepted(true))
+            }
+            ClientPackage::Pause => {
+                lock(&out).started = false;
+                Some(ControllerPackage::PauseAccepted(true))
+            }
+            ClientPackage::Data { recipe_id, payload } => {
+                let id = recipe_id.unwrap_or(1);
+                match inputs.get((id as usize).wrapping_sub(1)) {
+                    Some(r) => match r.decode_values(&payload, &mut in_values) {
+                        Ok(()) => {
+                            let mut st = lock(&s.state);
+                            for (name, v) in r.names.iter().zip(&in_values) {
+                                apply_input(&mut st, name, v);
+                            }
+                        }
+                        Err(e) => lock(&s.state)
+                            .log
+                            .push(format!("rtde connection {conn}: input recipe {id}: {e}")),
+                    },
+                    None => lock(&s.state).log.push(format!(
+                        "rtde connection {conn}: {}",
+                        RtdeError::UnknownRecipe(id)
+                    )),
+                }
+                None
+            }
+        };
+        if let Some(a) = answer
+            && (a.encode(v, &mut reply).is_err() || lock(&writer).write_all(&reply).is_err())
+        {
+            break;
+        }
+    }
+    alive.store(false, Ordering::Relaxed);
+    let _ = lock(&writer).shutdown(std::net::Shutdown::Both);
+    let _ = streamer.join();
+    lock(&s.owners).retain(|_, c| *c != conn);
+}
+
+fn stream_outputs(
+    s: &Shared,
+    writer: &Mutex<TcpStream>,
+    out: &Mutex<Stream>,
+    alive: &AtomicBool,
+    version: &AtomicU64,
+    epoch: u64,
+) {
+    let mut last_step = *lock(&s.clock);
+    let mut values: Vec<Value> = Vec::new();
+    let mut pkg = vec![0u8; crate::robot::rtde::codec::MAX_PACKAGE];
+    let mut batch: Vec<u8> = Vec::with_capacity(1 << 16);
+    let mut due: Vec<Snapshot> = Vec::with_capacity(HISTORY);
+    let mut sent_slot = u64::MAX;
+    let period = lock(&s.state).period;
+    while alive.load(Ordering::Relaxed) && !must_close(s, epoch) {
+        {
+            let g = lock(&s.clock);
+            let _ = s
+                .tick
+                .wait_timeout_while(g, Duration::from_millis(50), |st| *st == last_step)
+                .unwrap_or_else(|p| p.into_inner());
+        }
+        // Every step since the last wake-up gets its package, in order, even when this thread
+        // woke late: a controller sends each cycle's data; it never skips one.
+        due.clear();
+        due.extend(
+            lock(&s.history)
+                .iter()
+                .filter(|snap| snap.step > last_step)
+                .copied(),
+        );
+        let Some(newest) = due.last() else { continue };
+        last_step = newest.step;
+        batch.clear();
+        {
+            let o = lock(out);
+            let Some((recipe, fields, freq)) = o.recipe.as_ref().filter(|_| o.started) else {
+                continue;
+            };
+            for snap in &due {
+                // Decimate to the requested frequency: one package per 1/freq of controller time.
+                let slot = (snap.step as f64 * freq * period).floor() as u64;
+                if slot == sent_slot {
+                    continue;
+                }
+                sent_slot = slot;
+                {
+                    let mut n = lock(&s.net);
+                    if n.drop > 0 {
+                        n.drop -= 1;
+                        continue;
+                    }
+                }
+                values.clear();
+                values.extend(fields.iter().map(|f| f.value(snap)));
+                if let Ok(len) =
+                    recipe.encode(version.load(Ordering::Relaxed) as u16, &values, &mut pkg)
+                {
+                    batch.extend_from_slice(&pkg[..len]);
+                }
+            }
+        }
+        if batch.is_empty() {
+            continue;
+        }
+        let net = *lock(&s.net);
+        let pause = net.delay + net.slow;
+        if !pause.is_zero() {
+            std::thread::sleep(pause);
+        }
+        if lock(writer).write_all(&batch).is_err() {
+            alive.store(false, Ordering::Relaxed);
+        }
+    }
+}
+
+fn line_connection(
+    s: Arc<Shared>,
+    stream: TcpStream,
+    greeting: Option<&str>,
+    mut handle: impl FnMut(&Shared, &str) -> Option<String>,
+) {
+    let epoch = s.epoch.load(Ordering::Relaxed);
+    let mut w = match stream.try_clone() {
+        Ok(w) => w,
+        Err(_) => return,
+    };
+    if let Some(g) = greeting
+        && w.write_all(g.as_bytes()).is_err()
+    {
+        return;
+    }
+    let mut r = BufReader::new(stream);
+    let mut line = String::new();
+    while !must_close(&s, epoch) {
+        match r.read_line(&mut line) {
+            Ok(0) => break,
+            Ok(_) => {
+                let cmd = line.trim_end_matches(['\r', '\n']).to_string();
+                line.clear();
+                match handle(&s, &cmd) {
+                    Some(reply) => {
+                        if w.write_all(format!("{reply}\n").as_bytes()).is_err() {
+                            break;
+                        }
+                    }
+                    None => break,
+                }
+            }
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(_) => break,
+        }
+    }
+    let _ = w.shutdown(std::net::Shutdown::Both);
+}
+
+fn dashboard_connection(s: Arc<Shared>, stream: TcpStream) {
+    line_connection(
+        s,
+        stream,
+        Some("Connected: Universal Robots Dashboard Server\n"),
+        |s, cmd| lock(&s.state).dashboard_command(cmd),
+    );
+}
+
+fn gripper_connection(s: Arc<Shared>, stream: TcpStream) {
+    line_connection(s, stream, None, |s, cmd| {
+        Some(lock(&s.state).gripper_command(cmd))
+    });
+}
+
+/// Script ports: a program is a `def …():` line through the matching `end` at column 0; several
+/// may come on one connection (ur_rtde keeps its socket open), or one per connection.
+fn script_connection(s: Arc<Shared>, stream: TcpStream) {
+    let epoch = s.epoch.load(Ordering::Relaxed);
+    let mut w = match stream.try_clone() {
+        Ok(w) => w,
+        Err(_) => return,
+    };
+    let mut r = BufReader::new(stream);
+    let mut script = String::new();
+    let mut line = String::new();
+    let flush = |script: &mut String, w: &mut TcpStream| {
+        if script.trim().is_empty() {
+            script.clear();
+            return;
+        }
+        let verdict = lock(&s.state).upload_script(script);
+        script.clear();
+        if let ScriptVerdict::Rejected(msg) = verdict {
+            lock(&s.state).log.push(msg.clone());
+            let _ = w.write_all(format!("{msg}\n").as_bytes());
+        }
+    };
+    while !must_close(&s, epoch) {
+        match r.read_line(&mut line) {
+            Ok(0) => break,
+            Ok(_) => {
+                script.push_str(&line);
+                let is_end = line.trim_end() == "end";
+                line.clear();
+                if is_end {
+                    flush(&mut script, &mut w);
+                }
+            }
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(_) => break,
+        }
+    }
+    flush(&mut script, &mut w);
+}
