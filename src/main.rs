@@ -1,12 +1,13 @@
 //! `dlo-servo`: safe real-time servoing of a UR5e with a learned policy.
 //!
-//! Commands: `run` (the servo loop against the simulated UR5e by default) and `bench servo`
-//! (RT thread jitter next to cyclictest). Exit codes: 0 success, 1 the run ended on a fault,
+//! Commands: `run` (the servo loop against the simulated UR5e by default), `sim-robot` (the
+//! simulated controller alone) and `bench servo` (RT thread jitter next to cyclictest). Exit codes: 0 success, 1 the run ended on a fault,
 //! 2 refused before any motion (bad configuration, unsupported robot).
 
 mod bench;
 mod run;
 mod signals;
+mod sim_robot;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -29,6 +30,8 @@ struct Cli {
 enum Command {
     /// Run the servo loop (default: the simulated UR5e with the built-in sim profile).
     Run(run::RunArgs),
+    /// The simulated UR5e controller on loopback (RTDE, dashboard, script ports, gripper).
+    SimRobot(sim_robot::SimRobotArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -75,6 +78,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Run(args) => run::run(args),
+        Command::SimRobot(args) => sim_robot::run(args),
         Command::Bench {
             what: BenchWhat::Servo(args),
         } => bench::servo(args),

@@ -163,9 +163,11 @@ pub enum RtdeError {
 impl From<std::io::Error> for RtdeError {
     fn from(e: std::io::Error) -> Self {
         match e.kind() {
-            std::io::ErrorKind::UnexpectedEof | std::io::ErrorKind::ConnectionReset => {
-                RtdeError::Closed
-            }
+            std::io::ErrorKind::UnexpectedEof
+            | std::io::ErrorKind::ConnectionReset
+            | std::io::ErrorKind::ConnectionAborted
+            | std::io::ErrorKind::BrokenPipe => RtdeError::Closed,
+            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut => RtdeError::Timeout,
             _ => RtdeError::Io(e.to_string()),
         }
     }

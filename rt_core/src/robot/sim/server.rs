@@ -275,17 +275,18 @@ impl Drop for SimController {
 }
 
 fn clock_loop(s: &Shared, fifo_priority: i32) {
-    if fifo_priority > 0 {
+    // Held (when granted) until the clock stops: keeps the CPUs out of deep idle states.
+    let _dma_latency = (fifo_priority > 0).then(|| {
         let settings = crate::rt_thread::RtSettings {
             period_ns: 0,
             fifo_priority,
             cpu: None,
             lock_memory: false,
-            hold_dma_latency: false,
+            hold_dma_latency: true,
             clocking: crate::rt_thread::Clocking::Deadline,
         };
-        let _ = crate::rt_thread::prepare_current_thread(&settings);
-    }
+        crate::rt_thread::prepare_current_thread(&settings).1
+    });
     let period_ns = (lock(&s.state).period * 1e9).round() as u64;
     let mut next = now_ns();
     let mut last: Option<u64> = None;
@@ -402,7 +403,14 @@ fn rtde_connection(s: Arc<Shared>, stream: TcpStream) {
         let (t, payload) = match reader.read_package(&mut src) {
             Ok(p) => p,
             Err(RtdeError::Timeout) => continue,
-            Err(_) => break,
+            Err(e) => {
+                if e != RtdeError::Closed {
+                    lock(&s.state)
+                        .log
+                        .push(format!("rtde connection {conn}: closing: {e}"));
+                }
+                break;
+            }
         };
         let pkg = match ClientPackage::decode(t, payload, v) {
             Ok(p) => p,
@@ -445,6 +453,18 @@ fn rtde_connection(s: Arc<Shared>, stream: TcpStream) {
                     .collect();
                 let mut o = lock(&out);
                 let all = valid_freq && resolved.iter().all(Option::is_some);
+                if !all {
+                    let bad: Vec<&str> = names
+                        .iter()
+                        .zip(&resolved)
+                        .filter(|(_, r)| r.is_none())
+                        .map(|(n, _)| n.as_str())
+                        .collect();
+                    lock(&s.state).log.push(format!(
+                        "rtde connection {conn}: output recipe refused at {freq} Hz: NOT_FOUND {}",
+                        bad.join(", ")
+                    ));
+                }
                 let id = if all {
                     let fields: Vec<OutField> =
                         resolved.iter().map(|r| r.expect("checked").0).collect();
@@ -472,6 +492,18 @@ fn rtde_connection(s: Arc<Shared>, stream: TcpStream) {
                     })
                     .collect();
                 let ok = types.iter().all(|t| t != "NOT_FOUND" && t != "IN_USE");
+                if !ok {
+                    let bad: Vec<String> = names
+                        .iter()
+                        .zip(&types)
+                        .filter(|(_, t)| *t == "NOT_FOUND" || *t == "IN_USE")
+                        .map(|(n, t)| format!("{n} {t}"))
+                        .collect();
+                    lock(&s.state).log.push(format!(
+                        "rtde connection {conn}: input recipe refused: {}",
+                        bad.join(", ")
+                    ));
+                }
                 let id = if ok {
                     for n in &names {
                         owners.insert(n.clone(), conn);

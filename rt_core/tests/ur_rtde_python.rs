@@ -1,0 +1,102 @@
+//! SDU's ur_rtde (the Python client from PyPI, unmodified) against the simulated controller:
+//! the receive interface with its default recipe at 500 Hz, the dashboard client, and the
+//! control interface (script upload, 1000 × servoJ at 500 Hz, servoStop, moveJ, stopScript).
+//!
+//! The test installs `ur-rtde==1.6.5` into `target/pyenv` on first use. It is skipped, saying
+//! so, only where `python3` is absent. ur_rtde has no port options, so this simulator uses the
+//! standard ports (offset 0).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use rt_core::robot::sim::{SimController, SimOptions};
+
+fn venv() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf();
+    let env = root.join("target/pyenv");
+    let python = env.join("bin/python");
+    if Command::new("python3").arg("--version").output().is_err() {
+        eprintln!("SKIPPED: python3 is not installed, so the ur_rtde client cannot be run");
+        return None;
+    }
+    let has_client = python.exists()
+        && Command::new(&python)
+            .args(["-c", "import rtde_control"])
+            .status()
+            .map(|s| s.success())
+            .unwrap_or(false);
+    if !has_client {
+        let ok = Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&env)
+            .status()
+            .unwrap()
+            .success();
+        assert!(
+            ok,
+            "python3 -m venv failed (Debian: apt-get install python3-venv)"
+        );
+        let ok = Command::new(&python)
+            .args(["-m", "pip", "install", "-q", "ur-rtde==1.6.5"])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "pip install ur-rtde==1.6.5 failed");
+    }
+    Some(python)
+}
+
+#[test]
+fn python_ur_rtde_client_runs_unchanged_against_the_simulator() {
+    let Some(python) = venv() else { return };
+    let sim =
+        SimController::start(SimOptions::default()).expect("standard UR ports free on loopback");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/ur_rtde_client_check.py");
+    let out = Command::new(python)
+        .arg(script)
+        .arg("127.0.0.1")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "ur_rtde client failed: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line = stdout.lines().last().unwrap_or("");
+    let field = |k: &str| -> String {
+        let at = line
+            .find(&format!("\"{k}\": "))
+            .unwrap_or_else(|| panic!("{k} missing in {line}"))
+            + k.len()
+            + 4;
+        line[at..]
+            .split([',', '}'])
+            .next()
+            .unwrap()
+            .trim()
+            .to_string()
+    };
+    // The receive interface streamed its 58-variable default recipe at 500 Hz.
+    let rate: u32 = field("distinct_timestamps_per_s").parse().unwrap();
+    assert!(rate >= 450, "{rate} timestamps/s");
+    assert_eq!(field("robot_mode"), "7");
+    assert_eq!(field("safety_mode"), "1");
+    assert_eq!(field("robotmode"), "\"Robotmode: RUNNING\"");
+    // The control interface uploaded its script and every servoJ was applied; the arm followed.
+    assert_eq!(field("program_running"), "true");
+    assert_eq!(field("servoj_applied"), "1000");
+    let q0: f64 = field("q0_after_servoj").parse().unwrap();
+    assert!(
+        q0 > 0.15 && q0 < 0.21,
+        "joint 0 at {q0} after a ramp to 0.2"
+    );
+    assert_eq!(field("movej"), "true");
+    let back: f64 = field("q0_after_movej").parse().unwrap();
+    assert!(back.abs() < 1e-3, "moveJ home left joint 0 at {back}");
+    assert_eq!(field("program_running_after_stop"), "false");
+    sim.shutdown();
+}

@@ -1,0 +1,147 @@
+//! `dlo-servo sim-robot`: the simulated UR5e controller as a process, on loopback by default,
+//! with faults scheduled from the command line.
+
+use std::net::IpAddr;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use rt_core::robot::sim::{SimController, SimFault, SimOptions};
+
+use crate::signals;
+
+/// Arguments of `sim-robot`.
+#[derive(Debug, clap::Args)]
+pub struct SimRobotArgs {
+    /// Address to bind; loopback unless given explicitly.
+    #[arg(long, default_value = "127.0.0.1")]
+    bind: IpAddr,
+    /// Shift every port (RTDE 30004, dashboard 29999, script 30001–30003, gripper 63352) by N.
+    #[arg(long, default_value_t = 0)]
+    port_offset: u16,
+    /// SCHED_FIFO priority of the controller clock (0: normal scheduling).
+    #[arg(long, default_value_t = 70)]
+    fifo_priority: i32,
+    /// Stop after this many seconds (default: until Ctrl-C).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Faults to inject, each NAME[=VALUE]@SECONDS: protective-stop, estop, estop-release,
+    /// stop-program, drop-connections, freeze, unfreeze, delay-outputs=MS, drop-outputs=N,
+    /// slow-network=MS, clear-network. Example: --inject protective-stop@5 --inject freeze@8.
+    #[arg(long = "inject", value_parser = parse_fault)]
+    faults: Vec<(f64, SimFault)>,
+}
+
+/// Parses `NAME[=VALUE]@SECONDS`.
+fn parse_fault(s: &str) -> Result<(f64, SimFault), String> {
+    let (what, at) = s
+        .rsplit_once('@')
+        .ok_or_else(|| format!("{s:?}: expected NAME[=VALUE]@SECONDS"))?;
+    let at: f64 = at
+        .parse()
+        .map_err(|_| format!("{s:?}: {at:?} is not a time in seconds"))?;
+    let (name, value) = match what.split_once('=') {
+        Some((n, v)) => (n, Some(v)),
+        None => (what, None),
+    };
+    let num = |v: Option<&str>| -> Result<u64, String> {
+        v.ok_or_else(|| format!("{name} needs a value: {name}=N@{at}"))?
+            .parse()
+            .map_err(|_| format!("{s:?}: value is not a number"))
+    };
+    let fault = match name {
+        "protective-stop" => SimFault::ProtectiveStop,
+        "estop" => SimFault::EmergencyStop(true),
+        "estop-release" => SimFault::EmergencyStop(false),
+        "stop-program" => SimFault::StopProgram,
+        "drop-connections" => SimFault::DropConnections,
+        "freeze" => SimFault::FreezeClock(true),
+        "unfreeze" => SimFault::FreezeClock(false),
+        "delay-outputs" => SimFault::DelayOutputs(Duration::from_millis(num(value)?)),
+        "drop-outputs" => SimFault::DropOutputs(num(value)? as u32),
+        "slow-network" => SimFault::SlowNetwork(Duration::from_millis(num(value)?)),
+        "clear-network" => SimFault::ClearNetwork,
+        other => return Err(format!("unknown fault {other:?}")),
+    };
+    Ok((at, fault))
+}
+
+/// Runs the simulator.
+pub fn run(args: SimRobotArgs) -> ExitCode {
+    signals::install();
+    let opts = SimOptions {
+        bind: args.bind,
+        port_offset: args.port_offset,
+        clock_fifo_priority: args.fifo_priority,
+        ..SimOptions::default()
+    };
+    let sim = match SimController::start(opts) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!(
+                "error: cannot start the simulated UR5e: {e} (is another simulator or controller using the ports? try --port-offset)"
+            );
+            return ExitCode::from(2);
+        }
+    };
+    let p = sim.ports();
+    println!(
+        "simulated UR5e on {}: RTDE {}, dashboard {}, scripts {}/{}/{}, gripper {}",
+        args.bind, p.rtde, p.dashboard, p.primary, p.secondary, p.realtime, p.gripper
+    );
+    let mut faults = args.faults;
+    faults.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let started = Instant::now();
+    let mut next_status = Duration::from_secs(1);
+    let mut seen_log = 0;
+    loop {
+        std::thread::sleep(Duration::from_millis(10));
+        let t = started.elapsed();
+        while let Some(&(at, fault)) = faults.first() {
+            if t.as_secs_f64() < at {
+                break;
+            }
+            println!("t = {:.3} s: injecting {fault:?}", t.as_secs_f64());
+            sim.inject(fault);
+            faults.remove(0);
+        }
+        let log: Vec<String> = sim.with_state(|s| {
+            s.log
+                .iter()
+                .skip(seen_log.min(s.log.len()))
+                .cloned()
+                .collect()
+        });
+        seen_log += log.len();
+        for l in log {
+            println!("controller: {l}");
+        }
+        if t >= next_status {
+            next_status += Duration::from_secs(1);
+            let (q, program, safety) =
+                sim.with_state(|s| (s.q, s.program_running(), s.safety_mode));
+            println!(
+                "t = {:.0} s: program {}, safety mode {safety}, q = [{}]",
+                t.as_secs_f64(),
+                if program { "running" } else { "stopped" },
+                q.iter()
+                    .map(|x| format!("{x:.3}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        if signals::stop_requested() || args.duration.is_some_and(|d| t.as_secs_f64() >= d) {
+            break;
+        }
+    }
+    let e = sim.period_error();
+    println!(
+        "controller clock: {} steps, |period − 2 ms| p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs, max {:.1} µs",
+        e.len(),
+        e.value_at_quantile(0.5) as f64 / 1e3,
+        e.value_at_quantile(0.99) as f64 / 1e3,
+        e.value_at_quantile(0.999) as f64 / 1e3,
+        e.max() as f64 / 1e3
+    );
+    sim.shutdown();
+    ExitCode::SUCCESS
+}
