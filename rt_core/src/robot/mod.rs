@@ -2,6 +2,8 @@
 //! virtual UR5e (a deterministic simulated controller on a virtual clock, for tests and benches).
 //! The RTDE client and the simulated controller on loopback come with the RTDE work.
 
+pub mod dashboard;
+pub mod gripper;
 pub mod rtde;
 pub mod rtde_backend;
 pub mod sim;

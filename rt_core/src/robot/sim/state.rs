@@ -694,33 +694,36 @@ impl SimState {
         }
     }
 
-    /// Handles one Robotiq socket command line; returns the reply line.
+    /// Handles one Robotiq socket command line (`SET VAR v [VAR v …]` or `GET VAR`); returns the
+    /// reply line.
     pub fn gripper_command(&mut self, line: &str) -> String {
-        let mut it = line.split_whitespace();
+        let words: Vec<&str> = line.split_whitespace().collect();
         let g = &mut self.gripper;
-        match (
-            it.next(),
-            it.next(),
-            it.next().and_then(|v| v.parse::<u32>().ok()),
-        ) {
-            (Some("SET"), Some(var), Some(v)) => {
-                let v8 = v.min(255) as u8;
-                match var {
-                    "ACT" => {
-                        g.active = v != 0;
-                        if !g.active {
-                            g.go = false;
+        match words.as_slice() {
+            ["SET", pairs @ ..] if !pairs.is_empty() && pairs.len() % 2 == 0 => {
+                for pair in pairs.chunks(2) {
+                    let Ok(v) = pair[1].parse::<u32>() else {
+                        return "?".into();
+                    };
+                    let v8 = v.min(255) as u8;
+                    match pair[0] {
+                        "ACT" => {
+                            g.active = v != 0;
+                            if !g.active {
+                                g.go = false;
+                            }
                         }
+                        "GTO" => g.go = v != 0,
+                        "POS" => g.target = v8,
+                        "SPE" => g.speed = v8,
+                        "FOR" => g.force = v8,
+                        _ => return "?".into(),
                     }
-                    "GTO" => g.go = v != 0,
-                    "POS" => g.target = v8,
-                    "SPE" => g.speed = v8,
-                    "FOR" => g.force = v8,
-                    _ => return "?".into(),
                 }
                 "ack".into()
             }
-            (Some("GET"), Some(var), None) => {
+            ["GET", var] => {
+                let var = *var;
                 let value = match var {
                     "ACT" => g.active as u32,
                     "GTO" => g.go as u32,
