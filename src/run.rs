@@ -1,6 +1,7 @@
-//! `dlo-servo run`: the servo loop end to end. Today it drives the in-process simulated UR5e
-//! with the scripted chunk source; the RTDE backend, the ML worker and the Rerun sink plug into
-//! the same rings as they land.
+//! `dlo-servo run`: the servo loop end to end over RTDE: against the simulated UR5e controller
+//! (started in-process on loopback) by default, or a real UR5e with `robot.kind = "ur5e"`. The
+//! chunks come from the scripted source until the ML worker is wired in; the Rerun sink plugs
+//! into the same rings when it lands.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -12,8 +13,10 @@ use ringbuf::traits::Consumer;
 use rt_core::chunk::ChunkRules;
 use rt_core::limiter::Limits;
 use rt_core::rings::{LoggerRings, RingSizes, Rings, ServoRequest};
-use rt_core::robot::virtual_ur5e::VirtualUr5e;
-use rt_core::rt_thread::{self, RtSettings};
+use rt_core::robot::dashboard::DashboardClient;
+use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
+use rt_core::robot::sim::{Ports, SimController, SimOptions};
+use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
 use rt_core::telemetry::{ServoEvent, ServoState};
 
@@ -95,20 +98,57 @@ pub fn run(args: RunArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    if config.robot.kind == dlo_config::RobotKind::Ur5e {
-        eprintln!(
-            "error: robot.kind = \"ur5e\": this build drives only the simulated UR5e; the RTDE backend for a real controller is not built yet. Nothing moved."
-        );
+    signals::install();
+    let ports = Ports::with_offset(config.robot.port_offset);
+    // The simulated controller runs in this process, on loopback, on its own 500 Hz clock.
+    let sim = match config.robot.kind {
+        dlo_config::RobotKind::Sim => match SimController::start(SimOptions {
+            port_offset: config.robot.port_offset,
+            ..SimOptions::default()
+        }) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                eprintln!(
+                    "error: cannot start the simulated UR5e: {e} (another simulator or controller on these ports? set robot.port_offset). Nothing moved."
+                );
+                return ExitCode::from(2);
+            }
+        },
+        dlo_config::RobotKind::Ur5e => None,
+    };
+    let host: std::net::IpAddr = match sim.as_ref() {
+        Some(_) => std::net::Ipv4Addr::LOCALHOST.into(),
+        None => match config.robot.host.parse() {
+            Ok(ip) => ip,
+            Err(_) => {
+                eprintln!(
+                    "error: robot.host = {:?} is not an IP address: give the controller's address with --robot-ip. Nothing moved.",
+                    config.robot.host
+                );
+                return ExitCode::from(2);
+            }
+        },
+    };
+    if let Err(e) = check_robot_ready(host, ports) {
+        eprintln!("error: {e}. Nothing moved.");
         return ExitCode::from(2);
     }
-    signals::install();
+    let backend = match RtdeBackend::connect(RtdeBackendConfig::new(host, ports)) {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!(
+                "error: RTDE set-up with {host}:{} failed: {e}. Nothing moved.",
+                ports.rtde
+            );
+            return ExitCode::from(2);
+        }
+    };
     tracing::warn!("policy: scripted wave (the ML worker is not wired into `run` yet)");
 
     let servo_cfg = &config.servo;
     let rings = Rings::new(RingSizes::with_chunks(servo_cfg.chunk_ring_capacity));
     let params = ServoParams::from_config(servo_cfg);
     let servo = Servo::new(params, rings.servo);
-    let robot = VirtualUr5e::new(VirtualUr5e::home(), servo_cfg.period_s, 0.0).follow_wall_clock();
     let mut requests = rings.requests;
     requests
         .send(ServoRequest::Arm)
@@ -117,12 +157,12 @@ pub fn run(args: RunArgs) -> ExitCode {
     let stop_servo = Arc::new(AtomicBool::new(false));
     let stop_source = Arc::new(AtomicBool::new(false));
     let stats = Arc::new(SourceStats::default());
-    let servo_thread = match rt_thread::spawn(
-        servo,
-        robot,
-        RtSettings::from_config(&config),
-        stop_servo.clone(),
-    ) {
+    // The controller's 500 Hz output package clocks the servo.
+    let settings = RtSettings {
+        clocking: Clocking::Robot,
+        ..RtSettings::from_config(&config)
+    };
+    let servo_thread = match rt_thread::spawn(servo, backend, settings, stop_servo.clone()) {
         Ok(h) => h,
         Err(e) => {
             eprintln!("error: cannot start the servo thread: {e}");
@@ -180,11 +220,48 @@ pub fn run(args: RunArgs) -> ExitCode {
         &sum,
         &stats,
     );
+    let rt = &outcome.backend.round_trip;
+    println!(
+        "  round trip       command → echo p50 {:.2} ms, p99 {:.2} ms ({} samples)",
+        rt.value_at_quantile(0.5) as f64 / 1e6,
+        rt.value_at_quantile(0.99) as f64 / 1e6,
+        rt.len()
+    );
+    if let Some(e) = &outcome.error {
+        println!("  robot link       {e}");
+    }
+    drop(sim);
     if sum.faults.is_empty() && outcome.error.is_none() {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(1)
     }
+}
+
+/// Start-up checks on the dashboard: reachable, in remote control, running, no safety stop.
+fn check_robot_ready(host: std::net::IpAddr, ports: Ports) -> Result<(), String> {
+    let addr = std::net::SocketAddr::new(host, ports.dashboard);
+    let mut d = DashboardClient::connect(addr, Duration::from_secs(2))
+        .map_err(|e| format!("cannot reach the robot: {e}"))?;
+    if !d.is_in_remote_control().map_err(|e| e.to_string())? {
+        return Err(
+            "the robot is not in remote control: switch it to Remote Control on the teach pendant"
+                .into(),
+        );
+    }
+    let safety = d.safety_status().map_err(|e| e.to_string())?;
+    if safety != "NORMAL" {
+        return Err(format!(
+            "the robot reports safety status {safety}: clear it on the pendant or with `unlock protective stop` after 5 s"
+        ));
+    }
+    let mode = d.robot_mode().map_err(|e| e.to_string())?;
+    if mode != "RUNNING" {
+        return Err(format!(
+            "the robot is in mode {mode}, not RUNNING: power it on and release the brakes"
+        ));
+    }
+    Ok(())
 }
 
 fn print_summary(
@@ -203,15 +280,15 @@ fn print_summary(
         servo.fault().map(|f| format!(" ({f})")).unwrap_or_default()
     );
     println!(
-        "  ticks            {} ({} streamed), overruns {}, missed periods {}",
-        c.ticks, sum.streamed, timing.overruns, timing.missed_periods
+        "  ticks            {} ({} streamed), overruns {}, missed periods {}, robot cycles missed {}",
+        c.ticks, sum.streamed, timing.overruns, timing.missed_periods, c.missed_cycles
     );
     println!(
-        "  wake latency     p50 {:.0} µs, p99 {:.0} µs, p99.9 {:.0} µs, max {:.0} µs",
-        us(&timing.wake_latency, 0.5),
-        us(&timing.wake_latency, 0.99),
-        us(&timing.wake_latency, 0.999),
-        timing.wake_latency.max() as f64 / 1000.0
+        "  package period   p50 {:.0} µs, p99 {:.0} µs, p99.9 {:.0} µs, max {:.0} µs (the robot clocks the servo)",
+        us(&timing.period, 0.5),
+        us(&timing.period, 0.99),
+        us(&timing.period, 0.999),
+        timing.period.max() as f64 / 1000.0
     );
     println!(
         "  tick work        p50 {:.1} µs, p99 {:.1} µs",

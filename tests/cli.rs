@@ -71,13 +71,68 @@ fn invalid_config_is_refused_before_motion_with_the_key_named() {
 }
 
 #[test]
-fn real_robot_profile_is_refused_until_the_rtde_backend_exists() {
+fn unreachable_robot_is_refused_before_any_motion() {
     let root = env!("CARGO_MANIFEST_DIR");
+    // Nothing listens on 127.0.0.9 (a loopback address no test binds).
     let out = dlo_servo()
-        .args(["run", "--robot-ip", "127.0.0.1", "--config"])
+        .args(["run", "--robot-ip", "127.0.0.9", "--config"])
         .arg(format!("{root}/config/ur5e.toml"))
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("Nothing moved"));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("cannot reach the robot") && stderr.contains("Nothing moved"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn robot_in_protective_stop_is_refused_before_any_motion() {
+    let mut sim = dlo_servo()
+        .args([
+            "sim-robot",
+            "--port-offset",
+            "1700",
+            "--fifo-priority",
+            "0",
+            "--duration",
+            "20",
+            "--inject",
+            "protective-stop@0",
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until the simulator has taken its fault.
+    use std::io::BufRead;
+    let mut lines = std::io::BufReader::new(sim.stdout.take().unwrap()).lines();
+    assert!(
+        lines
+            .by_ref()
+            .take(10)
+            .any(|l| l.unwrap().contains("protective stop"))
+    );
+    let dir = std::env::temp_dir().join(format!("dlo-servo-pstop-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("ur5e.toml");
+    std::fs::write(
+        &cfg,
+        dlo_config::UR5E_PROFILE.replacen("port_offset = 0", "port_offset = 1700", 1),
+    )
+    .unwrap();
+    let out = dlo_servo()
+        .args(["run", "--robot-ip", "127.0.0.1", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    let _ = sim.kill();
+    let _ = sim.wait();
+    std::fs::remove_dir_all(&dir).ok();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("PROTECTIVE_STOP") && stderr.contains("Nothing moved"),
+        "{stderr}"
+    );
 }

@@ -34,6 +34,9 @@ pub struct RobotConfig {
     pub kind: RobotKind,
     /// Controller address.
     pub host: String,
+    /// Added to every controller port (RTDE 30004, dashboard 29999, scripts 30001–30003,
+    /// gripper 63352); 0 for a real controller, other values run simulators side by side.
+    pub port_offset: u16,
 }
 
 /// `[servo]`

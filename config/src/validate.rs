@@ -314,6 +314,15 @@ pub(crate) fn check(config: &Config) -> Vec<Violation> {
         });
     }
 
+    c.range(
+        "robot.port_offset".into(),
+        config.robot.port_offset as f64,
+        "",
+        (0.0, true),
+        2000.0,
+        "dlo-servo maximum (keeps the gripper port 63352 + offset valid)",
+    );
+
     let rt = &config.rt;
     c.range(
         "rt.fifo_priority".into(),

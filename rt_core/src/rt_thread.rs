@@ -89,11 +89,11 @@ impl RtSetup {
 /// Timing of the loop, in ns.
 #[derive(Debug, Clone)]
 pub struct TimingStats {
-    /// Wake-up minus deadline.
+    /// Wake-up minus deadline (deadline clocking only).
     pub wake_latency: Histogram<u64>,
-    /// Interval between consecutive wake-ups.
+    /// Interval between consecutive wake-ups (robot clocking: between package arrivals).
     pub period: Histogram<u64>,
-    /// Time from wake-up to the end of the tick (receive, tick, send).
+    /// Time from wake-up (robot clocking: package arrival) to the end of the tick.
     pub work: Histogram<u64>,
     /// Ticks that ended after the next deadline.
     pub overruns: u64,
@@ -293,15 +293,20 @@ pub fn run_loop<B: RobotBackend>(
         if s.clocking == Clocking::Deadline {
             sleep_until(next);
         }
-        let wake = now_ns();
+        let mut wake = now_ns();
         if s.clocking == Clocking::Deadline {
             TimingStats::record(&mut timing.wake_latency, wake.saturating_sub(next));
+        }
+        let received = backend.receive();
+        if s.clocking == Clocking::Robot {
+            // The package's arrival is the wake-up; its intervals are the robot clock as seen here.
+            wake = now_ns();
         }
         if let Some(prev) = last_wake {
             TimingStats::record(&mut timing.period, wake - prev);
         }
         last_wake = Some(wake);
-        let fb = match backend.receive() {
+        let fb = match received {
             Ok(fb) => fb,
             Err(e) => {
                 // Tell the servo the link is gone (it faults if armed), then stop: a lost robot
