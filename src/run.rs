@@ -104,6 +104,9 @@ pub fn run(args: RunArgs) -> ExitCode {
     let sim = match config.robot.kind {
         dlo_config::RobotKind::Sim => match SimController::start(SimOptions {
             port_offset: config.robot.port_offset,
+            // Below the servo (80), above everything else: a controller keeps its own time.
+            clock_fifo_priority: 70,
+            cpu: config.rt.cpu,
             ..SimOptions::default()
         }) {
             Ok(s) => Some(s),
@@ -230,7 +233,11 @@ pub fn run(args: RunArgs) -> ExitCode {
     if let Some(e) = &outcome.error {
         println!("  robot link       {e}");
     }
-    drop(sim);
+    if let Some(sim) = sim {
+        for line in sim.with_state(|s| s.log.clone()) {
+            println!("  controller log   {line}");
+        }
+    }
     if sum.faults.is_empty() && outcome.error.is_none() {
         ExitCode::SUCCESS
     } else {

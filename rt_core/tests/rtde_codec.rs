@@ -363,3 +363,33 @@ fn frame_reader_reassembles_packages_split_across_reads() {
     }
     assert_eq!(r.read_package(&mut src).unwrap_err(), RtdeError::Closed);
 }
+
+#[test]
+fn a_lagging_reader_gets_the_newest_data_package_and_the_skip_count() {
+    let recipe = Recipe::new(1, vec!["timestamp".into()], vec![RtdeType::Double]);
+    let mut stream = Vec::new();
+    for k in 0..5 {
+        let mut pkg = [0u8; 64];
+        let n = recipe
+            .encode(PROTOCOL_V2, &[Value::Double(k as f64)], &mut pkg)
+            .unwrap();
+        stream.extend_from_slice(&pkg[..n]);
+    }
+    ControllerPackage::Text(TextMessage {
+        message: "hi".into(),
+        source: "sim".into(),
+        level: 3,
+    })
+    .encode(PROTOCOL_V2, &mut stream)
+    .unwrap();
+    let mut src = &stream[..];
+    let mut r = FrameReader::new();
+    let (t, payload, skipped) = r.read_newest(&mut src, b'U').unwrap();
+    assert_eq!((t, skipped), (b'U', 4));
+    let mut out = [Value::Bool(false)];
+    recipe.decode_values(&payload[1..], &mut out).unwrap();
+    assert_eq!(out[0], Value::Double(4.0));
+    // The text message after the backlog is still there, in order.
+    let (t, _, skipped) = r.read_newest(&mut src, b'U').unwrap();
+    assert_eq!((t, skipped), (b'M', 0));
+}

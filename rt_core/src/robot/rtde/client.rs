@@ -23,6 +23,8 @@ pub struct RtdeClient {
     send_buf: Vec<u8>,
     /// Text messages received (logged, not returned).
     pub text_messages: u64,
+    /// Output packages skipped because a newer one was already buffered (the reader lagged).
+    pub skipped_packages: u64,
 }
 
 impl RtdeClient {
@@ -45,6 +47,7 @@ impl RtdeClient {
             out_values: Vec::new(),
             send_buf: vec![0u8; super::codec::MAX_PACKAGE],
             text_messages: 0,
+            skipped_packages: 0,
         })
     }
 
@@ -155,13 +158,17 @@ impl RtdeClient {
         }
     }
 
-    /// Blocks for the next output data package and returns its values (no allocation).
+    /// Blocks for the next output data package and returns its values (no allocation). When the
+    /// caller fell behind and several packages are buffered, the newest is returned and the
+    /// others are counted in `skipped_packages`: the servo then sees the timestamp jump, counts
+    /// the missed cycles and advances one step, instead of replaying the backlog in a burst.
     pub fn receive(&mut self) -> Result<&[Value], RtdeError> {
         let Some(recipe) = self.outputs.as_ref() else {
             return Err(RtdeError::UnknownRecipe(0));
         };
         loop {
-            let (t, payload) = self.reader.read_package(&mut self.stream)?;
+            let (t, payload, skipped) = self.reader.read_newest(&mut self.stream, b'U')?;
+            self.skipped_packages += skipped;
             match t {
                 b'U' => {
                     let values = if self.version >= PROTOCOL_V2 {

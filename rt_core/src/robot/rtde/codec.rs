@@ -797,15 +797,50 @@ impl FrameReader {
         }
     }
 
-    /// Reads from `src` until one whole package is buffered, and returns it.
-    pub fn read_package<R: Read>(&mut self, src: &mut R) -> Result<(u8, &[u8]), RtdeError> {
+    /// Reads at least one package from `src`; when a backlog of whole packages is already
+    /// buffered, returns the newest of type `want` and counts the older ones it skipped (so a
+    /// reader that fell behind catches up in one step, never in a burst). No allocation.
+    pub fn read_newest<R: Read>(
+        &mut self,
+        src: &mut R,
+        want: u8,
+    ) -> Result<(u8, &[u8], u64), RtdeError> {
+        let (t, first) = self.read_range(src)?;
+        let (mut t, mut range, mut skipped) = (t, first, 0u64);
         loop {
             let avail = &self.buf[self.start..self.end];
             match split_package(avail) {
-                Ok((_, _, size)) => {
+                Ok((nt, _, size)) if nt == want && t == want => {
                     let s = self.start;
                     self.start += size;
-                    return Ok((self.buf[s + 2], &self.buf[s + HEADER_LEN..s + size]));
+                    skipped += 1;
+                    t = nt;
+                    range = s + HEADER_LEN..s + size;
+                }
+                _ => break,
+            }
+        }
+        Ok((t, &self.buf[range], skipped))
+    }
+
+    /// Reads from `src` until one whole package is buffered, and returns it.
+    pub fn read_package<R: Read>(&mut self, src: &mut R) -> Result<(u8, &[u8]), RtdeError> {
+        let (t, range) = self.read_range(src)?;
+        Ok((t, &self.buf[range]))
+    }
+
+    /// Like [`FrameReader::read_package`], returning where the payload lies in the buffer.
+    fn read_range<R: Read>(
+        &mut self,
+        src: &mut R,
+    ) -> Result<(u8, std::ops::Range<usize>), RtdeError> {
+        loop {
+            let avail = &self.buf[self.start..self.end];
+            match split_package(avail) {
+                Ok((t, _, size)) => {
+                    let s = self.start;
+                    self.start += size;
+                    return Ok((t, s + HEADER_LEN..s + size));
                 }
                 Err(RtdeError::Truncated { .. }) => {}
                 Err(e) => {

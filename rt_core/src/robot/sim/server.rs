@@ -36,8 +36,12 @@ pub struct SimOptions {
     pub period: f64,
     /// Controller version reported to `v` (5.15 gives ur_rtde its small recipes).
     pub version: UrVersion,
-    /// SCHED_FIFO priority of the clock thread, if permitted.
+    /// SCHED_FIFO priority of the clock and RTDE threads, if permitted (0: normal scheduling).
     pub clock_fifo_priority: i32,
+    /// CPU to pin the clock and RTDE threads to. A simulator sharing a machine with the servo
+    /// belongs on the servo's CPU: a stall of that CPU then pauses both sides alike, as a real
+    /// controller on its own box never sees its host's CPU stall its own clock.
+    pub cpu: Option<usize>,
 }
 
 impl Default for SimOptions {
@@ -54,6 +58,7 @@ impl Default for SimOptions {
                 build: 1,
             },
             clock_fifo_priority: 0,
+            cpu: None,
         }
     }
 }
@@ -135,6 +140,10 @@ struct Shared {
     next_conn: AtomicU64,
     period_error: Mutex<Histogram<u64>>,
     version: UrVersion,
+    /// SCHED_FIFO priority for the clock and the RTDE connection threads (0: normal).
+    fifo_priority: i32,
+    /// CPU for the clock and the RTDE connection threads.
+    cpu: Option<usize>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -182,6 +191,8 @@ impl SimController {
                 Histogram::new_with_bounds(1, 1_000_000_000, 3).expect("bounds"),
             ),
             version: opts.version,
+            fifo_priority: opts.clock_fifo_priority,
+            cpu: opts.cpu,
         });
         let mut threads = Vec::new();
         let spawn = |name: &str, f: Box<dyn FnOnce() + Send>| {
@@ -192,8 +203,7 @@ impl SimController {
         };
         {
             let s = shared.clone();
-            let prio = opts.clock_fifo_priority;
-            threads.push(spawn("clock", Box::new(move || clock_loop(&s, prio))));
+            threads.push(spawn("clock", Box::new(move || clock_loop(&s))));
         }
         threads.push(accept_loop(&shared, rtde, "rtde", rtde_connection));
         threads.push(accept_loop(
@@ -274,19 +284,9 @@ impl Drop for SimController {
     }
 }
 
-fn clock_loop(s: &Shared, fifo_priority: i32) {
+fn clock_loop(s: &Shared) {
     // Held (when granted) until the clock stops: keeps the CPUs out of deep idle states.
-    let _dma_latency = (fifo_priority > 0).then(|| {
-        let settings = crate::rt_thread::RtSettings {
-            period_ns: 0,
-            fifo_priority,
-            cpu: None,
-            lock_memory: false,
-            hold_dma_latency: true,
-            clocking: crate::rt_thread::Clocking::Deadline,
-        };
-        crate::rt_thread::prepare_current_thread(&settings).1
-    });
+    let _dma_latency = raise_priority(s);
     let period_ns = (lock(&s.state).period * 1e9).round() as u64;
     let mut next = now_ns();
     let mut last: Option<u64> = None;
@@ -299,8 +299,9 @@ fn clock_loop(s: &Shared, fifo_priority: i32) {
             let _ = lock(&s.period_error).record(err.min(1_000_000_000));
         }
         last = Some(now);
-        if now > next + 10 * period_ns {
-            // The host stalled; a controller keeps its own time, so skip rather than burst.
+        if now > next + period_ns {
+            // This host stalled the clock. A controller never runs its steps in a burst (its
+            // clients could not answer in time), so re-phase: the skipped steps are simply gone.
             next = now;
         }
         if s.frozen.load(Ordering::Relaxed) {
@@ -370,7 +371,22 @@ struct Stream {
     started: bool,
 }
 
+/// Gives the calling thread the simulator's real-time priority and CPU, when configured (a
+/// refusal leaves the thread as it was).
+fn raise_priority(s: &Shared) -> Option<std::fs::File> {
+    let settings = crate::rt_thread::RtSettings {
+        period_ns: 0,
+        fifo_priority: s.fifo_priority,
+        cpu: s.cpu,
+        lock_memory: false,
+        hold_dma_latency: s.fifo_priority > 0,
+        clocking: crate::rt_thread::Clocking::Deadline,
+    };
+    crate::rt_thread::prepare_current_thread(&settings).1
+}
+
 fn rtde_connection(s: Arc<Shared>, stream: TcpStream) {
+    let _rt = raise_priority(&s);
     let conn = s.next_conn.fetch_add(1, Ordering::Relaxed);
     let epoch = s.epoch.load(Ordering::Relaxed);
     let writer = Arc::new(Mutex::new(match stream.try_clone() {
@@ -574,6 +590,7 @@ fn stream_outputs(
     version: &AtomicU64,
     epoch: u64,
 ) {
+    let _rt = raise_priority(s);
     let mut last_step = *lock(&s.clock);
     let mut values: Vec<Value> = Vec::new();
     let mut pkg = vec![0u8; crate::robot::rtde::codec::MAX_PACKAGE];

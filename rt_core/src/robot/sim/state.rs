@@ -500,7 +500,11 @@ impl SimState {
                     p.missed += 1;
                     if p.missed > p.params.max_missed {
                         let a = p.params.stop_acceleration;
-                        self.stop_program("no new target from the host");
+                        let why = format!(
+                            "no new target from the host for {} steps (last sequence number {}, t = {:.3} s)",
+                            p.missed, p.last_seq, self.t
+                        );
+                        self.stop_program(&why);
                         self.motion = Motion::Stop { acceleration: a };
                         return;
                     }
