@@ -21,6 +21,9 @@ pub struct SimRobotArgs {
     /// SCHED_FIFO priority of the controller clock (0: normal scheduling).
     #[arg(long, default_value_t = 70)]
     fifo_priority: i32,
+    /// CPU to pin the controller clock and RTDE threads to.
+    #[arg(long)]
+    cpu: Option<usize>,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
@@ -72,6 +75,7 @@ pub fn run(args: SimRobotArgs) -> ExitCode {
         bind: args.bind,
         port_offset: args.port_offset,
         clock_fifo_priority: args.fifo_priority,
+        cpu: args.cpu,
         ..SimOptions::default()
     };
     let sim = match SimController::start(opts) {

@@ -1,0 +1,106 @@
+//! Zero allocations on the RTDE path of the tick: receiving and decoding the controller's output
+//! package, the servo tick, encoding and sending the input package, over real TCP against the
+//! simulator, for 2,000 cycles including splices. Only this thread's allocations are counted
+//! (the simulator's threads allocate as they like).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::net::{IpAddr, Ipv4Addr};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use dlo_config::{Config, Profile};
+use ringbuf::traits::Consumer;
+use rt_core::chunk::{ACTION_DIM, Chunk};
+use rt_core::rings::{RingSizes, Rings, ServoRequest};
+use rt_core::robot::RobotBackend;
+use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
+use rt_core::robot::sim::{SimController, SimOptions};
+use rt_core::servo::{Servo, ServoParams};
+use rt_core::telemetry::ServoState;
+
+struct Counting;
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn rtde_receive_tick_and_send_allocate_nothing() {
+    let sim = SimController::start(SimOptions {
+        port_offset: 1800,
+        ..SimOptions::default()
+    })
+    .unwrap();
+    let config = Config::builtin(Profile::Sim);
+    let mut backend = RtdeBackend::connect(RtdeBackendConfig::new(
+        IpAddr::V4(Ipv4Addr::LOCALHOST),
+        sim.ports(),
+    ))
+    .unwrap();
+    let rings = Rings::new(RingSizes::with_chunks(4));
+    let mut servo = Servo::new(ServoParams::from_config(&config.servo), rings.servo);
+    let (mut worker, mut logger, mut requests) = (rings.worker, rings.logger, rings.requests);
+    requests.send(ServoRequest::Arm).unwrap();
+    let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+    let mut rows = [[0.5; ACTION_DIM]; 16];
+    for (k, r) in rows.iter_mut().enumerate() {
+        for i in 0..6 {
+            r[i] = home[i] + 0.002 * (k + 1) as f64;
+        }
+    }
+    let template = Chunk::from_actions(0, 0.0, 0.05, &rows).unwrap();
+    let mut seq = 0;
+    let mut last_t = 0.0;
+    COUNTING.with(|c| c.set(true));
+    for cycle in 0..2000 {
+        let fb = backend.receive().unwrap();
+        if cycle % 50 == 5 {
+            seq += 1;
+            let mut c = template;
+            c.seq = seq;
+            c.t_obs = fb.t;
+            let _ = worker.chunks.send(c);
+        }
+        let out = servo.tick(&fb);
+        backend.send(&out).unwrap();
+        while logger.telemetry.try_pop().is_some() {}
+        while logger.events.try_pop().is_some() {}
+        let _ = worker.latest_status();
+        last_t = fb.t;
+    }
+    COUNTING.with(|c| c.set(false));
+    let allocations = ALLOCATIONS.load(Ordering::Relaxed);
+    assert!(last_t > 3.9, "2000 cycles of 2 ms of robot time");
+    assert!(
+        servo.counters().chunks_accepted >= 30,
+        "{:?}",
+        servo.counters()
+    );
+    assert_eq!(servo.state(), ServoState::Tracking);
+    assert!(backend.round_trip.len() > 1900);
+    assert_eq!(
+        allocations, 0,
+        "the RTDE path allocated {allocations} times"
+    );
+}
