@@ -62,14 +62,17 @@ pub struct RtdeBackendConfig {
 }
 
 impl RtdeBackendConfig {
-    /// Defaults for a controller at `host`: 500 Hz, 100 ms read timeout.
+    /// Defaults for a controller at `host`: 500 Hz, 500 ms read timeout. The timeout only
+    /// detects a dead link: if the host goes quiet the robot side already stops itself within
+    /// 20–40 ms (the program's missed-target bound and its RTDE watchdog). Shorter timeouts
+    /// mistake a hypervisor stall (up to ~100 ms on the development VM) for a lost link.
     pub fn new(host: IpAddr, ports: Ports) -> Self {
         Self {
             host,
             ports,
             program: ServoProgramParams::default(),
             frequency: 500.0,
-            read_timeout: Duration::from_millis(100),
+            read_timeout: Duration::from_millis(500),
         }
     }
 }
@@ -148,6 +151,11 @@ impl RtdeBackend {
         backend.client.send(backend.in_id, &backend.inputs)?;
         backend.start_program()?;
         Ok(backend)
+    }
+
+    /// Output packages skipped because the host fell behind and a newer one was waiting.
+    pub fn skipped_packages(&self) -> u64 {
+        self.client.skipped_packages
     }
 
     /// (Re-)uploads the servo program and waits up to 2 s for it to report running.
