@@ -143,7 +143,7 @@ pub struct RunOutcome<B> {
     pub timing: TimingStats,
     /// What the set-up obtained.
     pub setup: RtSetup,
-    /// The backend error that ended the loop, if any.
+    /// The last link error (the loop then waited for a re-arm or the stop), if any.
     pub error: Option<BackendError>,
 }
 
@@ -274,6 +274,21 @@ pub fn spawn<B: RobotBackend + Send + 'static>(
         })
 }
 
+/// After a lost link: waits (off the tick, polling every 50 ms) for `stop` or an arm request,
+/// and on an arm request reconnects the backend. Returns whether the loop should go on.
+fn wait_for_rearm<B: RobotBackend>(servo: &mut Servo, backend: &mut B, stop: &AtomicBool) -> bool {
+    while !stop.load(Ordering::Relaxed) {
+        if servo.arm_requested() {
+            match backend.reconnect() {
+                Ok(()) => return true,
+                Err(e) => tracing::warn!("re-arm: {e}"),
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    false
+}
+
 /// The loop itself (on the calling thread).
 pub fn run_loop<B: RobotBackend>(
     mut servo: Servo,
@@ -309,8 +324,9 @@ pub fn run_loop<B: RobotBackend>(
         let fb = match received {
             Ok(fb) => fb,
             Err(e) => {
-                // Tell the servo the link is gone (it faults if armed), then stop: a lost robot
-                // connection is never retried silently.
+                // Tell the servo the link is gone (it faults if armed). A lost robot connection
+                // is never retried silently: the loop waits for an explicit re-arm, reconnects,
+                // and lets the re-arm reseed the servo from the measured pose.
                 if let Some(mut fb) = last_fb {
                     fb.safety = RobotSafety {
                         connected: false,
@@ -319,7 +335,12 @@ pub fn run_loop<B: RobotBackend>(
                     let _ = servo.tick(&fb);
                 }
                 error = Some(e);
-                break;
+                if !wait_for_rearm(&mut servo, &mut backend, stop) {
+                    break;
+                }
+                next = now_ns();
+                last_wake = None;
+                continue;
             }
         };
         last_fb = Some(fb);
@@ -329,7 +350,12 @@ pub fn run_loop<B: RobotBackend>(
             fb.safety.connected = false;
             let _ = servo.tick(&fb);
             error = Some(e);
-            break;
+            if !wait_for_rearm(&mut servo, &mut backend, stop) {
+                break;
+            }
+            next = now_ns();
+            last_wake = None;
+            continue;
         }
         timing.ticks += 1;
         let done = now_ns();

@@ -231,6 +231,12 @@ impl Servo {
         &self.limiter
     }
 
+    /// Whether an arm request is waiting in the request ring (not consumed: the next tick
+    /// handles it). The RT thread uses it to reconnect a lost link before re-arming.
+    pub fn arm_requested(&self) -> bool {
+        self.rings.requests.iter().any(|r| *r == ServoRequest::Arm)
+    }
+
     /// Commanded state of every joint.
     pub fn commanded(&self) -> [AxisState; JOINTS] {
         self.cmd

@@ -11,7 +11,7 @@ use rt_core::robot::virtual_ur5e::VirtualUr5e;
 use rt_core::robot::{BackendError, RobotBackend};
 use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::servo::{RobotFeedback, Servo, ServoOutput, ServoParams};
-use rt_core::telemetry::{FaultCause, ServoState};
+use rt_core::telemetry::ServoState;
 
 /// Wraps the virtual robot; stalls once for `stall` at cycle `at`.
 struct Stalling {
@@ -101,14 +101,15 @@ fn overrun_is_counted_and_rephased_without_a_catch_up_burst() {
 }
 
 #[test]
-fn loss_of_the_robot_connection_faults_an_armed_servo_and_ends_the_loop() {
+fn loss_of_the_robot_connection_faults_an_armed_servo_and_waits_for_a_rearm() {
     let (servo, mut req) = servo();
     req.send(ServoRequest::Arm).unwrap();
-    struct Dropping(VirtualUr5e, u32);
+    /// Drops the link after 20 cycles; reconnects when asked, and works again.
+    struct Dropping(VirtualUr5e, u32, u32);
     impl RobotBackend for Dropping {
         fn receive(&mut self) -> Result<RobotFeedback, BackendError> {
             self.1 += 1;
-            if self.1 > 20 {
+            if self.1 > 20 && self.2 == 0 {
                 return Err(BackendError::Disconnected("test"));
             }
             self.0.receive()
@@ -116,17 +117,31 @@ fn loss_of_the_robot_connection_faults_an_armed_servo_and_ends_the_loop() {
         fn send(&mut self, out: &ServoOutput) -> Result<(), BackendError> {
             self.0.send(out)
         }
+        fn reconnect(&mut self) -> Result<(), BackendError> {
+            self.2 += 1;
+            Ok(())
+        }
     }
-    let backend = Dropping(VirtualUr5e::new(VirtualUr5e::home(), 0.002, 0.0), 0);
+    let backend = Dropping(VirtualUr5e::new(VirtualUr5e::home(), 0.002, 0.0), 0, 0);
     let stop = Arc::new(AtomicBool::new(false));
-    let out = rt_thread::spawn(servo, backend, settings(), stop)
-        .unwrap()
-        .join()
-        .unwrap();
+    let handle = rt_thread::spawn(servo, backend, settings(), stop.clone()).unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    // Faulted and waiting: no ticks while the link is down, no silent retry.
+    assert!(!handle.is_finished());
+    // An explicit re-arm reconnects, and the next tick re-arms from the measured pose.
+    req.send(ServoRequest::Arm).unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    stop.store(true, Ordering::Relaxed);
+    let out = handle.join().unwrap();
     assert_eq!(out.error, Some(BackendError::Disconnected("test")));
-    assert_eq!(out.servo.state(), ServoState::Faulted);
-    assert_eq!(out.servo.fault(), Some(FaultCause::ConnectionLost));
-    assert_eq!(out.timing.ticks, 20);
+    assert_eq!(out.backend.2, 1, "reconnected once");
+    assert_eq!(out.servo.counters().faults, 1);
+    assert_eq!(out.servo.state(), ServoState::Holding);
+    assert!(
+        out.timing.ticks > 40,
+        "ticking again after the re-arm: {}",
+        out.timing.ticks
+    );
 }
 
 #[test]

@@ -196,7 +196,7 @@ fn servo_over_tcp_at_500_hz_for_10_s_misses_nothing_and_keeps_its_limits() {
 }
 
 #[test]
-fn connection_dropped_mid_motion_faults_the_host_and_the_robot_stops_by_itself() {
+fn connection_dropped_mid_motion_faults_the_host_the_robot_stops_by_itself_and_rearm_reconnects() {
     let _serial = serial();
     let sim = sim(1200);
     let l = Loop::start(sim.ports());
@@ -206,29 +206,28 @@ fn connection_dropped_mid_motion_faults_the_host_and_the_robot_stops_by_itself()
     ));
     std::thread::sleep(Duration::from_millis(500));
     sim.inject(SimFault::DropConnections);
-    // The host sees the link go (read timeout or close) and faults.
-    let ended = l.wait_for(
-        |l| l.servo.as_ref().unwrap().is_finished(),
-        Duration::from_secs(2),
-    );
-    assert!(ended, "the servo thread did not notice the lost link");
-    let (out, _, events) = l.finish();
+    // The host sees the link go and faults; it does not retry on its own.
     assert!(
-        matches!(
-            out.error,
-            Some(BackendError::Disconnected(_) | BackendError::Timeout { .. })
+        l.wait_for(
+            |l| l.state() == Some(ServoState::Faulted),
+            Duration::from_secs(2)
         ),
         "{:?}",
-        out.error
+        l.state()
     );
-    assert_eq!(out.servo.state(), ServoState::Faulted);
-    assert!(events.iter().any(|e| matches!(
-        e,
-        ServoEvent::Fault {
-            cause: FaultCause::ConnectionLost,
-            ..
-        }
-    )));
+    {
+        let ev = l.events.lock().unwrap();
+        assert!(
+            ev.iter().any(|e| matches!(
+                e,
+                ServoEvent::Fault {
+                    cause: FaultCause::ConnectionLost,
+                    ..
+                }
+            )),
+            "{ev:?}"
+        );
+    }
     // The robot side stops on its own: watchdog or missed targets → stopj → at rest.
     let stopped = (0..100).any(|_| {
         std::thread::sleep(Duration::from_millis(10));
@@ -237,6 +236,28 @@ fn connection_dropped_mid_motion_faults_the_host_and_the_robot_stops_by_itself()
         })
     });
     assert!(stopped, "the simulated arm kept moving");
+    // An explicit re-arm reconnects, re-uploads the program and arms from the measured pose.
+    let mut l = l;
+    l.requests.send(ServoRequest::Arm).unwrap();
+    assert!(
+        l.wait_for(
+            |l| matches!(l.state(), Some(ServoState::Holding | ServoState::Tracking)),
+            Duration::from_secs(3)
+        ),
+        "{:?}",
+        l.state()
+    );
+    let (out, telemetry, _) = l.finish();
+    assert!(
+        matches!(
+            out.error,
+            Some(BackendError::Disconnected(_) | BackendError::Timeout { .. })
+        ),
+        "{:?}",
+        out.error
+    );
+    check_telemetry(&l_params(), &telemetry);
+    assert!(sim.with_state(|s| s.program_running()));
 }
 
 #[test]

@@ -32,4 +32,11 @@ pub trait RobotBackend {
     fn receive(&mut self) -> Result<RobotFeedback, BackendError>;
     /// Sends the command for the next cycle.
     fn send(&mut self, out: &ServoOutput) -> Result<(), BackendError>;
+    /// Re-establishes a lost link (called off the tick, after the servo faulted, when the
+    /// operator asks to re-arm). Backends that cannot reconnect say so.
+    fn reconnect(&mut self) -> Result<(), BackendError> {
+        Err(BackendError::Disconnected(
+            "this robot backend cannot reconnect",
+        ))
+    }
 }

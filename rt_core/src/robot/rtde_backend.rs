@@ -215,6 +215,20 @@ impl RobotBackend for RtdeBackend {
         Ok(RobotFeedback { t, q, qd, safety })
     }
 
+    fn reconnect(&mut self) -> Result<(), BackendError> {
+        let fresh = RtdeBackend::connect(self.config).map_err(|e| {
+            tracing::warn!("RTDE reconnect failed: {e}");
+            BackendError::Disconnected("reconnect failed")
+        })?;
+        let round_trip = std::mem::replace(&mut self.round_trip, fresh.round_trip.clone());
+        *self = RtdeBackend {
+            round_trip,
+            packages: self.packages,
+            ..fresh
+        };
+        Ok(())
+    }
+
     fn send(&mut self, out: &ServoOutput) -> Result<(), BackendError> {
         match out.mode {
             OutputMode::Servo => {
