@@ -20,7 +20,7 @@ use std::thread::JoinHandle;
 use hdrhistogram::Histogram;
 
 use crate::robot::{BackendError, RobotBackend};
-use crate::servo::{RobotFeedback, RobotSafety, Servo};
+use crate::servo::{RobotFeedback, Servo};
 
 /// How the servo thread is set up.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -274,9 +274,20 @@ pub fn spawn<B: RobotBackend + Send + 'static>(
         })
 }
 
-/// After a lost link: waits (off the tick, polling every 50 ms) for `stop` or an arm request,
-/// and on an arm request reconnects the backend. Returns whether the loop should go on.
-fn wait_for_rearm<B: RobotBackend>(servo: &mut Servo, backend: &mut B, stop: &AtomicBool) -> bool {
+/// A lost link: tells the servo (it faults if armed), then waits (off the tick, polling every
+/// 50 ms) for `stop` or an arm request; on an arm request it reconnects the backend, and the
+/// next tick re-arms from the measured pose. A lost link is never retried silently. Returns
+/// whether the loop should go on.
+fn link_lost<B: RobotBackend>(
+    servo: &mut Servo,
+    backend: &mut B,
+    last: Option<RobotFeedback>,
+    stop: &AtomicBool,
+) -> bool {
+    if let Some(mut fb) = last {
+        fb.safety.connected = false;
+        let _ = servo.tick(&fb);
+    }
     while !stop.load(Ordering::Relaxed) {
         if servo.arm_requested() {
             match backend.reconnect() {
@@ -324,18 +335,8 @@ pub fn run_loop<B: RobotBackend>(
         let fb = match received {
             Ok(fb) => fb,
             Err(e) => {
-                // Tell the servo the link is gone (it faults if armed). A lost robot connection
-                // is never retried silently: the loop waits for an explicit re-arm, reconnects,
-                // and lets the re-arm reseed the servo from the measured pose.
-                if let Some(mut fb) = last_fb {
-                    fb.safety = RobotSafety {
-                        connected: false,
-                        ..fb.safety
-                    };
-                    let _ = servo.tick(&fb);
-                }
                 error = Some(e);
-                if !wait_for_rearm(&mut servo, &mut backend, stop) {
+                if !link_lost(&mut servo, &mut backend, last_fb, stop) {
                     break;
                 }
                 next = now_ns();
@@ -346,11 +347,8 @@ pub fn run_loop<B: RobotBackend>(
         last_fb = Some(fb);
         let out = servo.tick(&fb);
         if let Err(e) = backend.send(&out) {
-            let mut fb = fb;
-            fb.safety.connected = false;
-            let _ = servo.tick(&fb);
             error = Some(e);
-            if !wait_for_rearm(&mut servo, &mut backend, stop) {
+            if !link_lost(&mut servo, &mut backend, Some(fb), stop) {
                 break;
             }
             next = now_ns();

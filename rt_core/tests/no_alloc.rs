@@ -5,10 +5,6 @@
 //! Only allocations made on this test's thread while counting is switched on are counted (the
 //! test binary holds this one test, so nothing else runs beside it).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
-
 use dlo_config::{Config, Profile};
 use ringbuf::traits::Consumer;
 use rt_core::chunk::{ACTION_DIM, Chunk};
@@ -20,33 +16,8 @@ use rt_core::servo::{Servo, ServoParams};
 use rt_core::telemetry::{ServoEvent, ServoState};
 use rt_core::{JOINTS, Joints};
 
-struct Counting;
-
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+#[path = "support/counting_alloc.rs"]
+mod counting_alloc;
 
 /// A chunk of 16 actions at Δ = 50 ms, a wave from `pose` kept inside home ± 0.24 rad, built on
 /// the stack.
@@ -90,75 +61,66 @@ fn ten_thousand_ticks_allocate_nothing() {
     let mut seq = 0u64;
     let mut seen_flags = 0u8;
     let (mut faults, mut arms, mut rejections) = (0, 0, 0);
-    // Set NOALLOC_DEBUG to see which tick allocated and which chunks were refused.
+    // Set NOALLOC_DEBUG to see which chunks were refused.
     let debug = std::env::var("NOALLOC_DEBUG").is_ok();
-    COUNTING.with(|c| c.set(true));
-    for tick in 0..10_000u32 {
-        let now = robot.time() + config.servo.period_s;
-        let pose = servo.commanded().map(|s| s.q);
-        let feeding = !(2500..3600).contains(&tick);
-        match tick {
-            0 | 3600 => requests.send(ServoRequest::Arm).unwrap(),
-            6000 => robot.inject(InjectedFault::ProtectiveStop),
-            6100 => {
-                robot.recover();
-                requests.send(ServoRequest::Arm).unwrap();
-            }
-            7000 => robot.inject(InjectedFault::SkipCycles(4)),
-            7500 => {
-                // Burst: more chunks than the ring holds.
-                for _ in 0..6 {
+    let ((), allocations) = counting_alloc::counting(|| {
+        for tick in 0..10_000u32 {
+            let now = robot.time() + config.servo.period_s;
+            let pose = servo.commanded().map(|s| s.q);
+            let feeding = !(2500..3600).contains(&tick);
+            match tick {
+                0 | 3600 => requests.send(ServoRequest::Arm).unwrap(),
+                6000 => robot.inject(InjectedFault::ProtectiveStop),
+                6100 => {
+                    robot.recover();
+                    requests.send(ServoRequest::Arm).unwrap();
+                }
+                7000 => robot.inject(InjectedFault::SkipCycles(4)),
+                7500 => {
+                    // Burst: more chunks than the ring holds.
+                    for _ in 0..6 {
+                        seq += 1;
+                        let _ = worker.chunks.send(chunk(seq, now, &pose, 0.2));
+                    }
+                }
+                7600 => {
+                    let mut bad = chunk(seq + 1, now, &pose, 0.2);
+                    bad.actions[3][1] = f64::NAN;
+                    let _ = worker.chunks.send(bad);
+                    let _ = worker.chunks.send(chunk(seq, now, &pose, 0.2)); // duplicate sequence number
+                }
+                _ if feeding && tick % 50 == 1 => {
                     seq += 1;
                     let _ = worker.chunks.send(chunk(seq, now, &pose, 0.2));
                 }
-            }
-            7600 => {
-                let mut bad = chunk(seq + 1, now, &pose, 0.2);
-                bad.actions[3][1] = f64::NAN;
-                let _ = worker.chunks.send(bad);
-                let _ = worker.chunks.send(chunk(seq, now, &pose, 0.2)); // duplicate sequence number
-            }
-            _ if feeding && tick % 50 == 1 => {
-                seq += 1;
-                let _ = worker.chunks.send(chunk(seq, now, &pose, 0.2));
-            }
-            _ => {}
-        }
-        let before = ALLOCATIONS.load(Ordering::Relaxed);
-        let fb = robot.receive().unwrap();
-        let out = servo.tick(&fb);
-        robot.send(&out).unwrap();
-        while let Some(t) = logger.telemetry.try_pop() {
-            seen_flags |= t.active_limits;
-        }
-        while let Some(e) = logger.events.try_pop() {
-            match e {
-                ServoEvent::Fault { .. } => faults += 1,
-                ServoEvent::StateChanged {
-                    to: ServoState::Holding,
-                    from: ServoState::Faulted | ServoState::Disarmed,
-                    ..
-                } => arms += 1,
-                ServoEvent::ChunkRejected { error, .. } => {
-                    rejections += 1;
-                    if debug {
-                        COUNTING.with(|c| c.set(false));
-                        eprintln!("{tick} {error:?}");
-                        COUNTING.with(|c| c.set(true));
-                    }
-                }
                 _ => {}
             }
+            let fb = robot.receive().unwrap();
+            let out = servo.tick(&fb);
+            robot.send(&out).unwrap();
+            while let Some(t) = logger.telemetry.try_pop() {
+                seen_flags |= t.active_limits;
+            }
+            while let Some(e) = logger.events.try_pop() {
+                match e {
+                    ServoEvent::Fault { .. } => faults += 1,
+                    ServoEvent::StateChanged {
+                        to: ServoState::Holding,
+                        from: ServoState::Faulted | ServoState::Disarmed,
+                        ..
+                    } => arms += 1,
+                    ServoEvent::ChunkRejected { error, .. } => {
+                        rejections += 1;
+                        if debug {
+                            counting_alloc::not_counting(|| eprintln!("{tick} {error:?}"));
+                        }
+                    }
+                    _ => {}
+                }
+            }
+            let _ = worker.latest_status();
         }
-        let _ = worker.latest_status();
-        if debug && ALLOCATIONS.load(Ordering::Relaxed) != before {
-            COUNTING.with(|c| c.set(false));
-            eprintln!("tick {tick} allocated");
-            COUNTING.with(|c| c.set(true));
-        }
-    }
-    COUNTING.with(|c| c.set(false));
-    let allocations = ALLOCATIONS.load(Ordering::Relaxed);
+    });
 
     // The run covered what it claims to.
     let c = servo.counters();

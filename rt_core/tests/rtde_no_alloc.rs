@@ -3,10 +3,7 @@
 //! simulator, for 2,000 cycles including splices. Only this thread's allocations are counted
 //! (the simulator's threads allocate as they like).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::net::{IpAddr, Ipv4Addr};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use dlo_config::{Config, Profile};
 use ringbuf::traits::Consumer;
@@ -18,32 +15,8 @@ use rt_core::robot::sim::{SimController, SimOptions};
 use rt_core::servo::{Servo, ServoParams};
 use rt_core::telemetry::ServoState;
 
-struct Counting;
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
+#[path = "support/counting_alloc.rs"]
+mod counting_alloc;
 
 #[test]
 fn rtde_receive_tick_and_send_allocate_nothing() {
@@ -72,25 +45,24 @@ fn rtde_receive_tick_and_send_allocate_nothing() {
     let template = Chunk::from_actions(0, 0.0, 0.05, &rows).unwrap();
     let mut seq = 0;
     let mut last_t = 0.0;
-    COUNTING.with(|c| c.set(true));
-    for cycle in 0..2000 {
-        let fb = backend.receive().unwrap();
-        if cycle % 50 == 5 {
-            seq += 1;
-            let mut c = template;
-            c.seq = seq;
-            c.t_obs = fb.t;
-            let _ = worker.chunks.send(c);
+    let ((), allocations) = counting_alloc::counting(|| {
+        for cycle in 0..2000 {
+            let fb = backend.receive().unwrap();
+            if cycle % 50 == 5 {
+                seq += 1;
+                let mut c = template;
+                c.seq = seq;
+                c.t_obs = fb.t;
+                let _ = worker.chunks.send(c);
+            }
+            let out = servo.tick(&fb);
+            backend.send(&out).unwrap();
+            while logger.telemetry.try_pop().is_some() {}
+            while logger.events.try_pop().is_some() {}
+            let _ = worker.latest_status();
+            last_t = fb.t;
         }
-        let out = servo.tick(&fb);
-        backend.send(&out).unwrap();
-        while logger.telemetry.try_pop().is_some() {}
-        while logger.events.try_pop().is_some() {}
-        let _ = worker.latest_status();
-        last_t = fb.t;
-    }
-    COUNTING.with(|c| c.set(false));
-    let allocations = ALLOCATIONS.load(Ordering::Relaxed);
+    });
     assert!(last_t > 3.9, "2000 cycles of 2 ms of robot time");
     assert!(
         servo.counters().chunks_accepted >= 30,

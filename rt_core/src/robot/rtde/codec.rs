@@ -382,6 +382,18 @@ fn parse_text(b: &[u8], version: u16) -> Result<TextMessage, RtdeError> {
     }
 }
 
+/// A data package's recipe id (v2 only) and its packed values, copied out.
+fn split_data(b: &[u8], version: u16) -> Result<(Option<u8>, Vec<u8>), RtdeError> {
+    if version >= PROTOCOL_V2 {
+        match b.split_first() {
+            Some((&id, rest)) => Ok((Some(id), rest.to_vec())),
+            None => Err(RtdeError::Truncated { need: 1, have: 0 }),
+        }
+    } else {
+        Ok((None, b.to_vec()))
+    }
+}
+
 fn exact(ptype: char, b: &[u8], n: usize) -> Result<(), RtdeError> {
     if b.len() == n {
         Ok(())
@@ -480,20 +492,8 @@ impl ClientPackage {
                 Self::Pause
             }
             T::DataPackage => {
-                if version >= PROTOCOL_V2 {
-                    if b.is_empty() {
-                        return Err(RtdeError::Truncated { need: 1, have: 0 });
-                    }
-                    Self::Data {
-                        recipe_id: Some(b[0]),
-                        payload: b[1..].to_vec(),
-                    }
-                } else {
-                    Self::Data {
-                        recipe_id: None,
-                        payload: b.to_vec(),
-                    }
-                }
+                let (recipe_id, payload) = split_data(b, version)?;
+                Self::Data { recipe_id, payload }
             }
         })
     }
@@ -591,20 +591,8 @@ impl ControllerPackage {
                 Self::PauseAccepted(b[0] != 0)
             }
             T::DataPackage => {
-                if v2 {
-                    if b.is_empty() {
-                        return Err(RtdeError::Truncated { need: 1, have: 0 });
-                    }
-                    Self::Data {
-                        recipe_id: Some(b[0]),
-                        payload: b[1..].to_vec(),
-                    }
-                } else {
-                    Self::Data {
-                        recipe_id: None,
-                        payload: b.to_vec(),
-                    }
-                }
+                let (recipe_id, payload) = split_data(b, version)?;
+                Self::Data { recipe_id, payload }
             }
         })
     }

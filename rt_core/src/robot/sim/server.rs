@@ -660,11 +660,22 @@ fn stream_outputs(
     }
 }
 
+/// What a line handler wants done with a line.
+enum LineAction {
+    /// Write this reply line.
+    Reply(String),
+    /// Nothing to answer.
+    Silent,
+    /// Close the connection.
+    Close,
+}
+
+/// Runs a line protocol on a connection: optional greeting, then each line through `handle`.
 fn line_connection(
-    s: Arc<Shared>,
+    s: &Shared,
     stream: TcpStream,
     greeting: Option<&str>,
-    mut handle: impl FnMut(&Shared, &str) -> Option<String>,
+    mut handle: impl FnMut(&Shared, &str) -> LineAction,
 ) {
     let epoch = s.epoch.load(Ordering::Relaxed);
     let mut w = match stream.try_clone() {
@@ -678,19 +689,20 @@ fn line_connection(
     }
     let mut r = BufReader::new(stream);
     let mut line = String::new();
-    while !must_close(&s, epoch) {
+    while !must_close(s, epoch) {
         match r.read_line(&mut line) {
             Ok(0) => break,
             Ok(_) => {
-                let cmd = line.trim_end_matches(['\r', '\n']).to_string();
+                let action = handle(s, line.trim_end_matches(['\r', '\n']));
                 line.clear();
-                match handle(&s, &cmd) {
-                    Some(reply) => {
+                match action {
+                    LineAction::Reply(reply) => {
                         if w.write_all(format!("{reply}\n").as_bytes()).is_err() {
                             break;
                         }
                     }
-                    None => break,
+                    LineAction::Silent => {}
+                    LineAction::Close => break,
                 }
             }
             Err(e)
@@ -706,60 +718,50 @@ fn line_connection(
 
 fn dashboard_connection(s: Arc<Shared>, stream: TcpStream) {
     line_connection(
-        s,
+        &s,
         stream,
         Some("Connected: Universal Robots Dashboard Server\n"),
-        |s, cmd| lock(&s.state).dashboard_command(cmd),
+        |s, cmd| match lock(&s.state).dashboard_command(cmd) {
+            Some(reply) => LineAction::Reply(reply),
+            None => LineAction::Close,
+        },
     );
 }
 
 fn gripper_connection(s: Arc<Shared>, stream: TcpStream) {
-    line_connection(s, stream, None, |s, cmd| {
-        Some(lock(&s.state).gripper_command(cmd))
+    line_connection(&s, stream, None, |s, cmd| {
+        LineAction::Reply(lock(&s.state).gripper_command(cmd))
     });
 }
 
 /// Script ports: a program is a `def …():` line through the matching `end` at column 0; several
 /// may come on one connection (ur_rtde keeps its socket open), or one per connection.
 fn script_connection(s: Arc<Shared>, stream: TcpStream) {
-    let epoch = s.epoch.load(Ordering::Relaxed);
-    let mut w = match stream.try_clone() {
-        Ok(w) => w,
-        Err(_) => return,
-    };
-    let mut r = BufReader::new(stream);
-    let mut script = String::new();
-    let mut line = String::new();
-    let flush = |script: &mut String, w: &mut TcpStream| {
+    // A rejected program gets the controller's error text back on the socket.
+    let upload = |s: &Shared, script: &str| -> LineAction {
         if script.trim().is_empty() {
-            script.clear();
-            return;
+            return LineAction::Silent;
         }
-        let verdict = lock(&s.state).upload_script(script);
-        script.clear();
-        if let ScriptVerdict::Rejected(msg) = verdict {
-            lock(&s.state).log.push(msg.clone());
-            let _ = w.write_all(format!("{msg}\n").as_bytes());
+        match lock(&s.state).upload_script(script) {
+            ScriptVerdict::Rejected(msg) => {
+                lock(&s.state).log.push(msg.clone());
+                LineAction::Reply(msg)
+            }
+            _ => LineAction::Silent,
         }
     };
-    while !must_close(&s, epoch) {
-        match r.read_line(&mut line) {
-            Ok(0) => break,
-            Ok(_) => {
-                script.push_str(&line);
-                let is_end = line.trim_end() == "end";
-                line.clear();
-                if is_end {
-                    flush(&mut script, &mut w);
-                }
-            }
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) => {}
-            Err(_) => break,
+    let mut script = String::new();
+    line_connection(&s, stream, None, |s, line| {
+        script.push_str(line);
+        script.push('\n');
+        if line.trim_end() == "end" {
+            let action = upload(s, &script);
+            script.clear();
+            action
+        } else {
+            LineAction::Silent
         }
-    }
-    flush(&mut script, &mut w);
+    });
+    // A program without its closing `end` before EOF is still offered to the controller.
+    let _ = upload(&s, &script);
 }
