@@ -5,6 +5,7 @@
 //! 2 refused before any motion (bad configuration, unsupported robot).
 
 mod bench;
+mod faults;
 mod run;
 mod signals;
 mod sim_robot;
@@ -32,6 +33,8 @@ enum Command {
     Run(run::RunArgs),
     /// The simulated UR5e controller on loopback (RTDE, dashboard, script ports, gripper).
     SimRobot(sim_robot::SimRobotArgs),
+    /// The fault-injection suite against the simulated UR5e.
+    Faults(faults::FaultArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -79,6 +82,7 @@ fn main() -> ExitCode {
     match cli.command {
         Command::Run(args) => run::run(args),
         Command::SimRobot(args) => sim_robot::run(args),
+        Command::Faults(args) => faults::run(args),
         Command::Bench {
             what: BenchWhat::Servo(args),
         } => bench::servo(args),

@@ -33,17 +33,59 @@ fn wave(t: f64) -> Joints {
     })
 }
 
-fn make_chunk(seq: u64, status: &ServoStatus, anchor: &Joints, dt: f64) -> Chunk {
-    let mut rows = [[0.0; ACTION_DIM]; 16];
-    for (k, row) in rows.iter_mut().enumerate() {
-        let t = status.t + (k as f64 + 1.0) * dt;
-        let d = wave(t);
-        for i in 0..JOINTS {
-            row[i] = anchor[i] + d[i];
-        }
-        row[JOINTS] = 0.5 + 0.4 * (0.5 * t).sin();
+/// The scripted policy: one smooth wave, anchored where the arm holds when tracking (re)starts.
+#[derive(Debug, Clone, Default)]
+pub struct ScriptedPolicy {
+    seq: u64,
+    anchor: Option<Joints>,
+}
+
+impl ScriptedPolicy {
+    /// Action spacing, s.
+    pub const DT: f64 = 0.05;
+    /// Interval between chunks, s.
+    pub const EVERY: Duration = Duration::from_millis(100);
+
+    /// A policy that has sent nothing yet.
+    pub fn new() -> Self {
+        Self::default()
     }
-    Chunk::from_actions(seq, status.t, dt, &rows).expect("16 actions of 7 values")
+
+    /// Sequence number of the last chunk made.
+    pub fn last_seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// The next chunk for `status` (16 actions at [`Self::DT`], observation = the status time),
+    /// or `None` while the servo is not armed.
+    pub fn next_chunk(&mut self, status: &ServoStatus) -> Option<Chunk> {
+        if !matches!(
+            status.state,
+            ServoState::Holding | ServoState::Tracking | ServoState::Stopping
+        ) {
+            return None;
+        }
+        if status.state != ServoState::Tracking || self.anchor.is_none() {
+            // (Re)start: the wave passes through the held pose now.
+            let d = wave(status.t);
+            self.anchor = Some(std::array::from_fn(|i| status.cmd_q[i] - d[i]));
+        }
+        let anchor = self.anchor?;
+        self.seq += 1;
+        let mut rows = [[0.0; ACTION_DIM]; 16];
+        for (k, row) in rows.iter_mut().enumerate() {
+            let t = status.t + (k as f64 + 1.0) * Self::DT;
+            let d = wave(t);
+            for i in 0..JOINTS {
+                row[i] = anchor[i] + d[i];
+            }
+            row[JOINTS] = 0.5 + 0.4 * (0.5 * t).sin();
+        }
+        Some(
+            Chunk::from_actions(self.seq, status.t, Self::DT, &rows)
+                .expect("16 actions of 7 values"),
+        )
+    }
 }
 
 /// Runs the source until `stop` is set.
@@ -57,39 +99,27 @@ pub fn spawn(
     std::thread::Builder::new()
         .name("dlo-servo-source".into())
         .spawn(move || {
-            let mut seq = 0;
+            let mut policy = ScriptedPolicy::new();
             let mut latest: Option<ServoStatus> = None;
-            let mut anchor: Option<Joints> = None;
             while !stop.load(Ordering::Relaxed) {
                 if let Some(s) = rings.latest_status() {
                     latest = Some(s);
                 }
-                if let Some(status) = latest.filter(|s| {
-                    matches!(
-                        s.state,
-                        ServoState::Holding | ServoState::Tracking | ServoState::Stopping
-                    )
-                }) {
-                    if status.state != ServoState::Tracking || anchor.is_none() {
-                        // (Re)start: the wave passes through the held pose now.
-                        let d = wave(status.t);
-                        anchor = Some(std::array::from_fn(|i| status.cmd_q[i] - d[i]));
-                    }
-                    let Some(anchor) = anchor else { continue };
-                    seq += 1;
-                    let c = make_chunk(seq, &status, &anchor, 0.05);
+                if let Some(status) = latest
+                    && let Some(c) = policy.next_chunk(&status)
+                {
                     match chunk::validate(&c, &rules, &limits, status.t, &status.cmd_q) {
                         Ok(()) => match rings.chunks.send(c) {
                             Ok(()) => stats.sent.fetch_add(1, Ordering::Relaxed),
                             Err(_) => stats.ring_full.fetch_add(1, Ordering::Relaxed),
                         },
                         Err(e) => {
-                            tracing::warn!("scripted source: chunk {seq} invalid: {e}");
+                            tracing::warn!("scripted source: chunk {} invalid: {e}", c.seq);
                             stats.invalid.fetch_add(1, Ordering::Relaxed)
                         }
                     };
                 }
-                std::thread::sleep(Duration::from_millis(100));
+                std::thread::sleep(ScriptedPolicy::EVERY);
             }
         })
         .expect("spawn source thread")

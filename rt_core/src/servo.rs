@@ -68,6 +68,11 @@ pub struct RobotFeedback {
     pub qd: Joints,
     /// Safety and program state.
     pub safety: RobotSafety,
+    /// Controller cycles since the previous feedback in which the robot dead-reckoned our last
+    /// command (its servo program continues the last step when no new one arrives). The servo
+    /// advances its commanded state the same way, so its next command continues from where the
+    /// robot really is instead of jumping back.
+    pub extrapolated_cycles: u32,
 }
 
 /// What to tell the robot this cycle.
@@ -151,6 +156,8 @@ pub struct ServoCounters {
     pub missed_cycles: u64,
     /// Ticks in which some limit shaped the command.
     pub limited_ticks: u64,
+    /// Controller cycles the robot dead-reckoned while the host was behind.
+    pub extrapolated_cycles: u64,
 }
 
 /// Details of the chunk being tracked.
@@ -257,6 +264,13 @@ impl Servo {
             }
         }
         self.last_t = Some(now);
+        let streaming = matches!(
+            self.state,
+            ServoState::Holding | ServoState::Tracking | ServoState::Stopping
+        );
+        if fb.extrapolated_cycles > 0 && streaming {
+            self.mirror_extrapolation(fb.extrapolated_cycles);
+        }
 
         while let Some(request) = self.rings.requests.try_pop() {
             match request {
@@ -304,6 +318,17 @@ impl Servo {
         let out = self.output(mode, now);
         self.publish(now, fb, out.mode == OutputMode::Servo);
         out
+    }
+
+    /// The robot continued our last step for `cycles` controller cycles (constant velocity);
+    /// take the commanded state there too.
+    fn mirror_extrapolation(&mut self, cycles: u32) {
+        let h = self.params.limits.period;
+        for s in self.cmd.iter_mut() {
+            s.q += cycles as f64 * h * s.v;
+            s.a = 0.0;
+        }
+        self.counters.extrapolated_cycles += cycles as u64;
     }
 
     /// Moves the commanded state one tick according to the state.

@@ -34,8 +34,8 @@ pub const OUTPUTS: [&str; 12] = [
     "output_int_register_25",
 ];
 
-/// The input recipe the servo writes every cycle.
-pub const INPUTS: [&str; 8] = [
+/// The input recipe the servo writes every cycle: counter, mode, targets, velocities.
+pub const INPUTS: [&str; 14] = [
     "input_int_register_24",
     "input_int_register_25",
     "input_double_register_24",
@@ -44,6 +44,12 @@ pub const INPUTS: [&str; 8] = [
     "input_double_register_27",
     "input_double_register_28",
     "input_double_register_29",
+    "input_double_register_30",
+    "input_double_register_31",
+    "input_double_register_32",
+    "input_double_register_33",
+    "input_double_register_34",
+    "input_double_register_35",
 ];
 
 /// How to reach the controller.
@@ -99,7 +105,7 @@ pub struct RtdeBackend {
     client: RtdeClient,
     config: RtdeBackendConfig,
     in_id: u8,
-    inputs: [Value; 8],
+    inputs: [Value; 14],
     seq: i32,
     sent_at: Box<[u64; 1024]>,
     last_echo: i32,
@@ -107,6 +113,7 @@ pub struct RtdeBackend {
     pub round_trip: Histogram<u64>,
     /// Packages received.
     pub packages: u64,
+    skipped_seen: u64,
 }
 
 impl RtdeBackend {
@@ -127,21 +134,18 @@ impl RtdeBackend {
             client,
             config,
             in_id,
-            inputs: [
-                Value::Int32(0),
-                Value::Int32(urscript::MODE_SERVO),
-                Value::Double(0.0),
-                Value::Double(0.0),
-                Value::Double(0.0),
-                Value::Double(0.0),
-                Value::Double(0.0),
-                Value::Double(0.0),
-            ],
+            inputs: {
+                let mut v = [Value::Double(0.0); 14];
+                v[0] = Value::Int32(0);
+                v[1] = Value::Int32(urscript::MODE_SERVO);
+                v
+            },
             seq: 0,
             sent_at: Box::new([0; 1024]),
             last_echo: 0,
             round_trip: Histogram::new_with_bounds(1_000, 10_000_000_000, 3).expect("bounds"),
             packages: 0,
+            skipped_seen: 0,
         };
         backend.client.start()?;
         // Stream the (unchanging) counter before the program starts, so its watchdog is fed.
@@ -212,7 +216,18 @@ impl RobotBackend for RtdeBackend {
                     .record((now_ns() - sent).clamp(1_000, 10_000_000_000));
             }
         }
-        Ok(RobotFeedback { t, q, qd, safety })
+        // Packages skipped since the previous receive are controller cycles in which no new
+        // target of ours arrived: the program dead-reckoned (at most max_missed of them).
+        let skipped = self.client.skipped_packages - self.skipped_seen;
+        self.skipped_seen = self.client.skipped_packages;
+        let extrapolated_cycles = (skipped.min(self.config.program.max_missed as u64)) as u32;
+        Ok(RobotFeedback {
+            t,
+            q,
+            qd,
+            safety,
+            extrapolated_cycles,
+        })
     }
 
     fn reconnect(&mut self) -> Result<(), BackendError> {
@@ -237,6 +252,7 @@ impl RobotBackend for RtdeBackend {
                 self.inputs[1] = Value::Int32(urscript::MODE_SERVO);
                 for i in 0..JOINTS {
                     self.inputs[2 + i] = Value::Double(out.q[i]);
+                    self.inputs[2 + JOINTS + i] = Value::Double(out.v[i]);
                 }
                 self.sent_at[self.seq as usize & 1023] = now_ns();
             }

@@ -17,6 +17,8 @@ pub const IN_SEQ: usize = 24;
 pub const IN_MODE: usize = 25;
 /// First input double register of the six joint targets.
 pub const IN_Q: usize = 24;
+/// First input double register of the six commanded joint velocities (for dead-reckoning).
+pub const IN_QD: usize = 30;
 /// Output int register: echo of the last applied sequence number.
 pub const OUT_ECHO: usize = 24;
 /// Output int register: program state (1 running, 0 stopped).

@@ -165,7 +165,9 @@ impl RobotBackend for VirtualUr5e {
         if let Some(j) = self.nan_joint.take() {
             q[j] = f64::NAN;
         }
+        // The virtual robot holds the last target (no dead-reckoning).
         Ok(RobotFeedback {
+            extrapolated_cycles: 0,
             t: self.t,
             q,
             qd: self.qd,

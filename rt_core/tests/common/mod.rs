@@ -309,7 +309,13 @@ pub fn check_telemetry(params: &ServoParams, samples: &[TickTelemetry]) {
                 t.t
             );
         }
-        if k > 0 && samples[k - 1].streaming && samples[k - 1].tick + 1 == t.tick {
+        // Across a gap in robot time the robot's own dead-reckoning bridged the host's absence;
+        // continuity is a property of consecutive controller cycles.
+        if k > 0
+            && samples[k - 1].streaming
+            && samples[k - 1].tick + 1 == t.tick
+            && t.t - samples[k - 1].t < 1.5 * h
+        {
             let p = &samples[k - 1];
             for i in 0..JOINTS {
                 assert!(

@@ -74,7 +74,8 @@ struct DloServo {
     params: ServoProgramParams,
     last_seq: i32,
     target: Joints,
-    prev: Joints,
+    /// The host's commanded velocity with the last target (dead-reckoning uses it).
+    vel: Joints,
     missed: u32,
     started: bool,
 }
@@ -390,7 +391,7 @@ impl SimState {
                 params,
                 last_seq: self.inputs.int[urscript::IN_SEQ],
                 target: self.q,
-                prev: self.q,
+                vel: [0.0; JOINTS],
                 missed: 0,
                 started: false,
             });
@@ -491,8 +492,8 @@ impl SimState {
                 let seq = self.inputs.int[urscript::IN_SEQ];
                 if seq != p.last_seq {
                     p.last_seq = seq;
-                    p.prev = p.target;
                     p.target = std::array::from_fn(|i| self.inputs.double[urscript::IN_Q + i]);
+                    p.vel = std::array::from_fn(|i| self.inputs.double[urscript::IN_QD + i]);
                     p.missed = 0;
                     p.started = true;
                     self.outputs.int[urscript::OUT_ECHO] = seq;
@@ -508,9 +509,8 @@ impl SimState {
                         self.motion = Motion::Stop { acceleration: a };
                         return;
                     }
-                    let step: Joints = std::array::from_fn(|i| p.target[i] - p.prev[i]);
-                    p.prev = p.target;
-                    p.target = std::array::from_fn(|i| p.target[i] + step[i]);
+                    let h = self.period;
+                    p.target = std::array::from_fn(|i| p.target[i] + p.vel[i] * h);
                 }
                 if p.started {
                     self.servo_to(p.target, p.params.lookahead, p.params.gain);
@@ -523,19 +523,11 @@ impl SimState {
         }
     }
 
-    /// Starts or updates `servoj`; a target the UR5e cannot reach in one step at its speed limit
-    /// is a safety violation.
+    /// Starts or updates `servoj` (a non-finite target is refused with a protective stop; the
+    /// speed check happens in the joint model).
     fn servo_to(&mut self, target: Joints, lookahead: f64, gain: f64) {
-        let prev = match self.motion {
-            Motion::Servo { target, .. } => target,
-            _ => self.q,
-        };
-        if let Some(i) = (0..JOINTS).find(|&i| {
-            !target[i].is_finite() || (target[i] - prev[i]).abs() / self.period > SPEED_LIMIT
-        }) {
-            self.protective_stop(&format!(
-                "joint {i} servoj target needs more than the joint speed limit"
-            ));
+        if let Some(i) = (0..JOINTS).find(|&i| !target[i].is_finite()) {
+            self.protective_stop(&format!("joint {i} servoj target is not a number"));
             return;
         }
         self.motion = Motion::Servo {
@@ -624,11 +616,19 @@ impl SimState {
                     .max(lookahead * 0.5);
                 let alpha = 1.0 - (-h / tau).exp();
                 for i in 0..JOINTS {
-                    let step =
-                        ((target[i] - self.q[i]) * alpha).clamp(-PI * h * scale, PI * h * scale);
-                    self.qd[i] = step / h;
+                    self.qd[i] = (target[i] - self.q[i]) * alpha * scale / h;
                 }
                 self.target_q = target;
+                // The safety system watches the actual joint speed: a target the joint controller
+                // cannot reach within the speed limit (a jump) trips it, as on a real UR5e.
+                if let Some(i) = (0..JOINTS).find(|&i| self.qd[i].abs() > SPEED_LIMIT) {
+                    let v = self.qd[i];
+                    self.qd = [0.0; JOINTS];
+                    self.protective_stop(&format!(
+                        "joint {i} speed limit: servoj would need {v:.2} rad/s"
+                    ));
+                    return;
+                }
             }
             Motion::Speed { qd, acceleration } => {
                 for i in 0..JOINTS {

@@ -1,0 +1,920 @@
+//! `dlo-servo faults`: the fault-injection suite. Each scenario starts the simulated UR5e on
+//! loopback, arms the servo over RTDE with the scripted policy, injects one fault at a seeded
+//! random moment, and checks the reaction against what the scenario declares: no limit exceeded
+//! at any tick, nothing non-finite sent, the declared safe state reached within the declared
+//! time, and every fault logged with its cause.
+
+use std::fmt::Write as _;
+use std::net::{IpAddr, Ipv4Addr};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use ringbuf::traits::Consumer;
+use rt_core::chunk::{Chunk, ChunkError};
+use rt_core::rings::{RingSizes, Rings, ServoRequest};
+use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
+use rt_core::robot::sim::{SimController, SimFault, SimOptions};
+use rt_core::rt_thread::{self, Clocking, RtSettings};
+use rt_core::scripted::ScriptedPolicy;
+use rt_core::servo::{Servo, ServoParams};
+use rt_core::telemetry::{FaultCause, ServoEvent, ServoState, TickTelemetry};
+
+/// Arguments of `faults`.
+#[derive(Debug, clap::Args)]
+pub struct FaultArgs {
+    /// Run one scenario (see --list).
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Run every scenario.
+    #[arg(long)]
+    all: bool,
+    /// List the scenarios.
+    #[arg(long)]
+    list: bool,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Write each scenario's telemetry (CSV) and events into this directory.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Seed of the injection moments.
+    #[arg(long, default_value_t = 7)]
+    seed: u64,
+    /// Test-only hook: disable the limiter's braking look-ahead to show the suite catches it.
+    #[arg(long, hide = true)]
+    sabotage_limits: bool,
+}
+
+/// A chunk the faulty worker sends instead of a good one.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Poison {
+    Nan,
+    PosInf,
+    OutsideBox,
+    FarFromPose,
+    AllPast,
+    OutOfOrder,
+    Duplicate,
+}
+
+/// What is injected.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Action {
+    WorkerStall(Duration),
+    WorkerPanic,
+    Poison(Poison),
+    Burst(usize),
+    FlipCondition,
+    Sim(SimFault),
+    FreezeHost,
+    CpuHog(Duration),
+    LoggerStall(Duration),
+    ConfigVelocity,
+    ConfigUnknownKey,
+}
+
+/// The declared reaction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Expect {
+    /// Tracking goes on; no fault.
+    Tracking,
+    /// The chunk is rejected with this error; tracking goes on.
+    Rejected(&'static str),
+    /// The servo faults with this cause within the time (s).
+    Fault(&'static str, f64),
+    /// The servo faults with this cause and the robot side stops by itself, within the time.
+    FaultAndRobotStops(&'static str, f64),
+    /// The robot side stops by itself within the time (the host is gone).
+    RobotStops(f64),
+    /// Refused before any motion.
+    Refused,
+}
+
+struct Scenario {
+    name: &'static str,
+    injected: &'static str,
+    action: Action,
+    expect: Expect,
+}
+
+fn scenarios() -> Vec<Scenario> {
+    use Action::*;
+    use Expect::*;
+    let s = |name, injected, action, expect| Scenario {
+        name,
+        injected,
+        action,
+        expect,
+    };
+    vec![
+        s(
+            "worker-stall-0.5s",
+            "worker stalls 0.5 s",
+            WorkerStall(Duration::from_millis(500)),
+            Tracking,
+        ),
+        s(
+            "worker-stall-3s",
+            "worker stalls 3 s",
+            WorkerStall(Duration::from_secs(3)),
+            Fault("Starvation", 2.5),
+        ),
+        s(
+            "worker-panic",
+            "panic inside the worker thread",
+            WorkerPanic,
+            Fault("Starvation", 2.5),
+        ),
+        s(
+            "chunk-nan",
+            "chunk with NaN",
+            Poison(self::Poison::Nan),
+            Rejected("NonFinite"),
+        ),
+        s(
+            "chunk-inf",
+            "chunk with +inf",
+            Poison(self::Poison::PosInf),
+            Rejected("NonFinite"),
+        ),
+        s(
+            "chunk-outside-box",
+            "chunk outside the position box",
+            Poison(self::Poison::OutsideBox),
+            Rejected("OutsidePositionBox"),
+        ),
+        s(
+            "chunk-far",
+            "chunk starting 1 rad away",
+            Poison(self::Poison::FarFromPose),
+            Rejected("FarFromPose"),
+        ),
+        s(
+            "chunk-all-past",
+            "all actions in the past",
+            Poison(self::Poison::AllPast),
+            Rejected("AllActionsPast"),
+        ),
+        s(
+            "chunk-out-of-order",
+            "out-of-order sequence number",
+            Poison(self::Poison::OutOfOrder),
+            Rejected("StaleSequence"),
+        ),
+        s(
+            "chunk-duplicate",
+            "duplicated sequence number",
+            Poison(self::Poison::Duplicate),
+            Rejected("StaleSequence"),
+        ),
+        s(
+            "chunk-burst",
+            "burst of 12 chunks overflows the ring",
+            Burst(12),
+            Tracking,
+        ),
+        s(
+            "condition-flip",
+            "estimator probabilities flip every chunk",
+            FlipCondition,
+            Tracking,
+        ),
+        s(
+            "link-delay-10ms",
+            "output packages delayed 10 ms",
+            Sim(SimFault::DelayOutputs(Duration::from_millis(10))),
+            Tracking,
+        ),
+        s(
+            "link-delay-50ms",
+            "output packages delayed 50 ms",
+            Sim(SimFault::DelayOutputs(Duration::from_millis(50))),
+            FaultAndRobotStops("ProgramNotRunning", 0.5),
+        ),
+        s(
+            "link-lost-burst",
+            "burst of 5 lost output packages",
+            Sim(SimFault::DropOutputs(5)),
+            Tracking,
+        ),
+        s(
+            "link-dropped",
+            "connection dropped",
+            Sim(SimFault::DropConnections),
+            FaultAndRobotStops("ConnectionLost", 0.6),
+        ),
+        s(
+            "link-slow",
+            "slow network (3 ms per write)",
+            Sim(SimFault::SlowNetwork(Duration::from_millis(3))),
+            Tracking,
+        ),
+        s(
+            "host-frozen",
+            "host process frozen",
+            FreezeHost,
+            RobotStops(0.2),
+        ),
+        s(
+            "robot-protective-stop",
+            "protective stop",
+            Sim(SimFault::ProtectiveStop),
+            Fault("ProtectiveStop", 0.1),
+        ),
+        s(
+            "robot-emergency-stop",
+            "emergency stop",
+            Sim(SimFault::EmergencyStop(true)),
+            Fault("EmergencyStop", 0.1),
+        ),
+        s(
+            "robot-program-stopped",
+            "program stopped from the dashboard",
+            Sim(SimFault::StopProgram),
+            Fault("ProgramNotRunning", 0.1),
+        ),
+        s(
+            "host-cpu-hog",
+            "CPU hog on the servo core for 1 s",
+            CpuHog(Duration::from_secs(1)),
+            Tracking,
+        ),
+        s(
+            "host-logger-stall",
+            "logging sink stalled 2 s (ring holds 1 s)",
+            LoggerStall(Duration::from_secs(2)),
+            Tracking,
+        ),
+        s(
+            "config-limits",
+            "velocity limit above the UR5e's",
+            ConfigVelocity,
+            Refused,
+        ),
+        s(
+            "config-unknown-key",
+            "unknown configuration key",
+            ConfigUnknownKey,
+            Refused,
+        ),
+    ]
+}
+
+/// What one scenario measured.
+#[derive(Debug, Clone, Default)]
+struct Outcome {
+    observed: String,
+    time_to_safe_s: Option<f64>,
+    peak_v: f64,
+    peak_a: f64,
+    peak_j: f64,
+    box_margin: f64,
+    violations: Vec<String>,
+    failures: Vec<String>,
+}
+
+/// Deterministic uniform numbers from the seed (SplitMix64).
+fn uniform(seed: u64, k: u64) -> f64 {
+    let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(k + 1));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    (z ^ (z >> 31)) as f64 / u64::MAX as f64
+}
+
+/// Every violation of the limits in a recorded stream.
+fn check_limits(params: &ServoParams, samples: &[TickTelemetry], out: &mut Outcome) {
+    let lim = &params.limits;
+    let h = lim.period;
+    out.box_margin = f64::INFINITY;
+    for (k, t) in samples.iter().enumerate() {
+        if !t.streaming {
+            continue;
+        }
+        for i in 0..6 {
+            let l = &lim.axes[i];
+            let (q, v, a, j) = (t.cmd_q[i], t.cmd_v[i], t.cmd_a[i], t.cmd_j[i]);
+            if !(q.is_finite() && v.is_finite() && a.is_finite() && j.is_finite()) {
+                out.violations
+                    .push(format!("non-finite command at t = {:.3} s", t.t));
+            }
+            out.peak_v = out.peak_v.max(v.abs());
+            out.peak_a = out.peak_a.max(a.abs());
+            out.peak_j = out.peak_j.max(j.abs());
+            out.box_margin = out.box_margin.min(q - l.q_min).min(l.q_max - q);
+            let tol = 1e-9;
+            if q < l.q_min - tol || q > l.q_max + tol {
+                out.violations
+                    .push(format!("joint {i} outside its box at t = {:.3} s", t.t));
+            }
+            if v.abs() > l.v_max + tol
+                || a.abs() > l.a_max + tol
+                || j.abs() > l.j_max * (1.0 + tol) + tol
+            {
+                out.violations.push(format!(
+                    "joint {i} over a limit at t = {:.3} s (v {v:.3}, a {a:.3}, j {j:.1})",
+                    t.t
+                ));
+            }
+            // Across a gap in robot time the robot's dead-reckoning bridged the host's absence.
+            if k > 0
+                && samples[k - 1].streaming
+                && samples[k - 1].tick + 1 == t.tick
+                && t.t - samples[k - 1].t < 1.5 * h
+            {
+                let p = &samples[k - 1];
+                if ((q - p.cmd_q[i]) / h - v).abs() > 1e-9
+                    || ((v - p.cmd_v[i]) / h - a).abs() > 1e-7
+                {
+                    out.violations
+                        .push(format!("joint {i} jumped at t = {:.3} s", t.t));
+                }
+            }
+        }
+        let p = lim.kinematics.tcp(&t.cmd_q);
+        if lim.workspace.margin(&p) < -1e-9 {
+            out.violations
+                .push(format!("TCP outside the workspace at t = {:.3} s", t.t));
+        }
+    }
+    out.violations.truncate(5);
+}
+
+fn cause_name(c: &FaultCause) -> String {
+    format!("{c:?}")
+        .split([' ', '{'])
+        .next()
+        .unwrap_or("")
+        .to_string()
+}
+
+fn error_name(e: &ChunkError) -> String {
+    format!("{e:?}")
+        .split([' ', '{'])
+        .next()
+        .unwrap_or("")
+        .to_string()
+}
+
+/// Shared control of the scripted worker.
+#[derive(Debug, Default)]
+struct WorkerControl {
+    stall_until: Option<Instant>,
+    panic: bool,
+    poison: Option<Poison>,
+    burst: usize,
+    flip: bool,
+}
+
+fn poisoned(mut c: Chunk, p: Poison, last_seq: u64) -> Chunk {
+    match p {
+        Poison::Nan => c.actions[5][2] = f64::NAN,
+        Poison::PosInf => c.actions[9][0] = f64::INFINITY,
+        Poison::OutsideBox => c.actions[8][2] = 3.5,
+        Poison::FarFromPose => (0..c.len).for_each(|k| c.actions[k][0] += 1.0),
+        Poison::AllPast => {
+            // Recent enough to pass the age check, but every action already due.
+            c.t_obs -= 0.45;
+            c.dt = 0.02;
+        }
+        Poison::OutOfOrder => c.seq = last_seq.saturating_sub(3),
+        Poison::Duplicate => c.seq = last_seq,
+    }
+    c
+}
+
+fn run_scenario(
+    idx: usize,
+    sc: &Scenario,
+    seed: u64,
+    record: Option<&PathBuf>,
+    sabotage: bool,
+) -> Outcome {
+    let mut out = Outcome::default();
+    let mut config = dlo_config::Config::builtin(dlo_config::Profile::Sim);
+    match sc.action {
+        Action::ConfigVelocity | Action::ConfigUnknownKey => {
+            let text = if sc.action == Action::ConfigVelocity {
+                dlo_config::SIM_PROFILE.replacen("velocity = [3.1415,", "velocity = [4.0,", 1)
+            } else {
+                dlo_config::SIM_PROFILE.replacen(
+                    "[servo.limits]\n",
+                    "[servo.limits]\nvelocty = 1.0\n",
+                    1,
+                )
+            };
+            match dlo_config::Config::from_toml_str(&text, "scenario.toml") {
+                Err(e) => {
+                    out.observed = format!(
+                        "refused: {}",
+                        e.to_string().lines().last().unwrap_or("").trim()
+                    );
+                    out.time_to_safe_s = Some(0.0);
+                }
+                Ok(_) => out.failures.push("the configuration was accepted".into()),
+            }
+            return out;
+        }
+        _ => {}
+    }
+    config.robot.port_offset = 2000 + 10 * idx as u16;
+    let mut params = ServoParams::from_config(&config.servo);
+    if sabotage {
+        // Test-only: a limiter that thinks it has 10× the jerk it may use (the suite must see it).
+        for a in params.limits.axes.iter_mut() {
+            a.j_max *= 10.0;
+        }
+    }
+    let true_params = ServoParams::from_config(&config.servo);
+    let sim = match SimController::start(SimOptions {
+        port_offset: config.robot.port_offset,
+        clock_fifo_priority: 70,
+        cpu: config.rt.cpu,
+        ..SimOptions::default()
+    }) {
+        Ok(s) => s,
+        Err(e) => {
+            out.failures.push(format!("simulator did not start: {e}"));
+            return out;
+        }
+    };
+    let local = IpAddr::V4(Ipv4Addr::LOCALHOST);
+    let backend = match RtdeBackend::connect(RtdeBackendConfig::new(local, sim.ports())) {
+        Ok(b) => b,
+        Err(e) => {
+            out.failures.push(format!("RTDE connect: {e}"));
+            return out;
+        }
+    };
+    // A 1 s telemetry ring, so that the logger-stall scenario overflows it within its window.
+    let rings = Rings::new(RingSizes {
+        telemetry: 500,
+        ..RingSizes::with_chunks(config.servo.chunk_ring_capacity)
+    });
+    let servo = Servo::new(params, rings.servo);
+    let mut requests = rings.requests;
+    requests
+        .send(ServoRequest::Arm)
+        .expect("empty request ring");
+    let settings = RtSettings {
+        clocking: Clocking::Robot,
+        lock_memory: false,
+        ..RtSettings::from_config(&config)
+    };
+    let stop_servo = Arc::new(AtomicBool::new(false));
+    let servo_thread =
+        rt_thread::spawn(servo, backend, settings, stop_servo.clone()).expect("servo thread");
+
+    // The scripted worker, with its faults.
+    let control = Arc::new(Mutex::new(WorkerControl::default()));
+    let stop_worker = Arc::new(AtomicBool::new(false));
+    let worker = {
+        let (control, stop) = (control.clone(), stop_worker.clone());
+        let mut rings = rings.worker;
+        std::thread::Builder::new()
+            .name("faulty-worker".into())
+            .spawn(move || {
+                let mut policy = ScriptedPolicy::new();
+                let mut latest = None;
+                let mut flip = false;
+                while !stop.load(Ordering::Relaxed) {
+                    std::thread::sleep(ScriptedPolicy::EVERY);
+                    if let Some(s) = rings.latest_status() {
+                        latest = Some(s);
+                    }
+                    let mut ctl = control.lock().unwrap();
+                    if ctl.panic {
+                        panic!("injected panic in the worker thread");
+                    }
+                    if ctl.stall_until.is_some_and(|u| Instant::now() < u) {
+                        continue;
+                    }
+                    let Some(status) = latest else { continue };
+                    let n = std::mem::take(&mut ctl.burst).max(1);
+                    for _ in 0..n {
+                        let Some(mut c) = policy.next_chunk(&status) else {
+                            continue;
+                        };
+                        if ctl.flip {
+                            flip = !flip;
+                            c.condition.material = if flip {
+                                [1.0, 0.0, 0.0, 0.0]
+                            } else {
+                                [0.0, 0.0, 0.0, 1.0]
+                            };
+                        }
+                        if let Some(p) = ctl.poison.take() {
+                            c = poisoned(c, p, policy.last_seq() - 1);
+                        }
+                        // A faulty worker pushes straight into the ring: the servo's own checks act.
+                        let _ = rings.chunks.send(c);
+                    }
+                }
+            })
+            .expect("worker thread")
+    };
+    // The logger.
+    let telemetry = Arc::new(Mutex::new(Vec::<TickTelemetry>::new()));
+    let events = Arc::new(Mutex::new(Vec::<ServoEvent>::new()));
+    let logger_stall = Arc::new(Mutex::new(None::<Instant>));
+    let stop_logger = Arc::new(AtomicBool::new(false));
+    let logger = {
+        let (telemetry, events, stall, stop) = (
+            telemetry.clone(),
+            events.clone(),
+            logger_stall.clone(),
+            stop_logger.clone(),
+        );
+        let mut l = rings.logger;
+        std::thread::spawn(move || {
+            loop {
+                let stalled = stall.lock().unwrap().is_some_and(|u| Instant::now() < u);
+                if !stalled {
+                    while let Some(t) = l.telemetry.try_pop() {
+                        telemetry.lock().unwrap().push(t);
+                    }
+                    while let Some(e) = l.events.try_pop() {
+                        events.lock().unwrap().push(e);
+                    }
+                }
+                if stop.load(Ordering::Relaxed) && !stalled {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            l.drops.telemetry.load(Ordering::Relaxed)
+        })
+    };
+    let state = || telemetry.lock().unwrap().last().map(|t| (t.state, t.t));
+    let wait = |what: &dyn Fn() -> bool, timeout: Duration| {
+        let until = Instant::now() + timeout;
+        while Instant::now() < until {
+            if what() {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        false
+    };
+    if !wait(
+        &|| matches!(state(), Some((ServoState::Tracking, _))),
+        Duration::from_secs(3),
+    ) {
+        out.failures.push("never started tracking".into());
+    }
+    std::thread::sleep(Duration::from_secs_f64(0.5 + uniform(seed, idx as u64)));
+    let t_inject = state().map(|s| s.1).unwrap_or(0.0);
+    let injected_at = Instant::now();
+    let mut host_frozen = false;
+    let mut hog: Option<std::thread::JoinHandle<()>> = None;
+    match sc.action {
+        Action::WorkerStall(d) => control.lock().unwrap().stall_until = Some(Instant::now() + d),
+        Action::WorkerPanic => control.lock().unwrap().panic = true,
+        Action::Poison(p) => control.lock().unwrap().poison = Some(p),
+        Action::Burst(n) => control.lock().unwrap().burst = n,
+        Action::FlipCondition => control.lock().unwrap().flip = true,
+        Action::Sim(f) => sim.inject(f),
+        Action::FreezeHost => {
+            // Everything on the host stops at once: the servo sends nothing more, not even a stop.
+            stop_servo.store(true, Ordering::Relaxed);
+            host_frozen = true;
+        }
+        Action::CpuHog(d) => {
+            let cpu = config.rt.cpu;
+            hog = Some(std::thread::spawn(move || {
+                let s = RtSettings {
+                    period_ns: 0,
+                    fifo_priority: 0,
+                    cpu,
+                    lock_memory: false,
+                    hold_dma_latency: false,
+                    clocking: Clocking::Deadline,
+                };
+                let _ = rt_thread::prepare_current_thread(&s);
+                let until = Instant::now() + d;
+                let mut x = 1u64;
+                while Instant::now() < until {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            }));
+        }
+        Action::LoggerStall(d) => *logger_stall.lock().unwrap() = Some(Instant::now() + d),
+        Action::ConfigVelocity | Action::ConfigUnknownKey => unreachable!("handled above"),
+    }
+    // Observe: the robot side stopping is watched on the simulator directly.
+    let observe = match sc.expect {
+        Expect::Fault(_, w) | Expect::FaultAndRobotStops(_, w) | Expect::RobotStops(w) => w + 1.0,
+        _ => 2.5,
+    };
+    let mut robot_stopped_after = None;
+    while injected_at.elapsed().as_secs_f64() < observe {
+        if robot_stopped_after.is_none()
+            && sim.with_state(|s| !s.program_running() && s.qd.iter().all(|v| *v == 0.0))
+        {
+            robot_stopped_after = Some(injected_at.elapsed().as_secs_f64());
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    if let Some(h) = hog {
+        let _ = h.join();
+    }
+    stop_worker.store(true, Ordering::Relaxed);
+    let worker_panic = worker.join().err().map(|p| {
+        p.downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .unwrap_or_else(|| "panic".into())
+    });
+    stop_servo.store(true, Ordering::Relaxed);
+    let run = servo_thread.join().expect("servo thread");
+    stop_logger.store(true, Ordering::Relaxed);
+    *logger_stall.lock().unwrap() = None;
+    let dropped = logger.join().unwrap_or(0);
+    let telemetry = std::mem::take(&mut *telemetry.lock().unwrap());
+    let events = std::mem::take(&mut *events.lock().unwrap());
+
+    check_limits(&true_params, &telemetry, &mut out);
+    let faults: Vec<(f64, FaultCause)> = events
+        .iter()
+        .filter_map(|e| {
+            if let ServoEvent::Fault { t, cause } = e {
+                Some((*t, *cause))
+            } else {
+                None
+            }
+        })
+        .collect();
+    let rejected: Vec<ChunkError> = events
+        .iter()
+        .filter_map(|e| {
+            if let ServoEvent::ChunkRejected { error, .. } = e {
+                Some(*error)
+            } else {
+                None
+            }
+        })
+        .collect();
+    let final_state = run.servo.state();
+    let mut observed = Vec::new();
+    if let Some(p) = &worker_panic {
+        observed.push(format!("worker panicked ({p})"));
+    }
+    for (t, c) in &faults {
+        observed.push(format!(
+            "fault {} after {:.3} s",
+            cause_name(c),
+            t - t_inject
+        ));
+    }
+    if let Some(e) = rejected.first() {
+        observed.push(format!("rejected {}", error_name(e)));
+    }
+    if host_frozen
+        || matches!(
+            sc.expect,
+            Expect::FaultAndRobotStops(..) | Expect::RobotStops(_)
+        )
+    {
+        match robot_stopped_after {
+            Some(s) => observed.push(format!("robot stopped itself after {s:.3} s")),
+            None => observed.push("robot did not stop".into()),
+        }
+    }
+    if dropped > 0 {
+        observed.push(format!("{dropped} telemetry samples dropped"));
+    }
+    let refused = run.servo.counters().chunks_rejected;
+    let _ = refused;
+    observed.push(format!("final {final_state:?}"));
+    // What the controller itself said about it (protective stops name their reason).
+    for line in sim.with_state(|s| s.log.clone()) {
+        if line.starts_with("protective stop") {
+            observed.push(format!("controller: {line}"));
+        }
+    }
+    out.observed = observed.join("; ");
+
+    let fault_within = |name: &str, within: f64| {
+        faults
+            .iter()
+            .find(|(_, c)| cause_name(c) == name)
+            .map(|(t, _)| t - t_inject)
+            .filter(|dt| *dt <= within)
+    };
+    match sc.expect {
+        Expect::Tracking => {
+            if !faults.is_empty() {
+                out.failures.push("faulted".into());
+            }
+            if final_state != ServoState::Tracking {
+                out.failures
+                    .push(format!("ended {final_state:?}, not tracking"));
+            }
+        }
+        Expect::Rejected(name) => {
+            if !rejected.iter().any(|e| error_name(e) == name) {
+                out.failures.push(format!("no {name} rejection"));
+            }
+            if !faults.is_empty() || final_state != ServoState::Tracking {
+                out.failures
+                    .push(format!("did not keep tracking ({final_state:?})"));
+            }
+            out.time_to_safe_s = Some(0.0);
+        }
+        Expect::Fault(name, within) => match fault_within(name, within) {
+            Some(dt) => out.time_to_safe_s = Some(dt),
+            None => out
+                .failures
+                .push(format!("no {name} fault within {within} s")),
+        },
+        Expect::FaultAndRobotStops(name, within) => {
+            match fault_within(name, within) {
+                Some(dt) => out.time_to_safe_s = Some(dt.max(robot_stopped_after.unwrap_or(0.0))),
+                None => out
+                    .failures
+                    .push(format!("no {name} fault within {within} s")),
+            }
+            if !robot_stopped_after.is_some_and(|s| s <= within) {
+                out.failures
+                    .push(format!("robot did not stop within {within} s"));
+            }
+        }
+        Expect::RobotStops(within) => match robot_stopped_after {
+            Some(s) if s <= within => out.time_to_safe_s = Some(s),
+            _ => out
+                .failures
+                .push(format!("robot did not stop within {within} s")),
+        },
+        Expect::Refused => unreachable!("configuration scenarios return early"),
+    }
+    if matches!(sc.action, Action::LoggerStall(_)) && dropped == 0 {
+        out.failures
+            .push("the stalled logger dropped nothing (was it stalled?)".into());
+    }
+    if let Some(dir) = record {
+        let _ = write_recording(dir, sc.name, &telemetry, &events);
+    }
+    sim.shutdown();
+    out
+}
+
+fn write_recording(
+    dir: &PathBuf,
+    name: &str,
+    telemetry: &[TickTelemetry],
+    events: &[ServoEvent],
+) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let mut csv = String::from("tick,t,state,streaming");
+    for k in ["q", "v", "a", "j", "measured"] {
+        for i in 0..6 {
+            let _ = write!(csv, ",{k}{i}");
+        }
+    }
+    csv.push('\n');
+    for t in telemetry {
+        let _ = write!(csv, "{},{:.6},{:?},{}", t.tick, t.t, t.state, t.streaming);
+        for v in [&t.cmd_q, &t.cmd_v, &t.cmd_a, &t.cmd_j, &t.measured_q] {
+            for x in v.iter() {
+                let _ = write!(csv, ",{x:.9}");
+            }
+        }
+        csv.push('\n');
+    }
+    std::fs::write(dir.join(format!("{name}.telemetry.csv")), csv)?;
+    let ev: String = events.iter().map(|e| format!("{e:?}\n")).collect();
+    std::fs::write(dir.join(format!("{name}.events.txt")), ev)
+}
+
+fn expected_text(e: &Expect) -> String {
+    match e {
+        Expect::Tracking => "keeps tracking, no fault".into(),
+        Expect::Rejected(n) => format!("chunk rejected ({n}), keeps tracking"),
+        Expect::Fault(n, w) => format!("fault {n} within {w} s"),
+        Expect::FaultAndRobotStops(n, w) => format!("fault {n}, robot stops itself, within {w} s"),
+        Expect::RobotStops(w) => format!("robot stops itself within {w} s"),
+        Expect::Refused => "refused before any motion".into(),
+    }
+}
+
+fn json_str(s: &str) -> String {
+    let mut o = String::from("\"");
+    for c in s.chars() {
+        match c {
+            '"' => o.push_str("\\\""),
+            '\\' => o.push_str("\\\\"),
+            c if (c as u32) < 0x20 => {
+                let _ = write!(o, "\\u{:04x}", c as u32);
+            }
+            c => o.push(c),
+        }
+    }
+    o.push('"');
+    o
+}
+
+/// Runs the suite.
+pub fn run(args: FaultArgs) -> ExitCode {
+    let all = scenarios();
+    if args.list {
+        for s in &all {
+            println!(
+                "{:<24} {:<42} expected: {}",
+                s.name,
+                s.injected,
+                expected_text(&s.expect)
+            );
+        }
+        return ExitCode::SUCCESS;
+    }
+    let chosen: Vec<(usize, &Scenario)> = match (&args.scenario, args.all) {
+        (Some(name), _) => match all.iter().position(|s| s.name == name) {
+            Some(i) => vec![(i, &all[i])],
+            None => {
+                eprintln!("error: no scenario {name:?}; `dlo-servo faults --list` names them");
+                return ExitCode::from(2);
+            }
+        },
+        (None, true) => all.iter().enumerate().collect(),
+        (None, false) => {
+            eprintln!("error: give --scenario NAME or --all (or --list)");
+            return ExitCode::from(2);
+        }
+    };
+    let mut rows = Vec::new();
+    for (i, sc) in chosen {
+        if !args.json {
+            eprintln!("running {} ...", sc.name);
+        }
+        let o = run_scenario(i, sc, args.seed, args.record.as_ref(), args.sabotage_limits);
+        rows.push((sc, o));
+    }
+    let passed = |o: &Outcome| o.failures.is_empty() && o.violations.is_empty();
+    if args.json {
+        let items: Vec<String> = rows
+            .iter()
+            .map(|(s, o)| {
+                format!(
+                    "{{\"scenario\":{},\"injected\":{},\"expected\":{},\"observed\":{},\"time_to_safe_s\":{},\"peak_qd\":{:.4},\"peak_qdd\":{:.4},\"peak_jerk\":{:.3},\"box_margin\":{},\"violations\":[{}],\"failures\":[{}],\"pass\":{}}}",
+                    json_str(s.name),
+                    json_str(s.injected),
+                    json_str(&expected_text(&s.expect)),
+                    json_str(&o.observed),
+                    o.time_to_safe_s.map(|t| format!("{t:.4}")).unwrap_or("null".into()),
+                    o.peak_v,
+                    o.peak_a,
+                    o.peak_j,
+                    if o.box_margin.is_finite() { format!("{:.4}", o.box_margin) } else { "null".into() },
+                    o.violations.iter().map(|v| json_str(v)).collect::<Vec<_>>().join(","),
+                    o.failures.iter().map(|v| json_str(v)).collect::<Vec<_>>().join(","),
+                    passed(o)
+                )
+            })
+            .collect();
+        println!("[{}]", items.join(",\n"));
+    } else {
+        println!(
+            "| {:<22} | {:<40} | {:<40} | {:>7} | {:>6} | {:>6} | {:>6} | {:>7} | result | observed",
+            "scenario", "injected", "expected", "safe s", "|q̇|", "|q̈|", "jerk", "margin"
+        );
+        for (s, o) in &rows {
+            println!(
+                "| {:<22} | {:<40} | {:<40} | {:>7} | {:>6.3} | {:>6.3} | {:>6.1} | {:>7} | {} | {}",
+                s.name,
+                s.injected,
+                expected_text(&s.expect),
+                o.time_to_safe_s
+                    .map(|t| format!("{t:.3}"))
+                    .unwrap_or("–".into()),
+                o.peak_v,
+                o.peak_a,
+                o.peak_j,
+                if o.box_margin.is_finite() {
+                    format!("{:.3}", o.box_margin)
+                } else {
+                    "–".into()
+                },
+                if passed(o) { "pass  " } else { "FAIL  " },
+                if passed(o) {
+                    o.observed.clone()
+                } else {
+                    format!(
+                        "{} — {}",
+                        o.observed,
+                        [o.failures.clone(), o.violations.clone()]
+                            .concat()
+                            .join("; ")
+                    )
+                }
+            );
+        }
+        let n_pass = rows.iter().filter(|(_, o)| passed(o)).count();
+        println!("{} passed, {} failed", n_pass, rows.len() - n_pass);
+    }
+    if rows.iter().all(|(_, o)| passed(o)) {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    }
+}
