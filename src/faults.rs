@@ -190,9 +190,9 @@ fn scenarios() -> Vec<Scenario> {
         ),
         s(
             "link-delay-50ms",
-            "output packages delayed 50 ms",
+            "output packages delayed 50 ms (the deadline watchdog keeps the robot fed)",
             Sim(SimFault::DelayOutputs(Duration::from_millis(50))),
-            FaultAndRobotStops("ProgramNotRunning", 0.5),
+            Tracking,
         ),
         s(
             "link-lost-burst",
@@ -683,6 +683,12 @@ fn run_scenario(
     }
     if dropped > 0 {
         observed.push(format!("{dropped} telemetry samples dropped"));
+    }
+    if run.timing.watchdog_ticks > 0 {
+        observed.push(format!(
+            "{} deadline-watchdog ticks",
+            run.timing.watchdog_ticks
+        ));
     }
     let refused = run.servo.counters().chunks_rejected;
     let _ = refused;

@@ -99,9 +99,15 @@ pub struct TimingStats {
     pub overruns: u64,
     /// Deadlines skipped by re-phasing.
     pub missed_periods: u64,
+    /// Robot clocking: ticks the deadline watchdog ran because the robot's package was late.
+    pub watchdog_ticks: u64,
     /// Ticks run.
     pub ticks: u64,
 }
+
+/// Robot clocking: the watchdog ticks on its own only while the newest robot package is at most
+/// this many cycles old (20 ms at 500 Hz, the servo program's dead-reckoning bound).
+pub const MAX_STALE_CYCLES: u32 = 10;
 
 /// Largest value the histograms hold, ns (values above are clamped).
 const HIST_MAX_NS: u64 = 1_000_000_000;
@@ -116,6 +122,7 @@ impl TimingStats {
             work: h(),
             overruns: 0,
             missed_periods: 0,
+            watchdog_ticks: 0,
             ticks: 0,
         }
     }
@@ -313,6 +320,8 @@ pub fn run_loop<B: RobotBackend>(
     let mut next = now_ns();
     let mut last_wake: Option<u64> = None;
     let mut last_fb: Option<RobotFeedback> = None;
+    let mut last_ticked_t: Option<f64> = None;
+    let period_s = period as f64 * 1e-9;
     let mut error = None;
     while !stop.load(Ordering::Relaxed) {
         next += period;
@@ -323,17 +332,39 @@ pub fn run_loop<B: RobotBackend>(
         if s.clocking == Clocking::Deadline {
             TimingStats::record(&mut timing.wake_latency, wake.saturating_sub(next));
         }
-        let received = backend.receive();
-        if s.clocking == Clocking::Robot {
-            // The package's arrival is the wake-up; its intervals are the robot clock as seen here.
-            wake = now_ns();
-        }
-        if let Some(prev) = last_wake {
-            TimingStats::record(&mut timing.period, wake - prev);
-        }
-        last_wake = Some(wake);
+        let received = match s.clocking {
+            Clocking::Deadline => backend.receive().map(Some),
+            // Robot clocking, with a deadline watchdog: wait for the package at most 1.5 periods.
+            Clocking::Robot => {
+                backend.receive_within(std::time::Duration::from_nanos(period * 3 / 2))
+            }
+        };
         let fb = match received {
-            Ok(fb) => fb,
+            Ok(Some(fb)) => {
+                last_fb = Some(fb);
+                if last_ticked_t.is_some_and(|t| fb.t <= t + 0.5 * period_s) {
+                    // A late package of a cycle the watchdog already ticked: fresher measurements,
+                    // no second command for the same cycle.
+                    continue;
+                }
+                fb
+            }
+            Ok(None) => {
+                // The package is late: tick on our own deadline so the robot still gets a target
+                // every cycle, while the newest measurements are at most MAX_STALE_CYCLES old.
+                let (Some(fresh), Some(t)) = (last_fb, last_ticked_t) else {
+                    continue;
+                };
+                if t + period_s - fresh.t > MAX_STALE_CYCLES as f64 * period_s {
+                    continue;
+                }
+                timing.watchdog_ticks += 1;
+                RobotFeedback {
+                    t: t + period_s,
+                    extrapolated_cycles: 0,
+                    ..fresh
+                }
+            }
             Err(e) => {
                 error = Some(e);
                 if !link_lost(&mut servo, &mut backend, last_fb, stop) {
@@ -341,10 +372,28 @@ pub fn run_loop<B: RobotBackend>(
                 }
                 next = now_ns();
                 last_wake = None;
+                last_ticked_t = None;
                 continue;
             }
         };
-        last_fb = Some(fb);
+        if s.clocking == Clocking::Robot {
+            // The package's arrival (or the watchdog) is the wake-up.
+            wake = now_ns();
+        }
+        if let Some(prev) = last_wake {
+            TimingStats::record(&mut timing.period, wake - prev);
+        }
+        last_wake = Some(wake);
+        let mut fb = fb;
+        if let Some(t) = last_ticked_t {
+            // Cycles since our last command that got no command of ours: the robot dead-reckoned
+            // them (as far as it does), and the servo's commanded state follows it there.
+            let missed = ((fb.t - t) / period_s).round() - 1.0;
+            if missed >= 1.0 && missed.is_finite() {
+                fb.extrapolated_cycles = (missed as u32).min(backend.max_dead_reckoning());
+            }
+        }
+        last_ticked_t = Some(fb.t);
         let out = servo.tick(&fb);
         if let Err(e) = backend.send(&out) {
             error = Some(e);
@@ -353,6 +402,7 @@ pub fn run_loop<B: RobotBackend>(
             }
             next = now_ns();
             last_wake = None;
+            last_ticked_t = None;
             continue;
         }
         timing.ticks += 1;

@@ -159,3 +159,60 @@ fn refused_privileges_are_reported_not_fatal() {
     assert!(out.setup.pinning.is_some() && !out.setup.all_granted());
     assert!(out.timing.ticks > 5);
 }
+
+#[test]
+fn robot_clocked_loop_ticks_on_its_deadline_watchdog_when_a_package_is_late() {
+    let (servo, mut req) = servo();
+    req.send(ServoRequest::Arm).unwrap();
+    /// Every 10th package is late (the wait runs out); the late package then still arrives.
+    struct Late(VirtualUr5e, u32);
+    impl RobotBackend for Late {
+        fn receive(&mut self) -> Result<RobotFeedback, BackendError> {
+            self.0.receive()
+        }
+        fn receive_within(
+            &mut self,
+            wait: Duration,
+        ) -> Result<Option<RobotFeedback>, BackendError> {
+            self.1 += 1;
+            if self.1 % 10 == 0 {
+                std::thread::sleep(wait);
+                return Ok(None);
+            }
+            std::thread::sleep(Duration::from_micros(500));
+            self.0.receive().map(Some)
+        }
+        fn send(&mut self, out: &ServoOutput) -> Result<(), BackendError> {
+            self.0.send(out)
+        }
+    }
+    let mut s = settings();
+    s.clocking = Clocking::Robot;
+    let stop = Arc::new(AtomicBool::new(false));
+    let handle = rt_thread::spawn(
+        servo,
+        Late(VirtualUr5e::new(VirtualUr5e::home(), 0.002, 0.0), 0),
+        s,
+        stop.clone(),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    stop.store(true, Ordering::Relaxed);
+    let out = handle.join().unwrap();
+    let t = &out.timing;
+    assert!(
+        t.watchdog_ticks >= 10,
+        "{} watchdog ticks",
+        t.watchdog_ticks
+    );
+    // The late package of a cycle the watchdog already covered gives no second command, and no
+    // robot cycle went without one.
+    assert_eq!(
+        out.servo.counters().missed_cycles,
+        0,
+        "{:?}",
+        out.servo.counters()
+    );
+    assert_eq!(out.backend.0.safety_violations, 0);
+    assert_eq!(out.servo.state(), ServoState::Holding);
+}

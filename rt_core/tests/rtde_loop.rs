@@ -173,7 +173,11 @@ fn servo_over_tcp_at_500_hz_for_10_s_misses_nothing_and_keeps_its_limits() {
     // The controller sent every cycle: any gap the servo saw is a package the host itself skipped
     // after falling behind (a stall of this VM), and those are few.
     let skipped = out.backend.skipped_packages();
-    assert_eq!(c.missed_cycles, skipped, "the controller's stream had gaps");
+    assert!(
+        c.missed_cycles <= skipped,
+        "the controller's stream had gaps: {} missed, {skipped} skipped",
+        c.missed_cycles
+    );
     assert!(skipped <= 25, "host skipped {skipped} packages");
     assert!(c.ticks >= 4900, "{} ticks in 10 s", c.ticks);
     assert!(c.chunks_accepted >= 90, "{c:?}");

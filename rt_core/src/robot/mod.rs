@@ -32,6 +32,21 @@ pub trait RobotBackend {
     fn receive(&mut self) -> Result<RobotFeedback, BackendError>;
     /// Sends the command for the next cycle.
     fn send(&mut self, out: &ServoOutput) -> Result<(), BackendError>;
+    /// Like [`RobotBackend::receive`], but gives up after `wait` with `Ok(None)` so the servo
+    /// thread can tick on its own deadline when a package is late (the backend still reports
+    /// a dead link with an error once its own link timeout has passed).
+    fn receive_within(
+        &mut self,
+        wait: std::time::Duration,
+    ) -> Result<Option<RobotFeedback>, BackendError> {
+        let _ = wait;
+        self.receive().map(Some)
+    }
+    /// How many controller cycles the robot continues our last target at its velocity when no
+    /// new one arrives (0: it holds the target). The servo thread mirrors that dead-reckoning.
+    fn max_dead_reckoning(&self) -> u32 {
+        0
+    }
     /// Re-establishes a lost link (called off the tick, after the servo faulted, when the
     /// operator asks to re-arm). Backends that cannot reconnect say so.
     fn reconnect(&mut self) -> Result<(), BackendError> {

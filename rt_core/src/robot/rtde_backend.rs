@@ -113,7 +113,7 @@ pub struct RtdeBackend {
     pub round_trip: Histogram<u64>,
     /// Packages received.
     pub packages: u64,
-    skipped_seen: u64,
+    silent_since: Option<u64>,
 }
 
 impl RtdeBackend {
@@ -145,7 +145,7 @@ impl RtdeBackend {
             last_echo: 0,
             round_trip: Histogram::new_with_bounds(1_000, 10_000_000_000, 3).expect("bounds"),
             packages: 0,
-            skipped_seen: 0,
+            silent_since: None,
         };
         backend.client.start()?;
         // Stream the (unchanging) counter before the program starts, so its watchdog is fed.
@@ -184,16 +184,43 @@ impl RtdeBackend {
 }
 
 impl RobotBackend for RtdeBackend {
+    fn max_dead_reckoning(&self) -> u32 {
+        self.config.program.max_missed
+    }
+
     fn receive(&mut self) -> Result<RobotFeedback, BackendError> {
-        let v = self.client.receive().map_err(|e| match e {
-            RtdeError::Timeout => BackendError::Timeout {
-                waited_ms: self.config.read_timeout.as_secs_f64() * 1e3,
-            },
-            RtdeError::Closed => {
-                BackendError::Disconnected("the controller closed the RTDE connection")
+        loop {
+            if let Some(fb) = self.receive_within(self.config.read_timeout)? {
+                return Ok(fb);
             }
-            _ => BackendError::Disconnected("RTDE stream corrupt"),
-        })?;
+        }
+    }
+
+    fn receive_within(&mut self, wait: Duration) -> Result<Option<RobotFeedback>, BackendError> {
+        self.client
+            .set_read_timeout(wait)
+            .map_err(|_| BackendError::Disconnected("cannot set the RTDE read timeout"))?;
+        let v = match self.client.receive() {
+            Ok(v) => v,
+            Err(RtdeError::Timeout) => {
+                let now = now_ns();
+                let since = *self.silent_since.get_or_insert(now);
+                let waited_ns = now - since;
+                if waited_ns as f64 * 1e-9 >= self.config.read_timeout.as_secs_f64() {
+                    return Err(BackendError::Timeout {
+                        waited_ms: waited_ns as f64 * 1e-6,
+                    });
+                }
+                return Ok(None);
+            }
+            Err(RtdeError::Closed) => {
+                return Err(BackendError::Disconnected(
+                    "the controller closed the RTDE connection",
+                ));
+            }
+            Err(_) => return Err(BackendError::Disconnected("RTDE stream corrupt")),
+        };
+        self.silent_since = None;
         self.packages += 1;
         let q = v[Q].as_vec6().unwrap_or([f64::NAN; JOINTS]);
         let qd = v[QD].as_vec6().unwrap_or([f64::NAN; JOINTS]);
@@ -216,18 +243,14 @@ impl RobotBackend for RtdeBackend {
                     .record((now_ns() - sent).clamp(1_000, 10_000_000_000));
             }
         }
-        // Packages skipped since the previous receive are controller cycles in which no new
-        // target of ours arrived: the program dead-reckoned (at most max_missed of them).
-        let skipped = self.client.skipped_packages - self.skipped_seen;
-        self.skipped_seen = self.client.skipped_packages;
-        let extrapolated_cycles = (skipped.min(self.config.program.max_missed as u64)) as u32;
-        Ok(RobotFeedback {
+        // The servo thread fills in the dead-reckoned cycles from the timestamps.
+        Ok(Some(RobotFeedback {
             t,
             q,
             qd,
             safety,
-            extrapolated_cycles,
-        })
+            extrapolated_cycles: 0,
+        }))
     }
 
     fn reconnect(&mut self) -> Result<(), BackendError> {

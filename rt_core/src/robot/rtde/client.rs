@@ -14,6 +14,7 @@ use super::types::Value;
 
 /// An RTDE connection.
 pub struct RtdeClient {
+    read_timeout: Duration,
     stream: TcpStream,
     reader: FrameReader,
     version: u16,
@@ -39,6 +40,7 @@ impl RtdeClient {
         stream.set_nodelay(true)?;
         stream.set_read_timeout(Some(read_timeout))?;
         Ok(Self {
+            read_timeout,
             stream,
             reader: FrameReader::new(),
             version: PROTOCOL_V2,
@@ -49,6 +51,16 @@ impl RtdeClient {
             text_messages: 0,
             skipped_packages: 0,
         })
+    }
+
+    /// Sets how long a read may wait (one `setsockopt`, only when it changes).
+    pub fn set_read_timeout(&mut self, timeout: Duration) -> Result<(), RtdeError> {
+        if timeout != self.read_timeout {
+            self.stream
+                .set_read_timeout(Some(timeout.max(Duration::from_micros(1))))?;
+            self.read_timeout = timeout;
+        }
+        Ok(())
     }
 
     /// Negotiated protocol version.
