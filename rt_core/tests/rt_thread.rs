@@ -175,7 +175,7 @@ fn robot_clocked_loop_ticks_on_its_deadline_watchdog_when_a_package_is_late() {
             wait: Duration,
         ) -> Result<Option<RobotFeedback>, BackendError> {
             self.1 += 1;
-            if self.1 % 10 == 0 {
+            if self.1.is_multiple_of(10) {
                 std::thread::sleep(wait);
                 return Ok(None);
             }
