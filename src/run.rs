@@ -287,8 +287,13 @@ fn print_summary(
         servo.fault().map(|f| format!(" ({f})")).unwrap_or_default()
     );
     println!(
-        "  ticks            {} ({} streamed), overruns {}, missed periods {}, robot cycles missed {}",
-        c.ticks, sum.streamed, timing.overruns, timing.missed_periods, c.missed_cycles
+        "  ticks            {} ({} streamed), overruns {}, missed periods {}, robot cycles missed {}, watchdog ticks {}",
+        c.ticks,
+        sum.streamed,
+        timing.overruns,
+        timing.missed_periods,
+        c.missed_cycles,
+        timing.watchdog_ticks
     );
     println!(
         "  package period   p50 {:.0} µs, p99 {:.0} µs, p99.9 {:.0} µs, max {:.0} µs (the robot clocks the servo)",
