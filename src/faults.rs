@@ -453,6 +453,8 @@ fn run_scenario(
         telemetry: 500,
         ..RingSizes::with_chunks(config.servo.chunk_ring_capacity)
     });
+    let params =
+        params.reserve_dead_reckoning(rt_core::robot::RobotBackend::max_dead_reckoning(&backend));
     let servo = Servo::new(params, rings.servo);
     let mut requests = rings.requests;
     requests

@@ -13,6 +13,7 @@ use ringbuf::traits::Consumer;
 use rt_core::chunk::ChunkRules;
 use rt_core::limiter::Limits;
 use rt_core::rings::{LoggerRings, RingSizes, Rings, ServoRequest};
+use rt_core::robot::RobotBackend;
 use rt_core::robot::dashboard::DashboardClient;
 use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
 use rt_core::robot::sim::{Ports, SimController, SimOptions};
@@ -150,7 +151,8 @@ pub fn run(args: RunArgs) -> ExitCode {
 
     let servo_cfg = &config.servo;
     let rings = Rings::new(RingSizes::with_chunks(servo_cfg.chunk_ring_capacity));
-    let params = ServoParams::from_config(servo_cfg);
+    let params =
+        ServoParams::from_config(servo_cfg).reserve_dead_reckoning(backend.max_dead_reckoning());
     let servo = Servo::new(params, rings.servo);
     let mut requests = rings.requests;
     requests

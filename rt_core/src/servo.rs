@@ -133,6 +133,20 @@ impl ServoParams {
             rearm_max_speed: 0.02,
         }
     }
+
+    /// For a robot that dead-reckons our last target for up to `cycles` controller cycles when
+    /// the host goes quiet: plans every joint against its box shrunk by the farthest that
+    /// dead-reckoning can carry it (`cycles · period · v_max`), so a host stall while braking at
+    /// a wall still ends inside the configured box. The TCP workspace box keeps no such reserve.
+    pub fn reserve_dead_reckoning(mut self, cycles: u32) -> Self {
+        let h = self.limits.period;
+        for a in self.limits.axes.iter_mut() {
+            let reserve = (cycles as f64 * h * a.v_max).min(0.25 * (a.q_max - a.q_min));
+            a.q_min += reserve;
+            a.q_max -= reserve;
+        }
+        self
+    }
 }
 
 /// Counters kept by the servo (read through [`Servo::counters`]).

@@ -111,3 +111,27 @@ fn a_lagging_logger_costs_the_servo_nothing_and_is_counted() {
     assert!(dropped > 0);
     assert_eq!(h.servo.state(), ServoState::Tracking);
 }
+
+#[test]
+fn dead_reckoning_reserve_shrinks_the_planning_box() {
+    let config = sim_config();
+    let p = rt_core::servo::ServoParams::from_config(&config.servo);
+    let r = p.reserve_dead_reckoning(10);
+    for (a, b) in p.limits.axes.iter().zip(&r.limits.axes) {
+        let reserve = 10.0 * 0.002 * a.v_max;
+        assert!(
+            (b.q_min - (a.q_min + reserve)).abs() < 1e-12
+                && (b.q_max - (a.q_max - reserve)).abs() < 1e-12
+        );
+    }
+    // A pose inside the configured box but inside the reserve cannot be armed from.
+    let mut q = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+    q[2] = config.servo.limits.position_max[2] - 0.01;
+    let limiter = rt_core::limiter::Limiter::new(r.limits);
+    assert!(limiter.check_pose(&q).is_err());
+    assert!(
+        rt_core::limiter::Limiter::new(p.limits)
+            .check_pose(&q)
+            .is_ok()
+    );
+}
