@@ -284,61 +284,14 @@ fn uniform(seed: u64, k: u64) -> f64 {
     (z ^ (z >> 31)) as f64 / u64::MAX as f64
 }
 
-/// Every violation of the limits in a recorded stream.
+/// Audits the recorded stream against the configured limits (not the sabotaged ones).
 fn check_limits(params: &ServoParams, samples: &[TickTelemetry], out: &mut Outcome) {
-    let lim = &params.limits;
-    let h = lim.period;
-    out.box_margin = f64::INFINITY;
-    for (k, t) in samples.iter().enumerate() {
-        if !t.streaming {
-            continue;
-        }
-        for i in 0..6 {
-            let l = &lim.axes[i];
-            let (q, v, a, j) = (t.cmd_q[i], t.cmd_v[i], t.cmd_a[i], t.cmd_j[i]);
-            if !(q.is_finite() && v.is_finite() && a.is_finite() && j.is_finite()) {
-                out.violations
-                    .push(format!("non-finite command at t = {:.3} s", t.t));
-            }
-            out.peak_v = out.peak_v.max(v.abs());
-            out.peak_a = out.peak_a.max(a.abs());
-            out.peak_j = out.peak_j.max(j.abs());
-            out.box_margin = out.box_margin.min(q - l.q_min).min(l.q_max - q);
-            let tol = 1e-9;
-            if q < l.q_min - tol || q > l.q_max + tol {
-                out.violations
-                    .push(format!("joint {i} outside its box at t = {:.3} s", t.t));
-            }
-            if v.abs() > l.v_max + tol
-                || a.abs() > l.a_max + tol
-                || j.abs() > l.j_max * (1.0 + tol) + tol
-            {
-                out.violations.push(format!(
-                    "joint {i} over a limit at t = {:.3} s (v {v:.3}, a {a:.3}, j {j:.1})",
-                    t.t
-                ));
-            }
-            // Across a gap in robot time the robot's dead-reckoning bridged the host's absence.
-            if k > 0
-                && samples[k - 1].streaming
-                && samples[k - 1].tick + 1 == t.tick
-                && t.t - samples[k - 1].t < 1.5 * h
-            {
-                let p = &samples[k - 1];
-                if ((q - p.cmd_q[i]) / h - v).abs() > 1e-9
-                    || ((v - p.cmd_v[i]) / h - a).abs() > 1e-7
-                {
-                    out.violations
-                        .push(format!("joint {i} jumped at t = {:.3} s", t.t));
-                }
-            }
-        }
-        let p = lim.kinematics.tcp(&t.cmd_q);
-        if lim.workspace.margin(&p) < -1e-9 {
-            out.violations
-                .push(format!("TCP outside the workspace at t = {:.3} s", t.t));
-        }
-    }
+    let audit = rt_core::audit::Audit::of(&params.limits, samples);
+    out.peak_v = audit.peak_v;
+    out.peak_a = audit.peak_a;
+    out.peak_j = audit.peak_j;
+    out.box_margin = audit.box_margin;
+    out.violations = audit.violations;
     out.violations.truncate(5);
 }
 

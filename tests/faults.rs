@@ -54,7 +54,7 @@ fn every_scenario_passes_and_a_broken_limiter_is_caught() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_eq!(out.status.code(), Some(1), "{stdout}");
     assert!(
-        stdout.contains("\"pass\":false") && stdout.contains("over a limit"),
+        stdout.contains("\"pass\":false") && stdout.contains("over the limit"),
         "{stdout}"
     );
 }

@@ -16,6 +16,7 @@ pub mod limiter;
 pub const JOINTS: usize = 6;
 /// Joint values of the arm, base to wrist 3.
 pub type Joints = [f64; JOINTS];
+pub mod audit;
 pub mod chunk;
 pub mod rings;
 pub mod robot;

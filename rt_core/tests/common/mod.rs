@@ -269,72 +269,15 @@ pub fn relative_wave_source(t0: f64, first_seq: u64) -> impl FnMut(f64, &Joints)
     }
 }
 
-/// Checks a recorded telemetry stream: every streamed command finite and inside every limit,
-/// consecutive streamed samples consistent (Δq/h = v, Δv/h = a, |Δa/h| ≤ jerk limit).
+/// Checks a recorded telemetry stream with [`rt_core::audit::Audit`]: every streamed command
+/// finite and inside every limit, consecutive cycles continuous.
 pub fn check_telemetry(params: &ServoParams, samples: &[TickTelemetry]) {
-    let lim = &params.limits;
-    let h = lim.period;
-    for (k, t) in samples.iter().enumerate() {
-        if !t.streaming {
-            continue;
-        }
-        for i in 0..JOINTS {
-            let l = &lim.axes[i];
-            assert!(
-                t.cmd_q[i].is_finite() && t.cmd_v[i].is_finite() && t.cmd_a[i].is_finite(),
-                "non-finite at {}",
-                t.t
-            );
-            assert!(
-                t.cmd_q[i] >= l.q_min - TOL && t.cmd_q[i] <= l.q_max + TOL,
-                "joint {i} outside box at {}",
-                t.t
-            );
-            assert!(
-                t.cmd_v[i].abs() <= l.v_max + TOL,
-                "joint {i} velocity {} at {}",
-                t.cmd_v[i],
-                t.t
-            );
-            assert!(
-                t.cmd_a[i].abs() <= l.a_max + TOL,
-                "joint {i} acceleration {} at {}",
-                t.cmd_a[i],
-                t.t
-            );
-            assert!(
-                t.cmd_j[i].abs() <= l.j_max * (1.0 + TOL) + TOL,
-                "joint {i} jerk {} at {}",
-                t.cmd_j[i],
-                t.t
-            );
-        }
-        // Across a gap in robot time the robot's own dead-reckoning bridged the host's absence;
-        // continuity is a property of consecutive controller cycles.
-        if k > 0
-            && samples[k - 1].streaming
-            && samples[k - 1].tick + 1 == t.tick
-            && t.t - samples[k - 1].t < 1.5 * h
-        {
-            let p = &samples[k - 1];
-            for i in 0..JOINTS {
-                assert!(
-                    ((t.cmd_q[i] - p.cmd_q[i]) / h - t.cmd_v[i]).abs() < 1e-9,
-                    "joint {i}: position jump at {}",
-                    t.t
-                );
-                assert!(
-                    ((t.cmd_v[i] - p.cmd_v[i]) / h - t.cmd_a[i]).abs() < 1e-7,
-                    "joint {i}: velocity jump at {}",
-                    t.t
-                );
-            }
-        }
-        let p = lim.kinematics.tcp(&t.cmd_q);
-        assert!(
-            lim.workspace.margin(&p) >= -TOL,
-            "TCP outside the workspace at {}",
-            t.t
-        );
-    }
+    let audit = rt_core::audit::Audit::of(&params.limits, samples);
+    assert!(audit.samples > 0, "nothing was streamed");
+    assert!(
+        audit.violations.is_empty(),
+        "{} violations, first: {:?}",
+        audit.violations.len(),
+        &audit.violations[..audit.violations.len().min(5)]
+    );
 }

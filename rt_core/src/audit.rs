@@ -1,0 +1,106 @@
+//! Audit of a recorded command stream against the limits: what tests, the fault suite and
+//! `inspect`-style tools use to prove a run stayed safe. Works on telemetry after the fact (it
+//! allocates; never call it in the tick).
+
+use crate::JOINTS;
+use crate::limiter::Limits;
+use crate::telemetry::TickTelemetry;
+
+/// Tolerance of the limit checks (absolute; jerk also relative).
+pub const TOLERANCE: f64 = 1e-9;
+
+/// What an audit found.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Audit {
+    /// Every violation, as text naming the joint and the robot time.
+    pub violations: Vec<String>,
+    /// Largest commanded |velocity|, rad/s.
+    pub peak_v: f64,
+    /// Largest commanded |acceleration|, rad/s².
+    pub peak_a: f64,
+    /// Largest commanded |jerk|, rad/s³.
+    pub peak_j: f64,
+    /// Smallest distance of any commanded joint to its box, rad (∞ when nothing was streamed).
+    pub box_margin: f64,
+    /// Streamed samples audited.
+    pub samples: usize,
+}
+
+impl Audit {
+    /// Audits the streamed samples: finite, inside the position and workspace boxes, within the
+    /// velocity, acceleration and jerk limits, and continuous between consecutive controller
+    /// cycles (Δq/h = v, Δv/h = a). Across a gap in robot time (the robot dead-reckoned while the
+    /// host was absent) continuity is not asked for.
+    pub fn of(limits: &Limits, samples: &[TickTelemetry]) -> Self {
+        let h = limits.period;
+        let tol = TOLERANCE;
+        let mut a = Audit {
+            box_margin: f64::INFINITY,
+            ..Audit::default()
+        };
+        let mut prev: Option<&TickTelemetry> = None;
+        for t in samples {
+            if !t.streaming {
+                prev = None;
+                continue;
+            }
+            a.samples += 1;
+            for i in 0..JOINTS {
+                let l = &limits.axes[i];
+                let (q, v, acc, j) = (t.cmd_q[i], t.cmd_v[i], t.cmd_a[i], t.cmd_j[i]);
+                if !(q.is_finite() && v.is_finite() && acc.is_finite() && j.is_finite()) {
+                    a.violations
+                        .push(format!("joint {i}: non-finite command at t = {:.4} s", t.t));
+                    continue;
+                }
+                a.peak_v = a.peak_v.max(v.abs());
+                a.peak_a = a.peak_a.max(acc.abs());
+                a.peak_j = a.peak_j.max(j.abs());
+                a.box_margin = a.box_margin.min(q - l.q_min).min(l.q_max - q);
+                if q < l.q_min - tol || q > l.q_max + tol {
+                    a.violations.push(format!(
+                        "joint {i}: position {q:.6} outside its box at t = {:.4} s",
+                        t.t
+                    ));
+                }
+                if v.abs() > l.v_max + tol {
+                    a.violations.push(format!(
+                        "joint {i}: velocity {v:.6} over the limit at t = {:.4} s",
+                        t.t
+                    ));
+                }
+                if acc.abs() > l.a_max + tol {
+                    a.violations.push(format!(
+                        "joint {i}: acceleration {acc:.6} over the limit at t = {:.4} s",
+                        t.t
+                    ));
+                }
+                if j.abs() > l.j_max * (1.0 + tol) + tol {
+                    a.violations.push(format!(
+                        "joint {i}: jerk {j:.3} over the limit at t = {:.4} s",
+                        t.t
+                    ));
+                }
+                if let Some(p) = prev.filter(|p| p.tick + 1 == t.tick && t.t - p.t < 1.5 * h) {
+                    if ((q - p.cmd_q[i]) / h - v).abs() > 1e-9 {
+                        a.violations
+                            .push(format!("joint {i}: position jump at t = {:.4} s", t.t));
+                    }
+                    if ((v - p.cmd_v[i]) / h - acc).abs() > 1e-7 {
+                        a.violations
+                            .push(format!("joint {i}: velocity jump at t = {:.4} s", t.t));
+                    }
+                }
+            }
+            let p = limits.kinematics.tcp(&t.cmd_q);
+            if limits.workspace.margin(&p) < -tol {
+                a.violations.push(format!(
+                    "TCP ({:.4}, {:.4}, {:.4}) outside the workspace at t = {:.4} s",
+                    p.x, p.y, p.z, t.t
+                ));
+            }
+            prev = Some(t);
+        }
+        a
+    }
+}
