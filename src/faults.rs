@@ -645,8 +645,6 @@ fn run_scenario(
             run.timing.watchdog_ticks
         ));
     }
-    let refused = run.servo.counters().chunks_rejected;
-    let _ = refused;
     observed.push(format!("final {final_state:?}"));
     // What the controller itself said about it (protective stops name their reason).
     for line in sim.with_state(|s| s.log.clone()) {

@@ -12,6 +12,9 @@ use super::{BackendError, RobotBackend};
 use crate::servo::{OutputMode, RobotFeedback, RobotSafety, ServoOutput};
 use crate::{JOINTS, Joints};
 
+/// `servoj` lag (a lookahead of 0.03 s, URCL's default), s.
+const LAG: f64 = 0.03;
+
 /// UR5e joint speed limit with the safety system's tolerance (1.15°/s), rad/s.
 const SPEED_LIMIT: f64 = PI + 1.15 * PI / 180.0;
 
@@ -42,7 +45,6 @@ pub struct VirtualUr5e {
     q: Joints,
     qd: Joints,
     target: Option<Joints>,
-    lag: f64,
     safety: RobotSafety,
     blocked: bool,
     skip: u32,
@@ -65,7 +67,6 @@ impl VirtualUr5e {
             q,
             qd: [0.0; JOINTS],
             target: None,
-            lag: 0.03,
             safety: RobotSafety::OK,
             blocked: false,
             skip: 0,
@@ -80,12 +81,6 @@ impl VirtualUr5e {
     /// The UR5e's usual home pose (arm up, tool down).
     pub fn home() -> Joints {
         [0.0, -PI / 2.0, PI / 2.0, -PI / 2.0, -PI / 2.0, 0.0]
-    }
-
-    /// Sets the `servoj` lag (lookahead time), s.
-    pub fn with_lag(mut self, lag: f64) -> Self {
-        self.lag = lag.max(self.period);
-        self
     }
 
     /// Makes the virtual clock follow the host's monotonic clock from now on: each `receive`
@@ -136,7 +131,7 @@ impl VirtualUr5e {
     fn step(&mut self) {
         self.t += self.period;
         let moving = self.safety.problem().is_none() && !self.blocked;
-        let alpha = 1.0 - (-self.period / self.lag).exp();
+        let alpha = 1.0 - (-self.period / LAG).exp();
         for i in 0..JOINTS {
             let old = self.q[i];
             if let (true, Some(target)) = (moving, self.target) {

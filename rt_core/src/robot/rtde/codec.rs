@@ -766,25 +766,6 @@ impl FrameReader {
         self.end - self.start
     }
 
-    /// Returns the next package already in the buffer, without reading: `Ok(None)` when the
-    /// buffer holds no whole package.
-    pub fn next_buffered(&mut self) -> Result<Option<(u8, &[u8])>, RtdeError> {
-        let avail = &self.buf[self.start..self.end];
-        match split_package(avail) {
-            Ok((t, _, size)) => {
-                let s = self.start;
-                self.start += size;
-                Ok(Some((t, &self.buf[s + HEADER_LEN..s + size])))
-            }
-            Err(RtdeError::Truncated { .. }) => Ok(None),
-            Err(e) => {
-                // A corrupt size field: the stream cannot be re-synchronised.
-                self.start = self.end;
-                Err(e)
-            }
-        }
-    }
-
     /// Reads at least one package from `src`; when a backlog of whole packages is already
     /// buffered, returns the newest of type `want` and counts the older ones it skipped (so a
     /// reader that fell behind catches up in one step, never in a burst). No allocation.
