@@ -590,26 +590,8 @@ fn run_scenario(
     let events = std::mem::take(&mut *events.lock().unwrap());
 
     check_limits(&true_params, &telemetry, &mut out);
-    let faults: Vec<(f64, FaultCause)> = events
-        .iter()
-        .filter_map(|e| {
-            if let ServoEvent::Fault { t, cause } = e {
-                Some((*t, *cause))
-            } else {
-                None
-            }
-        })
-        .collect();
-    let rejected: Vec<ChunkError> = events
-        .iter()
-        .filter_map(|e| {
-            if let ServoEvent::ChunkRejected { error, .. } = e {
-                Some(*error)
-            } else {
-                None
-            }
-        })
-        .collect();
+    let faults: Vec<(f64, FaultCause)> = events.iter().filter_map(ServoEvent::fault).collect();
+    let rejected: Vec<ChunkError> = events.iter().filter_map(ServoEvent::rejection).collect();
     let final_state = run.servo.state();
     let mut observed = Vec::new();
     if let Some(p) = &worker_panic {

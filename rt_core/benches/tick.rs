@@ -37,16 +37,7 @@ impl Bench {
     fn at_the_boxes() -> Self {
         let mut config = Config::builtin(Profile::Sim);
         let home = VirtualUr5e::home();
-        for i in 0..JOINTS {
-            config.servo.limits.position_min[i] = home[i] - 0.05;
-            config.servo.limits.position_max[i] = home[i] + 0.05;
-        }
-        let tcp =
-            rt_core::kinematics::Ur5eKinematics::new(config.servo.workspace.tool_offset).tcp(&home);
-        for k in 0..3 {
-            config.servo.workspace.min[k] = tcp[k] - 0.03;
-            config.servo.workspace.max[k] = tcp[k] + 0.03;
-        }
+        rt_core::limiter::boxes_around(&mut config.servo, &home, &[0.05; JOINTS], &[0.03; 3]);
         let mut b = Self::with_config(config);
         // A chunk that swings between the walls every 50 ms (2 rad/s: valid, but only the
         // braking look-ahead keeps the command inside).

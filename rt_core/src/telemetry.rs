@@ -143,6 +143,26 @@ pub enum ServoEvent {
     },
 }
 
+impl ServoEvent {
+    /// The fault and its robot time, when this is a fault.
+    pub fn fault(&self) -> Option<(f64, FaultCause)> {
+        if let ServoEvent::Fault { t, cause } = self {
+            Some((*t, *cause))
+        } else {
+            None
+        }
+    }
+
+    /// The refusal, when this is a rejected chunk.
+    pub fn rejection(&self) -> Option<ChunkError> {
+        if let ServoEvent::ChunkRejected { error, .. } = self {
+            Some(*error)
+        } else {
+            None
+        }
+    }
+}
+
 /// Why an arm request was refused.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum ArmRefusal {

@@ -215,18 +215,7 @@ struct Coverage {
 
 fn run_case(half_box: [f64; JOINTS], half_ws: [f64; 3], steps: &[Step]) -> Coverage {
     let mut config = sim_config();
-    let home = VirtualUr5e::home();
-    let l = &mut config.servo.limits;
-    for i in 0..JOINTS {
-        l.position_min[i] = home[i] - half_box[i];
-        l.position_max[i] = home[i] + half_box[i];
-    }
-    let kin = rt_core::kinematics::Ur5eKinematics::new(config.servo.workspace.tool_offset);
-    let tcp = kin.tcp(&home);
-    for k in 0..3 {
-        config.servo.workspace.min[k] = tcp[k] - half_ws[k];
-        config.servo.workspace.max[k] = tcp[k] + half_ws[k];
-    }
+    rt_core::limiter::boxes_around(&mut config.servo, &VirtualUr5e::home(), &half_box, &half_ws);
     // Chunks that start anywhere are accepted, so the limiter (not the start check) is exercised.
     config.servo.max_chunk_start_deviation_rad = 0.5;
     config.servo.max_tracking_deviation_rad = 1.0;

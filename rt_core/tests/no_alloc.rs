@@ -41,16 +41,7 @@ fn ten_thousand_ticks_allocate_nothing() {
     let mut config = Config::builtin(Profile::Sim);
     let home = VirtualUr5e::home();
     // Tight boxes so that braking ahead and the workspace limiter act during the run.
-    for i in 0..JOINTS {
-        config.servo.limits.position_min[i] = home[i] - 0.25;
-        config.servo.limits.position_max[i] = home[i] + 0.25;
-    }
-    let tcp =
-        rt_core::kinematics::Ur5eKinematics::new(config.servo.workspace.tool_offset).tcp(&home);
-    for k in 0..3 {
-        config.servo.workspace.min[k] = tcp[k] - 0.06;
-        config.servo.workspace.max[k] = tcp[k] + 0.06;
-    }
+    rt_core::limiter::boxes_around(&mut config.servo, &home, &[0.25; JOINTS], &[0.06; 3]);
     let rings = Rings::new(RingSizes::with_chunks(config.servo.chunk_ring_capacity));
     let mut servo = Servo::new(ServoParams::from_config(&config.servo), rings.servo);
     let mut worker = rings.worker;

@@ -75,6 +75,26 @@ impl Limits {
     }
 }
 
+/// Draws the joint position boxes `q ± joint_half` and the TCP workspace box `tcp(q) ± tcp_half`
+/// into a servo configuration: a tight operating envelope around a pose (tests and benches use
+/// it to make the limiter work).
+pub fn boxes_around(
+    servo: &mut dlo_config::ServoConfig,
+    q: &[f64; JOINTS],
+    joint_half: &[f64; JOINTS],
+    tcp_half: &[f64; 3],
+) {
+    for i in 0..JOINTS {
+        servo.limits.position_min[i] = q[i] - joint_half[i];
+        servo.limits.position_max[i] = q[i] + joint_half[i];
+    }
+    let tcp = Ur5eKinematics::new(servo.workspace.tool_offset).tcp(q);
+    for k in 0..3 {
+        servo.workspace.min[k] = tcp[k] - tcp_half[k];
+        servo.workspace.max[k] = tcp[k] + tcp_half[k];
+    }
+}
+
 /// Why a pose cannot be commanded at rest (arming from it is refused).
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum PoseError {

@@ -193,26 +193,14 @@ impl Harness {
     pub fn faults(&self) -> Vec<rt_core::telemetry::FaultCause> {
         self.events
             .iter()
-            .filter_map(|e| {
-                if let ServoEvent::Fault { cause, .. } = e {
-                    Some(*cause)
-                } else {
-                    None
-                }
-            })
+            .filter_map(|e| e.fault().map(|(_, c)| c))
             .collect()
     }
 
     pub fn rejections(&self) -> Vec<rt_core::chunk::ChunkError> {
         self.events
             .iter()
-            .filter_map(|e| {
-                if let ServoEvent::ChunkRejected { error, .. } = e {
-                    Some(*error)
-                } else {
-                    None
-                }
-            })
+            .filter_map(ServoEvent::rejection)
             .collect()
     }
 }
