@@ -164,7 +164,15 @@ fn servo_over_tcp_at_500_hz_for_10_s_misses_nothing_and_keeps_its_limits() {
     let _serial = serial();
     let sim = sim(1100);
     let l = Loop::start(sim.ports());
-    std::thread::sleep(Duration::from_secs(10));
+    // 10 s of robot time: 5000 packages. Waiting on the count, not on the wall clock, keeps a
+    // slow start-up (or a stall of the CI machine) from turning into a missing-ticks failure.
+    assert!(
+        l.wait_for(
+            |l| l.telemetry.lock().unwrap().len() >= 5000,
+            Duration::from_secs(30)
+        ),
+        "fewer than 5000 ticks in 30 s of wall time"
+    );
     let params = l.params;
     let (out, telemetry, events) = l.finish();
     let c = out.servo.counters();
@@ -179,13 +187,30 @@ fn servo_over_tcp_at_500_hz_for_10_s_misses_nothing_and_keeps_its_limits() {
         c.missed_cycles
     );
     assert!(skipped <= 25, "host skipped {skipped} packages");
-    assert!(c.ticks >= 4900, "{} ticks in 10 s", c.ticks);
+    assert!(c.ticks >= 5000, "{} ticks", c.ticks);
     assert!(c.chunks_accepted >= 90, "{c:?}");
     check_telemetry(&params, &telemetry);
     assert_eq!(telemetry.len() as u64, c.ticks, "telemetry kept up");
-    // Every command was echoed back: the round trip is measured.
+    // One tick per 2 ms package of robot time: the span the ticks cover is accounted for by the
+    // ticks plus the cycles the servo saw as missed, to the cycle.
+    let span = telemetry.last().unwrap().t - telemetry[0].t;
+    let cycles = (span / 0.002).round() as u64 + 1;
+    assert_eq!(
+        cycles,
+        c.ticks + c.missed_cycles,
+        "robot time {span:.3} s is not covered by {} ticks + {} missed",
+        c.ticks,
+        c.missed_cycles
+    );
+    // Every command was echoed back: the round trip is measured (all but the few sent before
+    // the program started echoing).
     let rt = &out.backend.round_trip;
-    assert!(rt.len() >= 4800, "{} round trips", rt.len());
+    assert!(
+        rt.len() + 100 >= c.ticks,
+        "{} round trips for {} ticks",
+        rt.len(),
+        c.ticks
+    );
     eprintln!(
         "round trip over loopback: p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
         rt.value_at_quantile(0.5) as f64 / 1e6,
