@@ -1,0 +1,173 @@
+//! The ResNet18 trunk (torchvision's `resnet18` without its pooling and classifier), with
+//! GroupNorm (robomimic's `obs_encoder_group_norm`) or eval-mode BatchNorm.
+//!
+//! Two key layouts exist: the `nn.Sequential(*children[:-2])` numbering of robomimic and LeRobot
+//! (`0` conv1, `1` bn1, `4`–`7` layer1–4) and torchvision's own names (`conv1`, `bn1`,
+//! `layer1`–`layer4`). The base width is read from `conv1`'s weight, so reduced-width test
+//! networks load through the same code.
+
+use candle_core::{Module, Tensor};
+use candle_nn::Conv2d;
+
+use crate::error::{ModelError, Result};
+use crate::nn::layers::{ChannelNorm, NormKind, conv2d_no_bias};
+use crate::weights::Scope;
+
+/// How the trunk's modules are named in the checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ResNetKeys {
+    /// `0`, `1`, `4`, `5`, `6`, `7` (a `Sequential` of torchvision's children).
+    Sequential,
+    /// `conv1`, `bn1`, `layer1` … `layer4` (a torchvision `ResNet`).
+    Named,
+}
+
+impl ResNetKeys {
+    fn conv1(self) -> &'static str {
+        match self {
+            Self::Sequential => "0",
+            Self::Named => "conv1",
+        }
+    }
+    fn bn1(self) -> &'static str {
+        match self {
+            Self::Sequential => "1",
+            Self::Named => "bn1",
+        }
+    }
+    fn layer(self, i: usize) -> String {
+        match self {
+            Self::Sequential => format!("{}", i + 4),
+            Self::Named => format!("layer{}", i + 1),
+        }
+    }
+
+    /// Which layout the trunk under `s` uses.
+    pub fn detect(s: &Scope) -> Option<Self> {
+        if s.contains("0.weight") {
+            Some(Self::Sequential)
+        } else if s.contains("conv1.weight") {
+            Some(Self::Named)
+        } else {
+            None
+        }
+    }
+}
+
+/// torchvision's `BasicBlock`.
+#[derive(Debug, Clone)]
+struct BasicBlock {
+    conv1: Conv2d,
+    bn1: ChannelNorm,
+    conv2: Conv2d,
+    bn2: ChannelNorm,
+    downsample: Option<(Conv2d, ChannelNorm)>,
+}
+
+impl BasicBlock {
+    fn load(s: &Scope, input: usize, out: usize, stride: usize, norm: NormKind) -> Result<Self> {
+        let downsample = if stride != 1 || input != out {
+            Some((
+                conv2d_no_bias(&s.pp("downsample.0"), input, out, 1, stride, 0)?,
+                ChannelNorm::load(&s.pp("downsample.1"), out, norm)?,
+            ))
+        } else {
+            None
+        };
+        Ok(Self {
+            conv1: conv2d_no_bias(&s.pp("conv1"), input, out, 3, stride, 1)?,
+            bn1: ChannelNorm::load(&s.pp("bn1"), out, norm)?,
+            conv2: conv2d_no_bias(&s.pp("conv2"), out, out, 3, 1, 1)?,
+            bn2: ChannelNorm::load(&s.pp("bn2"), out, norm)?,
+            downsample,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let h = self.bn1.forward(&self.conv1.forward(x)?)?.relu()?;
+        let h = self.bn2.forward(&self.conv2.forward(&h)?)?;
+        let skip = match &self.downsample {
+            Some((conv, bn)) => bn.forward(&conv.forward(x)?)?,
+            None => x.clone(),
+        };
+        (h + skip)?.relu()
+    }
+}
+
+/// The ResNet18 trunk: conv1 7×7/2, norm, ReLU, max-pool 3/2, four stages of two basic blocks.
+#[derive(Debug, Clone)]
+pub struct ResNet18 {
+    conv1: Conv2d,
+    bn1: ChannelNorm,
+    blocks: Vec<BasicBlock>,
+    width: usize,
+}
+
+impl ResNet18 {
+    /// Loads the trunk under `s` in the given key layout (or the one detected when `None`).
+    pub fn load(s: &Scope, keys: Option<ResNetKeys>, norm: NormKind) -> Result<Self> {
+        let keys =
+            keys.or_else(|| ResNetKeys::detect(s))
+                .ok_or_else(|| ModelError::MissingTensor {
+                    source_name: "checkpoint".into(),
+                    key: s.key("0.weight (or conv1.weight)"),
+                    expected: vec![64, 3, 7, 7],
+                })?;
+        let conv1_key = format!("{}.weight", keys.conv1());
+        let width = s
+            .shape_of(&conv1_key)
+            .and_then(|d| d.first().copied())
+            .ok_or_else(|| ModelError::MissingTensor {
+                source_name: "checkpoint".into(),
+                key: s.key(&conv1_key),
+                expected: vec![64, 3, 7, 7],
+            })?;
+        let conv1 = conv2d_no_bias(&s.pp(keys.conv1()), 3, width, 7, 2, 3)?;
+        let bn1 = ChannelNorm::load(&s.pp(keys.bn1()), width, norm)?;
+        let mut blocks = Vec::with_capacity(8);
+        let mut input = width;
+        for stage in 0..4 {
+            let out = width << stage;
+            let stride = if stage == 0 { 1 } else { 2 };
+            let ls = s.pp(keys.layer(stage));
+            blocks.push(BasicBlock::load(&ls.pp("0"), input, out, stride, norm)?);
+            blocks.push(BasicBlock::load(&ls.pp("1"), out, out, 1, norm)?);
+            input = out;
+        }
+        Ok(Self {
+            conv1,
+            bn1,
+            blocks,
+            width,
+        })
+    }
+
+    /// Channels of the output feature map (512 for the standard width).
+    pub fn out_channels(&self) -> usize {
+        self.width * 8
+    }
+
+    /// Feature-map size for an input of `h`×`w` pixels.
+    pub fn out_size(h: usize, w: usize) -> (usize, usize) {
+        let conv = |n: usize, k: usize, s: usize, p: usize| (n + 2 * p - k) / s + 1;
+        let (mut h, mut w) = (conv(h, 7, 2, 3), conv(w, 7, 2, 3));
+        (h, w) = (conv(h, 3, 2, 1), conv(w, 3, 2, 1));
+        for _ in 0..3 {
+            (h, w) = (conv(h, 3, 2, 1), conv(w, 3, 2, 1));
+        }
+        (h, w)
+    }
+
+    /// `x`: `(B, 3, H, W)` → `(B, 8·width, H/32, W/32)`.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let h = self.bn1.forward(&self.conv1.forward(x)?)?.relu()?;
+        // Max-pool 3/2 with padding 1. It follows a ReLU, so every value is ≥ 0 and padding
+        // with zeros is exactly PyTorch's −∞ padding.
+        let h = h.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
+        let mut h = h.max_pool2d_with_stride(3, 2)?;
+        for b in &self.blocks {
+            h = b.forward(&h)?;
+        }
+        Ok(h)
+    }
+}

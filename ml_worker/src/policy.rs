@@ -1,0 +1,513 @@
+//! The diffusion policy: camera encoders, global condition, U-Net and sampler, with the
+//! normalisation of its checkpoint format. Everything about shapes and order comes from a
+//! [`PolicySpec`] read from the checkpoint's metadata.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+
+use crate::error::{ModelError, Result};
+use crate::nn::layers::NormKind;
+use crate::nn::unet1d::{UNet1D, UNetSpec};
+use crate::nn::visual_core::RgbEncoder;
+use crate::normalize::{ImageNorm, Normalizer};
+use crate::schedulers::{Ddim, Ddpm, NoiseSchedule, Sampler};
+use crate::weights::TensorStore;
+
+/// What a low-dimensional observation key carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LowDimSource {
+    /// Joint positions and gripper (RMB `state`, LeRobot `observation.state`).
+    JointState,
+    /// Material probabilities (the estimator's output, one-hot in training).
+    Material,
+    /// Task one-hot.
+    Task,
+}
+
+/// One entry of the per-step observation vector, in the checkpoint's order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ObsEntry {
+    /// A low-dimensional key.
+    LowDim {
+        /// Key name in the checkpoint.
+        key: String,
+        /// Width.
+        dim: usize,
+        /// Which input feeds it.
+        source: LowDimSource,
+        /// Its normalisation.
+        norm: Normalizer,
+    },
+    /// A camera: its encoder's features.
+    Camera {
+        /// Key name in the checkpoint.
+        key: String,
+        /// Camera name (`front`, `hand`, …).
+        camera: String,
+    },
+}
+
+/// The sampler a checkpoint was trained for.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SamplerSpec {
+    /// DDIM (true) or DDPM.
+    pub ddim: bool,
+    /// Training timesteps (100).
+    pub num_train_timesteps: usize,
+    /// Inference steps (8 for DDIM, 100 for DDPM).
+    pub num_inference_steps: usize,
+    /// `squaredcos_cap_v2` (true) or `linear`.
+    pub cosine: bool,
+    /// Linear schedule bounds.
+    pub beta_start: f64,
+    /// Linear schedule bounds.
+    pub beta_end: f64,
+    /// Clip x̂0 to [−1, 1].
+    pub clip_sample: bool,
+}
+
+impl SamplerSpec {
+    /// Builds the sampler.
+    pub fn build(&self) -> Sampler {
+        let schedule = if self.cosine {
+            NoiseSchedule::squaredcos_cap_v2(self.num_train_timesteps)
+        } else {
+            NoiseSchedule::linear(self.num_train_timesteps, self.beta_start, self.beta_end)
+        };
+        if self.ddim {
+            Sampler::Ddim(Ddim::new(
+                schedule,
+                self.num_inference_steps,
+                self.clip_sample,
+            ))
+        } else {
+            Sampler::Ddpm(Ddpm::new(
+                schedule,
+                self.num_inference_steps,
+                self.clip_sample,
+            ))
+        }
+    }
+}
+
+/// Which checkpoint layout the weights use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EncoderLayout {
+    /// robomimic keys under `obs_encoder.obs_nets.<key>`.
+    Robomimic,
+    /// LeRobot keys under `diffusion.rgb_encoder[.i]`.
+    LeRobot {
+        /// One encoder per camera (`rgb_encoder.<i>`) or one shared.
+        separate: bool,
+    },
+}
+
+/// Everything about a policy's shapes, order and normalisation, from its metadata.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicySpec {
+    /// Where the spec came from (for errors).
+    pub source: String,
+    /// Per-step observation entries, in order.
+    pub obs: Vec<ObsEntry>,
+    /// Action width.
+    pub action_dim: usize,
+    /// Prediction horizon (16).
+    pub horizon: usize,
+    /// Observation steps (2).
+    pub n_obs_steps: usize,
+    /// Actions executed per chunk (8).
+    pub n_action_steps: usize,
+    /// Network input size before cropping, (width, height).
+    pub image_size: (usize, usize),
+    /// Center crop, (height, width).
+    pub crop_hw: (usize, usize),
+    /// Pixel normalisation, per camera in `cameras()` order.
+    pub image_norm: Vec<ImageNorm>,
+    /// Encoder normalisation layers.
+    pub encoder_norm: NormKind,
+    /// Encoder key layout.
+    pub encoder_layout: EncoderLayout,
+    /// U-Net shape.
+    pub unet: UNetSpec,
+    /// Sampler.
+    pub sampler: SamplerSpec,
+    /// Action normalisation.
+    pub action_norm: Normalizer,
+    /// Time between actions, s (`skip · env dt`).
+    pub action_dt: f64,
+}
+
+impl PolicySpec {
+    /// Camera names in the order the condition uses them.
+    pub fn cameras(&self) -> Vec<&str> {
+        self.obs
+            .iter()
+            .filter_map(|e| match e {
+                ObsEntry::Camera { camera, .. } => Some(camera.as_str()),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Width of one step's observation features, given the encoders' feature width.
+    pub fn obs_feature_dim(&self, camera_feature_dim: usize) -> usize {
+        self.obs
+            .iter()
+            .map(|e| match e {
+                ObsEntry::LowDim { dim, .. } => *dim,
+                ObsEntry::Camera { .. } => camera_feature_dim,
+            })
+            .sum()
+    }
+}
+
+/// One observation step as the policy consumes it.
+#[derive(Debug, Clone)]
+pub struct ObsStep {
+    /// Joint positions (rad) and the gripper, in physical units.
+    pub joints: Vec<f64>,
+    /// Material probabilities.
+    pub material: Vec<f32>,
+    /// Task one-hot.
+    pub task: Vec<f32>,
+    /// Per camera (in `PolicySpec::cameras()` order): the normalised, cropped `(1, 3, h, w)`
+    /// image, or its already computed features `(1, F)` (the previous step's, reused).
+    pub cameras: Vec<CameraInput>,
+}
+
+/// A camera's input for one step.
+#[derive(Debug, Clone)]
+pub enum CameraInput {
+    /// The prepared image (see [`crate::image::RgbImage::to_tensor`]).
+    Image(Tensor),
+    /// Features computed earlier by [`DiffusionPolicy::encode`] (exact reuse: the encoders are
+    /// deterministic and per-sample).
+    Features(Tensor),
+}
+
+/// A prefix of the action sequence held fixed while denoising (real-time chunking).
+#[derive(Debug, Clone)]
+pub struct Inpaint {
+    /// First horizon row held.
+    pub start: usize,
+    /// The held rows, in physical units (denormalised actions).
+    pub actions: Vec<Vec<f64>>,
+}
+
+/// What one inference produced, with its intermediate values for inspection and parity tests.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// The executed actions (`n_action_steps` of them), physical units.
+    pub actions: Vec<Vec<f64>>,
+    /// The full normalised sample `(horizon, action_dim)`, row-major.
+    pub sample: Vec<f32>,
+    /// The global condition.
+    pub global_cond: Vec<f32>,
+    /// The camera features per step and camera (for reuse in the next inference).
+    pub features: Vec<Vec<Tensor>>,
+    /// ε at each denoising step (kept only when asked for).
+    pub eps_trace: Vec<Vec<f32>>,
+    /// x after each denoising step (kept only when asked for).
+    pub x_trace: Vec<Vec<f32>>,
+    /// Time in the encoders, s.
+    pub encode_s: f64,
+    /// Time denoising, s.
+    pub denoise_s: f64,
+}
+
+/// The loaded policy.
+#[derive(Debug, Clone)]
+pub struct DiffusionPolicy {
+    spec: PolicySpec,
+    encoders: Vec<RgbEncoder>,
+    unet: UNet1D,
+    sampler: Sampler,
+    feature_dim: usize,
+}
+
+impl DiffusionPolicy {
+    /// Builds the policy from its spec and weights. The U-Net must be under `model.` (the RMB
+    /// layout; the LeRobot loader renames its keys to it).
+    pub fn new(spec: PolicySpec, store: &TensorStore) -> Result<Self> {
+        let cameras: Vec<String> = spec.cameras().iter().map(|s| s.to_string()).collect();
+        let mut encoders = Vec::with_capacity(cameras.len());
+        for e in &spec.obs {
+            let ObsEntry::Camera { key, .. } = e else {
+                continue;
+            };
+            let enc = match spec.encoder_layout {
+                EncoderLayout::Robomimic => RgbEncoder::load_robomimic(
+                    &store.pp(format!("obs_encoder.obs_nets.{key}")),
+                    spec.crop_hw,
+                    spec.encoder_norm,
+                )?,
+                EncoderLayout::LeRobot { separate } => {
+                    let scope = if separate {
+                        store.pp(format!("diffusion.rgb_encoder.{}", encoders.len()))
+                    } else {
+                        store.pp("diffusion.rgb_encoder")
+                    };
+                    RgbEncoder::load_lerobot(&scope, spec.crop_hw, spec.encoder_norm)?
+                }
+            };
+            encoders.push(enc);
+        }
+        let feature_dim = encoders.first().map_or(0, RgbEncoder::out_dim);
+        if let Some(bad) = encoders.iter().find(|e| e.out_dim() != feature_dim) {
+            return Err(ModelError::Metadata {
+                source_name: spec.source.clone(),
+                what: format!(
+                    "camera encoders give {feature_dim} and {} features; all must agree",
+                    bad.out_dim()
+                ),
+            });
+        }
+        // The global condition's width follows from the entries and the encoders' widths (read
+        // from the weights); the U-Net's FiLM weights are then checked against it.
+        let mut spec = spec;
+        spec.unet.global_cond_dim = spec.obs_feature_dim(feature_dim) * spec.n_obs_steps;
+        if spec.image_norm.len() != cameras.len() {
+            return Err(ModelError::Metadata {
+                source_name: spec.source.clone(),
+                what: format!(
+                    "{} image normalisations for {} cameras",
+                    spec.image_norm.len(),
+                    cameras.len()
+                ),
+            });
+        }
+        if !spec.horizon.is_multiple_of(4)
+            || spec.n_obs_steps - 1 + spec.n_action_steps > spec.horizon
+        {
+            return Err(ModelError::Metadata {
+                source_name: spec.source.clone(),
+                what: format!(
+                    "horizon {} must be a multiple of 4 and hold n_obs_steps − 1 + n_action_steps = {}",
+                    spec.horizon,
+                    spec.n_obs_steps - 1 + spec.n_action_steps
+                ),
+            });
+        }
+        let unet = UNet1D::load(&store.pp("model"), spec.unet.clone())?;
+        let sampler = spec.sampler.build();
+        Ok(Self {
+            spec,
+            encoders,
+            unet,
+            sampler,
+            feature_dim,
+        })
+    }
+
+    /// The spec.
+    pub fn spec(&self) -> &PolicySpec {
+        &self.spec
+    }
+
+    /// The U-Net.
+    pub fn unet(&self) -> &UNet1D {
+        &self.unet
+    }
+
+    /// The sampler.
+    pub fn sampler(&self) -> &Sampler {
+        &self.sampler
+    }
+
+    /// Replaces the sampler (for example DDPM on a DDIM checkpoint in a test).
+    pub fn set_sampler(&mut self, sampler: Sampler) {
+        self.sampler = sampler;
+    }
+
+    /// Features of camera `camera` for a prepared image.
+    pub fn encode(&self, camera: usize, image: &Tensor) -> Result<Tensor> {
+        let enc = self.encoders.get(camera).ok_or_else(|| ModelError::Input {
+            name: format!("camera {camera}"),
+            what: format!("the policy has {} cameras", self.encoders.len()),
+        })?;
+        Ok(enc.forward(image)?)
+    }
+
+    /// Number of noise values one inference needs: the initial sample (plus one per DDPM step
+    /// with t > 0, see [`DiffusionPolicy::predict`]).
+    pub fn sample_len(&self) -> usize {
+        self.spec.horizon * self.spec.action_dim
+    }
+
+    /// The global condition and per-step camera features for `steps` (oldest first).
+    pub fn global_condition(&self, steps: &[ObsStep]) -> Result<(Vec<f32>, Vec<Vec<Tensor>>)> {
+        if steps.len() != self.spec.n_obs_steps {
+            return Err(ModelError::Input {
+                name: "observations".into(),
+                what: format!(
+                    "{} steps given, the policy conditions on {}",
+                    steps.len(),
+                    self.spec.n_obs_steps
+                ),
+            });
+        }
+        let mut cond = Vec::with_capacity(self.spec.unet.global_cond_dim);
+        let mut features = Vec::with_capacity(steps.len());
+        for (si, step) in steps.iter().enumerate() {
+            let mut cam_i = 0;
+            let mut step_feats = Vec::with_capacity(self.encoders.len());
+            for e in &self.spec.obs {
+                match e {
+                    ObsEntry::LowDim {
+                        key,
+                        dim,
+                        source,
+                        norm,
+                    } => {
+                        let v: Vec<f32> = match source {
+                            LowDimSource::JointState => norm.normalize(&step.joints),
+                            LowDimSource::Material => step.material.clone(),
+                            LowDimSource::Task => step.task.clone(),
+                        };
+                        if v.len() != *dim {
+                            return Err(ModelError::Input {
+                                name: format!("{key} (step {si})"),
+                                what: format!("{} values, the checkpoint expects {dim}", v.len()),
+                            });
+                        }
+                        if let Some(bad) = v.iter().position(|x| !x.is_finite()) {
+                            return Err(ModelError::Input {
+                                name: format!("{key} (step {si})"),
+                                what: format!("value {bad} is not finite"),
+                            });
+                        }
+                        cond.extend_from_slice(&v);
+                    }
+                    ObsEntry::Camera { camera, .. } => {
+                        let input = step.cameras.get(cam_i).ok_or_else(|| ModelError::Input {
+                            name: format!("camera {camera} (step {si})"),
+                            what: format!(
+                                "{} camera inputs given, the policy has {}",
+                                step.cameras.len(),
+                                self.encoders.len()
+                            ),
+                        })?;
+                        let f = match input {
+                            CameraInput::Image(img) => self.encode(cam_i, img)?,
+                            CameraInput::Features(f) => f.clone(),
+                        };
+                        let fv = f.flatten_all()?.to_vec1::<f32>()?;
+                        if fv.len() != self.feature_dim {
+                            return Err(ModelError::Input {
+                                name: format!("camera {camera} features (step {si})"),
+                                what: format!("{} values, expected {}", fv.len(), self.feature_dim),
+                            });
+                        }
+                        cond.extend_from_slice(&fv);
+                        step_feats.push(f);
+                        cam_i += 1;
+                    }
+                }
+            }
+            features.push(step_feats);
+        }
+        Ok((cond, features))
+    }
+
+    /// One inference. `noise` holds the initial sample (`sample_len()` standard-normal values)
+    /// followed, for DDPM, by one such block per step with t > 0. `inpaint` holds a prefix
+    /// fixed before every model call and in the result. `trace` keeps ε and x of every step.
+    pub fn predict(
+        &self,
+        steps: &[ObsStep],
+        noise: &[f32],
+        inpaint: Option<&Inpaint>,
+        trace: bool,
+    ) -> Result<Prediction> {
+        let t0 = Instant::now();
+        let (global_cond, features) = self.global_condition(steps)?;
+        let encode_s = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let n = self.sample_len();
+        let ts = self.sampler.timesteps().to_vec();
+        let needed = match self.sampler {
+            Sampler::Ddim(_) => n,
+            Sampler::Ddpm(_) => n * (1 + ts.iter().filter(|t| **t > 0).count()),
+        };
+        if noise.len() < needed {
+            return Err(ModelError::Input {
+                name: "noise".into(),
+                what: format!("{} values given, {needed} needed", noise.len()),
+            });
+        }
+        let (h, a) = (self.spec.horizon, self.spec.action_dim);
+        let held: Option<(usize, Vec<f32>)> = match inpaint {
+            None => None,
+            Some(p) => {
+                if p.start + p.actions.len() > h {
+                    return Err(ModelError::Input {
+                        name: "inpaint".into(),
+                        what: format!(
+                            "rows {}..{} exceed the horizon {h}",
+                            p.start,
+                            p.start + p.actions.len()
+                        ),
+                    });
+                }
+                let mut v = Vec::with_capacity(p.actions.len() * a);
+                for row in &p.actions {
+                    if row.len() != a || row.iter().any(|x| !x.is_finite()) {
+                        return Err(ModelError::Input {
+                            name: "inpaint".into(),
+                            what: format!("each row needs {a} finite values"),
+                        });
+                    }
+                    v.extend(self.spec.action_norm.normalize(row));
+                }
+                Some((p.start, v))
+            }
+        };
+        let apply_hold = |x: &mut [f32]| {
+            if let Some((start, v)) = &held {
+                x[start * a..start * a + v.len()].copy_from_slice(v);
+            }
+        };
+        let dev = Device::Cpu;
+        let gc = Tensor::from_vec(global_cond.clone(), (1, global_cond.len()), &dev)?;
+        let prepared = self.unet.prepare(&gc)?;
+        let mut x = noise[..n].to_vec();
+        let mut eps_trace = Vec::new();
+        let mut x_trace = Vec::new();
+        let mut z_at = n;
+        for &t in &ts {
+            apply_hold(&mut x);
+            let xt = Tensor::from_vec(x.clone(), (1, h, a), &dev)?;
+            let eps = self.unet.forward(&xt, t, &prepared)?;
+            let eps = eps.flatten_all()?.to_vec1::<f32>()?;
+            let z = match self.sampler {
+                Sampler::Ddpm(_) if t > 0 => {
+                    let z = &noise[z_at..z_at + n];
+                    z_at += n;
+                    Some(z)
+                }
+                _ => None,
+            };
+            self.sampler.step(&eps, t, &mut x, z);
+            if trace {
+                eps_trace.push(eps);
+                x_trace.push(x.clone());
+            }
+        }
+        apply_hold(&mut x);
+        let first = self.spec.n_obs_steps - 1;
+        let actions = (first..first + self.spec.n_action_steps)
+            .map(|r| self.spec.action_norm.denormalize(&x[r * a..(r + 1) * a]))
+            .collect();
+        Ok(Prediction {
+            actions,
+            sample: x,
+            global_cond,
+            features,
+            eps_trace,
+            x_trace,
+            encode_s,
+            denoise_s: t1.elapsed().as_secs_f64(),
+        })
+    }
+}

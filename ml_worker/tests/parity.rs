@@ -1,0 +1,362 @@
+//! Parity with the PyTorch reference: the fixtures in `tests/fixtures` were written by
+//! `tools/make_policy_fixtures.py` (torch 2.15 and diffusers 0.11.1 on the CPU, f32) from reference
+//! modules that follow `../shared/reference/policy.md`; every stage must match to 1e-4.
+
+use std::path::PathBuf;
+
+use candle_core::Tensor;
+use ml_worker::checkpoint::{lerobot, load_safetensors, rmb};
+use ml_worker::image::RgbImage;
+use ml_worker::nn::estimator::EstimatorNet;
+use ml_worker::nn::unet1d::sinusoidal_embedding;
+use ml_worker::normalize::ImageNorm;
+use ml_worker::policy::{CameraInput, Inpaint, ObsStep};
+use ml_worker::schedulers::{Ddpm, NoiseSchedule, Sampler};
+use ml_worker::weights::TensorStore;
+
+const TOL: f32 = 1e-4;
+
+fn fixtures() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+fn expected(name: &str) -> TensorStore {
+    load_safetensors(&fixtures().join(name)).expect("fixture")
+}
+
+fn f32s(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+fn f64s(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(candle_core::DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap()
+}
+
+#[track_caller]
+fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let (i, d) = got
+        .iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).abs())
+        .enumerate()
+        .fold((0, 0f32), |m, (i, d)| if d > m.1 { (i, d) } else { m });
+    assert!(
+        d <= tol,
+        "{what}: max |Δ| {d:e} at {i} (got {}, want {})",
+        got[i],
+        want[i]
+    );
+}
+
+fn image(store: &TensorStore, key: &str) -> RgbImage {
+    let t = store.get_raw(key).expect("image");
+    let (h, w, _) = t.dims3().unwrap();
+    let data = t.flatten_all().unwrap().to_vec1::<u8>().unwrap();
+    RgbImage::new(w, h, data).unwrap()
+}
+
+fn rmb_steps(
+    policy: &ml_worker::policy::DiffusionPolicy,
+    exp: &TensorStore,
+) -> (Vec<ObsStep>, Vec<Vec<Tensor>>) {
+    let spec = policy.spec();
+    let state = f64s(&exp.get_raw("state_raw").unwrap());
+    let material = f32s(&exp.get_any("material").unwrap());
+    let task = f32s(&exp.get_any("task").unwrap());
+    let mut crops = vec![];
+    let steps = (0..2)
+        .map(|s| {
+            let cams: Vec<Tensor> = (0..2)
+                .map(|c| {
+                    image(exp, &format!("image.{}", 2 * s + c))
+                        .to_tensor(spec.image_size, spec.crop_hw, &spec.image_norm[c])
+                        .unwrap()
+                })
+                .collect();
+            crops.push(cams.clone());
+            ObsStep {
+                joints: state[s * 7..(s + 1) * 7].to_vec(),
+                material: material[s * 4..(s + 1) * 4].to_vec(),
+                task: task[s * 3..(s + 1) * 3].to_vec(),
+                cameras: cams.into_iter().map(CameraInput::Image).collect(),
+            }
+        })
+        .collect();
+    (steps, crops)
+}
+
+#[test]
+fn rmb_checkpoint_matches_pytorch_at_every_stage_of_ddim() {
+    let dir = fixtures().join("rmb");
+    let policy = rmb::load(&dir).expect("RMB checkpoint loads");
+    let exp = expected("rmb_expected.safetensors");
+    let spec = policy.spec();
+    assert_eq!(spec.cameras(), vec!["front", "hand"]);
+    assert_eq!(spec.crop_hw, (96, 128));
+    assert_eq!(spec.unet.global_cond_dim, 2 * (7 + 4 + 3 + 64 * 2));
+    assert!((spec.action_dt - 0.06).abs() < 1e-12, "skip 3 × 0.02 s");
+    assert_eq!(
+        policy.sampler().timesteps(),
+        &[84, 72, 60, 48, 36, 24, 12, 0]
+    );
+    let (steps, crops) = rmb_steps(&policy, &exp);
+    // Image preparation: [-1, 1] and the center crop (top 12, left 16).
+    for (c, cam) in ["front", "hand"].iter().enumerate() {
+        let want = exp.get_any(&format!("crop.{cam}")).unwrap();
+        for s in 0..2 {
+            assert_close(
+                &format!("crop {cam} step {s}"),
+                &f32s(&crops[s][c]),
+                &f32s(&want.get(s).unwrap()),
+                1e-6,
+            );
+            let f = policy.encode(c, &crops[s][c]).unwrap();
+            let wf = exp.get_any(&format!("features.{cam}")).unwrap();
+            assert_close(
+                &format!("features {cam} step {s}"),
+                &f32s(&f),
+                &f32s(&wf.get(s).unwrap()),
+                TOL,
+            );
+        }
+    }
+    let noise = f32s(&exp.get_any("noise").unwrap());
+    let pred = policy.predict(&steps, &noise, None, true).unwrap();
+    assert_close(
+        "global condition",
+        &pred.global_cond,
+        &f32s(&exp.get_any("global_cond").unwrap()),
+        TOL,
+    );
+    for (i, &t) in policy.sampler().timesteps().iter().enumerate() {
+        let temb = policy.unet().step_embedding(t, 1).unwrap();
+        assert_close(
+            &format!("step embedding t={t}"),
+            &f32s(&temb),
+            &f32s(&exp.get_any(&format!("ddim.temb.{i}")).unwrap()),
+            TOL,
+        );
+        assert_close(
+            &format!("ε at t={t}"),
+            &pred.eps_trace[i],
+            &f32s(&exp.get_any(&format!("ddim.eps.{i}")).unwrap()),
+            TOL,
+        );
+        assert_close(
+            &format!("x after t={t}"),
+            &pred.x_trace[i],
+            &f32s(&exp.get_any(&format!("ddim.x.{i}")).unwrap()),
+            TOL,
+        );
+    }
+    assert_close(
+        "normalised actions",
+        &pred.sample[7..7 * 9],
+        &f32s(&exp.get_any("ddim.actions_norm").unwrap()),
+        TOL,
+    );
+    // Physical actions: the normalised tolerance scaled by each dimension's half range.
+    let want = f64s(&exp.get_raw("ddim.actions").unwrap());
+    let ranges = match &spec.action_norm {
+        ml_worker::normalize::Normalizer::Limits { range, .. } => range.clone(),
+        other => panic!("{other:?}"),
+    };
+    for (k, row) in pred.actions.iter().enumerate() {
+        for d in 0..7 {
+            let tol = TOL as f64 * ranges[d] / 2.0 + 1e-9;
+            let delta = (row[d] - want[k * 7 + d]).abs();
+            assert!(
+                delta <= tol,
+                "action {k}[{d}]: {} vs {}",
+                row[d],
+                want[k * 7 + d]
+            );
+        }
+    }
+}
+
+#[test]
+fn schedule_and_sinusoidal_embedding_match_the_reference_values() {
+    let exp = expected("rmb_expected.safetensors");
+    let s = NoiseSchedule::squaredcos_cap_v2(100);
+    assert_close(
+        "alphas_cumprod",
+        &s.alphas_cumprod,
+        &f32s(&exp.get_any("alphas_cumprod").unwrap()),
+        1e-7,
+    );
+    // policy.md §3.1 test values.
+    assert!((s.betas[0] - 6.312_816e-4).abs() < 1e-10);
+    assert!((s.betas[99] - 0.999).abs() < 1e-7);
+    assert!((s.alphas_cumprod[99] - 2.4285407e-7).abs() < 1e-12);
+    let e = sinusoidal_embedding(84, 128);
+    assert_close(
+        "sinusoidal(84)",
+        &e,
+        &f32s(&exp.get_any("sinusoidal.84.128").unwrap()),
+        1e-5,
+    );
+    assert!((e[0] - 0.7331903).abs() < 1e-5 && (e[64] + 0.6800235).abs() < 1e-5);
+}
+
+#[test]
+fn inpainting_holds_the_prefix_and_matches_pytorch() {
+    let policy = rmb::load(&fixtures().join("rmb")).unwrap();
+    let exp = expected("rmb_expected.safetensors");
+    let (steps, _) = rmb_steps(&policy, &exp);
+    let noise = f32s(&exp.get_any("noise").unwrap());
+    let prefix_n = f32s(&exp.get_any("inpaint.prefix").unwrap());
+    // The API takes physical actions; the fixture's prefix is normalised.
+    let rows: Vec<Vec<f64>> = prefix_n
+        .chunks(7)
+        .map(|r| policy.spec().action_norm.denormalize(r))
+        .collect();
+    let pred = policy
+        .predict(
+            &steps,
+            &noise,
+            Some(&Inpaint {
+                start: 1,
+                actions: rows.clone(),
+            }),
+            false,
+        )
+        .unwrap();
+    assert_close(
+        "inpainted sample",
+        &pred.sample,
+        &f32s(&exp.get_any("inpaint.x").unwrap()),
+        TOL,
+    );
+    for (k, r) in rows.iter().enumerate() {
+        for d in 0..7 {
+            assert!((pred.actions[k][d] - r[d]).abs() < 1e-4 * (1.0 + r[d].abs()));
+        }
+    }
+}
+
+#[test]
+fn ddpm_with_injected_noise_matches_pytorch_over_100_steps() {
+    let mut policy = rmb::load(&fixtures().join("rmb")).unwrap();
+    let exp = expected("rmb_expected.safetensors");
+    policy.set_sampler(Sampler::Ddpm(Ddpm::new(
+        NoiseSchedule::squaredcos_cap_v2(100),
+        100,
+        true,
+    )));
+    assert_eq!(policy.sampler().timesteps()[0], 99);
+    let (steps, _) = rmb_steps(&policy, &exp);
+    let mut noise = f32s(&exp.get_any("noise").unwrap());
+    let zs = f32s(&exp.get_any("ddpm.noise").unwrap());
+    noise.extend_from_slice(&zs[..99 * 112]); // steps t = 99 … 1 draw noise; t = 0 does not
+    let pred = policy.predict(&steps, &noise, None, true).unwrap();
+    assert_close(
+        "x after t=99",
+        &pred.x_trace[0],
+        &f32s(&exp.get_any("ddpm.x.0").unwrap()),
+        TOL,
+    );
+    assert_close(
+        "final sample",
+        &pred.sample,
+        &f32s(&exp.get_any("ddpm.x.final").unwrap()),
+        TOL,
+    );
+}
+
+#[test]
+fn lerobot_checkpoint_matches_pytorch() {
+    let policy = lerobot::load(&fixtures().join("lerobot")).expect("LeRobot checkpoint loads");
+    let exp = expected("lerobot_expected.safetensors");
+    let spec = policy.spec();
+    assert_eq!(spec.cameras(), vec!["front"]);
+    let state = f64s(&exp.get_raw("state_raw").unwrap());
+    let steps: Vec<ObsStep> = (0..2)
+        .map(|s| ObsStep {
+            joints: state[s * 7..(s + 1) * 7].to_vec(),
+            material: vec![],
+            task: vec![],
+            cameras: vec![CameraInput::Image(
+                image(&exp, &format!("image.{s}"))
+                    .to_tensor(spec.image_size, spec.crop_hw, &spec.image_norm[0])
+                    .unwrap(),
+            )],
+        })
+        .collect();
+    let noise = f32s(&exp.get_any("noise").unwrap());
+    let pred = policy.predict(&steps, &noise, None, false).unwrap();
+    assert_close(
+        "global condition",
+        &pred.global_cond,
+        &f32s(&exp.get_any("global_cond").unwrap()),
+        TOL,
+    );
+    let want = f64s(&exp.get_raw("actions").unwrap());
+    for (k, row) in pred.actions.iter().enumerate() {
+        for d in 0..7 {
+            let w = want[k * 7 + d];
+            assert!(
+                (row[d] - w).abs() <= 2e-4 * (1.0 + w.abs()),
+                "action {k}[{d}]: {} vs {w}",
+                row[d]
+            );
+        }
+    }
+}
+
+#[test]
+fn estimator_matches_pytorch_per_frame_and_per_window() {
+    let store = load_safetensors(&fixtures().join("estimator/estimator.safetensors")).unwrap();
+    let est = EstimatorNet::load(&store.pp("")).expect("estimator loads");
+    assert_eq!(est.cameras(), 2);
+    assert_eq!(est.materials(), 4);
+    let exp = expected("estimator_expected.safetensors");
+    let mut frames = vec![];
+    for i in 0..12 {
+        let imgs: Vec<Tensor> = (0..2)
+            .map(|c| {
+                image(&exp, &format!("image.{i}.{c}"))
+                    .to_tensor((160, 120), (96, 128), &ImageNorm::IMAGENET)
+                    .unwrap()
+            })
+            .collect();
+        let joints = exp.get_any(&format!("joints.{i}")).unwrap();
+        let f = est.frame_features(&imgs, &joints).unwrap();
+        assert_close(
+            &format!("frame {i}"),
+            &f32s(&f),
+            &f32s(&exp.get_any(&format!("frame.{i}")).unwrap()),
+            TOL,
+        );
+        frames.push(f);
+    }
+    for start in [0usize, 2] {
+        let e = est.classify(&frames[start..start + 10]).unwrap();
+        assert_close(
+            &format!("probabilities from frame {start}"),
+            &e.probabilities,
+            &f32s(&exp.get_any(&format!("probs.{start}")).unwrap()),
+            TOL,
+        );
+        assert_close(
+            &format!("pooled from frame {start}"),
+            &e.pooled,
+            &f32s(&exp.get_any(&format!("pooled.{start}")).unwrap()),
+            TOL,
+        );
+        assert!((e.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+    let e = est.classify(&frames[..3]).unwrap();
+    assert_close(
+        "short window",
+        &e.probabilities,
+        &f32s(&exp.get_any("probs.short").unwrap()),
+        TOL,
+    );
+}
