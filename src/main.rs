@@ -5,6 +5,7 @@
 //! 2 refused before any motion (bad configuration, unsupported robot).
 
 mod bench;
+mod bench_policy;
 mod faults;
 mod run;
 mod signals;
@@ -47,6 +48,8 @@ enum BenchWhat {
     /// Period jitter of the RT servo thread with and without SCHED_FIFO, the other core loaded,
     /// next to cyclictest under the same load.
     Servo(bench::ServoBenchArgs),
+    /// The paper-size policy and estimator, beside the PyTorch reference on the same weights.
+    Policy(bench_policy::PolicyBenchArgs),
 }
 
 /// Loads the configuration: a file, or the built-in sim profile.
@@ -86,5 +89,8 @@ fn main() -> ExitCode {
         Command::Bench {
             what: BenchWhat::Servo(args),
         } => bench::servo(args),
+        Command::Bench {
+            what: BenchWhat::Policy(args),
+        } => bench_policy::run(args),
     }
 }

@@ -174,6 +174,9 @@ def rmb_fixture():
         # dlo-servo extension for reduced-width test networks (absent = robomimic's 16).
         "obs_encoder_group_size": GROUP_SIZE,
     }
+    # Shared objects, as trainers produce them: pickle memoizes them once and refers back.
+    norm_config = {"type": "limits", "out_min": -1.0, "out_max": 1.0}
+    example = state_raw[0].copy()
     meta = {
         "data": {"name": "fixture", "skip": 3, "image_size": [W, H], "image_crop_size": [CW, CH],
                  "horizon": HORIZON, "n_obs_steps": TO, "n_action_steps": TA, "mean_episode_len": 400.0},
@@ -184,13 +187,13 @@ def rmb_fixture():
                                             "set_alpha_to_one": True, "steps_offset": 0}},
         "train": {"batch_size": 64, "num_epochs": 500, "lr": 1e-4},
         "state": {"keys": ["measured_joint_pos"], "aug_std": np.float64(0.0),
-                  "norm_config": {"type": "limits", "out_min": -1.0, "out_max": 1.0},
+                  "norm_config": norm_config,
                   "min": smin, "max": smax, "range": srng, "mean": (smin + smax) / 2, "std": srng / 4,
-                  "example": state_raw[0]},
+                  "example": example},
         "action": {"keys": ["command_joint_pos"], "aug_std": 0.0,
-                   "norm_config": {"type": "limits", "out_min": -1.0, "out_max": 1.0},
+                   "norm_config": norm_config,
                    "min": amin, "max": amax, "range": arng, "mean": (amin + amax) / 2, "std": arng / 4,
-                   "example": state_raw[0]},
+                   "example": example},
         "image": {"camera_names": CAMS, "rgb_example": {c: imgs[0][:4, :4] for c in CAMS}, "depth_example": {}},
         "env": {"dt": 0.02},
     }

@@ -7,6 +7,7 @@
 
 pub mod checkpoint;
 pub mod error;
+pub mod estimator;
 pub mod image;
 pub mod nn;
 pub mod normalize;

@@ -179,6 +179,25 @@ fn the_metadata_pickle_decodes_numpy_arrays_scalars_and_nesting() {
             .unwrap(),
         vec!["front", "hand"]
     );
+    // Objects the pickle memoized and referred back to (shared dicts and arrays) arrive whole.
+    let action = meta.get("action").unwrap();
+    assert_eq!(
+        action
+            .get("norm_config")
+            .unwrap()
+            .get("type")
+            .unwrap()
+            .as_str(),
+        Some("limits")
+    );
+    assert_eq!(
+        action.get("example").unwrap().as_f64_vec().unwrap(),
+        state.get("example").unwrap().as_f64_vec().unwrap()
+    );
+    assert_eq!(
+        action.get("example").unwrap().as_f64_vec().unwrap().len(),
+        7
+    );
     // Garbage is an error, never a panic.
     for junk in [
         &b""[..],

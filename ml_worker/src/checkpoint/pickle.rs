@@ -7,7 +7,9 @@
 //! executed: only the numpy constructors and a few builtins are understood; anything else is kept
 //! as an opaque object and reported by name if a caller needs it.
 
+use std::cell::RefCell;
 use std::collections::HashMap;
+use std::rc::Rc;
 
 /// A decoded Python value.
 #[derive(Debug, Clone, PartialEq)]
@@ -189,11 +191,67 @@ impl<'a> Reader<'a> {
     }
 }
 
+/// A value under construction. Pickles memoize containers before filling them (and numpy arrays
+/// before `BUILD` gives them their data), so the memo and the stack share nodes and every later
+/// mutation is seen through both, as in Python.
+type Node = Rc<RefCell<Val>>;
+
+#[derive(Debug)]
+enum Val {
+    Done(PyValue),
+    List(Vec<Node>),
+    Tuple(Vec<Node>),
+    Dict(Vec<(Node, Node)>),
+    Mark,
+}
+
+fn node(v: PyValue) -> Node {
+    Rc::new(RefCell::new(Val::Done(v)))
+}
+
+/// Deepest nesting accepted (a recursive structure would otherwise never finish).
+const MAX_DEPTH: usize = 64;
+
+fn freeze(n: &Node, depth: usize, at: usize) -> Result<PyValue, PickleError> {
+    if depth > MAX_DEPTH {
+        return Err(PickleError::Malformed {
+            at,
+            what: "nesting too deep (a recursive structure?)".into(),
+        });
+    }
+    let v = n.try_borrow().map_err(|_| PickleError::Malformed {
+        at,
+        what: "a container contains itself".into(),
+    })?;
+    Ok(match &*v {
+        Val::Done(p) => p.clone(),
+        Val::List(items) => PyValue::List(
+            items
+                .iter()
+                .map(|i| freeze(i, depth + 1, at))
+                .collect::<Result<_, _>>()?,
+        ),
+        Val::Tuple(items) => PyValue::Tuple(
+            items
+                .iter()
+                .map(|i| freeze(i, depth + 1, at))
+                .collect::<Result<_, _>>()?,
+        ),
+        Val::Dict(items) => PyValue::Dict(
+            items
+                .iter()
+                .map(|(k, v)| Ok((freeze(k, depth + 1, at)?, freeze(v, depth + 1, at)?)))
+                .collect::<Result<_, PickleError>>()?,
+        ),
+        Val::Mark => PyValue::Mark,
+    })
+}
+
 /// Decodes one pickle (protocols 2 to 5, in-band data only).
 pub fn loads(data: &[u8]) -> Result<PyValue, PickleError> {
     let mut r = Reader { data, pos: 0 };
-    let mut stack: Vec<PyValue> = Vec::new();
-    let mut memo: HashMap<u32, PyValue> = HashMap::new();
+    let mut stack: Vec<Node> = Vec::new();
+    let mut memo: HashMap<u32, Node> = HashMap::new();
     let bad = |at: usize, what: &str| PickleError::Malformed {
         at,
         what: what.to_string(),
@@ -206,15 +264,16 @@ pub fn loads(data: &[u8]) -> Result<PyValue, PickleError> {
                 stack.pop().ok_or_else(|| bad(at, "stack underflow"))?
             };
         }
-        let pop_mark = |stack: &mut Vec<PyValue>| -> Result<Vec<PyValue>, PickleError> {
+        let pop_mark = |stack: &mut Vec<Node>| -> Result<Vec<Node>, PickleError> {
             let m = stack
                 .iter()
-                .rposition(|v| matches!(v, PyValue::Mark))
+                .rposition(|v| matches!(*v.borrow(), Val::Mark))
                 .ok_or_else(|| bad(at, "no MARK"))?;
             let items = stack.split_off(m + 1);
             stack.pop();
             Ok(items)
         };
+        let push = |stack: &mut Vec<Node>, v: PyValue| stack.push(node(v));
         match op {
             0x80 => {
                 r.u8()?; // PROTO
@@ -223,13 +282,13 @@ pub fn loads(data: &[u8]) -> Result<PyValue, PickleError> {
                 r.u64()?; // FRAME: a length hint only
             }
             b'.' => break, // STOP
-            b'(' => stack.push(PyValue::Mark),
-            b'N' => stack.push(PyValue::None),
-            0x88 => stack.push(PyValue::Bool(true)),
-            0x89 => stack.push(PyValue::Bool(false)),
-            b'J' => stack.push(PyValue::Int(r.u32()? as i32 as i64)),
-            b'K' => stack.push(PyValue::Int(r.u8()? as i64)),
-            b'M' => stack.push(PyValue::Int(r.u16()? as i64)),
+            b'(' => stack.push(Rc::new(RefCell::new(Val::Mark))),
+            b'N' => push(&mut stack, PyValue::None),
+            0x88 => push(&mut stack, PyValue::Bool(true)),
+            0x89 => push(&mut stack, PyValue::Bool(false)),
+            b'J' => push(&mut stack, PyValue::Int(r.u32()? as i32 as i64)),
+            b'K' => push(&mut stack, PyValue::Int(r.u8()? as i64)),
+            b'M' => push(&mut stack, PyValue::Int(r.u16()? as i64)),
             0x8a => {
                 let n = r.u8()? as usize;
                 let b = r.take(n)?;
@@ -243,121 +302,125 @@ pub fn loads(data: &[u8]) -> Result<PyValue, PickleError> {
                 if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
                     v -= 1i64 << (8 * n);
                 }
-                stack.push(PyValue::Int(v));
+                push(&mut stack, PyValue::Int(v));
             }
             b'G' => {
                 let b: [u8; 8] = r.take(8)?.try_into().expect("8 bytes");
-                stack.push(PyValue::Float(f64::from_be_bytes(b)));
+                push(&mut stack, PyValue::Float(f64::from_be_bytes(b)));
             }
             0x8c => {
                 let n = r.u8()? as usize;
-                stack.push(PyValue::Str(utf8(r.take(n)?, at)?));
+                push(&mut stack, PyValue::Str(utf8(r.take(n)?, at)?));
             }
             b'X' => {
                 let n = r.u32()? as usize;
-                stack.push(PyValue::Str(utf8(r.take(n)?, at)?));
+                push(&mut stack, PyValue::Str(utf8(r.take(n)?, at)?));
             }
             0x8d => {
                 let n = r.u64()? as usize;
-                stack.push(PyValue::Str(utf8(r.take(n)?, at)?));
+                push(&mut stack, PyValue::Str(utf8(r.take(n)?, at)?));
             }
             b'C' => {
                 let n = r.u8()? as usize;
-                stack.push(PyValue::Bytes(r.take(n)?.to_vec()));
+                push(&mut stack, PyValue::Bytes(r.take(n)?.to_vec()));
             }
             b'B' => {
                 let n = r.u32()? as usize;
-                stack.push(PyValue::Bytes(r.take(n)?.to_vec()));
+                push(&mut stack, PyValue::Bytes(r.take(n)?.to_vec()));
             }
             0x8e | 0x96 => {
                 let n = r.u64()? as usize;
-                stack.push(PyValue::Bytes(r.take(n)?.to_vec()));
+                push(&mut stack, PyValue::Bytes(r.take(n)?.to_vec()));
             }
-            b']' => stack.push(PyValue::List(vec![])),
-            b'}' => stack.push(PyValue::Dict(vec![])),
-            b')' => stack.push(PyValue::Tuple(vec![])),
+            b']' => stack.push(Rc::new(RefCell::new(Val::List(vec![])))),
+            b'}' => stack.push(Rc::new(RefCell::new(Val::Dict(vec![])))),
+            b')' => stack.push(Rc::new(RefCell::new(Val::Tuple(vec![])))),
             b'l' => {
                 let items = pop_mark(&mut stack)?;
-                stack.push(PyValue::List(items));
+                stack.push(Rc::new(RefCell::new(Val::List(items))));
             }
             b't' => {
                 let items = pop_mark(&mut stack)?;
-                stack.push(PyValue::Tuple(items));
+                stack.push(Rc::new(RefCell::new(Val::Tuple(items))));
             }
             b'd' => {
                 let items = pop_mark(&mut stack)?;
-                stack.push(PyValue::Dict(pairs(items, at)?));
+                stack.push(Rc::new(RefCell::new(Val::Dict(pairs(items, at)?))));
             }
-            0x85 => {
-                let a = pop!();
-                stack.push(PyValue::Tuple(vec![a]));
+            0x85..=0x87 => {
+                let n = (op - 0x84) as usize;
+                if stack.len() < n {
+                    return Err(bad(at, "stack underflow"));
+                }
+                let items = stack.split_off(stack.len() - n);
+                stack.push(Rc::new(RefCell::new(Val::Tuple(items))));
             }
-            0x86 => {
-                let b = pop!();
-                let a = pop!();
-                stack.push(PyValue::Tuple(vec![a, b]));
-            }
-            0x87 => {
-                let c = pop!();
-                let b = pop!();
-                let a = pop!();
-                stack.push(PyValue::Tuple(vec![a, b, c]));
-            }
-            b'a' => {
-                let v = pop!();
-                match stack.last_mut() {
-                    Some(PyValue::List(l)) => l.push(v),
+            b'a' | b'e' => {
+                let items = if op == b'a' {
+                    vec![pop!()]
+                } else {
+                    pop_mark(&mut stack)?
+                };
+                let target = stack
+                    .last()
+                    .ok_or_else(|| bad(at, "APPEND without a list"))?;
+                match &mut *target.borrow_mut() {
+                    Val::List(l) => l.extend(items),
                     _ => return Err(bad(at, "APPEND to a non-list")),
                 }
             }
-            b'e' => {
-                let items = pop_mark(&mut stack)?;
-                match stack.last_mut() {
-                    Some(PyValue::List(l)) => l.extend(items),
-                    _ => return Err(bad(at, "APPENDS to a non-list")),
-                }
-            }
-            b's' => {
-                let v = pop!();
-                let k = pop!();
-                match stack.last_mut() {
-                    Some(PyValue::Dict(d)) => d.push((k, v)),
+            b's' | b'u' => {
+                let items = if op == b's' {
+                    let v = pop!();
+                    let k = pop!();
+                    vec![(k, v)]
+                } else {
+                    let items = pop_mark(&mut stack)?;
+                    pairs(items, at)?
+                };
+                let target = stack
+                    .last()
+                    .ok_or_else(|| bad(at, "SETITEM without a dict"))?;
+                match &mut *target.borrow_mut() {
+                    Val::Dict(d) => d.extend(items),
                     _ => return Err(bad(at, "SETITEM on a non-dict")),
-                }
-            }
-            b'u' => {
-                let items = pop_mark(&mut stack)?;
-                let items = pairs(items, at)?;
-                match stack.last_mut() {
-                    Some(PyValue::Dict(d)) => d.extend(items),
-                    _ => return Err(bad(at, "SETITEMS on a non-dict")),
                 }
             }
             b'c' => {
                 let module = r.line()?;
                 let name = r.line()?;
-                stack.push(PyValue::Global(format!("{module}.{name}")));
+                push(&mut stack, PyValue::Global(format!("{module}.{name}")));
             }
             0x93 => {
-                let name = pop!();
-                let module = pop!();
+                let name = freeze(&pop!(), 0, at)?;
+                let module = freeze(&pop!(), 0, at)?;
                 match (module, name) {
                     (PyValue::Str(m), PyValue::Str(n)) => {
-                        stack.push(PyValue::Global(format!("{m}.{n}")))
+                        push(&mut stack, PyValue::Global(format!("{m}.{n}")))
                     }
                     _ => return Err(bad(at, "STACK_GLOBAL needs two strings")),
                 }
             }
             b'R' | 0x81 => {
                 // REDUCE / NEWOBJ
-                let args = pop!();
-                let callable = pop!();
-                stack.push(reduce(callable, args, at)?);
+                let args = freeze(&pop!(), 0, at)?;
+                let callable = freeze(&pop!(), 0, at)?;
+                push(&mut stack, reduce(callable, args, at)?);
             }
             b'b' => {
-                let state = pop!();
-                let obj = pop!();
-                stack.push(build(obj, state, at)?);
+                // BUILD mutates the object in place, so memoized references see its state.
+                let state = freeze(&pop!(), 0, at)?;
+                let target = stack
+                    .last()
+                    .ok_or_else(|| bad(at, "BUILD without an object"))?;
+                let obj = freeze(target, 0, at)?;
+                let built = build(obj, state, at)?;
+                *target.borrow_mut() = match built {
+                    PyValue::Dict(items) => {
+                        Val::Dict(items.into_iter().map(|(k, v)| (node(k), node(v))).collect())
+                    }
+                    other => Val::Done(other),
+                };
             }
             b'q' => {
                 let i = r.u8()? as u32;
@@ -396,7 +459,7 @@ pub fn loads(data: &[u8]) -> Result<PyValue, PickleError> {
         }
     }
     let v = stack.pop().ok_or_else(|| bad(r.pos, "empty at STOP"))?;
-    Ok(v)
+    freeze(&v, 0, r.pos)
 }
 
 fn utf8(b: &[u8], at: usize) -> Result<String, PickleError> {
@@ -406,7 +469,7 @@ fn utf8(b: &[u8], at: usize) -> Result<String, PickleError> {
     })
 }
 
-fn pairs(items: Vec<PyValue>, at: usize) -> Result<Vec<(PyValue, PyValue)>, PickleError> {
+fn pairs(items: Vec<Node>, at: usize) -> Result<Vec<(Node, Node)>, PickleError> {
     if !items.len().is_multiple_of(2) {
         return Err(PickleError::Malformed {
             at,

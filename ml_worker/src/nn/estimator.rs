@@ -3,7 +3,7 @@
 //! to a single-layer LSTM over the last observations (zero initial state), attention pooling over
 //! its outputs, and an MLP to the material logits.
 //!
-//! Key layout (PyTorch module names of the reference estimator, `tools/estimator_reference.py`):
+//! Key layout (PyTorch module names of the reference estimator, `tools/policy_reference.py, `MaterialEstimator``):
 //! `image_encoders.<i>.*` (torchvision ResNet18 names, BatchNorm or GroupNorm), `joint_mlp.{0,2}`,
 //! `lstm.{weight,bias}_{ih,hh}_l0` (gates i, f, g, o), attention either additive
 //! (`attn.0` Linear(H, A), tanh, `attn.2` Linear(A, 1, bias=False)) or linear (`attn` Linear(H, 1)),

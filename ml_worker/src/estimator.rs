@@ -1,0 +1,153 @@
+//! The estimator at run time: its metadata, the network, and the window of per-frame features.
+//! Each new observation costs one encoder pass per camera; the window's older frames are reused
+//! (exact: the encoders are deterministic and per-sample).
+
+use std::collections::VecDeque;
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use serde::Deserialize;
+
+use crate::checkpoint::{load_safetensors, read_file};
+use crate::error::{ModelError, Result};
+use crate::image::RgbImage;
+use crate::nn::estimator::{Estimate, EstimatorNet};
+use crate::normalize::ImageNorm;
+
+/// `estimator_meta.json`, written beside `estimator.safetensors` by the estimator's trainer
+/// (format `dlo-servo-estimator-1`, see `tools/policy_reference.py, `MaterialEstimator``).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorMeta {
+    /// Format tag.
+    pub format: String,
+    /// Observations the LSTM runs over (10).
+    pub window: usize,
+    /// Camera names, in encoder order.
+    pub cameras: Vec<String>,
+    /// Material names, in output order.
+    pub materials: Vec<String>,
+    /// Input size before cropping, [width, height].
+    pub image_size: [usize; 2],
+    /// Center crop, [width, height].
+    pub image_crop_size: [usize; 2],
+    /// `imagenet` (mean/std on [0, 1]) or `minus_one_one` (`x/255·2 − 1`).
+    pub image_norm: String,
+    /// `none`: raw joint positions (rad) and gripper.
+    pub joint_norm: String,
+}
+
+/// The running estimator.
+#[derive(Debug, Clone)]
+pub struct MaterialEstimator {
+    meta: EstimatorMeta,
+    net: EstimatorNet,
+    norm: ImageNorm,
+    frames: VecDeque<Tensor>,
+}
+
+impl MaterialEstimator {
+    /// Loads `dir/estimator.safetensors` and `dir/estimator_meta.json`.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let meta_path = dir.join("estimator_meta.json");
+        let meta: EstimatorMeta =
+            serde_json::from_slice(&read_file(&meta_path)?).map_err(|e| ModelError::File {
+                path: meta_path.clone(),
+                what: format!("not a valid estimator metadata file: {e}"),
+            })?;
+        let bad = |what: String| ModelError::Metadata {
+            source_name: meta_path.display().to_string(),
+            what,
+        };
+        if meta.format != "dlo-servo-estimator-1" {
+            return Err(bad(format!(
+                "format {:?} is not dlo-servo-estimator-1",
+                meta.format
+            )));
+        }
+        if meta.window == 0 {
+            return Err(bad("window must be at least 1".into()));
+        }
+        if meta.joint_norm != "none" {
+            return Err(bad(format!(
+                "joint_norm {:?} is not supported (none)",
+                meta.joint_norm
+            )));
+        }
+        let norm = match meta.image_norm.as_str() {
+            "imagenet" => ImageNorm::IMAGENET,
+            "minus_one_one" => ImageNorm::MinusOneToOne,
+            other => return Err(bad(format!("image_norm {other:?} is not supported"))),
+        };
+        let store = load_safetensors(&dir.join("estimator.safetensors"))?;
+        let net = EstimatorNet::load(&store.pp(""))?;
+        if net.cameras() != meta.cameras.len() {
+            return Err(bad(format!(
+                "{} cameras listed, the weights have {} encoders",
+                meta.cameras.len(),
+                net.cameras()
+            )));
+        }
+        if net.materials() != meta.materials.len() {
+            return Err(bad(format!(
+                "{} materials listed, the classifier has {} outputs",
+                meta.materials.len(),
+                net.materials()
+            )));
+        }
+        Ok(Self {
+            meta,
+            net,
+            norm,
+            frames: VecDeque::new(),
+        })
+    }
+
+    /// The metadata.
+    pub fn meta(&self) -> &EstimatorMeta {
+        &self.meta
+    }
+
+    /// The network.
+    pub fn net(&self) -> &EstimatorNet {
+        &self.net
+    }
+
+    /// Forgets the window (a new episode).
+    pub fn reset(&mut self) {
+        self.frames.clear();
+    }
+
+    /// Prepares a camera frame for the estimator's encoders.
+    pub fn prepare(&self, image: &RgbImage) -> Result<Tensor> {
+        let [w, h] = self.meta.image_size;
+        let [cw, ch] = self.meta.image_crop_size;
+        image.to_tensor((w, h), (ch, cw), &self.norm)
+    }
+
+    /// Adds one observation (one prepared image per camera, the joint state) and estimates
+    /// over the window. Until the window is full the first observation stands in for the
+    /// missing older ones, as the reference's buffers do at start-up.
+    pub fn update(&mut self, images: &[Tensor], joints: &[f64]) -> Result<Estimate> {
+        if joints.len() != self.net.joint_dim() || joints.iter().any(|v| !v.is_finite()) {
+            return Err(ModelError::Input {
+                name: "estimator joints".into(),
+                what: format!("{} finite values needed", self.net.joint_dim()),
+            });
+        }
+        let j: Vec<f32> = joints.iter().map(|v| *v as f32).collect();
+        let j = Tensor::from_vec(j, (1, joints.len()), &Device::Cpu)?;
+        let f = self.net.frame_features(images, &j)?;
+        if self.frames.is_empty() {
+            for _ in 1..self.meta.window {
+                self.frames.push_back(f.clone());
+            }
+        }
+        self.frames.push_back(f);
+        while self.frames.len() > self.meta.window {
+            self.frames.pop_front();
+        }
+        let window: Vec<Tensor> = self.frames.iter().cloned().collect();
+        self.net.classify(&window)
+    }
+}

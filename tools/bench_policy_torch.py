@@ -1,0 +1,137 @@
+"""PyTorch side of `dlo-servo bench policy`: the paper-size networks, timed on the CPU.
+
+    /work/torchenv/bin/python tools/bench_policy_torch.py --write target/bench_model --threads 2
+
+With --write it first saves the randomly initialised (seeded) policy as RoboManipBaselines writes
+it (policy_last.ckpt + model_meta_info.pkl) and the estimator (estimator.safetensors +
+estimator_meta.json), so the Rust side times the very same weights. Prints one JSON object with
+median / p90 latencies in ms and the peak RSS.
+"""
+
+import argparse
+import json
+import os
+import pickle
+import resource
+import sys
+import time
+
+import numpy as np
+import torch
+from diffusers import DDIMScheduler
+from safetensors.torch import save_file
+
+sys.path.insert(0, os.path.dirname(__file__))
+import policy_reference as ref  # noqa: E402
+
+H, W, CH, CW = 120, 160, 96, 128
+CAMS = ["front", "hand"]
+
+
+def timed(fn, n, warmup=2):
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    ts.sort()
+    return {"median_ms": ts[len(ts) // 2], "p90_ms": ts[int(len(ts) * 0.9)], "n": n}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--write", default=None)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=20)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(0)
+    shape_meta = {
+        "state": {"shape": [7], "type": "low_dim"},
+        "material": {"shape": [4], "type": "low_dim"},
+        "task": {"shape": [3], "type": "low_dim"},
+        "front_rgb_image": {"shape": [3, H, W], "type": "rgb"},
+        "hand_rgb_image": {"shape": [3, H, W], "type": "rgb"},
+    }
+    pol = ref.HybridImagePolicy(shape_meta, 64, 16, (CH, CW), [256, 512, 1024], 5, 8, 128, 2).eval()
+    est = ref.MaterialEstimator(cams=2, width=64, hidden=256, attn_dim=128, cls_hidden=128, norm="batch").eval()
+    if a.write:
+        os.makedirs(a.write, exist_ok=True)
+        torch.save(pol.state_dict(), os.path.join(a.write, "policy_last.ckpt"))
+        lo = np.array([-2 * np.pi] * 6 + [0.0])
+        hi = np.array([2 * np.pi] * 6 + [255.0])
+        st = {"keys": ["measured_joint_pos"], "aug_std": 0.0,
+              "norm_config": {"type": "limits", "out_min": -1.0, "out_max": 1.0},
+              "min": lo, "max": hi, "range": hi - lo, "mean": (lo + hi) / 2, "std": (hi - lo) / 4, "example": lo}
+        meta = {
+            "data": {"name": "bench", "skip": 3, "image_size": [W, H], "image_crop_size": [CW, CH], "horizon": 16,
+                     "n_obs_steps": 2, "n_action_steps": 8},
+            "policy": {"name": "DiffusionPolicy", "use_ema": True, "backbone": "cnn", "scheduler": "ddim", "args": {
+                "shape_meta": {"obs": shape_meta, "action": {"shape": [7]}}, "horizon": 16, "n_action_steps": 8,
+                "n_obs_steps": 2, "crop_shape": [CH, CW], "obs_encoder_group_norm": True, "eval_fixed_crop": True,
+                "num_inference_steps": 8, "down_dims": [256, 512, 1024], "obs_as_global_cond": True,
+                "diffusion_step_embed_dim": 128, "kernel_size": 5, "n_groups": 8, "cond_predict_scale": True},
+                "noise_scheduler_args": {"beta_start": 1e-4, "beta_end": 0.02, "beta_schedule": "squaredcos_cap_v2",
+                                         "clip_sample": True, "num_train_timesteps": 100,
+                                         "prediction_type": "epsilon", "set_alpha_to_one": True, "steps_offset": 0}},
+            "state": st, "action": dict(st),
+            "image": {"camera_names": CAMS},
+        }
+        with open(os.path.join(a.write, "model_meta_info.pkl"), "wb") as f:
+            pickle.dump(meta, f)
+        save_file({k: v.clone().contiguous() for k, v in est.state_dict().items()},
+                  os.path.join(a.write, "estimator.safetensors"))
+        with open(os.path.join(a.write, "estimator_meta.json"), "w") as f:
+            json.dump({"format": "dlo-servo-estimator-1", "window": 10, "cameras": CAMS,
+                       "materials": ["silicone", "thick_acrylic", "thin_acrylic", "cotton"],
+                       "image_size": [W, H], "image_crop_size": [CW, CH], "image_norm": "imagenet",
+                       "joint_norm": "none"}, f)
+    sched = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
+                          set_alpha_to_one=True, steps_offset=0, prediction_type="epsilon")
+    sched.set_timesteps(8)
+    obs = {
+        "state": torch.rand(1, 2, 7) * 2 - 1, "material": torch.full((1, 2, 4), 0.25),
+        "task": torch.tensor([[[1.0, 0, 0], [1.0, 0, 0]]]),
+        "front_rgb_image": torch.rand(1, 2, 3, H, W) * 2 - 1, "hand_rgb_image": torch.rand(1, 2, 3, H, W) * 2 - 1,
+    }
+    crop = torch.rand(1, 3, CH, CW) * 2 - 1
+    vc = pol.obs_encoder.obs_nets["front_rgb_image"]
+    out = {"threads": a.threads, "torch": torch.__version__}
+    with torch.inference_mode():
+        gc = pol.global_cond(obs)
+        x = torch.randn(1, 16, 7)
+        t84 = torch.tensor(84)
+        out["encoder"] = timed(lambda: vc(crop), a.runs * 2)
+        out["unet_step"] = timed(lambda: pol.model(x, t84, gc), a.runs * 2)
+
+        def full():
+            g = pol.global_cond(obs)
+            s = torch.randn(1, 16, 7)
+            for t in sched.timesteps:
+                s = sched.step(pol.model(s, t, g), t, s).prev_sample
+            return s
+
+        out["full_inference"] = timed(full, a.runs)
+        frames_img = [torch.rand(1, 3, CH, CW) for _ in range(2)]
+        joints = torch.rand(1, 7)
+        window = torch.randn(1, 10, 512 * 2 + 64)
+
+        def est_naive():
+            fs = [est.frame(frames_img, joints) for _ in range(10)]
+            return est(torch.stack(fs, 1))
+
+        def est_cached():
+            f = est.frame(frames_img, joints)
+            w = torch.cat([window[:, 1:], f[:, None]], 1)
+            return est(w)
+
+        out["estimator_update_naive"] = timed(est_naive, max(5, a.runs // 2))
+        out["estimator_update_cached"] = timed(est_cached, a.runs)
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
