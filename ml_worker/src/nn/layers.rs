@@ -1,11 +1,10 @@
 //! Small layers shared by the networks: linear, 1-D and 2-D convolutions, normalisations and the
 //! activations, each loaded from a checkpoint scope with its expected shape.
 
-use candle_core::{D, Module, Tensor};
-use candle_nn::{
-    BatchNorm, Conv1d, Conv1dConfig, Conv2d, Conv2dConfig, ConvTranspose1d, ConvTranspose1dConfig,
-    GroupNorm, Linear,
-};
+use candle_core::{D, Tensor};
+use candle_nn::{BatchNorm, ConvTranspose1d, ConvTranspose1dConfig, Linear};
+
+use crate::nn::fused::{Activation, FusedGroupNorm, GemmConv1d, GemmConv2d};
 
 use crate::error::Result;
 use crate::weights::Scope;
@@ -40,18 +39,10 @@ pub fn conv1d(
     k: usize,
     stride: usize,
     padding: usize,
-) -> Result<Conv1d> {
+) -> Result<GemmConv1d> {
     let w = s.get("weight", &[out, input, k])?;
     let b = s.get("bias", &[out])?;
-    Ok(Conv1d::new(
-        w,
-        Some(b),
-        Conv1dConfig {
-            padding,
-            stride,
-            ..Default::default()
-        },
-    ))
+    Ok(GemmConv1d::new(w, b, stride, padding)?)
 }
 
 /// `nn.ConvTranspose1d(c, c, 4, stride 2, padding 1)`: weight `[in, out, k]`.
@@ -77,25 +68,22 @@ pub fn conv2d_no_bias(
     k: usize,
     stride: usize,
     padding: usize,
-) -> Result<Conv2d> {
+) -> Result<GemmConv2d> {
     let w = s.get("weight", &[out, input, k, k])?;
-    Ok(Conv2d::new(
-        w,
-        None,
-        Conv2dConfig {
-            padding,
-            stride,
-            ..Default::default()
-        },
-    ))
+    Ok(GemmConv2d::new(w, stride, padding)?)
 }
 
 /// A normalisation layer over channels: GroupNorm (the diffusion policy's encoders) or
 /// BatchNorm in eval mode with its running statistics (LeRobot's and ImageNet backbones).
 #[derive(Debug, Clone)]
 pub enum ChannelNorm {
-    /// `nn.GroupNorm(groups, C)`.
-    Group(GroupNorm),
+    /// `nn.GroupNorm(groups, C)`, as one fused kernel with or without the ReLU that follows.
+    Group {
+        /// Without activation.
+        plain: FusedGroupNorm,
+        /// Followed by ReLU.
+        relu: FusedGroupNorm,
+    },
     /// `nn.BatchNorm2d(C)` in eval mode.
     Batch(BatchNorm),
 }
@@ -120,7 +108,10 @@ impl ChannelNorm {
         Ok(match kind {
             NormKind::Group { group_size } => {
                 let groups = (channels / group_size).max(1);
-                Self::Group(GroupNorm::new(w, b, channels, groups, NORM_EPS)?)
+                Self::Group {
+                    plain: FusedGroupNorm::new(&w, &b, groups, NORM_EPS, Activation::Identity)?,
+                    relu: FusedGroupNorm::new(&w, &b, groups, NORM_EPS, Activation::Relu)?,
+                }
             }
             NormKind::Batch => {
                 let rm = s.get("running_mean", &[channels])?;
@@ -131,21 +122,35 @@ impl ChannelNorm {
     }
 }
 
-impl Module for ChannelNorm {
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        match self {
-            Self::Group(g) => g.forward(x),
+impl ChannelNorm {
+    /// Normalises `x`, then applies ReLU when `relu`.
+    pub fn forward(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
+        match (self, relu) {
+            (Self::Group { plain, .. }, false) => plain.forward(x),
+            (Self::Group { relu, .. }, true) => relu.forward(x),
             // Eval mode: the running statistics.
-            Self::Batch(b) => candle_nn::ModuleT::forward_t(b, x, false),
+            (Self::Batch(b), false) => candle_nn::ModuleT::forward_t(b, x, false),
+            (Self::Batch(b), true) => candle_nn::ModuleT::forward_t(b, x, false)?.relu(),
         }
     }
 }
 
-/// `nn.GroupNorm(groups, C)` for 1-D feature maps.
-pub fn group_norm(s: &Scope, channels: usize, groups: usize) -> Result<GroupNorm> {
+/// `nn.GroupNorm(groups, C)` followed by `act`, as one fused kernel.
+pub fn group_norm(
+    s: &Scope,
+    channels: usize,
+    groups: usize,
+    act: Activation,
+) -> Result<FusedGroupNorm> {
     let w = s.get("weight", &[channels])?;
     let b = s.get("bias", &[channels])?;
-    Ok(GroupNorm::new(w, b, channels, groups, NORM_EPS)?)
+    if groups == 0 || !channels.is_multiple_of(groups) {
+        return Err(crate::error::ModelError::Metadata {
+            source_name: s.key("weight"),
+            what: format!("{groups} groups do not divide {channels} channels"),
+        });
+    }
+    Ok(FusedGroupNorm::new(&w, &b, groups, NORM_EPS, act)?)
 }
 
 /// Mish, `x·tanh(softplus(x))`, with PyTorch's softplus threshold (linear above 20) so that

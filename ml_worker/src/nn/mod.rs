@@ -2,6 +2,7 @@
 //! a [`crate::weights::TensorStore`] so that every weight is looked up by its PyTorch key.
 
 pub mod estimator;
+pub mod fused;
 pub mod layers;
 pub mod resnet;
 pub mod spatial_softmax;

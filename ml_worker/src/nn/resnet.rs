@@ -6,8 +6,9 @@
 //! `layer1`–`layer4`). The base width is read from `conv1`'s weight, so reduced-width test
 //! networks load through the same code.
 
-use candle_core::{Module, Tensor};
-use candle_nn::Conv2d;
+use candle_core::Tensor;
+
+use crate::nn::fused::GemmConv2d as Conv2d;
 
 use crate::error::{ModelError, Result};
 use crate::nn::layers::{ChannelNorm, NormKind, conv2d_no_bias};
@@ -84,10 +85,10 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let h = self.bn1.forward(&self.conv1.forward(x)?)?.relu()?;
-        let h = self.bn2.forward(&self.conv2.forward(&h)?)?;
+        let h = self.bn1.forward(&self.conv1.forward(x)?, true)?;
+        let h = self.bn2.forward(&self.conv2.forward(&h)?, false)?;
         let skip = match &self.downsample {
-            Some((conv, bn)) => bn.forward(&conv.forward(x)?)?,
+            Some((conv, bn)) => bn.forward(&conv.forward(x)?, false)?,
             None => x.clone(),
         };
         (h + skip)?.relu()
@@ -160,7 +161,7 @@ impl ResNet18 {
 
     /// `x`: `(B, 3, H, W)` → `(B, 8·width, H/32, W/32)`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let h = self.bn1.forward(&self.conv1.forward(x)?)?.relu()?;
+        let h = self.bn1.forward(&self.conv1.forward(x)?, true)?;
         // Max-pool 3/2 with padding 1. It follows a ReLU, so every value is ≥ 0 and padding
         // with zeros is exactly PyTorch's −∞ padding.
         let h = h.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;

@@ -8,9 +8,10 @@
 //! it (an exact optimisation; only the summation order differs).
 
 use candle_core::{Module, Tensor};
-use candle_nn::{Conv1d, ConvTranspose1d, GroupNorm, Linear};
+use candle_nn::{ConvTranspose1d, Linear};
 
 use crate::error::{ModelError, Result};
+use crate::nn::fused::{Activation, FusedGroupNorm, GemmConv1d as Conv1d};
 use crate::nn::layers::{conv_transpose1d, conv1d, group_norm, linear_sized, mish};
 use crate::weights::Scope;
 
@@ -42,19 +43,20 @@ impl UNetSpec {
 #[derive(Debug, Clone)]
 struct Conv1dBlock {
     conv: Conv1d,
-    norm: GroupNorm,
+    /// GroupNorm and Mish, fused.
+    norm: FusedGroupNorm,
 }
 
 impl Conv1dBlock {
     fn load(s: &Scope, input: usize, out: usize, k: usize, groups: usize) -> Result<Self> {
         Ok(Self {
             conv: conv1d(&s.pp("block.0"), input, out, k, 1, k / 2)?,
-            norm: group_norm(&s.pp("block.1"), out, groups)?,
+            norm: group_norm(&s.pp("block.1"), out, groups, Activation::Mish)?,
         })
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        mish(&self.norm.forward(&self.conv.forward(x)?)?)
+        self.norm.forward(&self.conv.forward(x)?)
     }
 }
 
@@ -292,7 +294,8 @@ impl UNet1D {
             l.weight().elem_count() + l.bias().map_or(0, |b| b.elem_count())
         }
         fn conv(c: &Conv1d) -> usize {
-            c.weight().elem_count() + c.bias().map_or(0, |b| b.elem_count())
+            let w = c.weight().dims();
+            c.weight().elem_count() + w[0]
         }
         fn block(b: &Conv1dBlock) -> usize {
             conv(&b.conv) + 2 * b.norm_channels()
