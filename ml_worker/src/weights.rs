@@ -131,21 +131,6 @@ impl TensorStore {
         }
     }
 
-    /// Removes every key under `prefix` and inserts `rename(rest)` for it (used to map one
-    /// checkpoint layout onto another).
-    pub fn rename_prefix(&mut self, from: &str, to: &str) {
-        let keys: Vec<String> = self
-            .tensors
-            .keys()
-            .filter(|k| k.starts_with(from))
-            .cloned()
-            .collect();
-        for k in keys {
-            let t = self.tensors.remove(&k).expect("key listed");
-            self.tensors.insert(format!("{to}{}", &k[from.len()..]), t);
-        }
-    }
-
     /// Inserts (or replaces) a tensor.
     pub fn insert(&mut self, key: impl Into<String>, t: Tensor) {
         self.tensors.insert(key.into(), t);
@@ -179,6 +164,21 @@ impl<'a> Scope<'a> {
             name.to_string()
         } else {
             format!("{}.{name}", self.prefix)
+        }
+    }
+
+    /// The checkpoint's name, as used in errors.
+    pub fn source_name(&self) -> &str {
+        self.store.name()
+    }
+
+    /// A shape-mismatch error for `name` in this scope.
+    pub fn mismatch(&self, name: &str, got: Vec<usize>, expected: Vec<usize>) -> ModelError {
+        ModelError::ShapeMismatch {
+            source_name: self.store.name().to_string(),
+            key: self.key(name),
+            got,
+            expected,
         }
     }
 

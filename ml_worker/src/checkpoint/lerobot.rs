@@ -75,16 +75,11 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
     // LeRobot's condition order: state, then the cameras in config order (then env state).
     for (name, f) in features {
         let ty = f.get("type").and_then(Value::as_str).unwrap_or("");
-        let shape: Vec<usize> = f
-            .get("shape")
-            .and_then(Value::as_array)
-            .map(|a| {
-                a.iter()
-                    .filter_map(Value::as_u64)
-                    .map(|v| v as usize)
-                    .collect()
-            })
-            .unwrap_or_default();
+        let shape = usize_list(f.get("shape")).ok_or_else(|| {
+            err(format!(
+                "`input_features.{name}.shape` is not a list of sizes"
+            ))
+        })?;
         if ty == "STATE" {
             let norm = low_dim_norm(&stats, name, &mode("STATE", "MIN_MAX"), &source)?;
             obs.insert(
@@ -123,6 +118,11 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
                     )));
                 }
             });
+            if shape.len() != 3 {
+                return Err(err(format!(
+                    "`{name}` has shape {shape:?}, [3, height, width] is needed"
+                )));
+            }
             image_shape = Some(shape.clone());
             obs.push(ObsEntry::Camera {
                 key: name.clone(),
@@ -136,26 +136,10 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
     }
     let shape = image_shape.ok_or_else(|| err("no VISUAL input feature".into()))?;
     let (h, w) = (shape[1], shape[2]);
-    let crop_hw = cfg
-        .get("crop_shape")
-        .and_then(Value::as_array)
-        .map(|a| {
-            (
-                a[0].as_u64().unwrap_or(h as u64) as usize,
-                a[1].as_u64().unwrap_or(w as u64) as usize,
-            )
-        })
-        .unwrap_or((h, w));
-    let image_size = cfg
-        .get("resize_shape")
-        .and_then(Value::as_array)
-        .map(|a| {
-            (
-                a[1].as_u64().unwrap_or(w as u64) as usize,
-                a[0].as_u64().unwrap_or(h as u64) as usize,
-            )
-        })
-        .unwrap_or((w, h));
+    // Both are [height, width] in LeRobot's config; absent (null) means the input's size.
+    let crop_hw = hw_pair(&cfg, "crop_shape", &source)?.unwrap_or((h, w));
+    let (rh, rw) = hw_pair(&cfg, "resize_shape", &source)?.unwrap_or((h, w));
+    let image_size = (rw, rh);
     let action_dim = cfg
         .pointer("/output_features/action/shape/0")
         .and_then(Value::as_u64)
@@ -237,16 +221,8 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
     {
         return Err(err("prediction_type must be epsilon".into()));
     }
-    let down_dims = cfg
-        .get("down_dims")
-        .and_then(Value::as_array)
-        .map(|a| {
-            a.iter()
-                .filter_map(Value::as_u64)
-                .map(|v| v as usize)
-                .collect()
-        })
-        .ok_or_else(|| err("`down_dims` is missing".into()))?;
+    let down_dims = usize_list(cfg.get("down_dims"))
+        .ok_or_else(|| err("`down_dims` is missing or not a list of sizes".into()))?;
     let spec = PolicySpec {
         source: source.clone(),
         obs,
@@ -273,6 +249,28 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
     };
     remap_unet(&mut store);
     DiffusionPolicy::new(spec, &store)
+}
+
+/// A JSON list of non-negative integers (None when absent or anything else).
+fn usize_list(v: Option<&Value>) -> Option<Vec<usize>> {
+    v?.as_array()?
+        .iter()
+        .map(|x| x.as_u64().map(|n| n as usize))
+        .collect()
+}
+
+/// A `[height, width]` entry of the config (None when absent or null).
+fn hw_pair(cfg: &Value, key: &str, source: &str) -> Result<Option<(usize, usize)>> {
+    let Some(v) = cfg.get(key).filter(|v| !v.is_null()) else {
+        return Ok(None);
+    };
+    match usize_list(Some(v)).as_deref() {
+        Some(&[h, w]) => Ok(Some((h, w))),
+        _ => Err(ModelError::Metadata {
+            source_name: source.to_string(),
+            what: format!("`{key}` = {v} is not [height, width]"),
+        }),
+    }
 }
 
 /// Statistics of the processor step `registry` in `json` (None when the file is absent).

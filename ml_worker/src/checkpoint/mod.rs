@@ -14,9 +14,9 @@ use candle_core::{Device, Tensor};
 use crate::error::{ModelError, Result};
 use crate::weights::TensorStore;
 
-/// Reads a whole file, naming it in the error.
-pub fn read_file(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|e| ModelError::File {
+/// The error for a file that could not be opened or read.
+fn file_error(path: &Path, e: std::io::Error) -> ModelError {
+    ModelError::File {
         path: path.to_path_buf(),
         what: match e.kind() {
             std::io::ErrorKind::NotFound => {
@@ -24,18 +24,28 @@ pub fn read_file(path: &Path) -> Result<Vec<u8>> {
             }
             _ => e.to_string(),
         },
-    })
+    }
 }
 
-/// All tensors of a safetensors file.
+/// Reads a whole file, naming it in the error.
+pub fn read_file(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| file_error(path, e))
+}
+
+/// Fails with a clear error when `path` cannot be opened, before a format reader sees it.
+fn check_readable(path: &Path) -> Result<()> {
+    std::fs::File::open(path)
+        .map(drop)
+        .map_err(|e| file_error(path, e))
+}
+
+/// All tensors of a safetensors file (memory-mapped while the tensors are read).
 pub fn load_safetensors(path: &Path) -> Result<TensorStore> {
-    let bytes = read_file(path)?;
-    let tensors: HashMap<String, Tensor> =
-        candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| {
-            ModelError::File {
-                path: path.to_path_buf(),
-                what: format!("not a readable safetensors file ({e}); is it truncated?"),
-            }
+    check_readable(path)?;
+    let tensors: HashMap<String, Tensor> = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| ModelError::File {
+            path: path.to_path_buf(),
+            what: format!("not a readable safetensors file ({e}); is it truncated?"),
         })?;
     TensorStore::new(path.display().to_string(), tensors)
 }
@@ -44,7 +54,7 @@ pub fn load_safetensors(path: &Path) -> Result<TensorStore> {
 /// Keys that alias the same storage (robomimic's `VisualCore` registers its modules twice) come
 /// back once per key; empty placeholder parameters are kept and simply never looked up.
 pub fn load_pth(path: &Path) -> Result<TensorStore> {
-    read_file(path)?; // a clear error for a missing file before the zip reader's
+    check_readable(path)?;
     let tensors = candle_core::pickle::read_all(path).map_err(|e| ModelError::File {
         path: path.to_path_buf(),
         what: format!(

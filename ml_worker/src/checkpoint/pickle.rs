@@ -40,8 +40,6 @@ pub enum PyValue {
     Global(String),
     /// An object the reader does not model: the callable and its arguments.
     Object(Box<PyValue>, Box<PyValue>),
-    /// The pickle `MARK` (internal).
-    Mark,
 }
 
 /// A numpy array, with its values widened to f64 (the metadata holds f64, f32, ints and bools).
@@ -243,7 +241,12 @@ fn freeze(n: &Node, depth: usize, at: usize) -> Result<PyValue, PickleError> {
                 .map(|(k, v)| Ok((freeze(k, depth + 1, at)?, freeze(v, depth + 1, at)?)))
                 .collect::<Result<_, PickleError>>()?,
         ),
-        Val::Mark => PyValue::Mark,
+        Val::Mark => {
+            return Err(PickleError::Malformed {
+                at,
+                what: "a MARK where a value belongs".into(),
+            });
+        }
     })
 }
 

@@ -199,6 +199,11 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
     let horizon = usize_of(&format!("{args}/horizon"))?;
     let n_action_steps = usize_of(&format!("{args}/n_action_steps"))?;
     let size = vec_of("data/image_size")?;
+    if size.len() != 2 {
+        return Err(err(format!(
+            "data/image_size {size:?} is not [width, height]"
+        )));
+    }
     let crop = get(meta, &format!("{args}/crop_shape"))
         .ok()
         .and_then(|c| c.as_f64_vec());

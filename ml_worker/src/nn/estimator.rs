@@ -64,7 +64,7 @@ impl EstimatorNet {
             } else {
                 NormKind::Group { group_size: 16 }
             };
-            encoders.push(ResNet18::load(&es, Some(ResNetKeys::Named), norm)?);
+            encoders.push(ResNet18::load(&es, ResNetKeys::Named, norm)?);
         }
         let joint1 = linear(&s.pp("joint_mlp.0"), true)?;
         let joint2 = linear(&s.pp("joint_mlp.2"), true)?;
@@ -75,12 +75,11 @@ impl EstimatorNet {
         let w_ih = s.get_any("lstm.weight_ih_l0")?;
         let (four_h, input) = w_ih.dims2()?;
         if input != frame_dim || four_h % 4 != 0 {
-            return Err(ModelError::ShapeMismatch {
-                source_name: "estimator".into(),
-                key: s.key("lstm.weight_ih_l0"),
-                got: vec![four_h, input],
-                expected: vec![four_h, frame_dim],
-            });
+            return Err(s.mismatch(
+                "lstm.weight_ih_l0",
+                vec![four_h, input],
+                vec![four_h, frame_dim],
+            ));
         }
         let hidden = four_h / 4;
         let mut map = std::collections::HashMap::new();
@@ -111,12 +110,11 @@ impl EstimatorNet {
             n if n == hidden => false,
             n if n == 2 * hidden => true,
             _ => {
-                return Err(ModelError::ShapeMismatch {
-                    source_name: "estimator".into(),
-                    key: s.key("classifier.0.weight"),
-                    got: cls1.weight().dims().to_vec(),
-                    expected: vec![cls1.weight().dims()[0], hidden],
-                });
+                return Err(s.mismatch(
+                    "classifier.0.weight",
+                    cls1.weight().dims().to_vec(),
+                    vec![cls1.weight().dims()[0], hidden],
+                ));
             }
         };
         Ok(Self {

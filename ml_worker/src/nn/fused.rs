@@ -49,6 +49,17 @@ impl FusedGroupNorm {
     }
 }
 
+/// The values of a contiguous f32 CPU tensor (the kernels here take no other).
+fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else {
+        candle_core::bail!("{op}: f32 input needed");
+    };
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg(format!("{op}: contiguous input needed")))?;
+    Ok(&data[start..end])
+}
+
 #[inline]
 fn mish(x: f32) -> f32 {
     let sp = x.max(0.0) + (-x.abs()).exp().ln_1p();
@@ -61,13 +72,7 @@ impl CustomOp1 for FusedGroupNorm {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = storage else {
-            candle_core::bail!("fused group norm: f32 input needed");
-        };
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("fused group norm: contiguous input".into()))?;
-        let x = &data[start..end];
+        let x = contiguous_f32(storage, layout, "fused group norm")?;
         let dims = layout.shape().dims();
         if dims.len() < 3 {
             candle_core::bail!("fused group norm: rank ≥ 3 needed, got {dims:?}");
@@ -160,13 +165,7 @@ impl CustomOp1 for Im2Col {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = storage else {
-            candle_core::bail!("im2col: f32 input needed");
-        };
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("im2col: contiguous input".into()))?;
-        let x = &data[start..end];
+        let x = contiguous_f32(storage, layout, "im2col")?;
         let &[b, c, h, w] = layout.shape().dims() else {
             candle_core::bail!("im2col: (1, C, H, W) input needed");
         };
@@ -272,13 +271,7 @@ impl CustomOp1 for Im2Col1d {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = storage else {
-            candle_core::bail!("im2col-1d: f32 input needed");
-        };
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("im2col-1d: contiguous input".into()))?;
-        let x = &data[start..end];
+        let x = contiguous_f32(storage, layout, "im2col-1d")?;
         let &[b, c, l] = layout.shape().dims() else {
             candle_core::bail!("im2col-1d: (1, C, L) input needed");
         };

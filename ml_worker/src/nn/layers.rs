@@ -146,8 +146,11 @@ pub fn group_norm(
     let b = s.get("bias", &[channels])?;
     if groups == 0 || !channels.is_multiple_of(groups) {
         return Err(crate::error::ModelError::Metadata {
-            source_name: s.key("weight"),
-            what: format!("{groups} groups do not divide {channels} channels"),
+            source_name: s.source_name().to_string(),
+            what: format!(
+                "`{}`: {groups} groups do not divide {channels} channels",
+                s.key("weight")
+            ),
         });
     }
     Ok(FusedGroupNorm::new(&w, &b, groups, NORM_EPS, act)?)

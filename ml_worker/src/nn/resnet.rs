@@ -10,7 +10,7 @@ use candle_core::Tensor;
 
 use crate::nn::fused::GemmConv2d as Conv2d;
 
-use crate::error::{ModelError, Result};
+use crate::error::Result;
 use crate::nn::layers::{ChannelNorm, NormKind, conv2d_no_bias};
 use crate::weights::Scope;
 
@@ -40,17 +40,6 @@ impl ResNetKeys {
         match self {
             Self::Sequential => format!("{}", i + 4),
             Self::Named => format!("layer{}", i + 1),
-        }
-    }
-
-    /// Which layout the trunk under `s` uses.
-    pub fn detect(s: &Scope) -> Option<Self> {
-        if s.contains("0.weight") {
-            Some(Self::Sequential)
-        } else if s.contains("conv1.weight") {
-            Some(Self::Named)
-        } else {
-            None
         }
     }
 }
@@ -105,24 +94,14 @@ pub struct ResNet18 {
 }
 
 impl ResNet18 {
-    /// Loads the trunk under `s` in the given key layout (or the one detected when `None`).
-    pub fn load(s: &Scope, keys: Option<ResNetKeys>, norm: NormKind) -> Result<Self> {
-        let keys =
-            keys.or_else(|| ResNetKeys::detect(s))
-                .ok_or_else(|| ModelError::MissingTensor {
-                    source_name: "checkpoint".into(),
-                    key: s.key("0.weight (or conv1.weight)"),
-                    expected: vec![64, 3, 7, 7],
-                })?;
+    /// Loads the trunk under `s` in the given key layout.
+    pub fn load(s: &Scope, keys: ResNetKeys, norm: NormKind) -> Result<Self> {
         let conv1_key = format!("{}.weight", keys.conv1());
-        let width = s
-            .shape_of(&conv1_key)
-            .and_then(|d| d.first().copied())
-            .ok_or_else(|| ModelError::MissingTensor {
-                source_name: "checkpoint".into(),
-                key: s.key(&conv1_key),
-                expected: vec![64, 3, 7, 7],
-            })?;
+        // The base width (64 for the real network) is conv1's output channels.
+        let width = match s.shape_of(&conv1_key) {
+            Some(d) if d.len() == 4 => d[0],
+            _ => return Err(s.get(&conv1_key, &[64, 3, 7, 7]).unwrap_err()),
+        };
         let conv1 = conv2d_no_bias(&s.pp(keys.conv1()), 3, width, 7, 2, 3)?;
         let bn1 = ChannelNorm::load(&s.pp(keys.bn1()), width, norm)?;
         let mut blocks = Vec::with_capacity(8);

@@ -29,8 +29,11 @@ impl SpatialSoftmax {
         let temperature = s.get("temperature", &[1])?.to_vec1::<f32>()?[0] as f64;
         if temperature <= 0.0 {
             return Err(ModelError::Metadata {
-                source_name: s.key("temperature"),
-                what: format!("spatial softmax temperature {temperature} must be positive"),
+                source_name: s.source_name().to_string(),
+                what: format!(
+                    "`{}` = {temperature} must be positive",
+                    s.key("temperature")
+                ),
             });
         }
         let pos_grid = Tensor::cat(&[pos_x.t()?, pos_y.t()?], 1)?.contiguous()?;

@@ -157,7 +157,7 @@ impl UNet1D {
     pub fn load(s: &Scope, spec: UNetSpec) -> Result<Self> {
         if spec.down_dims.len() < 2 {
             return Err(ModelError::Metadata {
-                source_name: s.key("down_dims"),
+                source_name: s.source_name().to_string(),
                 what: format!("down_dims {:?} needs at least two levels", spec.down_dims),
             });
         }

@@ -24,33 +24,35 @@ impl RgbEncoder {
     /// robomimic / RoboManipBaselines layout under `obs_encoder.obs_nets.<cam>`, for crops of
     /// `crop_hw` pixels.
     pub fn load_robomimic(s: &Scope, crop_hw: (usize, usize), norm: NormKind) -> Result<Self> {
-        let trunk = ResNet18::load(&s.pp("backbone.nets"), Some(ResNetKeys::Sequential), norm)?;
+        let trunk = ResNet18::load(&s.pp("backbone.nets"), ResNetKeys::Sequential, norm)?;
         let (fh, fw) = ResNet18::out_size(crop_hw.0, crop_hw.1);
         let pool = SpatialSoftmax::load_robomimic(&s.pp("pool"), trunk.out_channels(), fh * fw)?;
         let out = linear(&s.pp("nets.3"), true)?;
-        Self::assemble(trunk, pool, out, s)
+        Self::assemble(trunk, pool, out, s, "nets.3.weight")
     }
 
     /// LeRobot layout under `diffusion.rgb_encoder[.i]`.
     pub fn load_lerobot(s: &Scope, crop_hw: (usize, usize), norm: NormKind) -> Result<Self> {
-        let trunk = ResNet18::load(&s.pp("backbone"), Some(ResNetKeys::Sequential), norm)?;
+        let trunk = ResNet18::load(&s.pp("backbone"), ResNetKeys::Sequential, norm)?;
         let (fh, fw) = ResNet18::out_size(crop_hw.0, crop_hw.1);
         let pool = SpatialSoftmax::load_lerobot(&s.pp("pool"), trunk.out_channels(), fh * fw)?;
         let out = linear(&s.pp("out"), true)?;
-        Self::assemble(trunk, pool, out, s)
+        Self::assemble(trunk, pool, out, s, "out.weight")
     }
 
-    fn assemble(trunk: ResNet18, pool: SpatialSoftmax, out: Linear, s: &Scope) -> Result<Self> {
+    /// Checks that the output linear (`out_key`) takes the keypoints' width.
+    fn assemble(
+        trunk: ResNet18,
+        pool: SpatialSoftmax,
+        out: Linear,
+        s: &Scope,
+        out_key: &str,
+    ) -> Result<Self> {
         let pool_dim = pool.out_dim();
         let w = out.weight().dims().to_vec();
         let out_dim = w[0];
         if w[1] != pool_dim {
-            return Err(crate::error::ModelError::ShapeMismatch {
-                source_name: "checkpoint".into(),
-                key: s.key("(encoder output linear).weight"),
-                got: w,
-                expected: vec![out_dim, pool_dim],
-            });
+            return Err(s.mismatch(out_key, w, vec![out_dim, pool_dim]));
         }
         Ok(Self {
             trunk,
