@@ -11,7 +11,6 @@ median / p90 latencies in ms and the peak RSS.
 import argparse
 import json
 import os
-import pickle
 import resource
 import sys
 import time
@@ -19,10 +18,10 @@ import time
 import numpy as np
 import torch
 from diffusers import DDIMScheduler
-from safetensors.torch import save_file
 
 sys.path.insert(0, os.path.dirname(__file__))
 import policy_reference as ref  # noqa: E402
+import rmb_format as fmt  # noqa: E402
 
 H, W, CH, CW = 120, 160, 96, 128
 CAMS = ["front", "hand"]
@@ -48,46 +47,17 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    shape_meta = {
-        "state": {"shape": [7], "type": "low_dim"},
-        "material": {"shape": [4], "type": "low_dim"},
-        "task": {"shape": [3], "type": "low_dim"},
-        "front_rgb_image": {"shape": [3, H, W], "type": "rgb"},
-        "hand_rgb_image": {"shape": [3, H, W], "type": "rgb"},
-    }
+    shape_meta = fmt.method_shape_meta(CAMS, H, W)
     pol = ref.HybridImagePolicy(shape_meta, 64, 16, (CH, CW), [256, 512, 1024], 5, 8, 128, 2).eval()
     est = ref.MaterialEstimator(cams=2, width=64, hidden=256, attn_dim=128, cls_hidden=128, norm="batch").eval()
     if a.write:
-        os.makedirs(a.write, exist_ok=True)
-        torch.save(pol.state_dict(), os.path.join(a.write, "policy_last.ckpt"))
-        lo = np.array([-2 * np.pi] * 6 + [0.0])
-        hi = np.array([2 * np.pi] * 6 + [255.0])
-        st = {"keys": ["measured_joint_pos"], "aug_std": 0.0,
-              "norm_config": {"type": "limits", "out_min": -1.0, "out_max": 1.0},
-              "min": lo, "max": hi, "range": hi - lo, "mean": (lo + hi) / 2, "std": (hi - lo) / 4, "example": lo}
-        meta = {
-            "data": {"name": "bench", "skip": 3, "image_size": [W, H], "image_crop_size": [CW, CH], "horizon": 16,
-                     "n_obs_steps": 2, "n_action_steps": 8},
-            "policy": {"name": "DiffusionPolicy", "use_ema": True, "backbone": "cnn", "scheduler": "ddim", "args": {
-                "shape_meta": {"obs": shape_meta, "action": {"shape": [7]}}, "horizon": 16, "n_action_steps": 8,
-                "n_obs_steps": 2, "crop_shape": [CH, CW], "obs_encoder_group_norm": True, "eval_fixed_crop": True,
-                "num_inference_steps": 8, "down_dims": [256, 512, 1024], "obs_as_global_cond": True,
-                "diffusion_step_embed_dim": 128, "kernel_size": 5, "n_groups": 8, "cond_predict_scale": True},
-                "noise_scheduler_args": {"beta_start": 1e-4, "beta_end": 0.02, "beta_schedule": "squaredcos_cap_v2",
-                                         "clip_sample": True, "num_train_timesteps": 100,
-                                         "prediction_type": "epsilon", "set_alpha_to_one": True, "steps_offset": 0}},
-            "state": st, "action": dict(st),
-            "image": {"camera_names": CAMS},
-        }
-        with open(os.path.join(a.write, "model_meta_info.pkl"), "wb") as f:
-            pickle.dump(meta, f)
-        save_file({k: v.clone().contiguous() for k, v in est.state_dict().items()},
-                  os.path.join(a.write, "estimator.safetensors"))
-        with open(os.path.join(a.write, "estimator_meta.json"), "w") as f:
-            json.dump({"format": "dlo-servo-estimator-1", "window": 10, "cameras": CAMS,
-                       "materials": ["silicone", "thick_acrylic", "thin_acrylic", "cotton"],
-                       "image_size": [W, H], "image_crop_size": [CW, CH], "image_norm": "imagenet",
-                       "joint_norm": "none"}, f)
+        lo = [-2 * np.pi] * 6 + [0.0]
+        hi = [2 * np.pi] * 6 + [255.0]
+        meta = fmt.rmb_meta_info("bench", shape_meta, CAMS, (W, H), (CW, CH), [256, 512, 1024], 128, 5, 8,
+                                 fmt.limits_stats(["measured_joint_pos"], lo, hi),
+                                 fmt.limits_stats(["command_joint_pos"], lo, hi))
+        fmt.write_rmb(a.write, pol, meta)
+        fmt.write_estimator(a.write, est, CAMS, (W, H), (CW, CH))
     sched = DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
                           set_alpha_to_one=True, steps_offset=0, prediction_type="epsilon")
     sched.set_timesteps(8)

@@ -16,7 +16,6 @@ Widths are reduced (ResNet base width 4, U-Net [16, 32, 64]) so the files stay s
 
 import json
 import os
-import pickle
 import sys
 
 import numpy as np
@@ -26,6 +25,7 @@ from safetensors.torch import save_file
 
 sys.path.insert(0, os.path.dirname(__file__))
 import policy_reference as ref  # noqa: E402
+import rmb_format as fmt  # noqa: E402
 
 torch.set_num_threads(1)
 torch.manual_seed(20261214)
@@ -67,29 +67,23 @@ def to_tensor(img_u8):
     return torch.from_numpy(img_u8).permute(2, 0, 1).float() / 255.0 * 2.0 - 1.0
 
 
-def stats(lo, hi):
-    mn = np.asarray(lo, np.float64)
-    mx = np.asarray(hi, np.float64)
-    rng = np.clip(mx - mn, 1e-3, 1e10)
-    return mn, mx, rng
-
-
 def rmb_fixture():
-    shape_meta = {
-        "state": {"shape": [7], "type": "low_dim"},
-        "material": {"shape": [4], "type": "low_dim"},
-        "task": {"shape": [3], "type": "low_dim"},
-        "front_rgb_image": {"shape": [3, H, W], "type": "rgb"},
-        "hand_rgb_image": {"shape": [3, H, W], "type": "rgb"},
-    }
+    shape_meta = fmt.method_shape_meta(CAMS, H, W)
     pol = ref.HybridImagePolicy(shape_meta, WIDTH, GROUP_SIZE, (CH, CW), DOWN, K, NG, DSED, TO)
     perturb_norms(pol)
     pol.eval()
     # Joint 5's range is tiny, so the 1e-3 range clip matters; the gripper is 0-255.
-    smin, smax, srng = stats([-1.0, -2.5, 0.2, -2.0, -1.7, 0.4, 0.0], [1.5, -0.5, 2.2, -0.5, -1.4, 0.4004, 255.0])
-    amin, amax, arng = stats([-1.1, -2.6, 0.1, -2.1, -1.8, 0.3, 0.0], [1.6, -0.4, 2.3, -0.4, -1.3, 0.5, 255.0])
     state_raw = np.array([[0.3, -1.2, 1.1, -1.3, -1.55, 0.4002, 40.0],
                           [0.32, -1.18, 1.12, -1.29, -1.56, 0.4003, 42.0]], np.float64)
+    # Shared objects, as trainers produce them: pickle memoizes them once and refers back.
+    norm_config = {"type": "limits", "out_min": -1.0, "out_max": 1.0}
+    example = state_raw[0].copy()
+    st = fmt.limits_stats(["measured_joint_pos"], [-1.0, -2.5, 0.2, -2.0, -1.7, 0.4, 0.0],
+                          [1.5, -0.5, 2.2, -0.5, -1.4, 0.4004, 255.0], norm_config, example, np.float64(0.0))
+    act = fmt.limits_stats(["command_joint_pos"], [-1.1, -2.6, 0.1, -2.1, -1.8, 0.3, 0.0],
+                           [1.6, -0.4, 2.3, -0.4, -1.3, 0.5, 255.0], norm_config, example)
+    smin, srng = st["min"], st["range"]
+    amin, arng = act["min"], act["range"]
     material = np.array([[0.7, 0.1, 0.1, 0.1], [0.55, 0.25, 0.1, 0.1]], np.float32)
     task = np.array([[1, 0, 0], [1, 0, 0]], np.float32)
     imgs = images(4)  # front t-1, hand t-1, front t, hand t
@@ -162,44 +156,16 @@ def rmb_fixture():
     exp["state_raw"] = torch.from_numpy(state_raw)
     exp["material"] = torch.from_numpy(material)
     exp["task"] = torch.from_numpy(task)
-    os.makedirs(os.path.join(OUT, "rmb"), exist_ok=True)
-    torch.save(pol.state_dict(), os.path.join(OUT, "rmb", "policy_last.ckpt"))
     save_file({k: v.clone().contiguous() for k, v in exp.items()}, os.path.join(OUT, "rmb_expected.safetensors"))
-    args = {
-        "shape_meta": {"obs": shape_meta, "action": {"shape": [7]}},
-        "horizon": HORIZON, "n_action_steps": TA, "n_obs_steps": TO, "crop_shape": [CH, CW],
-        "obs_encoder_group_norm": True, "eval_fixed_crop": True, "num_inference_steps": 8,
-        "down_dims": DOWN, "obs_as_global_cond": True, "diffusion_step_embed_dim": DSED,
-        "kernel_size": K, "n_groups": NG, "cond_predict_scale": True,
-        # dlo-servo extension for reduced-width test networks (absent = robomimic's 16).
-        "obs_encoder_group_size": GROUP_SIZE,
-    }
-    # Shared objects, as trainers produce them: pickle memoizes them once and refers back.
-    norm_config = {"type": "limits", "out_min": -1.0, "out_max": 1.0}
-    example = state_raw[0].copy()
-    meta = {
-        "data": {"name": "fixture", "skip": 3, "image_size": [W, H], "image_crop_size": [CW, CH],
-                 "horizon": HORIZON, "n_obs_steps": TO, "n_action_steps": TA, "mean_episode_len": 400.0},
-        "policy": {"name": "DiffusionPolicy", "use_ema": True, "backbone": "cnn", "scheduler": "ddim", "args": args,
-                   "noise_scheduler_args": {"beta_start": 1e-4, "beta_end": 0.02,
-                                            "beta_schedule": "squaredcos_cap_v2", "clip_sample": True,
-                                            "num_train_timesteps": 100, "prediction_type": "epsilon",
-                                            "set_alpha_to_one": True, "steps_offset": 0}},
-        "train": {"batch_size": 64, "num_epochs": 500, "lr": 1e-4},
-        "state": {"keys": ["measured_joint_pos"], "aug_std": np.float64(0.0),
-                  "norm_config": norm_config,
-                  "min": smin, "max": smax, "range": srng, "mean": (smin + smax) / 2, "std": srng / 4,
-                  "example": example},
-        "action": {"keys": ["command_joint_pos"], "aug_std": 0.0,
-                   "norm_config": norm_config,
-                   "min": amin, "max": amax, "range": arng, "mean": (amin + amax) / 2, "std": arng / 4,
-                   "example": example},
-        "image": {"camera_names": CAMS, "rgb_example": {c: imgs[0][:4, :4] for c in CAMS}, "depth_example": {}},
-        "env": {"dt": 0.02},
-    }
-    with open(os.path.join(OUT, "rmb", "model_meta_info.pkl"), "wb") as f:
-        pickle.dump(meta, f)
-    return pol, imgs, smin, smax, amin, amax
+    meta = fmt.rmb_meta_info("fixture", shape_meta, CAMS, (W, H), (CW, CH), DOWN, DSED, K, NG, st, act,
+                             horizon=HORIZON, n_obs_steps=TO, n_action_steps=TA,
+                             # dlo-servo extension for reduced-width test networks (absent = robomimic's 16).
+                             extra_args={"obs_encoder_group_size": GROUP_SIZE})
+    meta["data"]["mean_episode_len"] = 400.0
+    meta["train"] = {"batch_size": 64, "num_epochs": 500, "lr": 1e-4}
+    meta["image"].update({"rgb_example": {c: imgs[0][:4, :4] for c in CAMS}, "depth_example": {}})
+    meta["env"] = {"dt": 0.02}
+    fmt.write_rmb(os.path.join(OUT, "rmb"), pol, meta)
 
 
 def lerobot_fixture():
@@ -301,14 +267,7 @@ def estimator_fixture():
     est = ref.MaterialEstimator(cams=2, width=WIDTH, hidden=32, attn_dim=16, cls_hidden=16, norm="batch")
     perturb_norms(est)
     est.eval()
-    d = os.path.join(OUT, "estimator")
-    os.makedirs(d, exist_ok=True)
-    save_file({k: v.clone().contiguous() for k, v in est.state_dict().items()}, os.path.join(d, "estimator.safetensors"))
-    with open(os.path.join(d, "estimator_meta.json"), "w") as f:
-        json.dump({"format": "dlo-servo-estimator-1", "window": 10, "cameras": CAMS,
-                   "materials": ["silicone", "thick_acrylic", "thin_acrylic", "cotton"],
-                   "image_size": [W, H], "image_crop_size": [CW, CH], "image_norm": "imagenet",
-                   "joint_norm": "none"}, f, indent=2)
+    fmt.write_estimator(os.path.join(OUT, "estimator"), est, CAMS, (W, H), (CW, CH))
     mean = torch.tensor([0.485, 0.456, 0.406]).reshape(3, 1, 1)
     std = torch.tensor([0.229, 0.224, 0.225]).reshape(3, 1, 1)
     exp = {}
