@@ -24,6 +24,9 @@ pub enum ServoRequest {
     Arm,
     /// Stop commanding the robot.
     Disarm,
+    /// Controlled stop: drop the queued motion and brake to a hold within the limits. Neither a
+    /// starvation nor a fault; the hold lasts until the next chunk or request.
+    Stop,
 }
 
 /// Ring capacities.

@@ -294,6 +294,14 @@ impl Servo {
                     self.fault = None;
                     self.set_state(now, ServoState::Disarmed);
                 }
+                ServoRequest::Stop => {
+                    if matches!(self.state, ServoState::Tracking | ServoState::Stopping) {
+                        self.flush();
+                        self.set_state(now, ServoState::Stopping);
+                    }
+                    // A requested hold is not starvation: no timeout runs while it lasts.
+                    self.starving_since = None;
+                }
             }
         }
 
@@ -684,6 +692,7 @@ impl Servo {
             gripper: self.gripper,
             last_seq: self.last_seq.unwrap_or(0),
             commit_until: now + self.params.rules.commit_horizon,
+            queue_horizon_s: horizon,
             ..ServoStatus::default()
         };
         let dt = self.active.map(|a| a.dt).unwrap_or(0.0);

@@ -239,6 +239,9 @@ pub struct ServoStatus {
     pub last_seq: u64,
     /// A chunk computed now takes effect only after this time, s (now + commit horizon).
     pub commit_until: f64,
+    /// Time until the reference runs out, s (0 unless tracking): the worker starts a new chunk
+    /// when this falls below its threshold.
+    pub queue_horizon_s: f64,
     /// Time of the first prefix sample, s.
     pub prefix_t0: f64,
     /// Spacing of the prefix samples, s (the tracked chunk's Δ).

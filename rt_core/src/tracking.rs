@@ -45,10 +45,30 @@ pub struct RefPoint {
 /// The wished jerk for one joint.
 #[inline]
 pub fn wished_jerk(s: &AxisState, r: &RefPoint, l: &AxisLimits, g: &TrackingGains) -> f64 {
+    // Feed forward only the share of the reference the joint can reproduce. A reference that
+    // needs more acceleration or jerk than the limits allow (a jittery policy) would otherwise
+    // keep the acceleration stage saturated on feed-forward alone, leaving the position loop no
+    // authority, and the phase lag of the saturated motion integrates into drift. Scaled down,
+    // such a reference is followed by feedback, smoothed; a feasible one is fed forward whole.
+    let k = feedforward_share(r, l);
     let e = r.q - s.q;
     let stop_speed = (l.a_max * e.abs()).sqrt();
     let v_fb = (g.position * e).clamp(-stop_speed, stop_speed);
-    let v_des = (r.v + v_fb).clamp(-l.v_max, l.v_max);
-    let a_des = (r.a + g.velocity * (v_des - s.v)).clamp(-l.a_max, l.a_max);
-    r.j + g.acceleration * (a_des - s.a)
+    let v_des = (k * r.v + v_fb).clamp(-l.v_max, l.v_max);
+    let a_des = (k * r.a + g.velocity * (v_des - s.v)).clamp(-l.a_max, l.a_max);
+    k * r.j + g.acceleration * (a_des - s.a)
+}
+
+/// The share of the reference's derivatives that the limits can reproduce: 1 when its
+/// acceleration and jerk are within the limits, less in proportion to the worst excess.
+#[inline]
+pub fn feedforward_share(r: &RefPoint, l: &AxisLimits) -> f64 {
+    let mut k: f64 = 1.0;
+    if r.a.abs() > l.a_max {
+        k = k.min(l.a_max / r.a.abs());
+    }
+    if r.j.abs() > l.j_max {
+        k = k.min(l.j_max / r.j.abs());
+    }
+    k
 }

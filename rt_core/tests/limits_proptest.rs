@@ -39,6 +39,9 @@ enum Shape {
     Smooth { frac: f64, freq: f64 },
     /// Uniform noise of the given size around the pose.
     Noise { size: f64 },
+    /// Straight at the box edge at `speed` rad/s, stopping on `frac` of its half-width: a
+    /// feasible motion that arrives at the edge fast (position braking has to act).
+    Ramp { frac: f64, speed: f64 },
     /// Every target metres (radians) away.
     Far { offset: f64 },
     /// Targets anywhere in ±8 rad.
@@ -91,6 +94,7 @@ fn shape() -> impl Strategy<Value = Shape> {
     prop_oneof![
         8 => (0.0f64..1.2, 0.1f64..6.0).prop_map(|(frac, freq)| Shape::Smooth { frac, freq }),
         2 => (0.0f64..0.3).prop_map(|size| Shape::Noise { size }),
+        3 => (0.8f64..1.0, 0.3f64..3.0).prop_map(|(frac, speed)| Shape::Ramp { frac, speed }),
         1 => (-5.0f64..5.0).prop_map(|offset| Shape::Far { offset }),
         1 => Just(Shape::Anywhere),
     ]
@@ -189,6 +193,12 @@ fn build(
                     pose[i] + frac * half_box[i] * ((freq * t + phase[i]).sin() - phase[i].sin())
                 }
                 Shape::Noise { size } => pose[i] + size * rng.next(),
+                Shape::Ramp { frac, speed } => {
+                    let side = if phase[i] >= 0.0 { 1.0 } else { -1.0 };
+                    let edge = VirtualUr5e::home()[i] + side * frac * half_box[i];
+                    let step = (speed * t).min((edge - pose[i]).abs());
+                    pose[i] + step * (edge - pose[i]).signum()
+                }
                 Shape::Far { offset } => pose[i] + offset,
                 Shape::Anywhere => 8.0 * rng.next(),
             };

@@ -29,7 +29,9 @@ fn chunk(seq: u64, now: f64, pose: &Joints, amp: f64) -> Chunk {
         for i in 0..JOINTS {
             let w = 1.5 + 0.3 * i as f64;
             let q = pose[i] + amp * ((w * (now + t)).sin() - (w * now).sin());
-            row[i] = q.clamp(home[i] - 0.24, home[i] + 0.24);
+            // Clamped just inside the 0.25 rad box: the motion runs into its edge at speed, so
+            // braking ahead has to act.
+            row[i] = q.clamp(home[i] - 0.249, home[i] + 0.249);
         }
         row[JOINTS] = 0.5;
     }
