@@ -10,6 +10,7 @@ mod faults;
 mod run;
 mod signals;
 mod sim_robot;
+mod worker_setup;
 
 use std::path::PathBuf;
 use std::process::ExitCode;

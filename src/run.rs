@@ -1,7 +1,11 @@
-//! `dlo-servo run`: the servo loop end to end over RTDE: against the simulated UR5e controller
-//! (started in-process on loopback) by default, or a real UR5e with `robot.kind = "ur5e"`. The
-//! chunks come from the scripted source until the ML worker is wired in; the Rerun sink plugs
-//! into the same rings when it lands.
+//! `dlo-servo run`: the whole loop over RTDE: against the simulated UR5e controller (started
+//! in-process on loopback) by default, or a real UR5e with `robot.kind = "ur5e"`. Start-up order:
+//! configuration validated, models loaded and checked, robot reachable and ready, RTDE set up
+//! and the servo program running, the servo thread started (disarmed), the worker built around
+//! the measured pose and warmed up (one inference, so its latency is known), then the servo
+//! armed and the worker started. Chunks come from the ML worker (`--scripted`: the scripted
+//! wave, for servo checks without cameras). The Rerun sink plugs into the same rings when it
+//! lands.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -21,7 +25,8 @@ use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
 use rt_core::telemetry::{ServoEvent, ServoState};
 
-use crate::signals;
+use crate::{signals, worker_setup};
+use ml_worker::worker::{self, WorkerOutcome};
 use rt_core::scripted::{self, SourceStats};
 
 /// Arguments of `run`.
@@ -36,6 +41,76 @@ pub struct RunArgs {
     /// Stop after this many seconds (default: run until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
+    /// Task (overrides worker.task).
+    #[arg(long, value_parser = ["C", "SV", "SH"])]
+    task: Option<String>,
+    /// Oracle mode: condition on this material (silicone, thick_acrylic, thin_acrylic, cotton)
+    /// instead of the estimate (overrides worker.material).
+    #[arg(long)]
+    material: Option<String>,
+    /// Policy checkpoint (overrides worker.checkpoint).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Drive the scripted wave instead of the ML worker (servo checks without cameras).
+    #[arg(long)]
+    scripted: bool,
+}
+
+/// Applies the command line's overrides of `[worker]`.
+fn apply_overrides(config: &mut dlo_config::Config, args: &RunArgs) -> Result<(), String> {
+    if let Some(t) = &args.task {
+        config.worker.task = match t.as_str() {
+            "C" => dlo_config::Task::C,
+            "SV" => dlo_config::Task::SV,
+            _ => dlo_config::Task::SH,
+        };
+    }
+    if let Some(m) = &args.material {
+        config.worker.material = Some(match m.as_str() {
+            "silicone" => dlo_config::Material::Silicone,
+            "thick_acrylic" => dlo_config::Material::ThickAcrylic,
+            "thin_acrylic" => dlo_config::Material::ThinAcrylic,
+            "cotton" => dlo_config::Material::Cotton,
+            other => {
+                return Err(format!(
+                    "--material {other:?} is not one of silicone, thick_acrylic, thin_acrylic, cotton"
+                ));
+            }
+        });
+    }
+    if let Some(c) = &args.checkpoint {
+        config.worker.checkpoint = c.display().to_string();
+    }
+    Ok(())
+}
+
+/// The thread that makes chunks.
+enum Source {
+    /// The scripted wave.
+    Scripted(std::thread::JoinHandle<()>),
+    /// The ML worker.
+    Worker(
+        std::thread::JoinHandle<WorkerOutcome>,
+        Arc<ml_worker::worker::WorkerStats>,
+    ),
+}
+
+impl Source {
+    /// Chunks pushed so far.
+    fn sent(&self, scripted: &SourceStats) -> u64 {
+        match self {
+            Source::Scripted(_) => scripted.sent.load(Ordering::Relaxed),
+            Source::Worker(_, s) => s.chunks_sent.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Whether the thread has ended (the worker gave up).
+    fn finished(&self) -> bool {
+        match self {
+            Source::Scripted(h) => h.is_finished(),
+            Source::Worker(h, _) => h.is_finished(),
+        }
+    }
 }
 
 /// What the logger saw.
@@ -92,11 +167,38 @@ fn drain(logger: &mut LoggerRings, sum: &mut LogSummary) {
 
 /// Runs the servo; see the module doc.
 pub fn run(args: RunArgs) -> ExitCode {
-    let config = match crate::load_config(args.config.as_ref(), args.robot_ip.as_deref()) {
+    let config = match crate::load_config(args.config.as_ref(), args.robot_ip.as_deref())
+        .and_then(|mut c| apply_overrides(&mut c, &args).map(|()| c))
+    {
         Ok(c) => c,
         Err(e) => {
             eprintln!("error: {e}");
             return ExitCode::from(2);
+        }
+    };
+    // The models are loaded and checked before anything connects to the robot.
+    let placement = worker_setup::placement(&config);
+    let models = if args.scripted {
+        None
+    } else {
+        // candle splits each GEMM into RAYON_NUM_THREADS parts: match the pool.
+        let threads = match placement.threads {
+            0 => placement.cpus.len().max(1),
+            n => n,
+        };
+        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+            // SAFETY: no other thread exists yet (the simulator and the servo start below).
+            unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
+        }
+        if let Err(e) = worker::init_compute_pool(&placement) {
+            tracing::warn!("{e}");
+        }
+        match worker_setup::load(&config) {
+            Ok(m) => Some(m),
+            Err(e) => {
+                eprintln!("error: {e}. Nothing moved.");
+                return ExitCode::from(2);
+            }
         }
     };
     signals::install();
@@ -147,7 +249,6 @@ pub fn run(args: RunArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    tracing::warn!("policy: scripted wave (the ML worker is not wired into `run` yet)");
 
     let servo_cfg = &config.servo;
     let rings = Rings::new(RingSizes::with_chunks(servo_cfg.chunk_ring_capacity));
@@ -155,9 +256,7 @@ pub fn run(args: RunArgs) -> ExitCode {
         ServoParams::from_config(servo_cfg).reserve_dead_reckoning(backend.max_dead_reckoning());
     let servo = Servo::new(params, rings.servo);
     let mut requests = rings.requests;
-    requests
-        .send(ServoRequest::Arm)
-        .expect("empty request ring");
+    let mut worker_rings = rings.worker;
 
     let stop_servo = Arc::new(AtomicBool::new(false));
     let stop_source = Arc::new(AtomicBool::new(false));
@@ -174,13 +273,77 @@ pub fn run(args: RunArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let source = scripted::spawn(
-        rings.worker,
-        ChunkRules::from_config(servo_cfg),
-        Limits::from_config(servo_cfg),
-        stop_source.clone(),
-        stats.clone(),
-    );
+    // The worker is built around the pose the servo reports before it arms.
+    let mut first_status = None;
+    let wait_until = Instant::now() + Duration::from_secs(3);
+    while first_status.is_none() && Instant::now() < wait_until {
+        first_status = worker_rings.latest_status();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let Some(first_status) = first_status else {
+        stop_servo.store(true, Ordering::Relaxed);
+        let _ = servo_thread.join();
+        eprintln!("error: the servo published no status within 3 s of starting. Nothing moved.");
+        return ExitCode::from(2);
+    };
+    let source = match models {
+        None => {
+            tracing::warn!("policy: scripted wave (--scripted)");
+            Source::Scripted(scripted::spawn(
+                worker_rings,
+                ChunkRules::from_config(servo_cfg),
+                Limits::from_config(servo_cfg),
+                stop_source.clone(),
+                stats.clone(),
+            ))
+        }
+        Some(models) => {
+            let mut pose = [0.0; 7];
+            pose[..6].copy_from_slice(&first_status.measured_q);
+            pose[6] = first_status.gripper;
+            tracing::info!(
+                "measured pose {:?} rad, gripper {:.2}",
+                first_status.measured_q,
+                first_status.gripper
+            );
+            let started = Instant::now();
+            let built = worker_setup::build(models, pose, &config).and_then(|mut w| {
+                let latency = w
+                    .warm_up(&first_status)
+                    .map_err(|e| format!("worker warm-up: {e}"))?;
+                Ok((w, latency))
+            });
+            let (w, latency) = match built {
+                Ok(x) => x,
+                Err(e) => {
+                    stop_servo.store(true, Ordering::Relaxed);
+                    let _ = servo_thread.join();
+                    eprintln!("error: {e}. Nothing moved.");
+                    return ExitCode::from(2);
+                }
+            };
+            tracing::info!(
+                "worker ready in {:.1} s: first inference {:.0} ms, replanning below {:.0} ms of queued horizon, on CPUs {:?}",
+                started.elapsed().as_secs_f64(),
+                latency * 1e3,
+                w.replan_threshold() * 1e3,
+                placement.cpus
+            );
+            let wstats = w.stats();
+            match worker::spawn(w, worker_rings, placement.clone(), stop_source.clone()) {
+                Ok(h) => Source::Worker(h, wstats),
+                Err(e) => {
+                    stop_servo.store(true, Ordering::Relaxed);
+                    let _ = servo_thread.join();
+                    eprintln!("error: cannot start the worker thread: {e}. Nothing moved.");
+                    return ExitCode::from(2);
+                }
+            }
+        }
+    };
+    requests
+        .send(ServoRequest::Arm)
+        .expect("empty request ring");
 
     let mut logger = rings.logger;
     let mut sum = LogSummary::default();
@@ -191,6 +354,7 @@ pub fn run(args: RunArgs) -> ExitCode {
         std::thread::sleep(Duration::from_millis(20));
         drain(&mut logger, &mut sum);
         if !sum.faults.is_empty()
+            || source.finished()
             || signals::stop_requested()
             || deadline.is_some_and(|d| started.elapsed() >= d)
         {
@@ -198,17 +362,40 @@ pub fn run(args: RunArgs) -> ExitCode {
         }
         if last_print.elapsed() >= Duration::from_secs(1) {
             last_print = Instant::now();
+            let worker_line = match &source {
+                Source::Worker(_, w) => format!(
+                    ", last chunk {:.0} ms, material {}",
+                    w.last_latency_us.load(Ordering::Relaxed) as f64 / 1e3,
+                    material_name(w.material.load(Ordering::Relaxed))
+                ),
+                Source::Scripted(_) => String::new(),
+            };
             tracing::info!(
-                "t = {:.0} s, chunks sent {}, peak |q̇| {:.3} rad/s",
+                "t = {:.0} s, {:?}, chunks sent {}{worker_line}, peak |q̇| {:.3} rad/s",
                 started.elapsed().as_secs_f64(),
-                stats.sent.load(Ordering::Relaxed),
+                sum.state,
+                source.sent(&stats),
                 sum.peak_v
             );
         }
     }
-    // Controlled stop: no more chunks; the servo brakes to a hold within its limits.
+    // Controlled stop: no more chunks, then the servo brakes to a hold within its limits.
     stop_source.store(true, Ordering::Relaxed);
-    let _ = source.join();
+    let worker_outcome = match source {
+        Source::Scripted(h) => {
+            let _ = h.join();
+            None
+        }
+        Source::Worker(h, w) => Some((h.join().expect("worker thread panicked"), w)),
+    };
+    let sent = match &worker_outcome {
+        Some((_, w)) => w.chunks_sent.load(Ordering::Relaxed),
+        None => stats.sent.load(Ordering::Relaxed),
+    };
+    // A requested stop: braking to a hold is neither starvation nor a fault.
+    if requests.send(ServoRequest::Stop).is_err() {
+        tracing::warn!("request ring full: the servo brakes when its queue runs dry instead");
+    }
     let brake_until = Instant::now() + Duration::from_secs(3);
     while Instant::now() < brake_until && sum.faults.is_empty() && sum.state != ServoState::Holding
     {
@@ -218,13 +405,25 @@ pub fn run(args: RunArgs) -> ExitCode {
     stop_servo.store(true, Ordering::Relaxed);
     let outcome = servo_thread.join().expect("servo thread panicked");
     drain(&mut logger, &mut sum);
-    print_summary(
-        &outcome.servo,
-        &outcome.timing,
-        &outcome.setup,
-        &sum,
-        &stats,
-    );
+    print_summary(&outcome.servo, &outcome.timing, &outcome.setup, &sum, sent);
+    let mut worker_failed = false;
+    if let Some((w, ws)) = &worker_outcome {
+        let ms = |q: f64| w.latency_us.value_at_quantile(q) as f64 / 1e3;
+        println!(
+            "  worker           {} observations, {} inferences, {} invalid chunks, {} errors; chunk latency p50 {:.0} ms, p99 {:.0} ms, max {:.0} ms",
+            ws.observations.load(Ordering::Relaxed),
+            ws.inferences.load(Ordering::Relaxed),
+            ws.chunks_invalid.load(Ordering::Relaxed),
+            ws.errors.load(Ordering::Relaxed),
+            ms(0.5),
+            ms(0.99),
+            w.latency_us.max() as f64 / 1e3
+        );
+        if let Some(e) = &w.error {
+            println!("  worker stopped   {e}");
+            worker_failed = true;
+        }
+    }
     let rt = &outcome.backend.round_trip;
     println!(
         "  round trip       command → echo p50 {:.2} ms, p99 {:.2} ms ({} samples)",
@@ -240,11 +439,19 @@ pub fn run(args: RunArgs) -> ExitCode {
             println!("  controller log   {line}");
         }
     }
-    if sum.faults.is_empty() && outcome.error.is_none() {
+    if sum.faults.is_empty() && outcome.error.is_none() && !worker_failed {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(1)
     }
+}
+
+/// A material index as its name.
+fn material_name(i: u64) -> &'static str {
+    ml_worker::synth::MATERIALS
+        .get(i as usize)
+        .copied()
+        .unwrap_or("(none yet)")
 }
 
 /// Start-up checks on the dashboard: reachable, in remote control, running, no safety stop.
@@ -278,7 +485,7 @@ fn print_summary(
     timing: &rt_thread::TimingStats,
     setup: &rt_thread::RtSetup,
     sum: &LogSummary,
-    stats: &SourceStats,
+    sent: u64,
 ) {
     let c = servo.counters();
     let us = |h: &hdrhistogram::Histogram<u64>, q: f64| h.value_at_quantile(q) as f64 / 1000.0;
@@ -311,11 +518,7 @@ fn print_summary(
     );
     println!(
         "  chunks           sent {}, accepted {}, rejected {}, superseded {}, starvations {}",
-        stats.sent.load(Ordering::Relaxed),
-        c.chunks_accepted,
-        c.chunks_rejected,
-        c.chunks_superseded,
-        c.starvations
+        sent, c.chunks_accepted, c.chunks_rejected, c.chunks_superseded, c.starvations
     );
     println!(
         "  peak command     |q̇| {:.3} rad/s, |q̈| {:.3} rad/s², |jerk| {:.1} rad/s³",

@@ -7,14 +7,39 @@ fn dlo_servo() -> Command {
     Command::new(env!("CARGO_BIN_EXE_dlo-servo"))
 }
 
+/// The sim profile with the reduced synthetic model (the paper-size one needs a release build to
+/// keep up on 2 cores; `cargo test` builds with opt-level 2 and runs tests beside it).
+fn tiny_sim_config(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("dlo-servo-cli-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("sim-tiny.toml");
+    std::fs::write(
+        &path,
+        dlo_config::SIM_PROFILE.replacen(
+            "synthetic_size = \"paper\"",
+            "synthetic_size = \"tiny\"",
+            1,
+        ),
+    )
+    .unwrap();
+    path
+}
+
 #[test]
 fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
+    let cfg = tiny_sim_config("default");
     let out = dlo_servo()
-        .args(["run", "--duration", "2"])
+        .args(["run", "--duration", "4", "--config"])
+        .arg(&cfg)
         .env("RUST_LOG", "warn")
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("RANDOM-INITIALISED") && stderr.contains("MEANINGLESS"),
+        "the synthetic model is announced loudly: {stderr}"
+    );
     assert!(
         out.status.success(),
         "exit {:?}\n{stdout}\n{}",
@@ -32,7 +57,49 @@ fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
         .and_then(|s| s.split(',').next())
         .and_then(|s| s.trim().parse().ok())
         .expect("summary has an accepted count");
-    assert!(accepted >= 10, "{stdout}");
+    // A 0.75 s chunk, replanned below 0.3 s of queued motion: about two a second, no gaps.
+    assert!(accepted >= 6, "{stdout}");
+    assert!(stdout.contains("rejected 0,"), "{stdout}");
+    assert!(
+        stdout.contains("starvations 0"),
+        "the queue never ran dry, and the final stop is not starvation: {stdout}"
+    );
+    let worker = stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("worker "))
+        .expect("worker line");
+    assert!(worker.contains(" 0 invalid chunks, 0 errors"), "{worker}");
+}
+
+#[test]
+fn a_missing_checkpoint_or_bad_worker_option_is_refused_before_motion() {
+    let out = dlo_servo()
+        .args([
+            "run",
+            "--duration",
+            "1",
+            "--checkpoint",
+            "/nonexistent/policy_last.ckpt",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("/nonexistent") && stderr.contains("Nothing moved"),
+        "{stderr}"
+    );
+    assert!(out.stdout.is_empty(), "nothing ran");
+    let out = dlo_servo()
+        .args(["run", "--duration", "1", "--material", "rubber"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("rubber") && stderr.contains("cotton"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -75,7 +142,7 @@ fn unreachable_robot_is_refused_before_any_motion() {
     let root = env!("CARGO_MANIFEST_DIR");
     // Nothing listens on 127.0.0.9 (a loopback address no test binds).
     let out = dlo_servo()
-        .args(["run", "--robot-ip", "127.0.0.9", "--config"])
+        .args(["run", "--scripted", "--robot-ip", "127.0.0.9", "--config"])
         .arg(format!("{root}/config/ur5e.toml"))
         .output()
         .unwrap();
@@ -122,7 +189,7 @@ fn robot_in_protective_stop_is_refused_before_any_motion() {
     )
     .unwrap();
     let out = dlo_servo()
-        .args(["run", "--robot-ip", "127.0.0.1", "--config"])
+        .args(["run", "--scripted", "--robot-ip", "127.0.0.1", "--config"])
         .arg(&cfg)
         .output()
         .unwrap();

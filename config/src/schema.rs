@@ -14,6 +14,106 @@ pub struct Config {
     pub servo: ServoConfig,
     /// Real-time thread set-up.
     pub rt: RtConfig,
+    /// The ML worker: checkpoint, task, when to plan, where it runs.
+    #[serde(default)]
+    pub worker: WorkerConfig,
+}
+
+/// Which task the policy performs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Task {
+    /// Crank groove.
+    C,
+    /// Vertical S.
+    SV,
+    /// Horizontal S.
+    SH,
+}
+
+impl Task {
+    /// Index in the task one-hot (C, SV, SH).
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// A material the estimator tells apart.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Material {
+    /// Silicone tube.
+    Silicone,
+    /// Thick acrylic cord.
+    ThickAcrylic,
+    /// Thin acrylic cord.
+    ThinAcrylic,
+    /// Cotton rope.
+    Cotton,
+}
+
+impl Material {
+    /// Index in the estimator's output (silicone, thick acrylic, thin acrylic, cotton).
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// Size of the seeded random-initialised model used when no checkpoint is configured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SyntheticSize {
+    /// The paper's configuration (its real cost).
+    Paper,
+    /// Reduced widths (tests, slow machines).
+    Tiny,
+}
+
+/// `[worker]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorkerConfig {
+    /// Policy checkpoint: a RoboManipBaselines `policy_*.ckpt` (with `model_meta_info.pkl`
+    /// beside it) or a LeRobot directory (`config.json` + `model.safetensors`). Empty: a seeded
+    /// random-initialised model (motions meaningless, said loudly).
+    pub checkpoint: String,
+    /// Estimator directory (`estimator.safetensors` + `estimator_meta.json`). Empty: a seeded
+    /// random-initialised estimator of the synthetic model's size.
+    pub estimator: String,
+    /// Size of the synthetic model when `checkpoint` is empty.
+    pub synthetic_size: SyntheticSize,
+    /// Task.
+    pub task: Task,
+    /// Oracle mode: condition on this material instead of the estimate.
+    pub material: Option<Material>,
+    /// Start a new chunk when the servo's queued horizon falls below this, s (raised
+    /// automatically to cover the measured inference latency).
+    pub replan_horizon_s: f64,
+    /// Inpaint the committed prefix while denoising (real-time chunking).
+    pub inpaint: bool,
+    /// Seed of the sampling noise and of the synthetic model.
+    pub seed: u64,
+    /// CPUs for the worker and candle's threads; must not include `rt.cpu`. Empty: every CPU
+    /// but the servo's.
+    pub cpus: Vec<usize>,
+    /// candle threads; 0: one per worker CPU.
+    pub threads: usize,
+}
+
+impl Default for WorkerConfig {
+    fn default() -> Self {
+        Self {
+            checkpoint: String::new(),
+            estimator: String::new(),
+            synthetic_size: SyntheticSize::Paper,
+            task: Task::C,
+            material: None,
+            replan_horizon_s: 0.3,
+            inpaint: true,
+            seed: 0,
+            cpus: vec![],
+            threads: 0,
+        }
+    }
 }
 
 /// Which robot backend to drive.

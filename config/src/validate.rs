@@ -323,6 +323,34 @@ pub(crate) fn check(config: &Config) -> Vec<Violation> {
         "dlo-servo maximum (keeps the gripper port 63352 + offset valid)",
     );
 
+    let wk = &config.worker;
+    c.range(
+        "worker.replan_horizon_s".into(),
+        wk.replan_horizon_s,
+        "s",
+        (0.0, false),
+        2.0,
+        dlo,
+    );
+    if let Some(cpu) = config.rt.cpu
+        && wk.cpus.contains(&cpu)
+    {
+        c.push(
+            "worker.cpus".into(),
+            cpu as f64,
+            "",
+            format!("includes rt.cpu = {cpu}: the servo's core is its own; list the other CPUs"),
+        );
+    }
+    c.range(
+        "worker.threads".into(),
+        wk.threads as f64,
+        "",
+        (0.0, true),
+        256.0,
+        dlo,
+    );
+
     let rt = &config.rt;
     c.range(
         "rt.fifo_priority".into(),

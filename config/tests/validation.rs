@@ -215,6 +215,7 @@ fn unknown_keys_are_refused_in_every_table() {
             "margin",
         ),
         ("[rt]\n", "[rt]\npriority = 3\n", "priority"),
+        ("[worker]\n", "[worker]\nckpt = \"x\"\n", "ckpt"),
     ] {
         let e = parse_error_of(&SIM_PROFILE.replacen(anchor, extra, 1));
         assert!(e.contains("unknown field") && e.contains(key), "{key}: {e}");
@@ -243,4 +244,35 @@ fn missing_file_names_the_path_and_the_fix() {
         e.contains("/nonexistent/run.toml") && e.contains("--config"),
         "{e}"
     );
+}
+
+#[test]
+fn worker_settings_are_checked_and_default_when_the_table_is_absent() {
+    let v = violations_of(&with("cpus = []", "cpus = [0, 1]"));
+    assert!(
+        v.iter()
+            .any(|m| m.starts_with("worker.cpus") && m.contains("rt.cpu = 1")),
+        "{v:?}"
+    );
+    let v = violations_of(&with("replan_horizon_s = 0.3", "replan_horizon_s = 0.0"));
+    assert!(
+        v.iter().any(|m| m.starts_with("worker.replan_horizon_s")),
+        "{v:?}"
+    );
+    let e = parse_error_of(&with("task = \"C\"", "task = \"Z\""));
+    assert!(e.contains("task") || e.contains("Z"), "{e}");
+    let e = parse_error_of(&with("# material = \"cotton\"", "material = \"rubber\""));
+    assert!(e.contains("rubber"), "{e}");
+    let c = Config::from_toml_str(
+        &with("# material = \"cotton\"", "material = \"thin_acrylic\""),
+        "t.toml",
+    )
+    .unwrap();
+    assert_eq!(c.worker.material, Some(dlo_config::Material::ThinAcrylic));
+    assert_eq!(dlo_config::Material::ThinAcrylic.index(), 2);
+    assert_eq!(dlo_config::Task::SH.index(), 2);
+    // Configurations written before the worker existed still load, with the defaults.
+    let i = SIM_PROFILE.find("[worker]").unwrap();
+    let c = Config::from_toml_str(&SIM_PROFILE[..i], "old.toml").unwrap();
+    assert_eq!(c.worker, dlo_config::WorkerConfig::default());
 }

@@ -13,6 +13,7 @@ use crate::error::{ModelError, Result};
 use crate::image::RgbImage;
 use crate::nn::estimator::{Estimate, EstimatorNet};
 use crate::normalize::ImageNorm;
+use crate::weights::TensorStore;
 
 /// `estimator_meta.json`, written beside `estimator.safetensors` by the estimator's trainer
 /// (format `dlo-servo-estimator-1`, see `tools/policy_reference.py, `MaterialEstimator``).
@@ -55,8 +56,14 @@ impl MaterialEstimator {
                 path: meta_path.clone(),
                 what: format!("not a valid estimator metadata file: {e}"),
             })?;
+        let store = load_safetensors(&dir.join("estimator.safetensors"))?;
+        Self::from_parts(meta, &store, &meta_path.display().to_string())
+    }
+
+    /// The estimator from its metadata and weights; `source` names the metadata in errors.
+    pub fn from_parts(meta: EstimatorMeta, store: &TensorStore, source: &str) -> Result<Self> {
         let bad = |what: String| ModelError::Metadata {
-            source_name: meta_path.display().to_string(),
+            source_name: source.to_string(),
             what,
         };
         if meta.format != "dlo-servo-estimator-1" {
@@ -79,7 +86,6 @@ impl MaterialEstimator {
             "minus_one_one" => ImageNorm::MinusOneToOne,
             other => return Err(bad(format!("image_norm {other:?} is not supported"))),
         };
-        let store = load_safetensors(&dir.join("estimator.safetensors"))?;
         let net = EstimatorNet::load(&store.pp(""))?;
         if net.cameras() != meta.cameras.len() {
             return Err(bad(format!(

@@ -13,6 +13,9 @@ pub mod nn;
 pub mod normalize;
 pub mod policy;
 pub mod schedulers;
+pub mod sim_camera;
+pub mod synth;
 pub mod weights;
+pub mod worker;
 
 pub use error::{ModelError, Result};

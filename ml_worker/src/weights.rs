@@ -12,6 +12,9 @@ use crate::error::{ModelError, Result};
 pub struct TensorStore {
     name: String,
     tensors: HashMap<String, Tensor>,
+    /// When set, a missing tensor asked for with a shape is made up (see
+    /// [`TensorStore::synthetic`]) from this seed and its key.
+    synth_seed: Option<u64>,
 }
 
 impl TensorStore {
@@ -30,7 +33,45 @@ impl TensorStore {
         Ok(Self {
             name: name.into(),
             tensors: converted,
+            synth_seed: None,
         })
+    }
+
+    /// A store that makes up every tensor it is asked for and does not hold, the way PyTorch
+    /// initialises a fresh module: weights of two or more dimensions uniform in ±1/√fan_in
+    /// (`kaiming_uniform(a=√5)`, fan_in = `shape[1]·Πshape[2..]` as torch computes it), 1-D
+    /// `…weight` and `running_var` ones, other 1-D tensors (biases, `running_mean`) zeros. Each
+    /// tensor depends only on `seed` and its key, so a model is the same whatever order its
+    /// loader asks in. Tensors whose shape a loader reads instead of states (widths, buffers) must
+    /// be [`TensorStore::insert`]ed first. The result is a seeded random model: its outputs are
+    /// meaningless, its cost is the real one.
+    pub fn synthetic(name: impl Into<String>, seed: u64) -> Self {
+        Self {
+            name: name.into(),
+            tensors: HashMap::new(),
+            synth_seed: Some(seed),
+        }
+    }
+
+    /// A tensor of `shape` initialised as [`TensorStore::synthetic`] describes.
+    pub fn init_like_torch(key: &str, shape: &[usize], seed: u64) -> Result<Tensor> {
+        use rand::{Rng, SeedableRng};
+        let n: usize = shape.iter().product();
+        let values: Vec<f32> = if shape.len() >= 2 {
+            let fan_in = (shape[1] * shape[2..].iter().product::<usize>()).max(1);
+            let bound = 1.0 / (fan_in as f32).sqrt();
+            // FNV-1a of the key, mixed with the seed: one independent stream per tensor.
+            let h = key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+                (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+            });
+            let mut rng = rand::rngs::StdRng::seed_from_u64(h ^ seed.rotate_left(17));
+            (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+        } else if key.ends_with("weight") || key.ends_with("running_var") {
+            vec![1.0; n]
+        } else {
+            vec![0.0; n]
+        };
+        Ok(Tensor::from_vec(values, shape, &Device::Cpu)?)
     }
 
     /// The checkpoint's name, as used in errors.
@@ -57,6 +98,9 @@ impl TensorStore {
 
     /// The tensor `key`, which must have `shape` and only finite values.
     pub fn get(&self, key: &str, shape: &[usize]) -> Result<Tensor> {
+        if let (None, Some(seed)) = (self.tensors.get(key), self.synth_seed) {
+            return Self::init_like_torch(key, shape, seed);
+        }
         let t = self
             .tensors
             .get(key)

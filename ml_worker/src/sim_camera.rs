@@ -1,0 +1,261 @@
+//! A camera source that renders the simulated scene from the robot state: the table, the groove
+//! board with its groove, the arm's links from UR5e forward kinematics and the gripper's fingers,
+//! seen by a fixed `front` camera and a wrist-mounted `hand` camera, at 160×120. Simple flat
+//! shading, but every pixel follows the simulated state, so the encoders see the arm move.
+
+use nalgebra::{Isometry3, Point3, Vector3};
+use rt_core::kinematics::Ur5eKinematics;
+use rt_core::telemetry::ServoStatus;
+
+use crate::image::RgbImage;
+use crate::worker::{CameraError, CameraSource};
+
+/// A pinhole camera.
+#[derive(Debug, Clone, Copy)]
+struct Pinhole {
+    /// World → camera (camera looks along +z, x right, y down).
+    world_to_cam: Isometry3<f64>,
+    /// Focal length, pixels.
+    f: f64,
+}
+
+impl Pinhole {
+    fn look_at(eye: Point3<f64>, target: Point3<f64>, up: Vector3<f64>, f: f64) -> Self {
+        // nalgebra's look_at_rh looks along −z with y up; flip to the vision convention.
+        let view = Isometry3::look_at_rh(&eye, &target, &up);
+        let flip = Isometry3::rotation(Vector3::x() * std::f64::consts::PI);
+        Self {
+            world_to_cam: flip * view,
+            f,
+        }
+    }
+
+    /// Pixel coordinates and depth of `p`, or None behind the camera.
+    fn project(&self, p: &Point3<f64>, w: usize, h: usize) -> Option<(f64, f64, f64)> {
+        let c = self.world_to_cam * p;
+        (c.z > 0.02).then(|| {
+            (
+                w as f64 / 2.0 + self.f * c.x / c.z,
+                h as f64 / 2.0 + self.f * c.y / c.z,
+                c.z,
+            )
+        })
+    }
+}
+
+/// An RGB canvas with a depth buffer.
+struct Canvas {
+    w: usize,
+    h: usize,
+    rgb: Vec<u8>,
+    depth: Vec<f64>,
+}
+
+impl Canvas {
+    fn new(w: usize, h: usize, sky: [u8; 3]) -> Self {
+        Self {
+            w,
+            h,
+            rgb: sky.repeat(w * h),
+            depth: vec![f64::INFINITY; w * h],
+        }
+    }
+
+    fn plot(&mut self, x: isize, y: isize, z: f64, c: [u8; 3]) {
+        if x < 0 || y < 0 || x as usize >= self.w || y as usize >= self.h {
+            return;
+        }
+        let i = y as usize * self.w + x as usize;
+        if z < self.depth[i] {
+            self.depth[i] = z;
+            self.rgb[3 * i..3 * i + 3].copy_from_slice(&c);
+        }
+    }
+
+    /// Fills the convex polygon `pts` (projected) at their mean depth.
+    fn fill(&mut self, cam: &Pinhole, pts: &[Point3<f64>], c: [u8; 3]) {
+        let proj: Option<Vec<_>> = pts.iter().map(|p| cam.project(p, self.w, self.h)).collect();
+        let Some(proj) = proj else { return };
+        let z = proj.iter().map(|p| p.2).sum::<f64>() / proj.len() as f64;
+        let (y0, y1) = proj
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+                (a.min(p.1), b.max(p.1))
+            });
+        for y in (y0.max(0.0) as usize)..=(y1.min(self.h as f64 - 1.0).max(0.0) as usize) {
+            let yc = y as f64 + 0.5;
+            let (mut xl, mut xr) = (f64::INFINITY, f64::NEG_INFINITY);
+            for k in 0..proj.len() {
+                let (a, b) = (proj[k], proj[(k + 1) % proj.len()]);
+                if (a.1 <= yc) != (b.1 <= yc) {
+                    let x = a.0 + (yc - a.1) / (b.1 - a.1) * (b.0 - a.0);
+                    xl = xl.min(x);
+                    xr = xr.max(x);
+                }
+            }
+            if xl <= xr {
+                for x in (xl.max(0.0) as isize)..=(xr.min(self.w as f64 - 1.0) as isize) {
+                    self.plot(x, y as isize, z, c);
+                }
+            }
+        }
+    }
+
+    /// Draws a segment `radius` pixels thick (at 1 m; thinner with distance).
+    fn line(&mut self, cam: &Pinhole, a: &Point3<f64>, b: &Point3<f64>, radius_m: f64, c: [u8; 3]) {
+        let (Some(pa), Some(pb)) = (
+            cam.project(a, self.w, self.h),
+            cam.project(b, self.w, self.h),
+        ) else {
+            return;
+        };
+        let len = ((pb.0 - pa.0).powi(2) + (pb.1 - pa.1).powi(2)).sqrt();
+        let steps = (len.ceil() as usize).clamp(1, 4 * (self.w + self.h));
+        for s in 0..=steps {
+            let u = s as f64 / steps as f64;
+            let (x, y, z) = (
+                pa.0 + u * (pb.0 - pa.0),
+                pa.1 + u * (pb.1 - pa.1),
+                pa.2 + u * (pb.2 - pa.2),
+            );
+            let r = (cam.f * radius_m / z).clamp(0.5, 12.0);
+            let ri = r.ceil() as isize;
+            for dy in -ri..=ri {
+                for dx in -ri..=ri {
+                    if ((dx * dx + dy * dy) as f64) <= r * r {
+                        self.plot(x as isize + dx, y as isize + dy, z, c);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The simulated cameras.
+#[derive(Debug, Clone)]
+pub struct SimSceneCamera {
+    names: Vec<String>,
+    kin: Ur5eKinematics,
+    width: usize,
+    height: usize,
+    front: Pinhole,
+    frames: u64,
+}
+
+/// Board corners on the table, m (base frame).
+const BOARD: [[f64; 2]; 4] = [[0.30, -0.25], [0.65, -0.25], [0.65, 0.25], [0.30, 0.25]];
+/// The crank groove's centre line on the board, m.
+const GROOVE: [[f64; 2]; 6] = [
+    [0.35, -0.20],
+    [0.35, -0.05],
+    [0.55, -0.05],
+    [0.55, 0.08],
+    [0.40, 0.08],
+    [0.40, 0.20],
+];
+
+impl SimSceneCamera {
+    /// `front` and `hand` at 160×120, the TCP `tool_offset` from the flange (m).
+    pub fn new(tool_offset: [f64; 3]) -> Self {
+        Self {
+            names: vec!["front".into(), "hand".into()],
+            kin: Ur5eKinematics::new(tool_offset),
+            width: 160,
+            height: 120,
+            front: Pinhole::look_at(
+                Point3::new(1.6, 0.0, 0.9),
+                Point3::new(0.2, 0.0, 0.3),
+                Vector3::z(),
+                140.0,
+            ),
+            frames: 0,
+        }
+    }
+
+    /// Frames rendered so far.
+    pub fn frames(&self) -> u64 {
+        self.frames
+    }
+
+    /// Renders the scene at joint positions `q` and gripper opening `gripper` (0 open) through
+    /// camera `which` (0 front, 1 hand).
+    pub fn render(&self, which: usize, q: &[f64; 6], gripper: f64) -> RgbImage {
+        let links = self.kin.link_frames(q);
+        let flange = links[5];
+        let cam = if which == 0 {
+            self.front
+        } else {
+            // On the wrist, 7 cm off the tool axis beside the finger plane, looking along the
+            // tool at the work 0.5 m ahead (the fingers stay at the image's edge).
+            let eye = flange * Point3::new(0.0, 0.07, 0.0);
+            let target = flange * Point3::new(0.0, 0.0, 0.5);
+            Pinhole::look_at(eye, target, flange * Vector3::x(), 110.0)
+        };
+        let mut c = Canvas::new(self.width, self.height, [178, 190, 205]);
+        let on_table = |x: f64, y: f64, z: f64| Point3::new(x, y, z);
+        c.fill(
+            &cam,
+            &[
+                on_table(-0.6, -1.0, 0.0),
+                on_table(1.2, -1.0, 0.0),
+                on_table(1.2, 1.0, 0.0),
+                on_table(-0.6, 1.0, 0.0),
+            ],
+            [120, 96, 72],
+        );
+        let board: Vec<Point3<f64>> = BOARD.iter().map(|p| on_table(p[0], p[1], 0.002)).collect();
+        c.fill(&cam, &board, [225, 220, 205]);
+        for k in 0..GROOVE.len() - 1 {
+            let (a, b) = (GROOVE[k], GROOVE[k + 1]);
+            c.line(
+                &cam,
+                &on_table(a[0], a[1], 0.004),
+                &on_table(b[0], b[1], 0.004),
+                0.006,
+                [40, 40, 40],
+            );
+        }
+        // The arm: base column, then each link between successive frame origins.
+        let mut prev = Point3::new(0.0, 0.0, 0.0);
+        for (i, f) in links.iter().enumerate() {
+            let p = f * Point3::origin();
+            let shade = [70 + 20 * i as u8, 110, 160];
+            c.line(&cam, &prev, &p, 0.045, shade);
+            prev = p;
+        }
+        // Gripper: palm and two fingers whose gap follows the command (85 mm stroke).
+        let gap = 0.0425 * (1.0 - gripper.clamp(0.0, 1.0));
+        let palm = flange * Point3::new(0.0, 0.0, 0.08);
+        for side in [-1.0, 1.0] {
+            let base = flange * Point3::new(side * (gap + 0.01), 0.0, 0.08);
+            let tip = flange * Point3::new(side * (gap + 0.005), 0.0, self.kin.tool_offset.z);
+            c.line(&cam, &palm, &base, 0.012, [30, 30, 30]);
+            c.line(&cam, &base, &tip, 0.008, [30, 30, 30]);
+        }
+        c.line(&cam, &prev, &palm, 0.03, [50, 50, 55]);
+        RgbImage {
+            width: self.width,
+            height: self.height,
+            data: c.rgb,
+        }
+    }
+}
+
+impl CameraSource for SimSceneCamera {
+    fn cameras(&self) -> &[String] {
+        &self.names
+    }
+
+    fn capture(&mut self, status: &ServoStatus) -> Result<Vec<RgbImage>, CameraError> {
+        if let Some(j) = status.measured_q.iter().position(|v| !v.is_finite()) {
+            return Err(CameraError {
+                camera: "front".into(),
+                what: format!("joint {j} of the robot state is not finite; nothing to render"),
+            });
+        }
+        self.frames += 1;
+        Ok((0..self.names.len())
+            .map(|i| self.render(i, &status.measured_q, status.gripper))
+            .collect())
+    }
+}

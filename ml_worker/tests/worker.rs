@@ -1,0 +1,395 @@
+//! The worker loop on a reduced seeded model: when it starts chunks, how it stamps, inpaints and
+//! validates them, the estimator and oracle modes, the simulated cameras, and the synthetic
+//! model's construction.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use ml_worker::image::RgbImage;
+use ml_worker::sim_camera::SimSceneCamera;
+use ml_worker::synth::SyntheticModel;
+use ml_worker::weights::TensorStore;
+use ml_worker::worker::{self, CameraError, CameraSource, Worker, WorkerSettings, WorkerThread};
+use ringbuf::traits::Consumer;
+use rt_core::chunk::{ChunkRules, validate};
+use rt_core::limiter::Limits;
+use rt_core::rings::{RingSizes, Rings};
+use rt_core::telemetry::{PREFIX_LEN, ServoState, ServoStatus};
+
+const POSE: [f64; 6] = [0.0, -1.4, 1.6, -1.8, -1.57, 0.0];
+
+fn config() -> dlo_config::Config {
+    dlo_config::Config::builtin(dlo_config::Profile::Sim)
+}
+
+fn settings(forced: Option<usize>) -> WorkerSettings {
+    let c = config();
+    WorkerSettings {
+        task: 0,
+        forced_material: forced,
+        replan_horizon_s: 0.3,
+        inpaint: true,
+        seed: 7,
+        rules: ChunkRules::from_config(&c.servo),
+        limits: Limits::from_config(&c.servo),
+    }
+}
+
+fn status(t: f64, state: ServoState) -> ServoStatus {
+    ServoStatus {
+        t,
+        state,
+        measured_q: POSE,
+        cmd_q: POSE,
+        gripper: 0.5,
+        commit_until: t + 0.02,
+        ..ServoStatus::default()
+    }
+}
+
+fn pose7() -> [f64; 7] {
+    let mut p = [0.0; 7];
+    p[..6].copy_from_slice(&POSE);
+    p[6] = 0.5;
+    p
+}
+
+fn tiny_worker(forced: Option<usize>) -> Worker<SimSceneCamera> {
+    let m = SyntheticModel::tiny(3);
+    let policy = m.policy(&pose7()).expect("tiny policy");
+    let est = m.estimator().expect("tiny estimator");
+    Worker::new(
+        policy,
+        Some(est),
+        SimSceneCamera::new([0.0, 0.0, 0.15]),
+        settings(forced),
+    )
+    .expect("worker")
+}
+
+#[test]
+fn a_holding_servo_gets_a_chunk_stamped_with_the_observation_that_passes_validation() {
+    let mut w = tiny_worker(None);
+    let s = status(10.0, ServoState::Holding);
+    assert!(w.chunk_due(&s), "a holding servo needs a chunk");
+    let p = w.plan(&s).expect("plan");
+    let c = p.chunk;
+    assert_eq!(c.seq, 1);
+    assert_eq!(c.t_obs, 10.0);
+    assert_eq!(c.dt, w.policy().spec().action_dt);
+    // horizon 16 − (n_obs − 1) rows, from the current step on.
+    assert_eq!(c.len, 15);
+    assert_eq!(p.inpainted, 0, "nothing is committed while holding");
+    for a in c.actions() {
+        for j in 0..6 {
+            assert!(
+                (a[j] - POSE[j]).abs() <= 0.02 + 1e-9,
+                "synthetic actions stay in their box: {a:?}"
+            );
+        }
+        assert!((0.0..=1.0).contains(&a[6]));
+    }
+    let sum: f32 = c.condition.material.iter().sum();
+    assert!(
+        (sum - 1.0).abs() < 1e-5,
+        "probabilities: {:?}",
+        c.condition.material
+    );
+    assert_eq!(c.condition.task, [1.0, 0.0, 0.0]);
+    assert!(c.latency.total_s > 0.0 && c.latency.denoise_s > 0.0);
+    assert!(c.latency.total_s >= c.latency.denoise_s);
+    let set = settings(None);
+    validate(&c, &set.rules, &set.limits, 10.0, &POSE).expect("a valid chunk");
+    assert!(w.latency_s() > 0.0);
+}
+
+#[test]
+fn a_new_chunk_starts_only_when_the_queued_horizon_is_low_and_the_last_is_acknowledged() {
+    let mut w = tiny_worker(Some(2));
+    let mut s = status(5.0, ServoState::Tracking);
+    s.queue_horizon_s = 0.6;
+    assert!(!w.chunk_due(&s), "plenty queued");
+    s.queue_horizon_s = 0.1;
+    assert!(w.chunk_due(&s), "below the threshold");
+    for state in [ServoState::Disarmed, ServoState::Faulted] {
+        assert!(!w.chunk_due(&status(5.0, state)), "{state:?}: no chunks");
+    }
+    // After a push the worker waits for the servo to take it (or 0.1 s of robot time).
+    let rings = Rings::new(RingSizes::with_chunks(4));
+    let mut wr = rings.worker;
+    let hold = status(6.0, ServoState::Holding);
+    let planned = w.plan(&hold).unwrap();
+    assert!(w.push(planned, &hold, &mut wr));
+    assert!(
+        !w.chunk_due(&status(6.01, ServoState::Holding)),
+        "not yet acknowledged"
+    );
+    let mut acked = status(6.02, ServoState::Holding);
+    acked.last_seq = 1;
+    assert!(w.chunk_due(&acked), "acknowledged");
+    let planned = w.plan(&acked).unwrap();
+    assert!(w.push(planned, &acked, &mut wr));
+    assert!(
+        w.chunk_due(&status(6.2, ServoState::Holding)),
+        "never acknowledged: retried after 0.1 s"
+    );
+    // The latency estimate raises the threshold above the configured one when inference is slow.
+    assert!(w.replan_threshold() >= 0.3);
+}
+
+#[test]
+fn the_committed_prefix_is_inpainted_at_the_new_chunks_due_times() {
+    let mut w = tiny_worker(Some(0));
+    let dt = w.policy().spec().action_dt;
+    // Warm the latency estimate so that several rows fall inside the held span.
+    let _ = w.plan(&status(1.0, ServoState::Holding)).unwrap();
+    let mut s = status(2.0, ServoState::Tracking);
+    s.queue_horizon_s = 0.2;
+    s.commit_until = 2.0 + 0.2;
+    s.prefix_t0 = 2.002;
+    s.prefix_dt = dt;
+    s.prefix_len = PREFIX_LEN;
+    let prefix_at = |t: f64| -> [f64; 7] {
+        let mut r = [0.0; 7];
+        for j in 0..6 {
+            r[j] = POSE[j] + 0.01 * (t - 2.0) * (j as f64 + 1.0) / 3.0;
+        }
+        r[6] = 0.5;
+        r
+    };
+    for k in 0..PREFIX_LEN {
+        s.prefix[k] = prefix_at(s.prefix_t0 + k as f64 * dt);
+    }
+    let p = w.plan(&s).unwrap();
+    assert!(p.inpainted >= 4, "rows held: {}", p.inpainted);
+    for i in 0..p.inpainted {
+        let want = prefix_at(s.t + (i as f64 + 1.0) * dt);
+        let got = p.chunk.actions()[i];
+        for j in 0..7 {
+            // The held rows pass through the f32 normalisation: exact to f32 rounding.
+            assert!(
+                (got[j] - want[j]).abs() < 1e-6,
+                "row {i} joint {j}: {} vs {}",
+                got[j],
+                want[j]
+            );
+        }
+    }
+    // Rows past the held span are the model's own.
+    let free = p.chunk.actions()[p.inpainted];
+    let want = prefix_at(s.t + (p.inpainted as f64 + 1.0) * dt);
+    assert!((0..6).any(|j| (free[j] - want[j]).abs() > 1e-6));
+}
+
+#[test]
+fn oracle_mode_conditions_on_the_forced_one_hot_and_the_estimator_still_runs() {
+    let mut w = tiny_worker(Some(3));
+    let s = status(1.0, ServoState::Holding);
+    w.observe(&s).unwrap();
+    assert_eq!(w.material(), [0.0, 0.0, 0.0, 1.0]);
+    assert!(
+        !w.pooled().is_empty(),
+        "the estimator runs for the analyses"
+    );
+    let c = w.plan(&status(1.05, ServoState::Holding)).unwrap().chunk;
+    assert_eq!(c.condition.material, [0.0, 0.0, 0.0, 1.0]);
+}
+
+#[test]
+fn the_estimate_moves_with_the_observations_and_is_seeded() {
+    let run = || {
+        let mut w = tiny_worker(None);
+        let mut out = vec![];
+        for k in 0..6 {
+            let mut s = status(1.0 + 0.05 * k as f64, ServoState::Holding);
+            s.measured_q[0] += 0.3 * k as f64;
+            s.gripper = 0.1 * k as f64;
+            assert!(w.observation_due(&s));
+            w.observe(&s).unwrap();
+            assert!(!w.observation_due(&s), "one observation per step");
+            out.push(w.material());
+        }
+        out
+    };
+    let a = run();
+    assert_eq!(a, run(), "same seed, same estimates");
+    assert!(
+        a.windows(2).any(|p| p[0] != p[1]),
+        "estimates follow the input: {a:?}"
+    );
+}
+
+#[test]
+fn missing_cameras_and_bad_settings_are_refused_by_name() {
+    struct OneCam(Vec<String>);
+    impl CameraSource for OneCam {
+        fn cameras(&self) -> &[String] {
+            &self.0
+        }
+        fn capture(&mut self, _: &ServoStatus) -> Result<Vec<RgbImage>, CameraError> {
+            Err(CameraError {
+                camera: "front".into(),
+                what: "device unplugged".into(),
+            })
+        }
+    }
+    let m = SyntheticModel::tiny(1);
+    let err = Worker::new(
+        m.policy(&pose7()).unwrap(),
+        None,
+        OneCam(vec!["front".into()]),
+        settings(Some(0)),
+    )
+    .err()
+    .expect("hand camera missing");
+    assert!(err.to_string().contains("hand"), "{err}");
+    let err = Worker::new(
+        m.policy(&pose7()).unwrap(),
+        None,
+        SimSceneCamera::new([0.0; 3]),
+        settings(None),
+    )
+    .err()
+    .expect("neither estimator nor material");
+    assert!(err.to_string().contains("estimator"), "{err}");
+    let mut bad = settings(Some(9));
+    bad.task = 0;
+    assert!(
+        Worker::new(
+            m.policy(&pose7()).unwrap(),
+            None,
+            SimSceneCamera::new([0.0; 3]),
+            bad
+        )
+        .is_err()
+    );
+    let mut w = Worker::new(
+        m.policy(&pose7()).unwrap(),
+        None,
+        OneCam(vec!["front".into(), "hand".into()]),
+        settings(Some(0)),
+    )
+    .unwrap();
+    let e = w.observe(&status(1.0, ServoState::Holding)).unwrap_err();
+    assert!(e.to_string().contains("device unplugged"), "{e}");
+    let mut nan = status(1.0, ServoState::Holding);
+    nan.measured_q[2] = f64::NAN;
+    let mut w = tiny_worker(Some(0));
+    assert!(
+        w.observe(&nan).is_err(),
+        "a non-finite state is not rendered"
+    );
+}
+
+#[test]
+fn the_simulated_cameras_follow_the_arm() {
+    let cam = SimSceneCamera::new([0.0, 0.0, 0.15]);
+    let a = cam.render(0, &POSE, 0.0);
+    assert_eq!((a.width, a.height, a.data.len()), (160, 120, 160 * 120 * 3));
+    let mut moved = POSE;
+    moved[0] += 0.5;
+    let b = cam.render(0, &moved, 0.0);
+    let changed = a
+        .data
+        .chunks(3)
+        .zip(b.data.chunks(3))
+        .filter(|(x, y)| x != y)
+        .count();
+    assert!(changed > 200, "front view: {changed} pixels changed");
+    let h1 = cam.render(1, &POSE, 0.0);
+    let h2 = cam.render(1, &moved, 0.0);
+    assert_ne!(h1.data, h2.data, "the wrist camera moves with the arm");
+    assert_ne!(h1.data, a.data);
+    let closed = cam.render(1, &POSE, 1.0);
+    assert_ne!(closed.data, h1.data, "the fingers follow the gripper");
+    // More than two colours: table, board, groove, arm all visible from the front.
+    let mut colours: Vec<&[u8]> = a.data.chunks(3).collect();
+    colours.sort();
+    colours.dedup();
+    assert!(colours.len() >= 5, "{} colours", colours.len());
+}
+
+#[test]
+fn synthetic_weights_depend_only_on_seed_and_key_and_follow_torchs_init() {
+    let a = TensorStore::init_like_torch("x.weight", &[32, 16, 3], 5).unwrap();
+    let b = TensorStore::init_like_torch("x.weight", &[32, 16, 3], 5).unwrap();
+    let c = TensorStore::init_like_torch("y.weight", &[32, 16, 3], 5).unwrap();
+    let d = TensorStore::init_like_torch("x.weight", &[32, 16, 3], 6).unwrap();
+    let v = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(v(&a), v(&b));
+    assert_ne!(v(&a), v(&c));
+    assert_ne!(v(&a), v(&d));
+    let bound = 1.0 / (16.0f32 * 3.0).sqrt();
+    assert!(v(&a).iter().all(|x| x.abs() <= bound));
+    let max = v(&a).iter().fold(0.0f32, |m, x| m.max(x.abs()));
+    assert!(max > 0.9 * bound, "uniform over the whole range");
+    assert_eq!(
+        v(&TensorStore::init_like_torch("n.weight", &[4], 1).unwrap()),
+        vec![1.0; 4]
+    );
+    assert_eq!(
+        v(&TensorStore::init_like_torch("n.bias", &[4], 1).unwrap()),
+        vec![0.0; 4]
+    );
+}
+
+#[test]
+fn the_paper_size_synthetic_policy_has_the_papers_shapes() {
+    let m = SyntheticModel::paper(0);
+    let p = m.policy(&pose7()).expect("paper-size policy");
+    let spec = p.spec();
+    // Per step: 7 joints + 4 materials + 3 tasks + 2 cameras × 64 features; two steps.
+    assert_eq!(spec.unet.global_cond_dim, 2 * (7 + 4 + 3 + 2 * 64));
+    assert_eq!(spec.unet.down_dims, vec![256, 512, 1024]);
+    assert_eq!(
+        (spec.horizon, spec.n_obs_steps, spec.n_action_steps),
+        (16, 2, 8)
+    );
+    assert_eq!(p.sampler().timesteps().len(), 8);
+    // The reference ConditionalUnet1D of this configuration, counted in PyTorch:
+    // `sum(p.numel() for p in HybridImagePolicy(method_shape_meta(["front", "hand"], 120, 160),
+    // 64, 16, (96, 128), [256, 512, 1024], 5, 8, 128, 2).model.parameters())` (tools/).
+    assert_eq!(p.unet().parameter_count(), 67_061_383);
+    let e = m.estimator().expect("paper-size estimator");
+    assert_eq!(e.meta().window, 10);
+    assert_eq!(e.net().cameras(), 2);
+}
+
+#[test]
+fn the_worker_thread_feeds_the_chunk_ring_from_the_status_ring() {
+    let rings = Rings::new(RingSizes::with_chunks(4));
+    let mut servo_side = rings.servo;
+    let w = tiny_worker(None);
+    let stats = w.stats();
+    let stop = Arc::new(AtomicBool::new(false));
+    let handle = worker::spawn(w, rings.worker, WorkerThread::default(), stop.clone()).unwrap();
+    // Play the servo: hold, publish a status every 2 ms of robot time, acknowledge chunks.
+    let started = Instant::now();
+    let mut t = 0.0;
+    let mut last_seq = 0;
+    let mut got = vec![];
+    while got.len() < 3 && started.elapsed() < Duration::from_secs(60) {
+        t += 0.002;
+        let mut s = status(t, ServoState::Holding);
+        s.last_seq = last_seq;
+        servo_side.publish_status(s);
+        while let Some(c) = servo_side.chunks.try_pop() {
+            assert!(c.seq > last_seq, "sequence numbers increase");
+            assert!(c.t_obs <= t && c.t_obs > 0.0);
+            last_seq = c.seq;
+            got.push(c);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    stop.store(true, Ordering::Relaxed);
+    let outcome = handle.join().unwrap();
+    assert!(outcome.error.is_none(), "{:?}", outcome.error);
+    assert!(got.len() >= 3, "chunks received: {}", got.len());
+    assert_eq!(
+        stats.chunks_sent.load(Ordering::Relaxed) as usize,
+        got.len()
+    );
+    assert!(stats.observations.load(Ordering::Relaxed) >= 3);
+    assert_eq!(outcome.latency_us.len() as usize, got.len());
+}

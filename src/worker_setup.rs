@@ -1,0 +1,124 @@
+//! The ML worker of a run: its models loaded from `[worker]` before anything moves, then the
+//! worker built around the pose the servo holds when it arms.
+
+use std::path::Path;
+
+use dlo_config::{Config, SyntheticSize, WorkerConfig};
+use ml_worker::estimator::MaterialEstimator;
+use ml_worker::policy::DiffusionPolicy;
+use ml_worker::sim_camera::SimSceneCamera;
+use ml_worker::synth::SyntheticModel;
+use ml_worker::worker::{Worker, WorkerSettings, WorkerThread};
+use rt_core::chunk::ChunkRules;
+use rt_core::limiter::Limits;
+
+/// Where the policy comes from.
+pub enum PolicySource {
+    /// A trained checkpoint, loaded.
+    Checkpoint(Box<DiffusionPolicy>),
+    /// The seeded random-initialised model, built once the start pose is known.
+    Synthetic(SyntheticModel),
+}
+
+/// The worker's models, checked before the robot is touched.
+pub struct Models {
+    /// The policy.
+    pub policy: PolicySource,
+    /// The estimator (None in oracle mode without one).
+    pub estimator: Option<MaterialEstimator>,
+}
+
+/// Loads (or prepares) the models of `[worker]`; every failure names the file and the fix.
+pub fn load(config: &Config) -> Result<Models, String> {
+    if config.robot.kind != dlo_config::RobotKind::Sim {
+        return Err(
+            "camera capture for a real UR5e is not available yet: only the simulated scene can be observed (robot.kind = \"sim\")"
+                .into(),
+        );
+    }
+    let cfg: &WorkerConfig = &config.worker;
+    let synthetic = match cfg.synthetic_size {
+        SyntheticSize::Paper => SyntheticModel::paper(cfg.seed),
+        SyntheticSize::Tiny => SyntheticModel::tiny(cfg.seed),
+    };
+    let policy = if cfg.checkpoint.trim().is_empty() {
+        PolicySource::Synthetic(synthetic.clone())
+    } else {
+        let path = Path::new(&cfg.checkpoint);
+        let loaded = if path.join("config.json").exists() {
+            ml_worker::checkpoint::lerobot::load(path)
+        } else {
+            ml_worker::checkpoint::rmb::load(path)
+        };
+        PolicySource::Checkpoint(Box::new(
+            loaded.map_err(|e| format!("worker.checkpoint = {:?}: {e}", cfg.checkpoint))?,
+        ))
+    };
+    let estimator = if !cfg.estimator.trim().is_empty() {
+        Some(
+            MaterialEstimator::load(Path::new(&cfg.estimator))
+                .map_err(|e| format!("worker.estimator = {:?}: {e}", cfg.estimator))?,
+        )
+    } else if matches!(policy, PolicySource::Synthetic(_)) {
+        Some(
+            synthetic
+                .estimator()
+                .map_err(|e| format!("synthetic estimator: {e}"))?,
+        )
+    } else if cfg.material.is_some() {
+        None
+    } else {
+        return Err(
+            "worker.estimator is empty: a trained policy needs the material estimator's directory (estimator.safetensors + estimator_meta.json), or force the material with --material (oracle mode)"
+                .into(),
+        );
+    };
+    Ok(Models { policy, estimator })
+}
+
+/// Where the worker and candle run: `[worker]`'s CPUs, or every CPU but the servo's.
+pub fn placement(config: &Config) -> WorkerThread {
+    let cpus = if config.worker.cpus.is_empty() {
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        (0..n).filter(|c| Some(*c) != config.rt.cpu).collect()
+    } else {
+        config.worker.cpus.clone()
+    };
+    WorkerThread {
+        cpus,
+        threads: config.worker.threads,
+    }
+}
+
+/// The worker, its synthetic policy (if any) confined around `pose` (6 joints + gripper).
+pub fn build(
+    models: Models,
+    pose: [f64; 7],
+    config: &Config,
+) -> Result<Worker<SimSceneCamera>, String> {
+    let policy = match models.policy {
+        PolicySource::Checkpoint(p) => *p,
+        PolicySource::Synthetic(m) => {
+            tracing::warn!("{}", SyntheticModel::WARNING);
+            m.policy(&pose)
+                .map_err(|e| format!("synthetic policy: {e}"))?
+        }
+    };
+    let w = &config.worker;
+    let settings = WorkerSettings {
+        task: w.task.index(),
+        forced_material: w.material.map(|m| m.index()),
+        replan_horizon_s: w.replan_horizon_s,
+        inpaint: w.inpaint,
+        seed: w.seed,
+        rules: ChunkRules::from_config(&config.servo),
+        limits: Limits::from_config(&config.servo),
+    };
+    Worker::new(
+        policy,
+        models.estimator,
+        SimSceneCamera::new(config.servo.workspace.tool_offset),
+        settings,
+    )
+    .map_err(|e| format!("worker: {e}"))
+}
