@@ -145,7 +145,7 @@ fn every_servo_scalar_has_its_own_error() {
             "servo.max_chunk_start_deviation_rad",
         ),
         (
-            "max_chunk_age_s = 0.5",
+            "max_chunk_age_s = 0.8",
             "max_chunk_age_s = 60.0",
             "servo.max_chunk_age_s",
         ),

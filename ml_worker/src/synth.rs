@@ -74,7 +74,7 @@ impl SyntheticModel {
             window: 10,
             image_size: (160, 120),
             crop_hw: (96, 128),
-            action_dt: 0.05,
+            action_dt: 0.06,
             action_half_range: 0.02,
             seed,
         }

@@ -146,7 +146,7 @@ fn the_committed_prefix_is_inpainted_at_the_new_chunks_due_times() {
     let _ = w.plan(&status(1.0, ServoState::Holding)).unwrap();
     let mut s = status(2.0, ServoState::Tracking);
     s.queue_horizon_s = 0.2;
-    s.commit_until = 2.0 + 0.2;
+    s.commit_until = 2.0 + 4.5 * dt;
     s.prefix_t0 = 2.002;
     s.prefix_dt = dt;
     s.prefix_len = PREFIX_LEN;
@@ -200,9 +200,10 @@ fn oracle_mode_conditions_on_the_forced_one_hot_and_the_estimator_still_runs() {
 fn the_estimate_moves_with_the_observations_and_is_seeded() {
     let run = || {
         let mut w = tiny_worker(None);
+        let dt = w.policy().spec().action_dt;
         let mut out = vec![];
         for k in 0..6 {
-            let mut s = status(1.0 + 0.05 * k as f64, ServoState::Holding);
+            let mut s = status(1.0 + dt * k as f64, ServoState::Holding);
             s.measured_q[0] += 0.3 * k as f64;
             s.gripper = 0.1 * k as f64;
             assert!(w.observation_due(&s));

@@ -5,13 +5,13 @@
 //! |---|---|---|
 //! | chunks | worker → servo | [`ChunkSender::send`] refuses the new chunk and hands it back (counted); the servo drains the ring every tick and keeps only the newest valid chunk, so a full ring means the servo is not ticking |
 //! | requests | controller → servo | refused and handed back |
-//! | status | servo → worker | the servo drops its newest status and counts it; the worker drains the ring and uses the last status it pops |
+//! | status | servo → worker | not a ring but a triple buffer (`triple_buffer`): the servo overwrites, the worker reads the newest. A worker busy for 300 ms with an inference must see the robot *now*, not the first 64 statuses after it started |
 //! | telemetry, events | servo → logger | dropped and counted; the servo never waits |
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use ringbuf::traits::{Consumer, Observer, Producer, Split};
+use ringbuf::traits::{Observer, Producer, Split};
 use ringbuf::{HeapCons, HeapProd, HeapRb};
 
 use crate::chunk::Chunk;
@@ -34,8 +34,6 @@ pub enum ServoRequest {
 pub struct RingSizes {
     /// Chunks.
     pub chunks: usize,
-    /// Statuses.
-    pub status: usize,
     /// Telemetry samples (one per tick).
     pub telemetry: usize,
     /// Events.
@@ -43,11 +41,10 @@ pub struct RingSizes {
 }
 
 impl RingSizes {
-    /// Sizes for a chunk ring of `chunks`: 64 statuses, 8 s of telemetry at 500 Hz, 1024 events.
+    /// Sizes for a chunk ring of `chunks`: 8 s of telemetry at 500 Hz, 1024 events.
     pub fn with_chunks(chunks: usize) -> Self {
         Self {
             chunks: chunks.max(1),
-            status: 64,
             telemetry: 4096,
             events: 1024,
         }
@@ -61,8 +58,6 @@ pub struct DropCounters {
     pub telemetry: AtomicU64,
     /// Events dropped because the logger lagged.
     pub events: AtomicU64,
-    /// Statuses dropped because the worker lagged.
-    pub status: AtomicU64,
     /// Chunks refused because the chunk ring was full.
     pub chunks_refused: AtomicU64,
 }
@@ -73,7 +68,7 @@ pub struct ServoRings {
     pub chunks: HeapCons<Chunk>,
     /// Incoming requests.
     pub requests: HeapCons<ServoRequest>,
-    pub(crate) status: HeapProd<ServoStatus>,
+    pub(crate) status: triple_buffer::Input<ServoStatus>,
     pub(crate) telemetry: HeapProd<TickTelemetry>,
     pub(crate) events: HeapProd<ServoEvent>,
     /// Shared drop counters.
@@ -81,12 +76,10 @@ pub struct ServoRings {
 }
 
 impl ServoRings {
-    /// Publishes a status; drops it (counted) when the worker lags.
+    /// Publishes a status, replacing the one before (wait-free, no allocation).
     #[inline]
     pub fn publish_status(&mut self, s: ServoStatus) {
-        if self.status.try_push(s).is_err() {
-            self.drops.status.fetch_add(1, Ordering::Relaxed);
-        }
+        self.status.write(s);
     }
 
     /// Publishes telemetry; drops it (counted) when the logger lags.
@@ -147,18 +140,14 @@ impl ChunkSender {
 pub struct WorkerRings {
     /// Outgoing chunks.
     pub chunks: ChunkSender,
-    /// Incoming statuses.
-    pub status: HeapCons<ServoStatus>,
+    /// The servo's newest status.
+    pub status: triple_buffer::Output<ServoStatus>,
 }
 
 impl WorkerRings {
-    /// Drains the status ring and returns the newest status, if any arrived.
+    /// The newest status, if the servo published one since the last call.
     pub fn latest_status(&mut self) -> Option<ServoStatus> {
-        let mut last = None;
-        while let Some(s) = self.status.try_pop() {
-            last = Some(s);
-        }
-        last
+        self.status.update().then(|| *self.status.output_buffer())
     }
 }
 
@@ -202,7 +191,7 @@ impl Rings {
         let drops = Arc::new(DropCounters::default());
         let (chunk_tx, chunk_rx) = HeapRb::<Chunk>::new(sizes.chunks.max(1)).split();
         let (req_tx, req_rx) = HeapRb::<ServoRequest>::new(16).split();
-        let (status_tx, status_rx) = HeapRb::<ServoStatus>::new(sizes.status.max(1)).split();
+        let (status_tx, status_rx) = triple_buffer::triple_buffer(&ServoStatus::default());
         let (tel_tx, tel_rx) = HeapRb::<TickTelemetry>::new(sizes.telemetry.max(1)).split();
         let (ev_tx, ev_rx) = HeapRb::<ServoEvent>::new(sizes.events.max(1)).split();
         Self {
