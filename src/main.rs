@@ -7,6 +7,7 @@
 mod bench;
 mod bench_policy;
 mod faults;
+mod recording;
 mod run;
 mod signals;
 mod sim_robot;

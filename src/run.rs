@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use ringbuf::traits::Consumer;
+use ringbuf::traits::{Consumer, Split};
 use rt_core::chunk::ChunkRules;
 use rt_core::limiter::Limits;
 use rt_core::rings::{LoggerRings, RingSizes, Rings, ServoRequest};
@@ -25,6 +25,7 @@ use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
 use rt_core::telemetry::{ServoEvent, ServoState};
 
+use crate::recording::{RecordArgs, Recording};
 use crate::{signals, worker_setup};
 use ml_worker::worker::{self, WorkerOutcome};
 use rt_core::scripted::{self, SourceStats};
@@ -54,6 +55,9 @@ pub struct RunArgs {
     /// Drive the scripted wave instead of the ML worker (servo checks without cameras).
     #[arg(long)]
     scripted: bool,
+    /// Where the Rerun recording goes.
+    #[command(flatten)]
+    recording: RecordArgs,
 }
 
 /// Applies the command line's overrides of `[worker]`.
@@ -127,8 +131,18 @@ struct LogSummary {
     state: ServoState,
 }
 
-fn drain(logger: &mut LoggerRings, sum: &mut LogSummary) {
+fn drain(logger: &mut LoggerRings, sum: &mut LogSummary, mut rec: Option<&mut Recording>) {
+    if let Some(r) = rec.as_deref_mut() {
+        r.set_drops(
+            logger.drops.telemetry.load(Ordering::Relaxed),
+            logger.drops.events.load(Ordering::Relaxed),
+        );
+        r.drain_worker();
+    }
     while let Some(t) = logger.telemetry.try_pop() {
+        if let Some(r) = rec.as_deref_mut() {
+            r.tick(&t);
+        }
         sum.samples += 1;
         sum.state = t.state;
         if t.streaming {
@@ -141,6 +155,9 @@ fn drain(logger: &mut LoggerRings, sum: &mut LogSummary) {
         }
     }
     while let Some(e) = logger.events.try_pop() {
+        if let Some(r) = rec.as_deref_mut() {
+            r.event(&e);
+        }
         match e {
             ServoEvent::StateChanged { t, from, to } => {
                 tracing::info!(t, "servo {from:?} → {to:?}")
@@ -199,6 +216,18 @@ pub fn run(args: RunArgs) -> ExitCode {
                 eprintln!("error: {e}. Nothing moved.");
                 return ExitCode::from(2);
             }
+        }
+    };
+    // The recording is opened before anything moves, so a bad path is refused up front.
+    let mut recording = match Recording::open(
+        &args.recording,
+        &config,
+        &format!("{:?}", config.worker.task),
+    ) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}. Nothing moved.");
+            return ExitCode::from(2);
         }
     };
     signals::install();
@@ -330,6 +359,12 @@ pub fn run(args: RunArgs) -> ExitCode {
                 placement.cpus
             );
             let wstats = w.stats();
+            let mut w = w;
+            if let Some(r) = recording.as_mut() {
+                let (tx, rx) = ringbuf::HeapRb::<ml_worker::worker::WorkerReport>::new(64).split();
+                w.report_to(tx);
+                r.take_reports(rx);
+            }
             match worker::spawn(w, worker_rings, placement.clone(), stop_source.clone()) {
                 Ok(h) => Source::Worker(h, wstats),
                 Err(e) => {
@@ -352,7 +387,7 @@ pub fn run(args: RunArgs) -> ExitCode {
     let mut last_print = Instant::now();
     loop {
         std::thread::sleep(Duration::from_millis(20));
-        drain(&mut logger, &mut sum);
+        drain(&mut logger, &mut sum, recording.as_mut());
         if !sum.faults.is_empty()
             || source.finished()
             || signals::stop_requested()
@@ -400,11 +435,11 @@ pub fn run(args: RunArgs) -> ExitCode {
     while Instant::now() < brake_until && sum.faults.is_empty() && sum.state != ServoState::Holding
     {
         std::thread::sleep(Duration::from_millis(20));
-        drain(&mut logger, &mut sum);
+        drain(&mut logger, &mut sum, recording.as_mut());
     }
     stop_servo.store(true, Ordering::Relaxed);
     let outcome = servo_thread.join().expect("servo thread panicked");
-    drain(&mut logger, &mut sum);
+    drain(&mut logger, &mut sum, recording.as_mut());
     print_summary(&outcome.servo, &outcome.timing, &outcome.setup, &sum, sent);
     let mut worker_failed = false;
     if let Some((w, ws)) = &worker_outcome {
@@ -423,6 +458,9 @@ pub fn run(args: RunArgs) -> ExitCode {
             println!("  worker stopped   {e}");
             worker_failed = true;
         }
+    }
+    if let Some(r) = recording.take() {
+        println!("  recording        {}", r.finish());
     }
     let rt = &outcome.backend.round_trip;
     println!(

@@ -29,7 +29,7 @@ fn tiny_sim_config(tag: &str) -> std::path::PathBuf {
 fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
     let cfg = tiny_sim_config("default");
     let out = dlo_servo()
-        .args(["run", "--duration", "4", "--config"])
+        .args(["run", "--duration", "4", "--no-record", "--config"])
         .arg(&cfg)
         .env("RUST_LOG", "warn")
         .output()

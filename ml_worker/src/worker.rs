@@ -30,6 +30,8 @@ use candle_core::Tensor;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
+use ringbuf::HeapProd;
+use ringbuf::traits::Producer;
 use rt_core::JOINTS;
 use rt_core::chunk::{
     self, ACTION_DIM, Chunk, ChunkRules, Condition, MATERIALS, TASKS, WorkerLatency,
@@ -103,6 +105,8 @@ pub struct WorkerStats {
     pub last_latency_us: AtomicU64,
     /// Most probable material of the last estimate (index), or `u64::MAX` before the first.
     pub material: AtomicU64,
+    /// Reports dropped because the logger lagged.
+    pub reports_dropped: AtomicU64,
 }
 
 /// One observation step as kept in the history.
@@ -121,6 +125,35 @@ pub struct Planned {
     pub chunk: Chunk,
     /// Horizon rows held by inpainting.
     pub inpainted: usize,
+    /// The servo's queued horizon when planning started, s.
+    pub queue_horizon_s: f64,
+}
+
+/// What the worker reports to the logger.
+#[derive(Debug, Clone)]
+pub enum WorkerReport {
+    /// An observation step, after its estimate.
+    Observation {
+        /// Robot time, s.
+        t: f64,
+        /// Frames by camera name.
+        frames: Vec<(String, RgbImage)>,
+        /// Material probabilities (estimated or forced).
+        material: [f32; MATERIALS],
+        /// The estimator's pooled feature.
+        pooled: Vec<f32>,
+    },
+    /// A chunk pushed to the servo.
+    Chunk {
+        /// The chunk (boxed: it is a fixed-capacity 2 KB value).
+        chunk: Box<Chunk>,
+        /// Robot time of the push, s.
+        t_push: f64,
+        /// Leading actions held to the committed prefix.
+        inpainted: usize,
+        /// Queued horizon when it was started, s.
+        queue_horizon_s: f64,
+    },
 }
 
 /// The worker's state.
@@ -143,7 +176,9 @@ pub struct Worker<C: CameraSource> {
     pooled: Vec<f32>,
     estimate_s: f64,
     /// Frames and joints of an observation whose estimator step was deferred by planning.
-    deferred: Option<(Vec<RgbImage>, Vec<f64>)>,
+    deferred: Option<(Vec<RgbImage>, Vec<f64>, f64)>,
+    /// Where reports for the logger go (dropped and counted when it lags).
+    reports: Option<HeapProd<WorkerReport>>,
     stats: Arc<WorkerStats>,
 }
 
@@ -233,6 +268,7 @@ impl<C: CameraSource> Worker<C> {
             pooled: vec![],
             estimate_s: 0.0,
             deferred: None,
+            reports: None,
             stats: Arc::new(WorkerStats {
                 material: AtomicU64::new(u64::MAX),
                 ..WorkerStats::default()
@@ -310,7 +346,7 @@ impl<C: CameraSource> Worker<C> {
     /// defers it so that the chunk goes out first.
     pub fn catch_up(&mut self) -> Result<()> {
         match self.deferred.take() {
-            Some((frames, joints)) => self.estimate(&frames, &joints),
+            Some((frames, joints, t)) => self.estimate(&frames, &joints, t),
             None => Ok(()),
         }
     }
@@ -349,15 +385,30 @@ impl<C: CameraSource> Worker<C> {
         }
         self.stats.observations.fetch_add(1, Ordering::Relaxed);
         if estimate_now {
-            self.estimate(&frames, &joints)
+            self.estimate(&frames, &joints, status.t)
         } else {
-            self.deferred = Some((frames, joints));
+            self.deferred = Some((frames, joints, status.t));
             Ok(())
         }
     }
 
-    /// One estimator step on `frames` (all cameras of the source) and `joints`.
-    fn estimate(&mut self, frames: &[RgbImage], joints: &[f64]) -> Result<()> {
+    /// Sends reports for the logger into `ring` from now on (never waiting: a full ring drops
+    /// the report and counts it in [`WorkerStats::reports_dropped`]).
+    pub fn report_to(&mut self, ring: HeapProd<WorkerReport>) {
+        self.reports = Some(ring);
+    }
+
+    fn report(&mut self, r: WorkerReport) {
+        if let Some(ring) = &mut self.reports
+            && ring.try_push(r).is_err()
+        {
+            self.stats.reports_dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// One estimator step on `frames` (all cameras of the source) and `joints`, observed at
+    /// robot time `t`; reports the observation.
+    fn estimate(&mut self, frames: &[RgbImage], joints: &[f64], t: f64) -> Result<()> {
         if let Some(est) = &mut self.estimator {
             let t0 = Instant::now();
             let images: Vec<Tensor> = self
@@ -386,6 +437,21 @@ impl<C: CameraSource> Worker<C> {
             {
                 o.material = self.material;
             }
+        }
+        if self.reports.is_some() {
+            let frames = self
+                .camera
+                .cameras()
+                .iter()
+                .cloned()
+                .zip(frames.iter().cloned())
+                .collect();
+            self.report(WorkerReport::Observation {
+                t,
+                frames,
+                material: self.material,
+                pooled: self.pooled.clone(),
+            });
         }
         Ok(())
     }
@@ -472,6 +538,7 @@ impl<C: CameraSource> Worker<C> {
         Ok(Planned {
             chunk: c,
             inpainted: held.actions.len(),
+            queue_horizon_s: status.queue_horizon_s,
         })
     }
 
@@ -552,7 +619,8 @@ impl<C: CameraSource> Worker<C> {
         status: &ServoStatus,
         rings: &mut WorkerRings,
     ) -> bool {
-        let c = planned.chunk;
+        let (c, inpainted, queue_horizon_s) =
+            (planned.chunk, planned.inpainted, planned.queue_horizon_s);
         tracing::debug!(
             "chunk {}: first {:?} cmd {:?}",
             c.seq,
@@ -580,6 +648,12 @@ impl<C: CameraSource> Worker<C> {
                 self.stats
                     .last_latency_us
                     .store((c.latency.total_s * 1e6) as u64, Ordering::Relaxed);
+                self.report(WorkerReport::Chunk {
+                    chunk: Box::new(c),
+                    t_push: status.t,
+                    inpainted,
+                    queue_horizon_s,
+                });
                 true
             }
             Err(e) => {

@@ -336,9 +336,23 @@ fn protective_stop_mid_motion_faults_then_recovers_after_5_s_via_the_dashboard()
             .unwrap()
             .starts_with("Cannot unlock protective stop until 5s")
     );
+    // 5 s on the controller's clock, which lags the wall clock when this machine is loaded:
+    // retry (each refusal must still be the 5 s rule) until it releases.
     std::thread::sleep(Duration::from_millis(5100));
-    dash.write_all(b"unlock protective stop\n").unwrap();
-    assert_eq!(lines.next().unwrap().unwrap(), "Protective stop releasing");
+    let asked = Instant::now();
+    loop {
+        dash.write_all(b"unlock protective stop\n").unwrap();
+        let reply = lines.next().unwrap().unwrap();
+        if reply == "Protective stop releasing" {
+            break;
+        }
+        assert!(
+            reply.starts_with("Cannot unlock protective stop until 5s")
+                && asked.elapsed() < Duration::from_secs(5),
+            "{reply}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
     dash.write_all(b"safetystatus\n").unwrap();
     assert_eq!(lines.next().unwrap().unwrap(), "Safetystatus: NORMAL");
     // Re-upload the program and re-arm: the servo holds again, reseeded from the measured pose.

@@ -1,0 +1,44 @@
+//! Rerun logging of dlo-servo rollouts: what the servo, the estimator and the policy did, live
+//! or from a file.
+//!
+//! It never blocks a producer: it reads the servo's telemetry and event rings (which drop and
+//! count when this side lags) and records the worker hands over, and writes them to a Rerun
+//! recording stream (an `.rrd` file by default, or a viewer over gRPC).
+//!
+//! Timelines: `robot_time` (the controller's clock, s) on everything, `tick` (servo ticks) on the
+//! servo's per-tick series.
+//!
+//! | entity path | archetype | what, when |
+//! |---|---|---|
+//! | `servo/joints/{measured,commanded,reference}` | Scalars ×6 | joint positions, rad, every tick |
+//! | `servo/joints/{velocity,acceleration,jerk}` | Scalars ×6 | commanded derivatives, every tick |
+//! | `servo/limits/{velocity,acceleration,jerk}` | Scalars ×12 | ± the configured limits, as reference lines (every flush) |
+//! | `servo/active_limits` | Scalars | bits of [`rt_core::limiter::ActiveLimits`] that shaped the tick |
+//! | `servo/gripper` | Scalars | gripper command, every tick |
+//! | `servo/queue_horizon_s` | Scalars | motion queued ahead of the servo, s |
+//! | `servo/period_us` | Scalars | interval between ticks on the robot clock, µs |
+//! | `servo/period_histogram` | BarChart | histogram of the tick period (50 µs bins from 0 to 5 ms) at each flush |
+//! | `servo/drops/{telemetry,events}` | Scalars | samples the rings dropped because this side lagged |
+//! | `servo/events` | TextLog | state changes, chunk verdicts, starvation, faults, with severity |
+//! | `robot/arm` | LineStrips3D | the arm's links from UR5e forward kinematics of the measured pose, 25 Hz |
+//! | `robot/tcp` | Points3D | TCP position (commanded), 50 Hz: the TCP path over a time range |
+//! | `robot/chunks/predicted` | LineStrips3D | the last 4 chunks' predicted TCP paths, newest brightest |
+//! | `robot/chunks/committed` | LineStrips3D | the committed prefix a chunk was inpainted with |
+//! | `worker/camera/<name>` | Image | each camera as the worker saw it, at the observation rate |
+//! | `worker/material/probabilities` | Scalars ×4 | estimator output over time |
+//! | `worker/material/bar` | BarChart | the latest probabilities |
+//! | `worker/material/argmax` | Scalars | index of the most probable material |
+//! | `worker/material/label` | TextLog | the most probable material, when it changes |
+//! | `worker/estimator/pooled` | BarChart | the estimator's pooled feature vector |
+//! | `worker/condition` | BarChart | the condition vector given to the policy (material, task) |
+//! | `worker/task` | TextLog | the task label (static) |
+//! | `worker/latency_ms` | Scalars | observation → push latency of each chunk |
+//! | `worker/queue_horizon_at_plan_s` | Scalars | queued horizon when each chunk was started |
+
+pub mod logger;
+pub mod record;
+pub mod sink;
+
+pub use logger::{LoggerStats, RolloutLogger};
+pub use record::{ChunkRecord, ObservationRecord, WorkerRecord};
+pub use sink::{SinkTarget, VizError};

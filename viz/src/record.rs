@@ -1,0 +1,58 @@
+//! What the worker side hands to the logger (the application converts the worker's reports into
+//! these, so viz needs no model code).
+
+/// One camera frame as the worker saw it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Camera name.
+    pub camera: String,
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// RGB bytes, rows top to bottom.
+    pub rgb: Vec<u8>,
+}
+
+/// One observation step of the worker.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObservationRecord {
+    /// Robot time of the observation, s.
+    pub t: f64,
+    /// The frames.
+    pub frames: Vec<Frame>,
+    /// Material probabilities after this step (estimated or forced).
+    pub material: Vec<f32>,
+    /// The estimator's pooled feature (empty without an estimator).
+    pub pooled: Vec<f32>,
+}
+
+/// One chunk the worker pushed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChunkRecord {
+    /// Sequence number.
+    pub seq: u64,
+    /// Robot time of its observation, s.
+    pub t_obs: f64,
+    /// Robot time it was pushed, s.
+    pub t_push: f64,
+    /// Joint targets of its actions (6 joints each).
+    pub joints: Vec<[f64; 6]>,
+    /// How many leading actions were held to the committed prefix.
+    pub inpainted: usize,
+    /// The condition vector (material probabilities then task one-hot).
+    pub condition: Vec<f32>,
+    /// Observation → push, s.
+    pub latency_s: f64,
+    /// Queued horizon when the chunk was started, s.
+    pub queue_horizon_s: f64,
+}
+
+/// A record from the worker.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WorkerRecord {
+    /// An observation step.
+    Observation(ObservationRecord),
+    /// A pushed chunk.
+    Chunk(ChunkRecord),
+}
