@@ -58,6 +58,10 @@ pub struct RunArgs {
     /// Where the Rerun recording goes.
     #[command(flatten)]
     recording: RecordArgs,
+    /// Inject a fault into the in-process simulated UR5e, NAME[=VALUE]@SECONDS after arming
+    /// (the names of `sim-robot --inject`), to see the whole loop react.
+    #[arg(long = "inject", value_parser = crate::sim_robot::parse_fault)]
+    inject: Vec<(f64, rt_core::robot::sim::SimFault)>,
 }
 
 /// Applies the command line's overrides of `[worker]`.
@@ -380,6 +384,12 @@ pub fn run(args: RunArgs) -> ExitCode {
         .send(ServoRequest::Arm)
         .expect("empty request ring");
 
+    let mut injections = args.inject.clone();
+    injections.sort_by(|a, b| a.0.total_cmp(&b.0));
+    if !injections.is_empty() && sim.is_none() {
+        tracing::warn!("--inject acts on the simulated UR5e only; ignored for a real robot");
+        injections.clear();
+    }
     let mut logger = rings.logger;
     let mut sum = LogSummary::default();
     let started = Instant::now();
@@ -387,6 +397,16 @@ pub fn run(args: RunArgs) -> ExitCode {
     let mut last_print = Instant::now();
     loop {
         std::thread::sleep(Duration::from_millis(20));
+        while let Some(&(at, fault)) = injections.first() {
+            if started.elapsed().as_secs_f64() < at {
+                break;
+            }
+            tracing::warn!("injecting {fault:?} into the simulated UR5e");
+            if let Some(s) = sim.as_ref() {
+                s.inject(fault);
+            }
+            injections.remove(0);
+        }
         drain(&mut logger, &mut sum, recording.as_mut());
         if !sum.faults.is_empty()
             || source.finished()

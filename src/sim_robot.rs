@@ -35,7 +35,7 @@ pub struct SimRobotArgs {
 }
 
 /// Parses `NAME[=VALUE]@SECONDS`.
-fn parse_fault(s: &str) -> Result<(f64, SimFault), String> {
+pub(crate) fn parse_fault(s: &str) -> Result<(f64, SimFault), String> {
     let (what, at) = s
         .rsplit_once('@')
         .ok_or_else(|| format!("{s:?}: expected NAME[=VALUE]@SECONDS"))?;

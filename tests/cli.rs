@@ -9,17 +9,20 @@ fn dlo_servo() -> Command {
 
 /// The sim profile with the reduced synthetic model (the paper-size one needs a release build to
 /// keep up on 2 cores; `cargo test` builds with opt-level 2 and runs tests beside it).
-fn tiny_sim_config(tag: &str) -> std::path::PathBuf {
+/// `port_offset` keeps tests that run side by side off each other's ports.
+fn tiny_sim_config(tag: &str, port_offset: u16) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("dlo-servo-cli-{tag}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("sim-tiny.toml");
     std::fs::write(
         &path,
-        dlo_config::SIM_PROFILE.replacen(
-            "synthetic_size = \"paper\"",
-            "synthetic_size = \"tiny\"",
-            1,
-        ),
+        dlo_config::SIM_PROFILE
+            .replacen("synthetic_size = \"paper\"", "synthetic_size = \"tiny\"", 1)
+            .replacen(
+                "port_offset = 0",
+                &format!("port_offset = {port_offset}"),
+                1,
+            ),
     )
     .unwrap();
     path
@@ -27,7 +30,7 @@ fn tiny_sim_config(tag: &str) -> std::path::PathBuf {
 
 #[test]
 fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
-    let cfg = tiny_sim_config("default");
+    let cfg = tiny_sim_config("default", 0);
     let out = dlo_servo()
         .args(["run", "--duration", "4", "--no-record", "--config"])
         .arg(&cfg)
@@ -202,4 +205,38 @@ fn robot_in_protective_stop_is_refused_before_any_motion() {
         stderr.contains("PROTECTIVE_STOP") && stderr.contains("Nothing moved"),
         "{stderr}"
     );
+}
+
+#[test]
+fn a_fault_injected_mid_run_stops_the_whole_loop_with_exit_1_and_names_it() {
+    let cfg = tiny_sim_config("fault", 1720);
+    let out = dlo_servo()
+        .args([
+            "run",
+            "--duration",
+            "8",
+            "--no-record",
+            "--inject",
+            "protective-stop@2",
+            "--config",
+        ])
+        .arg(&cfg)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{stdout}");
+    assert!(
+        stdout.contains("faults           robot in protective stop"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("servo state      Faulted"), "{stdout}");
+    // It stopped on the fault, not at --duration.
+    let ticks: u64 = stdout
+        .lines()
+        .find_map(|l| l.trim_start().strip_prefix("ticks"))
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .expect("ticks in the summary");
+    assert!(ticks < 3500, "{ticks} ticks: stopped well before 8 s");
 }
