@@ -58,6 +58,12 @@ pub struct RunArgs {
     /// Where the Rerun recording goes.
     #[command(flatten)]
     recording: RecordArgs,
+    /// No progress line while running (the summary is still printed).
+    #[arg(long)]
+    quiet: bool,
+    /// A JSON status object per second on stdout instead of the progress line.
+    #[arg(long, conflicts_with = "quiet")]
+    json_status: bool,
     /// Inject a fault into the in-process simulated UR5e, NAME[=VALUE]@SECONDS after arming
     /// (the names of `sim-robot --inject`), to see the whole loop react.
     #[arg(long = "inject", value_parser = crate::sim_robot::parse_fault)]
@@ -133,6 +139,9 @@ struct LogSummary {
     rejected: u64,
     /// State in the newest telemetry sample.
     state: ServoState,
+    /// Tick periods on the robot clock since the last progress line, µs.
+    period: Option<hdrhistogram::Histogram<u64>>,
+    last_t: Option<f64>,
 }
 
 fn drain(logger: &mut LoggerRings, sum: &mut LogSummary, mut rec: Option<&mut Recording>) {
@@ -149,6 +158,13 @@ fn drain(logger: &mut LoggerRings, sum: &mut LogSummary, mut rec: Option<&mut Re
         }
         sum.samples += 1;
         sum.state = t.state;
+        if let Some(last) = sum.last_t {
+            let h = sum
+                .period
+                .get_or_insert_with(|| hdrhistogram::Histogram::new(3).expect("histogram"));
+            let _ = h.record(((t.t - last).max(0.0) * 1e6) as u64);
+        }
+        sum.last_t = Some(t.t);
         if t.streaming {
             sum.streamed += 1;
             for i in 0..6 {
@@ -415,23 +431,45 @@ pub fn run(args: RunArgs) -> ExitCode {
         {
             break;
         }
-        if last_print.elapsed() >= Duration::from_secs(1) {
+        if last_print.elapsed() >= Duration::from_secs(1) && !args.quiet {
             last_print = Instant::now();
-            let worker_line = match &source {
-                Source::Worker(_, w) => format!(
-                    ", last chunk {:.0} ms, material {}",
-                    w.last_latency_us.load(Ordering::Relaxed) as f64 / 1e3,
-                    material_name(w.material.load(Ordering::Relaxed))
+            // Tick-period p99 over the last second, then start a new window.
+            let p99_us = sum
+                .period
+                .take()
+                .map_or(0.0, |h| h.value_at_quantile(0.99) as f64);
+            let (latency_ms, material) = match &source {
+                Source::Worker(_, w) => (
+                    Some(w.last_latency_us.load(Ordering::Relaxed) as f64 / 1e3),
+                    Some(material_name(w.material.load(Ordering::Relaxed))),
                 ),
-                Source::Scripted(_) => String::new(),
+                Source::Scripted(_) => (None, None),
             };
-            tracing::info!(
-                "t = {:.0} s, {:?}, chunks sent {}{worker_line}, peak |q̇| {:.3} rad/s",
-                started.elapsed().as_secs_f64(),
-                sum.state,
-                source.sent(&stats),
-                sum.peak_v
-            );
+            if args.json_status {
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "elapsed_s": started.elapsed().as_secs_f64(),
+                        "state": format!("{:?}", sum.state),
+                        "period_p99_us": p99_us,
+                        "chunks_sent": source.sent(&stats),
+                        "chunk_latency_ms": latency_ms,
+                        "material": material,
+                        "faults": sum.faults.len(),
+                    })
+                );
+            } else {
+                let worker_part = match (latency_ms, material) {
+                    (Some(l), Some(m)) => format!(", last chunk {l:.0} ms, material {m}"),
+                    _ => String::new(),
+                };
+                tracing::info!(
+                    "t = {:.0} s, {:?}, tick p99 {p99_us:.0} µs, chunks sent {}{worker_part}",
+                    started.elapsed().as_secs_f64(),
+                    sum.state,
+                    source.sent(&stats),
+                );
+            }
         }
     }
     // Controlled stop: no more chunks, then the servo brakes to a hold within its limits.

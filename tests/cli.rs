@@ -240,3 +240,35 @@ fn a_fault_injected_mid_run_stops_the_whole_loop_with_exit_1_and_names_it() {
         .expect("ticks in the summary");
     assert!(ticks < 3500, "{ticks} ticks: stopped well before 8 s");
 }
+
+#[test]
+fn json_status_prints_one_parsable_object_per_second() {
+    let cfg = tiny_sim_config("json", 1730);
+    let out = dlo_servo()
+        .args([
+            "run",
+            "--duration",
+            "3.5",
+            "--no-record",
+            "--json-status",
+            "--config",
+        ])
+        .arg(&cfg)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let objects: Vec<serde_json::Value> = stdout
+        .lines()
+        .filter(|l| l.starts_with('{'))
+        .map(|l| serde_json::from_str(l).expect("valid JSON"))
+        .collect();
+    assert!(objects.len() >= 2, "{stdout}");
+    let last = objects.last().unwrap();
+    assert_eq!(last["state"], "Tracking", "{last}");
+    assert!(last["period_p99_us"].as_f64().unwrap() >= 1900.0, "{last}");
+    assert!(last["chunk_latency_ms"].as_f64().unwrap() > 0.0, "{last}");
+    assert!(last["chunks_sent"].as_u64().unwrap() >= 2, "{last}");
+    assert_eq!(last["faults"], 0);
+}
