@@ -68,6 +68,8 @@ fn ten_thousand_ticks_allocate_nothing() {
                     robot.recover();
                     requests.send(ServoRequest::Arm).unwrap();
                 }
+                // A requested stop mid-tracking (brakes to a hold; the next chunk resumes).
+                5000 => requests.send(ServoRequest::Stop).unwrap(),
                 7000 => robot.inject(InjectedFault::SkipCycles(4)),
                 7500 => {
                     // Burst: more chunks than the ring holds.
