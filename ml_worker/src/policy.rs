@@ -335,6 +335,18 @@ impl DiffusionPolicy {
         self.spec.horizon * self.spec.action_dim
     }
 
+    /// Noise values [`DiffusionPolicy::predict`] consumes: the initial sample, plus for DDPM one
+    /// sample per step with t > 0.
+    pub fn noise_len(&self) -> usize {
+        let n = self.sample_len();
+        match &self.sampler {
+            Sampler::Ddim(_) => n,
+            Sampler::Ddpm(_) => {
+                n * (1 + self.sampler.timesteps().iter().filter(|t| **t > 0).count())
+            }
+        }
+    }
+
     /// The global condition and per-step camera features for `steps` (oldest first).
     pub fn global_condition(&self, steps: &[ObsStep]) -> Result<(Vec<f32>, Vec<Vec<Tensor>>)> {
         if steps.len() != self.spec.n_obs_steps {
@@ -426,10 +438,7 @@ impl DiffusionPolicy {
         let t1 = Instant::now();
         let n = self.sample_len();
         let ts = self.sampler.timesteps().to_vec();
-        let needed = match self.sampler {
-            Sampler::Ddim(_) => n,
-            Sampler::Ddpm(_) => n * (1 + ts.iter().filter(|t| **t > 0).count()),
-        };
+        let needed = self.noise_len();
         if noise.len() < needed {
             return Err(ModelError::Input {
                 name: "noise".into(),

@@ -44,7 +44,6 @@ use crate::error::{ModelError, Result};
 use crate::estimator::MaterialEstimator;
 use crate::image::RgbImage;
 use crate::policy::{CameraInput, DiffusionPolicy, Inpaint, ObsStep};
-use crate::schedulers::Sampler;
 
 /// Where the worker's frames come from (simulated renderer, V4L2 capture, recorded files).
 pub trait CameraSource: Send {
@@ -582,20 +581,7 @@ impl<C: CameraSource> Worker<C> {
     }
 
     fn noise(&mut self) -> Vec<f32> {
-        let n = self.policy.sample_len();
-        let blocks = match self.policy.sampler() {
-            Sampler::Ddim(_) => 1,
-            Sampler::Ddpm(_) => {
-                1 + self
-                    .policy
-                    .sampler()
-                    .timesteps()
-                    .iter()
-                    .filter(|t| **t > 0)
-                    .count()
-            }
-        };
-        (0..n * blocks)
+        (0..self.policy.noise_len())
             .map(|_| StandardNormal.sample(&mut self.rng))
             .collect()
     }
