@@ -1,12 +1,14 @@
 //! `dlo-servo`: safe real-time servoing of a UR5e with a learned policy.
 //!
 //! Commands: `run` (the servo loop against the simulated UR5e by default), `sim-robot` (the
-//! simulated controller alone) and `bench servo` (RT thread jitter next to cyclictest). Exit codes: 0 success, 1 the run ended on a fault,
+//! simulated controller alone), `faults` (the fault-injection suite), `inspect` (analyses of
+//! recorded runs) and `bench servo|policy`. Exit codes: 0 success, 1 the run ended on a fault,
 //! 2 refused before any motion (bad configuration, unsupported robot).
 
 mod bench;
 mod bench_policy;
 mod faults;
+mod inspect;
 mod recording;
 mod run;
 mod signals;
@@ -38,6 +40,8 @@ enum Command {
     SimRobot(sim_robot::SimRobotArgs),
     /// The fault-injection suite against the simulated UR5e.
     Faults(faults::FaultArgs),
+    /// Summary and analyses of recorded runs (`.rrd` files `run` wrote).
+    Inspect(inspect::InspectArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -88,6 +92,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run::run(args),
         Command::SimRobot(args) => sim_robot::run(args),
         Command::Faults(args) => faults::run(args),
+        Command::Inspect(args) => inspect::run(args),
         Command::Bench {
             what: BenchWhat::Servo(args),
         } => bench::servo(args),

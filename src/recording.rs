@@ -38,10 +38,11 @@ pub struct Recording {
 
 impl Recording {
     /// Opens the recording `args` ask for (None with `--no-record`).
+    /// `ground_truth` is the material actually used, when known (for the analyses).
     pub fn open(
         args: &RecordArgs,
         config: &dlo_config::Config,
-        task: &str,
+        ground_truth: Option<dlo_config::Material>,
     ) -> Result<Option<Self>, String> {
         if args.no_record {
             return Ok(None);
@@ -56,14 +57,16 @@ impl Recording {
             SinkTarget::default_file(std::path::Path::new("runs"))
         };
         let rec = viz::sink::open("dlo-servo", &target).map_err(|e| e.to_string())?;
-        let logger = RolloutLogger::new(
-            rec,
-            config.servo.workspace.tool_offset,
-            viz::logger::LimitLines::from_config(&config.servo.limits),
-            &ml_worker::synth::MATERIALS,
-            task,
-        )
-        .map_err(|e| e.to_string())?;
+        let info = viz::RunInfo {
+            task: config.worker.task.name().to_string(),
+            materials: dlo_config::Material::NAMES.map(str::to_string).to_vec(),
+            ground_truth: ground_truth.map(dlo_config::Material::index),
+            tool_offset: config.servo.workspace.tool_offset,
+            limits: viz::logger::LimitLines::from_config(&config.servo.limits),
+            period_s: config.servo.period_s,
+            commit_horizon_s: config.servo.commit_horizon_s,
+        };
+        let logger = RolloutLogger::new(rec, &info).map_err(|e| e.to_string())?;
         Ok(Some(Self {
             logger,
             reports: None,
@@ -166,7 +169,7 @@ fn convert(r: WorkerReport) -> WorkerRecord {
                     rgb: img.data,
                 })
                 .collect(),
-            material: material.to_vec(),
+            material: material.map(|m| m.to_vec()).unwrap_or_default(),
             pooled,
         }),
         WorkerReport::Chunk {
@@ -178,6 +181,7 @@ fn convert(r: WorkerReport) -> WorkerRecord {
             seq: chunk.seq,
             t_obs: chunk.t_obs,
             t_push,
+            dt_s: chunk.dt,
             joints: (0..chunk.len).map(|i| chunk.joints(i)).collect(),
             inpainted,
             condition: chunk

@@ -43,12 +43,16 @@ pub struct RunArgs {
     #[arg(long)]
     duration: Option<f64>,
     /// Task (overrides worker.task).
-    #[arg(long, value_parser = ["C", "SV", "SH"])]
-    task: Option<String>,
+    #[arg(long)]
+    task: Option<dlo_config::Task>,
     /// Oracle mode: condition on this material (silicone, thick_acrylic, thin_acrylic, cotton)
     /// instead of the estimate (overrides worker.material).
     #[arg(long)]
-    material: Option<String>,
+    material: Option<dlo_config::Material>,
+    /// The material actually on the robot, recorded as ground truth for `inspect` without
+    /// forcing it (default: the --material of an oracle run).
+    #[arg(long)]
+    ground_truth: Option<dlo_config::Material>,
     /// Policy checkpoint (overrides worker.checkpoint).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
@@ -71,31 +75,16 @@ pub struct RunArgs {
 }
 
 /// Applies the command line's overrides of `[worker]`.
-fn apply_overrides(config: &mut dlo_config::Config, args: &RunArgs) -> Result<(), String> {
-    if let Some(t) = &args.task {
-        config.worker.task = match t.as_str() {
-            "C" => dlo_config::Task::C,
-            "SV" => dlo_config::Task::SV,
-            _ => dlo_config::Task::SH,
-        };
+fn apply_overrides(config: &mut dlo_config::Config, args: &RunArgs) {
+    if let Some(t) = args.task {
+        config.worker.task = t;
     }
-    if let Some(m) = &args.material {
-        config.worker.material = Some(match m.as_str() {
-            "silicone" => dlo_config::Material::Silicone,
-            "thick_acrylic" => dlo_config::Material::ThickAcrylic,
-            "thin_acrylic" => dlo_config::Material::ThinAcrylic,
-            "cotton" => dlo_config::Material::Cotton,
-            other => {
-                return Err(format!(
-                    "--material {other:?} is not one of silicone, thick_acrylic, thin_acrylic, cotton"
-                ));
-            }
-        });
+    if let Some(m) = args.material {
+        config.worker.material = Some(m);
     }
     if let Some(c) = &args.checkpoint {
         config.worker.checkpoint = c.display().to_string();
     }
-    Ok(())
 }
 
 /// The thread that makes chunks.
@@ -204,10 +193,11 @@ fn drain(logger: &mut LoggerRings, sum: &mut LogSummary, mut rec: Option<&mut Re
 
 /// Runs the servo; see the module doc.
 pub fn run(args: RunArgs) -> ExitCode {
-    let config = match crate::load_config(args.config.as_ref(), args.robot_ip.as_deref())
-        .and_then(|mut c| apply_overrides(&mut c, &args).map(|()| c))
-    {
-        Ok(c) => c,
+    let config = match crate::load_config(args.config.as_ref(), args.robot_ip.as_deref()) {
+        Ok(mut c) => {
+            apply_overrides(&mut c, &args);
+            c
+        }
         Err(e) => {
             eprintln!("error: {e}");
             return ExitCode::from(2);
@@ -242,7 +232,7 @@ pub fn run(args: RunArgs) -> ExitCode {
     let mut recording = match Recording::open(
         &args.recording,
         &config,
-        &format!("{:?}", config.worker.task),
+        args.ground_truth.or(config.worker.material),
     ) {
         Ok(r) => r,
         Err(e) => {
@@ -544,7 +534,7 @@ pub fn run(args: RunArgs) -> ExitCode {
 
 /// A material index as its name.
 fn material_name(i: u64) -> &'static str {
-    ml_worker::synth::MATERIALS
+    dlo_config::Material::NAMES
         .get(i as usize)
         .copied()
         .unwrap_or("(none yet)")

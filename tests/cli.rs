@@ -1,32 +1,9 @@
 //! The binary end to end: the embedded default runs and stops cleanly; bad configuration and an
 //! unsupported robot are refused before any motion, with the key and the fix named.
 
-use std::process::Command;
+mod common;
 
-fn dlo_servo() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dlo-servo"))
-}
-
-/// The sim profile with the reduced synthetic model (the paper-size one needs a release build to
-/// keep up on 2 cores; `cargo test` builds with opt-level 2 and runs tests beside it).
-/// `port_offset` keeps tests that run side by side off each other's ports.
-fn tiny_sim_config(tag: &str, port_offset: u16) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("dlo-servo-cli-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("sim-tiny.toml");
-    std::fs::write(
-        &path,
-        dlo_config::SIM_PROFILE
-            .replacen("synthetic_size = \"paper\"", "synthetic_size = \"tiny\"", 1)
-            .replacen(
-                "port_offset = 0",
-                &format!("port_offset = {port_offset}"),
-                1,
-            ),
-    )
-    .unwrap();
-    path
-}
+use common::{dlo_servo, tiny_sim_config};
 
 #[test]
 fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
@@ -210,17 +187,19 @@ fn robot_in_protective_stop_is_refused_before_any_motion() {
 #[test]
 fn a_fault_injected_mid_run_stops_the_whole_loop_with_exit_1_and_names_it() {
     let cfg = tiny_sim_config("fault", 1720);
+    let rrd = cfg.with_file_name("fault.rrd");
     let out = dlo_servo()
         .args([
             "run",
             "--duration",
             "8",
-            "--no-record",
             "--inject",
             "protective-stop@2",
             "--config",
         ])
         .arg(&cfg)
+        .arg("--record")
+        .arg(&rrd)
         .env("RUST_LOG", "warn")
         .output()
         .unwrap();
@@ -239,6 +218,36 @@ fn a_fault_injected_mid_run_stops_the_whole_loop_with_exit_1_and_names_it() {
         .and_then(|s| s.parse().ok())
         .expect("ticks in the summary");
     assert!(ticks < 3500, "{ticks} ticks: stopped well before 8 s");
+    // The recording was flushed on the fault, and names it.
+    let out = dlo_servo()
+        .args(["inspect", "--no-pca-out"])
+        .arg(&rrd)
+        .output()
+        .unwrap();
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{table}");
+    assert!(
+        table.contains("FAULT") && table.contains("protective stop"),
+        "{table}"
+    );
+    std::fs::remove_dir_all(cfg.parent().unwrap()).ok();
+}
+
+#[test]
+fn inspect_refuses_a_missing_or_foreign_file_by_name() {
+    let out = dlo_servo()
+        .args(["inspect", "/nonexistent/run.rrd"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("/nonexistent/run.rrd"), "{stderr}");
+    let junk = std::env::temp_dir().join(format!("dlo-inspect-junk-{}.rrd", std::process::id()));
+    std::fs::write(&junk, "# a TOML file, not a recording\n").unwrap();
+    let out = dlo_servo().arg("inspect").arg(&junk).output().unwrap();
+    std::fs::remove_file(&junk).ok();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("dlo-inspect-junk"));
 }
 
 #[test]

@@ -2,7 +2,9 @@
 //! (and count) samples, while the servo thread keeps ticking every period; and a run records to
 //! the file `--record` names.
 
-use std::process::Command;
+mod common;
+
+use common::{dlo_servo, tiny_sim_config};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -40,14 +42,16 @@ fn a_slow_logger_drops_and_counts_while_the_servo_keeps_its_period() {
 
     let dir = std::env::temp_dir().join(format!("dlo-slow-sink-{}", std::process::id()));
     let rec = viz::sink::open("slow", &SinkTarget::Record(dir.join("slow.rrd"))).unwrap();
-    let mut log = RolloutLogger::new(
-        rec,
-        [0.0, 0.0, 0.15],
-        LimitLines::from_config(&config.servo.limits),
-        &["a", "b", "c", "d"],
-        "C",
-    )
-    .unwrap();
+    let info = viz::RunInfo {
+        task: "C".into(),
+        materials: ["a", "b", "c", "d"].map(str::to_string).to_vec(),
+        ground_truth: None,
+        tool_offset: config.servo.workspace.tool_offset,
+        limits: LimitLines::from_config(&config.servo.limits),
+        period_s: config.servo.period_s,
+        commit_horizon_s: config.servo.commit_horizon_s,
+    };
+    let mut log = RolloutLogger::new(rec, &info).unwrap();
     let mut logger = rings.logger;
     // The slow sink: 5 ms per sample, ten times slower than the servo produces them.
     while started.elapsed() < Duration::from_secs(2) {
@@ -84,23 +88,24 @@ fn a_slow_logger_drops_and_counts_while_the_servo_keeps_its_period() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Issue 6's end-to-end check: simulator + servo + worker (tiny model) + recording for 20 s of
+/// robot time, then `inspect` reads the recording back: no limit exceeded, no starvation, every
+/// chunk spliced (so every boundary is C² by construction and the acceleration stays inside its
+/// limit), the estimator scored against the run's ground truth, and the PCA written.
 #[test]
-fn a_run_records_to_the_named_file_and_reports_it() {
-    let dir = std::env::temp_dir().join(format!("dlo-run-rec-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let cfg = dir.join("sim-tiny.toml");
-    std::fs::write(
-        &cfg,
-        dlo_config::SIM_PROFILE.replacen(
-            "synthetic_size = \"paper\"",
-            "synthetic_size = \"tiny\"",
-            1,
-        ),
-    )
-    .unwrap();
+fn a_20_s_recorded_run_is_clean_when_inspected() {
+    let cfg = tiny_sim_config("record", 1740);
+    let dir = cfg.parent().unwrap().to_path_buf();
     let rrd = dir.join("out/run.rrd");
-    let out = Command::new(env!("CARGO_BIN_EXE_dlo-servo"))
-        .args(["run", "--duration", "3", "--config"])
+    let out = dlo_servo()
+        .args([
+            "run",
+            "--duration",
+            "20",
+            "--ground-truth",
+            "cotton",
+            "--config",
+        ])
         .arg(&cfg)
         .arg("--record")
         .arg(&rrd)
@@ -121,7 +126,59 @@ fn a_run_records_to_the_named_file_and_reports_it() {
         line.contains("run.rrd") && !line.contains("error"),
         "{line}"
     );
-    let size = std::fs::metadata(&rrd).expect("the file exists").len();
-    assert!(size > 100_000, "{size} bytes for 3 s with camera frames");
+
+    let pca = dir.join("pca.rrd");
+    let out = dlo_servo()
+        .args(["inspect", "--json", "--pca-out"])
+        .arg(&pca)
+        .arg(&rrd)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
+    let run = &report["runs"][0];
+    let duration = run["duration_s"].as_f64().unwrap();
+    assert!((19.0..21.5).contains(&duration), "{run:#}");
+    let ticks = run["ticks"].as_u64().unwrap();
+    assert!(
+        ticks as f64 > 0.95 * duration / 0.002,
+        "every tick recorded: {run:#}"
+    );
+    assert_eq!(run["starvations"], 0, "{run:#}");
+    assert_eq!(run["chunks_rejected"], 0, "{run:#}");
+    assert_eq!(run["faults"].as_array().unwrap().len(), 0, "{run:#}");
+    assert_eq!(run["ring_drops"], serde_json::json!([0, 0]), "{run:#}");
+    let accepted = run["chunks_accepted"].as_u64().unwrap();
+    assert!(accepted >= 30, "about two chunks a second: {run:#}");
+    for limit in ["velocity", "acceleration", "jerk"] {
+        let peak = run["peak_ratios"][limit].as_f64().unwrap();
+        assert!(
+            peak > 0.0 && peak <= 1.0 + 1e-9,
+            "{limit} within its limit: {run:#}"
+        );
+    }
+    assert_eq!(run["ground_truth"], "cotton");
+    let b = &report["boundaries"];
+    let n: u64 = ["still", "within", "switched"]
+        .iter()
+        .map(|g| b[g]["n"].as_u64().unwrap())
+        .sum();
+    assert!(n + 2 >= accepted, "a boundary for each splice: {b:#}");
+    let e = &report["estimator"];
+    assert!(e["observations"].as_u64().unwrap() > 100, "{e:#}");
+    let confusion_total: u64 = e["confusion"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|r| r.as_array().unwrap())
+        .map(|c| c.as_u64().unwrap())
+        .sum();
+    assert_eq!(confusion_total, e["observations"].as_u64().unwrap());
+    assert!(report["pca"]["samples"].as_u64().unwrap() > 100);
+    assert!(std::fs::metadata(&pca).unwrap().len() > 1000, "PCA written");
     std::fs::remove_dir_all(&dir).ok();
 }

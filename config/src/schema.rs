@@ -31,9 +31,38 @@ pub enum Task {
 }
 
 impl Task {
+    /// Every task, in one-hot order.
+    pub const ALL: [Task; 3] = [Task::C, Task::SV, Task::SH];
+
     /// Index in the task one-hot (C, SV, SH).
     pub fn index(self) -> usize {
         self as usize
+    }
+
+    /// The label as written in configs and on the command line.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Task::C => "C",
+            Task::SV => "SV",
+            Task::SH => "SH",
+        }
+    }
+}
+
+impl std::fmt::Display for Task {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Task {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Task::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| format!("task {s:?} is not one of C, SV, SH"))
     }
 }
 
@@ -52,9 +81,57 @@ pub enum Material {
 }
 
 impl Material {
+    /// Every material, in the estimator's output order.
+    pub const ALL: [Material; 4] = [
+        Material::Silicone,
+        Material::ThickAcrylic,
+        Material::ThinAcrylic,
+        Material::Cotton,
+    ];
+
+    /// The names, in the estimator's output order (what configs and the command line accept).
+    pub const NAMES: [&'static str; 4] = [
+        Material::Silicone.name(),
+        Material::ThickAcrylic.name(),
+        Material::ThinAcrylic.name(),
+        Material::Cotton.name(),
+    ];
+
     /// Index in the estimator's output (silicone, thick acrylic, thin acrylic, cotton).
     pub fn index(self) -> usize {
         self as usize
+    }
+
+    /// The name as written in configs and on the command line (serde's spelling).
+    pub const fn name(self) -> &'static str {
+        match self {
+            Material::Silicone => "silicone",
+            Material::ThickAcrylic => "thick_acrylic",
+            Material::ThinAcrylic => "thin_acrylic",
+            Material::Cotton => "cotton",
+        }
+    }
+}
+
+impl std::fmt::Display for Material {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Material {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Material::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| {
+                format!(
+                    "material {s:?} is not one of {}",
+                    Material::NAMES.join(", ")
+                )
+            })
     }
 }
 

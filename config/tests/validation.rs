@@ -276,3 +276,28 @@ fn worker_settings_are_checked_and_default_when_the_table_is_absent() {
     let c = Config::from_toml_str(&SIM_PROFILE[..i], "old.toml").unwrap();
     assert_eq!(c.worker, dlo_config::WorkerConfig::default());
 }
+
+#[test]
+fn material_and_task_names_are_serdes_spelling_and_parse_back() {
+    for m in dlo_config::Material::ALL {
+        let toml_value = toml::Value::try_from(m).unwrap();
+        assert_eq!(toml_value.as_str(), Some(m.name()), "{m:?}");
+        assert_eq!(m.name().parse::<dlo_config::Material>(), Ok(m));
+        assert_eq!(dlo_config::Material::NAMES[m.index()], m.name());
+    }
+    for t in dlo_config::Task::ALL {
+        assert_eq!(toml::Value::try_from(t).unwrap().as_str(), Some(t.name()));
+        assert_eq!(t.name().parse::<dlo_config::Task>(), Ok(t));
+        assert_eq!(dlo_config::Task::ALL[t.index()], t);
+    }
+    let e = "wool".parse::<dlo_config::Material>().unwrap_err();
+    assert!(
+        e.contains("wool") && e.contains("thick_acrylic, thin_acrylic"),
+        "{e}"
+    );
+    assert!(
+        "CG".parse::<dlo_config::Task>()
+            .unwrap_err()
+            .contains("C, SV, SH")
+    );
+}

@@ -53,7 +53,7 @@ pub struct SyntheticModel {
 }
 
 /// Material names, in the estimator's output order.
-pub const MATERIALS: [&str; 4] = ["silicone", "thick_acrylic", "thin_acrylic", "cotton"];
+pub const MATERIALS: [&str; 4] = dlo_config::Material::NAMES;
 
 impl SyntheticModel {
     /// Printed whenever a synthetic model drives the robot.

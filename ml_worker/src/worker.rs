@@ -137,8 +137,9 @@ pub enum WorkerReport {
         t: f64,
         /// Frames by camera name.
         frames: Vec<(String, RgbImage)>,
-        /// Material probabilities (estimated or forced).
-        material: [f32; MATERIALS],
+        /// The estimator's material probabilities (None without an estimator). In oracle mode
+        /// this is still the estimate, not the forced label, so it can be scored against it.
+        material: Option<[f32; MATERIALS]>,
         /// The estimator's pooled feature.
         pooled: Vec<f32>,
     },
@@ -408,6 +409,7 @@ impl<C: CameraSource> Worker<C> {
     /// One estimator step on `frames` (all cameras of the source) and `joints`, observed at
     /// robot time `t`; reports the observation.
     fn estimate(&mut self, frames: &[RgbImage], joints: &[f64], t: f64) -> Result<()> {
+        let mut estimated = None;
         if let Some(est) = &mut self.estimator {
             let t0 = Instant::now();
             let images: Vec<Tensor> = self
@@ -417,6 +419,7 @@ impl<C: CameraSource> Worker<C> {
                 .collect::<Result<_>>()?;
             let e = est.update(&images, joints)?;
             self.estimate_s = t0.elapsed().as_secs_f64();
+            estimated = <[f32; MATERIALS]>::try_from(e.probabilities.as_slice()).ok();
             if self.settings.forced_material.is_none() {
                 for (m, p) in self.material.iter_mut().zip(&e.probabilities) {
                     *m = *p;
@@ -448,7 +451,7 @@ impl<C: CameraSource> Worker<C> {
             self.report(WorkerReport::Observation {
                 t,
                 frames,
-                material: self.material,
+                material: estimated,
                 pooled: self.pooled.clone(),
             });
         }

@@ -647,6 +647,7 @@ impl Servo {
         self.rings.publish_event(ServoEvent::ChunkAccepted {
             t: now,
             seq: chunk.seq,
+            splice_t: start.t,
             dropped_actions: dropped,
             age_s: now - chunk.t_obs,
             latency: chunk.latency,

@@ -90,6 +90,8 @@ pub enum ServoEvent {
         t: f64,
         /// Sequence number.
         seq: u64,
+        /// Robot time at which the new reference takes over (the end of the committed part), s.
+        splice_t: f64,
         /// Actions dropped because they were due before the splice point.
         dropped_actions: usize,
         /// Time from the observation to now, s.

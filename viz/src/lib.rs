@@ -15,11 +15,13 @@
 //! | `servo/limits/{velocity,acceleration,jerk}` | Scalars ×12 | ± the configured limits, as reference lines (every flush) |
 //! | `servo/active_limits` | Scalars | bits of [`rt_core::limiter::ActiveLimits`] that shaped the tick |
 //! | `servo/gripper` | Scalars | gripper command, every tick |
+//! | `run/info` | AnyValues (static) | task, material names, ground truth (−1: none), tool offset, limits, period, commit horizon |
 //! | `servo/queue_horizon_s` | Scalars | motion queued ahead of the servo, s |
+//! | `servo/chunk_seq` | Scalars | sequence number of the chunk being tracked, every tick |
 //! | `servo/period_us` | Scalars | interval between ticks on the robot clock, µs |
 //! | `servo/period_histogram` | BarChart | histogram of the tick period (50 µs bins from 0 to 5 ms) at each flush |
 //! | `servo/drops/{telemetry,events}` | Scalars | samples the rings dropped because this side lagged |
-//! | `servo/events` | TextLog | state changes, chunk verdicts, starvation, faults, with severity |
+//! | `servo/events` | TextLog + AnyValues | state changes, chunk verdicts, starvation, faults, with severity; `kind`, `seq`, `splice_t`, `count` beside the text |
 //! | `robot/arm` | LineStrips3D | the arm's links from UR5e forward kinematics of the measured pose, 25 Hz |
 //! | `robot/tcp` | Points3D | TCP position (commanded), 50 Hz: the TCP path over a time range |
 //! | `robot/chunks/predicted` | LineStrips3D | the last 4 chunks' predicted TCP paths, newest brightest |
@@ -30,15 +32,18 @@
 //! | `worker/material/argmax` | Scalars | index of the most probable material |
 //! | `worker/material/label` | TextLog | the most probable material, when it changes |
 //! | `worker/estimator/pooled` | BarChart | the estimator's pooled feature vector |
-//! | `worker/condition` | BarChart | the condition vector given to the policy (material, task) |
+//! | `worker/condition` | BarChart + AnyValues | the condition vector given to the policy (material, task); `seq`, `t_obs`, `dt_s`, `latency_s`, `queue_horizon_s` beside it |
 //! | `worker/task` | TextLog | the task label (static) |
 //! | `worker/latency_ms` | Scalars | observation → push latency of each chunk |
 //! | `worker/queue_horizon_at_plan_s` | Scalars | queued horizon when each chunk was started |
 
+pub mod analysis;
 pub mod logger;
 pub mod record;
+pub mod recorded;
 pub mod sink;
 
 pub use logger::{LoggerStats, RolloutLogger};
-pub use record::{ChunkRecord, ObservationRecord, WorkerRecord};
+pub use record::{ChunkRecord, ObservationRecord, RunInfo, WorkerRecord};
+pub use recorded::RecordedRun;
 pub use sink::{SinkTarget, VizError};

@@ -5,15 +5,16 @@
 use std::collections::VecDeque;
 
 use nalgebra::{Point3, Vector3};
+use rerun::components::{Scalar, Text};
 use rerun::{
-    BarChart, Color, Image, LineStrips3D, Points3D, RecordingStream, Scalars, SeriesLines, TextLog,
-    TimeColumn,
+    AnyValues, AsComponents, BarChart, Color, Image, LineStrips3D, Points3D, RecordingStream,
+    Scalars, SeriesLines, TextLog, TimeColumn,
 };
 use rt_core::JOINTS;
 use rt_core::kinematics::Ur5eKinematics;
 use rt_core::telemetry::{ServoEvent, TickTelemetry};
 
-use crate::record::{ChunkRecord, ObservationRecord, WorkerRecord};
+use crate::record::{ChunkRecord, ObservationRecord, RunInfo, WorkerRecord};
 use crate::sink::VizError;
 
 /// Ticks buffered before they are sent as columns (0.5 s at 500 Hz).
@@ -56,6 +57,7 @@ struct TickColumns {
     active: Vec<f64>,
     gripper: Vec<f64>,
     horizon: Vec<f64>,
+    chunk_seq: Vec<f64>,
     period_us: Vec<f64>,
     period_t: Vec<f64>,
     period_tick: Vec<i64>,
@@ -113,15 +115,12 @@ fn rerun_err(e: impl std::fmt::Display) -> VizError {
 }
 
 impl RolloutLogger {
-    /// A logger on `rec`, for a robot with `tool_offset` (m), drawing `limits`, with the
-    /// estimator's `materials` names and the `task` label.
-    pub fn new(
-        rec: RecordingStream,
-        tool_offset: [f64; 3],
-        limits: LimitLines,
-        materials: &[&str],
-        task: &str,
-    ) -> Result<Self, VizError> {
+    /// A logger on `rec` for the run `info` describes (logged first, as `run/info`).
+    pub fn new(rec: RecordingStream, info: &RunInfo) -> Result<Self, VizError> {
+        let (tool_offset, limits, materials, task) =
+            (info.tool_offset, info.limits, &info.materials, &info.task);
+        rec.log_static("run/info", &info_values(info))
+            .map_err(rerun_err)?;
         let joint_names: Vec<String> = (0..JOINTS).map(|i| format!("joint {i}")).collect();
         for e in [
             "servo/joints/measured",
@@ -195,6 +194,7 @@ impl RolloutLogger {
         c.active.push(s.active_limits as f64);
         c.gripper.push(s.gripper);
         c.horizon.push(s.queue_horizon_s);
+        c.chunk_seq.push(s.chunk_seq as f64);
         if let Some(last) = self.last_t {
             let us = (s.t - last) * 1e6;
             c.period_us.push(us);
@@ -296,6 +296,7 @@ impl RolloutLogger {
         one("servo/active_limits", &cols.active)?;
         one("servo/gripper", &cols.gripper)?;
         one("servo/queue_horizon_s", &cols.horizon)?;
+        one("servo/chunk_seq", &cols.chunk_seq)?;
         if !cols.period_us.is_empty() {
             self.rec
                 .send_columns(
@@ -334,6 +335,12 @@ impl RolloutLogger {
                 ),
             )
             .map_err(rerun_err)?;
+        self.log_drops()?;
+        self.stats.flushes += 1;
+        Ok(())
+    }
+
+    fn log_drops(&self) -> Result<(), VizError> {
         self.rec
             .log(
                 "servo/drops/telemetry",
@@ -342,13 +349,12 @@ impl RolloutLogger {
             .map_err(rerun_err)?;
         self.rec
             .log("servo/drops/events", &Scalars::single(self.drops.1 as f64))
-            .map_err(rerun_err)?;
-        self.stats.flushes += 1;
-        Ok(())
+            .map_err(rerun_err)
     }
 
     /// Logs a servo event as a text entry with its severity.
     pub fn event(&mut self, e: &ServoEvent) -> Result<(), VizError> {
+        let data = event_values(e);
         let (t, level, text) = match e {
             ServoEvent::StateChanged { t, from, to } => {
                 (*t, "INFO", format!("servo {from:?} → {to:?}"))
@@ -384,8 +390,12 @@ impl RolloutLogger {
             ServoEvent::ArmRefused { t, reason } => (*t, "ERROR", format!("arm refused: {reason}")),
         };
         self.rec.set_duration_secs("robot_time", t);
+        let entry = TextLog::new(text).with_level(level);
         self.rec
-            .log("servo/events", &TextLog::new(text).with_level(level))
+            .log(
+                "servo/events",
+                &[&entry as &dyn AsComponents, &data as &dyn AsComponents],
+            )
             .map_err(rerun_err)?;
         self.stats.events += 1;
         Ok(())
@@ -494,10 +504,17 @@ impl RolloutLogger {
                     .with_colors(colors),
             )
             .map_err(rerun_err)?;
+        let bars = BarChart::new(c.condition.iter().map(|v| *v as f64).collect::<Vec<f64>>());
+        let data = AnyValues::default()
+            .with_component::<Scalar>("seq", [c.seq as f64])
+            .with_component::<Scalar>("t_obs", [c.t_obs])
+            .with_component::<Scalar>("dt_s", [c.dt_s])
+            .with_component::<Scalar>("latency_s", [c.latency_s])
+            .with_component::<Scalar>("queue_horizon_s", [c.queue_horizon_s]);
         self.rec
             .log(
                 "worker/condition",
-                &BarChart::new(c.condition.iter().map(|v| *v as f64).collect::<Vec<f64>>()),
+                &[&bars as &dyn AsComponents, &data as &dyn AsComponents],
             )
             .map_err(rerun_err)?;
         self.rec
@@ -516,7 +533,49 @@ impl RolloutLogger {
     /// Flushes everything and waits until the sink has it; returns what was logged.
     pub fn finish(mut self) -> Result<LoggerStats, VizError> {
         self.flush()?;
+        // The final counts, also when the last flush came before they were set.
+        self.log_drops()?;
         self.rec.flush_blocking().map_err(rerun_err)?;
         Ok(self.stats)
+    }
+}
+
+/// The run's description as named values (read back by [`crate::recorded`]).
+fn info_values(info: &RunInfo) -> AnyValues {
+    AnyValues::default()
+        .with_component::<Text>("task", [info.task.as_str()])
+        .with_component::<Text>("materials", info.materials.iter().map(|m| m.as_str()))
+        .with_component::<Scalar>(
+            "ground_truth",
+            [info.ground_truth.map_or(-1.0, |m| m as f64)],
+        )
+        .with_component::<Scalar>("tool_offset", info.tool_offset)
+        .with_component::<Scalar>("velocity_limit", info.limits.velocity)
+        .with_component::<Scalar>("acceleration_limit", info.limits.acceleration)
+        .with_component::<Scalar>("jerk_limit", info.limits.jerk)
+        .with_component::<Scalar>("period_s", [info.period_s])
+        .with_component::<Scalar>("commit_horizon_s", [info.commit_horizon_s])
+}
+
+/// An event's kind and numbers as named values beside its text (what the analyses read).
+fn event_values(e: &ServoEvent) -> AnyValues {
+    let kind = |k: &str| AnyValues::default().with_component::<Text>("kind", [k]);
+    match e {
+        ServoEvent::StateChanged { .. } => kind("state"),
+        ServoEvent::ChunkAccepted { seq, splice_t, .. } => kind("accepted")
+            .with_component::<Scalar>("seq", [*seq as f64])
+            .with_component::<Scalar>("splice_t", [*splice_t]),
+        ServoEvent::ChunkRejected { seq, .. } => {
+            kind("rejected").with_component::<Scalar>("seq", [*seq as f64])
+        }
+        ServoEvent::ChunkDiscarded { seq, .. } => {
+            kind("discarded").with_component::<Scalar>("seq", [*seq as f64])
+        }
+        ServoEvent::Starved { .. } => kind("starved"),
+        ServoEvent::Fault { .. } => kind("fault"),
+        ServoEvent::MissedCycles { count, .. } => {
+            kind("missed_cycles").with_component::<Scalar>("count", [*count as f64])
+        }
+        ServoEvent::ArmRefused { .. } => kind("arm_refused"),
     }
 }

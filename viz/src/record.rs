@@ -21,7 +21,8 @@ pub struct ObservationRecord {
     pub t: f64,
     /// The frames.
     pub frames: Vec<Frame>,
-    /// Material probabilities after this step (estimated or forced).
+    /// The estimator's material probabilities after this step (empty without an estimator;
+    /// the estimate, not a forced label, so oracle runs can be scored against their label).
     pub material: Vec<f32>,
     /// The estimator's pooled feature (empty without an estimator).
     pub pooled: Vec<f32>,
@@ -36,6 +37,8 @@ pub struct ChunkRecord {
     pub t_obs: f64,
     /// Robot time it was pushed, s.
     pub t_push: f64,
+    /// Time between its actions, s.
+    pub dt_s: f64,
     /// Joint targets of its actions (6 joints each).
     pub joints: Vec<[f64; 6]>,
     /// How many leading actions were held to the committed prefix.
@@ -55,4 +58,24 @@ pub enum WorkerRecord {
     Observation(ObservationRecord),
     /// A pushed chunk.
     Chunk(ChunkRecord),
+}
+
+/// What a recording says about its run, logged once (static) at `run/info`, so a recording can
+/// be analysed on its own.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunInfo {
+    /// Task label.
+    pub task: String,
+    /// The estimator's material names, in its output order.
+    pub materials: Vec<String>,
+    /// The material actually used (index), when the run knows it: ground truth for the analyses.
+    pub ground_truth: Option<usize>,
+    /// TCP offset from the flange, m.
+    pub tool_offset: [f64; 3],
+    /// Joint limits.
+    pub limits: crate::logger::LimitLines,
+    /// Servo tick period, s.
+    pub period_s: f64,
+    /// How far ahead of acceptance a chunk takes over, s.
+    pub commit_horizon_s: f64,
 }

@@ -59,6 +59,14 @@ pub enum VizError {
     /// Rerun refused the sink.
     #[error("rerun: {0}")]
     Rerun(String),
+    /// A recording could not be read back.
+    #[error("cannot read the recording {path}: {what}")]
+    Read {
+        /// The path.
+        path: PathBuf,
+        /// Why, and what to do.
+        what: String,
+    },
 }
 
 /// Opens a recording stream named `app_id` on `target`.

@@ -59,14 +59,18 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
         acceleration: [5.0; 6],
         jerk: [100.0; 6],
     };
-    let mut log = RolloutLogger::new(
-        rec,
-        [0.0, 0.0, 0.15],
+    let info = viz::RunInfo {
+        task: "C".into(),
+        materials: ["silicone", "thick_acrylic", "thin_acrylic", "cotton"]
+            .map(str::to_string)
+            .to_vec(),
+        ground_truth: None,
+        tool_offset: [0.0, 0.0, 0.15],
         limits,
-        &["silicone", "thick_acrylic", "thin_acrylic", "cotton"],
-        "C",
-    )
-    .unwrap();
+        period_s: 0.002,
+        commit_horizon_s: 0.05,
+    };
+    let mut log = RolloutLogger::new(rec, &info).unwrap();
     // 2 s of ticks, 10 observations, 4 chunks, 3 events.
     for k in 0..1000 {
         log.tick(&tick(k)).unwrap();
@@ -90,6 +94,7 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
                 seq: k / 250 + 1,
                 t_obs: 10.0 + k as f64 * 0.002,
                 t_push: 10.3 + k as f64 * 0.002,
+                dt_s: 0.06,
                 joints: vec![HOME; 15],
                 inpainted: 3,
                 condition: vec![0.7, 0.1, 0.1, 0.1, 1.0, 0.0, 0.0],
@@ -134,6 +139,7 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
         "/servo/active_limits",
         "/servo/gripper",
         "/servo/queue_horizon_s",
+        "/servo/chunk_seq",
     ] {
         assert_eq!(count(p), 1000, "{p}: one row per tick");
     }
@@ -141,7 +147,11 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
     // 4 flushes of 250 ticks: limits, histogram and drops once each (plus the static series names).
     assert_eq!(count("/servo/period_histogram"), 4);
     assert!(count("/servo/limits/velocity") >= 4);
-    assert_eq!(count("/servo/drops/telemetry"), 4);
+    assert_eq!(
+        count("/servo/drops/telemetry"),
+        5,
+        "each flush and the final counts"
+    );
     assert_eq!(count("/robot/arm"), 50, "25 Hz over 2 s");
     assert_eq!(count("/robot/tcp"), 100, "50 Hz over 2 s");
     assert_eq!(count("/worker/camera/front"), 10);
@@ -166,6 +176,7 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
         "/servo/limits/velocity",
         "/worker/material/probabilities",
         "/robot",
+        "/run/info",
     ] {
         assert!(
             statics.iter().any(|s| s == p),

@@ -1,0 +1,96 @@
+//! `dlo-servo inspect RUN.rrd …`: the summary and the method's analyses of recorded runs, as a
+//! table or JSON, with the PCA of the estimator's features written to a Rerun recording.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use viz::RecordedRun;
+use viz::analysis::{self, Settings};
+
+/// Options of `inspect`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct InspectArgs {
+    /// Recordings written by `dlo-servo run` (several: one per material, for the estimator and
+    /// clustering analyses).
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// Print the report as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// A condition whose material probabilities moved by at most this counts as still.
+    #[arg(long, default_value_t = 0.01)]
+    still_below: f64,
+    /// Window of the estimator accuracy, s.
+    #[arg(long, default_value_t = 2.0)]
+    window_s: f64,
+    /// Where the PCA projection is written (default: beside the first run, `.pca.rrd`).
+    #[arg(long)]
+    pca_out: Option<PathBuf>,
+    /// Do not write the PCA recording.
+    #[arg(long, conflicts_with = "pca_out")]
+    no_pca_out: bool,
+}
+
+/// Runs `inspect`: 0 on success, 2 when a recording cannot be read.
+pub fn run(args: InspectArgs) -> ExitCode {
+    let valid = args.window_s.is_finite()
+        && args.window_s > 0.0
+        && args.still_below.is_finite()
+        && args.still_below >= 0.0;
+    if !valid {
+        eprintln!("error: --window-s must be positive and --still-below non-negative");
+        return ExitCode::from(2);
+    }
+    let mut runs = vec![];
+    for p in &args.runs {
+        match RecordedRun::read(p) {
+            Ok(r) => runs.push(r),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::from(2);
+            }
+        }
+    }
+    let settings = Settings {
+        still_below: args.still_below,
+        window_s: args.window_s,
+        ..Settings::default()
+    };
+    let report = analysis::analyse(&runs, &settings);
+    if args.json {
+        match serde_json::to_string_pretty(&report) {
+            Ok(j) => println!("{j}"),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::from(1);
+            }
+        }
+    } else {
+        print!("{}", analysis::render(&report));
+    }
+    if !args.no_pca_out && report.pca.is_some() {
+        let out = args
+            .pca_out
+            .clone()
+            .unwrap_or_else(|| args.runs[0].with_extension("pca.rrd"));
+        let written = viz::sink::open("dlo-servo-inspect", &viz::SinkTarget::Record(out.clone()))
+            .and_then(|rec| {
+                let n = analysis::log_pca(&rec, &runs)?;
+                rec.flush_blocking()
+                    .map_err(|e| viz::VizError::Rerun(e.to_string()))?;
+                Ok(n)
+            });
+        match written {
+            Ok(n) => eprintln!(
+                "PCA of {n} pooled features written to {} (open with `rerun {}`)",
+                out.display(),
+                out.display()
+            ),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::from(1);
+            }
+        }
+    }
+    ExitCode::SUCCESS
+}

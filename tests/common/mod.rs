@@ -1,0 +1,30 @@
+//! Helpers shared by the binary's end-to-end tests.
+
+use std::process::Command;
+
+/// The built `dlo-servo` binary.
+pub fn dlo_servo() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dlo-servo"))
+}
+
+/// The sim profile with the reduced synthetic model (the paper-size one needs a release build to
+/// keep up on 2 cores; `cargo test` builds with opt-level 2 and runs tests beside it), in a
+/// directory of its own (returned with the file). `port_offset` keeps tests that run side by
+/// side off each other's ports.
+pub fn tiny_sim_config(tag: &str, port_offset: u16) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("dlo-servo-cli-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("sim-tiny.toml");
+    std::fs::write(
+        &path,
+        dlo_config::SIM_PROFILE
+            .replacen("synthetic_size = \"paper\"", "synthetic_size = \"tiny\"", 1)
+            .replacen(
+                "port_offset = 0",
+                &format!("port_offset = {port_offset}"),
+                1,
+            ),
+    )
+    .unwrap();
+    path
+}

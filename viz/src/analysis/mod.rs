@@ -1,0 +1,319 @@
+//! The method's analyses of recorded runs (`dlo-servo inspect`): a summary per run, the chunk
+//! boundary smoothness grouped by condition change, the estimator's accuracy against the ground
+//! truth, k-means separability of its pooled features per fifth of the episode, and a PCA
+//! projection of those features (logged to a Rerun recording of its own).
+
+pub mod boundaries;
+pub mod clusters;
+pub mod estimator;
+pub mod pca;
+pub mod summary;
+
+use std::fmt::Write as _;
+
+use serde::Serialize;
+
+use crate::recorded::RecordedRun;
+use crate::sink::VizError;
+
+/// Analysis settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Settings {
+    /// A condition whose material probabilities moved by at most this counts as still.
+    pub still_below: f64,
+    /// Window of the estimator accuracy, s.
+    pub window_s: f64,
+    /// Seed of the k-means restarts.
+    pub seed: u64,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            still_below: 0.01,
+            window_s: 2.0,
+            seed: 0,
+        }
+    }
+}
+
+/// The PCA as reported (the points go to Rerun, not into the report).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PcaSummary {
+    /// Samples projected.
+    pub samples: usize,
+    /// Variance fraction along the two components.
+    pub explained: [f64; 2],
+}
+
+/// Everything `inspect` reports.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Report {
+    /// One summary per run.
+    pub runs: Vec<summary::RunSummary>,
+    /// Boundary smoothness over all runs.
+    pub boundaries: boundaries::BoundaryReport,
+    /// Estimator scores (runs with a ground truth).
+    pub estimator: Option<estimator::EstimatorReport>,
+    /// k-means per fifth (runs with a ground truth).
+    pub clusters: Option<clusters::ClusterReport>,
+    /// PCA of the pooled features (every run).
+    pub pca: Option<PcaSummary>,
+}
+
+/// The pooled features of every run, with (run index, material label, time fraction) per sample:
+/// the label is the ground truth when known, else the estimator's most probable material.
+pub fn pooled_samples(runs: &[RecordedRun]) -> Vec<(Vec<f64>, usize, usize, f64)> {
+    let mut out = vec![];
+    for (r, run) in runs.iter().enumerate() {
+        let obs: Vec<_> = run
+            .observations
+            .iter()
+            .filter(|o| !o.pooled.is_empty())
+            .collect();
+        let (t0, t1) = match (obs.first(), obs.last()) {
+            (Some(a), Some(b)) => (a.t, b.t),
+            _ => continue,
+        };
+        for o in obs {
+            let label = run.info.ground_truth.unwrap_or_else(|| {
+                o.material
+                    .iter()
+                    .enumerate()
+                    .max_by(|a, b| a.1.total_cmp(b.1))
+                    .map_or(0, |(i, _)| i)
+            });
+            let when = if t1 > t0 { (o.t - t0) / (t1 - t0) } else { 0.0 };
+            out.push((o.pooled.clone(), r, label, when));
+        }
+    }
+    out
+}
+
+/// Runs every analysis over `runs`.
+pub fn analyse(runs: &[RecordedRun], s: &Settings) -> Report {
+    let bounds = runs
+        .iter()
+        .flat_map(|r| boundaries::boundaries(r, s.still_below))
+        .collect();
+    let samples = pooled_samples(runs);
+    let features: Vec<Vec<f64>> = samples.iter().map(|x| x.0.clone()).collect();
+    Report {
+        runs: runs.iter().map(summary::summarize).collect(),
+        boundaries: boundaries::report(bounds, s.still_below),
+        estimator: estimator::score(runs, s.window_s),
+        clusters: clusters::analyse(runs, s.seed),
+        pca: pca::project(&features).map(|p| PcaSummary {
+            samples: p.points.len(),
+            explained: p.explained,
+        }),
+    }
+}
+
+/// Distinct colours per material (silicone, thick acrylic, thin acrylic, cotton, then more).
+const MATERIAL_COLOURS: [(u8, u8, u8); 6] = [
+    (230, 90, 60),
+    (60, 140, 230),
+    (90, 200, 120),
+    (230, 200, 60),
+    (180, 90, 200),
+    (120, 120, 120),
+];
+
+/// Logs the PCA projection of `runs`' pooled features to `rec`: `pca/by_material` coloured by
+/// material, `pca/by_time` from dark (episode start) to bright (end), one point per sample.
+pub fn log_pca(rec: &rerun::RecordingStream, runs: &[RecordedRun]) -> Result<usize, VizError> {
+    let samples = pooled_samples(runs);
+    let features: Vec<Vec<f64>> = samples.iter().map(|x| x.0.clone()).collect();
+    let Some(p) = pca::project(&features) else {
+        return Ok(0);
+    };
+    let positions: Vec<[f32; 2]> = p
+        .points
+        .iter()
+        .map(|q| [q[0] as f32, q[1] as f32])
+        .collect();
+    let by_material: Vec<rerun::Color> = samples
+        .iter()
+        .map(|s| {
+            let (r, g, b) = MATERIAL_COLOURS[s.2.min(MATERIAL_COLOURS.len() - 1)];
+            rerun::Color::from_rgb(r, g, b)
+        })
+        .collect();
+    let by_time: Vec<rerun::Color> = samples
+        .iter()
+        .map(|s| {
+            let k = s.3.clamp(0.0, 1.0);
+            rerun::Color::from_rgb((40.0 + 215.0 * k) as u8, (40.0 + 160.0 * k) as u8, 60)
+        })
+        .collect();
+    let materials = runs
+        .first()
+        .map(|r| r.info.materials.clone())
+        .unwrap_or_default();
+    let labels: Vec<String> = samples
+        .iter()
+        .map(|s| {
+            format!(
+                "{} · run {} · {:.0}%",
+                materials.get(s.2).cloned().unwrap_or(s.2.to_string()),
+                s.1,
+                100.0 * s.3
+            )
+        })
+        .collect();
+    let err = |e: rerun::RecordingStreamError| VizError::Rerun(e.to_string());
+    rec.log_static(
+        "pca/by_material",
+        &rerun::Points2D::new(positions.clone())
+            .with_colors(by_material)
+            .with_labels(labels.clone())
+            .with_radii([0.02]),
+    )
+    .map_err(err)?;
+    rec.log_static(
+        "pca/by_time",
+        &rerun::Points2D::new(positions)
+            .with_colors(by_time)
+            .with_labels(labels)
+            .with_radii([0.02]),
+    )
+    .map_err(err)?;
+    Ok(p.points.len())
+}
+
+fn pct(p: &summary::Percentiles) -> String {
+    format!(
+        "p50 {:.0} · p99 {:.0} · p99.9 {:.0} · max {:.0}",
+        p.p50, p.p99, p.p999, p.max
+    )
+}
+
+/// The report as a readable table.
+pub fn render(r: &Report) -> String {
+    let mut o = String::new();
+    for s in &r.runs {
+        let _ = writeln!(o, "run {}", s.path);
+        let _ = writeln!(
+            o,
+            "  task {} · ground truth {} · {:.1} s · {} ticks · {} overruns (> 1.5 periods)",
+            s.task,
+            s.ground_truth.as_deref().unwrap_or("none"),
+            s.duration_s,
+            s.ticks,
+            s.overruns
+        );
+        let _ = writeln!(o, "  tick period µs   {} (robot clock)", pct(&s.period_us));
+        let _ = writeln!(o, "  tick jitter µs   {}", pct(&s.jitter_us));
+        let _ = writeln!(
+            o,
+            "  chunks           {} pushed · {} spliced · {} rejected · {} starvations · {} missed cycles",
+            s.chunks_pushed, s.chunks_accepted, s.chunks_rejected, s.starvations, s.missed_cycles
+        );
+        let _ = writeln!(o, "  chunk latency ms {}", pct(&s.latency_ms));
+        let a = &s.limit_activity;
+        let _ = writeln!(
+            o,
+            "  limits active    jerk {:.1}% · accel {:.1}% · vel {:.1}% · ahead {:.1}% · workspace {:.1}% of ticks",
+            100.0 * a.jerk,
+            100.0 * a.acceleration,
+            100.0 * a.velocity,
+            100.0 * a.ahead,
+            100.0 * a.workspace
+        );
+        let p = &s.peak_ratios;
+        let _ = writeln!(
+            o,
+            "  peak / limit     vel {:.2} · accel {:.2} · jerk {:.2}",
+            p.velocity, p.acceleration, p.jerk
+        );
+        let _ = writeln!(
+            o,
+            "  ring drops       telemetry {} · events {}",
+            s.ring_drops[0], s.ring_drops[1]
+        );
+        for f in &s.faults {
+            let _ = writeln!(o, "  FAULT            {f}");
+        }
+    }
+    let b = &r.boundaries;
+    let _ = writeln!(
+        o,
+        "\nvelocity change across chunk boundaries, mm per action step (mean ± s.e., n)"
+    );
+    for (name, g) in [
+        (format!("condition still (≤ {})", b.still_below), &b.still),
+        ("moved, same material".to_string(), &b.within),
+        ("most probable material changed".to_string(), &b.switched),
+    ] {
+        let _ = writeln!(
+            o,
+            "  {name:<32} {:>8.3} ± {:<7.3} n = {}",
+            g.mean, g.standard_error, g.n
+        );
+    }
+    match &r.estimator {
+        Some(e) => {
+            let _ = writeln!(
+                o,
+                "\nestimator accuracy {:.1}% over {} observations ({} windows of {} s)",
+                100.0 * e.accuracy,
+                e.observations,
+                e.windows.len(),
+                e.window_s
+            );
+            let _ = writeln!(o, "  confusion (rows: truth, columns: estimated)");
+            let _ = write!(o, "  {:>14}", "");
+            for m in &e.materials {
+                let _ = write!(o, " {m:>14}");
+            }
+            let _ = writeln!(o);
+            for (m, row) in e.materials.iter().zip(&e.confusion) {
+                let _ = write!(o, "  {m:>14}");
+                for c in row {
+                    let _ = write!(o, " {c:>14}");
+                }
+                let _ = writeln!(o);
+            }
+        }
+        None => {
+            let _ = writeln!(
+                o,
+                "\nestimator accuracy: no run has a ground-truth material (run with --material or --ground-truth)"
+            );
+        }
+    }
+    if let Some(c) = &r.clusters {
+        let _ = writeln!(
+            o,
+            "\nk-means (k = {}) on pooled features, per fifth of the episode",
+            c.k
+        );
+        for f in &c.fifths {
+            let _ = writeln!(
+                o,
+                "  fifth {}: {:>5.1}% with their own material ({} samples, clusters → materials {:?})",
+                f.fifth + 1,
+                100.0 * f.own_material_fraction,
+                f.samples,
+                f.assignment
+            );
+        }
+        if c.materials_present < 2 {
+            let _ = writeln!(
+                o,
+                "  (one material among the runs: these fractions only measure the largest cluster; give one run per material)"
+            );
+        }
+    }
+    if let Some(p) = &r.pca {
+        let _ = writeln!(
+            o,
+            "\nPCA of pooled features: {} samples, {:.1}% + {:.1}% of the variance",
+            p.samples,
+            100.0 * p.explained[0],
+            100.0 * p.explained[1]
+        );
+    }
+    o
+}
