@@ -167,6 +167,52 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
             estimator.update(&est_imgs, &joints).expect("estimate");
         }),
     ));
+    // The opt-in bf16 weights: the same operations, and how far the actions move.
+    let mut policy16 = policy.clone();
+    if let Err(e) = policy16.use_bf16_weights() {
+        eprintln!("error: bf16 weights: {e}");
+        return ExitCode::from(1);
+    }
+    rows.push((
+        "unet_step_bf16",
+        timed(2 * n, || {
+            policy16.unet().forward(&x, 84, &prepared).expect("step");
+        }),
+    ));
+    rows.push((
+        "full_inference_bf16",
+        timed(n, || {
+            policy16
+                .predict(&steps, &noise, None, false)
+                .expect("predict");
+        }),
+    ));
+    rows.push((
+        "full_inference_reusing_features_bf16",
+        timed(n, || {
+            policy16
+                .predict(&cached, &noise, None, false)
+                .expect("predict");
+        }),
+    ));
+    let exact = policy
+        .predict(&steps, &noise, None, false)
+        .expect("predict");
+    let approx = policy16
+        .predict(&steps, &noise, None, false)
+        .expect("predict");
+    let joint_dev = exact
+        .actions
+        .iter()
+        .zip(&approx.actions)
+        .flat_map(|(a, b)| a.iter().zip(b).take(6).map(|(x, y)| (x - y).abs()))
+        .fold(0.0, f64::max);
+    let sample_dev = exact
+        .sample
+        .iter()
+        .zip(&approx.sample)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
     let ours_rss = peak_rss_mib();
     let torch = args.torch_python.as_ref().map(|py| {
         let out = Command::new(py)
@@ -223,7 +269,10 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
     );
     fn torch_key(k: &str) -> &str {
         match k {
-            "full_inference_reusing_features" => "full_inference",
+            "full_inference_reusing_features"
+            | "full_inference_bf16"
+            | "full_inference_reusing_features_bf16" => "full_inference",
+            "unet_step_bf16" => "unet_step",
             "estimator_update" => "estimator_update_cached",
             k => k,
         }
@@ -258,7 +307,10 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         );
     }
     println!(
-        "peak RSS: dlo-servo {ours_rss:.0} MiB, PyTorch {}",
+        "bf16 weights vs f32, same noise: executed joint actions differ by at most {joint_dev:.2e} rad, the normalised sample by at most {sample_dev:.2e}"
+    );
+    println!(
+        "peak RSS: dlo-servo {ours_rss:.0} MiB (both precisions loaded), PyTorch {}",
         torch
             .as_ref()
             .and_then(|t| t.get("peak_rss_mib")?.as_f64())

@@ -6,7 +6,7 @@
 
 use std::fmt::Write as _;
 use std::net::{IpAddr, Ipv4Addr};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -37,7 +37,8 @@ pub struct FaultArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
-    /// Write each scenario's telemetry (CSV) and events into this directory.
+    /// Write each scenario's telemetry and events as a Rerun recording, DIR/SCENARIO.rrd
+    /// (`dlo-servo inspect` reads it).
     #[arg(long)]
     record: Option<PathBuf>,
     /// Seed of the injection moments.
@@ -693,39 +694,39 @@ fn run_scenario(
         out.failures
             .push("the stalled logger dropped nothing (was it stalled?)".into());
     }
-    if let Some(dir) = record {
-        let _ = write_recording(dir, sc.name, &telemetry, &events);
+    if let Some(dir) = record
+        && let Err(e) = write_recording(dir, sc.name, &config, &telemetry, &events)
+    {
+        out.failures.push(format!("recording not written: {e}"));
     }
     sim.shutdown();
     out
 }
 
+/// Writes one scenario's telemetry and events, in time order, as a Rerun recording
+/// (`DIR/NAME.rrd`, readable by `dlo-servo inspect`).
 fn write_recording(
-    dir: &PathBuf,
+    dir: &Path,
     name: &str,
+    config: &dlo_config::Config,
     telemetry: &[TickTelemetry],
     events: &[ServoEvent],
-) -> std::io::Result<()> {
-    std::fs::create_dir_all(dir)?;
-    let mut csv = String::from("tick,t,state,streaming");
-    for k in ["q", "v", "a", "j", "measured"] {
-        for i in 0..6 {
-            let _ = write!(csv, ",{k}{i}");
-        }
-    }
-    csv.push('\n');
+) -> Result<PathBuf, viz::VizError> {
+    let path = dir.join(format!("{name}.rrd"));
+    let rec = viz::sink::open("dlo-servo-faults", &viz::SinkTarget::Record(path.clone()))?;
+    let mut log = viz::RolloutLogger::new(rec, &viz::RunInfo::from_config(config, None))?;
+    let mut pending = events.iter().peekable();
     for t in telemetry {
-        let _ = write!(csv, "{},{:.6},{:?},{}", t.tick, t.t, t.state, t.streaming);
-        for v in [&t.cmd_q, &t.cmd_v, &t.cmd_a, &t.cmd_j, &t.measured_q] {
-            for x in v.iter() {
-                let _ = write!(csv, ",{x:.9}");
-            }
+        while let Some(e) = pending.next_if(|e| e.t() <= t.t) {
+            log.event(e)?;
         }
-        csv.push('\n');
+        log.tick(t)?;
     }
-    std::fs::write(dir.join(format!("{name}.telemetry.csv")), csv)?;
-    let ev: String = events.iter().map(|e| format!("{e:?}\n")).collect();
-    std::fs::write(dir.join(format!("{name}.events.txt")), ev)
+    for e in pending {
+        log.event(e)?;
+    }
+    log.finish()?;
+    Ok(path)
 }
 
 fn expected_text(e: &Expect) -> String {

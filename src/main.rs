@@ -13,6 +13,7 @@ mod recording;
 mod run;
 mod signals;
 mod sim_robot;
+mod supervisor;
 mod worker_setup;
 
 use std::path::PathBuf;

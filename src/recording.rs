@@ -57,15 +57,7 @@ impl Recording {
             SinkTarget::default_file(std::path::Path::new("runs"))
         };
         let rec = viz::sink::open("dlo-servo", &target).map_err(|e| e.to_string())?;
-        let info = viz::RunInfo {
-            task: config.worker.task.name().to_string(),
-            materials: dlo_config::Material::NAMES.map(str::to_string).to_vec(),
-            ground_truth: ground_truth.map(dlo_config::Material::index),
-            tool_offset: config.servo.workspace.tool_offset,
-            limits: viz::logger::LimitLines::from_config(&config.servo.limits),
-            period_s: config.servo.period_s,
-            commit_horizon_s: config.servo.commit_horizon_s,
-        };
+        let info = viz::RunInfo::from_config(config, ground_truth);
         let logger = RolloutLogger::new(rec, &info).map_err(|e| e.to_string())?;
         Ok(Some(Self {
             logger,

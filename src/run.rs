@@ -13,19 +13,19 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use ringbuf::traits::{Consumer, Split};
+use ringbuf::traits::Split;
 use rt_core::chunk::ChunkRules;
 use rt_core::limiter::Limits;
-use rt_core::rings::{LoggerRings, RingSizes, Rings, ServoRequest};
+use rt_core::rings::{RingSizes, Rings, ServoRequest};
 use rt_core::robot::RobotBackend;
 use rt_core::robot::dashboard::DashboardClient;
 use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
 use rt_core::robot::sim::{Ports, SimController, SimOptions};
 use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
-use rt_core::telemetry::{ServoEvent, ServoState};
 
 use crate::recording::{RecordArgs, Recording};
+use crate::supervisor::{LogSummary, Progress, SourceProbe, Supervisor};
 use crate::{signals, worker_setup};
 use ml_worker::worker::{self, WorkerOutcome};
 use rt_core::scripted::{self, SourceStats};
@@ -116,77 +116,32 @@ impl Source {
     }
 }
 
-/// What the logger saw.
-#[derive(Debug, Default)]
-struct LogSummary {
-    samples: u64,
-    streamed: u64,
-    peak_v: f64,
-    peak_a: f64,
-    peak_j: f64,
-    faults: Vec<String>,
-    rejected: u64,
-    /// State in the newest telemetry sample.
-    state: ServoState,
-    /// Tick periods on the robot clock since the last progress line, µs.
-    period: Option<hdrhistogram::Histogram<u64>>,
-    last_t: Option<f64>,
+/// The chunk source as the supervisor's progress line sees it.
+struct Probe<'a> {
+    source: &'a Source,
+    scripted: &'a SourceStats,
 }
 
-fn drain(logger: &mut LoggerRings, sum: &mut LogSummary, mut rec: Option<&mut Recording>) {
-    if let Some(r) = rec.as_deref_mut() {
-        r.set_drops(
-            logger.drops.telemetry.load(Ordering::Relaxed),
-            logger.drops.events.load(Ordering::Relaxed),
-        );
-        r.drain_worker();
+impl SourceProbe for Probe<'_> {
+    fn sent(&self) -> u64 {
+        self.source.sent(self.scripted)
     }
-    while let Some(t) = logger.telemetry.try_pop() {
-        if let Some(r) = rec.as_deref_mut() {
-            r.tick(&t);
-        }
-        sum.samples += 1;
-        sum.state = t.state;
-        if let Some(last) = sum.last_t {
-            let h = sum
-                .period
-                .get_or_insert_with(|| hdrhistogram::Histogram::new(3).expect("histogram"));
-            let _ = h.record(((t.t - last).max(0.0) * 1e6) as u64);
-        }
-        sum.last_t = Some(t.t);
-        if t.streaming {
-            sum.streamed += 1;
-            for i in 0..6 {
-                sum.peak_v = sum.peak_v.max(t.cmd_v[i].abs());
-                sum.peak_a = sum.peak_a.max(t.cmd_a[i].abs());
-                sum.peak_j = sum.peak_j.max(t.cmd_j[i].abs());
-            }
+
+    fn finished(&self) -> bool {
+        self.source.finished()
+    }
+
+    fn latency_ms(&self) -> Option<f64> {
+        match self.source {
+            Source::Worker(_, w) => Some(w.last_latency_us.load(Ordering::Relaxed) as f64 / 1e3),
+            Source::Scripted(_) => None,
         }
     }
-    while let Some(e) = logger.events.try_pop() {
-        if let Some(r) = rec.as_deref_mut() {
-            r.event(&e);
-        }
-        match e {
-            ServoEvent::StateChanged { t, from, to } => {
-                tracing::info!(t, "servo {from:?} → {to:?}")
-            }
-            ServoEvent::Fault { t, cause } => {
-                tracing::error!(t, "servo fault: {cause}");
-                sum.faults.push(cause.to_string());
-            }
-            ServoEvent::ChunkRejected { t, seq, error } => {
-                sum.rejected += 1;
-                tracing::warn!(t, "chunk {seq} rejected: {error}");
-            }
-            ServoEvent::ArmRefused { t, reason } => tracing::error!(t, "arm refused: {reason}"),
-            ServoEvent::Starved { t } => {
-                tracing::warn!(t, "chunk queue ran dry: braking to a hold")
-            }
-            ServoEvent::MissedCycles { t, count } => {
-                tracing::warn!(t, "{count} controller cycle(s) missed")
-            }
-            ServoEvent::ChunkAccepted { .. } | ServoEvent::ChunkDiscarded { .. } => {}
+
+    fn material(&self) -> Option<&'static str> {
+        match self.source {
+            Source::Worker(_, w) => Some(material_name(w.material.load(Ordering::Relaxed))),
+            Source::Scripted(_) => None,
         }
     }
 }
@@ -391,77 +346,40 @@ pub fn run(args: RunArgs) -> ExitCode {
         .expect("empty request ring");
 
     let mut injections = args.inject.clone();
-    injections.sort_by(|a, b| a.0.total_cmp(&b.0));
     if !injections.is_empty() && sim.is_none() {
         tracing::warn!("--inject acts on the simulated UR5e only; ignored for a real robot");
         injections.clear();
     }
-    let mut logger = rings.logger;
-    let mut sum = LogSummary::default();
-    let started = Instant::now();
-    let deadline = args.duration.map(Duration::from_secs_f64);
-    let mut last_print = Instant::now();
-    loop {
-        std::thread::sleep(Duration::from_millis(20));
-        while let Some(&(at, fault)) = injections.first() {
-            if started.elapsed().as_secs_f64() < at {
-                break;
-            }
-            tracing::warn!("injecting {fault:?} into the simulated UR5e");
-            if let Some(s) = sim.as_ref() {
-                s.inject(fault);
-            }
-            injections.remove(0);
+    let mut p2 = match Supervisor::new(rings.logger, recording.take(), sim.as_ref()) {
+        Ok(p) => p,
+        Err(e) => {
+            // The servo is armed: stop it the controlled way before giving up.
+            tracing::error!("cannot start the tokio runtime: {e}");
+            let _ = requests.send(ServoRequest::Stop);
+            std::thread::sleep(Duration::from_secs(3));
+            stop_source.store(true, Ordering::Relaxed);
+            stop_servo.store(true, Ordering::Relaxed);
+            let _ = servo_thread.join();
+            return ExitCode::from(1);
         }
-        drain(&mut logger, &mut sum, recording.as_mut());
-        if !sum.faults.is_empty()
-            || source.finished()
-            || signals::stop_requested()
-            || deadline.is_some_and(|d| started.elapsed() >= d)
-        {
-            break;
-        }
-        if last_print.elapsed() >= Duration::from_secs(1) && !args.quiet {
-            last_print = Instant::now();
-            // Tick-period p99 over the last second, then start a new window.
-            let p99_us = sum
-                .period
-                .take()
-                .map_or(0.0, |h| h.value_at_quantile(0.99) as f64);
-            let (latency_ms, material) = match &source {
-                Source::Worker(_, w) => (
-                    Some(w.last_latency_us.load(Ordering::Relaxed) as f64 / 1e3),
-                    Some(material_name(w.material.load(Ordering::Relaxed))),
-                ),
-                Source::Scripted(_) => (None, None),
-            };
-            if args.json_status {
-                println!(
-                    "{}",
-                    serde_json::json!({
-                        "elapsed_s": started.elapsed().as_secs_f64(),
-                        "state": format!("{:?}", sum.state),
-                        "period_p99_us": p99_us,
-                        "chunks_sent": source.sent(&stats),
-                        "chunk_latency_ms": latency_ms,
-                        "material": material,
-                        "faults": sum.faults.len(),
-                    })
-                );
-            } else {
-                let worker_part = match (latency_ms, material) {
-                    (Some(l), Some(m)) => format!(", last chunk {l:.0} ms, material {m}"),
-                    _ => String::new(),
-                };
-                tracing::info!(
-                    "t = {:.0} s, {:?}, tick p99 {p99_us:.0} µs, chunks sent {}{worker_part}",
-                    started.elapsed().as_secs_f64(),
-                    sum.state,
-                    source.sent(&stats),
-                );
-            }
-        }
-    }
+    };
+    let progress = if args.quiet {
+        Progress::Quiet
+    } else if args.json_status {
+        Progress::Json
+    } else {
+        Progress::Line
+    };
+    let why = p2.run_until_stop(
+        &Probe {
+            source: &source,
+            scripted: &stats,
+        },
+        args.duration.map(Duration::from_secs_f64),
+        injections,
+        progress,
+    );
+    tracing::info!("stopping: {why:?}");
     // Controlled stop: no more chunks, then the servo brakes to a hold within its limits.
     stop_source.store(true, Ordering::Relaxed);
     let worker_outcome = match source {
@@ -479,16 +397,12 @@ pub fn run(args: RunArgs) -> ExitCode {
     if requests.send(ServoRequest::Stop).is_err() {
         tracing::warn!("request ring full: the servo brakes when its queue runs dry instead");
     }
-    let brake_until = Instant::now() + Duration::from_secs(3);
-    while Instant::now() < brake_until && sum.faults.is_empty() && sum.state != ServoState::Holding
-    {
-        std::thread::sleep(Duration::from_millis(20));
-        drain(&mut logger, &mut sum, recording.as_mut());
-    }
+    p2.wait_for_hold();
     stop_servo.store(true, Ordering::Relaxed);
     let outcome = servo_thread.join().expect("servo thread panicked");
-    drain(&mut logger, &mut sum, recording.as_mut());
-    print_summary(&outcome.servo, &outcome.timing, &outcome.setup, &sum, sent);
+    p2.drain_rest();
+    let sum = &p2.sum;
+    print_summary(&outcome.servo, &outcome.timing, &outcome.setup, sum, sent);
     let mut worker_failed = false;
     if let Some((w, ws)) = &worker_outcome {
         let ms = |q: f64| w.latency_us.value_at_quantile(q) as f64 / 1e3;
@@ -507,7 +421,7 @@ pub fn run(args: RunArgs) -> ExitCode {
             worker_failed = true;
         }
     }
-    if let Some(r) = recording.take() {
+    if let Some(r) = p2.recording.take() {
         println!("  recording        {}", r.finish());
     }
     let rt = &outcome.backend.round_trip;
@@ -520,7 +434,7 @@ pub fn run(args: RunArgs) -> ExitCode {
     if let Some(e) = &outcome.error {
         println!("  robot link       {e}");
     }
-    if let Some(sim) = sim {
+    if let Some(sim) = sim.as_ref() {
         for line in sim.with_state(|s| s.log.clone()) {
             println!("  controller log   {line}");
         }

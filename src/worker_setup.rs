@@ -96,7 +96,7 @@ pub fn build(
     pose: [f64; 7],
     config: &Config,
 ) -> Result<Worker<SimSceneCamera>, String> {
-    let policy = match models.policy {
+    let mut policy = match models.policy {
         PolicySource::Checkpoint(p) => *p,
         PolicySource::Synthetic(m) => {
             tracing::warn!("{}", SyntheticModel::WARNING);
@@ -105,6 +105,14 @@ pub fn build(
         }
     };
     let w = &config.worker;
+    if w.precision == dlo_config::Precision::Bf16 {
+        tracing::warn!(
+            "worker.precision = \"bf16\": U-Net convolution weights rounded to bf16 (an approximation; see BENCHMARKS.md for its deviation)"
+        );
+        policy
+            .use_bf16_weights()
+            .map_err(|e| format!("bf16 weights: {e}"))?;
+    }
     let settings = WorkerSettings {
         task: w.task.index(),
         forced_material: w.material.map(|m| m.index()),

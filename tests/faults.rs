@@ -58,3 +58,43 @@ fn every_scenario_passes_and_a_broken_limiter_is_caught() {
         "{stdout}"
     );
 }
+
+#[test]
+fn a_recorded_scenario_keeps_its_telemetry_up_to_the_fault_for_inspect() {
+    let dir = std::env::temp_dir().join(format!("dlo-faults-rec-{}", std::process::id()));
+    let out = dlo_servo()
+        .args(["faults", "--scenario", "link-dropped", "--json", "--record"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    let rrd = dir.join("link-dropped.rrd");
+    let out = dlo_servo()
+        .args(["inspect", "--json", "--no-pca-out"])
+        .arg(&rrd)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let run = &report["runs"][0];
+    assert!(run["ticks"].as_u64().unwrap() > 500, "{run:#}");
+    let faults = run["faults"].as_array().unwrap();
+    assert!(
+        faults
+            .iter()
+            .any(|f| f.as_str().unwrap().contains("connection")),
+        "the fault is in the recording with its cause: {run:#}"
+    );
+    for limit in ["velocity", "acceleration", "jerk"] {
+        assert!(
+            run["peak_ratios"][limit].as_f64().unwrap() <= 1.0 + 1e-9,
+            "{run:#}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -145,6 +145,18 @@ pub enum SyntheticSize {
     Tiny,
 }
 
+/// Arithmetic of the policy's U-Net convolutions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// f32 weights, exactly as trained.
+    #[default]
+    F32,
+    /// Opt-in approximation: convolution weights rounded to bf16 (f32 accumulation), half the
+    /// weight traffic; its deviation from f32 is measured by `bench policy`.
+    Bf16,
+}
+
 /// `[worker]`
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -174,6 +186,8 @@ pub struct WorkerConfig {
     pub cpus: Vec<usize>,
     /// candle threads; 0: one per worker CPU.
     pub threads: usize,
+    /// U-Net convolution weights: `f32` (default) or the opt-in `bf16` approximation.
+    pub precision: Precision,
 }
 
 impl Default for WorkerConfig {
@@ -189,6 +203,7 @@ impl Default for WorkerConfig {
             seed: 0,
             cpus: vec![],
             threads: 0,
+            precision: Precision::F32,
         }
     }
 }

@@ -310,6 +310,11 @@ impl DiffusionPolicy {
         &self.unet
     }
 
+    /// Opt-in reduced precision for the U-Net's convolutions ([`UNet1D::use_bf16_weights`]).
+    pub fn use_bf16_weights(&mut self) -> Result<()> {
+        Ok(self.unet.use_bf16_weights()?)
+    }
+
     /// The sampler.
     pub fn sampler(&self) -> &Sampler {
         &self.sampler

@@ -146,6 +146,20 @@ pub enum ServoEvent {
 }
 
 impl ServoEvent {
+    /// Robot time of the event, s.
+    pub fn t(&self) -> f64 {
+        match self {
+            ServoEvent::StateChanged { t, .. }
+            | ServoEvent::ChunkAccepted { t, .. }
+            | ServoEvent::ChunkRejected { t, .. }
+            | ServoEvent::ChunkDiscarded { t, .. }
+            | ServoEvent::Starved { t }
+            | ServoEvent::Fault { t, .. }
+            | ServoEvent::MissedCycles { t, .. }
+            | ServoEvent::ArmRefused { t, .. } => *t,
+        }
+    }
+
     /// The fault and its robot time, when this is a fault.
     pub fn fault(&self) -> Option<(f64, FaultCause)> {
         if let ServoEvent::Fault { t, cause } = self {

@@ -79,3 +79,22 @@ pub struct RunInfo {
     /// How far ahead of acceptance a chunk takes over, s.
     pub commit_horizon_s: f64,
 }
+
+impl RunInfo {
+    /// The description of a run with `config`, its estimator's material names (dlo_config's),
+    /// and the material actually used when known.
+    pub fn from_config(
+        config: &dlo_config::Config,
+        ground_truth: Option<dlo_config::Material>,
+    ) -> Self {
+        Self {
+            task: config.worker.task.name().to_string(),
+            materials: dlo_config::Material::NAMES.map(str::to_string).to_vec(),
+            ground_truth: ground_truth.map(dlo_config::Material::index),
+            tool_offset: config.servo.workspace.tool_offset,
+            limits: crate::logger::LimitLines::from_config(&config.servo.limits),
+            period_s: config.servo.period_s,
+            commit_horizon_s: config.servo.commit_horizon_s,
+        }
+    }
+}

@@ -302,6 +302,8 @@ impl CustomOp1 for Im2Col1d {
 #[derive(Debug, Clone)]
 pub struct GemmConv1d {
     kernel: Tensor,
+    /// The kernel in bf16 when the opt-in reduced precision is on (batch 1 only).
+    kernel_bf16: Option<crate::nn::bf16::Bf16MatMul>,
     bias: Tensor,
     fallback: candle_nn::Conv1d,
     unfold: Im2Col1d,
@@ -324,6 +326,7 @@ impl GemmConv1d {
         );
         Ok(Self {
             kernel,
+            kernel_bf16: None,
             bias: bias.reshape((c_out, 1))?,
             fallback,
             unfold: Im2Col1d { k, stride, padding },
@@ -334,6 +337,17 @@ impl GemmConv1d {
     /// The kernel as stored, `(C_out, C_in, k)`.
     pub fn weight(&self) -> &Tensor {
         self.fallback.weight()
+    }
+
+    /// From now on multiplies (at batch 1) with the kernel rounded to bf16: half the weight
+    /// traffic, an approximation (see [`crate::nn::bf16`]).
+    pub fn use_bf16_weights(&mut self) -> Result<()> {
+        let (rows, cols) = self.kernel.dims2()?;
+        let values = self.kernel.flatten_all()?.to_vec1::<f32>()?;
+        self.kernel_bf16 = Some(crate::nn::bf16::Bf16MatMul(
+            crate::nn::bf16::Bf16Matrix::from_f32(&values, rows, cols),
+        ));
+        Ok(())
     }
 
     /// `(B, C_in, L)` → `(B, C_out, Lo)`.
@@ -348,8 +362,11 @@ impl GemmConv1d {
         } else {
             x.contiguous()?.apply_op1_no_bwd(&self.unfold)?
         };
-        self.kernel
-            .matmul(&cols)?
+        let product = match &self.kernel_bf16 {
+            Some(op) => cols.contiguous()?.apply_op1_no_bwd(op)?,
+            None => self.kernel.matmul(&cols)?,
+        };
+        product
             .broadcast_add(&self.bias)?
             .reshape((1, self.c_out, lo))
     }

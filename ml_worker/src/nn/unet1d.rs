@@ -58,6 +58,10 @@ impl Conv1dBlock {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         self.norm.forward(&self.conv.forward(x)?)
     }
+
+    fn use_bf16_weights(&mut self) -> candle_core::Result<()> {
+        self.conv.use_bf16_weights()
+    }
 }
 
 /// `ConditionalResidualBlock1D` with FiLM scale and bias.
@@ -121,6 +125,15 @@ impl ResBlock {
     fn film_const(&self, mish_g: &Tensor) -> candle_core::Result<Tensor> {
         self.film_g.forward(mish_g)
     }
+
+    fn use_bf16_weights(&mut self) -> candle_core::Result<()> {
+        self.block0.use_bf16_weights()?;
+        self.block1.use_bf16_weights()?;
+        if let Some(r) = &mut self.residual {
+            r.use_bf16_weights()?;
+        }
+        Ok(())
+    }
 }
 
 /// One down or up level: two residual blocks and an optional resampling convolution.
@@ -153,6 +166,31 @@ pub struct PreparedCondition {
 }
 
 impl UNet1D {
+    /// Opt-in reduced precision: every 1-D convolution of the residual blocks, the
+    /// downsampling and the final block multiplies with bf16-rounded weights (the FiLM
+    /// projections, the upsampling transposed convolutions and the step MLP stay f32). An
+    /// approximation: `bench policy` measures how far its actions move.
+    pub fn use_bf16_weights(&mut self) -> candle_core::Result<()> {
+        for level in &mut self.down {
+            for r in &mut level.res {
+                r.use_bf16_weights()?;
+            }
+            if let Some(c) = &mut level.resample {
+                c.use_bf16_weights()?;
+            }
+        }
+        for r in &mut self.mid {
+            r.use_bf16_weights()?;
+        }
+        for level in &mut self.up {
+            for r in &mut level.res {
+                r.use_bf16_weights()?;
+            }
+        }
+        self.final_block.use_bf16_weights()?;
+        self.final_conv.use_bf16_weights()
+    }
+
     /// Loads the U-Net under `s` (`model` in RoboManipBaselines checkpoints).
     pub fn load(s: &Scope, spec: UNetSpec) -> Result<Self> {
         if spec.down_dims.len() < 2 {

@@ -1,0 +1,304 @@
+//! The non-real-time side of a run (priority P2 in DESIGN.md): one tokio runtime on the main
+//! thread whose timers schedule the run's periodic tasks, RTIC-style: drain the servo's telemetry
+//! and event rings into the summary and the recording (every 20 ms), inject due faults into the
+//! simulator, print the progress line (every second), and watch the stop conditions (Ctrl-C or
+//! SIGTERM, `--duration`, a servo fault, the chunk source giving up). None of it can hold the
+//! servo up: the rings drop and count when this side lags.
+
+use std::time::{Duration, Instant};
+
+use ringbuf::traits::Consumer;
+use rt_core::rings::LoggerRings;
+use rt_core::robot::sim::{SimController, SimFault};
+use rt_core::telemetry::{ServoEvent, ServoState};
+use std::sync::atomic::Ordering;
+use tokio::time::MissedTickBehavior;
+
+use crate::recording::Recording;
+use crate::signals;
+
+/// How often the rings are drained.
+const DRAIN_PERIOD: Duration = Duration::from_millis(20);
+/// How long a requested stop may take to brake to a hold.
+const BRAKE_TIMEOUT: Duration = Duration::from_secs(3);
+
+/// What the logger saw.
+#[derive(Debug, Default)]
+pub struct LogSummary {
+    /// Telemetry samples.
+    pub samples: u64,
+    /// Samples with the servo streaming targets.
+    pub streamed: u64,
+    /// Largest |commanded velocity| while streaming, rad/s.
+    pub peak_v: f64,
+    /// Largest |commanded acceleration| while streaming, rad/s².
+    pub peak_a: f64,
+    /// Largest |commanded jerk| while streaming, rad/s³.
+    pub peak_j: f64,
+    /// Fault causes.
+    pub faults: Vec<String>,
+    /// Chunks the servo refused.
+    pub rejected: u64,
+    /// State in the newest telemetry sample.
+    pub state: ServoState,
+    /// Tick periods on the robot clock since the last progress line, µs.
+    period: Option<hdrhistogram::Histogram<u64>>,
+    last_t: Option<f64>,
+}
+
+/// What the progress line reads from the chunk source (the worker or the scripted wave).
+pub trait SourceProbe {
+    /// Chunks pushed so far.
+    fn sent(&self) -> u64;
+    /// Whether the source's thread has ended (it gave up).
+    fn finished(&self) -> bool;
+    /// Latency of the newest chunk, ms (None for the scripted wave).
+    fn latency_ms(&self) -> Option<f64>;
+    /// Most probable material (None for the scripted wave).
+    fn material(&self) -> Option<&'static str>;
+}
+
+/// How the progress is shown.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Progress {
+    /// A tracing line per second.
+    Line,
+    /// A JSON object per second on stdout.
+    Json,
+    /// Nothing.
+    Quiet,
+}
+
+/// Why the run stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    /// The servo faulted.
+    Fault,
+    /// The chunk source ended on its own (the worker gave up).
+    SourceEnded,
+    /// Ctrl-C or SIGTERM.
+    Signal,
+    /// `--duration` elapsed.
+    Duration,
+}
+
+/// The P2 side of one run.
+pub struct Supervisor<'a> {
+    runtime: tokio::runtime::Runtime,
+    logger: LoggerRings,
+    /// What the logger saw.
+    pub sum: LogSummary,
+    /// The recording, if any.
+    pub recording: Option<Recording>,
+    sim: Option<&'a SimController>,
+}
+
+impl<'a> Supervisor<'a> {
+    /// A supervisor reading `logger`, recording to `recording`, injecting into `sim`.
+    pub fn new(
+        logger: LoggerRings,
+        recording: Option<Recording>,
+        sim: Option<&'a SimController>,
+    ) -> std::io::Result<Self> {
+        Ok(Self {
+            runtime: tokio::runtime::Builder::new_current_thread()
+                .enable_time()
+                .build()?,
+            logger,
+            sum: LogSummary::default(),
+            recording,
+            sim,
+        })
+    }
+
+    /// Runs the periodic tasks until a stop condition: `deadline` after now, a signal, a servo
+    /// fault, or the source ending. `injections` are (seconds after now, fault), in any order.
+    pub fn run_until_stop(
+        &mut self,
+        source: &dyn SourceProbe,
+        deadline: Option<Duration>,
+        mut injections: Vec<(f64, SimFault)>,
+        progress: Progress,
+    ) -> StopReason {
+        injections.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let started = Instant::now();
+        let runtime = &self.runtime;
+        runtime.block_on(async {
+            let mut drain_every = tokio::time::interval(DRAIN_PERIOD);
+            drain_every.set_missed_tick_behavior(MissedTickBehavior::Delay);
+            let mut progress_every = tokio::time::interval_at(
+                tokio::time::Instant::now() + Duration::from_secs(1),
+                Duration::from_secs(1),
+            );
+            progress_every.set_missed_tick_behavior(MissedTickBehavior::Skip);
+            let until = deadline.map(|d| tokio::time::Instant::from_std(started + d));
+            let finish = async {
+                match until {
+                    Some(t) => tokio::time::sleep_until(t).await,
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::pin!(finish);
+            loop {
+                let next_fault = injections.last().map(|(at, _)| {
+                    tokio::time::Instant::from_std(started + Duration::from_secs_f64(*at))
+                });
+                let inject = async {
+                    match next_fault {
+                        Some(t) => tokio::time::sleep_until(t).await,
+                        None => std::future::pending().await,
+                    }
+                };
+                tokio::select! {
+                    biased;
+                    _ = drain_every.tick() => {
+                        drain(&mut self.logger, &mut self.sum, self.recording.as_mut());
+                        if !self.sum.faults.is_empty() {
+                            return StopReason::Fault;
+                        }
+                        if source.finished() {
+                            return StopReason::SourceEnded;
+                        }
+                        if signals::stop_requested() {
+                            return StopReason::Signal;
+                        }
+                    }
+                    _ = &mut finish => return StopReason::Duration,
+                    _ = inject => {
+                        if let Some((_, fault)) = injections.pop() {
+                            tracing::warn!("injecting {fault:?} into the simulated UR5e");
+                            if let Some(s) = self.sim {
+                                s.inject(fault);
+                            }
+                        }
+                    }
+                    _ = progress_every.tick(), if progress != Progress::Quiet => {
+                        print_progress(&mut self.sum, source, started, progress);
+                    }
+                }
+            }
+        })
+    }
+
+    /// After a requested stop: drains while the servo brakes, until it holds, faults, or
+    /// [`BRAKE_TIMEOUT`] passes.
+    pub fn wait_for_hold(&mut self) {
+        let runtime = &self.runtime;
+        runtime.block_on(async {
+            let mut drain_every = tokio::time::interval(DRAIN_PERIOD);
+            let give_up = tokio::time::sleep(BRAKE_TIMEOUT);
+            tokio::pin!(give_up);
+            while self.sum.faults.is_empty() && self.sum.state != ServoState::Holding {
+                tokio::select! {
+                    _ = drain_every.tick() => {
+                        drain(&mut self.logger, &mut self.sum, self.recording.as_mut());
+                    }
+                    _ = &mut give_up => break,
+                }
+            }
+        });
+    }
+
+    /// A last drain, once the servo thread has ended.
+    pub fn drain_rest(&mut self) {
+        drain(&mut self.logger, &mut self.sum, self.recording.as_mut());
+    }
+}
+
+fn print_progress(
+    sum: &mut LogSummary,
+    source: &dyn SourceProbe,
+    started: Instant,
+    progress: Progress,
+) {
+    // Tick-period p99 over the last second, then a new window.
+    let p99_us = sum
+        .period
+        .take()
+        .map_or(0.0, |h| h.value_at_quantile(0.99) as f64);
+    let (latency_ms, material) = (source.latency_ms(), source.material());
+    if progress == Progress::Json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "elapsed_s": started.elapsed().as_secs_f64(),
+                "state": format!("{:?}", sum.state),
+                "period_p99_us": p99_us,
+                "chunks_sent": source.sent(),
+                "chunk_latency_ms": latency_ms,
+                "material": material,
+                "faults": sum.faults.len(),
+            })
+        );
+    } else {
+        let worker_part = match (latency_ms, material) {
+            (Some(l), Some(m)) => format!(", last chunk {l:.0} ms, material {m}"),
+            _ => String::new(),
+        };
+        tracing::info!(
+            "t = {:.0} s, {:?}, tick p99 {p99_us:.0} µs, chunks sent {}{worker_part}",
+            started.elapsed().as_secs_f64(),
+            sum.state,
+            source.sent(),
+        );
+    }
+}
+
+/// Moves everything waiting in the rings into the summary and the recording.
+fn drain(logger: &mut LoggerRings, sum: &mut LogSummary, mut rec: Option<&mut Recording>) {
+    if let Some(r) = rec.as_deref_mut() {
+        r.set_drops(
+            logger.drops.telemetry.load(Ordering::Relaxed),
+            logger.drops.events.load(Ordering::Relaxed),
+        );
+        r.drain_worker();
+    }
+    while let Some(t) = logger.telemetry.try_pop() {
+        if let Some(r) = rec.as_deref_mut() {
+            r.tick(&t);
+        }
+        sum.samples += 1;
+        sum.state = t.state;
+        if let Some(last) = sum.last_t {
+            let h = sum
+                .period
+                .get_or_insert_with(|| hdrhistogram::Histogram::new(3).expect("histogram"));
+            let _ = h.record(((t.t - last).max(0.0) * 1e6) as u64);
+        }
+        sum.last_t = Some(t.t);
+        if t.streaming {
+            sum.streamed += 1;
+            for i in 0..6 {
+                sum.peak_v = sum.peak_v.max(t.cmd_v[i].abs());
+                sum.peak_a = sum.peak_a.max(t.cmd_a[i].abs());
+                sum.peak_j = sum.peak_j.max(t.cmd_j[i].abs());
+            }
+        }
+    }
+    while let Some(e) = logger.events.try_pop() {
+        if let Some(r) = rec.as_deref_mut() {
+            r.event(&e);
+        }
+        match e {
+            ServoEvent::StateChanged { t, from, to } => {
+                tracing::info!(t, "servo {from:?} → {to:?}")
+            }
+            ServoEvent::Fault { t, cause } => {
+                tracing::error!(t, "servo fault: {cause}");
+                sum.faults.push(cause.to_string());
+            }
+            ServoEvent::ChunkRejected { t, seq, error } => {
+                sum.rejected += 1;
+                tracing::warn!(t, "chunk {seq} rejected: {error}");
+            }
+            ServoEvent::ArmRefused { t, reason } => tracing::error!(t, "arm refused: {reason}"),
+            ServoEvent::Starved { t } => {
+                tracing::warn!(t, "chunk queue ran dry: braking to a hold")
+            }
+            ServoEvent::MissedCycles { t, count } => {
+                tracing::warn!(t, "{count} controller cycle(s) missed")
+            }
+            ServoEvent::ChunkAccepted { .. } | ServoEvent::ChunkDiscarded { .. } => {}
+        }
+    }
+}
