@@ -37,7 +37,7 @@ fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
         .and_then(|s| s.split(',').next())
         .and_then(|s| s.trim().parse().ok())
         .expect("summary has an accepted count");
-    // A 0.75 s chunk, replanned below 0.3 s of queued motion: about two a second, no gaps.
+    // Chunks replanned as soon as the previous one lands: at least two a second, no gaps.
     assert!(accepted >= 6, "{stdout}");
     assert!(stdout.contains("rejected 0,"), "{stdout}");
     assert!(

@@ -301,3 +301,15 @@ fn material_and_task_names_are_serdes_spelling_and_parse_back() {
             .contains("C, SV, SH")
     );
 }
+
+#[test]
+fn precision_defaults_to_f32_and_bf16_is_opt_in() {
+    let c = Config::builtin(Profile::Sim);
+    assert_eq!(c.worker.precision, dlo_config::Precision::F32);
+    let text = dlo_config::SIM_PROFILE.replacen("precision = \"f32\"", "precision = \"bf16\"", 1);
+    let c = Config::from_toml_str(&text, "bf16.toml").unwrap();
+    assert_eq!(c.worker.precision, dlo_config::Precision::Bf16);
+    let text = dlo_config::SIM_PROFILE.replacen("precision = \"f32\"", "precision = \"fp8\"", 1);
+    let e = parse_error_of(&text);
+    assert!(e.contains("fp8") && e.contains("precision"), "{e}");
+}

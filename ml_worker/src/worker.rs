@@ -301,11 +301,15 @@ impl<C: CameraSource> Worker<C> {
         self.latency_s
     }
 
-    /// The threshold on the queued horizon below which a new chunk is started, s.
+    /// The threshold on the queued horizon below which a new chunk is started, s: the
+    /// configured one, raised to twice the running latency plus the commit horizon, so that an
+    /// inference twice as slow as usual (this VM's p99 is ≈ 1.8 × its median) still lands before
+    /// the queue runs dry (BENCHMARKS.md: 1.5 × starved 18 times in 40 s where 2 × the whole
+    /// chunk starved 7 times).
     pub fn replan_threshold(&self) -> f64 {
         self.settings
             .replan_horizon_s
-            .max(1.5 * self.latency_s + self.settings.rules.commit_horizon)
+            .max(2.0 * self.latency_s + self.settings.rules.commit_horizon)
     }
 
     /// Whether `status` calls for a new chunk.

@@ -57,57 +57,48 @@ impl Bf16Matrix {
     pub fn matmul(&self, x: &[f32], n: usize) -> Vec<f32> {
         assert_eq!(x.len(), self.cols * n, "bf16 matmul: input size");
         let mut out = vec![0f32; self.rows * n];
+        // Columns of x as contiguous rows, so each weight row meets them lane by lane.
+        let mut xt = vec![0f32; x.len()];
+        for c in 0..self.cols {
+            for j in 0..n {
+                xt[j * self.cols + c] = x[c * n + j];
+            }
+        }
         match n {
-            16 => self.blocks::<16>(x, &mut out),
-            8 => self.blocks::<8>(x, &mut out),
-            4 => self.blocks::<4>(x, &mut out),
-            2 => self.blocks::<2>(x, &mut out),
-            1 => self.blocks::<1>(x, &mut out),
+            16 => self.rows_of::<16>(&xt, &mut out),
+            8 => self.rows_of::<8>(&xt, &mut out),
+            4 => self.rows_of::<4>(&xt, &mut out),
+            2 => self.rows_of::<2>(&xt, &mut out),
+            1 => self.rows_of::<1>(&xt, &mut out),
             _ => self.any_n(x, n, &mut out),
         }
         out
     }
 
-    /// The kernel for a width known at compile time: a block of rows' accumulators stays in
-    /// registers, each activation row is loaded once per block, each weight once.
-    fn blocks<const N: usize>(&self, x: &[f32], out: &mut [f32]) {
-        let cols = self.cols;
+    /// Rows in parallel blocks, each block on the widest SIMD the CPU has (checked at run time:
+    /// the crate is built for baseline x86-64).
+    fn rows_of<const N: usize>(&self, xt: &[f32], out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        let (avx512, avx2) = (
+            std::arch::is_x86_feature_detected!("avx512f"),
+            std::arch::is_x86_feature_detected!("avx2"),
+        );
         out.par_chunks_mut(ROW_BLOCK * N)
             .enumerate()
             .for_each(|(b, dst)| {
                 let r0 = b * ROW_BLOCK;
-                let nr = dst.len() / N;
-                if nr < ROW_BLOCK {
-                    // The last, partial block: row by row.
-                    for r in 0..nr {
-                        let w = &self.bits[(r0 + r) * cols..(r0 + r + 1) * cols];
-                        let mut acc = [0f32; N];
-                        for (c, wc) in w.iter().enumerate() {
-                            let wf = widen(*wc);
-                            let xr = &x[c * N..(c + 1) * N];
-                            for j in 0..N {
-                                acc[j] += wf * xr[j];
-                            }
-                        }
-                        dst[r * N..(r + 1) * N].copy_from_slice(&acc);
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if avx512 {
+                        // SAFETY: the CPU has AVX-512F (checked above).
+                        return unsafe { rows_avx512::<N>(&self.bits, self.cols, xt, r0, dst) };
                     }
-                    return;
-                }
-                let rows: [&[u16]; ROW_BLOCK] =
-                    std::array::from_fn(|r| &self.bits[(r0 + r) * cols..(r0 + r + 1) * cols]);
-                let mut acc = [[0f32; N]; ROW_BLOCK];
-                for c in 0..cols {
-                    let xr: &[f32; N] = x[c * N..(c + 1) * N].try_into().expect("N columns");
-                    for r in 0..ROW_BLOCK {
-                        let w = widen(rows[r][c]);
-                        for j in 0..N {
-                            acc[r][j] += w * xr[j];
-                        }
+                    if avx2 {
+                        // SAFETY: the CPU has AVX2 (checked above).
+                        return unsafe { rows_avx2::<N>(&self.bits, self.cols, xt, r0, dst) };
                     }
                 }
-                for (r, a) in acc.iter().enumerate() {
-                    dst[r * N..(r + 1) * N].copy_from_slice(a);
-                }
+                rows_body::<N>(&self.bits, self.cols, xt, r0, dst)
             });
     }
 
@@ -122,6 +113,65 @@ impl Bf16Matrix {
                 }
             }
         });
+    }
+}
+
+/// Weights widened and multiplied this many at a time (one AVX-512 register of f32).
+const LANES: usize = 16;
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn rows_avx512<const N: usize>(
+    bits: &[u16],
+    cols: usize,
+    xt: &[f32],
+    r0: usize,
+    dst: &mut [f32],
+) {
+    rows_body::<N>(bits, cols, xt, r0, dst)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn rows_avx2<const N: usize>(
+    bits: &[u16],
+    cols: usize,
+    xt: &[f32],
+    r0: usize,
+    dst: &mut [f32],
+) {
+    rows_body::<N>(bits, cols, xt, r0, dst)
+}
+
+/// Output rows `r0 ..` (as many as `dst` holds, `N` values each): each weight row is widened
+/// [`LANES`] at a time and multiplied against the `N` rows of `xt` (`N × cols`), with `N × LANES`
+/// accumulators, then reduced. Inlined into each SIMD variant, which vectorises it.
+#[inline(always)]
+fn rows_body<const N: usize>(bits: &[u16], cols: usize, xt: &[f32], r0: usize, dst: &mut [f32]) {
+    let chunks = cols / LANES;
+    for (r, out) in dst.chunks_exact_mut(N).enumerate() {
+        let w = &bits[(r0 + r) * cols..(r0 + r + 1) * cols];
+        let mut acc = [[0f32; LANES]; N];
+        for k in 0..chunks {
+            let c0 = k * LANES;
+            let wl: &[u16; LANES] = w[c0..c0 + LANES].try_into().expect("lanes");
+            let wv: [f32; LANES] = std::array::from_fn(|i| widen(wl[i]));
+            for (j, a) in acc.iter_mut().enumerate() {
+                let xs: &[f32; LANES] = xt[j * cols + c0..j * cols + c0 + LANES]
+                    .try_into()
+                    .expect("lanes");
+                for i in 0..LANES {
+                    a[i] += wv[i] * xs[i];
+                }
+            }
+        }
+        for (j, o) in out.iter_mut().enumerate() {
+            let mut sum: f32 = acc[j].iter().sum();
+            for c in chunks * LANES..cols {
+                sum += widen(w[c]) * xt[j * cols + c];
+            }
+            *o = sum;
+        }
     }
 }
 
