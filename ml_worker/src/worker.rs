@@ -304,8 +304,8 @@ impl<C: CameraSource> Worker<C> {
     /// The threshold on the queued horizon below which a new chunk is started, s: the
     /// configured one, raised to twice the running latency plus the commit horizon, so that an
     /// inference twice as slow as usual (this VM's p99 is ≈ 1.8 × its median) still lands before
-    /// the queue runs dry (BENCHMARKS.md: 1.5 × starved 18 times in 40 s where 2 × the whole
-    /// chunk starved 7 times).
+    /// the queue runs dry (BENCHMARKS.md: in 40 s runs of the paper-size model, 1.5 × starved 18
+    /// times, 2 × 4 times).
     pub fn replan_threshold(&self) -> f64 {
         self.settings
             .replan_horizon_s
