@@ -29,6 +29,13 @@ pub struct InspectArgs {
     /// Do not write the PCA recording.
     #[arg(long, conflicts_with = "pca_out")]
     no_pca_out: bool,
+    /// Where the PNG pictures go: PREFIX.pca.png and PREFIX.boundaries.png (default: beside the
+    /// first run, named after it).
+    #[arg(long)]
+    png_prefix: Option<PathBuf>,
+    /// Do not write the PNG pictures.
+    #[arg(long, conflicts_with = "png_prefix")]
+    no_png: bool,
 }
 
 /// Runs `inspect`: 0 on success, 2 when a recording cannot be read.
@@ -86,6 +93,40 @@ pub fn run(args: InspectArgs) -> ExitCode {
                 out.display(),
                 out.display()
             ),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::from(1);
+            }
+        }
+    }
+    if !args.no_png {
+        let prefix = args
+            .png_prefix
+            .clone()
+            .unwrap_or_else(|| args.runs[0].with_extension(""));
+        let named = |what: &str| {
+            let mut p = prefix.clone().into_os_string();
+            p.push(format!(".{what}.png"));
+            PathBuf::from(p)
+        };
+        let (pca_png, bounds_png) = (named("pca"), named("boundaries"));
+        let written = analysis::write_pca_png(&pca_png, &runs).and_then(|n| {
+            viz::analysis::plots::boundaries_png(&bounds_png, &report.boundaries)?;
+            Ok(n)
+        });
+        match written {
+            Ok(n) => {
+                if n > 0 {
+                    eprintln!(
+                        "PCA picture ({n} samples; colours in material order red, blue, green, yellow) written to {}",
+                        pca_png.display()
+                    );
+                }
+                eprintln!(
+                    "boundary picture (still, within, switched: mean ± s.e.) written to {}",
+                    bounds_png.display()
+                );
+            }
             Err(e) => {
                 eprintln!("error: {e}");
                 return ExitCode::from(1);

@@ -180,5 +180,9 @@ fn a_20_s_recorded_run_is_clean_when_inspected() {
     assert_eq!(confusion_total, e["observations"].as_u64().unwrap());
     assert!(report["pca"]["samples"].as_u64().unwrap() > 100);
     assert!(std::fs::metadata(&pca).unwrap().len() > 1000, "PCA written");
+    for picture in ["run.pca.png", "run.boundaries.png"] {
+        let p = rrd.with_file_name(picture);
+        assert!(std::fs::metadata(&p).is_ok(), "{} written", p.display());
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

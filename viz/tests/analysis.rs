@@ -468,3 +468,55 @@ fn the_report_renders_and_serialises_every_part() {
     assert_eq!(json["runs"][0]["ticks"], run.ticks.tick.len());
     assert_eq!(json["estimator"]["confusion"][0][0], 20);
 }
+
+/// Pixels of `rgb` in a PNG file, and its size.
+fn png_pixels(path: &std::path::Path, rgb: (u8, u8, u8)) -> (usize, (u32, u32)) {
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    let n = buf[..info.buffer_size()]
+        .chunks_exact(3)
+        .filter(|p| (p[0], p[1], p[2]) == rgb)
+        .count();
+    (n, (info.width, info.height))
+}
+
+#[test]
+fn the_pictures_show_each_material_and_the_tallest_bar_where_the_jumps_are() {
+    let dir = temp("png");
+    // Two materials' runs with separable features.
+    let runs: Vec<RecordedRun> = (0..2)
+        .map(|m| {
+            let (mut run, _) = planted_run(0.3);
+            run.info.ground_truth = Some(m);
+            run.observations = (0..20)
+                .map(|i| {
+                    let pooled = (0..4)
+                        .map(|j| if j == m { 3.0 } else { 0.0 } + 0.2 * noise(i + 11 * m, j))
+                        .collect();
+                    observation(i as f64 * 0.1, m, pooled)
+                })
+                .collect();
+            run
+        })
+        .collect();
+    let pca = dir.join("x.pca.png");
+    assert_eq!(viz::analysis::write_pca_png(&pca, &runs).unwrap(), 40);
+    let (silicone, size) = png_pixels(&pca, (230, 90, 60));
+    let (thick, _) = png_pixels(&pca, (60, 140, 230));
+    assert_eq!(size, (640, 480));
+    assert!(silicone > 100 && thick > 100, "{silicone} {thick}");
+
+    let report = boundaries::report(boundaries::boundaries(&runs[0], 0.01), 0.01);
+    let bars = dir.join("x.boundaries.png");
+    viz::analysis::plots::boundaries_png(&bars, &report).unwrap();
+    let (still, _) = png_pixels(&bars, (120, 160, 210));
+    let (within, _) = png_pixels(&bars, (230, 170, 70));
+    let (switched, _) = png_pixels(&bars, (210, 80, 70));
+    assert!(
+        switched > 20 * still.max(within).max(1),
+        "the switched bar is the tall one: {still} {within} {switched}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -7,6 +7,7 @@ pub mod boundaries;
 pub mod clusters;
 pub mod estimator;
 pub mod pca;
+pub mod plots;
 pub mod summary;
 
 use std::fmt::Write as _;
@@ -179,6 +180,20 @@ pub fn log_pca(rec: &rerun::RecordingStream, runs: &[RecordedRun]) -> Result<usi
             .with_radii([0.02]),
     )
     .map_err(err)?;
+    Ok(p.points.len())
+}
+
+/// Writes the PCA of `runs`' pooled features as a PNG ([`plots::pca_png`]); the number of
+/// samples drawn (0: nothing to project, no file written).
+pub fn write_pca_png(path: &std::path::Path, runs: &[RecordedRun]) -> Result<usize, VizError> {
+    let samples = pooled_samples(runs);
+    let features: Vec<Vec<f64>> = samples.iter().map(|x| x.0.clone()).collect();
+    let Some(p) = pca::project(&features) else {
+        return Ok(0);
+    };
+    let labels: Vec<usize> = samples.iter().map(|s| s.2).collect();
+    let materials = runs.first().map_or(0, |r| r.info.materials.len());
+    plots::pca_png(path, &p.points, &labels, materials)?;
     Ok(p.points.len())
 }
 
