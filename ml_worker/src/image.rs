@@ -93,14 +93,9 @@ impl RgbImage {
         }
     }
 
-    /// The normalised `(1, 3, crop_h, crop_w)` tensor of the center crop, after resizing to
-    /// `size` (width, height) when the frame has another size.
-    pub fn to_tensor(
-        &self,
-        size: (usize, usize),
-        crop_hw: (usize, usize),
-        norm: &ImageNorm,
-    ) -> Result<Tensor> {
+    /// What a network sees of this frame: resized to `size` (width, height) when it has
+    /// another size, then center-cropped to `crop_hw` (height, width) as torchvision does.
+    pub fn view(&self, size: (usize, usize), crop_hw: (usize, usize)) -> Result<RgbImage> {
         let img = self.resize_linear(size.0, size.1);
         let (ch, cw) = crop_hw;
         if ch > img.height || cw > img.width {
@@ -116,10 +111,31 @@ impl RgbImage {
         // (Python's round, half to even).
         let top = round_half_even((img.height - ch) as f64 / 2.0);
         let left = round_half_even((img.width - cw) as f64 / 2.0);
+        let mut data = Vec::with_capacity(3 * ch * cw);
+        for y in 0..ch {
+            let row = ((top + y) * img.width + left) * 3;
+            data.extend_from_slice(&img.data[row..row + 3 * cw]);
+        }
+        Ok(RgbImage {
+            width: cw,
+            height: ch,
+            data,
+        })
+    }
+
+    /// The normalised `(1, 3, crop_h, crop_w)` tensor of [`RgbImage::view`].
+    pub fn to_tensor(
+        &self,
+        size: (usize, usize),
+        crop_hw: (usize, usize),
+        norm: &ImageNorm,
+    ) -> Result<Tensor> {
+        let img = self.view(size, crop_hw)?;
+        let (ch, cw) = crop_hw;
         let mut out = vec![0f32; 3 * ch * cw];
         for c in 0..3 {
             for y in 0..ch {
-                let src = &img.data[((top + y) * img.width + left) * 3..];
+                let src = &img.data[y * cw * 3..];
                 let dst = &mut out[(c * ch + y) * cw..(c * ch + y + 1) * cw];
                 for (x, d) in dst.iter_mut().enumerate() {
                     *d = norm.apply(src[x * 3 + c], c);

@@ -445,12 +445,18 @@ impl<C: CameraSource> Worker<C> {
             }
         }
         if self.reports.is_some() {
+            // As the policy sees them: resized and center-cropped (the raw frame if that fails;
+            // the policy's own call reports the failure).
+            let spec = self.policy.spec();
             let frames = self
                 .camera
                 .cameras()
                 .iter()
                 .cloned()
-                .zip(frames.iter().cloned())
+                .zip(frames.iter().map(|f| {
+                    f.view(spec.image_size, spec.crop_hw)
+                        .unwrap_or_else(|_| f.clone())
+                }))
                 .collect();
             self.report(WorkerReport::Observation {
                 t,

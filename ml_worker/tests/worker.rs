@@ -394,3 +394,39 @@ fn the_worker_thread_feeds_the_chunk_ring_from_the_status_ring() {
     assert!(stats.observations.load(Ordering::Relaxed) >= 3);
     assert_eq!(outcome.latency_us.len() as usize, got.len());
 }
+
+#[test]
+fn observation_reports_carry_the_policys_crop_and_the_estimators_own_probabilities() {
+    use ml_worker::worker::WorkerReport;
+    use ringbuf::traits::Split;
+    for forced in [None, Some(2)] {
+        let mut w = tiny_worker(forced);
+        let (ch, cw) = w.policy().spec().crop_hw;
+        let (tx, mut rx) = ringbuf::HeapRb::<WorkerReport>::new(8).split();
+        w.report_to(tx);
+        w.observe(&status(10.0, ServoState::Holding)).unwrap();
+        let Some(WorkerReport::Observation {
+            frames, material, ..
+        }) = rx.try_pop()
+        else {
+            panic!("an observation report");
+        };
+        assert_eq!(frames.len(), 2, "front and hand");
+        for (name, f) in &frames {
+            assert_eq!(
+                (f.width, f.height, f.data.len()),
+                (cw, ch, cw * ch * 3),
+                "{name} as the policy sees it"
+            );
+        }
+        let p = material.expect("the estimator ran");
+        assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-4, "{p:?}");
+        if forced.is_some() {
+            assert_ne!(
+                p,
+                [0.0, 0.0, 1.0, 0.0],
+                "the estimate, not the forced label"
+            );
+        }
+    }
+}
