@@ -107,6 +107,11 @@ impl Recording {
         self.logger.set_drops(telemetry, events);
     }
 
+    /// Records how full the telemetry and event rings were when read.
+    pub fn set_ring_fill(&mut self, telemetry: usize, events: usize) {
+        self.logger.set_ring_fill(telemetry, events);
+    }
+
     /// Logs every waiting worker report.
     pub fn drain_worker(&mut self) {
         let Some(mut ring) = self.reports.take() else {

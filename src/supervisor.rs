@@ -7,7 +7,7 @@
 
 use std::time::{Duration, Instant};
 
-use ringbuf::traits::Consumer;
+use ringbuf::traits::{Consumer, Observer};
 use rt_core::rings::LoggerRings;
 use rt_core::robot::sim::{SimController, SimFault};
 use rt_core::telemetry::{ServoEvent, ServoState};
@@ -250,6 +250,10 @@ fn drain(logger: &mut LoggerRings, sum: &mut LogSummary, mut rec: Option<&mut Re
         r.set_drops(
             logger.drops.telemetry.load(Ordering::Relaxed),
             logger.drops.events.load(Ordering::Relaxed),
+        );
+        r.set_ring_fill(
+            logger.telemetry.occupied_len(),
+            logger.events.occupied_len(),
         );
         r.drain_worker();
     }

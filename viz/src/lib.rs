@@ -21,6 +21,7 @@
 //! | `servo/period_us` | Scalars | interval between ticks on the robot clock, µs |
 //! | `servo/period_histogram` | BarChart | histogram of the tick period (50 µs bins from 0 to 5 ms) at each flush |
 //! | `servo/drops/{telemetry,events}` | Scalars | samples the rings dropped because this side lagged |
+//! | `servo/rings/{telemetry,events}_fill` | Scalars | peak fill of those rings between flushes, samples |
 //! | `servo/events` | TextLog + AnyValues | state changes, chunk verdicts, starvation, faults, with severity; `kind`, `seq`, `splice_t`, `count` beside the text |
 //! | `robot/arm` | LineStrips3D | the arm's links from UR5e forward kinematics of the measured pose, 25 Hz |
 //! | `robot/tcp` | Points3D | TCP position (commanded), 50 Hz: the TCP path over a time range |

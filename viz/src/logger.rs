@@ -107,6 +107,8 @@ pub struct RolloutLogger {
     predicted: VecDeque<Vec<[f32; 3]>>,
     last_argmax: Option<usize>,
     drops: (u64, u64),
+    /// Peak fill of the telemetry and event rings since the last flush, samples.
+    fill: (usize, usize),
     stats: LoggerStats,
 }
 
@@ -171,6 +173,7 @@ impl RolloutLogger {
             predicted: VecDeque::new(),
             last_argmax: None,
             drops: (0, 0),
+            fill: (0, 0),
             stats: LoggerStats::default(),
         })
     }
@@ -249,6 +252,12 @@ impl RolloutLogger {
     /// Records the ring drop counters, logged with the next flush.
     pub fn set_drops(&mut self, telemetry: u64, events: u64) {
         self.drops = (telemetry, events);
+    }
+
+    /// Records how full the telemetry and event rings were when read; the peak since the last
+    /// flush is logged with it.
+    pub fn set_ring_fill(&mut self, telemetry: usize, events: usize) {
+        self.fill = (self.fill.0.max(telemetry), self.fill.1.max(events));
     }
 
     /// Sends the buffered ticks as columns.
@@ -336,6 +345,19 @@ impl RolloutLogger {
             )
             .map_err(rerun_err)?;
         self.log_drops()?;
+        self.rec
+            .log(
+                "servo/rings/telemetry_fill",
+                &Scalars::single(self.fill.0 as f64),
+            )
+            .map_err(rerun_err)?;
+        self.rec
+            .log(
+                "servo/rings/events_fill",
+                &Scalars::single(self.fill.1 as f64),
+            )
+            .map_err(rerun_err)?;
+        self.fill = (0, 0);
         self.stats.flushes += 1;
         Ok(())
     }

@@ -152,6 +152,8 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
         5,
         "each flush and the final counts"
     );
+    assert_eq!(count("/servo/rings/telemetry_fill"), 4, "each flush");
+    assert_eq!(count("/servo/rings/events_fill"), 4);
     assert_eq!(count("/robot/arm"), 50, "25 Hz over 2 s");
     assert_eq!(count("/robot/tcp"), 100, "50 Hz over 2 s");
     assert_eq!(count("/worker/camera/front"), 10);
