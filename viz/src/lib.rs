@@ -24,6 +24,7 @@
 //! | `servo/rings/{telemetry,events}_fill` | Scalars | peak fill of those rings between flushes, samples |
 //! | `servo/events` | TextLog + AnyValues | state changes, chunk verdicts, starvation, faults, with severity; `kind`, `seq`, `splice_t`, `count` beside the text |
 //! | `robot/arm` | LineStrips3D | the arm's links from UR5e forward kinematics of the measured pose, 25 Hz |
+//! | `robot/links/<i>` | Transform3D + TransformAxes3D | each link's frame (DH, measured pose) as axes, 25 Hz |
 //! | `robot/tcp` | Points3D | TCP position (commanded), 50 Hz: the TCP path over a time range |
 //! | `robot/chunks/predicted` | LineStrips3D | the last 4 chunks' predicted TCP paths, newest brightest |
 //! | `robot/chunks/committed` | LineStrips3D | the committed prefix a chunk was inpainted with |

@@ -21,6 +21,8 @@ use crate::sink::VizError;
 const FLUSH_TICKS: usize = 250;
 /// The arm is drawn every this many ticks (25 Hz), the TCP every half of it (50 Hz).
 const ARM_EVERY: u64 = 20;
+/// Length of the drawn link-frame axes, m.
+const LINK_AXIS_M: f32 = 0.06;
 /// Chunks whose predicted paths stay drawn.
 const PREDICTED_KEPT: usize = 4;
 /// Tick-period histogram: bins of this width, µs, from 0.
@@ -239,6 +241,22 @@ impl RolloutLogger {
         }
         let tip = frames[JOINTS - 1] * Point3::from(self.kin.tool_offset);
         strip.push([tip.x as f32, tip.y as f32, tip.z as f32]);
+        // Each link's frame as axes, so joint orientations can be read off the 3-D view.
+        for (i, f) in frames.iter().enumerate() {
+            let t = f.translation.vector;
+            let q = f.rotation.coords;
+            let pose = rerun::Transform3D::from_translation_rotation(
+                [t.x as f32, t.y as f32, t.z as f32],
+                rerun::Quaternion::from_xyzw([q.x as f32, q.y as f32, q.z as f32, q.w as f32]),
+            );
+            let axes = rerun::TransformAxes3D::new(LINK_AXIS_M);
+            self.rec
+                .log(
+                    format!("robot/links/{i}"),
+                    &[&pose as &dyn AsComponents, &axes as &dyn AsComponents],
+                )
+                .map_err(rerun_err)?;
+        }
         self.rec
             .log(
                 "robot/arm",

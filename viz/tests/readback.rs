@@ -155,6 +155,13 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
     assert_eq!(count("/servo/rings/telemetry_fill"), 4, "each flush");
     assert_eq!(count("/servo/rings/events_fill"), 4);
     assert_eq!(count("/robot/arm"), 50, "25 Hz over 2 s");
+    for link in 0..6 {
+        assert_eq!(
+            count(&format!("/robot/links/{link}")),
+            50,
+            "link {link} frame"
+        );
+    }
     assert_eq!(count("/robot/tcp"), 100, "50 Hz over 2 s");
     assert_eq!(count("/worker/camera/front"), 10);
     assert_eq!(count("/worker/camera/hand"), 10);
