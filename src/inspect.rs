@@ -75,21 +75,23 @@ pub fn run(args: InspectArgs) -> ExitCode {
     } else {
         print!("{}", analysis::render(&report));
     }
-    if !args.no_pca_out && report.pca.is_some() {
+    if !args.no_pca_out
+        && let Some(view) = &report.projection
+    {
         let out = args
             .pca_out
             .clone()
             .unwrap_or_else(|| args.runs[0].with_extension("pca.rrd"));
         let written = viz::sink::open("dlo-servo-inspect", &viz::SinkTarget::Record(out.clone()))
             .and_then(|rec| {
-                let n = analysis::log_pca(&rec, &runs)?;
+                analysis::log_pca(&rec, view)?;
                 rec.flush_blocking()
-                    .map_err(|e| viz::VizError::Rerun(e.to_string()))?;
-                Ok(n)
+                    .map_err(|e| viz::VizError::Rerun(e.to_string()))
             });
         match written {
-            Ok(n) => eprintln!(
-                "PCA of {n} pooled features written to {} (open with `rerun {}`)",
+            Ok(()) => eprintln!(
+                "PCA of {} pooled features written to {} (open with `rerun {}`)",
+                view.projection.points.len(),
                 out.display(),
                 out.display()
             ),
@@ -110,15 +112,17 @@ pub fn run(args: InspectArgs) -> ExitCode {
             PathBuf::from(p)
         };
         let (pca_png, bounds_png) = (named("pca"), named("boundaries"));
-        let written = analysis::write_pca_png(&pca_png, &runs).and_then(|n| {
-            viz::analysis::plots::boundaries_png(&bounds_png, &report.boundaries)?;
-            Ok(n)
-        });
+        let written = report
+            .projection
+            .as_ref()
+            .map_or(Ok(()), |view| analysis::write_pca_png(&pca_png, view))
+            .and_then(|()| viz::analysis::plots::boundaries_png(&bounds_png, &report.boundaries));
         match written {
-            Ok(n) => {
-                if n > 0 {
+            Ok(()) => {
+                if let Some(view) = &report.projection {
                     eprintln!(
-                        "PCA picture ({n} samples; colours in material order red, blue, green, yellow) written to {}",
+                        "PCA picture ({} samples; colours in material order red, blue, green, yellow) written to {}",
+                        view.projection.points.len(),
                         pca_png.display()
                     );
                 }

@@ -1,11 +1,9 @@
 //! The fault-injection suite, as users run it: `dlo-servo faults --all` must pass, and a
 //! deliberately broken limiter (a test-only hook) must be reported as failing.
 
-use std::process::Command;
+mod common;
 
-fn dlo_servo() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dlo-servo"))
-}
+use common::{dlo_servo, inspect_json};
 
 #[test]
 fn every_scenario_passes_and_a_broken_limiter_is_caught() {
@@ -70,17 +68,7 @@ fn a_recorded_scenario_keeps_its_telemetry_up_to_the_fault_for_inspect() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}");
     let rrd = dir.join("link-dropped.rrd");
-    let out = dlo_servo()
-        .args(["inspect", "--json", "--no-pca-out"])
-        .arg(&rrd)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let report = inspect_json(&["--no-pca-out"], &rrd);
     let run = &report["runs"][0];
     assert!(run["ticks"].as_u64().unwrap() > 500, "{run:#}");
     let faults = run["faults"].as_array().unwrap();

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{dlo_servo, tiny_sim_config};
+use common::{dlo_servo, inspect_json, tiny_sim_config};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -128,18 +128,7 @@ fn a_20_s_recorded_run_is_clean_when_inspected() {
     );
 
     let pca = dir.join("pca.rrd");
-    let out = dlo_servo()
-        .args(["inspect", "--json", "--pca-out"])
-        .arg(&pca)
-        .arg(&rrd)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
+    let report = inspect_json(&["--pca-out", pca.to_str().unwrap()], &rrd);
     let run = &report["runs"][0];
     let duration = run["duration_s"].as_f64().unwrap();
     assert!((19.0..21.5).contains(&duration), "{run:#}");

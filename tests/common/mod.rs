@@ -1,4 +1,5 @@
-//! Helpers shared by the binary's end-to-end tests.
+//! Helpers shared by the binary's end-to-end tests (each test binary uses a subset).
+#![allow(dead_code)]
 
 use std::process::Command;
 
@@ -27,4 +28,20 @@ pub fn tiny_sim_config(tag: &str, port_offset: u16) -> std::path::PathBuf {
     )
     .unwrap();
     path
+}
+
+/// `dlo-servo inspect --json ARGS… RRD`: the report, after asserting the command succeeded.
+pub fn inspect_json(args: &[&str], rrd: &std::path::Path) -> serde_json::Value {
+    let out = dlo_servo()
+        .args(["inspect", "--json"])
+        .args(args)
+        .arg(rrd)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("JSON on stdout")
 }

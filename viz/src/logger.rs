@@ -597,25 +597,45 @@ fn info_values(info: &RunInfo) -> AnyValues {
         .with_component::<Scalar>("commit_horizon_s", [info.commit_horizon_s])
 }
 
+/// The `kind` values written beside each servo event (and matched by [`crate::analysis`]).
+pub mod event_kind {
+    /// A state change.
+    pub const STATE: &str = "state";
+    /// A chunk spliced in.
+    pub const ACCEPTED: &str = "accepted";
+    /// A chunk refused.
+    pub const REJECTED: &str = "rejected";
+    /// A chunk discarded (servo not tracking).
+    pub const DISCARDED: &str = "discarded";
+    /// The chunk queue ran dry.
+    pub const STARVED: &str = "starved";
+    /// A fault.
+    pub const FAULT: &str = "fault";
+    /// Controller cycles missed.
+    pub const MISSED_CYCLES: &str = "missed_cycles";
+    /// An arm request refused.
+    pub const ARM_REFUSED: &str = "arm_refused";
+}
+
 /// An event's kind and numbers as named values beside its text (what the analyses read).
 fn event_values(e: &ServoEvent) -> AnyValues {
     let kind = |k: &str| AnyValues::default().with_component::<Text>("kind", [k]);
     match e {
-        ServoEvent::StateChanged { .. } => kind("state"),
-        ServoEvent::ChunkAccepted { seq, splice_t, .. } => kind("accepted")
+        ServoEvent::StateChanged { .. } => kind(event_kind::STATE),
+        ServoEvent::ChunkAccepted { seq, splice_t, .. } => kind(event_kind::ACCEPTED)
             .with_component::<Scalar>("seq", [*seq as f64])
             .with_component::<Scalar>("splice_t", [*splice_t]),
         ServoEvent::ChunkRejected { seq, .. } => {
-            kind("rejected").with_component::<Scalar>("seq", [*seq as f64])
+            kind(event_kind::REJECTED).with_component::<Scalar>("seq", [*seq as f64])
         }
         ServoEvent::ChunkDiscarded { seq, .. } => {
-            kind("discarded").with_component::<Scalar>("seq", [*seq as f64])
+            kind(event_kind::DISCARDED).with_component::<Scalar>("seq", [*seq as f64])
         }
-        ServoEvent::Starved { .. } => kind("starved"),
-        ServoEvent::Fault { .. } => kind("fault"),
+        ServoEvent::Starved { .. } => kind(event_kind::STARVED),
+        ServoEvent::Fault { .. } => kind(event_kind::FAULT),
         ServoEvent::MissedCycles { count, .. } => {
-            kind("missed_cycles").with_component::<Scalar>("count", [*count as f64])
+            kind(event_kind::MISSED_CYCLES).with_component::<Scalar>("count", [*count as f64])
         }
-        ServoEvent::ArmRefused { .. } => kind("arm_refused"),
+        ServoEvent::ArmRefused { .. } => kind(event_kind::ARM_REFUSED),
     }
 }

@@ -502,7 +502,9 @@ fn the_pictures_show_each_material_and_the_tallest_bar_where_the_jumps_are() {
         })
         .collect();
     let pca = dir.join("x.pca.png");
-    assert_eq!(viz::analysis::write_pca_png(&pca, &runs).unwrap(), 40);
+    let view = viz::analysis::pca_view(&runs).unwrap();
+    assert_eq!(view.projection.points.len(), 40);
+    viz::analysis::write_pca_png(&pca, &view).unwrap();
     let (silicone, size) = png_pixels(&pca, (230, 90, 60));
     let (thick, _) = png_pixels(&pca, (60, 140, 230));
     assert_eq!(size, (640, 480));

@@ -12,6 +12,7 @@ use serde::Serialize;
 
 use rt_core::kinematics::Ur5eKinematics;
 
+use crate::logger::event_kind;
 use crate::recorded::{RecordedChunk, RecordedRun, RecordedTicks};
 
 /// How the condition vector moved across a boundary.
@@ -118,7 +119,7 @@ pub fn boundaries(run: &RecordedRun, still_below: f64) -> Vec<Boundary> {
     let chunk = |seq: u64| -> Option<&RecordedChunk> { run.chunks.iter().find(|c| c.seq == seq) };
     let mut out = vec![];
     let mut previous: Option<u64> = None;
-    for e in run.events.iter().filter(|e| e.kind == "accepted") {
+    for e in run.events.iter().filter(|e| e.kind == event_kind::ACCEPTED) {
         let (Some(seq), Some(t_b)) = (e.seq, e.splice_t) else {
             continue;
         };

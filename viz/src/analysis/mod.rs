@@ -60,12 +60,38 @@ pub struct Report {
     pub clusters: Option<clusters::ClusterReport>,
     /// PCA of the pooled features (every run).
     pub pca: Option<PcaSummary>,
+    /// The projected points behind `pca`, for the Rerun view and the picture (not in the JSON).
+    #[serde(skip)]
+    pub projection: Option<PcaView>,
 }
 
-/// The pooled features of every run, with (run index, material label, time fraction) per sample:
-/// the label is the ground truth when known, else the estimator's most probable material.
-pub fn pooled_samples(runs: &[RecordedRun]) -> Vec<(Vec<f64>, usize, usize, f64)> {
-    let mut out = vec![];
+/// Where a pooled-feature sample came from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleOrigin {
+    /// Index of its run.
+    pub run: usize,
+    /// Material label: the ground truth when known, else the estimator's most probable.
+    pub material: usize,
+    /// Fraction of its episode (0 = first observation, 1 = last).
+    pub when: f64,
+}
+
+/// The PCA of every run's pooled features, with each point's origin (same order).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PcaView {
+    /// Origin of each point.
+    pub origins: Vec<SampleOrigin>,
+    /// The projection.
+    pub projection: pca::Projection,
+    /// Material names (of the first run).
+    pub materials: Vec<String>,
+}
+
+/// Projects every run's pooled features onto their first two principal components. None when
+/// there is nothing to project.
+pub fn pca_view(runs: &[RecordedRun]) -> Option<PcaView> {
+    let mut features = vec![];
+    let mut origins = vec![];
     for (r, run) in runs.iter().enumerate() {
         let obs: Vec<_> = run
             .observations
@@ -77,7 +103,7 @@ pub fn pooled_samples(runs: &[RecordedRun]) -> Vec<(Vec<f64>, usize, usize, f64)
             _ => continue,
         };
         for o in obs {
-            let label = run.info.ground_truth.unwrap_or_else(|| {
+            let material = run.info.ground_truth.unwrap_or_else(|| {
                 o.material
                     .iter()
                     .enumerate()
@@ -85,10 +111,19 @@ pub fn pooled_samples(runs: &[RecordedRun]) -> Vec<(Vec<f64>, usize, usize, f64)
                     .map_or(0, |(i, _)| i)
             });
             let when = if t1 > t0 { (o.t - t0) / (t1 - t0) } else { 0.0 };
-            out.push((o.pooled.clone(), r, label, when));
+            features.push(o.pooled.clone());
+            origins.push(SampleOrigin {
+                run: r,
+                material,
+                when,
+            });
         }
     }
-    out
+    Some(PcaView {
+        projection: pca::project(&features)?,
+        origins,
+        materials: runs.first()?.info.materials.clone(),
+    })
 }
 
 /// Runs every analysis over `runs`.
@@ -97,17 +132,17 @@ pub fn analyse(runs: &[RecordedRun], s: &Settings) -> Report {
         .iter()
         .flat_map(|r| boundaries::boundaries(r, s.still_below))
         .collect();
-    let samples = pooled_samples(runs);
-    let features: Vec<Vec<f64>> = samples.iter().map(|x| x.0.clone()).collect();
+    let projection = pca_view(runs);
     Report {
         runs: runs.iter().map(summary::summarize).collect(),
         boundaries: boundaries::report(bounds, s.still_below),
         estimator: estimator::score(runs, s.window_s),
         clusters: clusters::analyse(runs, s.seed),
-        pca: pca::project(&features).map(|p| PcaSummary {
-            samples: p.points.len(),
-            explained: p.explained,
+        pca: projection.as_ref().map(|v| PcaSummary {
+            samples: v.projection.points.len(),
+            explained: v.projection.explained,
         }),
+        projection,
     }
 }
 
@@ -121,14 +156,10 @@ const MATERIAL_COLOURS: [(u8, u8, u8); 6] = [
     (120, 120, 120),
 ];
 
-/// Logs the PCA projection of `runs`' pooled features to `rec`: `pca/by_material` coloured by
-/// material, `pca/by_time` from dark (episode start) to bright (end), one point per sample.
-pub fn log_pca(rec: &rerun::RecordingStream, runs: &[RecordedRun]) -> Result<usize, VizError> {
-    let samples = pooled_samples(runs);
-    let features: Vec<Vec<f64>> = samples.iter().map(|x| x.0.clone()).collect();
-    let Some(p) = pca::project(&features) else {
-        return Ok(0);
-    };
+/// Logs the PCA projection to `rec`: `pca/by_material` coloured by material, `pca/by_time` from
+/// dark (episode start) to bright (end), one point per sample.
+pub fn log_pca(rec: &rerun::RecordingStream, v: &PcaView) -> Result<(), VizError> {
+    let (p, samples, materials) = (&v.projection, &v.origins, &v.materials);
     let positions: Vec<[f32; 2]> = p
         .points
         .iter()
@@ -137,29 +168,28 @@ pub fn log_pca(rec: &rerun::RecordingStream, runs: &[RecordedRun]) -> Result<usi
     let by_material: Vec<rerun::Color> = samples
         .iter()
         .map(|s| {
-            let (r, g, b) = MATERIAL_COLOURS[s.2.min(MATERIAL_COLOURS.len() - 1)];
+            let (r, g, b) = MATERIAL_COLOURS[s.material.min(MATERIAL_COLOURS.len() - 1)];
             rerun::Color::from_rgb(r, g, b)
         })
         .collect();
     let by_time: Vec<rerun::Color> = samples
         .iter()
         .map(|s| {
-            let k = s.3.clamp(0.0, 1.0);
+            let k = s.when.clamp(0.0, 1.0);
             rerun::Color::from_rgb((40.0 + 215.0 * k) as u8, (40.0 + 160.0 * k) as u8, 60)
         })
         .collect();
-    let materials = runs
-        .first()
-        .map(|r| r.info.materials.clone())
-        .unwrap_or_default();
     let labels: Vec<String> = samples
         .iter()
         .map(|s| {
             format!(
                 "{} · run {} · {:.0}%",
-                materials.get(s.2).cloned().unwrap_or(s.2.to_string()),
-                s.1,
-                100.0 * s.3
+                materials
+                    .get(s.material)
+                    .cloned()
+                    .unwrap_or(s.material.to_string()),
+                s.run,
+                100.0 * s.when
             )
         })
         .collect();
@@ -179,22 +209,13 @@ pub fn log_pca(rec: &rerun::RecordingStream, runs: &[RecordedRun]) -> Result<usi
             .with_labels(labels)
             .with_radii([0.02]),
     )
-    .map_err(err)?;
-    Ok(p.points.len())
+    .map_err(err)
 }
 
-/// Writes the PCA of `runs`' pooled features as a PNG ([`plots::pca_png`]); the number of
-/// samples drawn (0: nothing to project, no file written).
-pub fn write_pca_png(path: &std::path::Path, runs: &[RecordedRun]) -> Result<usize, VizError> {
-    let samples = pooled_samples(runs);
-    let features: Vec<Vec<f64>> = samples.iter().map(|x| x.0.clone()).collect();
-    let Some(p) = pca::project(&features) else {
-        return Ok(0);
-    };
-    let labels: Vec<usize> = samples.iter().map(|s| s.2).collect();
-    let materials = runs.first().map_or(0, |r| r.info.materials.len());
-    plots::pca_png(path, &p.points, &labels, materials)?;
-    Ok(p.points.len())
+/// Writes the PCA projection as a PNG ([`plots::pca_png`]).
+pub fn write_pca_png(path: &std::path::Path, v: &PcaView) -> Result<(), VizError> {
+    let labels: Vec<usize> = v.origins.iter().map(|s| s.material).collect();
+    plots::pca_png(path, &v.projection.points, &labels, v.materials.len())
 }
 
 fn pct(p: &summary::Percentiles) -> String {

@@ -2,6 +2,7 @@
 
 use serde::Serialize;
 
+use crate::logger::event_kind;
 use crate::recorded::RecordedRun;
 
 /// Percentiles of a sample.
@@ -148,19 +149,19 @@ pub fn summarize(run: &RecordedRun) -> RunSummary {
                 .collect::<Vec<_>>(),
         ),
         chunks_pushed: run.chunks.len(),
-        chunks_accepted: count("accepted"),
-        chunks_rejected: count("rejected"),
-        starvations: count("starved"),
+        chunks_accepted: count(event_kind::ACCEPTED),
+        chunks_rejected: count(event_kind::REJECTED),
+        starvations: count(event_kind::STARVED),
         missed_cycles: run
             .events
             .iter()
-            .filter(|e| e.kind == "missed_cycles")
+            .filter(|e| e.kind == event_kind::MISSED_CYCLES)
             .map(|e| e.count.unwrap_or(1))
             .sum(),
         faults: run
             .events
             .iter()
-            .filter(|e| e.kind == "fault")
+            .filter(|e| e.kind == event_kind::FAULT)
             .map(|e| e.text.clone())
             .collect(),
         limit_activity: LimitActivity {
