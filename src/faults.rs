@@ -17,9 +17,10 @@ use rt_core::chunk::{Chunk, ChunkError};
 use rt_core::rings::{RingSizes, Rings, ServoRequest};
 use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
 use rt_core::robot::sim::{SimController, SimFault, SimOptions};
+use rt_core::robot::{BackendError, RobotBackend};
 use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::scripted::ScriptedPolicy;
-use rt_core::servo::{Servo, ServoParams};
+use rt_core::servo::{RobotFeedback, Servo, ServoOutput, ServoParams};
 use rt_core::telemetry::{FaultCause, ServoEvent, ServoState, TickTelemetry};
 
 /// Arguments of `faults`.
@@ -47,6 +48,56 @@ pub struct FaultArgs {
     /// Test-only hook: disable the limiter's braking look-ahead to show the suite catches it.
     #[arg(long, hide = true)]
     sabotage_limits: bool,
+    /// Test-only hook: hide the controller's speed scale from the servo (it then runs at full
+    /// speed whatever the slider says, as ur_rtde's servo does) to show the suite catches it.
+    #[arg(long, hide = true)]
+    sabotage_speed_scale: bool,
+}
+
+/// The test-only sabotages (hidden flags).
+#[derive(Debug, Clone, Copy, Default)]
+struct Sabotage {
+    limits: bool,
+    speed_scale: bool,
+}
+
+/// The RTDE backend, optionally hiding the speed scale (the `--sabotage-speed-scale` hook).
+struct SpeedScaleHook {
+    inner: RtdeBackend,
+    hide: bool,
+}
+
+impl SpeedScaleHook {
+    fn hidden(&self, fb: RobotFeedback) -> RobotFeedback {
+        if self.hide {
+            RobotFeedback {
+                speed_scale: 1.0,
+                ..fb
+            }
+        } else {
+            fb
+        }
+    }
+}
+
+impl RobotBackend for SpeedScaleHook {
+    fn receive(&mut self) -> Result<RobotFeedback, BackendError> {
+        self.inner.receive().map(|fb| self.hidden(fb))
+    }
+    fn send(&mut self, out: &ServoOutput) -> Result<(), BackendError> {
+        self.inner.send(out)
+    }
+    fn receive_within(&mut self, wait: Duration) -> Result<Option<RobotFeedback>, BackendError> {
+        self.inner
+            .receive_within(wait)
+            .map(|fb| fb.map(|fb| self.hidden(fb)))
+    }
+    fn max_dead_reckoning(&self) -> u32 {
+        self.inner.max_dead_reckoning()
+    }
+    fn reconnect(&mut self) -> Result<(), BackendError> {
+        self.inner.reconnect()
+    }
 }
 
 /// A chunk the faulty worker sends instead of a good one.
@@ -75,6 +126,7 @@ enum Action {
     LoggerStall(Duration),
     ConfigVelocity,
     ConfigUnknownKey,
+    ConfigMissingCheckpoint,
 }
 
 /// The declared reaction.
@@ -92,6 +144,9 @@ enum Expect {
     RobotStops(f64),
     /// Refused before any motion.
     Refused,
+    /// The motion slows to this share of its speed within the time (s), without a fault and
+    /// without the robot falling behind the command.
+    SlowsDown(f64, f64),
 }
 
 struct Scenario {
@@ -238,6 +293,12 @@ fn scenarios() -> Vec<Scenario> {
             Fault("ProgramNotRunning", 0.1),
         ),
         s(
+            "robot-speed-slider",
+            "speed slider lowered to 30 % on the pendant",
+            Sim(SimFault::SpeedSlider(0.3)),
+            SlowsDown(0.3, 0.1),
+        ),
+        s(
             "host-cpu-hog",
             "CPU hog on the servo core for 1 s",
             CpuHog(Duration::from_secs(1)),
@@ -259,6 +320,12 @@ fn scenarios() -> Vec<Scenario> {
             "config-unknown-key",
             "unknown configuration key",
             ConfigUnknownKey,
+            Refused,
+        ),
+        s(
+            "config-missing-checkpoint",
+            "policy checkpoint that does not exist",
+            ConfigMissingCheckpoint,
             Refused,
         ),
     ]
@@ -344,7 +411,7 @@ fn run_scenario(
     sc: &Scenario,
     seed: u64,
     record: Option<&PathBuf>,
-    sabotage: bool,
+    sabotage: Sabotage,
 ) -> Outcome {
     let mut out = Outcome::default();
     let mut config = dlo_config::Config::builtin(dlo_config::Profile::Sim);
@@ -371,11 +438,32 @@ fn run_scenario(
             }
             return out;
         }
+        Action::ConfigMissingCheckpoint => {
+            // The same loading step `run` takes before it connects to the robot.
+            let missing = std::env::temp_dir().join(format!(
+                "dlo-servo-faults-{}/no-such-checkpoint/policy_last.ckpt",
+                std::process::id()
+            ));
+            config.worker.checkpoint = missing.display().to_string();
+            match crate::worker_setup::load(&config) {
+                Err(e) if e.contains(&config.worker.checkpoint) => {
+                    out.observed = format!("refused: {e}");
+                    out.time_to_safe_s = Some(0.0);
+                }
+                Err(e) => out
+                    .failures
+                    .push(format!("refused without naming the file: {e}")),
+                Ok(_) => out
+                    .failures
+                    .push("a checkpoint that does not exist was accepted".into()),
+            }
+            return out;
+        }
         _ => {}
     }
     config.robot.port_offset = 2000 + 10 * idx as u16;
     let mut params = ServoParams::from_config(&config.servo);
-    if sabotage {
+    if sabotage.limits {
         // Test-only: a limiter that thinks it has 10× the jerk it may use (the suite must see it).
         for a in params.limits.axes.iter_mut() {
             a.j_max *= 10.0;
@@ -407,8 +495,11 @@ fn run_scenario(
         telemetry: 500,
         ..RingSizes::with_chunks(config.servo.chunk_ring_capacity)
     });
-    let params =
-        params.reserve_dead_reckoning(rt_core::robot::RobotBackend::max_dead_reckoning(&backend));
+    let backend = SpeedScaleHook {
+        inner: backend,
+        hide: sabotage.speed_scale,
+    };
+    let params = params.reserve_dead_reckoning(backend.max_dead_reckoning());
     let servo = Servo::new(params, rings.servo);
     let mut requests = rings.requests;
     requests
@@ -557,7 +648,9 @@ fn run_scenario(
             }));
         }
         Action::LoggerStall(d) => *logger_stall.lock().unwrap() = Some(Instant::now() + d),
-        Action::ConfigVelocity | Action::ConfigUnknownKey => unreachable!("handled above"),
+        Action::ConfigVelocity | Action::ConfigUnknownKey | Action::ConfigMissingCheckpoint => {
+            unreachable!("handled above")
+        }
     }
     // Observe: the robot side stopping is watched on the simulator directly.
     let observe = match sc.expect {
@@ -689,6 +782,43 @@ fn run_scenario(
                 .push(format!("robot did not stop within {within} s")),
         },
         Expect::Refused => unreachable!("configuration scenarios return early"),
+        Expect::SlowsDown(scale, within) => {
+            if !faults.is_empty() || final_state != ServoState::Tracking {
+                out.failures
+                    .push(format!("did not keep tracking ({final_state:?})"));
+            }
+            let slowed = slow_down(&telemetry, t_inject, scale, within);
+            match slowed.taken_after {
+                Some(dt) => out.time_to_safe_s = Some(dt),
+                None => out.failures.push(format!(
+                    "the servo did not take the {:.0} % speed scale within {within} s",
+                    scale * 100.0
+                )),
+            }
+            observed.clear();
+            observed.push(format!(
+                "reference clock ran at {:.1} % of robot time; robot behind the command by ≤ {:.2} mrad (≤ {:.2} before)",
+                slowed.rate * 100.0,
+                slowed.lag_after * 1e3,
+                slowed.lag_before * 1e3
+            ));
+            out.observed = observed.join("; ");
+            if (slowed.rate - scale).abs() > 0.02 {
+                out.failures.push(format!(
+                    "reference clock at {:.1} %, not {:.0} %",
+                    slowed.rate * 100.0,
+                    scale * 100.0
+                ));
+            }
+            // Unscaled, servoj's lag grows by 1/scale: the tracking error builds up.
+            if slowed.lag_after > 1.5 * slowed.lag_before + 1e-3 {
+                out.failures.push(format!(
+                    "the robot fell behind the command: {:.2} mrad after, {:.2} before",
+                    slowed.lag_after * 1e3,
+                    slowed.lag_before * 1e3
+                ));
+            }
+        }
     }
     if matches!(sc.action, Action::LoggerStall(_)) && dropped == 0 {
         out.failures
@@ -701,6 +831,50 @@ fn run_scenario(
     }
     sim.shutdown();
     out
+}
+
+/// What a lowered speed slider did to the stream.
+#[derive(Debug, Clone, Copy)]
+struct SlowDown {
+    /// When the servo's speed scale first reached the slider's, s after the injection.
+    taken_after: Option<f64>,
+    /// Trajectory time per robot time once it had.
+    rate: f64,
+    /// Largest |commanded − measured| over any joint in the second before the injection, rad.
+    lag_before: f64,
+    /// The same from the injection on.
+    lag_after: f64,
+}
+
+fn slow_down(telemetry: &[TickTelemetry], t_inject: f64, scale: f64, within: f64) -> SlowDown {
+    let lag = |t: &TickTelemetry| {
+        (0..rt_core::JOINTS)
+            .map(|i| (t.cmd_q[i] - t.measured_q[i]).abs())
+            .fold(0.0, f64::max)
+    };
+    let streamed = || telemetry.iter().filter(|t| t.streaming);
+    let lag_before = streamed()
+        .filter(|t| t.t > t_inject - 1.0 && t.t <= t_inject)
+        .map(lag)
+        .fold(0.0, f64::max);
+    let lag_after = streamed()
+        .filter(|t| t.t > t_inject)
+        .map(lag)
+        .fold(0.0, f64::max);
+    let taken = telemetry
+        .iter()
+        .find(|t| t.t > t_inject && t.speed_scale <= scale + 1e-9);
+    let taken_after = taken.map(|t| t.t - t_inject).filter(|dt| *dt <= within);
+    let rate = match (taken, telemetry.last()) {
+        (Some(a), Some(b)) if b.t > a.t => (b.t_traj - a.t_traj) / (b.t - a.t),
+        _ => 1.0,
+    };
+    SlowDown {
+        taken_after,
+        rate,
+        lag_before,
+        lag_after,
+    }
 }
 
 /// Writes one scenario's telemetry and events, in time order, as a Rerun recording
@@ -737,6 +911,10 @@ fn expected_text(e: &Expect) -> String {
         Expect::FaultAndRobotStops(n, w) => format!("fault {n}, robot stops itself, within {w} s"),
         Expect::RobotStops(w) => format!("robot stops itself within {w} s"),
         Expect::Refused => "refused before any motion".into(),
+        Expect::SlowsDown(s, w) => format!(
+            "slows to {:.0} % within {w} s, robot keeps up, no fault",
+            s * 100.0
+        ),
     }
 }
 
@@ -789,7 +967,11 @@ pub fn run(args: FaultArgs) -> ExitCode {
         if !args.json {
             eprintln!("running {} ...", sc.name);
         }
-        let o = run_scenario(i, sc, args.seed, args.record.as_ref(), args.sabotage_limits);
+        let sabotage = Sabotage {
+            limits: args.sabotage_limits,
+            speed_scale: args.sabotage_speed_scale,
+        };
+        let o = run_scenario(i, sc, args.seed, args.record.as_ref(), sabotage);
         rows.push((sc, o));
     }
     let passed = |o: &Outcome| o.failures.is_empty() && o.violations.is_empty();

@@ -29,7 +29,8 @@ pub struct SimRobotArgs {
     duration: Option<f64>,
     /// Faults to inject, each NAME[=VALUE]@SECONDS: protective-stop, estop, estop-release,
     /// stop-program, drop-connections, freeze, unfreeze, delay-outputs=MS, drop-outputs=N,
-    /// slow-network=MS, clear-network. Example: --inject protective-stop@5 --inject freeze@8.
+    /// slow-network=MS, clear-network, speed-slider=PERCENT. Example: --inject protective-stop@5
+    /// --inject freeze@8.
     #[arg(long = "inject", value_parser = parse_fault)]
     faults: Vec<(f64, SimFault)>,
 }
@@ -63,6 +64,14 @@ pub(crate) fn parse_fault(s: &str) -> Result<(f64, SimFault), String> {
         "drop-outputs" => SimFault::DropOutputs(num(value)? as u32),
         "slow-network" => SimFault::SlowNetwork(Duration::from_millis(num(value)?)),
         "clear-network" => SimFault::ClearNetwork,
+        "speed-slider" => match num(value)? {
+            p @ 0..=100 => SimFault::SpeedSlider(p as f64 / 100.0),
+            p => {
+                return Err(format!(
+                    "{s:?}: the speed slider goes from 0 to 100 %, not {p}"
+                ));
+            }
+        },
         other => return Err(format!("unknown fault {other:?}")),
     };
     Ok((at, fault))

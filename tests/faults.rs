@@ -18,7 +18,7 @@ fn every_scenario_passes_and_a_broken_limiter_is_caught() {
         String::from_utf8_lossy(&out.stderr)
     );
     let scenarios = stdout.matches("\"scenario\":").count();
-    assert!(scenarios >= 25, "{scenarios} scenarios ran");
+    assert!(scenarios >= 27, "{scenarios} scenarios ran");
     assert_eq!(
         stdout.matches("\"pass\":true").count(),
         scenarios,
@@ -30,7 +30,9 @@ fn every_scenario_passes_and_a_broken_limiter_is_caught() {
         "link-dropped",
         "host-frozen",
         "robot-protective-stop",
+        "robot-speed-slider",
         "config-limits",
+        "config-missing-checkpoint",
     ] {
         assert!(
             stdout.contains(&format!("\"scenario\":\"{name}\"")),
@@ -53,6 +55,25 @@ fn every_scenario_passes_and_a_broken_limiter_is_caught() {
     assert_eq!(out.status.code(), Some(1), "{stdout}");
     assert!(
         stdout.contains("\"pass\":false") && stdout.contains("over the limit"),
+        "{stdout}"
+    );
+
+    // And with the speed scale hidden from the servo (as ur_rtde's servo runs), the lowered
+    // slider is caught: the reference runs at full speed and the robot falls behind.
+    let out = dlo_servo()
+        .args([
+            "faults",
+            "--scenario",
+            "robot-speed-slider",
+            "--sabotage-speed-scale",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{stdout}");
+    assert!(
+        stdout.contains("\"pass\":false") && stdout.contains("fell behind the command"),
         "{stdout}"
     );
 }

@@ -388,10 +388,12 @@ impl<C: CameraSource> Worker<C> {
             self.history.pop_front();
         }
         self.stats.observations.fetch_add(1, Ordering::Relaxed);
+        // Reports go on the robot clock (the recording's timeline); the history keeps the
+        // trajectory clock the chunks are timed on.
         if estimate_now {
-            self.estimate(&frames, &joints, status.t)
+            self.estimate(&frames, &joints, status.robot_t)
         } else {
-            self.deferred = Some((frames, joints, status.t));
+            self.deferred = Some((frames, joints, status.robot_t));
             Ok(())
         }
     }
@@ -649,7 +651,7 @@ impl<C: CameraSource> Worker<C> {
                     .store((c.latency.total_s * 1e6) as u64, Ordering::Relaxed);
                 self.report(WorkerReport::Chunk {
                     chunk: Box::new(c),
-                    t_push: status.t,
+                    t_push: status.robot_t,
                     inpainted,
                     queue_horizon_s,
                 });

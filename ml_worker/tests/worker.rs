@@ -39,6 +39,8 @@ fn settings(forced: Option<usize>) -> WorkerSettings {
 fn status(t: f64, state: ServoState) -> ServoStatus {
     ServoStatus {
         t,
+        robot_t: t,
+        speed_scale: 1.0,
         state,
         measured_q: POSE,
         cmd_q: POSE,
@@ -429,4 +431,45 @@ fn observation_reports_carry_the_policys_crop_and_the_estimators_own_probabiliti
             );
         }
     }
+}
+
+/// With the speed slider lowered the servo's trajectory clock (`status.t`) runs behind robot
+/// time: chunks are timed on the trajectory clock (the servo's reference runs on it), reports
+/// on the robot clock (the recording's timeline).
+#[test]
+fn chunks_are_timed_on_the_trajectory_clock_and_reports_on_the_robot_clock() {
+    use ml_worker::worker::WorkerReport;
+    use ringbuf::traits::Split;
+    let mut w = tiny_worker(None);
+    let (tx, mut rx) = ringbuf::HeapRb::<WorkerReport>::new(8).split();
+    w.report_to(tx);
+    let s = ServoStatus {
+        robot_t: 25.0,
+        speed_scale: 0.3,
+        ..status(10.0, ServoState::Holding)
+    };
+    let p = w.plan(&s).expect("plan");
+    assert_eq!(p.chunk.t_obs, 10.0, "on the trajectory clock");
+    let set = settings(None);
+    validate(&p.chunk, &set.rules, &set.limits, 10.0, &POSE).expect("valid on that clock");
+    let rings = rt_core::rings::Rings::new(rt_core::rings::RingSizes::with_chunks(4));
+    let mut chunks = rings.worker;
+    assert!(w.push(p, &s, &mut chunks));
+    let mut times = vec![];
+    while let Some(r) = rx.try_pop() {
+        times.push(match r {
+            WorkerReport::Observation { t, .. } => ("observation", t),
+            WorkerReport::Chunk { t_push, .. } => ("chunk", t_push),
+        });
+    }
+    assert_eq!(
+        times,
+        [("chunk", 25.0)],
+        "the estimate is deferred behind the chunk"
+    );
+    w.catch_up().unwrap();
+    let Some(WorkerReport::Observation { t, .. }) = rx.try_pop() else {
+        panic!("the deferred observation report");
+    };
+    assert_eq!(t, 25.0, "on the robot clock");
 }

@@ -19,6 +19,10 @@ use crate::tracking::{RefPoint, TrackingGains, wished_jerk};
 use crate::trajectory::{Reference, SpliceStart, Waypoint};
 use crate::{JOINTS, Joints};
 
+/// How fast the servo's speed scale may rise, 1/s (0 → 1 in half a second, as UR's ROS driver
+/// ramps its scaling after a resume).
+pub const SPEED_SCALE_RAMP: f64 = 2.0;
+
 /// Safety and program state reported by the controller.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RobotSafety {
@@ -68,6 +72,12 @@ pub struct RobotFeedback {
     pub qd: Joints,
     /// Safety and program state.
     pub safety: RobotSafety,
+    /// How fast the controller lets motion run, 0..1 (`speed_scaling × target_speed_fraction`:
+    /// the speed slider and the controller's own slow-downs). The servo advances its reference
+    /// by this much of each period, as UR's scaled trajectory controller does, so a lowered
+    /// slider slows the motion instead of letting the tracking error build up. Anything outside
+    /// 0..1 or non-finite is taken as the nearest safe value (NaN: 0, standing still).
+    pub speed_scale: f64,
     /// Controller cycles since the previous feedback in which the robot dead-reckoned our last
     /// command (its servo program continues the last step when no new one arrives). The servo
     /// advances its commanded state the same way, so its next command continues from where the
@@ -198,6 +208,12 @@ pub struct Servo {
     /// When the queue ran dry (tracking ended without a successor), robot time.
     starving_since: Option<f64>,
     last_t: Option<f64>,
+    /// Trajectory time, s: the clock chunks, the reference and the worker's status run on. It
+    /// advances by `speed_scale` of the robot time each tick, so it equals robot time while
+    /// nothing slows the robot.
+    traj_t: f64,
+    /// This tick's speed scale, 0..1.
+    scale: f64,
     fault: Option<FaultCause>,
     active_limits: u8,
     counters: ServoCounters,
@@ -221,6 +237,8 @@ impl Servo {
             last_seq: None,
             starving_since: None,
             last_t: None,
+            traj_t: 0.0,
+            scale: 1.0,
             fault: None,
             active_limits: 0,
             counters: ServoCounters::default(),
@@ -263,21 +281,46 @@ impl Servo {
         self.cmd
     }
 
+    /// Trajectory time after the last tick, s (see [`ServoStatus::t`]).
+    pub fn trajectory_time(&self) -> f64 {
+        self.traj_t
+    }
+
     /// One servo tick.
     pub fn tick(&mut self, fb: &RobotFeedback) -> ServoOutput {
         self.counters.ticks += 1;
         let now = fb.t;
         let period = self.params.limits.period;
-        if let Some(last) = self.last_t {
-            let cycles = ((now - last) / period).round();
-            if cycles > 1.5 && cycles.is_finite() {
-                let count = cycles as u64 - 1;
-                self.counters.missed_cycles += count;
-                self.rings
-                    .publish_event(ServoEvent::MissedCycles { t: now, count });
+        // NaN reads as 0: an unknown speed scale holds the reference still.
+        let reported = if fb.speed_scale.is_nan() {
+            0.0
+        } else {
+            fb.speed_scale.clamp(0.0, 1.0)
+        };
+        // Slower at once (the controller already is), faster along a ramp: a slider pushed up
+        // in one go would ask the tracker for the full speed from rest, and the jerk-limited
+        // command would fall behind by a tenth of a radian before catching up.
+        let ramped = self.scale + SPEED_SCALE_RAMP * period;
+        self.scale = reported.min(ramped);
+        match self.last_t {
+            Some(last) => {
+                let cycles = ((now - last) / period).round();
+                if cycles > 1.5 && cycles.is_finite() {
+                    let count = cycles as u64 - 1;
+                    self.counters.missed_cycles += count;
+                    self.rings
+                        .publish_event(ServoEvent::MissedCycles { t: now, count });
+                }
+                let elapsed = now - last;
+                if elapsed.is_finite() && elapsed > 0.0 {
+                    self.traj_t += elapsed * self.scale;
+                }
             }
+            None if now.is_finite() => self.traj_t = now,
+            None => {}
         }
         self.last_t = Some(now);
+        let tau = self.traj_t;
         let streaming = matches!(
             self.state,
             ServoState::Holding | ServoState::Tracking | ServoState::Stopping
@@ -317,7 +360,7 @@ impl Servo {
             }
         }
 
-        self.take_chunks(now);
+        self.take_chunks(now, tau);
 
         self.active_limits = 0;
         let mode = match self.state {
@@ -332,13 +375,13 @@ impl Servo {
             }
             ServoState::Faulted => OutputMode::Stop,
             ServoState::Holding | ServoState::Tracking | ServoState::Stopping => {
-                self.advance(now);
+                self.advance(now, tau);
                 self.check_deviation(now, fb)
             }
         };
 
         let out = self.output(mode, now);
-        self.publish(now, fb, out.mode == OutputMode::Servo);
+        self.publish(now, tau, fb, out.mode == OutputMode::Servo);
         out
     }
 
@@ -353,18 +396,22 @@ impl Servo {
         self.counters.extrapolated_cycles += cycles as u64;
     }
 
-    /// Moves the commanded state one tick according to the state.
-    fn advance(&mut self, now: f64) {
-        let t_next = now + self.params.limits.period;
+    /// Moves the commanded state one tick according to the state (`now` robot time, `tau`
+    /// trajectory time).
+    fn advance(&mut self, now: f64, tau: f64) {
+        let s = self.scale;
+        let t_next = tau + self.params.limits.period * s;
         if self.state == ServoState::Tracking {
             match self.reference.sample(t_next) {
                 Some(r) if !r.exhausted => {
+                    // The reference is timed in trajectory time; on the robot's clock its
+                    // derivatives shrink by the scale's powers.
                     let wish: Joints = std::array::from_fn(|i| {
                         let p = RefPoint {
                             q: r.q[i],
-                            v: r.v[i],
-                            a: r.a[i],
-                            j: r.j[i],
+                            v: r.v[i] * s,
+                            a: r.a[i] * s * s,
+                            j: r.j[i] * s * s * s,
                         };
                         wished_jerk(
                             &self.cmd[i],
@@ -532,8 +579,9 @@ impl Servo {
         }
     }
 
-    /// Pops every queued chunk; splices the newest one that passes the checks.
-    fn take_chunks(&mut self, now: f64) {
+    /// Pops every queued chunk; splices the newest one that passes the checks (`now` robot
+    /// time for the events, `tau` trajectory time for the chunk's own times).
+    fn take_chunks(&mut self, now: f64, tau: f64) {
         let mut pending: Option<Chunk> = None;
         while let Some(chunk) = self.rings.chunks.try_pop() {
             let armed = matches!(
@@ -555,7 +603,7 @@ impl Servo {
                     seq: chunk.seq,
                     last,
                 }),
-                _ => chunk::check_basic(&chunk, &self.params.rules, &self.params.limits, now),
+                _ => chunk::check_basic(&chunk, &self.params.rules, &self.params.limits, tau),
             };
             match verdict {
                 Ok(()) => {
@@ -568,7 +616,7 @@ impl Servo {
             }
         }
         if let Some(chunk) = pending
-            && let Err(error) = self.splice(now, &chunk)
+            && let Err(error) = self.splice(now, tau, &chunk)
         {
             self.reject(now, chunk.seq, error);
         }
@@ -580,13 +628,13 @@ impl Servo {
             .publish_event(ServoEvent::ChunkRejected { t: now, seq, error });
     }
 
-    fn splice(&mut self, now: f64, chunk: &Chunk) -> Result<(), ChunkError> {
+    fn splice(&mut self, now: f64, tau: f64, chunk: &Chunk) -> Result<(), ChunkError> {
         let period = self.params.limits.period;
-        let t_next = now + period;
+        let t_next = tau + period * self.scale;
         let tracking = self.state == ServoState::Tracking && !self.reference.is_empty();
         let start = if tracking {
             let end = self.reference.end_time().unwrap_or(t_next);
-            let t_s = (now + self.params.rules.commit_horizon)
+            let t_s = (tau + self.params.rules.commit_horizon)
                 .min(end)
                 .max(t_next);
             let r = self.reference.sample(t_s).unwrap_or_default();
@@ -598,11 +646,15 @@ impl Servo {
                 gripper: r.gripper,
             }
         } else {
+            // From the commanded state, its derivatives taken into trajectory time (a floor on
+            // the scale keeps a braking arm's speed from blowing up; the tracker and the
+            // limiter absorb the difference).
+            let s = self.scale.max(0.1);
             SpliceStart {
                 t: t_next,
                 q: std::array::from_fn(|i| self.cmd[i].q),
-                v: std::array::from_fn(|i| self.cmd[i].v),
-                a: std::array::from_fn(|i| self.cmd[i].a),
+                v: std::array::from_fn(|i| self.cmd[i].v / s),
+                a: std::array::from_fn(|i| self.cmd[i].a / (s * s)),
                 gripper: self.gripper,
             }
         };
@@ -635,7 +687,7 @@ impl Servo {
         let predicted: Joints = std::array::from_fn(|i| start.q[i] + start.v[i] * lead);
         chunk::check_start(&first.q, &predicted, self.params.rules.max_start_deviation)?;
 
-        self.reference.splice(now, &start, &self.waypoints[..n]);
+        self.reference.splice(tau, &start, &self.waypoints[..n]);
         self.last_seq = Some(chunk.seq);
         self.active = Some(Active {
             seq: chunk.seq,
@@ -649,18 +701,18 @@ impl Servo {
             seq: chunk.seq,
             splice_t: start.t,
             dropped_actions: dropped,
-            age_s: now - chunk.t_obs,
+            age_s: tau - chunk.t_obs,
             latency: chunk.latency,
         });
         self.set_state(now, ServoState::Tracking);
         Ok(())
     }
 
-    fn publish(&mut self, now: f64, fb: &RobotFeedback, streaming: bool) {
+    fn publish(&mut self, now: f64, tau: f64, fb: &RobotFeedback, streaming: bool) {
         let cmd_q: Joints = std::array::from_fn(|i| self.cmd[i].q);
         let cmd_v: Joints = std::array::from_fn(|i| self.cmd[i].v);
         let horizon = match (self.state, self.reference.end_time()) {
-            (ServoState::Tracking, Some(end)) => (end - now).max(0.0),
+            (ServoState::Tracking, Some(end)) => (end - tau).max(0.0),
             _ => 0.0,
         };
         let (seq, condition) = self
@@ -670,6 +722,8 @@ impl Servo {
         self.rings.publish_telemetry(TickTelemetry {
             tick: self.counters.ticks,
             t: now,
+            t_traj: tau,
+            speed_scale: self.scale,
             state: self.state,
             measured_q: fb.q,
             cmd_q,
@@ -685,20 +739,22 @@ impl Servo {
             streaming,
         });
         let mut status = ServoStatus {
-            t: now,
+            t: tau,
+            robot_t: now,
+            speed_scale: self.scale,
             state: self.state,
             measured_q: fb.q,
             cmd_q,
             cmd_v,
             gripper: self.gripper,
             last_seq: self.last_seq.unwrap_or(0),
-            commit_until: now + self.params.rules.commit_horizon,
+            commit_until: tau + self.params.rules.commit_horizon,
             queue_horizon_s: horizon,
             ..ServoStatus::default()
         };
         let dt = self.active.map(|a| a.dt).unwrap_or(0.0);
         if self.state == ServoState::Tracking && dt > 0.0 {
-            status.prefix_t0 = now + self.params.limits.period;
+            status.prefix_t0 = tau + self.params.limits.period;
             status.prefix_dt = dt;
             for k in 0..PREFIX_LEN {
                 let t = status.prefix_t0 + k as f64 * dt;

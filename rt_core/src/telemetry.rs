@@ -208,6 +208,10 @@ pub struct TickTelemetry {
     pub tick: u64,
     /// Robot time, s.
     pub t: f64,
+    /// Trajectory time, s (the clock of chunks and the reference: see [`ServoStatus::t`]).
+    pub t_traj: f64,
+    /// Speed scale the controller reported, 0..1.
+    pub speed_scale: f64,
     /// State after the tick.
     pub state: ServoState,
     /// Measured joint positions, rad.
@@ -239,8 +243,15 @@ pub struct TickTelemetry {
 /// The servo's status for the worker: where the robot is and what is already committed.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ServoStatus {
-    /// Robot time, s.
+    /// Trajectory time, s: the clock every time in this status and in a chunk is on. It is
+    /// robot time while the controller runs at full speed and advances by its speed scale
+    /// (the speed slider) otherwise, so a chunk timed on it keeps its shape at any slider
+    /// setting and a paused robot pauses the policy's clock too.
     pub t: f64,
+    /// Robot time, s.
+    pub robot_t: f64,
+    /// Speed scale the controller reported, 0..1.
+    pub speed_scale: f64,
     /// State.
     pub state: ServoState,
     /// Measured joint positions, rad.

@@ -68,6 +68,8 @@ enum Step {
     Overrun(u32),
     /// The operator recovers the robot and re-arms.
     Rearm,
+    /// The speed slider jumps to this value (anything, NaN and out-of-range included).
+    SpeedScale(f64),
 }
 
 fn seq() -> impl Strategy<Value = Seq> {
@@ -141,6 +143,11 @@ fn step() -> impl Strategy<Value = Step> {
         1 => prop::collection::vec(chunk_spec(), 2..8).prop_map(Step::Burst),
         1 => (1u32..20).prop_map(Step::Overrun),
         1 => Just(Step::Rearm),
+        1 => prop_oneof![
+            4 => 0.0f64..=1.0,
+            1 => prop_oneof![Just(0.0), Just(1.0), Just(-1.0), Just(2.5), Just(f64::NAN), Just(f64::INFINITY)],
+        ]
+        .prop_map(Step::SpeedScale),
     ]
 }
 
@@ -244,20 +251,26 @@ fn run_case(half_box: [f64; JOINTS], half_ws: [f64; 3], steps: &[Step]) -> Cover
             }
             Step::Send(spec) => {
                 let pose = h.servo.commanded().map(|s| s.q);
-                let _ = h
-                    .worker
-                    .chunks
-                    .send(build(spec, &mut last_seq, h.now(), &pose, &half_box));
+                let _ = h.worker.chunks.send(build(
+                    spec,
+                    &mut last_seq,
+                    h.servo.trajectory_time(),
+                    &pose,
+                    &half_box,
+                ));
                 h.step();
                 ticks += 1;
             }
             Step::Burst(specs) => {
                 let pose = h.servo.commanded().map(|s| s.q);
                 for spec in specs {
-                    let _ =
-                        h.worker
-                            .chunks
-                            .send(build(spec, &mut last_seq, h.now(), &pose, &half_box));
+                    let _ = h.worker.chunks.send(build(
+                        spec,
+                        &mut last_seq,
+                        h.servo.trajectory_time(),
+                        &pose,
+                        &half_box,
+                    ));
                 }
                 h.step();
                 ticks += 1;
@@ -265,6 +278,11 @@ fn run_case(half_box: [f64; JOINTS], half_ws: [f64; 3], steps: &[Step]) -> Cover
             Step::Rearm => {
                 h.robot.recover();
                 h.arm();
+                ticks += 1;
+            }
+            Step::SpeedScale(s) => {
+                h.robot.inject(InjectedFault::SpeedScale(*s));
+                h.step();
                 ticks += 1;
             }
             Step::Overrun(n) => {

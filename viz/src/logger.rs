@@ -60,6 +60,8 @@ struct TickColumns {
     gripper: Vec<f64>,
     horizon: Vec<f64>,
     chunk_seq: Vec<f64>,
+    t_traj: Vec<f64>,
+    speed_scale: Vec<f64>,
     period_us: Vec<f64>,
     period_t: Vec<f64>,
     period_tick: Vec<i64>,
@@ -200,6 +202,8 @@ impl RolloutLogger {
         c.gripper.push(s.gripper);
         c.horizon.push(s.queue_horizon_s);
         c.chunk_seq.push(s.chunk_seq as f64);
+        c.t_traj.push(s.t_traj);
+        c.speed_scale.push(s.speed_scale);
         if let Some(last) = self.last_t {
             let us = (s.t - last) * 1e6;
             c.period_us.push(us);
@@ -324,6 +328,8 @@ impl RolloutLogger {
         one("servo/gripper", &cols.gripper)?;
         one("servo/queue_horizon_s", &cols.horizon)?;
         one("servo/chunk_seq", &cols.chunk_seq)?;
+        one("servo/trajectory_time_s", &cols.t_traj)?;
+        one("servo/speed_scale", &cols.speed_scale)?;
         if !cols.period_us.is_empty() {
             self.rec
                 .send_columns(

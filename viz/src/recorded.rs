@@ -31,6 +31,10 @@ pub struct RecordedTicks {
     pub active_limits: Vec<u8>,
     /// Sequence number of the chunk being tracked (0 = none).
     pub chunk_seq: Vec<u64>,
+    /// Trajectory time, s: the clock chunks and `splice_t` are on (robot time at full speed).
+    pub t_traj: Vec<f64>,
+    /// Speed scale the servo ran at, 0..1.
+    pub speed_scale: Vec<f64>,
 }
 
 /// One servo event.
@@ -132,6 +136,8 @@ const NUMERIC: &[(&str, &str, &str)] = &[
     ("servo/joints/jerk", "Scalars:scalars", TICK),
     ("servo/active_limits", "Scalars:scalars", TICK),
     ("servo/chunk_seq", "Scalars:scalars", TICK),
+    ("servo/trajectory_time_s", "Scalars:scalars", TICK),
+    ("servo/speed_scale", "Scalars:scalars", TICK),
     ("servo/period_us", "Scalars:scalars", TICK),
     ("servo/drops/telemetry", "Scalars:scalars", TICK),
     ("servo/drops/events", "Scalars:scalars", TICK),
@@ -339,6 +345,8 @@ fn assemble(path: &Path, mut c: Collected) -> Result<RecordedRun, VizError> {
     let jerk = by_tick(take("servo/joints/jerk", "Scalars:scalars"));
     let active = by_tick(take("servo/active_limits", "Scalars:scalars"));
     let seqs = by_tick(take("servo/chunk_seq", "Scalars:scalars"));
+    let traj = by_tick(take("servo/trajectory_time_s", "Scalars:scalars"));
+    let scale = by_tick(take("servo/speed_scale", "Scalars:scalars"));
     let mut ticks = RecordedTicks::default();
     let joints = |m: &BTreeMap<i64, Vec<f64>>, k: i64| -> [f64; JOINTS] {
         m.get(&k)
@@ -352,7 +360,11 @@ fn assemble(path: &Path, mut c: Collected) -> Result<RecordedRun, VizError> {
             return Err(bad(path, format!("tick {k}: commanded is not 6 values")));
         };
         ticks.tick.push(k);
-        ticks.t.push(times.get(&k).copied().unwrap_or(f64::NAN));
+        let t = times.get(&k).copied().unwrap_or(f64::NAN);
+        ticks.t.push(t);
+        // Recordings from before the speed scale was logged ran at full speed.
+        ticks.t_traj.push(scalar(&traj, k).unwrap_or(t));
+        ticks.speed_scale.push(scalar(&scale, k).unwrap_or(1.0));
         ticks.commanded.push(q);
         ticks.velocity.push(joints(&velocity, k));
         ticks.acceleration.push(joints(&acceleration, k));

@@ -56,6 +56,9 @@ fn a_recording_reads_back_as_logged() {
             cmd_j: [10.0; 6],
             active_limits: if k % 10 == 0 { 1 } else { 0 },
             chunk_seq: 1 + k / 500,
+            // The slider at 50 % from tick 750: the trajectory clock runs at half speed.
+            t_traj: t(k.min(750)) + 0.5 * (t(k) - t(k.min(750))),
+            speed_scale: if k >= 750 { 0.5 } else { 1.0 },
             ..TickTelemetry::default()
         })
         .unwrap();
@@ -118,6 +121,12 @@ fn a_recording_reads_back_as_logged() {
         150
     );
     assert_eq!((run.ticks.chunk_seq[499], run.ticks.chunk_seq[500]), (1, 2));
+    assert_eq!(run.ticks.t_traj[750], t(750));
+    assert!((run.ticks.t_traj[1499] - (t(750) + 0.5 * (t(1499) - t(750)))).abs() < 1e-9);
+    assert_eq!(
+        (run.ticks.speed_scale[749], run.ticks.speed_scale[750]),
+        (1.0, 0.5)
+    );
     assert_eq!(run.periods_us.len(), 1499);
     assert!(run.periods_us.iter().all(|p| (p - 2000.0).abs() < 1e-3));
     assert_eq!(run.drops, [4, 1]);
@@ -164,6 +173,8 @@ fn a_recording_reads_back_as_logged() {
     assert!((s.limit_activity.jerk - 0.1).abs() < 1e-12);
     assert!((s.peak_ratios.acceleration - 0.8).abs() < 1e-12, "|−4| / 5");
     assert_eq!(s.ground_truth.as_deref(), Some("thin_acrylic"));
+    assert_eq!(s.speed_scale_min, 0.5);
+    assert!((s.slowed_s - 750.0 * 0.002).abs() < 1e-9, "{}", s.slowed_s);
     std::fs::remove_dir_all(path.parent().unwrap()).ok();
 }
 
@@ -236,6 +247,8 @@ fn planted_run(kick: f64) -> (RecordedRun, usize) {
         q[0] = q0;
         ticks.tick.push(k);
         ticks.t.push(t);
+        ticks.t_traj.push(t);
+        ticks.speed_scale.push(1.0);
         ticks.commanded.push(q);
         ticks.velocity.push([0.0; 6]);
         ticks.acceleration.push([0.0; 6]);

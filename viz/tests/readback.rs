@@ -140,6 +140,8 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
         "/servo/gripper",
         "/servo/queue_horizon_s",
         "/servo/chunk_seq",
+        "/servo/trajectory_time_s",
+        "/servo/speed_scale",
     ] {
         assert_eq!(count(p), 1000, "{p}: one row per tick");
     }

@@ -19,7 +19,7 @@ use crate::rt_thread::now_ns;
 use crate::servo::{OutputMode, RobotFeedback, RobotSafety, ServoOutput};
 
 /// The output recipe the servo reads every cycle.
-pub const OUTPUTS: [&str; 12] = [
+pub const OUTPUTS: [&str; 13] = [
     "timestamp",
     "actual_q",
     "actual_qd",
@@ -32,6 +32,7 @@ pub const OUTPUTS: [&str; 12] = [
     "speed_scaling",
     "output_int_register_24",
     "output_int_register_25",
+    "target_speed_fraction",
 ];
 
 /// The input recipe the servo writes every cycle: counter, mode, targets, velocities.
@@ -97,8 +98,10 @@ const QD: usize = 2;
 const SAFETY_MODE: usize = 5;
 const RUNTIME: usize = 6;
 const SAFETY_BITS: usize = 8;
+const SPEED_SCALING: usize = 9;
 const ECHO: usize = 10;
 const PROGRAM: usize = 11;
+const SPEED_FRACTION: usize = 12;
 
 /// The RTDE backend.
 pub struct RtdeBackend {
@@ -234,6 +237,10 @@ impl RobotBackend for RtdeBackend {
         };
         let echo = v[ECHO].as_i64().unwrap_or(0) as i32;
         let t = v[T].as_f64().unwrap_or(f64::NAN);
+        // As UR's ROS driver does: the trajectory limiter's scaling times the slider. A missing
+        // or non-finite value reads as 0 (the servo then holds its reference still).
+        let speed_scale =
+            v[SPEED_SCALING].as_f64().unwrap_or(0.0) * v[SPEED_FRACTION].as_f64().unwrap_or(0.0);
         if echo != self.last_echo {
             self.last_echo = echo;
             let sent = self.sent_at[echo as usize & 1023];
@@ -249,6 +256,7 @@ impl RobotBackend for RtdeBackend {
             q,
             qd,
             safety,
+            speed_scale,
             extrapolated_cycles: 0,
         }))
     }

@@ -35,6 +35,9 @@ pub enum InjectedFault {
     SkipCycles(u32),
     /// The next measurement reports NaN on a joint.
     NanMeasurement(usize),
+    /// The speed slider moves to this fraction: the joints follow that much slower, and the
+    /// feedback reports it.
+    SpeedScale(f64),
 }
 
 /// The virtual robot.
@@ -49,6 +52,7 @@ pub struct VirtualUr5e {
     blocked: bool,
     skip: u32,
     nan_joint: Option<usize>,
+    speed_scale: f64,
     /// Monotonic time (ns) the virtual clock started at, when it follows the wall clock.
     wall_start: Option<u64>,
     t0: f64,
@@ -71,6 +75,7 @@ impl VirtualUr5e {
             blocked: false,
             skip: 0,
             nan_joint: None,
+            speed_scale: 1.0,
             wall_start: None,
             t0,
             safety_violations: 0,
@@ -102,6 +107,7 @@ impl VirtualUr5e {
             InjectedFault::Blocked => self.blocked = true,
             InjectedFault::SkipCycles(n) => self.skip += n,
             InjectedFault::NanMeasurement(j) => self.nan_joint = Some(j.min(JOINTS - 1)),
+            InjectedFault::SpeedScale(s) => self.speed_scale = s,
         }
     }
 
@@ -131,7 +137,14 @@ impl VirtualUr5e {
     fn step(&mut self) {
         self.t += self.period;
         let moving = self.safety.problem().is_none() && !self.blocked;
-        let alpha = 1.0 - (-self.period / LAG).exp();
+        // The joints move at the slider's share (a nonsense value stops them; the feedback
+        // still reports it as given, for the servo to cope with).
+        let scale = if self.speed_scale.is_nan() {
+            0.0
+        } else {
+            self.speed_scale.clamp(0.0, 1.0)
+        };
+        let alpha = (1.0 - (-self.period / LAG).exp()) * scale;
         for i in 0..JOINTS {
             let old = self.q[i];
             if let (true, Some(target)) = (moving, self.target) {
@@ -167,6 +180,7 @@ impl RobotBackend for VirtualUr5e {
             q,
             qd: self.qd,
             safety: self.safety,
+            speed_scale: self.speed_scale,
         })
     }
 

@@ -100,7 +100,9 @@ impl Harness {
         }
     }
 
-    /// Runs `seconds`, sending a chunk from `source` every `every` seconds.
+    /// Runs `seconds`, sending a chunk from `source` every `every` seconds. The source is given
+    /// the servo's trajectory time (what a worker stamps its chunks with: robot time unless the
+    /// speed slider is lowered) and the commanded pose.
     pub fn run_with_source(
         &mut self,
         seconds: f64,
@@ -112,7 +114,7 @@ impl Harness {
         for k in 0..n {
             if k % every_ticks == 0 {
                 let pose = self.servo.commanded().map(|s| s.q);
-                if let Some(c) = source(self.now(), &pose) {
+                if let Some(c) = source(self.servo.trajectory_time(), &pose) {
                     let _ = self.worker.chunks.send(c);
                 }
             }

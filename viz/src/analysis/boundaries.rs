@@ -92,13 +92,15 @@ pub struct BoundaryReport {
     pub boundaries: Vec<Boundary>,
 }
 
-/// Commanded joints at robot time `t`, linearly interpolated between ticks (None outside).
+/// Commanded joints at trajectory time `t` (the clock `splice_t` and the action spacing are
+/// on), linearly interpolated between ticks (None outside).
 fn commanded_at(ticks: &RecordedTicks, t: f64) -> Option<[f64; 6]> {
-    let i = ticks.t.partition_point(|x| *x < t);
-    if i == 0 || i >= ticks.t.len() {
-        return (i < ticks.t.len() && ticks.t[i] == t).then(|| ticks.commanded[i]);
+    let tt = &ticks.t_traj;
+    let i = tt.partition_point(|x| *x < t);
+    if i == 0 || i >= tt.len() {
+        return (i < tt.len() && tt[i] == t).then(|| ticks.commanded[i]);
     }
-    let (t0, t1) = (ticks.t[i - 1], ticks.t[i]);
+    let (t0, t1) = (tt[i - 1], tt[i]);
     let w = if t1 > t0 { (t - t0) / (t1 - t0) } else { 1.0 };
     let (a, b) = (ticks.commanded[i - 1], ticks.commanded[i]);
     Some(std::array::from_fn(|j| a[j] + w * (b[j] - a[j])))

@@ -268,6 +268,14 @@ pub fn render(r: &Report) -> String {
             "  ring drops       telemetry {} · events {}",
             s.ring_drops[0], s.ring_drops[1]
         );
+        if s.slowed_s > 0.0 {
+            let _ = writeln!(
+                o,
+                "  speed slider     {:.1} s below 100 %, down to {:.0} % (the reference clock slowed with it)",
+                s.slowed_s,
+                s.speed_scale_min * 100.0
+            );
+        }
         for f in &s.faults {
             let _ = writeln!(o, "  FAULT            {f}");
         }

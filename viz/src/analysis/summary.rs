@@ -101,6 +101,10 @@ pub struct RunSummary {
     pub latency_ms: Percentiles,
     /// Samples the telemetry and event rings dropped.
     pub ring_drops: [u64; 2],
+    /// Lowest speed scale (speed slider × controller scaling) the servo ran at, 0..1.
+    pub speed_scale_min: f64,
+    /// Robot time spent below full speed, s.
+    pub slowed_s: f64,
 }
 
 /// The summary of `run`.
@@ -183,5 +187,7 @@ pub fn summarize(run: &RecordedRun) -> RunSummary {
                 .collect::<Vec<_>>(),
         ),
         ring_drops: run.drops,
+        speed_scale_min: ticks.speed_scale.iter().copied().fold(1.0, f64::min),
+        slowed_s: ticks.speed_scale.iter().filter(|s| **s < 1.0).count() as f64 * run.info.period_s,
     }
 }

@@ -35,8 +35,10 @@ pub enum OutField {
     RobotStatusBits,
     /// `safety_status_bits`.
     SafetyStatusBits,
-    /// `speed_scaling` / `target_speed_fraction`.
+    /// `speed_scaling`: the trajectory limiter's own scaling (1 here: nothing limits).
     SpeedScaling,
+    /// `target_speed_fraction`: the speed slider.
+    TargetSpeedFraction,
     /// `joint_mode` (253 = running).
     JointMode,
     /// `actual_execution_time`.
@@ -71,7 +73,8 @@ impl OutField {
             "runtime_state" => OutField::RuntimeState,
             "robot_status_bits" => OutField::RobotStatusBits,
             "safety_status_bits" => OutField::SafetyStatusBits,
-            "speed_scaling" | "target_speed_fraction" => OutField::SpeedScaling,
+            "speed_scaling" => OutField::SpeedScaling,
+            "target_speed_fraction" => OutField::TargetSpeedFraction,
             "joint_mode" => OutField::JointMode,
             "actual_execution_time" => OutField::ExecutionTime,
             _ => {
@@ -108,6 +111,7 @@ impl OutField {
             OutField::RobotStatusBits => Value::Uint32(s.robot_status_bits),
             OutField::SafetyStatusBits => Value::Uint32(s.safety_status_bits),
             OutField::SpeedScaling => Value::Double(s.speed_scaling),
+            OutField::TargetSpeedFraction => Value::Double(s.target_speed_fraction),
             OutField::JointMode => Value::Vector6Int32([253; 6]),
             OutField::ExecutionTime => Value::Double(0.0002),
             OutField::OutInt(n) => Value::Int32(s.outputs.int[n]),
@@ -130,6 +134,6 @@ pub fn apply_input(s: &mut SimState, name: &str, v: &Value) {
     } else if let ("speed_slider_fraction", Value::Double(x)) = (name, v)
         && x.is_finite()
     {
-        s.speed_slider = x.clamp(0.0, 1.0);
+        s.set_speed_slider(*x);
     }
 }

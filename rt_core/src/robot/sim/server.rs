@@ -115,6 +115,9 @@ pub enum SimFault {
     SlowNetwork(Duration),
     /// Clear delay, drop and slow-network faults.
     ClearNetwork,
+    /// Set the speed slider (`target_speed_fraction`) to this fraction, as the operator does on
+    /// the teach pendant.
+    SpeedSlider(f64),
 }
 
 #[derive(Debug, Default, Clone, Copy)]
@@ -251,6 +254,7 @@ impl SimController {
             SimFault::ProtectiveStop => lock(&self.shared.state).protective_stop("injected"),
             SimFault::EmergencyStop(p) => lock(&self.shared.state).emergency_stop(p),
             SimFault::StopProgram => lock(&self.shared.state).stop_program("injected stop"),
+            SimFault::SpeedSlider(f) => lock(&self.shared.state).set_speed_slider(f),
         }
     }
 

@@ -172,8 +172,10 @@ pub struct Snapshot {
     pub robot_status_bits: u32,
     /// `safety_status_bits`.
     pub safety_status_bits: u32,
-    /// `speed_scaling`.
+    /// `speed_scaling` (the trajectory limiter's scaling, without the slider).
     pub speed_scaling: f64,
+    /// `target_speed_fraction` (the speed slider).
+    pub target_speed_fraction: f64,
     /// Input registers.
     pub inputs: Registers,
     /// Output registers.
@@ -209,7 +211,7 @@ pub struct SimState {
     pub inputs: Registers,
     /// Output registers (written by the program).
     pub outputs: Registers,
-    /// `speed_scaling` × slider.
+    /// The speed slider, 0..1: scales every motion (servoj tracks that much slower).
     pub speed_slider: f64,
     /// Robotiq gripper.
     pub gripper: Gripper,
@@ -284,7 +286,10 @@ impl SimState {
             runtime_state: self.runtime_state,
             robot_status_bits: self.robot_status_bits(),
             safety_status_bits: self.safety_status_bits(),
-            speed_scaling: self.speed_slider,
+            // The controller's trajectory limiter never slows anything here; the slider is
+            // reported apart, as a real controller does (drivers use their product).
+            speed_scaling: 1.0,
+            target_speed_fraction: self.speed_slider,
             inputs: self.inputs,
             outputs: self.outputs,
         }
@@ -326,6 +331,18 @@ impl SimState {
     /// The program is running.
     pub fn program_running(&self) -> bool {
         self.runtime_state == runtime_state::PLAYING
+    }
+
+    /// Moves the speed slider (pendant, or RTDE `speed_slider_fraction`); a non-finite value is
+    /// ignored, others are clamped to 0..1.
+    pub fn set_speed_slider(&mut self, fraction: f64) {
+        if fraction.is_finite() {
+            let f = fraction.clamp(0.0, 1.0);
+            if f != self.speed_slider {
+                self.speed_slider = f;
+                self.note(format!("speed slider at {:.0} %", f * 100.0));
+            }
+        }
     }
 
     /// Stops the running program (dashboard `stop`, watchdog, script `halt`).
