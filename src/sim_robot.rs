@@ -27,6 +27,10 @@ pub struct SimRobotArgs {
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
+    /// Wake this many µs before each controller step and spin to it (0: sleep to it). On a VM
+    /// it cuts the clock's wake-up tail at that share of a CPU (BENCHMARKS.md).
+    #[arg(long, default_value_t = 0)]
+    spin_us: u32,
     /// Faults to inject, each NAME[=VALUE]@SECONDS: protective-stop, estop, estop-release,
     /// stop-program, drop-connections, freeze, unfreeze, delay-outputs=MS, drop-outputs=N,
     /// slow-network=MS, clear-network, speed-slider=PERCENT. Example: --inject protective-stop@5
@@ -85,6 +89,7 @@ pub fn run(args: SimRobotArgs) -> ExitCode {
         port_offset: args.port_offset,
         clock_fifo_priority: args.fifo_priority,
         cpu: args.cpu,
+        spin_us: args.spin_us,
         ..SimOptions::default()
     };
     let sim = match SimController::start(opts) {

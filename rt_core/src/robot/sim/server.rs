@@ -42,6 +42,10 @@ pub struct SimOptions {
     /// belongs on the servo's CPU: a stall of that CPU then pauses both sides alike, as a real
     /// controller on its own box never sees its host's CPU stall its own clock.
     pub cpu: Option<usize>,
+    /// Wake this long before each step and spin to it, µs (0: sleep to the deadline). On a
+    /// virtual machine most of the wake-up tail is the path out of an idle vCPU; spinning the
+    /// last stretch keeps the vCPU running through it, at that share of a CPU.
+    pub spin_us: u32,
 }
 
 impl Default for SimOptions {
@@ -59,6 +63,7 @@ impl Default for SimOptions {
             },
             clock_fifo_priority: 0,
             cpu: None,
+            spin_us: 0,
         }
     }
 }
@@ -147,6 +152,8 @@ struct Shared {
     fifo_priority: i32,
     /// CPU for the clock and the RTDE connection threads.
     cpu: Option<usize>,
+    /// Spin before each step, µs ([`SimOptions::spin_us`]).
+    spin_us: u32,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -196,6 +203,7 @@ impl SimController {
             version: opts.version,
             fifo_priority: opts.clock_fifo_priority,
             cpu: opts.cpu,
+            spin_us: opts.spin_us,
         });
         let mut threads = Vec::new();
         let spawn = |name: &str, f: Box<dyn FnOnce() + Send>| {
@@ -292,12 +300,17 @@ fn clock_loop(s: &Shared) {
     // Held (when granted) until the clock stops: keeps the CPUs out of deep idle states.
     let _dma_latency = raise_priority(s);
     let period_ns = (lock(&s.state).period * 1e9).round() as u64;
+    let spin_ns = (s.spin_us as u64 * 1000).min(period_ns / 2);
     let mut next = now_ns();
     let mut last: Option<u64> = None;
     while !s.stop.load(Ordering::Relaxed) {
         next += period_ns;
-        sleep_until(next);
-        let now = now_ns();
+        sleep_until(next - spin_ns);
+        let mut now = now_ns();
+        while now < next {
+            std::hint::spin_loop();
+            now = now_ns();
+        }
         if let Some(prev) = last {
             let err = (now - prev).abs_diff(period_ns).max(1);
             let _ = lock(&s.period_error).record(err.min(1_000_000_000));
