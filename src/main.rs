@@ -7,6 +7,7 @@
 
 mod bench;
 mod bench_policy;
+mod cameras;
 mod faults;
 mod inspect;
 mod recording;

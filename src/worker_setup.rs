@@ -1,5 +1,6 @@
-//! The ML worker of a run: its models loaded from `[worker]` before anything moves, then the
-//! worker built around the pose the servo holds when it arms.
+//! The ML worker of a run: its models loaded from `[worker]` and, on a real UR5e, its cameras
+//! opened from `[cameras]` before anything moves; then the worker built around the pose the servo
+//! holds when it arms.
 
 use std::path::Path;
 
@@ -8,7 +9,7 @@ use ml_worker::estimator::MaterialEstimator;
 use ml_worker::policy::DiffusionPolicy;
 use ml_worker::sim_camera::SimSceneCamera;
 use ml_worker::synth::SyntheticModel;
-use ml_worker::worker::{Worker, WorkerSettings, WorkerThread};
+use ml_worker::worker::{CameraSource, Worker, WorkerSettings, WorkerThread};
 use rt_core::chunk::ChunkRules;
 use rt_core::limiter::Limits;
 
@@ -26,13 +27,16 @@ pub struct Models {
     pub policy: PolicySource,
     /// The estimator (None in oracle mode without one).
     pub estimator: Option<MaterialEstimator>,
+    /// The real cameras, streaming (None: the simulated scene is rendered).
+    pub cameras: Option<Box<dyn CameraSource>>,
 }
 
 /// Loads (or prepares) the models of `[worker]`; every failure names the file and the fix.
 pub fn load(config: &Config) -> Result<Models, String> {
-    if config.robot.kind != dlo_config::RobotKind::Sim {
+    let real = config.robot.kind != dlo_config::RobotKind::Sim;
+    if real && config.cameras.is_empty() {
         return Err(
-            "camera capture for a real UR5e is not available yet: only the simulated scene can be observed (robot.kind = \"sim\")"
+            "[cameras] is empty: a real UR5e run observes the scene through the policy's cameras (add [cameras.front] device = \"/dev/videoN\" and so on, as config/ur5e.toml does), or drive the scripted wave with --scripted"
                 .into(),
         );
     }
@@ -73,7 +77,31 @@ pub fn load(config: &Config) -> Result<Models, String> {
                 .into(),
         );
     };
-    Ok(Models { policy, estimator })
+    let cameras = if real {
+        let wanted: Vec<String> = match &policy {
+            PolicySource::Checkpoint(p) => {
+                p.spec().cameras().iter().map(|c| c.to_string()).collect()
+            }
+            PolicySource::Synthetic(m) => m.cameras.clone(),
+        };
+        let missing: Vec<&String> = wanted
+            .iter()
+            .filter(|c| !config.cameras.contains_key(*c))
+            .collect();
+        if !missing.is_empty() {
+            return Err(format!(
+                "the policy observes cameras {wanted:?}; [cameras] has no {missing:?} (add [cameras.NAME] device = \"/dev/videoN\")"
+            ));
+        }
+        Some(crate::cameras::open(&config.cameras)?)
+    } else {
+        None
+    };
+    Ok(Models {
+        policy,
+        estimator,
+        cameras,
+    })
 }
 
 /// Where the worker and candle run: `[worker]`'s CPUs, or every CPU but the servo's.
@@ -90,12 +118,13 @@ pub fn placement(config: &Config) -> WorkerThread {
     }
 }
 
-/// The worker, its synthetic policy (if any) confined around `pose` (6 joints + gripper).
+/// The worker, its synthetic policy (if any) confined around `pose` (6 joints + gripper),
+/// observing the real cameras or the simulated scene.
 pub fn build(
     models: Models,
     pose: [f64; 7],
     config: &Config,
-) -> Result<Worker<SimSceneCamera>, String> {
+) -> Result<Worker<Box<dyn CameraSource>>, String> {
     let mut policy = match models.policy {
         PolicySource::Checkpoint(p) => *p,
         PolicySource::Synthetic(m) => {
@@ -122,11 +151,9 @@ pub fn build(
         rules: ChunkRules::from_config(&config.servo),
         limits: Limits::from_config(&config.servo),
     };
-    Worker::new(
-        policy,
-        models.estimator,
-        SimSceneCamera::new(config.servo.workspace.tool_offset),
-        settings,
-    )
-    .map_err(|e| format!("worker: {e}"))
+    let camera: Box<dyn CameraSource> = match models.cameras {
+        Some(c) => c,
+        None => Box::new(SimSceneCamera::new(config.servo.workspace.tool_offset)),
+    };
+    Worker::new(policy, models.estimator, camera, settings).map_err(|e| format!("worker: {e}"))
 }

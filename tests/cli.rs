@@ -281,3 +281,61 @@ fn json_status_prints_one_parsable_object_per_second() {
     assert!(last["chunks_sent"].as_u64().unwrap() >= 2, "{last}");
     assert_eq!(last["faults"], 0);
 }
+
+/// A real UR5e run observes through `[cameras]`: a camera that is not there is refused, by
+/// name and device, before the robot is contacted (nothing listens on 127.0.0.9: the refusal
+/// must be the camera's, not the connection's); so is a configuration without cameras.
+#[test]
+fn a_real_robot_run_refuses_missing_cameras_before_contacting_the_robot() {
+    let dir = std::env::temp_dir().join(format!("dlo-servo-cams-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let profile = dlo_config::UR5E_PROFILE.replacen(
+        "synthetic_size = \"paper\"",
+        "synthetic_size = \"tiny\"",
+        1,
+    );
+    let run = |name: &str, text: &str| {
+        let cfg = dir.join(name);
+        std::fs::write(&cfg, text).unwrap();
+        let out = dlo_servo()
+            .args(["run", "--robot-ip", "127.0.0.9", "--no-record", "--config"])
+            .arg(&cfg)
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+
+    let missing = profile.replacen("/dev/video4", "/dev/dlo-servo-test-no-camera", 1);
+    let (code, stderr) = run("missing.toml", &missing);
+    assert_eq!(code, Some(2), "{stderr}");
+    if cfg!(feature = "v4l2") {
+        assert!(
+            stderr.contains("camera front (/dev/dlo-servo-test-no-camera)")
+                && stderr.contains("cameras.front.device")
+                && stderr.contains("Nothing moved"),
+            "{stderr}"
+        );
+    } else {
+        assert!(
+            stderr.contains("--features v4l2") && stderr.contains("Nothing moved"),
+            "a build without capture says how to get it: {stderr}"
+        );
+    }
+    assert!(!stderr.contains("cannot reach the robot"), "{stderr}");
+
+    let without = profile
+        .split("\n[cameras.front]")
+        .next()
+        .unwrap()
+        .to_string();
+    let (code, stderr) = run("without.toml", &without);
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(
+        stderr.contains("[cameras] is empty") && stderr.contains("--scripted"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

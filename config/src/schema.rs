@@ -17,6 +17,59 @@ pub struct Config {
     /// The ML worker: checkpoint, task, when to plan, where it runs.
     #[serde(default)]
     pub worker: WorkerConfig,
+    /// Real cameras by the name the policy knows them by (`front`, `hand`, …), used with a
+    /// real UR5e; the simulated robot renders its own.
+    #[serde(default)]
+    pub cameras: std::collections::BTreeMap<String, CameraConfig>,
+}
+
+/// One V4L2 camera (`[cameras.NAME]`). RealSense D4xx colour streams and other UVC cameras
+/// deliver YUYV at these sizes; RGB3 and BGR3 are taken as they are.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    /// Device node, e.g. `/dev/video4` (`v4l2-ctl --list-devices` lists them; a
+    /// `/dev/v4l/by-id/…` path survives re-plugging).
+    pub device: String,
+    /// Frame width, pixels.
+    #[serde(default = "CameraConfig::default_width")]
+    pub width: u32,
+    /// Frame height, pixels.
+    #[serde(default = "CameraConfig::default_height")]
+    pub height: u32,
+    /// Frames per second asked of the camera.
+    #[serde(default = "CameraConfig::default_fps")]
+    pub fps: u32,
+    /// A frame older than this when an observation is taken is refused (the camera stalled or
+    /// was unplugged), s.
+    #[serde(default = "CameraConfig::default_max_age")]
+    pub max_frame_age_s: f64,
+}
+
+impl CameraConfig {
+    fn default_width() -> u32 {
+        640
+    }
+    fn default_height() -> u32 {
+        480
+    }
+    fn default_fps() -> u32 {
+        30
+    }
+    fn default_max_age() -> f64 {
+        0.2
+    }
+
+    /// A camera at `device` with the defaults (640×480 at 30 fps, frames at most 0.2 s old).
+    pub fn at(device: &str) -> Self {
+        Self {
+            device: device.into(),
+            width: Self::default_width(),
+            height: Self::default_height(),
+            fps: Self::default_fps(),
+            max_frame_age_s: Self::default_max_age(),
+        }
+    }
 }
 
 /// Which task the policy performs.

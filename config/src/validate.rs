@@ -351,6 +351,42 @@ pub(crate) fn check(config: &Config) -> Vec<Violation> {
         dlo,
     );
 
+    for (name, cam) in &config.cameras {
+        let key = |k: &str| format!("cameras.{name}.{k}");
+        if cam.device.trim().is_empty() {
+            c.found.push(Violation {
+                key: key("device"),
+                value: "\"\"".into(),
+                message: "is empty: give the camera's device node, e.g. \"/dev/video4\" (`v4l2-ctl --list-devices` lists them)".into(),
+            });
+        }
+        c.range(
+            key("width"),
+            cam.width as f64,
+            "px",
+            (16.0, true),
+            4096.0,
+            dlo,
+        );
+        c.range(
+            key("height"),
+            cam.height as f64,
+            "px",
+            (16.0, true),
+            4096.0,
+            dlo,
+        );
+        c.range(key("fps"), cam.fps as f64, "", (1.0, true), 240.0, dlo);
+        c.range(
+            key("max_frame_age_s"),
+            cam.max_frame_age_s,
+            "s",
+            (0.0, false),
+            2.0,
+            dlo,
+        );
+    }
+
     let rt = &config.rt;
     c.range(
         "rt.fifo_priority".into(),

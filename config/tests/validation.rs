@@ -313,3 +313,41 @@ fn precision_defaults_to_f32_and_bf16_is_opt_in() {
     let e = parse_error_of(&text);
     assert!(e.contains("fp8") && e.contains("precision"), "{e}");
 }
+
+#[test]
+fn cameras_are_read_with_defaults_and_bad_values_are_named() {
+    let ur5e = Config::builtin(Profile::Ur5e);
+    assert_eq!(
+        ur5e.cameras.keys().collect::<Vec<_>>(),
+        ["front", "hand"],
+        "the UR5e profile names the policy's cameras"
+    );
+    assert_eq!(ur5e.cameras["front"].fps, 30);
+    assert!(Config::builtin(Profile::Sim).cameras.is_empty());
+
+    let text = format!("{SIM_PROFILE}\n[cameras.front]\ndevice = \"/dev/video2\"\n");
+    let c = Config::from_toml_str(&text, "test.toml").unwrap();
+    assert_eq!(
+        c.cameras["front"],
+        dlo_config::CameraConfig::at("/dev/video2")
+    );
+    assert_eq!(
+        (c.cameras["front"].width, c.cameras["front"].height),
+        (640, 480)
+    );
+
+    let text =
+        format!("{SIM_PROFILE}\n[cameras.front]\ndevice = \"\"\nfps = 0\nmax_frame_age_s = -1.0\n");
+    let v = violations_of(&text);
+    assert_eq!(v.len(), 3, "{v:?}");
+    assert!(
+        v[0].contains("cameras.front.device") && v[0].contains("v4l2-ctl"),
+        "{v:?}"
+    );
+    assert!(v[1].contains("cameras.front.fps"), "{v:?}");
+    assert!(v[2].contains("cameras.front.max_frame_age_s"), "{v:?}");
+
+    let text =
+        format!("{SIM_PROFILE}\n[cameras.front]\ndevice = \"/dev/video2\"\nformat = \"MJPG\"\n");
+    assert!(parse_error_of(&text).contains("format"));
+}

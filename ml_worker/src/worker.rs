@@ -55,6 +55,17 @@ pub trait CameraSource: Send {
     fn capture(&mut self, status: &ServoStatus) -> std::result::Result<Vec<RgbImage>, CameraError>;
 }
 
+/// A source chosen at run time (the simulated scene or real cameras).
+impl CameraSource for Box<dyn CameraSource> {
+    fn cameras(&self) -> &[String] {
+        (**self).cameras()
+    }
+
+    fn capture(&mut self, status: &ServoStatus) -> std::result::Result<Vec<RgbImage>, CameraError> {
+        (**self).capture(status)
+    }
+}
+
 /// A camera failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("camera {camera}: {what}")]
