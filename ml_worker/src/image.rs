@@ -130,12 +130,16 @@ impl RgbImage {
         crop_hw: (usize, usize),
         norm: &ImageNorm,
     ) -> Result<Tensor> {
-        let img = self.view(size, crop_hw)?;
-        let (ch, cw) = crop_hw;
+        self.view(size, crop_hw)?.normalised_tensor(norm)
+    }
+
+    /// This image as it is (already a view), normalised, as a `(1, 3, height, width)` tensor.
+    pub fn normalised_tensor(&self, norm: &ImageNorm) -> Result<Tensor> {
+        let (ch, cw) = (self.height, self.width);
         let mut out = vec![0f32; 3 * ch * cw];
         for c in 0..3 {
             for y in 0..ch {
-                let src = &img.data[y * cw * 3..];
+                let src = &self.data[y * cw * 3..];
                 let dst = &mut out[(c * ch + y) * cw..(c * ch + y + 1) * cw];
                 for (x, d) in dst.iter_mut().enumerate() {
                     *d = norm.apply(src[x * 3 + c], c);

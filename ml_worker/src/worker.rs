@@ -139,6 +139,15 @@ pub struct Planned {
     pub queue_horizon_s: f64,
 }
 
+/// One observation's frames as captured and as the policy sees them, with the joints, at
+/// robot time `t`.
+struct Captured {
+    frames: Vec<RgbImage>,
+    views: Vec<Option<RgbImage>>,
+    joints: Vec<f64>,
+    t: f64,
+}
+
 /// What the worker reports to the logger.
 #[derive(Debug, Clone)]
 pub enum WorkerReport {
@@ -186,8 +195,8 @@ pub struct Worker<C: CameraSource> {
     material: [f32; MATERIALS],
     pooled: Vec<f32>,
     estimate_s: f64,
-    /// Frames and joints of an observation whose estimator step was deferred by planning.
-    deferred: Option<(Vec<RgbImage>, Vec<f64>, f64)>,
+    /// An observation whose estimator step was deferred by planning.
+    deferred: Option<Captured>,
     /// Where reports for the logger go (dropped and counted when it lags).
     reports: Option<HeapProd<WorkerReport>>,
     stats: Arc<WorkerStats>,
@@ -361,7 +370,7 @@ impl<C: CameraSource> Worker<C> {
     /// defers it so that the chunk goes out first.
     pub fn catch_up(&mut self) -> Result<()> {
         match self.deferred.take() {
-            Some((frames, joints, t)) => self.estimate(&frames, &joints, t),
+            Some(c) => self.estimate(&c),
             None => Ok(()),
         }
     }
@@ -384,9 +393,21 @@ impl<C: CameraSource> Worker<C> {
         let mut joints: Vec<f64> = status.measured_q.to_vec();
         joints.push(status.gripper);
         let spec = self.policy.spec();
+        // Each frame resized and cropped once, as the policy sees it: encoded from here and,
+        // when recording, reported as it is (a camera the policy does not use, or one whose
+        // view fails, is reported raw; a policy camera's failure is the error below).
+        let views: Vec<Option<RgbImage>> = frames
+            .iter()
+            .map(|f| f.view(spec.image_size, spec.crop_hw).ok())
+            .collect();
         let mut features = Vec::with_capacity(self.policy_cams.len());
         for (i, &src) in self.policy_cams.iter().enumerate() {
-            let img = frames[src].to_tensor(spec.image_size, spec.crop_hw, &spec.image_norm[i])?;
+            let img = match &views[src] {
+                Some(v) => v.normalised_tensor(&spec.image_norm[i])?,
+                None => {
+                    frames[src].to_tensor(spec.image_size, spec.crop_hw, &spec.image_norm[i])?
+                }
+            };
             features.push(self.policy.encode(i, &img)?);
         }
         self.history.push_back(Observation {
@@ -401,10 +422,16 @@ impl<C: CameraSource> Worker<C> {
         self.stats.observations.fetch_add(1, Ordering::Relaxed);
         // Reports go on the robot clock (the recording's timeline); the history keeps the
         // trajectory clock the chunks are timed on.
+        let captured = Captured {
+            frames,
+            views,
+            joints,
+            t: status.robot_t,
+        };
         if estimate_now {
-            self.estimate(&frames, &joints, status.robot_t)
+            self.estimate(&captured)
         } else {
-            self.deferred = Some((frames, joints, status.robot_t));
+            self.deferred = Some(captured);
             Ok(())
         }
     }
@@ -423,9 +450,9 @@ impl<C: CameraSource> Worker<C> {
         }
     }
 
-    /// One estimator step on `frames` (all cameras of the source) and `joints`, observed at
-    /// robot time `t`; reports the observation.
-    fn estimate(&mut self, frames: &[RgbImage], joints: &[f64], t: f64) -> Result<()> {
+    /// One estimator step on an observation (all cameras of the source); reports it.
+    fn estimate(&mut self, captured: &Captured) -> Result<()> {
+        let (frames, joints, t) = (&captured.frames, &captured.joints, captured.t);
         let mut estimated = None;
         if let Some(est) = &mut self.estimator {
             let t0 = Instant::now();
@@ -458,18 +485,18 @@ impl<C: CameraSource> Worker<C> {
             }
         }
         if self.reports.is_some() {
-            // As the policy sees them: resized and center-cropped (the raw frame if that fails;
-            // the policy's own call reports the failure).
-            let spec = self.policy.spec();
+            // As the policy sees them (the raw frame where the view failed).
             let frames = self
                 .camera
                 .cameras()
                 .iter()
                 .cloned()
-                .zip(frames.iter().map(|f| {
-                    f.view(spec.image_size, spec.crop_hw)
-                        .unwrap_or_else(|_| f.clone())
-                }))
+                .zip(
+                    frames
+                        .iter()
+                        .zip(&captured.views)
+                        .map(|(f, v)| v.clone().unwrap_or_else(|| f.clone())),
+                )
                 .collect();
             self.report(WorkerReport::Observation {
                 t,
