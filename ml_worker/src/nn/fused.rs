@@ -3,6 +3,7 @@
 //! allocates and walks the whole feature map. Exact up to summation order (statistics in f64).
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
 
 /// The activation applied after the affine normalisation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -60,11 +61,23 @@ fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Res
     Ok(&data[start..end])
 }
 
+/// Mish, `x·tanh(softplus(x))`, through one exponential instead of three transcendental
+/// functions (they were a sixth of a U-Net step): with `e = eˣ`, `tanh(ln(1 + e)) =
+/// ((1 + e)² − 1)/((1 + e)² + 1) = n/(n + 2)` for `n = e·(e + 2)`. Above 20 it is `x` to f32
+/// precision (and `e` would overflow past 88).
 #[inline]
-fn mish(x: f32) -> f32 {
-    let sp = x.max(0.0) + (-x.abs()).exp().ln_1p();
-    x * sp.tanh()
+pub fn mish(x: f32) -> f32 {
+    if x > 20.0 {
+        return x;
+    }
+    let e = x.exp();
+    let n = e * (e + 2.0);
+    x * (n / (n + 2.0))
 }
+
+/// Tensors at least this large are normalised group by group on rayon's pool (below it the
+/// hand-off costs more than it saves).
+const PARALLEL_GROUP_NORM: usize = 16 * 1024;
 
 impl CustomOp1 for FusedGroupNorm {
     fn name(&self) -> &'static str {
@@ -89,48 +102,57 @@ impl CustomOp1 for FusedGroupNorm {
         let cpg = c / self.groups;
         let group_len = cpg * spatial;
         let mut out = vec![0f32; x.len()];
-        for bi in 0..b {
-            for g in 0..self.groups {
-                let off = (bi * c + g * cpg) * spatial;
-                let xs = &x[off..off + group_len];
-                let mean = xs.iter().map(|v| *v as f64).sum::<f64>() / group_len as f64;
-                let var = xs
-                    .iter()
-                    .map(|v| {
-                        let d = *v as f64 - mean;
-                        d * d
-                    })
-                    .sum::<f64>()
-                    / group_len as f64;
-                let inv = (1.0 / (var + self.eps).sqrt()) as f32;
-                let mean = mean as f32;
-                for ci in 0..cpg {
-                    let ch = g * cpg + ci;
-                    let scale = self.weight[ch] * inv;
-                    let shift = self.bias[ch] - mean * scale;
-                    let o = off + ci * spatial;
-                    let src = &x[o..o + spatial];
-                    let dst = &mut out[o..o + spatial];
-                    match self.act {
-                        Activation::Identity => {
-                            for (d, s) in dst.iter_mut().zip(src) {
-                                *d = s * scale + shift;
-                            }
+        // Groups are contiguous: group (bi, g) is the `bi · groups + g`-th run of group_len.
+        let norm = |(i, (xs, dst)): (usize, (&[f32], &mut [f32]))| {
+            let g = i % self.groups;
+            let mean = xs.iter().map(|v| *v as f64).sum::<f64>() / group_len as f64;
+            let var = xs
+                .iter()
+                .map(|v| {
+                    let d = *v as f64 - mean;
+                    d * d
+                })
+                .sum::<f64>()
+                / group_len as f64;
+            let inv = (1.0 / (var + self.eps).sqrt()) as f32;
+            let mean = mean as f32;
+            for ci in 0..cpg {
+                let ch = g * cpg + ci;
+                let scale = self.weight[ch] * inv;
+                let shift = self.bias[ch] - mean * scale;
+                let src = &xs[ci * spatial..(ci + 1) * spatial];
+                let dst = &mut dst[ci * spatial..(ci + 1) * spatial];
+                match self.act {
+                    Activation::Identity => {
+                        for (d, s) in dst.iter_mut().zip(src) {
+                            *d = s * scale + shift;
                         }
-                        Activation::Relu => {
-                            for (d, s) in dst.iter_mut().zip(src) {
-                                *d = (s * scale + shift).max(0.0);
-                            }
+                    }
+                    Activation::Relu => {
+                        for (d, s) in dst.iter_mut().zip(src) {
+                            *d = (s * scale + shift).max(0.0);
                         }
-                        Activation::Mish => {
-                            for (d, s) in dst.iter_mut().zip(src) {
-                                *d = mish(s * scale + shift);
-                            }
+                    }
+                    Activation::Mish => {
+                        for (d, s) in dst.iter_mut().zip(src) {
+                            *d = mish(s * scale + shift);
                         }
                     }
                 }
             }
+        };
+        if x.len() >= PARALLEL_GROUP_NORM {
+            x.par_chunks(group_len)
+                .zip(out.par_chunks_mut(group_len))
+                .enumerate()
+                .for_each(norm);
+        } else {
+            x.chunks(group_len)
+                .zip(out.chunks_mut(group_len))
+                .enumerate()
+                .for_each(norm);
         }
+        let _ = b;
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }
@@ -296,78 +318,221 @@ impl CustomOp1 for Im2Col1d {
     }
 }
 
-/// A 1-D convolution with bias as im2col + one GEMM against the kernel reshaped once at load
-/// (batch 1; other batch sizes use candle's convolution). At batch 1 the U-Net is bound by
-/// reading its weights, so each weight is streamed exactly once per call.
+/// A 1-D convolution with bias as im2col + one product against the kernel packed once at load
+/// ([`crate::nn::packed`]). At the U-Net's batch of 1 it is bound by reading its weights, so the
+/// kernel is held only packed and each weight is streamed exactly once per sample.
 #[derive(Debug, Clone)]
 pub struct GemmConv1d {
-    kernel: Tensor,
-    /// The kernel in bf16 when the opt-in reduced precision is on (batch 1 only).
-    kernel_bf16: Option<crate::nn::bf16::Bf16MatMul>,
+    kernel: crate::nn::packed::PackedMatMul,
     bias: Tensor,
-    fallback: candle_nn::Conv1d,
     unfold: Im2Col1d,
-    c_out: usize,
+    dims: (usize, usize, usize),
 }
 
 impl GemmConv1d {
     /// From a `(C_out, C_in, k)` kernel and a `(C_out,)` bias.
     pub fn new(weight: Tensor, bias: Tensor, stride: usize, padding: usize) -> Result<Self> {
         let (c_out, c_in, k) = weight.dims3()?;
-        let kernel = weight.reshape((c_out, c_in * k))?.contiguous()?;
-        let fallback = candle_nn::Conv1d::new(
-            weight,
-            Some(bias.clone()),
-            candle_nn::Conv1dConfig {
-                padding,
-                stride,
-                ..Default::default()
-            },
-        );
+        let values = weight.flatten_all()?.to_vec1::<f32>()?;
         Ok(Self {
-            kernel,
-            kernel_bf16: None,
+            kernel: crate::nn::packed::PackedMatMul(crate::nn::packed::PackedMatrix::from_f32(
+                &values,
+                c_out,
+                c_in * k,
+            )),
             bias: bias.reshape((c_out, 1))?,
-            fallback,
             unfold: Im2Col1d { k, stride, padding },
-            c_out,
+            dims: (c_out, c_in, k),
         })
     }
 
-    /// The kernel as stored, `(C_out, C_in, k)`.
-    pub fn weight(&self) -> &Tensor {
-        self.fallback.weight()
+    /// The kernel's shape, `(C_out, C_in, k)`.
+    pub fn dims(&self) -> (usize, usize, usize) {
+        self.dims
     }
 
-    /// From now on multiplies (at batch 1) with the kernel rounded to bf16: half the weight
-    /// traffic, an approximation (see [`crate::nn::bf16`]).
+    /// Parameters: kernel and bias.
+    pub fn parameter_count(&self) -> usize {
+        let (o, i, k) = self.dims;
+        o * i * k + o
+    }
+
+    /// From now on multiplies with the kernel rounded to bf16: half the weight traffic, an
+    /// approximation (see [`crate::nn::packed`]).
     pub fn use_bf16_weights(&mut self) -> Result<()> {
-        let (rows, cols) = self.kernel.dims2()?;
-        let values = self.kernel.flatten_all()?.to_vec1::<f32>()?;
-        self.kernel_bf16 = Some(crate::nn::bf16::Bf16MatMul(
-            crate::nn::bf16::Bf16Matrix::from_f32(&values, rows, cols),
-        ));
+        self.kernel.0 = self.kernel.0.to_bf16();
         Ok(())
     }
 
-    /// `(B, C_in, L)` → `(B, C_out, Lo)`.
+    /// `(B, C_in, L)` → `(B, C_out, Lo)`, one sample at a time.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, c, l) = x.dims3()?;
-        if b != 1 {
-            return candle_nn::Module::forward(&self.fallback, x);
-        }
         let lo = self.unfold.out_len(l);
-        let cols = if self.unfold.k == 1 && self.unfold.stride == 1 && self.unfold.padding == 0 {
-            x.reshape((c, l))?
-        } else {
-            x.contiguous()?.apply_op1_no_bwd(&self.unfold)?
+        let mut outs = Vec::with_capacity(b);
+        for s in 0..b {
+            let xs = x.get(s)?;
+            let cols = if self.unfold.k == 1 && self.unfold.stride == 1 && self.unfold.padding == 0
+            {
+                xs.reshape((c, l))?
+            } else {
+                xs.contiguous()?
+                    .reshape((1, c, l))?
+                    .apply_op1_no_bwd(&self.unfold)?
+            };
+            outs.push(
+                cols.contiguous()?
+                    .apply_op1_no_bwd(&self.kernel)?
+                    .broadcast_add(&self.bias)?,
+            );
+        }
+        Tensor::stack(&outs, 0)?.reshape((b, self.dims.0, lo))
+    }
+}
+
+/// A 1-D transposed convolution with bias (the U-Net's `Upsample1d`) as one product against the
+/// kernel packed once at load, then an overlap-add: `Y (C_out·k × L) = Wᵀ · X (C_in × L)`,
+/// `out[o, l·stride + j − padding] += Y[o·k + j, l]`. candle's own transposed convolution took
+/// 4.5 ms of each 23 ms U-Net step at the paper's size.
+#[derive(Debug, Clone)]
+pub struct GemmConvTranspose1d {
+    kernel: crate::nn::packed::PackedMatMul,
+    bias: Vec<f32>,
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    stride: usize,
+    padding: usize,
+}
+
+impl GemmConvTranspose1d {
+    /// From PyTorch's `(C_in, C_out, k)` kernel and a `(C_out,)` bias.
+    pub fn new(weight: Tensor, bias: Tensor, stride: usize, padding: usize) -> Result<Self> {
+        let (c_in, c_out, k) = weight.dims3()?;
+        let w = weight.flatten_all()?.to_vec1::<f32>()?;
+        // Row o·k + j of Wᵀ holds weight[·, o, j].
+        let mut wt = vec![0f32; c_out * k * c_in];
+        for ci in 0..c_in {
+            for o in 0..c_out {
+                for j in 0..k {
+                    wt[(o * k + j) * c_in + ci] = w[(ci * c_out + o) * k + j];
+                }
+            }
+        }
+        Ok(Self {
+            kernel: crate::nn::packed::PackedMatMul(crate::nn::packed::PackedMatrix::from_f32(
+                &wt,
+                c_out * k,
+                c_in,
+            )),
+            bias: bias.to_vec1::<f32>()?,
+            c_in,
+            c_out,
+            k,
+            stride,
+            padding,
+        })
+    }
+
+    /// Parameters: kernel and bias.
+    pub fn parameter_count(&self) -> usize {
+        self.c_in * self.c_out * self.k + self.c_out
+    }
+
+    /// From now on multiplies with the kernel rounded to bf16 (see [`crate::nn::packed`]).
+    pub fn use_bf16_weights(&mut self) {
+        self.kernel.0 = self.kernel.0.to_bf16();
+    }
+
+    /// `(B, C_in, L)` → `(B, C_out, (L − 1)·stride − 2·padding + k)`, one sample at a time.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, c, l) = x.dims3()?;
+        if c != self.c_in {
+            candle_core::bail!(
+                "transposed conv: {c} input channels for a {}-channel kernel",
+                self.c_in
+            );
+        }
+        let full = (l - 1) * self.stride + self.k;
+        if full < 2 * self.padding + 1 {
+            candle_core::bail!("transposed conv: input of length {l} is too short");
+        }
+        let lo = full - 2 * self.padding;
+        let mut out = vec![0f32; b * self.c_out * lo];
+        for s in 0..b {
+            let xs = x.get(s)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+            let y = self.kernel.0.matmul(&xs, l);
+            let dst = &mut out[s * self.c_out * lo..(s + 1) * self.c_out * lo];
+            for o in 0..self.c_out {
+                let row = &mut dst[o * lo..(o + 1) * lo];
+                row.fill(self.bias[o]);
+                for j in 0..self.k {
+                    let src = &y[(o * self.k + j) * l..(o * self.k + j + 1) * l];
+                    for (i, v) in src.iter().enumerate() {
+                        let p = i * self.stride + j;
+                        if p >= self.padding && p - self.padding < lo {
+                            row[p - self.padding] += v;
+                        }
+                    }
+                }
+            }
+        }
+        Tensor::from_vec(out, (b, self.c_out, lo), x.device())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_exponential_mish_is_the_three_function_one_to_rounding() {
+        let mut worst: f64 = 0.0;
+        for i in -40_000..=40_000 {
+            let x = i as f32 * 1e-3;
+            let xd = x as f64;
+            let want = xd * (xd.max(0.0) + (-xd.abs()).exp().ln_1p()).tanh();
+            let got = mish(x) as f64;
+            worst = worst.max((got - want).abs() / want.abs().max(1e-30).max(1e-6));
+        }
+        assert!(worst < 4e-7, "relative error {worst}");
+        assert_eq!(mish(100.0), 100.0);
+        assert_eq!(mish(f32::MAX), f32::MAX);
+        assert!(mish(-100.0).abs() < 1e-30);
+    }
+
+    #[test]
+    fn transposed_convolution_as_a_product_matches_candles() {
+        let dev = candle_core::Device::Cpu;
+        let (c_in, c_out, k, l) = (5, 3, 4, 6);
+        let vals = |n: usize, s: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i * 7919 + s) % 1000) as f32 / 500.0 - 1.0)
+                .collect()
         };
-        let product = match &self.kernel_bf16 {
-            Some(op) => cols.contiguous()?.apply_op1_no_bwd(op)?,
-            None => self.kernel.matmul(&cols)?,
-        };
-        product
-            .broadcast_add(&self.bias)?
-            .reshape((1, self.c_out, lo))
+        let w = Tensor::from_vec(vals(c_in * c_out * k, 1), (c_in, c_out, k), &dev).unwrap();
+        let b = Tensor::from_vec(vals(c_out, 2), c_out, &dev).unwrap();
+        let x = Tensor::from_vec(vals(2 * c_in * l, 3), (2, c_in, l), &dev).unwrap();
+        let ours = GemmConvTranspose1d::new(w.clone(), b.clone(), 2, 1)
+            .unwrap()
+            .forward(&x)
+            .unwrap();
+        let reference = x
+            .conv_transpose1d(&w, 1, 0, 2, 1, 1)
+            .unwrap()
+            .broadcast_add(&b.reshape((1, c_out, 1)).unwrap())
+            .unwrap();
+        assert_eq!(ours.dims(), reference.dims());
+        assert_eq!(ours.dims(), &[2, c_out, (l - 1) * 2 - 2 + k]);
+        let d = (ours - reference)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-5, "{d}");
     }
 }

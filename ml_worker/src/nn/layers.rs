@@ -2,9 +2,9 @@
 //! activations, each loaded from a checkpoint scope with its expected shape.
 
 use candle_core::{D, Tensor};
-use candle_nn::{BatchNorm, ConvTranspose1d, ConvTranspose1dConfig, Linear};
+use candle_nn::{BatchNorm, Linear};
 
-use crate::nn::fused::{Activation, FusedGroupNorm, GemmConv1d, GemmConv2d};
+use crate::nn::fused::{Activation, FusedGroupNorm, GemmConv1d, GemmConv2d, GemmConvTranspose1d};
 
 use crate::error::Result;
 use crate::weights::Scope;
@@ -46,18 +46,10 @@ pub fn conv1d(
 }
 
 /// `nn.ConvTranspose1d(c, c, 4, stride 2, padding 1)`: weight `[in, out, k]`.
-pub fn conv_transpose1d(s: &Scope, channels: usize) -> Result<ConvTranspose1d> {
+pub fn conv_transpose1d(s: &Scope, channels: usize) -> Result<GemmConvTranspose1d> {
     let w = s.get("weight", &[channels, channels, 4])?;
     let b = s.get("bias", &[channels])?;
-    Ok(ConvTranspose1d::new(
-        w,
-        Some(b),
-        ConvTranspose1dConfig {
-            padding: 1,
-            stride: 2,
-            ..Default::default()
-        },
-    ))
+    Ok(GemmConvTranspose1d::new(w, b, 2, 1)?)
 }
 
 /// `nn.Conv2d(in, out, k, stride, padding, bias=False)`.

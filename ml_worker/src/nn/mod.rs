@@ -1,10 +1,10 @@
 //! The networks, layer by layer as `../shared/reference/policy.md` §2 and §5 specify them, built from
 //! a [`crate::weights::TensorStore`] so that every weight is looked up by its PyTorch key.
 
-pub mod bf16;
 pub mod estimator;
 pub mod fused;
 pub mod layers;
+pub mod packed;
 pub mod resnet;
 pub mod spatial_softmax;
 pub mod unet1d;

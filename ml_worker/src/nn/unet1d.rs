@@ -8,10 +8,10 @@
 //! it (an exact optimisation; only the summation order differs).
 
 use candle_core::{Module, Tensor};
-use candle_nn::{ConvTranspose1d, Linear};
+use candle_nn::Linear;
 
 use crate::error::{ModelError, Result};
-use crate::nn::fused::{Activation, FusedGroupNorm, GemmConv1d as Conv1d};
+use crate::nn::fused::{Activation, FusedGroupNorm, GemmConv1d as Conv1d, GemmConvTranspose1d};
 use crate::nn::layers::{conv_transpose1d, conv1d, group_norm, linear_sized, mish};
 use crate::weights::Scope;
 
@@ -151,7 +151,7 @@ pub struct UNet1D {
     step_lin2: Linear,
     down: Vec<Level<Conv1d>>,
     mid: [ResBlock; 2],
-    up: Vec<Level<ConvTranspose1d>>,
+    up: Vec<Level<GemmConvTranspose1d>>,
     final_block: Conv1dBlock,
     final_conv: Conv1d,
 }
@@ -167,8 +167,8 @@ pub struct PreparedCondition {
 
 impl UNet1D {
     /// Opt-in reduced precision: every 1-D convolution of the residual blocks, the
-    /// downsampling and the final block multiplies with bf16-rounded weights (the FiLM
-    /// projections, the upsampling transposed convolutions and the step MLP stay f32). An
+    /// resampling and the final block multiplies with bf16-rounded weights (the FiLM
+    /// projections and the step MLP stay f32). An
     /// approximation: `bench policy` measures how far its actions move.
     pub fn use_bf16_weights(&mut self) -> candle_core::Result<()> {
         for level in &mut self.down {
@@ -185,6 +185,9 @@ impl UNet1D {
         for level in &mut self.up {
             for r in &mut level.res {
                 r.use_bf16_weights()?;
+            }
+            if let Some(u) = &mut level.resample {
+                u.use_bf16_weights();
             }
         }
         self.final_block.use_bf16_weights()?;
@@ -332,8 +335,7 @@ impl UNet1D {
             l.weight().elem_count() + l.bias().map_or(0, |b| b.elem_count())
         }
         fn conv(c: &Conv1d) -> usize {
-            let w = c.weight().dims();
-            c.weight().elem_count() + w[0]
+            c.parameter_count()
         }
         fn block(b: &Conv1dBlock) -> usize {
             conv(&b.conv) + 2 * b.norm_channels()
@@ -353,7 +355,7 @@ impl UNet1D {
         for l in &self.up {
             n += res(&l.res[0]) + res(&l.res[1]);
             if let Some(u) = &l.resample {
-                n += u.weight().elem_count() + u.bias().map_or(0, |b| b.elem_count());
+                n += u.parameter_count();
             }
         }
         n + block(&self.final_block) + conv(&self.final_conv)
@@ -362,7 +364,7 @@ impl UNet1D {
 
 impl Conv1dBlock {
     fn norm_channels(&self) -> usize {
-        self.conv.weight().dims()[0]
+        self.conv.dims().0
     }
 }
 

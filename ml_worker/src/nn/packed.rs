@@ -1,0 +1,473 @@
+//! The U-Net's matrix products at batch 1, `Y (rows × n) = W (rows × cols) · X (cols × n)` with
+//! n = the horizon at that level (16, 8, 4): bound by streaming W, so W is stored once, packed for
+//! the kernel that reads it: blocks of [`BLOCK`] rows, column by column (`W[b·16 + i, c]` at
+//! `(b·cols + c)·16 + i`). A block's 16 weights of one column fill one AVX-512 register and meet
+//! each of the n values of that column of X as a broadcast: n accumulator registers per block,
+//! every weight read once per product, X read from L1.
+//!
+//! The weights are f32 (exact: each output is the same sum as a plain product, accumulated over
+//! the columns in order) or, opt-in (`[worker] precision = "bf16"`), rounded to bf16 — half the
+//! traffic, an approximation whose deviation `bench policy` reports. bf16 weights are widened with
+//! a shift (exact) and accumulated in f32 against f32 activations.
+
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape};
+use rayon::prelude::*;
+
+/// Rows per block: one AVX-512 register of f32.
+pub const BLOCK: usize = 16;
+
+/// The packed values.
+#[derive(Debug, Clone)]
+enum Values {
+    F32(std::sync::Arc<Vec<f32>>),
+    Bf16(std::sync::Arc<Vec<u16>>),
+}
+
+/// A matrix packed for [`PackedMatrix::matmul`].
+#[derive(Debug, Clone)]
+pub struct PackedMatrix {
+    rows: usize,
+    cols: usize,
+    values: Values,
+}
+
+/// How the weights are held.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightPrecision {
+    /// As given (exact).
+    F32,
+    /// Rounded to bf16, nearest even (an approximation).
+    Bf16,
+}
+
+impl PackedMatrix {
+    /// Packs `values` (`rows × cols`, row-major), in f32.
+    pub fn from_f32(values: &[f32], rows: usize, cols: usize) -> Self {
+        assert_eq!(values.len(), rows * cols, "packed matrix size");
+        let blocks = rows.div_ceil(BLOCK);
+        let mut packed = vec![0f32; blocks * cols * BLOCK];
+        for r in 0..rows {
+            let (b, i) = (r / BLOCK, r % BLOCK);
+            for c in 0..cols {
+                packed[(b * cols + c) * BLOCK + i] = values[r * cols + c];
+            }
+        }
+        Self {
+            rows,
+            cols,
+            values: Values::F32(std::sync::Arc::new(packed)),
+        }
+    }
+
+    /// The same matrix with its weights rounded to bf16 (round to nearest even).
+    pub fn to_bf16(&self) -> Self {
+        let values = match &self.values {
+            Values::F32(v) => Values::Bf16(std::sync::Arc::new(
+                v.iter()
+                    .map(|x| half::bf16::from_f32(*x).to_bits())
+                    .collect(),
+            )),
+            Values::Bf16(v) => Values::Bf16(v.clone()),
+        };
+        Self {
+            rows: self.rows,
+            cols: self.cols,
+            values,
+        }
+    }
+
+    /// How the weights are held.
+    pub fn precision(&self) -> WeightPrecision {
+        match self.values {
+            Values::F32(_) => WeightPrecision::F32,
+            Values::Bf16(_) => WeightPrecision::Bf16,
+        }
+    }
+
+    /// Rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Columns.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// The stored value at (`r`, `c`) (widened from bf16 if so held).
+    pub fn get(&self, r: usize, c: usize) -> f32 {
+        let at = ((r / BLOCK) * self.cols + c) * BLOCK + r % BLOCK;
+        match &self.values {
+            Values::F32(v) => v[at],
+            Values::Bf16(v) => widen(v[at]),
+        }
+    }
+
+    /// `self · x` for `x` of `cols × n` (row-major): `rows × n`, row-major. Blocks of rows run
+    /// in parallel on rayon's pool; columns of `x` go 16, 8, 4, 2 or 1 at a time.
+    pub fn matmul(&self, x: &[f32], n: usize) -> Vec<f32> {
+        self.matmul_on(Kernel::detect(), x, n)
+    }
+
+    fn matmul_on(&self, kernel: Kernel, x: &[f32], n: usize) -> Vec<f32> {
+        assert_eq!(x.len(), self.cols * n, "packed matmul: input size");
+        let mut out = vec![0f32; self.rows * n];
+        if n == 0 || self.rows == 0 {
+            return out;
+        }
+        let (rows, cols) = (self.rows, self.cols);
+        out.par_chunks_mut(BLOCK * n)
+            .enumerate()
+            .for_each(|(b, dst)| {
+                let valid = (rows - b * BLOCK).min(BLOCK);
+                let span = b * cols * BLOCK..(b + 1) * cols * BLOCK;
+                let mut j0 = 0;
+                while j0 < n {
+                    j0 = match &self.values {
+                        Values::F32(v) => kernel.run(&v[span.clone()], x, n, j0, valid, dst),
+                        Values::Bf16(v) => kernel.run(&v[span.clone()], x, n, j0, valid, dst),
+                    };
+                }
+            });
+        out
+    }
+}
+
+/// A weight as the kernel widens it.
+trait Weight: Copy + Send + Sync {
+    fn value(self) -> f32;
+
+    /// The block's 16 weights of one column (`p` points at them), widened into a register.
+    ///
+    /// # Safety
+    /// `p` must point at 16 readable values, and the CPU must have AVX-512F.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn load16(p: *const Self) -> std::arch::x86_64::__m512;
+}
+
+impl Weight for f32 {
+    #[inline(always)]
+    fn value(self) -> f32 {
+        self
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn load16(p: *const Self) -> std::arch::x86_64::__m512 {
+        // SAFETY: the caller guarantees 16 readable f32 and AVX-512F.
+        unsafe { std::arch::x86_64::_mm512_loadu_ps(p) }
+    }
+}
+
+impl Weight for u16 {
+    #[inline(always)]
+    fn value(self) -> f32 {
+        widen(self)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn load16(p: *const Self) -> std::arch::x86_64::__m512 {
+        use std::arch::x86_64::*;
+        // SAFETY: the caller guarantees 16 readable u16 (32 bytes) and AVX-512F. bf16 → f32 is
+        // the 16 bits moved to the top of the word.
+        unsafe {
+            let h = _mm256_loadu_si256(p as *const __m256i);
+            _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h)))
+        }
+    }
+}
+
+#[inline(always)]
+fn widen(bits: u16) -> f32 {
+    f32::from_bits((bits as u32) << 16)
+}
+
+/// Which SIMD the CPU has (checked at run time: the crate is built for baseline x86-64).
+#[derive(Debug, Clone, Copy)]
+enum Kernel {
+    Avx512,
+    Avx2,
+    Portable,
+}
+
+impl Kernel {
+    /// The widest the CPU has.
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Kernel::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Kernel::Avx2;
+            }
+        }
+        Kernel::Portable
+    }
+
+    /// Every kernel this CPU can run (tests run each).
+    #[cfg(test)]
+    fn available() -> Vec<Self> {
+        let mut all = vec![Kernel::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            let fma = std::arch::is_x86_feature_detected!("fma");
+            if fma && std::arch::is_x86_feature_detected!("avx2") {
+                all.push(Kernel::Avx2);
+            }
+            if fma && std::arch::is_x86_feature_detected!("avx512f") {
+                all.push(Kernel::Avx512);
+            }
+        }
+        all
+    }
+
+    /// Computes columns `j0 ..` of one block (as many as the widest of 16, 8, 4, 2, 1 that fits
+    /// in what is left) into `dst` (the block's `valid` rows × `n`); returns the next column.
+    #[inline(always)]
+    fn run<T: Weight>(
+        self,
+        blk: &[T],
+        x: &[f32],
+        n: usize,
+        j0: usize,
+        valid: usize,
+        dst: &mut [f32],
+    ) -> usize {
+        macro_rules! width {
+            ($N:literal) => {{
+                let acc: [[f32; BLOCK]; $N] = match self {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`).
+                    Kernel::Avx512 => unsafe { block_avx512::<T, $N>(blk, x, n, j0) },
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: the CPU has AVX2 and FMA (checked in `detect`).
+                    Kernel::Avx2 => unsafe { block_avx2::<T, $N>(blk, x, n, j0) },
+                    _ => block_body::<T, $N>(blk, x, n, j0),
+                };
+                for i in 0..valid {
+                    for j in 0..$N {
+                        dst[i * n + j0 + j] = acc[j][i];
+                    }
+                }
+                j0 + $N
+            }};
+        }
+        match n - j0 {
+            16.. => width!(16),
+            8..=15 => width!(8),
+            4..=7 => width!(4),
+            2 | 3 => width!(2),
+            _ => width!(1),
+        }
+    }
+}
+
+/// [`block_body`] in AVX-512 registers: one register of 16 weights per column, N accumulator
+/// registers (written out: the portable loop is not kept in registers beyond N = 4).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn block_avx512<T: Weight, const N: usize>(
+    blk: &[T],
+    x: &[f32],
+    n: usize,
+    j0: usize,
+) -> [[f32; BLOCK]; N] {
+    use std::arch::x86_64::*;
+    let cols = blk.len() / BLOCK;
+    assert!(
+        x.len() >= cols * n && j0 + N <= n,
+        "packed block: input size"
+    );
+    let mut acc = [_mm512_setzero_ps(); N];
+    let (w, xs) = (blk.as_ptr(), x.as_ptr());
+    for c in 0..cols {
+        // SAFETY: column c's 16 weights lie inside `blk`; x[c·n + j0 + j] inside `x` (asserted).
+        unsafe {
+            let wv = T::load16(w.add(c * BLOCK));
+            let xr = xs.add(c * n + j0);
+            for (j, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_fmadd_ps(wv, _mm512_set1_ps(*xr.add(j)), *a);
+            }
+        }
+    }
+    let mut out = [[0f32; BLOCK]; N];
+    for (o, a) in out.iter_mut().zip(acc) {
+        // SAFETY: `o` holds 16 f32.
+        unsafe { _mm512_storeu_ps(o.as_mut_ptr(), a) };
+    }
+    out
+}
+
+/// [`block_body`] in AVX2 registers: the block as two halves of 8 rows, N accumulators each.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn block_avx2<T: Weight, const N: usize>(
+    blk: &[T],
+    x: &[f32],
+    n: usize,
+    j0: usize,
+) -> [[f32; BLOCK]; N] {
+    use std::arch::x86_64::*;
+    let cols = blk.len() / BLOCK;
+    assert!(
+        x.len() >= cols * n && j0 + N <= n,
+        "packed block: input size"
+    );
+    let mut out = [[0f32; BLOCK]; N];
+    for half in 0..2 {
+        let mut acc = [_mm256_setzero_ps(); N];
+        for c in 0..cols {
+            let wc = &blk[c * BLOCK + 8 * half..c * BLOCK + 8 * half + 8];
+            let wv: [f32; 8] = std::array::from_fn(|i| wc[i].value());
+            // SAFETY: `wv` holds 8 f32; x[c·n + j0 + j] lies inside `x` (asserted).
+            unsafe {
+                let wv = _mm256_loadu_ps(wv.as_ptr());
+                let xr = x.as_ptr().add(c * n + j0);
+                for (j, a) in acc.iter_mut().enumerate() {
+                    *a = _mm256_fmadd_ps(wv, _mm256_set1_ps(*xr.add(j)), *a);
+                }
+            }
+        }
+        for (o, a) in out.iter_mut().zip(acc) {
+            // SAFETY: `o[8·half ..]` holds 8 f32.
+            unsafe { _mm256_storeu_ps(o.as_mut_ptr().add(8 * half), a) };
+        }
+    }
+    out
+}
+
+/// One block of 16 rows against columns `j0 .. j0 + N` of `x` (`cols × n`): for each column
+/// of W, its 16 weights times each of the N broadcast values, accumulated (fused multiply-add)
+/// in column order. Inlined into each SIMD variant, which vectorises the 16 lanes.
+#[inline(always)]
+fn block_body<T: Weight, const N: usize>(
+    blk: &[T],
+    x: &[f32],
+    n: usize,
+    j0: usize,
+) -> [[f32; BLOCK]; N] {
+    let mut acc = [[0f32; BLOCK]; N];
+    for (c, wc) in blk.chunks_exact(BLOCK).enumerate() {
+        let wc: &[T; BLOCK] = wc.try_into().expect("block");
+        let wv: [f32; BLOCK] = std::array::from_fn(|i| wc[i].value());
+        let xr = &x[c * n + j0..c * n + j0 + N];
+        for (a, xv) in acc.iter_mut().zip(xr) {
+            for i in 0..BLOCK {
+                a[i] = wv[i].mul_add(*xv, a[i]);
+            }
+        }
+    }
+    acc
+}
+
+/// `W · X` as a candle op on `X` (contiguous f32, `cols × n`), with `W` packed.
+#[derive(Debug, Clone)]
+pub struct PackedMatMul(pub PackedMatrix);
+
+impl CustomOp1 for PackedMatMul {
+    fn name(&self) -> &'static str {
+        "packed-matmul"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(data) = storage else {
+            candle_core::bail!("packed-matmul: f32 input needed");
+        };
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("packed-matmul: contiguous input".into()))?;
+        let &[k, n] = layout.shape().dims() else {
+            candle_core::bail!("packed-matmul: (K, N) input needed");
+        };
+        if k != self.0.cols {
+            candle_core::bail!(
+                "packed-matmul: input has {k} rows, weights {} columns",
+                self.0.cols
+            );
+        }
+        let out = self.0.matmul(&data[start..end], n);
+        Ok((CpuStorage::F32(out), Shape::from((self.0.rows, n))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(len: usize, salt: usize) -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i * 7919 + salt) % 1000) as f32 / 500.0 - 1.0)
+            .collect()
+    }
+
+    #[test]
+    fn matmul_matches_the_plain_product_for_every_width_and_ragged_rows() {
+        // 37 rows: two full blocks and a ragged one.
+        let (rows, cols) = (37, 53);
+        let w = values(rows * cols, 3);
+        let f32m = PackedMatrix::from_f32(&w, rows, cols);
+        let bf16m = f32m.to_bf16();
+        assert_eq!(f32m.precision(), WeightPrecision::F32);
+        assert_eq!(bf16m.precision(), WeightPrecision::Bf16);
+        for (kernel, n) in Kernel::available()
+            .into_iter()
+            .flat_map(|k| [1, 2, 3, 4, 5, 8, 11, 16, 20, 33].map(|n| (k, n)))
+        {
+            let x = values(cols * n, 11 * n);
+            for m in [&f32m, &bf16m] {
+                let got = m.matmul_on(kernel, &x, n);
+                for r in 0..rows {
+                    for j in 0..n {
+                        let want: f64 = (0..cols)
+                            .map(|c| m.get(r, c) as f64 * x[c * n + j] as f64)
+                            .sum();
+                        assert!(
+                            (got[r * n + j] as f64 - want).abs() < 1e-4,
+                            "{kernel:?} {:?} n {n} ({r}, {j}): {} vs {want}",
+                            m.precision(),
+                            got[r * n + j]
+                        );
+                    }
+                }
+            }
+        }
+        // f32 keeps every weight; bf16 keeps 8 significant bits.
+        for (i, v) in w.iter().enumerate() {
+            assert_eq!(f32m.get(i / cols, i % cols), *v);
+            let s = bf16m.get(i / cols, i % cols);
+            assert!((s - v).abs() <= v.abs() / 256.0 + 1e-12, "{v} → {s}");
+        }
+    }
+
+    #[test]
+    fn f32_products_are_the_in_order_fused_sums() {
+        // Each output is Σ_c w·x accumulated with fused multiply-adds in column order: the same
+        // bits as that loop written out, whatever the block or width.
+        let (rows, cols, n) = (20, 300, 12);
+        let w = values(rows * cols, 5);
+        let x = values(cols * n, 9);
+        let m = PackedMatrix::from_f32(&w, rows, cols);
+        for kernel in Kernel::available() {
+            let got = m.matmul_on(kernel, &x, n);
+            for r in 0..rows {
+                for j in 0..n {
+                    let mut s = 0f32;
+                    for c in 0..cols {
+                        s = w[r * cols + c].mul_add(x[c * n + j], s);
+                    }
+                    assert_eq!(
+                        got[r * n + j].to_bits(),
+                        s.to_bits(),
+                        "{kernel:?} ({r}, {j})"
+                    );
+                }
+            }
+        }
+    }
+}
