@@ -157,6 +157,100 @@ impl CustomOp1 for FusedGroupNorm {
     }
 }
 
+/// BatchNorm in eval mode (+ activation) as one pass: per channel `y = x·α + β` with
+/// `α = (1 / √(var + ε))·w` and `β = b − mean·α`, as PyTorch's CPU inference kernel computes it,
+/// instead of candle's four broadcast ops and a ReLU, each allocating a whole feature map.
+#[derive(Debug, Clone)]
+pub struct FusedBatchNorm {
+    alpha: Vec<f32>,
+    beta: Vec<f32>,
+    act: Activation,
+}
+
+impl FusedBatchNorm {
+    /// From the layer's running statistics and affine parameters (`(C,)` tensors).
+    pub fn new(
+        mean: &Tensor,
+        var: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        eps: f64,
+        act: Activation,
+    ) -> Result<Self> {
+        let (m, v) = (mean.to_vec1::<f32>()?, var.to_vec1::<f32>()?);
+        let (w, b) = (weight.to_vec1::<f32>()?, bias.to_vec1::<f32>()?);
+        let alpha: Vec<f32> = w
+            .iter()
+            .zip(&v)
+            .map(|(w, v)| (1.0 / (v + eps as f32).sqrt()) * w)
+            .collect();
+        let beta = b
+            .iter()
+            .zip(&m)
+            .zip(&alpha)
+            .map(|((b, m), a)| b - m * a)
+            .collect();
+        Ok(Self { alpha, beta, act })
+    }
+
+    /// Applies the kernel.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.apply_op1_no_bwd(self)
+    }
+}
+
+impl CustomOp1 for FusedBatchNorm {
+    fn name(&self) -> &'static str {
+        "fused-batch-norm"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(storage, layout, "fused batch norm")?;
+        let dims = layout.shape().dims();
+        if dims.len() < 2 || dims[1] != self.alpha.len() {
+            candle_core::bail!(
+                "fused batch norm: (B, {}, …) input needed, got {dims:?}",
+                self.alpha.len()
+            );
+        }
+        let c = dims[1];
+        let spatial: usize = dims[2..].iter().product::<usize>().max(1);
+        let mut out = vec![0f32; x.len()];
+        let apply = |(i, (src, dst)): (usize, (&[f32], &mut [f32]))| {
+            let (a, b) = (self.alpha[i % c], self.beta[i % c]);
+            match self.act {
+                Activation::Identity => {
+                    for (d, s) in dst.iter_mut().zip(src) {
+                        *d = s * a + b;
+                    }
+                }
+                Activation::Relu => {
+                    for (d, s) in dst.iter_mut().zip(src) {
+                        *d = (s * a + b).max(0.0);
+                    }
+                }
+                Activation::Mish => {
+                    for (d, s) in dst.iter_mut().zip(src) {
+                        *d = mish(s * a + b);
+                    }
+                }
+            }
+        };
+        if x.len() >= PARALLEL_GROUP_NORM {
+            x.par_chunks(spatial)
+                .zip(out.par_chunks_mut(spatial))
+                .enumerate()
+                .for_each(apply);
+        } else {
+            x.chunks(spatial)
+                .zip(out.chunks_mut(spatial))
+                .enumerate()
+                .for_each(apply);
+        }
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    }
+}
+
 /// Unfolds `(1, C, H, W)` into the `(C·k·k, Ho·Wo)` patch matrix of a k×k convolution with
 /// `stride` and zero `padding`, so the convolution is one matrix product with the
 /// `(C_out, C·k·k)` kernel: a single large GEMM instead of candle's tiled per-patch products,
@@ -198,12 +292,13 @@ impl CustomOp1 for Im2Col {
         let (ho, wo) = self.out_hw(h, w);
         let cols = ho * wo;
         let mut out = vec![0f32; c * k * k * cols];
-        for ci in 0..c {
+        // Channel ci fills rows ci·k² .. (ci + 1)·k²: channels unfold independently.
+        let unfold = |(ci, rows): (usize, &mut [f32])| {
             let plane = &x[ci * h * w..(ci + 1) * h * w];
             for ky in 0..k {
                 for kx in 0..k {
-                    let row = (ci * k + ky) * k + kx;
-                    let dst = &mut out[row * cols..(row + 1) * cols];
+                    let row = ky * k + kx;
+                    let dst = &mut rows[row * cols..(row + 1) * cols];
                     for oy in 0..ho {
                         let iy = (oy * s + ky) as isize - p as isize;
                         if iy < 0 || iy >= h as isize {
@@ -220,16 +315,35 @@ impl CustomOp1 for Im2Col {
                     }
                 }
             }
+        };
+        let per_channel = k * k * cols;
+        if out.len() >= PARALLEL_IM2COL {
+            out.par_chunks_mut(per_channel).enumerate().for_each(unfold);
+        } else {
+            out.chunks_mut(per_channel).enumerate().for_each(unfold);
         }
         Ok((CpuStorage::F32(out), Shape::from((c * k * k, cols))))
     }
 }
 
-/// A bias-free 2-D convolution as im2col + one GEMM (batch 1), the batch > 1 case falling back
-/// to candle's convolution.
+/// Patch matrices at least this large are unfolded channel by channel on rayon's pool.
+const PARALLEL_IM2COL: usize = 32 * 1024;
+
+/// Convolutions with at least this many output channels also keep their kernel packed
+/// ([`crate::nn::packed`]): from ResNet18's second stage on, at the paper's 128×96 crop, a
+/// feature map has ≤ 192 positions and the packed product is 1.4–1.8× candle's GEMM there.
+const PACK_FROM_CHANNELS: usize = 128;
+
+/// Feature maps up to this many positions use the packed kernel (it re-reads the weights per
+/// 16 positions, so a large map belongs to the blocked GEMM).
+const PACKED_MAX_POSITIONS: usize = 256;
+
+/// A bias-free 2-D convolution as im2col + one matrix product (batch 1), the batch > 1 case
+/// falling back to candle's convolution.
 #[derive(Debug, Clone)]
 pub struct GemmConv2d {
     kernel: Tensor,
+    packed: Option<crate::nn::packed::PackedMatMul>,
     fallback: candle_nn::Conv2d,
     unfold: Im2Col,
     c_out: usize,
@@ -240,6 +354,14 @@ impl GemmConv2d {
     pub fn new(weight: Tensor, stride: usize, padding: usize) -> Result<Self> {
         let (c_out, c_in, k, _) = weight.dims4()?;
         let kernel = weight.reshape((c_out, c_in * k * k))?.contiguous()?;
+        let packed = if c_out >= PACK_FROM_CHANNELS {
+            let values = kernel.flatten_all()?.to_vec1::<f32>()?;
+            Some(crate::nn::packed::PackedMatMul(
+                crate::nn::packed::PackedMatrix::from_f32(&values, c_out, c_in * k * k),
+            ))
+        } else {
+            None
+        };
         let fallback = candle_nn::Conv2d::new(
             weight,
             None,
@@ -251,6 +373,7 @@ impl GemmConv2d {
         );
         Ok(Self {
             kernel,
+            packed,
             fallback,
             unfold: Im2Col { k, stride, padding },
             c_out,
@@ -269,7 +392,11 @@ impl GemmConv2d {
         } else {
             x.contiguous()?.apply_op1_no_bwd(&self.unfold)?
         };
-        self.kernel.matmul(&cols)?.reshape((1, self.c_out, ho, wo))
+        let product = match &self.packed {
+            Some(op) if ho * wo <= PACKED_MAX_POSITIONS => cols.contiguous()?.apply_op1_no_bwd(op)?,
+            _ => self.kernel.matmul(&cols)?,
+        };
+        product.reshape((1, self.c_out, ho, wo))
     }
 }
 

@@ -2,9 +2,11 @@
 //! activations, each loaded from a checkpoint scope with its expected shape.
 
 use candle_core::{D, Tensor};
-use candle_nn::{BatchNorm, Linear};
+use candle_nn::Linear;
 
-use crate::nn::fused::{Activation, FusedGroupNorm, GemmConv1d, GemmConv2d, GemmConvTranspose1d};
+use crate::nn::fused::{
+    Activation, FusedBatchNorm, FusedGroupNorm, GemmConv1d, GemmConv2d, GemmConvTranspose1d,
+};
 
 use crate::error::Result;
 use crate::weights::Scope;
@@ -76,8 +78,13 @@ pub enum ChannelNorm {
         /// Followed by ReLU.
         relu: FusedGroupNorm,
     },
-    /// `nn.BatchNorm2d(C)` in eval mode.
-    Batch(BatchNorm),
+    /// `nn.BatchNorm2d(C)` in eval mode, as one fused kernel with or without the ReLU.
+    Batch {
+        /// Without activation.
+        plain: FusedBatchNorm,
+        /// Followed by ReLU.
+        relu: FusedBatchNorm,
+    },
 }
 
 /// Which normalisation a backbone uses.
@@ -108,7 +115,11 @@ impl ChannelNorm {
             NormKind::Batch => {
                 let rm = s.get("running_mean", &[channels])?;
                 let rv = s.get("running_var", &[channels])?;
-                Self::Batch(BatchNorm::new(channels, rm, rv, w, b, NORM_EPS)?)
+                let norm = |act| FusedBatchNorm::new(&rm, &rv, &w, &b, NORM_EPS, act);
+                Self::Batch {
+                    plain: norm(Activation::Identity)?,
+                    relu: norm(Activation::Relu)?,
+                }
             }
         })
     }
@@ -121,8 +132,8 @@ impl ChannelNorm {
             (Self::Group { plain, .. }, false) => plain.forward(x),
             (Self::Group { relu, .. }, true) => relu.forward(x),
             // Eval mode: the running statistics.
-            (Self::Batch(b), false) => candle_nn::ModuleT::forward_t(b, x, false),
-            (Self::Batch(b), true) => candle_nn::ModuleT::forward_t(b, x, false)?.relu(),
+            (Self::Batch { plain, .. }, false) => plain.forward(x),
+            (Self::Batch { relu, .. }, true) => relu.forward(x),
         }
     }
 }
