@@ -251,6 +251,57 @@ impl CustomOp1 for FusedBatchNorm {
     }
 }
 
+/// `nn.MaxPool2d(3, stride 2, padding 1)` (ResNet's stem) in one pass: each output is the
+/// largest input inside its window, the padding never chosen (PyTorch pads with −∞), in
+/// parallel over channels. candle's pooling behind two zero-padding copies took 0.7–1 ms of a
+/// 16 ms encoder pass.
+#[derive(Debug, Clone, Copy)]
+pub struct MaxPool3x3s2;
+
+impl MaxPool3x3s2 {
+    /// Output size of an `n`-long side.
+    fn out_len(n: usize) -> usize {
+        (n + 2 - 3) / 2 + 1
+    }
+}
+
+impl CustomOp1 for MaxPool3x3s2 {
+    fn name(&self) -> &'static str {
+        "max-pool-3x3-s2"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(storage, layout, "max pool")?;
+        let &[b, c, h, w] = layout.shape().dims() else {
+            candle_core::bail!("max pool: (B, C, H, W) input needed");
+        };
+        if h < 2 || w < 2 {
+            candle_core::bail!("max pool: {h}×{w} is too small for a 3×3 window");
+        }
+        let (ho, wo) = (Self::out_len(h), Self::out_len(w));
+        let mut out = vec![0f32; b * c * ho * wo];
+        let pool = |(plane, dst): (&[f32], &mut [f32])| {
+            for oy in 0..ho {
+                let (y0, y1) = ((2 * oy).saturating_sub(1), (2 * oy + 2).min(h));
+                for ox in 0..wo {
+                    let (x0, x1) = ((2 * ox).saturating_sub(1), (2 * ox + 2).min(w));
+                    let mut m = f32::NEG_INFINITY;
+                    for row in plane[y0 * w..y1 * w].chunks_exact(w) {
+                        for v in &row[x0..x1] {
+                            m = m.max(*v);
+                        }
+                    }
+                    dst[oy * wo + ox] = m;
+                }
+            }
+        };
+        x.par_chunks(h * w)
+            .zip(out.par_chunks_mut(ho * wo))
+            .for_each(pool);
+        Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
+    }
+}
+
 /// Unfolds `(1, C, H, W)` into the `(C·k·k, Ho·Wo)` patch matrix of a k×k convolution with
 /// `stride` and zero `padding`, so the convolution is one matrix product with the
 /// `(C_out, C·k·k)` kernel: a single large GEMM instead of candle's tiled per-patch products,
@@ -299,17 +350,28 @@ impl CustomOp1 for Im2Col {
                 for kx in 0..k {
                     let row = ky * k + kx;
                     let dst = &mut rows[row * cols..(row + 1) * cols];
+                    // Output columns whose input column ox·s + kx − p lies inside the row (the
+                    // rest stay zero): ox in [lo, hi).
+                    let lo = p.saturating_sub(kx).div_ceil(s).min(wo);
+                    let hi = if w + p > kx {
+                        (w + p - kx).div_ceil(s).min(wo)
+                    } else {
+                        0
+                    }
+                    .max(lo);
                     for oy in 0..ho {
                         let iy = (oy * s + ky) as isize - p as isize;
                         if iy < 0 || iy >= h as isize {
                             continue;
                         }
                         let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                        let d = &mut dst[oy * wo..(oy + 1) * wo];
-                        for (ox, dv) in d.iter_mut().enumerate() {
-                            let ix = (ox * s + kx) as isize - p as isize;
-                            if ix >= 0 && ix < w as isize {
-                                *dv = src[ix as usize];
+                        let d = &mut dst[oy * wo + lo..oy * wo + hi];
+                        let first = lo * s + kx - p;
+                        if s == 1 {
+                            d.copy_from_slice(&src[first..first + (hi - lo)]);
+                        } else {
+                            for (dv, sv) in d.iter_mut().zip(src[first..].iter().step_by(s)) {
+                                *dv = *sv;
                             }
                         }
                     }
@@ -393,7 +455,9 @@ impl GemmConv2d {
             x.contiguous()?.apply_op1_no_bwd(&self.unfold)?
         };
         let product = match &self.packed {
-            Some(op) if ho * wo <= PACKED_MAX_POSITIONS => cols.contiguous()?.apply_op1_no_bwd(op)?,
+            Some(op) if ho * wo <= PACKED_MAX_POSITIONS => {
+                cols.contiguous()?.apply_op1_no_bwd(op)?
+            }
             _ => self.kernel.matmul(&cols)?,
         };
         product.reshape((1, self.c_out, ho, wo))
@@ -625,6 +689,77 @@ mod tests {
         assert_eq!(mish(100.0), 100.0);
         assert_eq!(mish(f32::MAX), f32::MAX);
         assert!(mish(-100.0).abs() < 1e-30);
+    }
+
+    #[test]
+    fn convolutions_by_unfolding_match_candles_for_every_stride_padding_and_size() {
+        let dev = candle_core::Device::Cpu;
+        let vals = |n: usize, s: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i * 7919 + s) % 1000) as f32 / 500.0 - 1.0)
+                .collect()
+        };
+        // (C_in, C_out, k, stride, padding, H, W): ResNet18's shapes in miniature, and C_out
+        // = 128 to take the packed product.
+        for (ci, co, k, s, p, h, w) in [
+            (3, 8, 7, 2, 3, 19, 24),
+            (4, 8, 3, 1, 1, 9, 7),
+            (4, 128, 3, 2, 1, 9, 8),
+            (4, 128, 1, 2, 0, 6, 5),
+            (2, 8, 3, 1, 0, 5, 5),
+            (2, 128, 3, 3, 2, 4, 11),
+        ] {
+            let wt = Tensor::from_vec(vals(co * ci * k * k, 1), (co, ci, k, k), &dev).unwrap();
+            let x = Tensor::from_vec(vals(ci * h * w, 2), (1, ci, h, w), &dev).unwrap();
+            let ours = GemmConv2d::new(wt.clone(), s, p)
+                .unwrap()
+                .forward(&x)
+                .unwrap();
+            let reference = x.conv2d(&wt, p, s, 1, 1).unwrap();
+            assert_eq!(ours.dims(), reference.dims(), "k{k} s{s} p{p}");
+            let d = (ours - reference)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(d < 1e-4, "k{k} s{s} p{p} {h}×{w}: {d}");
+        }
+    }
+
+    #[test]
+    fn the_stem_max_pool_matches_candles_with_minus_infinity_padding() {
+        let dev = candle_core::Device::Cpu;
+        for (h, w) in [(48, 64), (7, 5), (2, 3)] {
+            let v: Vec<f32> = (0..2 * 3 * h * w)
+                .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
+                .collect();
+            let x = Tensor::from_vec(v, (2, 3, h, w), &dev).unwrap();
+            let ours = x.apply_op1_no_bwd(&MaxPool3x3s2).unwrap();
+            // −∞ padding: negative inputs must never lose to the padding.
+            let padded = x
+                .pad_with_same(2, 1, 1)
+                .unwrap()
+                .pad_with_same(3, 1, 1)
+                .unwrap();
+            let reference = padded.max_pool2d_with_stride(3, 2).unwrap();
+            assert_eq!(ours.dims(), reference.dims(), "{h}×{w}");
+            let d = (ours - reference)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert_eq!(d, 0.0, "{h}×{w}");
+        }
     }
 
     #[test]

@@ -8,7 +8,7 @@
 
 use candle_core::Tensor;
 
-use crate::nn::fused::GemmConv2d as Conv2d;
+use crate::nn::fused::{GemmConv2d as Conv2d, MaxPool3x3s2};
 
 use crate::error::Result;
 use crate::nn::layers::{ChannelNorm, NormKind, conv2d_no_bias};
@@ -141,10 +141,8 @@ impl ResNet18 {
     /// `x`: `(B, 3, H, W)` → `(B, 8·width, H/32, W/32)`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let h = self.bn1.forward(&self.conv1.forward(x)?, true)?;
-        // Max-pool 3/2 with padding 1. It follows a ReLU, so every value is ≥ 0 and padding
-        // with zeros is exactly PyTorch's −∞ padding.
-        let h = h.pad_with_zeros(2, 1, 1)?.pad_with_zeros(3, 1, 1)?;
-        let mut h = h.max_pool2d_with_stride(3, 2)?;
+        // Max-pool 3/2 with padding 1.
+        let mut h = h.contiguous()?.apply_op1_no_bwd(&MaxPool3x3s2)?;
         for b in &self.blocks {
             h = b.forward(&h)?;
         }
