@@ -11,7 +11,10 @@ Everything runs on the CPU in float32 (no TF32). Written:
   lerobot/{config.json, model.safetensors, policy_preprocessor.json, policy_postprocessor.json, *.safetensors}
   lerobot_expected.safetensors
   estimator/estimator.safetensors, estimator/estimator_meta.json, estimator_expected.safetensors
+  rmb_legacy/, rmb_legacy_expected.safetensors     an older RMB checkpoint: gaussian statistics, images
+                                                   in [0, 1], no crop, DDPM without num_inference_steps
 Widths are reduced (ResNet base width 4, U-Net [16, 32, 64]) so the files stay small.
+`tools/make_policy_fixtures.py legacy` writes only the older checkpoint (it has its own seed).
 """
 
 import json
@@ -295,10 +298,90 @@ def estimator_fixture():
     save_file({k: v.clone().contiguous() for k, v in exp.items()}, os.path.join(OUT, "estimator_expected.safetensors"))
 
 
+def rmb_legacy_fixture():
+    """A checkpoint from before 2025-04-01 (policy.md §1.3's version drift): state and action
+    statistics without norm_config (gaussian: (x − mean)/std), images x/255 in [0, 1], no
+    crop_shape, DDPM with 100 steps and no num_inference_steps (diffusion_policy then uses
+    num_train_timesteps). One camera and a narrower U-Net keep it small."""
+    torch.manual_seed(20261215)
+    np.random.seed(20261215)
+    cams = ["front"]
+    down = [8, 16, 32]
+    shape_meta = fmt.method_shape_meta(cams, H, W)
+    pol = ref.HybridImagePolicy(shape_meta, WIDTH, GROUP_SIZE, (H, W), down, K, NG, DSED, TO)
+    perturb_norms(pol)
+    pol.eval()
+    state_raw = np.array([[0.3, -1.2, 1.1, -1.3, -1.55, 0.40, 40.0],
+                          [0.32, -1.18, 1.12, -1.29, -1.56, 0.41, 42.0]], np.float64)
+
+    def gaussian(keys, mean, std):
+        return {"keys": keys, "mean": np.asarray(mean, np.float64), "std": np.asarray(std, np.float64),
+                "example": state_raw[0].copy()}
+
+    st = gaussian(["measured_joint_pos"], [0.2, -1.3, 1.0, -1.2, -1.5, 0.35, 100.0],
+                  [0.5, 0.4, 0.3, 0.4, 0.2, 0.1, 60.0])
+    act = gaussian(["command_joint_pos"], [0.25, -1.25, 1.05, -1.25, -1.52, 0.38, 110.0],
+                   [0.6, 0.45, 0.35, 0.45, 0.25, 0.12, 70.0])
+    material = np.array([[0.7, 0.1, 0.1, 0.1], [0.55, 0.25, 0.1, 0.1]], np.float32)
+    task = np.array([[0, 1, 0], [0, 1, 0]], np.float32)
+    imgs = images(2)  # front t-1, front t
+    state_n = ((state_raw - st["mean"]) / st["std"]).astype(np.float32)
+    zero_one = lambda im: torch.from_numpy(im).permute(2, 0, 1).float() / 255.0  # noqa: E731
+    obs = {
+        "state": torch.from_numpy(state_n)[None],
+        "material": torch.from_numpy(material)[None],
+        "task": torch.from_numpy(task)[None],
+        "front_rgb_image": torch.stack([zero_one(imgs[0]), zero_one(imgs[1])])[None],
+    }
+    exp = {}
+    with torch.no_grad():
+        gc = pol.global_cond(obs)
+        exp["global_cond"] = gc
+        noise = torch.randn(1, HORIZON, 7)
+        exp["noise"] = noise
+        dd = DDPMScheduler(num_train_timesteps=100, beta_start=1e-4, beta_end=0.02,
+                           beta_schedule="squaredcos_cap_v2", clip_sample=True, variance_type="fixed_small",
+                           prediction_type="epsilon")
+        dd.set_timesteps(100)
+        g = torch.Generator().manual_seed(11)
+        x = noise.clone()
+        zs = []
+        for t in dd.timesteps:
+            eps = pol.model(x, t, gc)
+            state = g.get_state()
+            zs.append(torch.randn(x.shape, generator=g, dtype=x.dtype) if t > 0 else torch.zeros_like(x))
+            g.set_state(state)
+            x = dd.step(eps, t, x, generator=g).prev_sample
+        exp["ddpm.noise"] = torch.cat(zs, 0)
+        exp["ddpm.x.final"] = x
+        a = x[0, TO - 1:TO - 1 + TA].double().numpy()
+        exp["ddpm.actions"] = torch.from_numpy(act["std"] * a + act["mean"])
+    for i, im in enumerate(imgs):
+        exp[f"image.{i}"] = torch.from_numpy(im.copy())
+    exp["state_raw"] = torch.from_numpy(state_raw)
+    exp["material"] = torch.from_numpy(material)
+    exp["task"] = torch.from_numpy(task)
+    save_file({k: v.clone().contiguous() for k, v in exp.items()},
+              os.path.join(OUT, "rmb_legacy_expected.safetensors"))
+    meta = fmt.rmb_meta_info("legacy", shape_meta, cams, (W, H), (W, H), down, DSED, K, NG, st, act,
+                             horizon=HORIZON, n_obs_steps=TO, n_action_steps=TA,
+                             extra_args={"obs_encoder_group_size": GROUP_SIZE})
+    args = meta["policy"]["args"]
+    del args["crop_shape"], args["num_inference_steps"]
+    meta["policy"]["scheduler"] = "ddpm"
+    del meta["data"]["image_crop_size"]
+    meta["env"] = {"dt": 0.02}
+    fmt.write_rmb(os.path.join(OUT, "rmb_legacy"), pol, meta)
+
+
 if __name__ == "__main__":
+    if sys.argv[1:] == ["legacy"]:
+        rmb_legacy_fixture()
+        sys.exit(0)
     rmb_fixture()
     lerobot_fixture()
     estimator_fixture()
+    rmb_legacy_fixture()
     for root, _, files in os.walk(OUT):
         for fn in sorted(files):
             p = os.path.join(root, fn)

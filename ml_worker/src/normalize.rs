@@ -109,6 +109,13 @@ pub enum ImageNorm {
 }
 
 impl ImageNorm {
+    /// Plain `x/255` (RoboManipBaselines before 2025-04-03).
+    pub const ZERO_ONE: Self = Self::MeanStd {
+        mean: [0.0; 3],
+        std: [1.0; 3],
+        eps: 0.0,
+    };
+
     /// ImageNet statistics (torchvision's pretrained backbones).
     pub const IMAGENET: Self = Self::MeanStd {
         mean: [0.485, 0.456, 0.406],

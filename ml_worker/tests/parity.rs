@@ -360,3 +360,65 @@ fn estimator_matches_pytorch_per_frame_and_per_window() {
         TOL,
     );
 }
+
+/// A RoboManipBaselines checkpoint from before 2025-04-01, as the trainer wrote it then:
+/// statistics without `norm_config` (gaussian), no `crop_shape` (so images in [0, 1], whole),
+/// scheduler `ddpm` without `num_inference_steps` (all 100 training steps). The real loader
+/// reads each of these from the metadata and the actions match PyTorch's.
+#[test]
+fn an_older_rmb_checkpoint_with_gaussian_statistics_and_ddpm_matches_pytorch() {
+    let policy = rmb::load(&fixtures().join("rmb_legacy")).expect("older checkpoint loads");
+    let exp = expected("rmb_legacy_expected.safetensors");
+    let spec = policy.spec();
+    assert_eq!(
+        spec.image_norm,
+        vec![ImageNorm::ZERO_ONE],
+        "images in [0, 1]"
+    );
+    assert_eq!(spec.crop_hw, (120, 160), "no crop");
+    assert_eq!(
+        policy.sampler().timesteps().len(),
+        100,
+        "DDPM over 100 steps"
+    );
+    assert_eq!(policy.sampler().timesteps()[0], 99);
+    let state = f64s(&exp.get_raw("state_raw").unwrap());
+    let material = f32s(&exp.get_any("material").unwrap());
+    let task = f32s(&exp.get_any("task").unwrap());
+    let steps: Vec<ObsStep> = (0..2)
+        .map(|s| ObsStep {
+            joints: state[s * 7..(s + 1) * 7].to_vec(),
+            material: material[s * 4..(s + 1) * 4].to_vec(),
+            task: task[s * 3..(s + 1) * 3].to_vec(),
+            cameras: vec![CameraInput::Image(
+                image(&exp, &format!("image.{s}"))
+                    .to_tensor(spec.image_size, spec.crop_hw, &spec.image_norm[0])
+                    .unwrap(),
+            )],
+        })
+        .collect();
+    let (gc, _) = policy.global_condition(&steps).unwrap();
+    assert_close(
+        "global condition (gaussian state, [0, 1] images)",
+        &gc,
+        &f32s(&exp.get_any("global_cond").unwrap()),
+        TOL,
+    );
+    let mut noise = f32s(&exp.get_any("noise").unwrap());
+    let zs = f32s(&exp.get_any("ddpm.noise").unwrap());
+    noise.extend_from_slice(&zs[..99 * 112]);
+    let pred = policy.predict(&steps, &noise, None, false).unwrap();
+    assert_close(
+        "final sample",
+        &pred.sample,
+        &f32s(&exp.get_any("ddpm.x.final").unwrap()),
+        TOL,
+    );
+    let want = f64s(&exp.get_raw("ddpm.actions").unwrap());
+    let got: Vec<f64> = pred.actions.concat();
+    assert_eq!(got.len(), want.len());
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        // std · y + mean: a 1e-4 sample tolerance times the largest std (70, the gripper).
+        assert!((g - w).abs() < 1e-2, "action {i}: {g} vs {w}");
+    }
+}

@@ -208,6 +208,7 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
         .ok()
         .and_then(|c| c.as_f64_vec());
     let image_size = (size[0] as usize, size[1] as usize);
+    let has_crop = matches!(&crop, Some(c) if c.len() == 2);
     let crop_hw = match crop {
         Some(c) if c.len() == 2 => (c[0] as usize, c[1] as usize),
         // Checkpoints before 2025-04-04 have no crop.
@@ -270,14 +271,19 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
             "prediction_type {prediction} is not supported (epsilon only)"
         )));
     }
+    let num_train_timesteps = usize_of(&format!("{sched}/num_train_timesteps"))?;
     let sampler = SamplerSpec {
         ddim: match scheduler.as_str() {
             "ddim" => true,
             "ddpm" => false,
             other => return Err(err(format!("scheduler {other} is not supported"))),
         },
-        num_train_timesteps: usize_of(&format!("{sched}/num_train_timesteps"))?,
-        num_inference_steps: usize_of(&format!("{args}/num_inference_steps"))?,
+        num_train_timesteps,
+        // Absent (older checkpoints): diffusion_policy denoises over every training step.
+        num_inference_steps: get(meta, &format!("{args}/num_inference_steps"))
+            .ok()
+            .and_then(|v| v.as_f64())
+            .map_or(num_train_timesteps, |v| v as usize),
         cosine,
         beta_start: num(&format!("{sched}/beta_start")).unwrap_or(1e-4),
         beta_end: num(&format!("{sched}/beta_end")).unwrap_or(0.02),
@@ -288,7 +294,21 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
     };
     let skip = num("data/skip").unwrap_or(1.0);
     let env_dt = num("env/dt").unwrap_or(DEFAULT_ENV_DT);
-    // Images were in [0, 1] before 2025-04-03; the metadata of such checkpoints has no crop.
+    let action_norm = norm_from(meta, "action", source)?;
+    // Images were in [0, 1] before 2025-04-03 (policy.md §1.3). Gaussian statistics date a
+    // checkpoint before 2025-04-01, so [0, 1] for certain; no crop dates it before 2025-04-04,
+    // which is [0, 1] for all but that last day.
+    let zero_one = matches!(action_norm, Normalizer::Gaussian { .. }) || !has_crop;
+    if zero_one && !matches!(action_norm, Normalizer::Gaussian { .. }) {
+        tracing::warn!(
+            "{source}: no crop_shape in the metadata dates this checkpoint before 2025-04-04; images are given in [0, 1] as RoboManipBaselines did until 2025-04-03 (a checkpoint of 2025-04-03 itself expects [-1, 1])"
+        );
+    }
+    let image_norm = if zero_one {
+        ImageNorm::ZERO_ONE
+    } else {
+        ImageNorm::MinusOneToOne
+    };
     Ok(PolicySpec {
         source: source.to_string(),
         obs,
@@ -298,7 +318,7 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
         n_action_steps,
         image_size,
         crop_hw,
-        image_norm: vec![ImageNorm::MinusOneToOne; cams],
+        image_norm: vec![image_norm; cams],
         encoder_norm: if group_norm {
             NormKind::Group { group_size }
         } else {
@@ -307,7 +327,7 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
         encoder_layout: EncoderLayout::Robomimic,
         unet,
         sampler,
-        action_norm: norm_from(meta, "action", source)?,
+        action_norm,
         action_dt: skip * env_dt,
     })
 }
