@@ -40,42 +40,28 @@ fn every_scenario_passes_and_a_broken_limiter_is_caught() {
         );
     }
 
-    // The suite detects what it claims to: with the limiter allowed 10× the jerk, it fails.
-    let out = dlo_servo()
-        .args([
-            "faults",
-            "--scenario",
-            "worker-stall-0.5s",
-            "--sabotage-limits",
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert_eq!(out.status.code(), Some(1), "{stdout}");
-    assert!(
-        stdout.contains("\"pass\":false") && stdout.contains("over the limit"),
-        "{stdout}"
-    );
-
-    // And with the speed scale hidden from the servo (as ur_rtde's servo runs), the lowered
-    // slider is caught: the reference runs at full speed and the robot falls behind.
-    let out = dlo_servo()
-        .args([
-            "faults",
-            "--scenario",
+    // The suite detects what it claims to: with the limiter allowed 10× the jerk, it fails; and
+    // with the speed scale hidden from the servo (as ur_rtde's servo runs), the lowered slider
+    // is caught: the reference runs at full speed and the robot falls behind.
+    for (scenario, hook, finding) in [
+        ("worker-stall-0.5s", "--sabotage-limits", "over the limit"),
+        (
             "robot-speed-slider",
             "--sabotage-speed-scale",
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert_eq!(out.status.code(), Some(1), "{stdout}");
-    assert!(
-        stdout.contains("\"pass\":false") && stdout.contains("fell behind the command"),
-        "{stdout}"
-    );
+            "fell behind the command",
+        ),
+    ] {
+        let out = dlo_servo()
+            .args(["faults", "--scenario", scenario, hook, "--json"])
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert_eq!(out.status.code(), Some(1), "{hook}: {stdout}");
+        assert!(
+            stdout.contains("\"pass\":false") && stdout.contains(finding),
+            "{hook}: {stdout}"
+        );
+    }
 }
 
 #[test]

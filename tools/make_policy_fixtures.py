@@ -70,6 +70,26 @@ def to_tensor(img_u8):
     return torch.from_numpy(img_u8).permute(2, 0, 1).float() / 255.0 * 2.0 - 1.0
 
 
+def ddpm_sample(pol, noise, gc, seed):
+    """DDPM over 100 steps, fixed_small variance, from `noise`; the per-step noise is captured
+    from the generator. Returns (x after the first step, the per-step noise, the final x)."""
+    dd = DDPMScheduler(num_train_timesteps=100, beta_start=1e-4, beta_end=0.02,
+                       beta_schedule="squaredcos_cap_v2", clip_sample=True, variance_type="fixed_small",
+                       prediction_type="epsilon")
+    dd.set_timesteps(100)
+    g = torch.Generator().manual_seed(seed)
+    x = noise.clone()
+    zs, first = [], None
+    for t in dd.timesteps:
+        eps = pol.model(x, t, gc)
+        state = g.get_state()
+        zs.append(torch.randn(x.shape, generator=g, dtype=x.dtype) if t > 0 else torch.zeros_like(x))
+        g.set_state(state)
+        x = dd.step(eps, t, x, generator=g).prev_sample
+        first = x if first is None else first
+    return first, torch.cat(zs, 0), x
+
+
 def rmb_fixture():
     shape_meta = fmt.method_shape_meta(CAMS, H, W)
     pol = ref.HybridImagePolicy(shape_meta, WIDTH, GROUP_SIZE, (CH, CW), DOWN, K, NG, DSED, TO)
@@ -135,24 +155,7 @@ def rmb_fixture():
             x = sched.step(eps, t, x).prev_sample
         x[0, 1:4] = prefix
         exp["inpaint.x"] = x
-        # DDPM, 100 steps, fixed_small variance; the per-step noise is captured from the generator.
-        dd = DDPMScheduler(num_train_timesteps=100, beta_start=1e-4, beta_end=0.02,
-                           beta_schedule="squaredcos_cap_v2", clip_sample=True, variance_type="fixed_small",
-                           prediction_type="epsilon")
-        dd.set_timesteps(100)
-        g = torch.Generator().manual_seed(7)
-        x = noise.clone()
-        zs = []
-        for i, t in enumerate(dd.timesteps):
-            eps = pol.model(x, t, gc)
-            state = g.get_state()
-            zs.append(torch.randn(x.shape, generator=g, dtype=x.dtype) if t > 0 else torch.zeros_like(x))
-            g.set_state(state)
-            x = dd.step(eps, t, x, generator=g).prev_sample
-            if i == 0:
-                exp["ddpm.x.0"] = x
-        exp["ddpm.noise"] = torch.cat(zs, 0)
-        exp["ddpm.x.final"] = x
+        exp["ddpm.x.0"], exp["ddpm.noise"], exp["ddpm.x.final"] = ddpm_sample(pol, noise, gc, seed=7)
         exp["sinusoidal.84.128"] = ref.SinusoidalPosEmb(128)(torch.tensor([84]))
     for i, im in enumerate(imgs):
         exp[f"image.{i}"] = torch.from_numpy(im.copy())
@@ -339,20 +342,7 @@ def rmb_legacy_fixture():
         exp["global_cond"] = gc
         noise = torch.randn(1, HORIZON, 7)
         exp["noise"] = noise
-        dd = DDPMScheduler(num_train_timesteps=100, beta_start=1e-4, beta_end=0.02,
-                           beta_schedule="squaredcos_cap_v2", clip_sample=True, variance_type="fixed_small",
-                           prediction_type="epsilon")
-        dd.set_timesteps(100)
-        g = torch.Generator().manual_seed(11)
-        x = noise.clone()
-        zs = []
-        for t in dd.timesteps:
-            eps = pol.model(x, t, gc)
-            state = g.get_state()
-            zs.append(torch.randn(x.shape, generator=g, dtype=x.dtype) if t > 0 else torch.zeros_like(x))
-            g.set_state(state)
-            x = dd.step(eps, t, x, generator=g).prev_sample
-        exp["ddpm.noise"] = torch.cat(zs, 0)
+        _, exp["ddpm.noise"], x = ddpm_sample(pol, noise, gc, seed=11)
         exp["ddpm.x.final"] = x
         a = x[0, TO - 1:TO - 1 + TA].double().numpy()
         exp["ddpm.actions"] = torch.from_numpy(act["std"] * a + act["mean"])

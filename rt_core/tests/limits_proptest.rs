@@ -230,6 +230,13 @@ struct Coverage {
     jerk: u64,
 }
 
+/// One cycle with `fault` injected before it; returns the ticks run (1).
+fn inject_and_step(h: &mut Harness, fault: InjectedFault) -> usize {
+    h.robot.inject(fault);
+    h.step();
+    1
+}
+
 fn run_case(half_box: [f64; JOINTS], half_ws: [f64; 3], steps: &[Step]) -> Coverage {
     let mut config = sim_config();
     rt_core::limiter::boxes_around(&mut config.servo, &VirtualUr5e::home(), &half_box, &half_ws);
@@ -280,16 +287,8 @@ fn run_case(half_box: [f64; JOINTS], half_ws: [f64; 3], steps: &[Step]) -> Cover
                 h.arm();
                 ticks += 1;
             }
-            Step::SpeedScale(s) => {
-                h.robot.inject(InjectedFault::SpeedScale(*s));
-                h.step();
-                ticks += 1;
-            }
-            Step::Overrun(n) => {
-                h.robot.inject(InjectedFault::SkipCycles(*n));
-                h.step();
-                ticks += 1;
-            }
+            Step::SpeedScale(v) => ticks += inject_and_step(&mut h, InjectedFault::SpeedScale(*v)),
+            Step::Overrun(n) => ticks += inject_and_step(&mut h, InjectedFault::SkipCycles(*n)),
         }
         if ticks > 3000 {
             break;

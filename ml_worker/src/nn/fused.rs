@@ -75,6 +75,28 @@ pub fn mish(x: f32) -> f32 {
     x * (n / (n + 2.0))
 }
 
+/// `dst = act(src · scale + shift)`, the last pass of both normalisations.
+#[inline]
+fn affine_then(act: Activation, src: &[f32], dst: &mut [f32], scale: f32, shift: f32) {
+    match act {
+        Activation::Identity => {
+            for (d, s) in dst.iter_mut().zip(src) {
+                *d = s * scale + shift;
+            }
+        }
+        Activation::Relu => {
+            for (d, s) in dst.iter_mut().zip(src) {
+                *d = (s * scale + shift).max(0.0);
+            }
+        }
+        Activation::Mish => {
+            for (d, s) in dst.iter_mut().zip(src) {
+                *d = mish(s * scale + shift);
+            }
+        }
+    }
+}
+
 /// Tensors at least this large are normalised group by group on rayon's pool (below it the
 /// hand-off costs more than it saves).
 const PARALLEL_GROUP_NORM: usize = 16 * 1024;
@@ -90,7 +112,7 @@ impl CustomOp1 for FusedGroupNorm {
         if dims.len() < 3 {
             candle_core::bail!("fused group norm: rank ≥ 3 needed, got {dims:?}");
         }
-        let (b, c) = (dims[0], dims[1]);
+        let c = dims[1];
         if c != self.weight.len() || !c.is_multiple_of(self.groups) {
             candle_core::bail!(
                 "fused group norm: {c} channels for {} weights in {} groups",
@@ -122,23 +144,7 @@ impl CustomOp1 for FusedGroupNorm {
                 let shift = self.bias[ch] - mean * scale;
                 let src = &xs[ci * spatial..(ci + 1) * spatial];
                 let dst = &mut dst[ci * spatial..(ci + 1) * spatial];
-                match self.act {
-                    Activation::Identity => {
-                        for (d, s) in dst.iter_mut().zip(src) {
-                            *d = s * scale + shift;
-                        }
-                    }
-                    Activation::Relu => {
-                        for (d, s) in dst.iter_mut().zip(src) {
-                            *d = (s * scale + shift).max(0.0);
-                        }
-                    }
-                    Activation::Mish => {
-                        for (d, s) in dst.iter_mut().zip(src) {
-                            *d = mish(s * scale + shift);
-                        }
-                    }
-                }
+                affine_then(self.act, src, dst, scale, shift);
             }
         };
         if x.len() >= PARALLEL_GROUP_NORM {
@@ -152,7 +158,6 @@ impl CustomOp1 for FusedGroupNorm {
                 .enumerate()
                 .for_each(norm);
         }
-        let _ = b;
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }
@@ -217,24 +222,7 @@ impl CustomOp1 for FusedBatchNorm {
         let spatial: usize = dims[2..].iter().product::<usize>().max(1);
         let mut out = vec![0f32; x.len()];
         let apply = |(i, (src, dst)): (usize, (&[f32], &mut [f32]))| {
-            let (a, b) = (self.alpha[i % c], self.beta[i % c]);
-            match self.act {
-                Activation::Identity => {
-                    for (d, s) in dst.iter_mut().zip(src) {
-                        *d = s * a + b;
-                    }
-                }
-                Activation::Relu => {
-                    for (d, s) in dst.iter_mut().zip(src) {
-                        *d = (s * a + b).max(0.0);
-                    }
-                }
-                Activation::Mish => {
-                    for (d, s) in dst.iter_mut().zip(src) {
-                        *d = mish(s * a + b);
-                    }
-                }
-            }
+            affine_then(self.act, src, dst, self.alpha[i % c], self.beta[i % c]);
         };
         if x.len() >= PARALLEL_GROUP_NORM {
             x.par_chunks(spatial)
