@@ -9,6 +9,7 @@ mod bench;
 mod bench_policy;
 mod cameras;
 mod faults;
+mod gripper_link;
 mod inspect;
 mod recording;
 mod run;

@@ -24,6 +24,7 @@ use rt_core::robot::sim::{Ports, SimController, SimOptions};
 use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
 
+use crate::gripper_link::GripperLink;
 use crate::recording::{RecordArgs, Recording};
 use crate::supervisor::{LogSummary, Progress, SourceProbe, Supervisor};
 use crate::{signals, worker_setup};
@@ -243,6 +244,21 @@ pub fn run(args: RunArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    // The gripper: the simulated controller always serves one; a real one without the Robotiq
+    // URCap's socket runs on, said loudly (the worker then observes the commanded gripper).
+    let gripper = match GripperLink::start(std::net::SocketAddr::new(host, ports.gripper)) {
+        Ok(g) => Some(g),
+        Err(e) if sim.is_some() => {
+            eprintln!("error: {e}. Nothing moved.");
+            return ExitCode::from(2);
+        }
+        Err(e) => {
+            tracing::warn!(
+                "{e}: running without the gripper; the worker observes the commanded gripper position"
+            );
+            None
+        }
+    };
 
     let servo_cfg = &config.servo;
     let rings = Rings::new(RingSizes::with_chunks(servo_cfg.chunk_ring_capacity));
@@ -325,6 +341,9 @@ pub fn run(args: RunArgs) -> ExitCode {
             );
             let wstats = w.stats();
             let mut w = w;
+            if let Some(g) = &gripper {
+                w.observe_gripper_from(g.measured());
+            }
             if let Some(r) = recording.as_mut() {
                 let (tx, rx) = ringbuf::HeapRb::<ml_worker::worker::WorkerReport>::new(64).split();
                 w.report_to(tx);
@@ -363,6 +382,9 @@ pub fn run(args: RunArgs) -> ExitCode {
             return ExitCode::from(1);
         }
     };
+    if let Some(g) = &gripper {
+        p2.drive_gripper(g);
+    }
     let progress = if args.quiet {
         Progress::Quiet
     } else if args.json_status {
@@ -423,6 +445,22 @@ pub fn run(args: RunArgs) -> ExitCode {
     }
     if let Some(r) = p2.recording.take() {
         println!("  recording        {}", r.finish());
+    }
+    match &gripper {
+        Some(g) => {
+            let at = g
+                .position()
+                .map_or("not read".to_string(), |p| format!("{p:.3}"));
+            println!(
+                "  gripper          {} position commands, at {at} of its stroke (last command {:.3})",
+                g.stats().commands.load(Ordering::Relaxed),
+                sum.last_gripper
+            );
+            if let Some(e) = g.stats().error.get() {
+                println!("  gripper stopped  {e}");
+            }
+        }
+        None => println!("  gripper          none (not reachable at start)"),
     }
     let rt = &outcome.backend.round_trip;
     println!(

@@ -14,6 +14,7 @@ use rt_core::telemetry::{ServoEvent, ServoState};
 use std::sync::atomic::Ordering;
 use tokio::time::MissedTickBehavior;
 
+use crate::gripper_link::GripperLink;
 use crate::recording::Recording;
 use crate::signals;
 
@@ -41,6 +42,8 @@ pub struct LogSummary {
     pub rejected: u64,
     /// State in the newest telemetry sample.
     pub state: ServoState,
+    /// Gripper command in the newest streamed sample.
+    pub last_gripper: f64,
     /// Tick periods on the robot clock since the last progress line, µs.
     period: Option<hdrhistogram::Histogram<u64>>,
     last_t: Option<f64>,
@@ -91,6 +94,7 @@ pub struct Supervisor<'a> {
     /// The recording, if any.
     pub recording: Option<Recording>,
     sim: Option<&'a SimController>,
+    gripper: Option<&'a GripperLink>,
 }
 
 impl<'a> Supervisor<'a> {
@@ -108,7 +112,13 @@ impl<'a> Supervisor<'a> {
             sum: LogSummary::default(),
             recording,
             sim,
+            gripper: None,
         })
+    }
+
+    /// Hands the servo's gripper command to `gripper` on every drain.
+    pub fn drive_gripper(&mut self, gripper: &'a GripperLink) {
+        self.gripper = Some(gripper);
     }
 
     /// Runs the periodic tasks until a stop condition: `deadline` after now, a signal, a servo
@@ -152,7 +162,7 @@ impl<'a> Supervisor<'a> {
                 tokio::select! {
                     biased;
                     _ = drain_every.tick() => {
-                        drain(&mut self.logger, &mut self.sum, self.recording.as_mut());
+                        drain(&mut self.logger, &mut self.sum, self.recording.as_mut(), self.gripper);
                         if !self.sum.faults.is_empty() {
                             return StopReason::Fault;
                         }
@@ -191,7 +201,7 @@ impl<'a> Supervisor<'a> {
             while self.sum.faults.is_empty() && self.sum.state != ServoState::Holding {
                 tokio::select! {
                     _ = drain_every.tick() => {
-                        drain(&mut self.logger, &mut self.sum, self.recording.as_mut());
+                        drain(&mut self.logger, &mut self.sum, self.recording.as_mut(), self.gripper);
                     }
                     _ = &mut give_up => break,
                 }
@@ -201,7 +211,12 @@ impl<'a> Supervisor<'a> {
 
     /// A last drain, once the servo thread has ended.
     pub fn drain_rest(&mut self) {
-        drain(&mut self.logger, &mut self.sum, self.recording.as_mut());
+        drain(
+            &mut self.logger,
+            &mut self.sum,
+            self.recording.as_mut(),
+            self.gripper,
+        );
     }
 }
 
@@ -245,7 +260,12 @@ fn print_progress(
 }
 
 /// Moves everything waiting in the rings into the summary and the recording.
-fn drain(logger: &mut LoggerRings, sum: &mut LogSummary, mut rec: Option<&mut Recording>) {
+fn drain(
+    logger: &mut LoggerRings,
+    sum: &mut LogSummary,
+    mut rec: Option<&mut Recording>,
+    gripper: Option<&GripperLink>,
+) {
     if let Some(r) = rec.as_deref_mut() {
         r.set_drops(
             logger.drops.telemetry.load(Ordering::Relaxed),
@@ -271,6 +291,10 @@ fn drain(logger: &mut LoggerRings, sum: &mut LogSummary, mut rec: Option<&mut Re
         }
         sum.last_t = Some(t.t);
         if t.streaming {
+            if let Some(g) = gripper {
+                g.set_command(t.gripper);
+            }
+            sum.last_gripper = t.gripper;
             sum.streamed += 1;
             for i in 0..6 {
                 sum.peak_v = sum.peak_v.max(t.cmd_v[i].abs());

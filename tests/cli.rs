@@ -49,6 +49,24 @@ fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
         .find(|l| l.trim_start().starts_with("worker "))
         .expect("worker line");
     assert!(worker.contains(" 0 invalid chunks, 0 errors"), "{worker}");
+    // The gripper command went over the Robotiq socket and its position came back.
+    let gripper = stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("gripper "))
+        .expect("gripper line");
+    let commands: u64 = gripper
+        .split_whitespace()
+        .nth(1)
+        .and_then(|n| n.parse().ok())
+        .expect("gripper command count");
+    let at: f64 = gripper
+        .split(" at ")
+        .nth(1)
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .expect("gripper position");
+    assert!(commands >= 1 && (0.0..=1.0).contains(&at), "{gripper}");
+    assert!(!stdout.contains("gripper stopped"), "{stdout}");
 }
 
 #[test]

@@ -23,7 +23,7 @@
 
 use std::collections::VecDeque;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use candle_core::Tensor;
@@ -199,6 +199,8 @@ pub struct Worker<C: CameraSource> {
     deferred: Option<Captured>,
     /// Where reports for the logger go (dropped and counted when it lags).
     reports: Option<HeapProd<WorkerReport>>,
+    /// The gripper's measured position (f32 bits, fraction of stroke; NaN: none yet).
+    gripper: Option<Arc<AtomicU32>>,
     stats: Arc<WorkerStats>,
 }
 
@@ -289,6 +291,7 @@ impl<C: CameraSource> Worker<C> {
             estimate_s: 0.0,
             deferred: None,
             reports: None,
+            gripper: None,
             stats: Arc::new(WorkerStats {
                 material: AtomicU64::new(u64::MAX),
                 ..WorkerStats::default()
@@ -391,7 +394,13 @@ impl<C: CameraSource> Worker<C> {
             });
         }
         let mut joints: Vec<f64> = status.measured_q.to_vec();
-        joints.push(status.gripper);
+        // The gripper as measured when a gripper link reports it, else the servo's command.
+        let measured = self
+            .gripper
+            .as_ref()
+            .map(|g| f32::from_bits(g.load(Ordering::Relaxed)) as f64)
+            .filter(|g| g.is_finite());
+        joints.push(measured.unwrap_or(status.gripper));
         let spec = self.policy.spec();
         // Each frame resized and cropped once, as the policy sees it: encoded from here and,
         // when recording, reported as it is (a camera the policy does not use, or one whose
@@ -434,6 +443,17 @@ impl<C: CameraSource> Worker<C> {
             self.deferred = Some(captured);
             Ok(())
         }
+    }
+
+    /// The joints (6 + gripper) of the newest observation, if any.
+    pub fn newest_observed_joints(&self) -> Option<&[f64]> {
+        self.history.back().map(|o| o.joints.as_slice())
+    }
+
+    /// Observes the gripper's measured position from `source` from now on (f32 bits of a
+    /// fraction of stroke, written by the gripper link; NaN or absent: the servo's command).
+    pub fn observe_gripper_from(&mut self, source: Arc<AtomicU32>) {
+        self.gripper = Some(source);
     }
 
     /// Sends reports for the logger into `ring` from now on (never waiting: a full ring drops

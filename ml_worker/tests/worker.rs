@@ -473,3 +473,24 @@ fn chunks_are_timed_on_the_trajectory_clock_and_reports_on_the_robot_clock() {
     };
     assert_eq!(t, 25.0, "on the robot clock");
 }
+
+/// With a gripper link the observation carries the gripper's measured position, not the
+/// servo's command; before its first reading (NaN) the command stands in.
+#[test]
+fn observations_take_the_measured_gripper_when_a_link_reports_it() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicU32, Ordering};
+    let mut w = tiny_worker(None);
+    let measured = Arc::new(AtomicU32::new(f32::NAN.to_bits()));
+    w.observe_gripper_from(measured.clone());
+    w.observe(&status(10.0, ServoState::Holding)).unwrap();
+    assert_eq!(
+        w.newest_observed_joints().unwrap()[6],
+        0.5,
+        "the command until a reading"
+    );
+    measured.store(0.8f32.to_bits(), Ordering::Relaxed);
+    w.observe(&status(10.1, ServoState::Holding)).unwrap();
+    let g = w.newest_observed_joints().unwrap()[6];
+    assert!((g - 0.8).abs() < 1e-6, "measured: {g}");
+}
