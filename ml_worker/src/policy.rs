@@ -364,6 +364,24 @@ impl DiffusionPolicy {
                 ),
             });
         }
+        // Every image of every step is encoded first, side by side on rayon's pool: one
+        // encoder pass alone is too small to keep two threads busy.
+        let mut encoded: Vec<Vec<Option<Result<Tensor>>>> = {
+            use rayon::prelude::*;
+            steps
+                .par_iter()
+                .map(|step| {
+                    step.cameras
+                        .par_iter()
+                        .enumerate()
+                        .map(|(ci, c)| match c {
+                            CameraInput::Image(img) => Some(self.encode(ci, img)),
+                            CameraInput::Features(_) => None,
+                        })
+                        .collect()
+                })
+                .collect()
+        };
         let mut cond = Vec::with_capacity(self.spec.unet.global_cond_dim);
         let mut features = Vec::with_capacity(steps.len());
         for (si, step) in steps.iter().enumerate() {
@@ -405,9 +423,10 @@ impl DiffusionPolicy {
                                 self.encoders.len()
                             ),
                         })?;
-                        let f = match input {
-                            CameraInput::Image(img) => self.encode(cam_i, img)?,
-                            CameraInput::Features(f) => f.clone(),
+                        let f = match (input, encoded[si][cam_i].take()) {
+                            (CameraInput::Image(_), Some(f)) => f?,
+                            (CameraInput::Image(img), None) => self.encode(cam_i, img)?,
+                            (CameraInput::Features(f), _) => f.clone(),
                         };
                         let fv = f.flatten_all()?.to_vec1::<f32>()?;
                         if fv.len() != self.feature_dim {

@@ -409,16 +409,26 @@ impl<C: CameraSource> Worker<C> {
             .iter()
             .map(|f| f.view(spec.image_size, spec.crop_hw).ok())
             .collect();
-        let mut features = Vec::with_capacity(self.policy_cams.len());
-        for (i, &src) in self.policy_cams.iter().enumerate() {
-            let img = match &views[src] {
-                Some(v) => v.normalised_tensor(&spec.image_norm[i])?,
-                None => {
-                    frames[src].to_tensor(spec.image_size, spec.crop_hw, &spec.image_norm[i])?
-                }
-            };
-            features.push(self.policy.encode(i, &img)?);
-        }
+        // The cameras' encoder passes side by side on rayon's pool.
+        let features = {
+            use rayon::prelude::*;
+            let policy = &self.policy;
+            self.policy_cams
+                .par_iter()
+                .enumerate()
+                .map(|(i, &src)| {
+                    let img = match &views[src] {
+                        Some(v) => v.normalised_tensor(&spec.image_norm[i])?,
+                        None => frames[src].to_tensor(
+                            spec.image_size,
+                            spec.crop_hw,
+                            &spec.image_norm[i],
+                        )?,
+                    };
+                    policy.encode(i, &img)
+                })
+                .collect::<Result<Vec<Tensor>>>()?
+        };
         self.history.push_back(Observation {
             t: status.t,
             joints: joints.clone(),

@@ -170,12 +170,19 @@ impl EstimatorNet {
                 ),
             });
         }
-        let mut parts = Vec::with_capacity(images.len() + 1);
-        for (enc, img) in self.encoders.iter().zip(images) {
-            let f = enc.forward(img)?;
-            // Global average pool (torchvision's AdaptiveAvgPool2d(1)) and flatten.
-            parts.push(f.mean(D::Minus1)?.mean(D::Minus1)?);
-        }
+        // The cameras' encoders run side by side on rayon's pool (each pass's own operations
+        // are too small to keep two threads busy alone).
+        use rayon::prelude::*;
+        let mut parts = self
+            .encoders
+            .par_iter()
+            .zip(images)
+            .map(|(enc, img)| {
+                let f = enc.forward(img)?;
+                // Global average pool (torchvision's AdaptiveAvgPool2d(1)) and flatten.
+                f.mean(D::Minus1)?.mean(D::Minus1)
+            })
+            .collect::<candle_core::Result<Vec<Tensor>>>()?;
         let j = self
             .joint2
             .forward(&self.joint1.forward(joints)?.relu()?)?
