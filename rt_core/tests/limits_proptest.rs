@@ -256,28 +256,16 @@ fn run_case(half_box: [f64; JOINTS], half_ws: [f64; 3], steps: &[Step]) -> Cover
                 }
                 ticks += n;
             }
-            Step::Send(spec) => {
-                let pose = h.servo.commanded().map(|s| s.q);
-                let _ = h.worker.chunks.send(build(
-                    spec,
-                    &mut last_seq,
-                    h.servo.trajectory_time(),
-                    &pose,
-                    &half_box,
-                ));
-                h.step();
-                ticks += 1;
-            }
-            Step::Burst(specs) => {
-                let pose = h.servo.commanded().map(|s| s.q);
+            Step::Send(_) | Step::Burst(_) => {
+                let specs = match s {
+                    Step::Send(spec) => std::slice::from_ref(spec),
+                    Step::Burst(specs) => specs.as_slice(),
+                    _ => unreachable!("matched above"),
+                };
+                let (pose, now) = (h.servo.commanded().map(|s| s.q), h.servo.trajectory_time());
                 for spec in specs {
-                    let _ = h.worker.chunks.send(build(
-                        spec,
-                        &mut last_seq,
-                        h.servo.trajectory_time(),
-                        &pose,
-                        &half_box,
-                    ));
+                    let chunk = build(spec, &mut last_seq, now, &pose, &half_box);
+                    let _ = h.worker.chunks.send(chunk);
                 }
                 h.step();
                 ticks += 1;

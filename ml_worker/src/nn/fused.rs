@@ -97,6 +97,25 @@ fn affine_then(act: Activation, src: &[f32], dst: &mut [f32], scale: f32, shift:
     }
 }
 
+/// Runs `f` on each `(index, (input run, output run))` of `len` values: on rayon's pool when the
+/// tensor is large enough to pay for the hand-off.
+fn for_each_run<F>(x: &[f32], out: &mut [f32], len: usize, f: F)
+where
+    F: Fn((usize, (&[f32], &mut [f32]))) + Send + Sync,
+{
+    if x.len() >= PARALLEL_GROUP_NORM {
+        x.par_chunks(len)
+            .zip(out.par_chunks_mut(len))
+            .enumerate()
+            .for_each(f);
+    } else {
+        x.chunks(len)
+            .zip(out.chunks_mut(len))
+            .enumerate()
+            .for_each(f);
+    }
+}
+
 /// Tensors at least this large are normalised group by group on rayon's pool (below it the
 /// hand-off costs more than it saves).
 const PARALLEL_GROUP_NORM: usize = 16 * 1024;
@@ -147,17 +166,7 @@ impl CustomOp1 for FusedGroupNorm {
                 affine_then(self.act, src, dst, scale, shift);
             }
         };
-        if x.len() >= PARALLEL_GROUP_NORM {
-            x.par_chunks(group_len)
-                .zip(out.par_chunks_mut(group_len))
-                .enumerate()
-                .for_each(norm);
-        } else {
-            x.chunks(group_len)
-                .zip(out.chunks_mut(group_len))
-                .enumerate()
-                .for_each(norm);
-        }
+        for_each_run(x, &mut out, group_len, norm);
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }
@@ -224,17 +233,7 @@ impl CustomOp1 for FusedBatchNorm {
         let apply = |(i, (src, dst)): (usize, (&[f32], &mut [f32]))| {
             affine_then(self.act, src, dst, self.alpha[i % c], self.beta[i % c]);
         };
-        if x.len() >= PARALLEL_GROUP_NORM {
-            x.par_chunks(spatial)
-                .zip(out.par_chunks_mut(spatial))
-                .enumerate()
-                .for_each(apply);
-        } else {
-            x.chunks(spatial)
-                .zip(out.chunks_mut(spatial))
-                .enumerate()
-                .for_each(apply);
-        }
+        for_each_run(x, &mut out, spatial, apply);
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }
