@@ -662,6 +662,19 @@ impl GemmConvTranspose1d {
 mod tests {
     use super::*;
 
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn one_exponential_mish_is_the_three_function_one_to_rounding() {
         let mut worst: f64 = 0.0;
@@ -704,16 +717,7 @@ mod tests {
                 .unwrap();
             let reference = x.conv2d(&wt, p, s, 1, 1).unwrap();
             assert_eq!(ours.dims(), reference.dims(), "k{k} s{s} p{p}");
-            let d = (ours - reference)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = max_abs_diff(&ours, &reference);
             assert!(d < 1e-4, "k{k} s{s} p{p} {h}×{w}: {d}");
         }
     }
@@ -735,16 +739,7 @@ mod tests {
                 .unwrap();
             let reference = padded.max_pool2d_with_stride(3, 2).unwrap();
             assert_eq!(ours.dims(), reference.dims(), "{h}×{w}");
-            let d = (ours - reference)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let d = max_abs_diff(&ours, &reference);
             assert_eq!(d, 0.0, "{h}×{w}");
         }
     }
@@ -772,16 +767,7 @@ mod tests {
             .unwrap();
         assert_eq!(ours.dims(), reference.dims());
         assert_eq!(ours.dims(), &[2, c_out, (l - 1) * 2 - 2 + k]);
-        let d = (ours - reference)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(&ours, &reference);
         assert!(d < 1e-5, "{d}");
     }
 }
