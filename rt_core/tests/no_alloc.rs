@@ -53,12 +53,14 @@ fn ten_thousand_ticks_allocate_nothing() {
 
     let mut seq = 0u64;
     let mut seen_flags = 0u8;
+    let mut lowest_scale: f64 = 1.0;
     let (mut faults, mut arms, mut rejections) = (0, 0, 0);
     // Set NOALLOC_DEBUG to see which chunks were refused.
     let debug = std::env::var("NOALLOC_DEBUG").is_ok();
     let ((), allocations) = counting_alloc::counting(|| {
         for tick in 0..10_000u32 {
-            let now = robot.time() + config.servo.period_s;
+            // Chunks are stamped on the servo's trajectory clock (robot time at full speed).
+            let now = servo.trajectory_time() + config.servo.period_s;
             let pose = servo.commanded().map(|s| s.q);
             let feeding = !(2500..3600).contains(&tick);
             match tick {
@@ -71,6 +73,10 @@ fn ten_thousand_ticks_allocate_nothing() {
                 // A requested stop mid-tracking (brakes to a hold; the next chunk resumes).
                 5000 => requests.send(ServoRequest::Stop).unwrap(),
                 7000 => robot.inject(InjectedFault::SkipCycles(4)),
+                // The speed slider: slowed, paused, then back up along the servo's ramp.
+                8000 => robot.inject(InjectedFault::SpeedScale(0.3)),
+                8600 => robot.inject(InjectedFault::SpeedScale(0.0)),
+                8800 => robot.inject(InjectedFault::SpeedScale(1.0)),
                 7500 => {
                     // Burst: more chunks than the ring holds.
                     for _ in 0..6 {
@@ -95,6 +101,7 @@ fn ten_thousand_ticks_allocate_nothing() {
             robot.send(&out).unwrap();
             while let Some(t) = logger.telemetry.try_pop() {
                 seen_flags |= t.active_limits;
+                lowest_scale = lowest_scale.min(t.speed_scale);
             }
             while let Some(e) = logger.events.try_pop() {
                 match e {
@@ -124,6 +131,11 @@ fn ten_thousand_ticks_allocate_nothing() {
     assert!(c.starvations >= 1 && c.missed_cycles >= 4, "{c:?}");
     assert_eq!(faults, 2, "starvation and protective stop: {c:?}");
     assert_eq!(arms, 3);
+    assert_eq!(lowest_scale, 0.0, "the slowed and paused phases ran");
+    assert!(
+        servo.trajectory_time() < robot.time() - 0.5,
+        "the trajectory clock fell behind robot time while slowed"
+    );
     assert!(
         seen_flags & ActiveLimits::AHEAD != 0 && seen_flags & ActiveLimits::WORKSPACE != 0,
         "flags {seen_flags:b}"
