@@ -364,8 +364,8 @@ impl DiffusionPolicy {
                 ),
             });
         }
-        // Every image of every step is encoded first, side by side on rayon's pool: one
-        // encoder pass alone is too small to keep two threads busy.
+        // Every image of every step is encoded first, side by side on rayon's pool (one
+        // encoder pass alone is too small to keep two threads busy); given features pass through.
         let mut encoded: Vec<Vec<Option<Result<Tensor>>>> = {
             use rayon::prelude::*;
             steps
@@ -374,9 +374,11 @@ impl DiffusionPolicy {
                     step.cameras
                         .par_iter()
                         .enumerate()
-                        .map(|(ci, c)| match c {
-                            CameraInput::Image(img) => Some(self.encode(ci, img)),
-                            CameraInput::Features(_) => None,
+                        .map(|(ci, c)| {
+                            Some(match c {
+                                CameraInput::Image(img) => self.encode(ci, img),
+                                CameraInput::Features(f) => Ok(f.clone()),
+                            })
                         })
                         .collect()
                 })
@@ -415,19 +417,17 @@ impl DiffusionPolicy {
                         cond.extend_from_slice(&v);
                     }
                     ObsEntry::Camera { camera, .. } => {
-                        let input = step.cameras.get(cam_i).ok_or_else(|| ModelError::Input {
-                            name: format!("camera {camera} (step {si})"),
-                            what: format!(
-                                "{} camera inputs given, the policy has {}",
-                                step.cameras.len(),
-                                self.encoders.len()
-                            ),
-                        })?;
-                        let f = match (input, encoded[si][cam_i].take()) {
-                            (CameraInput::Image(_), Some(f)) => f?,
-                            (CameraInput::Image(img), None) => self.encode(cam_i, img)?,
-                            (CameraInput::Features(f), _) => f.clone(),
-                        };
+                        let f = encoded[si]
+                            .get_mut(cam_i)
+                            .and_then(Option::take)
+                            .ok_or_else(|| ModelError::Input {
+                                name: format!("camera {camera} (step {si})"),
+                                what: format!(
+                                    "{} camera inputs given, the policy has {}",
+                                    step.cameras.len(),
+                                    self.encoders.len()
+                                ),
+                            })??;
                         let fv = f.flatten_all()?.to_vec1::<f32>()?;
                         if fv.len() != self.feature_dim {
                             return Err(ModelError::Input {
