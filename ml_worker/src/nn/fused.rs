@@ -51,7 +51,11 @@ impl FusedGroupNorm {
 }
 
 /// The values of a contiguous f32 CPU tensor (the kernels here take no other).
-fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+pub(crate) fn contiguous_f32<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = storage else {
         candle_core::bail!("{op}: f32 input needed");
     };
@@ -211,6 +215,11 @@ impl FusedBatchNorm {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         x.apply_op1_no_bwd(self)
     }
+
+    /// The folded per-channel `(α, β)`, for a convolution to apply in its epilogue.
+    pub fn folded(&self) -> (&[f32], &[f32]) {
+        (&self.alpha, &self.beta)
+    }
 }
 
 impl CustomOp1 for FusedBatchNorm {
@@ -286,168 +295,6 @@ impl CustomOp1 for MaxPool3x3s2 {
             .zip(out.par_chunks_mut(ho * wo))
             .for_each(pool);
         Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
-    }
-}
-
-/// Unfolds `(1, C, H, W)` into the `(C·k·k, Ho·Wo)` patch matrix of a k×k convolution with
-/// `stride` and zero `padding`, so the convolution is one matrix product with the
-/// `(C_out, C·k·k)` kernel: a single large GEMM instead of candle's tiled per-patch products,
-/// which is what small feature maps at batch 1 need.
-#[derive(Debug, Clone, Copy)]
-pub struct Im2Col {
-    /// Kernel size.
-    pub k: usize,
-    /// Stride.
-    pub stride: usize,
-    /// Zero padding.
-    pub padding: usize,
-}
-
-impl Im2Col {
-    /// Output size for an `h`×`w` input.
-    pub fn out_hw(&self, h: usize, w: usize) -> (usize, usize) {
-        (
-            (h + 2 * self.padding - self.k) / self.stride + 1,
-            (w + 2 * self.padding - self.k) / self.stride + 1,
-        )
-    }
-}
-
-impl CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "im2col-2d"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(storage, layout, "im2col")?;
-        let &[b, c, h, w] = layout.shape().dims() else {
-            candle_core::bail!("im2col: (1, C, H, W) input needed");
-        };
-        if b != 1 {
-            candle_core::bail!("im2col: batch 1 only, got {b}");
-        }
-        let (k, s, p) = (self.k, self.stride, self.padding);
-        let (ho, wo) = self.out_hw(h, w);
-        let cols = ho * wo;
-        let mut out = vec![0f32; c * k * k * cols];
-        // Channel ci fills rows ci·k² .. (ci + 1)·k²: channels unfold independently.
-        let unfold = |(ci, rows): (usize, &mut [f32])| {
-            let plane = &x[ci * h * w..(ci + 1) * h * w];
-            for ky in 0..k {
-                for kx in 0..k {
-                    let row = ky * k + kx;
-                    let dst = &mut rows[row * cols..(row + 1) * cols];
-                    // Output columns whose input column ox·s + kx − p lies inside the row (the
-                    // rest stay zero): ox in [lo, hi).
-                    let lo = p.saturating_sub(kx).div_ceil(s).min(wo);
-                    let hi = if w + p > kx {
-                        (w + p - kx).div_ceil(s).min(wo)
-                    } else {
-                        0
-                    }
-                    .max(lo);
-                    for oy in 0..ho {
-                        let iy = (oy * s + ky) as isize - p as isize;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        let src = &plane[iy as usize * w..(iy as usize + 1) * w];
-                        let d = &mut dst[oy * wo + lo..oy * wo + hi];
-                        let first = lo * s + kx - p;
-                        if s == 1 {
-                            d.copy_from_slice(&src[first..first + (hi - lo)]);
-                        } else {
-                            for (dv, sv) in d.iter_mut().zip(src[first..].iter().step_by(s)) {
-                                *dv = *sv;
-                            }
-                        }
-                    }
-                }
-            }
-        };
-        let per_channel = k * k * cols;
-        if out.len() >= PARALLEL_IM2COL {
-            out.par_chunks_mut(per_channel).enumerate().for_each(unfold);
-        } else {
-            out.chunks_mut(per_channel).enumerate().for_each(unfold);
-        }
-        Ok((CpuStorage::F32(out), Shape::from((c * k * k, cols))))
-    }
-}
-
-/// Patch matrices at least this large are unfolded channel by channel on rayon's pool.
-const PARALLEL_IM2COL: usize = 32 * 1024;
-
-/// Convolutions with at least this many output channels also keep their kernel packed
-/// ([`crate::nn::packed`]): from ResNet18's second stage on, at the paper's 128×96 crop, a
-/// feature map has ≤ 192 positions and the packed product is 1.4–1.8× candle's GEMM there.
-const PACK_FROM_CHANNELS: usize = 128;
-
-/// Feature maps up to this many positions use the packed kernel (it re-reads the weights per
-/// 16 positions, so a large map belongs to the blocked GEMM).
-const PACKED_MAX_POSITIONS: usize = 256;
-
-/// A bias-free 2-D convolution as im2col + one matrix product (batch 1), the batch > 1 case
-/// falling back to candle's convolution.
-#[derive(Debug, Clone)]
-pub struct GemmConv2d {
-    kernel: Tensor,
-    packed: Option<crate::nn::packed::PackedMatMul>,
-    fallback: candle_nn::Conv2d,
-    unfold: Im2Col,
-    c_out: usize,
-}
-
-impl GemmConv2d {
-    /// From a `(C_out, C_in, k, k)` kernel.
-    pub fn new(weight: Tensor, stride: usize, padding: usize) -> Result<Self> {
-        let (c_out, c_in, k, _) = weight.dims4()?;
-        let kernel = weight.reshape((c_out, c_in * k * k))?.contiguous()?;
-        let packed = if c_out >= PACK_FROM_CHANNELS {
-            let values = kernel.flatten_all()?.to_vec1::<f32>()?;
-            Some(crate::nn::packed::PackedMatMul(
-                crate::nn::packed::PackedMatrix::from_f32(&values, c_out, c_in * k * k),
-            ))
-        } else {
-            None
-        };
-        let fallback = candle_nn::Conv2d::new(
-            weight,
-            None,
-            candle_nn::Conv2dConfig {
-                padding,
-                stride,
-                ..Default::default()
-            },
-        );
-        Ok(Self {
-            kernel,
-            packed,
-            fallback,
-            unfold: Im2Col { k, stride, padding },
-            c_out,
-        })
-    }
-
-    /// `(B, C_in, H, W)` → `(B, C_out, Ho, Wo)`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, _, h, w) = x.dims4()?;
-        if b != 1 {
-            return candle_nn::Module::forward(&self.fallback, x);
-        }
-        let (ho, wo) = self.unfold.out_hw(h, w);
-        let cols = if self.unfold.k == 1 && self.unfold.stride == 1 && self.unfold.padding == 0 {
-            x.reshape((x.dims()[1], h * w))?
-        } else {
-            x.contiguous()?.apply_op1_no_bwd(&self.unfold)?
-        };
-        let product = match &self.packed {
-            Some(op) if ho * wo <= PACKED_MAX_POSITIONS => {
-                cols.contiguous()?.apply_op1_no_bwd(op)?
-            }
-            _ => self.kernel.matmul(&cols)?,
-        };
-        product.reshape((1, self.c_out, ho, wo))
     }
 }
 
@@ -689,37 +536,6 @@ mod tests {
         assert_eq!(mish(100.0), 100.0);
         assert_eq!(mish(f32::MAX), f32::MAX);
         assert!(mish(-100.0).abs() < 1e-30);
-    }
-
-    #[test]
-    fn convolutions_by_unfolding_match_candles_for_every_stride_padding_and_size() {
-        let dev = candle_core::Device::Cpu;
-        let vals = |n: usize, s: usize| -> Vec<f32> {
-            (0..n)
-                .map(|i| ((i * 7919 + s) % 1000) as f32 / 500.0 - 1.0)
-                .collect()
-        };
-        // (C_in, C_out, k, stride, padding, H, W): ResNet18's shapes in miniature, and C_out
-        // = 128 to take the packed product.
-        for (ci, co, k, s, p, h, w) in [
-            (3, 8, 7, 2, 3, 19, 24),
-            (4, 8, 3, 1, 1, 9, 7),
-            (4, 128, 3, 2, 1, 9, 8),
-            (4, 128, 1, 2, 0, 6, 5),
-            (2, 8, 3, 1, 0, 5, 5),
-            (2, 128, 3, 3, 2, 4, 11),
-        ] {
-            let wt = Tensor::from_vec(vals(co * ci * k * k, 1), (co, ci, k, k), &dev).unwrap();
-            let x = Tensor::from_vec(vals(ci * h * w, 2), (1, ci, h, w), &dev).unwrap();
-            let ours = GemmConv2d::new(wt.clone(), s, p)
-                .unwrap()
-                .forward(&x)
-                .unwrap();
-            let reference = x.conv2d(&wt, p, s, 1, 1).unwrap();
-            assert_eq!(ours.dims(), reference.dims(), "k{k} s{s} p{p}");
-            let d = max_abs_diff(&ours, &reference);
-            assert!(d < 1e-4, "k{k} s{s} p{p} {h}×{w}: {d}");
-        }
     }
 
     #[test]

@@ -4,8 +4,9 @@
 use candle_core::{D, Tensor};
 use candle_nn::Linear;
 
+use crate::nn::conv2d::{ChannelAffine, GemmConv2d};
 use crate::nn::fused::{
-    Activation, FusedBatchNorm, FusedGroupNorm, GemmConv1d, GemmConv2d, GemmConvTranspose1d,
+    Activation, FusedBatchNorm, FusedGroupNorm, GemmConv1d, GemmConvTranspose1d,
 };
 
 use crate::error::Result;
@@ -126,6 +127,15 @@ impl ChannelNorm {
 }
 
 impl ChannelNorm {
+    /// Eval BatchNorm's folded `(α, β)` (a per-channel affine map a convolution can apply in
+    /// its epilogue); `None` for GroupNorm, whose statistics depend on the input.
+    pub fn folded(&self) -> Option<ChannelAffine<'_>> {
+        match self {
+            Self::Batch { plain, .. } => Some(plain.folded()),
+            Self::Group { .. } => None,
+        }
+    }
+
     /// Normalises `x`, then applies ReLU when `relu`.
     pub fn forward(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
         match (self, relu) {

@@ -1,6 +1,8 @@
 //! The networks, layer by layer as `../shared/reference/policy.md` §2 and §5 specify them, built from
 //! a [`crate::weights::TensorStore`] so that every weight is looked up by its PyTorch key.
 
+pub mod conv2d;
+pub mod conv_gemm;
 pub mod estimator;
 pub mod fused;
 pub mod layers;
@@ -8,4 +10,5 @@ pub mod packed;
 pub mod resnet;
 pub mod spatial_softmax;
 pub mod unet1d;
+pub mod unfold;
 pub mod visual_core;

@@ -104,7 +104,7 @@ impl PackedMatrix {
     }
 
     /// `self · x` for `x` of `cols × n` (row-major): `rows × n`, row-major. Blocks of rows run
-    /// in parallel on rayon's pool; columns of `x` go 16, 8, 4, 2 or 1 at a time.
+    /// in parallel on rayon's pool; columns of `x` go 16, 12, 8, 6, 4, 2 or 1 at a time.
     pub fn matmul(&self, x: &[f32], n: usize) -> Vec<f32> {
         self.matmul_on(Kernel::detect(), x, n)
     }
@@ -227,7 +227,7 @@ impl Kernel {
         all
     }
 
-    /// Computes columns `j0 ..` of one block (as many as the widest of 16, 8, 4, 2, 1 that fits
+    /// Computes columns `j0 ..` of one block (as many as the widest of 16, 12, 8, 6, 4, 2, 1 that fits
     /// in what is left) into `dst` (the block's `valid` rows × `n`); returns the next column.
     #[inline(always)]
     fn run<T: Weight>(
@@ -258,10 +258,14 @@ impl Kernel {
                 j0 + $N
             }};
         }
+        // Each width streams the block's weights once: 12 (ResNet18's last stage at the paper's
+        // crop) has its own, where 8 + 4 would read the weights twice.
         match n - j0 {
             16.. => width!(16),
-            8..=15 => width!(8),
-            4..=7 => width!(4),
+            12..=15 => width!(12),
+            8..=11 => width!(8),
+            6 | 7 => width!(6),
+            4 | 5 => width!(4),
             2 | 3 => width!(2),
             _ => width!(1),
         }
@@ -417,7 +421,7 @@ mod tests {
         assert_eq!(bf16m.precision(), WeightPrecision::Bf16);
         for (kernel, n) in Kernel::available()
             .into_iter()
-            .flat_map(|k| [1, 2, 3, 4, 5, 8, 11, 16, 20, 33].map(|n| (k, n)))
+            .flat_map(|k| [1, 2, 3, 4, 5, 6, 7, 8, 11, 12, 15, 16, 20, 28, 33].map(|n| (k, n)))
         {
             let x = values(cols * n, 11 * n);
             for m in [&f32m, &bf16m] {

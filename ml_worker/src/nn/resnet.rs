@@ -8,7 +8,8 @@
 
 use candle_core::Tensor;
 
-use crate::nn::fused::{GemmConv2d as Conv2d, MaxPool3x3s2};
+use crate::nn::conv2d::GemmConv2d as Conv2d;
+use crate::nn::fused::MaxPool3x3s2;
 
 use crate::error::Result;
 use crate::nn::layers::{ChannelNorm, NormKind, conv2d_no_bias};
@@ -74,13 +75,35 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let h = self.bn1.forward(&self.conv1.forward(x)?, true)?;
-        let h = self.bn2.forward(&self.conv2.forward(&h)?, false)?;
+        let h = conv_norm(&self.conv1, &self.bn1, x, None, true)?;
         let skip = match &self.downsample {
-            Some((conv, bn)) => bn.forward(&conv.forward(x)?, false)?,
+            Some((conv, bn)) => conv_norm(conv, bn, x, None, false)?,
             None => x.clone(),
         };
-        (h + skip)?.relu()
+        conv_norm(&self.conv2, &self.bn2, &h, Some(&skip), true)
+    }
+}
+
+/// `relu?(norm(conv(x)) + residual)`: in the convolution's epilogue for eval BatchNorm (a
+/// per-channel affine map), as separate passes for GroupNorm (whose statistics need the
+/// whole output first).
+fn conv_norm(
+    conv: &Conv2d,
+    norm: &ChannelNorm,
+    x: &Tensor,
+    residual: Option<&Tensor>,
+    relu: bool,
+) -> candle_core::Result<Tensor> {
+    if let Some(affine) = norm.folded() {
+        return conv.forward_fused(x, Some(affine), residual, relu);
+    }
+    let h = conv.forward(x)?;
+    match residual {
+        None => norm.forward(&h, relu),
+        Some(r) => {
+            let y = (norm.forward(&h, false)? + r)?;
+            if relu { y.relu() } else { Ok(y) }
+        }
     }
 }
 
@@ -140,7 +163,7 @@ impl ResNet18 {
 
     /// `x`: `(B, 3, H, W)` → `(B, 8·width, H/32, W/32)`.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let h = self.bn1.forward(&self.conv1.forward(x)?, true)?;
+        let h = conv_norm(&self.conv1, &self.bn1, x, None, true)?;
         // Max-pool 3/2 with padding 1.
         let mut h = h.contiguous()?.apply_op1_no_bwd(&MaxPool3x3s2)?;
         for b in &self.blocks {

@@ -1,0 +1,339 @@
+//! 2-D convolutions at batch 1 as im2col plus one matrix product with a kernel packed at load
+//! time: [`ConvGemm`] (vectorised along positions) for feature maps of more than
+//! [`NARROW_MAX_POSITIONS`] positions, [`PackedMatrix`] (vectorised along output channels)
+//! for the small maps of ResNet18's last stage. Eval BatchNorm, the residual and ReLU can run
+//! in the product's epilogue ([`GemmConv2d::forward_fused`]).
+
+use std::sync::OnceLock;
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+
+use crate::nn::conv_gemm::{ConvGemm, Epilogue, Patches};
+use crate::nn::fused::contiguous_f32;
+use crate::nn::packed::PackedMatrix;
+use crate::nn::unfold::ConvGeometry;
+
+/// Feature maps of at most this many positions use [`PackedMatrix`]: with one register of 16
+/// output channels per weight load and the positions broadcast, it keeps every lane busy where
+/// [`ConvGemm`] would fill a fraction of one register of positions (ResNet18's last stage has
+/// 12 at the paper's crop).
+pub const NARROW_MAX_POSITIONS: usize = 16;
+
+/// A bias-free 2-D convolution: im2col + one packed matrix product at batch 1 (each packing
+/// built on first use, so only the one the input size needs is held), candle's convolution
+/// for batch > 1.
+#[derive(Debug, Clone)]
+pub struct GemmConv2d {
+    wide: OnceLock<ConvGemm>,
+    narrow: OnceLock<PackedMatrix>,
+    fallback: candle_nn::Conv2d,
+    c_in: usize,
+    k: usize,
+    stride: usize,
+    padding: usize,
+    c_out: usize,
+}
+
+/// Per-channel `y·scale + shift` (eval BatchNorm folded to α and β).
+pub type ChannelAffine<'a> = (&'a [f32], &'a [f32]);
+
+impl GemmConv2d {
+    /// From a `(C_out, C_in, k, k)` kernel.
+    pub fn new(weight: Tensor, stride: usize, padding: usize) -> Result<Self> {
+        let (c_out, c_in, k, k2) = weight.dims4()?;
+        if k != k2 {
+            candle_core::bail!("conv2d: square kernels only, got {k}×{k2}");
+        }
+        let fallback = candle_nn::Conv2d::new(
+            weight.contiguous()?,
+            None,
+            candle_nn::Conv2dConfig {
+                padding,
+                stride,
+                ..Default::default()
+            },
+        );
+        Ok(Self {
+            wide: OnceLock::new(),
+            narrow: OnceLock::new(),
+            fallback,
+            c_in,
+            k,
+            stride,
+            padding,
+            c_out,
+        })
+    }
+
+    /// Patch length `C_in·k·k`.
+    fn patch(&self) -> usize {
+        self.c_in * self.k * self.k
+    }
+
+    /// The kernel as `C_out × C_in·k·k` row-major values.
+    fn kernel_rows(&self) -> Vec<f32> {
+        self.fallback
+            .weight()
+            .flatten_all()
+            .and_then(|w| w.to_vec1::<f32>())
+            .expect("conv2d: the kernel is a contiguous f32 tensor (checked when built)")
+    }
+
+    /// `(B, C_in, H, W)` → `(B, C_out, Ho, Wo)`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_fused(x, None, None, false)
+    }
+
+    /// `relu?(conv(x)·scale + shift + residual)` per output channel, each part optional, in the
+    /// product's epilogue at batch 1 (the same operations one after another otherwise).
+    pub fn forward_fused(
+        &self,
+        x: &Tensor,
+        affine: Option<ChannelAffine<'_>>,
+        residual: Option<&Tensor>,
+        relu: bool,
+    ) -> Result<Tensor> {
+        let (b, _, h, w) = x.dims4()?;
+        if let Some((s, t)) = affine
+            && (s.len() != self.c_out || t.len() != self.c_out)
+        {
+            candle_core::bail!(
+                "conv2d: {} output channels, affine of {}",
+                self.c_out,
+                s.len()
+            );
+        }
+        if b != 1 {
+            let mut y = candle_nn::Module::forward(&self.fallback, x)?;
+            if let Some((s, t)) = affine {
+                let shape = (1, self.c_out, 1, 1);
+                let s = Tensor::from_slice(s, shape, x.device())?;
+                let t = Tensor::from_slice(t, shape, x.device())?;
+                y = y.broadcast_mul(&s)?.broadcast_add(&t)?;
+            }
+            if let Some(r) = residual {
+                y = (y + r)?;
+            }
+            return if relu { y.relu() } else { Ok(y) };
+        }
+        let geometry = ConvGeometry {
+            channels: self.c_in,
+            h,
+            w,
+            k: self.k,
+            stride: self.stride,
+            padding: self.padding,
+        };
+        let (ho, wo) = geometry.out_hw();
+        let op = ConvProduct {
+            conv: self,
+            geometry,
+            affine,
+            relu,
+        };
+        let x = x.contiguous()?;
+        let y = match residual {
+            Some(r) => {
+                let r = r.reshape((self.c_out, ho * wo))?.contiguous()?;
+                x.apply_op2_no_bwd(&r, &op)?
+            }
+            None => x.apply_op1_no_bwd(&op)?,
+        };
+        y.reshape((1, self.c_out, ho, wo))
+    }
+
+    /// `epilogue(W · patches(x))` on the packing for the map's size.
+    fn product(&self, x: &[f32], g: &ConvGeometry, ep: Epilogue<'_>) -> Vec<f32> {
+        let n = g.positions();
+        if n > NARROW_MAX_POSITIONS {
+            let gemm = self
+                .wide
+                .get_or_init(|| ConvGemm::new(&self.kernel_rows(), self.c_out, self.patch()));
+            let patches = if g.is_identity() {
+                Patches::Matrix(x, n)
+            } else {
+                Patches::Image(x, *g)
+            };
+            return gemm.matmul(patches, ep);
+        }
+        let packed = self
+            .narrow
+            .get_or_init(|| PackedMatrix::from_f32(&self.kernel_rows(), self.c_out, self.patch()));
+        let mut y = if g.is_identity() {
+            packed.matmul(x, n)
+        } else {
+            packed.matmul(&g.unfold(x), n)
+        };
+        for (r, row) in y.chunks_mut(n).enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                let mut o = *v;
+                if let Some((s, t)) = ep.affine {
+                    o = o.mul_add(s[r], t[r]);
+                }
+                if let Some(res) = ep.residual {
+                    o += res[r * n + j];
+                }
+                *v = if ep.relu { o.max(0.0) } else { o };
+            }
+        }
+        y
+    }
+}
+
+/// A [`GemmConv2d`] on a `(1, C, H, W)` input as a candle op (the residual, when there is
+/// one, as the second operand): `(C_out, Ho·Wo)`.
+struct ConvProduct<'a> {
+    conv: &'a GemmConv2d,
+    geometry: ConvGeometry,
+    affine: Option<ChannelAffine<'a>>,
+    relu: bool,
+}
+
+impl ConvProduct<'_> {
+    fn run(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+        residual: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(storage, layout, "conv2d")?;
+        let g = &self.geometry;
+        if x.len() != g.channels * g.h * g.w {
+            candle_core::bail!("conv2d: {} input values for {g:?}", x.len());
+        }
+        let n = g.positions();
+        if let Some(r) = residual
+            && r.len() != self.conv.c_out * n
+        {
+            candle_core::bail!(
+                "conv2d: residual of {} values for {}×{n}",
+                r.len(),
+                self.conv.c_out
+            );
+        }
+        let ep = Epilogue {
+            affine: self.affine,
+            residual,
+            relu: self.relu,
+        };
+        let y = self.conv.product(x, g, ep);
+        Ok((CpuStorage::F32(y), Shape::from((self.conv.c_out, n))))
+    }
+}
+
+impl CustomOp1 for ConvProduct<'_> {
+    fn name(&self) -> &'static str {
+        "conv2d-product"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.run(storage, layout, None)
+    }
+}
+
+impl CustomOp2 for ConvProduct<'_> {
+    fn name(&self) -> &'static str {
+        "conv2d-product-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let residual = contiguous_f32(s2, l2, "conv2d residual")?;
+        self.run(s1, l1, Some(residual))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vals(n: usize, salt: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i * 7919 + salt) % 1000) as f32 / 500.0 - 1.0)
+            .collect()
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.flatten_all())
+            .and_then(|d| d.max(0))
+            .and_then(|d| d.to_scalar::<f32>())
+            .expect("difference")
+    }
+
+    #[test]
+    fn convolutions_match_candles_for_every_stride_padding_size_and_epilogue() {
+        let dev = candle_core::Device::Cpu;
+        // (C_in, C_out, k, stride, padding, H, W): ResNet18's shapes in miniature, maps on both
+        // sides of NARROW_MAX_POSITIONS, ragged channel counts and tiles, a 1×1 identity.
+        for (ci, co, k, s, p, h, w) in [
+            (3, 8, 7, 2, 3, 19, 24),
+            (4, 8, 3, 1, 1, 9, 7),
+            (4, 20, 3, 2, 1, 9, 8),
+            (4, 16, 1, 2, 0, 6, 5),
+            (2, 8, 3, 1, 0, 5, 5),
+            (2, 12, 3, 3, 2, 4, 11),
+            (5, 9, 1, 1, 0, 7, 9),
+            (3, 16, 3, 1, 1, 3, 4),
+            (3, 24, 3, 1, 1, 16, 16),
+        ] {
+            let wt = Tensor::from_vec(vals(co * ci * k * k, 1), (co, ci, k, k), &dev).unwrap();
+            let x = Tensor::from_vec(vals(ci * h * w, 2), (1, ci, h, w), &dev).unwrap();
+            let conv = GemmConv2d::new(wt.clone(), s, p).unwrap();
+            let reference = x.conv2d(&wt, p, s, 1, 1).unwrap();
+            let ours = conv.forward(&x).unwrap();
+            assert_eq!(ours.dims(), reference.dims(), "k{k} s{s} p{p}");
+            let d = max_abs_diff(&ours, &reference);
+            assert!(d < 1e-4, "k{k} s{s} p{p} {h}×{w}: {d}");
+            // The epilogue: per-channel affine, residual, ReLU, each against candle's ops.
+            let scale = vals(co, 3);
+            let shift = vals(co, 4);
+            let residual = Tensor::randn(0f32, 1.0, reference.dims(), &dev).unwrap();
+            let shape = (1, co, 1, 1);
+            let st = Tensor::from_slice(&scale, shape, &dev).unwrap();
+            let sh = Tensor::from_slice(&shift, shape, &dev).unwrap();
+            let affine_ref = reference
+                .broadcast_mul(&st)
+                .unwrap()
+                .broadcast_add(&sh)
+                .unwrap();
+            let want = (&affine_ref + &residual).unwrap().relu().unwrap();
+            let got = conv
+                .forward_fused(&x, Some((&scale, &shift)), Some(&residual), true)
+                .unwrap();
+            let d = max_abs_diff(&got, &want);
+            assert!(d < 1e-4, "fused k{k} s{s} p{p} {h}×{w}: {d}");
+            let got = conv
+                .forward_fused(&x, Some((&scale, &shift)), None, false)
+                .unwrap();
+            let d = max_abs_diff(&got, &affine_ref);
+            assert!(d < 1e-4, "affine k{k} s{s} p{p} {h}×{w}: {d}");
+            // Batch 2 takes candle's convolution with the same epilogue.
+            let x2 = Tensor::cat(&[&x, &x], 0).unwrap();
+            let r2 = Tensor::cat(&[&residual, &residual], 0).unwrap();
+            let got = conv
+                .forward_fused(&x2, Some((&scale, &shift)), Some(&r2), true)
+                .unwrap();
+            let d = max_abs_diff(&got.get(1).unwrap(), &want.get(0).unwrap());
+            assert!(d < 1e-4, "batch 2 k{k} s{s} p{p}: {d}");
+        }
+    }
+
+    #[test]
+    fn a_wrong_affine_size_is_refused() {
+        let dev = candle_core::Device::Cpu;
+        let wt = Tensor::zeros((4, 2, 3, 3), candle_core::DType::F32, &dev).unwrap();
+        let conv = GemmConv2d::new(wt, 1, 1).unwrap();
+        let x = Tensor::zeros((1, 2, 5, 5), candle_core::DType::F32, &dev).unwrap();
+        let err = conv
+            .forward_fused(&x, Some((&[1.0; 3], &[0.0; 3])), None, false)
+            .unwrap_err();
+        assert!(err.to_string().contains("4 output channels"), "{err}");
+    }
+}

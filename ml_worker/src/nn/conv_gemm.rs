@@ -1,0 +1,602 @@
+//! The matrix product of a 2-D convolution over a large feature map, `Y (rows × P) = W (rows ×
+//! K) · X (K × P)` with X the im2col patch matrix (P = output positions, contiguous) and Y the
+//! output map in NCHW order. The kernel vectorises along positions: a tile is [`ROWS`] output
+//! channels × up to [`TILE`] positions (three AVX-512 registers each, 24 accumulators), every
+//! step of K loads three registers of X and broadcasts [`ROWS`] weights, so each loaded value
+//! feeds eight fused multiply-adds and the loop runs at the FMA units' rate rather than at the
+//! loads'. W is packed once at load time in blocks of [`ROWS`] rows, column by column, so a
+//! block's weights for one K step are 32 contiguous bytes.
+//!
+//! An optional epilogue applies, per output channel, eval BatchNorm's `y·α + β`, then adds a
+//! residual map, then ReLU, while the tile is still in registers: a ResNet block's
+//! normalisation, skip connection and activation then cost no pass of their own.
+//!
+//! Each output is the in-order fused-multiply-add sum over K, the same bits whichever kernel
+//! (AVX-512 or portable) computes it.
+
+use std::cell::RefCell;
+use std::ops::Range;
+
+use rayon::prelude::*;
+
+use crate::nn::unfold::ConvGeometry;
+
+/// Output channels per tile (and per packed block).
+pub const ROWS: usize = 8;
+
+/// Positions per tile: three AVX-512 registers of f32.
+pub const TILE: usize = 48;
+
+/// What happens to a tile after the product, per output channel `r`:
+/// `y = acc·scale[r] + shift[r]`, then `+ residual`, then `max(y, 0)` when `relu`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    /// Per-channel scale and shift (eval BatchNorm's α and β), or none.
+    pub affine: Option<(&'a [f32], &'a [f32])>,
+    /// A map the same size as the output, added after the affine step.
+    pub residual: Option<&'a [f32]>,
+    /// Clamp at zero last.
+    pub relu: bool,
+}
+
+/// The right-hand side of a product, `cols × p`.
+#[derive(Debug, Clone, Copy)]
+pub enum Patches<'a> {
+    /// A row-major matrix and its number of columns `p`.
+    Matrix(&'a [f32], usize),
+    /// The patch matrix of an image (`C × H × W`), unfolded slab by slab as the product reads
+    /// it: no whole patch matrix is ever written.
+    Image(&'a [f32], ConvGeometry),
+}
+
+impl Patches<'_> {
+    /// Columns (output positions).
+    pub fn positions(&self) -> usize {
+        match self {
+            Self::Matrix(_, p) => *p,
+            Self::Image(_, g) => g.positions(),
+        }
+    }
+
+    /// Checks the source holds `cols` patch rows.
+    fn check(&self, cols: usize) {
+        match self {
+            Self::Matrix(x, p) => assert_eq!(x.len(), cols * p, "conv gemm: input size"),
+            Self::Image(_, g) => assert_eq!(g.patch_len(), cols, "conv gemm: patch length"),
+        }
+    }
+
+    /// Patch rows `rows`, columns `j0 .. j0 + n`, into `panel` (a row of TILE each), zero past
+    /// `n`.
+    fn fill_rows(&self, panel: &mut [f32], rows: Range<usize>, j0: usize, n: usize) {
+        let count = rows.len();
+        match self {
+            Self::Matrix(x, p) => {
+                for (row, k) in panel.chunks_exact_mut(TILE).zip(rows) {
+                    row[..n].copy_from_slice(&x[k * p + j0..k * p + j0 + n]);
+                }
+            }
+            Self::Image(x, g) => g.unfold_rows_into(x, rows, j0, n, panel, TILE),
+        }
+        if n < TILE {
+            // The padding's products are never stored, but must be finite to stay cheap.
+            for row in panel.chunks_exact_mut(TILE).take(count) {
+                row[n..].fill(0.0);
+            }
+        }
+    }
+}
+
+/// The most patch rows a panel chunk holds: 128 × TILE f32 is 24 KB, which stays in L1 with a
+/// block's 4 KB of weights for the chunk while every block of the task reads it.
+const CHUNK_ROWS: usize = 160;
+
+/// `0 .. cols` in chunks of at most [`CHUNK_ROWS`], as even as possible.
+fn chunks(cols: usize) -> impl Iterator<Item = Range<usize>> {
+    let count = cols.div_ceil(CHUNK_ROWS).max(1);
+    let size = cols.div_ceil(count).max(1);
+    (0..cols)
+        .step_by(size)
+        .map(move |k0| k0..(k0 + size).min(cols))
+}
+
+thread_local! {
+    /// Each thread's panel chunk, kept between products.
+    static PANEL: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// A `rows × cols` matrix packed for [`ConvGemm::matmul`].
+#[derive(Debug, Clone)]
+pub struct ConvGemm {
+    rows: usize,
+    cols: usize,
+    /// `W[b·ROWS + i, k]` at `(b·cols + k)·ROWS + i`; rows past `rows` are zero.
+    packed: std::sync::Arc<Vec<f32>>,
+}
+
+impl ConvGemm {
+    /// Packs `values` (`rows × cols`, row-major).
+    pub fn new(values: &[f32], rows: usize, cols: usize) -> Self {
+        assert_eq!(values.len(), rows * cols, "conv gemm: weight size");
+        let blocks = rows.div_ceil(ROWS);
+        let mut packed = vec![0f32; blocks * cols * ROWS];
+        for r in 0..rows {
+            let (b, i) = (r / ROWS, r % ROWS);
+            for k in 0..cols {
+                packed[(b * cols + k) * ROWS + i] = values[r * cols + k];
+            }
+        }
+        Self {
+            rows,
+            cols,
+            packed: std::sync::Arc::new(packed),
+        }
+    }
+
+    /// Rows (output channels).
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Columns (the patch length K).
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// `epilogue(W · x)`: `rows × p`, row-major. Tiles run in parallel on rayon's pool.
+    pub fn matmul(&self, x: Patches<'_>, epilogue: Epilogue<'_>) -> Vec<f32> {
+        self.matmul_on(Kernel::detect(), x, epilogue)
+    }
+
+    fn matmul_on(&self, kernel: Kernel, x: Patches<'_>, ep: Epilogue<'_>) -> Vec<f32> {
+        x.check(self.cols);
+        let p = x.positions();
+        if let Some((s, t)) = ep.affine {
+            assert!(
+                s.len() == self.rows && t.len() == self.rows,
+                "epilogue size"
+            );
+        }
+        if let Some(res) = ep.residual {
+            assert_eq!(res.len(), self.rows * p, "epilogue residual size");
+        }
+        let mut out = vec![0f32; self.rows * p];
+        if p == 0 || self.rows == 0 {
+            return out;
+        }
+        let (rows, cols) = (self.rows, self.cols);
+        let blocks = rows.div_ceil(ROWS);
+        let slabs = p.div_ceil(TILE);
+        let dst = SharedOut(out.as_mut_ptr());
+        // Blocks `range` against one slab's panel chunk (patch rows `ks`), written to `out`.
+        let run = |chunk: &[f32], j0: usize, ks: Range<usize>, range: Range<usize>| {
+            let n = (p - j0).min(TILE);
+            for b in range {
+                let r0 = b * ROWS;
+                let valid = (rows - r0).min(ROWS);
+                let blk = &self.packed[b * cols * ROWS..(b + 1) * cols * ROWS];
+                let block_ep = BlockEpilogue {
+                    affine: ep
+                        .affine
+                        .map(|(s, t)| (&s[r0..r0 + valid], &t[r0..r0 + valid])),
+                    residual: ep.residual.map(|res| &res[r0 * p..(r0 + valid) * p]),
+                    relu: ep.relu,
+                };
+                let out = TileOut {
+                    dst,
+                    p,
+                    j0,
+                    n,
+                    valid,
+                    ep: &block_ep,
+                    r0,
+                    first: ks.start == 0,
+                    last: ks.end == cols,
+                };
+                // SAFETY: the tile's outputs (rows r0 .. r0 + valid, positions j0 .. j0 + n)
+                // lie inside the rows × p output and belong to this task alone.
+                unsafe { kernel.tile(blk, chunk, ks.clone(), &out) };
+            }
+        };
+        let threads = rayon::current_num_threads();
+        if slabs >= 2 * threads {
+            // Many slabs: a task is one slab, unfolded chunk by chunk into its thread's panel
+            // (in L1 while every block's weights for the chunk stream past it).
+            (0..slabs).into_par_iter().for_each(|slab| {
+                let j0 = slab * TILE;
+                let n = (p - j0).min(TILE);
+                PANEL.with_borrow_mut(|panel| {
+                    panel.resize(CHUNK_ROWS * TILE, 0.0);
+                    for ks in chunks(cols) {
+                        let chunk = &mut panel[..ks.len() * TILE];
+                        x.fill_rows(chunk, ks.clone(), j0, n);
+                        run(chunk, j0, ks, 0..blocks);
+                    }
+                });
+            });
+        } else {
+            // Few slabs (a small map): each slab is unfolded once, in parallel, and shared by
+            // tasks that split its blocks (per-task panels would unfold it once per task).
+            let mut panels = vec![0f32; slabs * cols * TILE];
+            for (slab, panel) in panels.chunks_mut(cols * TILE).enumerate() {
+                let j0 = slab * TILE;
+                let n = (p - j0).min(TILE);
+                let parts: Vec<_> = chunks(cols).collect();
+                let mut rest = &mut panel[..];
+                let mut pieces = Vec::with_capacity(parts.len());
+                for ks in &parts {
+                    let (head, tail) = rest.split_at_mut(ks.len() * TILE);
+                    pieces.push((ks.clone(), head));
+                    rest = tail;
+                }
+                pieces
+                    .into_par_iter()
+                    .for_each(|(ks, piece)| x.fill_rows(piece, ks, j0, n));
+            }
+            let groups = (2 * threads).div_ceil(slabs).clamp(1, blocks);
+            let per_group = blocks.div_ceil(groups);
+            (0..slabs * groups).into_par_iter().for_each(|task| {
+                let (slab, group) = (task / groups, task % groups);
+                let panel = &panels[slab * cols * TILE..(slab + 1) * cols * TILE];
+                let range = group * per_group..((group + 1) * per_group).min(blocks);
+                for ks in chunks(cols) {
+                    let chunk = &panel[ks.start * TILE..ks.end * TILE];
+                    run(chunk, slab * TILE, ks, range.clone());
+                }
+            });
+        }
+        out
+    }
+}
+
+/// The output as the tasks write it: each owns disjoint tiles.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+
+// SAFETY: tasks write disjoint elements only (see `write`'s callers), and the output outlives
+// the parallel loop that uses it.
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// The output's first element.
+    fn ptr(self) -> *mut f32 {
+        self.0
+    }
+
+    /// # Safety
+    /// `at` must be inside the output, and written by no other task.
+    unsafe fn read(self, at: usize) -> f32 {
+        // SAFETY: as the caller guarantees.
+        unsafe { *self.0.add(at) }
+    }
+
+    /// # Safety
+    /// `at` must be inside the output, and written by no other task.
+    unsafe fn write(self, at: usize, v: f32) {
+        // SAFETY: as the caller guarantees.
+        unsafe { *self.0.add(at) = v };
+    }
+}
+
+/// Where and how a tile is written: rows `r0 ..` (`valid` of them), positions `j0 .. j0 + n`
+/// of the `rows × p` output.
+struct TileOut<'a> {
+    dst: SharedOut,
+    p: usize,
+    j0: usize,
+    n: usize,
+    valid: usize,
+    ep: &'a BlockEpilogue<'a>,
+    r0: usize,
+    /// The chunk starts the sum (the accumulators start at zero, not at the stored partials).
+    first: bool,
+    /// The chunk ends the sum (the epilogue runs and the final values are stored).
+    last: bool,
+}
+
+impl TileOut<'_> {
+    /// Output index of block row `i`, tile position `q`.
+    #[inline(always)]
+    fn at(&self, i: usize, q: usize) -> usize {
+        (self.r0 + i) * self.p + self.j0 + q
+    }
+}
+
+/// The epilogue restricted to one block's rows.
+struct BlockEpilogue<'a> {
+    affine: Option<(&'a [f32], &'a [f32])>,
+    residual: Option<&'a [f32]>,
+    relu: bool,
+}
+
+impl BlockEpilogue<'_> {
+    /// Finishes row `i`'s accumulator at position `j` (block-relative row, absolute position).
+    #[inline(always)]
+    fn apply(&self, i: usize, j: usize, p: usize, mut y: f32) -> f32 {
+        if let Some((s, t)) = self.affine {
+            y = y.mul_add(s[i], t[i]);
+        }
+        if let Some(res) = self.residual {
+            y += res[i * p + j];
+        }
+        if self.relu { y.max(0.0) } else { y }
+    }
+}
+
+/// Which SIMD the CPU has.
+#[derive(Debug, Clone, Copy)]
+enum Kernel {
+    Avx512,
+    Portable,
+}
+
+impl Kernel {
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Kernel::Avx512;
+            }
+        }
+        Kernel::Portable
+    }
+
+    #[cfg(test)]
+    fn available() -> Vec<Self> {
+        let mut all = vec![Kernel::Portable];
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            all.push(Kernel::Avx512);
+        }
+        all
+    }
+
+    /// The block's ROWS rows against the first `n` (≤ TILE) positions of `chunk` (patch rows
+    /// `ks`, TILE each): the sum continued from the stored partials unless `out.first`, the
+    /// epilogue applied when `out.last`.
+    ///
+    /// # Safety
+    /// `out`'s tile must lie inside the output and be written by no other task.
+    #[inline(always)]
+    unsafe fn tile(self, blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOut<'_>) {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`); the tile as the
+            // caller guarantees.
+            Kernel::Avx512 => unsafe { tile_avx512(blk, chunk, ks, out) },
+            // SAFETY: as the caller guarantees.
+            _ => unsafe { tile_portable(blk, chunk, ks, out) },
+        }
+    }
+}
+
+/// The tile in 24 AVX-512 registers: ROWS rows × (up to) three registers of positions (only
+/// those that hold positions are computed), the epilogue applied in registers and the rows
+/// stored with masks.
+///
+/// # Safety
+/// AVX-512F and FMA; `out`'s tile inside the output and this task's alone.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn tile_avx512(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOut<'_>) {
+    use std::arch::x86_64::*;
+    let n = out.n;
+    assert!(
+        n <= TILE && ks.end * ROWS <= blk.len() && chunk.len() >= ks.len() * TILE,
+        "conv gemm tile"
+    );
+    let registers = n.div_ceil(16);
+    let mask = |v: usize| ((1u32 << (n - 16 * v).min(16)) - 1) as __mmask16;
+    let mut acc = [[_mm512_setzero_ps(); 3]; ROWS];
+    if !out.first {
+        for (i, a) in acc.iter_mut().enumerate().take(out.valid) {
+            for (v, av) in a.iter_mut().enumerate().take(registers) {
+                // SAFETY: the lanes read are this tile's outputs (the caller's guarantee).
+                *av =
+                    unsafe { _mm512_maskz_loadu_ps(mask(v), out.dst.ptr().add(out.at(i, 16 * v))) };
+            }
+        }
+    }
+    let (w, xs) = (blk.as_ptr(), chunk.as_ptr());
+    macro_rules! steps {
+        ($NV:literal) => {
+            for (at, k) in ks.clone().enumerate() {
+                // SAFETY: chunk row `at` holds TILE values and block column k ROWS weights,
+                // both inside their slices (asserted).
+                unsafe {
+                    let xr = xs.add(at * TILE);
+                    let mut xv = [_mm512_setzero_ps(); $NV];
+                    for (v, xv) in xv.iter_mut().enumerate() {
+                        *xv = _mm512_loadu_ps(xr.add(16 * v));
+                    }
+                    let wk = w.add(k * ROWS);
+                    for (i, a) in acc.iter_mut().enumerate() {
+                        let wi = _mm512_set1_ps(*wk.add(i));
+                        for v in 0..$NV {
+                            a[v] = _mm512_fmadd_ps(wi, xv[v], a[v]);
+                        }
+                    }
+                }
+            }
+        };
+    }
+    match registers {
+        3 => steps!(3),
+        2 => steps!(2),
+        _ => steps!(1),
+    }
+    let ep = out.ep;
+    let zero = _mm512_setzero_ps();
+    for (i, a) in acc.iter().enumerate().take(out.valid) {
+        let affine = ep
+            .affine
+            .map(|(s, t)| (_mm512_set1_ps(s[i]), _mm512_set1_ps(t[i])));
+        for (v, av) in a.iter().enumerate().take(registers) {
+            let m = mask(v);
+            let mut y = *av;
+            if out.last {
+                if let Some((s, t)) = affine {
+                    y = _mm512_fmadd_ps(y, s, t);
+                }
+                if let Some(res) = ep.residual {
+                    let from = i * out.p + out.j0 + 16 * v;
+                    assert!(
+                        from + (n - 16 * v).min(16) <= res.len(),
+                        "conv gemm residual"
+                    );
+                    // SAFETY: the lanes read lie inside `res` (asserted), the rest masked.
+                    y = _mm512_add_ps(y, unsafe {
+                        _mm512_maskz_loadu_ps(m, res.as_ptr().add(from))
+                    });
+                }
+                if ep.relu {
+                    y = _mm512_max_ps(y, zero);
+                }
+            }
+            // SAFETY: the lanes written are this tile's outputs (the caller's guarantee), the
+            // rest masked.
+            unsafe { _mm512_mask_storeu_ps(out.dst.ptr().add(out.at(i, 16 * v)), m, y) };
+        }
+    }
+}
+
+/// The tile in plain arithmetic: the same fused multiply-adds in the same order.
+///
+/// # Safety
+/// `out`'s tile inside the output and this task's alone.
+unsafe fn tile_portable(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOut<'_>) {
+    let n = out.n;
+    let mut acc = [[0f32; TILE]; ROWS];
+    if !out.first {
+        for (i, a) in acc.iter_mut().enumerate().take(out.valid) {
+            for (q, av) in a.iter_mut().enumerate().take(n) {
+                // SAFETY: as the caller guarantees.
+                *av = unsafe { out.dst.read(out.at(i, q)) };
+            }
+        }
+    }
+    for (at, k) in ks.enumerate() {
+        let xr = &chunk[at * TILE..at * TILE + n];
+        let wk = &blk[k * ROWS..(k + 1) * ROWS];
+        for (a, w) in acc.iter_mut().zip(wk) {
+            for (av, xv) in a.iter_mut().zip(xr) {
+                *av = w.mul_add(*xv, *av);
+            }
+        }
+    }
+    for (i, a) in acc.iter().enumerate().take(out.valid) {
+        for (q, av) in a.iter().enumerate().take(n) {
+            let y = if out.last {
+                out.ep.apply(i, out.j0 + q, out.p, *av)
+            } else {
+                *av
+            };
+            // SAFETY: as the caller guarantees.
+            unsafe { out.dst.write(out.at(i, q), y) };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(len: usize, salt: usize) -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i * 7919 + salt) % 1000) as f32 / 500.0 - 1.0)
+            .collect()
+    }
+
+    /// The in-order fused sum for output (r, j), then the epilogue written out.
+    fn reference(w: &[f32], x: &[f32], cols: usize, p: usize, r: usize, j: usize) -> f32 {
+        let mut s = 0f32;
+        for k in 0..cols {
+            s = w[r * cols + k].mul_add(x[k * p + j], s);
+        }
+        s
+    }
+
+    #[test]
+    fn products_are_the_in_order_fused_sums_for_every_tail_and_ragged_rows() {
+        // 21 rows: two full blocks and a ragged one; positions cover full tiles, each masked
+        // register count and widths below one register.
+        let (rows, cols) = (21, 37);
+        let w = values(rows * cols, 3);
+        let m = ConvGemm::new(&w, rows, cols);
+        assert_eq!((m.rows(), m.cols()), (rows, cols));
+        for kernel in Kernel::available() {
+            for p in [1, 5, 16, 17, 31, 32, 33, 47, 48, 49, 96, 100] {
+                let x = values(cols * p, 11 * p);
+                let got = m.matmul_on(kernel, Patches::Matrix(&x, p), Epilogue::default());
+                for r in 0..rows {
+                    for j in 0..p {
+                        let want = reference(&w, &x, cols, p, r, j);
+                        assert_eq!(
+                            got[r * p + j].to_bits(),
+                            want.to_bits(),
+                            "{kernel:?} p {p} ({r}, {j}): {} vs {want}",
+                            got[r * p + j]
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_epilogue_is_affine_then_residual_then_relu() {
+        let (rows, cols, p) = (13, 20, 53);
+        let w = values(rows * cols, 1);
+        let x = values(cols * p, 2);
+        let scale: Vec<f32> = (0..rows).map(|r| 0.5 + r as f32 * 0.1).collect();
+        let shift: Vec<f32> = (0..rows).map(|r| r as f32 * 0.3 - 2.0).collect();
+        let residual = values(rows * p, 7);
+        let m = ConvGemm::new(&w, rows, cols);
+        for kernel in Kernel::available() {
+            for (affine, res, relu) in [
+                (true, false, false),
+                (true, false, true),
+                (false, true, true),
+                (true, true, true),
+                (true, true, false),
+            ] {
+                let ep = Epilogue {
+                    affine: affine.then_some((&scale[..], &shift[..])),
+                    residual: res.then_some(&residual[..]),
+                    relu,
+                };
+                let got = m.matmul_on(kernel, Patches::Matrix(&x, p), ep);
+                let mut negatives = 0;
+                for r in 0..rows {
+                    for j in 0..p {
+                        let mut y = reference(&w, &x, cols, p, r, j);
+                        if affine {
+                            y = y.mul_add(scale[r], shift[r]);
+                        }
+                        if res {
+                            y += residual[r * p + j];
+                        }
+                        if y < 0.0 {
+                            negatives += 1;
+                        }
+                        if relu {
+                            y = y.max(0.0);
+                        }
+                        assert_eq!(
+                            got[r * p + j].to_bits(),
+                            y.to_bits(),
+                            "{kernel:?} ({r}, {j})"
+                        );
+                    }
+                }
+                // The data reach both sides of zero, so ReLU is exercised.
+                assert!(negatives > 0 && negatives < rows * p);
+            }
+        }
+    }
+}
