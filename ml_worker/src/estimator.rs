@@ -1,6 +1,7 @@
-//! The estimator at run time: its metadata, the network, and the window of per-frame features.
-//! Each new observation costs one encoder pass per camera; the window's older frames are reused
-//! (exact: the encoders are deterministic and per-sample).
+//! The estimator at run time: its metadata, the network, and the window of per-frame LSTM input
+//! projections. Each new observation costs one encoder pass per camera and one input projection;
+//! the window's older frames are reused (exact: the encoders are deterministic and per-sample,
+//! and a frame's projection depends on that frame alone).
 
 use std::collections::VecDeque;
 use std::path::Path;
@@ -44,7 +45,8 @@ pub struct MaterialEstimator {
     meta: EstimatorMeta,
     net: EstimatorNet,
     norm: ImageNorm,
-    frames: VecDeque<Tensor>,
+    /// The window's frames as their LSTM input projections, oldest first.
+    frames: VecDeque<Vec<f32>>,
 }
 
 impl MaterialEstimator {
@@ -144,16 +146,18 @@ impl MaterialEstimator {
         let j: Vec<f32> = joints.iter().map(|v| *v as f32).collect();
         let j = Tensor::from_vec(j, (1, joints.len()), &Device::Cpu)?;
         let f = self.net.frame_features(images, &j)?;
+        // The window keeps each frame's LSTM input projection, computed once.
+        let z = self.net.project(&f)?;
         if self.frames.is_empty() {
             for _ in 1..self.meta.window {
-                self.frames.push_back(f.clone());
+                self.frames.push_back(z.clone());
             }
         }
-        self.frames.push_back(f);
+        self.frames.push_back(z);
         while self.frames.len() > self.meta.window {
             self.frames.pop_front();
         }
-        let window: Vec<Tensor> = self.frames.iter().cloned().collect();
-        self.net.classify(&window)
+        let window: Vec<&[f32]> = self.frames.iter().map(Vec::as_slice).collect();
+        self.net.classify_projected(&window)
     }
 }

@@ -271,7 +271,8 @@ mod tests {
     fn convolutions_match_candles_for_every_stride_padding_size_and_epilogue() {
         let dev = candle_core::Device::Cpu;
         // (C_in, C_out, k, stride, padding, H, W): ResNet18's shapes in miniature, maps on both
-        // sides of NARROW_MAX_POSITIONS, ragged channel counts and tiles, a 1×1 identity.
+        // sides of NARROW_MAX_POSITIONS, ragged channel counts and tiles, a 1×1 identity, and
+        // output widths that take the direct path (multiples of 16).
         for (ci, co, k, s, p, h, w) in [
             (3, 8, 7, 2, 3, 19, 24),
             (4, 8, 3, 1, 1, 9, 7),
@@ -281,7 +282,12 @@ mod tests {
             (2, 12, 3, 3, 2, 4, 11),
             (5, 9, 1, 1, 0, 7, 9),
             (3, 16, 3, 1, 1, 3, 4),
-            (3, 24, 3, 1, 1, 16, 16),
+            // Output widths of 16 and 32 read the phase-split input directly.
+            (3, 24, 3, 1, 1, 5, 16),
+            (3, 8, 7, 2, 3, 20, 32),
+            (4, 20, 3, 2, 1, 9, 32),
+            (4, 16, 1, 2, 0, 6, 32),
+            (2, 9, 3, 1, 1, 3, 32),
         ] {
             let wt = Tensor::from_vec(vals(co * ci * k * k, 1), (co, ci, k, k), &dev).unwrap();
             let x = Tensor::from_vec(vals(ci * h * w, 2), (1, ci, h, w), &dev).unwrap();

@@ -19,7 +19,7 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use crate::nn::unfold::ConvGeometry;
+use crate::nn::unfold::{ConvGeometry, PhaseSplit};
 
 /// Output channels per tile (and per packed block).
 pub const ROWS: usize = 8;
@@ -160,6 +160,14 @@ impl ConvGemm {
         if let Some(res) = ep.residual {
             assert_eq!(res.len(), self.rows * p, "epilogue residual size");
         }
+        if let Patches::Image(image, g) = x
+            && g.out_hw().1.is_multiple_of(16)
+            && g.k > 1
+            && p > 0
+            && self.rows > 0
+        {
+            return self.matmul_direct(kernel, image, &g, ep);
+        }
         let mut out = vec![0f32; self.rows * p];
         if p == 0 || self.rows == 0 {
             return out;
@@ -245,6 +253,63 @@ impl ConvGemm {
                 }
             });
         }
+        out
+    }
+
+    /// The product for an output width that is a multiple of 16 (and a kernel wider than 1×1,
+    /// whose patch matrix is no larger than its input): every register of a tile
+    /// is 16 positions of one output row, read from the input's [`PhaseSplit`] with no unfolding
+    /// at all. A task is one slab (up to three output-row pieces of 16).
+    fn matmul_direct(
+        &self,
+        kernel: Kernel,
+        x: &[f32],
+        g: &ConvGeometry,
+        ep: Epilogue<'_>,
+    ) -> Vec<f32> {
+        let p = g.positions();
+        let (rows, blocks) = (self.rows, self.rows.div_ceil(ROWS));
+        let split = g.phase_split(x);
+        let reach = split.offsets.iter().max().copied().unwrap_or(0) + 16;
+        let mut out = vec![0f32; rows * p];
+        let dst = SharedOut(out.as_mut_ptr());
+        (0..p.div_ceil(TILE)).into_par_iter().for_each(|slab| {
+            let j0 = slab * TILE;
+            let n = (p - j0).min(TILE);
+            // Registers past the slab's positions are not loaded; their base is unused.
+            let bases = [0, 1, 2].map(|v| split.base((j0 + 16 * v).min(p - 1)));
+            assert!(
+                (0..n.div_ceil(16)).all(|v| bases[v] + reach <= split.data.len()),
+                "conv gemm direct: reads inside the input"
+            );
+            for b in 0..blocks {
+                let r0 = b * ROWS;
+                let valid = (rows - r0).min(ROWS);
+                let blk = &self.packed[b * self.cols * ROWS..(b + 1) * self.cols * ROWS];
+                let block_ep = BlockEpilogue {
+                    affine: ep
+                        .affine
+                        .map(|(s, t)| (&s[r0..r0 + valid], &t[r0..r0 + valid])),
+                    residual: ep.residual.map(|res| &res[r0 * p..(r0 + valid) * p]),
+                    relu: ep.relu,
+                };
+                let tile = TileOut {
+                    dst,
+                    p,
+                    j0,
+                    n,
+                    valid,
+                    ep: &block_ep,
+                    r0,
+                    first: true,
+                    last: true,
+                };
+                // SAFETY: the reads lie inside the split input (asserted above: 16 positions
+                // of one output row are consecutive there); the tile's outputs lie inside the
+                // output and belong to this task alone.
+                unsafe { kernel.tile_direct(blk, &split, bases, &tile) };
+            }
+        });
         out
     }
 }
@@ -373,6 +438,30 @@ impl Kernel {
             _ => unsafe { tile_portable(blk, chunk, ks, out) },
         }
     }
+
+    /// The block against positions read straight from a [`PhaseSplit`] (see
+    /// [`tile_direct_avx512`]), the whole sum in one go.
+    ///
+    /// # Safety
+    /// As [`tile_direct_avx512`]'s, but for the CPU features.
+    #[inline(always)]
+    unsafe fn tile_direct(
+        self,
+        blk: &[f32],
+        split: &PhaseSplit,
+        bases: [usize; 3],
+        out: &TileOut<'_>,
+    ) {
+        let (data, offsets) = (&split.data[..], &split.offsets[..]);
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`); the rest as the
+            // caller guarantees.
+            Kernel::Avx512 => unsafe { tile_direct_avx512(blk, data, offsets, bases, out) },
+            // SAFETY: as the caller guarantees.
+            _ => unsafe { tile_direct_portable(blk, data, offsets, bases, out) },
+        }
+    }
 }
 
 /// The tile in 24 AVX-512 registers: ROWS rows × (up to) three registers of positions (only
@@ -430,6 +519,23 @@ unsafe fn tile_avx512(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOu
         2 => steps!(2),
         _ => steps!(1),
     }
+    // SAFETY: AVX-512F (this function's); the tile as the caller guarantees.
+    unsafe { store_avx512(&acc, out) };
+}
+
+/// Stores a tile's accumulators (the epilogue applied when `out.last`), masked to its
+/// positions.
+///
+/// # Safety
+/// AVX-512F and FMA; `out`'s tile inside the output and this task's alone.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn store_avx512(acc: &[[std::arch::x86_64::__m512; 3]; ROWS], out: &TileOut<'_>) {
+    use std::arch::x86_64::*;
+    let n = out.n;
+    let registers = n.div_ceil(16);
+    let mask = |v: usize| ((1u32 << (n - 16 * v).min(16)) - 1) as __mmask16;
     let ep = out.ep;
     let zero = _mm512_setzero_ps();
     for (i, a) in acc.iter().enumerate().take(out.valid) {
@@ -461,6 +567,91 @@ unsafe fn tile_avx512(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOu
             // SAFETY: the lanes written are this tile's outputs (the caller's guarantee), the
             // rest masked.
             unsafe { _mm512_mask_storeu_ps(out.dst.ptr().add(out.at(i, 16 * v)), m, y) };
+        }
+    }
+}
+
+/// [`tile_avx512`] reading its operand from a [`PhaseSplit`] input: register v of the tile
+/// loads the 16 values at `bases[v] + offsets[k]` for each patch row k (16 positions of one
+/// output row are 16 consecutive values there).
+///
+/// # Safety
+/// AVX-512F and FMA; every `bases[v] + offsets[k] + 16` for the tile's registers within
+/// `data`; `out`'s tile inside the output and this task's alone.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn tile_direct_avx512(
+    blk: &[f32],
+    data: &[f32],
+    offsets: &[usize],
+    bases: [usize; 3],
+    out: &TileOut<'_>,
+) {
+    use std::arch::x86_64::*;
+    let registers = out.n.div_ceil(16);
+    assert!(
+        out.n <= TILE && offsets.len() * ROWS <= blk.len(),
+        "conv gemm direct tile"
+    );
+    let mut acc = [[_mm512_setzero_ps(); 3]; ROWS];
+    let (w, xs) = (blk.as_ptr(), data.as_ptr());
+    macro_rules! steps {
+        ($NV:literal) => {
+            for (k, off) in offsets.iter().enumerate() {
+                // SAFETY: each register's 16 values lie inside `data` (the caller's
+                // guarantee), block column k's ROWS weights inside `blk` (asserted).
+                unsafe {
+                    let mut xv = [_mm512_setzero_ps(); $NV];
+                    for (v, xv) in xv.iter_mut().enumerate() {
+                        *xv = _mm512_loadu_ps(xs.add(bases[v] + off));
+                    }
+                    let wk = w.add(k * ROWS);
+                    for (i, a) in acc.iter_mut().enumerate() {
+                        let wi = _mm512_set1_ps(*wk.add(i));
+                        for v in 0..$NV {
+                            a[v] = _mm512_fmadd_ps(wi, xv[v], a[v]);
+                        }
+                    }
+                }
+            }
+        };
+    }
+    match registers {
+        3 => steps!(3),
+        2 => steps!(2),
+        _ => steps!(1),
+    }
+    // SAFETY: AVX-512F (this function's); the tile as the caller guarantees.
+    unsafe { store_avx512(&acc, out) };
+}
+
+/// [`tile_direct_avx512`] in plain arithmetic.
+///
+/// # Safety
+/// `out`'s tile inside the output and this task's alone.
+unsafe fn tile_direct_portable(
+    blk: &[f32],
+    data: &[f32],
+    offsets: &[usize],
+    bases: [usize; 3],
+    out: &TileOut<'_>,
+) {
+    let n = out.n;
+    let mut acc = [[0f32; TILE]; ROWS];
+    for (k, off) in offsets.iter().enumerate() {
+        let wk = &blk[k * ROWS..(k + 1) * ROWS];
+        for (a, w) in acc.iter_mut().zip(wk) {
+            for (q, av) in a.iter_mut().enumerate().take(n) {
+                let x = data[bases[q / 16] + off + q % 16];
+                *av = w.mul_add(x, *av);
+            }
+        }
+    }
+    for (i, a) in acc.iter().enumerate().take(out.valid) {
+        for (q, av) in a.iter().enumerate().take(n) {
+            let y = out.ep.apply(i, out.j0 + q, out.p, *av);
+            // SAFETY: as the caller guarantees.
+            unsafe { out.dst.write(out.at(i, q), y) };
         }
     }
 }

@@ -10,12 +10,12 @@
 //! and `classifier.{0,3}` (Linear, ReLU, Dropout, Linear). Every width is read from the weights.
 //! When the classifier's input is 2H it sees `[context, h_T]`.
 
-use candle_core::{D, Module, Tensor};
-use candle_nn::rnn::{LSTM, LSTMConfig, RNN};
-use candle_nn::{Linear, VarBuilder};
+use candle_core::{D, Device, Module, Tensor};
+use candle_nn::Linear;
 
 use crate::error::{ModelError, Result};
 use crate::nn::layers::{NormKind, linear, softmax_last};
+use crate::nn::lstm::SplitLstm;
 use crate::nn::resnet::{ResNet18, ResNetKeys};
 use crate::weights::Scope;
 
@@ -43,7 +43,7 @@ pub struct EstimatorNet {
     encoders: Vec<ResNet18>,
     joint1: Linear,
     joint2: Linear,
-    lstm: LSTM,
+    lstm: SplitLstm,
     attention: Attention,
     cls1: Linear,
     cls2: Linear,
@@ -82,17 +82,19 @@ impl EstimatorNet {
             ));
         }
         let hidden = four_h / 4;
-        let mut map = std::collections::HashMap::new();
-        for k in ["weight_ih_l0", "weight_hh_l0", "bias_ih_l0", "bias_hh_l0"] {
-            let shape: Vec<usize> = match k {
-                "weight_ih_l0" => vec![four_h, frame_dim],
-                "weight_hh_l0" => vec![four_h, hidden],
-                _ => vec![four_h],
-            };
-            map.insert(k.to_string(), s.get(&format!("lstm.{k}"), &shape)?);
-        }
-        let vb = VarBuilder::from_tensors(map, candle_core::DType::F32, &candle_core::Device::Cpu);
-        let lstm = LSTM::new(frame_dim, hidden, LSTMConfig::default(), vb)?;
+        let values = |k: &str, shape: &[usize]| -> Result<Vec<f32>> {
+            Ok(s.get(&format!("lstm.{k}"), shape)?
+                .flatten_all()?
+                .to_vec1::<f32>()?)
+        };
+        let lstm = SplitLstm::new(
+            &values("weight_ih_l0", &[four_h, frame_dim])?,
+            &values("weight_hh_l0", &[four_h, hidden])?,
+            &values("bias_ih_l0", &[four_h])?,
+            &values("bias_hh_l0", &[four_h])?,
+            frame_dim,
+            hidden,
+        );
         let attention = if s.contains("attn.0.weight") {
             let w = linear(&s.pp("attn.0"), true)?;
             let a = w.weight().dims()[0];
@@ -191,17 +193,49 @@ impl EstimatorNet {
         Ok(Tensor::cat(&parts, 1)?)
     }
 
+    /// One frame's LSTM input projection (`W_ih x + b_ih + b_hh`), which a window keeps with
+    /// the frame: `frame` is `(1, frame_dim)`.
+    pub fn project(&self, frame: &Tensor) -> Result<Vec<f32>> {
+        let x = frame.flatten_all()?.to_vec1::<f32>()?;
+        if x.len() != self.frame_dim {
+            return Err(ModelError::Input {
+                name: "estimator frame".into(),
+                what: format!("{} values, {} needed", x.len(), self.frame_dim),
+            });
+        }
+        Ok(self.lstm.project(&x))
+    }
+
     /// Runs the LSTM over `frames` (oldest first, each `(1, frame_dim)`), pools and classifies.
     pub fn classify(&self, frames: &[Tensor]) -> Result<Estimate> {
-        if frames.is_empty() {
+        let projected = frames
+            .iter()
+            .map(|f| self.project(f))
+            .collect::<Result<Vec<_>>>()?;
+        let refs: Vec<&[f32]> = projected.iter().map(Vec::as_slice).collect();
+        self.classify_projected(&refs)
+    }
+
+    /// [`Self::classify`] over frames given by their input projections ([`Self::project`]).
+    pub fn classify_projected(&self, projected: &[&[f32]]) -> Result<Estimate> {
+        if projected.is_empty() {
             return Err(ModelError::Input {
                 name: "estimator window".into(),
                 what: "no frames".into(),
             });
         }
-        let x = Tensor::cat(frames, 0)?.unsqueeze(0)?; // (1, T, I)
-        let states = self.lstm.seq(&x)?;
-        let hs = self.lstm.states_to_tensor(&states)?.squeeze(0)?; // (T, H)
+        if let Some(bad) = projected.iter().find(|z| z.len() != 4 * self.hidden) {
+            return Err(ModelError::Input {
+                name: "estimator window".into(),
+                what: format!(
+                    "a projection of {} values, {} needed",
+                    bad.len(),
+                    4 * self.hidden
+                ),
+            });
+        }
+        let steps = projected.len();
+        let hs = Tensor::from_vec(self.lstm.run(projected), (steps, self.hidden), &Device::Cpu)?;
         let scores = match &self.attention {
             Attention::Additive { w, v } => v.forward(&w.forward(&hs)?.tanh()?)?,
             Attention::Linear(l) => l.forward(&hs)?,
@@ -209,7 +243,7 @@ impl EstimatorNet {
         let alpha = softmax_last(&scores.t()?)?; // (1, T)
         let context = alpha.matmul(&hs)?; // (1, H)
         let cls_in = if self.concat_last {
-            let last = hs.narrow(0, frames.len() - 1, 1)?;
+            let last = hs.narrow(0, steps - 1, 1)?;
             Tensor::cat(&[&context, &last], 1)?
         } else {
             context.clone()

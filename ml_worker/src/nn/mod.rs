@@ -6,6 +6,7 @@ pub mod conv_gemm;
 pub mod estimator;
 pub mod fused;
 pub mod layers;
+pub mod lstm;
 pub mod packed;
 pub mod resnet;
 pub mod spatial_softmax;

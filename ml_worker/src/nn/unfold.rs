@@ -125,6 +125,81 @@ impl ConvGeometry {
     }
 }
 
+/// The input laid out so that every row of the patch matrix is, over any 16 positions of one
+/// output row, 16 consecutive values: zero padding added, and each padded row split into its
+/// `stride` column phases (columns `φ, φ + s, φ + 2s, …`). Patch element (ci, ky, kx) at output
+/// (oy, ox) is then `data[offsets[(ci·k + ky)·k + kx] + base(oy, ox)]` with base linear in ox,
+/// so a product can read its operand straight from this copy (about the input's size) instead of
+/// an unfolded one (k² times it).
+#[derive(Debug, Clone)]
+pub struct PhaseSplit {
+    /// The rearranged, padded input.
+    pub data: Vec<f32>,
+    /// Per patch row, where its (0, 0) output reads.
+    pub offsets: Vec<usize>,
+    /// `base(oy, ox) = oy·row_step + ox`.
+    pub row_step: usize,
+    /// Output width.
+    pub wo: usize,
+}
+
+impl PhaseSplit {
+    /// Where output position `j` (row-major over Ho × Wo) reads, relative to a row's offset.
+    pub fn base(&self, j: usize) -> usize {
+        (j / self.wo) * self.row_step + j % self.wo
+    }
+}
+
+impl ConvGeometry {
+    /// `x` (`C × H × W`, row-major) as a [`PhaseSplit`].
+    pub fn phase_split(&self, x: &[f32]) -> PhaseSplit {
+        let (c, h, w, k, s, p) = (
+            self.channels,
+            self.h,
+            self.w,
+            self.k,
+            self.stride,
+            self.padding,
+        );
+        assert_eq!(x.len(), c * h * w, "phase split: input size");
+        let (hp, wp) = (h + 2 * p, w + 2 * p);
+        let wq = wp.div_ceil(s);
+        let mut data = vec![0f32; c * hp * s * wq];
+        for ci in 0..c {
+            for iy in 0..h {
+                let src = &x[(ci * h + iy) * w..(ci * h + iy + 1) * w];
+                let row = (ci * hp + iy + p) * s;
+                // Input column ix is padded column ix + p: phase (ix + p) % s, index (ix + p) / s.
+                for phase in 0..s {
+                    let first = (phase + s - p % s) % s;
+                    let dst = &mut data[(row + phase) * wq..(row + phase + 1) * wq];
+                    let at = (first + p) / s;
+                    for (d, v) in dst[at..]
+                        .iter_mut()
+                        .zip(src[first.min(w)..].iter().step_by(s))
+                    {
+                        *d = *v;
+                    }
+                }
+            }
+        }
+        let mut offsets = Vec::with_capacity(self.patch_len());
+        for ci in 0..c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    offsets.push(((ci * hp + ky) * s + kx % s) * wq + kx / s);
+                }
+            }
+        }
+        PhaseSplit {
+            data,
+            offsets,
+            row_step: s * s * wq,
+            wo: self.out_hw().1,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -144,7 +219,7 @@ mod tests {
     }
 
     #[test]
-    fn every_slab_of_every_geometry_matches_the_definition() {
+    fn every_slab_and_the_phase_split_of_every_geometry_match_the_definition() {
         for (channels, h, w, k, stride, padding) in [
             (3, 19, 24, 7, 2, 3),
             (4, 9, 7, 3, 1, 1),
@@ -168,6 +243,14 @@ mod tests {
             for r in 0..rows {
                 for j in 0..cols {
                     assert_eq!(whole[r * cols + j], patch(&g, &x, r, j), "{g:?} ({r}, {j})");
+                }
+            }
+            // The phase split reads the same values.
+            let split = g.phase_split(&x);
+            for r in 0..rows {
+                for j in 0..cols {
+                    let v = split.data[split.offsets[r] + split.base(j)];
+                    assert_eq!(v, patch(&g, &x, r, j), "{g:?} split ({r}, {j})");
                 }
             }
             // Slabs of 5 positions into rows of stride 8: the same values, padding untouched.

@@ -1,0 +1,146 @@
+//! A single-layer LSTM (PyTorch's `nn.LSTM`, gates i, f, g, o, zero initial state) split into
+//! its two products: the input projection `W_ih x + b_ih + b_hh`, which depends on one frame
+//! alone, and the recurrence `W_hh h`. A window of the last T frames then costs one input
+//! projection per new frame (the older frames' are kept with them) and T small recurrent
+//! products, where running the LSTM over the window from scratch streams `W_ih` (4.5 MB at the
+//! paper's size) T times per observation.
+
+use crate::nn::packed::PackedMatrix;
+
+/// The LSTM's weights, packed for batch-1 products.
+#[derive(Debug, Clone)]
+pub struct SplitLstm {
+    w_ih: PackedMatrix,
+    w_hh: PackedMatrix,
+    /// `b_ih + b_hh`.
+    bias: Vec<f32>,
+    hidden: usize,
+}
+
+impl SplitLstm {
+    /// From `weight_ih_l0 [4H, I]`, `weight_hh_l0 [4H, H]`, `bias_ih_l0 [4H]`, `bias_hh_l0 [4H]`
+    /// (row-major values).
+    pub fn new(
+        w_ih: &[f32],
+        w_hh: &[f32],
+        b_ih: &[f32],
+        b_hh: &[f32],
+        input: usize,
+        hidden: usize,
+    ) -> Self {
+        let four_h = 4 * hidden;
+        assert_eq!(w_ih.len(), four_h * input, "lstm: weight_ih size");
+        assert_eq!(w_hh.len(), four_h * hidden, "lstm: weight_hh size");
+        assert!(
+            b_ih.len() == four_h && b_hh.len() == four_h,
+            "lstm: bias size"
+        );
+        Self {
+            w_ih: PackedMatrix::from_f32(w_ih, four_h, input),
+            w_hh: PackedMatrix::from_f32(w_hh, four_h, hidden),
+            bias: b_ih.iter().zip(b_hh).map(|(a, b)| a + b).collect(),
+            hidden,
+        }
+    }
+
+    /// Input width.
+    pub fn input(&self) -> usize {
+        self.w_ih.cols()
+    }
+
+    /// Hidden width.
+    pub fn hidden(&self) -> usize {
+        self.hidden
+    }
+
+    /// One frame's input projection, `W_ih x + b_ih + b_hh` (4H).
+    pub fn project(&self, x: &[f32]) -> Vec<f32> {
+        assert_eq!(x.len(), self.input(), "lstm: input width");
+        let mut z = self.w_ih.matmul(x, 1);
+        for (v, b) in z.iter_mut().zip(&self.bias) {
+            *v += b;
+        }
+        z
+    }
+
+    /// The hidden states `h_1 … h_T` (T × H, row-major) over frames given by their input
+    /// projections, oldest first, from `h_0 = c_0 = 0`.
+    pub fn run(&self, projected: &[&[f32]]) -> Vec<f32> {
+        let hd = self.hidden;
+        let mut h = vec![0f32; hd];
+        let mut c = vec![0f32; hd];
+        let mut out = Vec::with_capacity(projected.len() * hd);
+        for zin in projected {
+            assert_eq!(zin.len(), 4 * hd, "lstm: projection width");
+            let zr = self.w_hh.matmul(&h, 1);
+            for u in 0..hd {
+                let gate = |g: usize| zin[g * hd + u] + zr[g * hd + u];
+                let i = sigmoid(gate(0));
+                let f = sigmoid(gate(1));
+                let g = gate(2).tanh();
+                let o = sigmoid(gate(3));
+                c[u] = f * c[u] + i * g;
+                h[u] = o * c[u].tanh();
+            }
+            out.extend_from_slice(&h);
+        }
+        out
+    }
+}
+
+/// The logistic function.
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Tensor};
+    use candle_nn::rnn::{LSTM, LSTMConfig, RNN};
+
+    #[test]
+    fn split_products_match_candles_lstm_over_a_window() {
+        let (input, hidden, steps) = (11, 6, 7);
+        let vals = |n: usize, salt: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| ((i * 7919 + salt) % 1000) as f32 / 700.0 - 0.7)
+                .collect()
+        };
+        let (w_ih, w_hh) = (vals(4 * hidden * input, 1), vals(4 * hidden * hidden, 2));
+        let (b_ih, b_hh) = (vals(4 * hidden, 3), vals(4 * hidden, 4));
+        let ours = SplitLstm::new(&w_ih, &w_hh, &b_ih, &b_hh, input, hidden);
+        assert_eq!((ours.input(), ours.hidden()), (input, hidden));
+        let dev = Device::Cpu;
+        let t = |v: &[f32], s: &[usize]| Tensor::from_slice(v, s, &dev).unwrap();
+        let map = std::collections::HashMap::from([
+            ("weight_ih_l0".to_string(), t(&w_ih, &[4 * hidden, input])),
+            ("weight_hh_l0".to_string(), t(&w_hh, &[4 * hidden, hidden])),
+            ("bias_ih_l0".to_string(), t(&b_ih, &[4 * hidden])),
+            ("bias_hh_l0".to_string(), t(&b_hh, &[4 * hidden])),
+        ]);
+        let vb = candle_nn::VarBuilder::from_tensors(map, candle_core::DType::F32, &dev);
+        let reference = LSTM::new(input, hidden, LSTMConfig::default(), vb).unwrap();
+        let xs = vals(steps * input, 5);
+        let seq = reference
+            .seq(&t(&xs, &[1, steps, input]))
+            .and_then(|s| reference.states_to_tensor(&s))
+            .unwrap();
+        let want = seq.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let projected: Vec<Vec<f32>> = xs.chunks(input).map(|x| ours.project(x)).collect();
+        let refs: Vec<&[f32]> = projected.iter().map(Vec::as_slice).collect();
+        let got = ours.run(&refs);
+        assert_eq!(got.len(), want.len());
+        for (a, b) in got.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+        // A later window reuses the projections of the frames it shares.
+        let later = ours.run(&refs[2..]);
+        let fresh: Vec<Vec<f32>> = xs[2 * input..]
+            .chunks(input)
+            .map(|x| ours.project(x))
+            .collect();
+        let fresh_refs: Vec<&[f32]> = fresh.iter().map(Vec::as_slice).collect();
+        assert_eq!(later, ours.run(&fresh_refs));
+    }
+}
