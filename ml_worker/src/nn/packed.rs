@@ -116,19 +116,50 @@ impl PackedMatrix {
             return out;
         }
         let (rows, cols) = (self.rows, self.cols);
+        let run_block = |b: usize, dst: &mut [f32]| {
+            let valid = (rows - b * BLOCK).min(BLOCK);
+            let span = b * cols * BLOCK..(b + 1) * cols * BLOCK;
+            let mut j0 = 0;
+            while j0 < n {
+                j0 = match &self.values {
+                    Values::F32(v) => kernel.run(&v[span.clone()], x, n, j0, valid, dst),
+                    Values::Bf16(v) => kernel.run(&v[span.clone()], x, n, j0, valid, dst),
+                };
+            }
+        };
+        #[cfg(target_arch = "x86_64")]
+        if matches!(kernel, Kernel::Avx512) && n == PAIRED_WIDTH {
+            // Two full blocks at a time: two weight streams in flight, and each broadcast
+            // value of X feeds both.
+            let full = rows / BLOCK;
+            out.par_chunks_mut(2 * BLOCK * n)
+                .enumerate()
+                .for_each(|(pair, dst)| {
+                    let b = 2 * pair;
+                    if b + 1 < full {
+                        let (d0, d1) = dst.split_at_mut(BLOCK * n);
+                        let blk = |b: usize| b * cols * BLOCK..(b + 1) * cols * BLOCK;
+                        match &self.values {
+                            // SAFETY: the CPU has AVX-512F and FMA (the kernel detected).
+                            Values::F32(v) => unsafe {
+                                pair_avx512(&v[blk(b)], &v[blk(b + 1)], x, d0, d1)
+                            },
+                            // SAFETY: as above.
+                            Values::Bf16(v) => unsafe {
+                                pair_avx512(&v[blk(b)], &v[blk(b + 1)], x, d0, d1)
+                            },
+                        }
+                    } else {
+                        for (i, d) in dst.chunks_mut(BLOCK * n).enumerate() {
+                            run_block(b + i, d);
+                        }
+                    }
+                });
+            return out;
+        }
         out.par_chunks_mut(BLOCK * n)
             .enumerate()
-            .for_each(|(b, dst)| {
-                let valid = (rows - b * BLOCK).min(BLOCK);
-                let span = b * cols * BLOCK..(b + 1) * cols * BLOCK;
-                let mut j0 = 0;
-                while j0 < n {
-                    j0 = match &self.values {
-                        Values::F32(v) => kernel.run(&v[span.clone()], x, n, j0, valid, dst),
-                        Values::Bf16(v) => kernel.run(&v[span.clone()], x, n, j0, valid, dst),
-                    };
-                }
-            });
+            .for_each(|(b, dst)| run_block(b, dst));
         out
     }
 }
@@ -308,6 +339,54 @@ unsafe fn block_avx512<T: Weight, const N: usize>(
     out
 }
 
+/// The width whose products run two blocks at a time (ResNet18's last stage at the paper's
+/// crop: 12 positions, 24 accumulators; the weights stream from L3 or memory).
+const PAIRED_WIDTH: usize = 12;
+
+/// Two full blocks against all PAIRED_WIDTH columns of `x`, the same fused sums in the same
+/// order as [`block_avx512`] for each, into `d0` and `d1` (each BLOCK × PAIRED_WIDTH).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn pair_avx512<T: Weight>(b0: &[T], b1: &[T], x: &[f32], d0: &mut [f32], d1: &mut [f32]) {
+    use std::arch::x86_64::*;
+    const N: usize = PAIRED_WIDTH;
+    let cols = b0.len() / BLOCK;
+    assert!(
+        b1.len() == b0.len()
+            && x.len() >= cols * N
+            && d0.len() >= BLOCK * N
+            && d1.len() >= BLOCK * N,
+        "packed pair: sizes"
+    );
+    let mut a0 = [_mm512_setzero_ps(); N];
+    let mut a1 = [_mm512_setzero_ps(); N];
+    let (w0, w1, xs) = (b0.as_ptr(), b1.as_ptr(), x.as_ptr());
+    for c in 0..cols {
+        // SAFETY: column c's 16 weights lie inside each block, x[c·N + j] inside `x`
+        // (asserted).
+        unsafe {
+            let v0 = T::load16(w0.add(c * BLOCK));
+            let v1 = T::load16(w1.add(c * BLOCK));
+            let xr = xs.add(c * N);
+            for j in 0..N {
+                let xv = _mm512_set1_ps(*xr.add(j));
+                a0[j] = _mm512_fmadd_ps(v0, xv, a0[j]);
+                a1[j] = _mm512_fmadd_ps(v1, xv, a1[j]);
+            }
+        }
+    }
+    for (acc, dst) in [(a0, d0), (a1, d1)] {
+        let mut col = [0f32; BLOCK];
+        for (j, a) in acc.iter().enumerate() {
+            // SAFETY: `col` holds 16 f32.
+            unsafe { _mm512_storeu_ps(col.as_mut_ptr(), *a) };
+            for (i, v) in col.iter().enumerate() {
+                dst[i * N + j] = *v;
+            }
+        }
+    }
+}
+
 /// [`block_body`] in AVX2 registers: the block as two halves of 8 rows, N accumulators each.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
@@ -453,23 +532,25 @@ mod tests {
     fn f32_products_are_the_in_order_fused_sums() {
         // Each output is Σ_c w·x accumulated with fused multiply-adds in column order: the same
         // bits as that loop written out, whatever the block or width.
-        let (rows, cols, n) = (20, 300, 12);
-        let w = values(rows * cols, 5);
-        let x = values(cols * n, 9);
-        let m = PackedMatrix::from_f32(&w, rows, cols);
-        for kernel in Kernel::available() {
-            let got = m.matmul_on(kernel, &x, n);
-            for r in 0..rows {
-                for j in 0..n {
-                    let mut s = 0f32;
-                    for c in 0..cols {
-                        s = w[r * cols + c].mul_add(x[c * n + j], s);
+        // 86 rows at width 12: two pairs of blocks, then a lone full block and a ragged one.
+        for (rows, cols, n) in [(20, 300, 12), (86, 300, 12), (40, 100, 7)] {
+            let w = values(rows * cols, 5);
+            let x = values(cols * n, 9);
+            let m = PackedMatrix::from_f32(&w, rows, cols);
+            for kernel in Kernel::available() {
+                let got = m.matmul_on(kernel, &x, n);
+                for r in 0..rows {
+                    for j in 0..n {
+                        let mut s = 0f32;
+                        for c in 0..cols {
+                            s = w[r * cols + c].mul_add(x[c * n + j], s);
+                        }
+                        assert_eq!(
+                            got[r * n + j].to_bits(),
+                            s.to_bits(),
+                            "{kernel:?} ({r}, {j})"
+                        );
                     }
-                    assert_eq!(
-                        got[r * n + j].to_bits(),
-                        s.to_bits(),
-                        "{kernel:?} ({r}, {j})"
-                    );
                 }
             }
         }
