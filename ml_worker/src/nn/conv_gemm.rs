@@ -161,7 +161,7 @@ impl ConvGemm {
             assert_eq!(res.len(), self.rows * p, "epilogue residual size");
         }
         if let Patches::Image(image, g) = x
-            && g.out_hw().1.is_multiple_of(16)
+            && (g.out_hw().1.is_multiple_of(16) || (g.out_hw().1 == 8 && p.is_multiple_of(16)))
             && g.k > 1
             && p > 0
             && self.rows > 0
@@ -270,16 +270,29 @@ impl ConvGemm {
         let p = g.positions();
         let (rows, blocks) = (self.rows, self.rows.div_ceil(ROWS));
         let split = g.phase_split(x);
-        let reach = split.offsets.iter().max().copied().unwrap_or(0) + 16;
+        // Output rows of 8: each register holds two of them, as two halves.
+        let halves = g.out_hw().1 == 8;
+        let reach = split.offsets.iter().max().copied().unwrap_or(0) + if halves { 8 } else { 16 };
         let mut out = vec![0f32; rows * p];
         let dst = SharedOut(out.as_mut_ptr());
         (0..p.div_ceil(TILE)).into_par_iter().for_each(|slab| {
             let j0 = slab * TILE;
             let n = (p - j0).min(TILE);
-            // Registers past the slab's positions are not loaded; their base is unused.
-            let bases = [0, 1, 2].map(|v| split.base((j0 + 16 * v).min(p - 1)));
+            // Where lanes 0 and 8 of each register read (registers past the slab's positions
+            // are not loaded; their bases are unused).
+            let bases = [0, 1, 2].map(|v| {
+                let j = (j0 + 16 * v).min(p - 1);
+                [split.base(j), split.base((j + 8).min(p - 1))]
+            });
+            let read = |v: usize| {
+                if halves {
+                    &bases[v][..]
+                } else {
+                    &bases[v][..1]
+                }
+            };
             assert!(
-                (0..n.div_ceil(16)).all(|v| bases[v] + reach <= split.data.len()),
+                (0..n.div_ceil(16)).all(|v| read(v).iter().all(|b| b + reach <= split.data.len())),
                 "conv gemm direct: reads inside the input"
             );
             for b in 0..blocks {
@@ -307,7 +320,7 @@ impl ConvGemm {
                 // SAFETY: the reads lie inside the split input (asserted above: 16 positions
                 // of one output row are consecutive there); the tile's outputs lie inside the
                 // output and belong to this task alone.
-                unsafe { kernel.tile_direct(blk, &split, bases, &tile) };
+                unsafe { kernel.tile_direct(blk, &split, bases, halves, &tile) };
             }
         });
         out
@@ -449,17 +462,25 @@ impl Kernel {
         self,
         blk: &[f32],
         split: &PhaseSplit,
-        bases: [usize; 3],
+        bases: [[usize; 2]; 3],
+        halves: bool,
         out: &TileOut<'_>,
     ) {
         let (data, offsets) = (&split.data[..], &split.offsets[..]);
-        match self {
+        match (self, halves) {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`); the rest as the
             // caller guarantees.
-            Kernel::Avx512 => unsafe { tile_direct_avx512(blk, data, offsets, bases, out) },
+            (Kernel::Avx512, false) => unsafe {
+                tile_direct_avx512::<false>(blk, data, offsets, bases, out)
+            },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            (Kernel::Avx512, true) => unsafe {
+                tile_direct_avx512::<true>(blk, data, offsets, bases, out)
+            },
             // SAFETY: as the caller guarantees.
-            _ => unsafe { tile_direct_portable(blk, data, offsets, bases, out) },
+            _ => unsafe { tile_direct_portable(blk, data, offsets, bases, halves, out) },
         }
     }
 }
@@ -572,19 +593,20 @@ unsafe fn store_avx512(acc: &[[std::arch::x86_64::__m512; 3]; ROWS], out: &TileO
 }
 
 /// [`tile_avx512`] reading its operand from a [`PhaseSplit`] input: register v of the tile
-/// loads the 16 values at `bases[v] + offsets[k]` for each patch row k (16 positions of one
-/// output row are 16 consecutive values there).
+/// loads, for each patch row k, the 16 values at `bases[v][0] + offsets[k]` (16 positions of
+/// one output row are 16 consecutive values there) or, with `HALVES` (output rows of 8), 8 at
+/// `bases[v][0] + offsets[k]` and 8 at `bases[v][1] + offsets[k]` by two masked loads.
 ///
 /// # Safety
-/// AVX-512F and FMA; every `bases[v] + offsets[k] + 16` for the tile's registers within
-/// `data`; `out`'s tile inside the output and this task's alone.
+/// AVX-512F and FMA; every value read (16, or 8 from each half, past each base plus each
+/// offset) within `data`; `out`'s tile inside the output and this task's alone.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
-unsafe fn tile_direct_avx512(
+unsafe fn tile_direct_avx512<const HALVES: bool>(
     blk: &[f32],
     data: &[f32],
     offsets: &[usize],
-    bases: [usize; 3],
+    bases: [[usize; 2]; 3],
     out: &TileOut<'_>,
 ) {
     use std::arch::x86_64::*;
@@ -603,7 +625,15 @@ unsafe fn tile_direct_avx512(
                 unsafe {
                     let mut xv = [_mm512_setzero_ps(); $NV];
                     for (v, xv) in xv.iter_mut().enumerate() {
-                        *xv = _mm512_loadu_ps(xs.add(bases[v] + off));
+                        *xv = if HALVES {
+                            // Lanes 8–15 from the second half's base: the masked load's
+                            // address is 8 values before it, and its lanes 0–7 are not read.
+                            let lo = _mm512_maskz_loadu_ps(0x00ff, xs.add(bases[v][0] + off));
+                            let hi = xs.wrapping_add(bases[v][1] + off).wrapping_sub(8);
+                            _mm512_mask_loadu_ps(lo, 0xff00, hi)
+                        } else {
+                            _mm512_loadu_ps(xs.add(bases[v][0] + off))
+                        };
                     }
                     let wk = w.add(k * ROWS);
                     for (i, a) in acc.iter_mut().enumerate() {
@@ -633,7 +663,8 @@ unsafe fn tile_direct_portable(
     blk: &[f32],
     data: &[f32],
     offsets: &[usize],
-    bases: [usize; 3],
+    bases: [[usize; 2]; 3],
+    halves: bool,
     out: &TileOut<'_>,
 ) {
     let n = out.n;
@@ -642,7 +673,12 @@ unsafe fn tile_direct_portable(
         let wk = &blk[k * ROWS..(k + 1) * ROWS];
         for (a, w) in acc.iter_mut().zip(wk) {
             for (q, av) in a.iter_mut().enumerate().take(n) {
-                let x = data[bases[q / 16] + off + q % 16];
+                let lane = q % 16;
+                let at = match (halves, lane) {
+                    (true, 8..) => bases[q / 16][1] + lane - 8,
+                    _ => bases[q / 16][0] + lane,
+                };
+                let x = data[at + off];
                 *av = w.mul_add(x, *av);
             }
         }
