@@ -119,7 +119,7 @@ impl ConvGemm {
     pub fn new(values: &[f32], rows: usize, cols: usize) -> Self {
         assert_eq!(values.len(), rows * cols, "conv gemm: weight size");
         let blocks = rows.div_ceil(ROWS);
-        let mut packed = vec![0f32; blocks * cols * ROWS];
+        let mut packed = crate::nn::packed::weight_buffer(blocks * cols * ROWS);
         for r in 0..rows {
             let (b, i) = (r / ROWS, r % ROWS);
             for k in 0..cols {

@@ -45,7 +45,7 @@ impl PackedMatrix {
     pub fn from_f32(values: &[f32], rows: usize, cols: usize) -> Self {
         assert_eq!(values.len(), rows * cols, "packed matrix size");
         let blocks = rows.div_ceil(BLOCK);
-        let mut packed = vec![0f32; blocks * cols * BLOCK];
+        let mut packed = weight_buffer(blocks * cols * BLOCK);
         for r in 0..rows {
             let (b, i) = (r / BLOCK, r % BLOCK);
             for c in 0..cols {
@@ -162,6 +162,30 @@ impl PackedMatrix {
             .for_each(|(b, dst)| run_block(b, dst));
         out
     }
+}
+
+/// A zeroed buffer for packed weights. Products stream their weights, hundreds of MB per
+/// inference, so the buffer asks for transparent huge pages where the kernel offers them on
+/// request (`madvise` mode, as here): a 4 KB page costs a TLB miss every 64 cache lines, and a
+/// miss inside a virtual machine walks two page tables. Only the placement changes; a refusal
+/// leaves ordinary pages.
+pub(crate) fn weight_buffer(len: usize) -> Vec<f32> {
+    let v = vec![0f32; len];
+    #[cfg(target_os = "linux")]
+    {
+        const HUGE: usize = 2 << 20;
+        let start = v.as_ptr() as usize;
+        let (from, to) = (
+            start.next_multiple_of(HUGE),
+            (start + len * std::mem::size_of::<f32>()) & !(HUGE - 1),
+        );
+        if to > from {
+            // SAFETY: [from, to) lies inside the buffer's allocation; MADV_HUGEPAGE changes how
+            // its pages are backed, never their contents.
+            unsafe { libc::madvise(from as *mut libc::c_void, to - from, libc::MADV_HUGEPAGE) };
+        }
+    }
+    v
 }
 
 /// A weight as the kernel widens it.
