@@ -276,18 +276,23 @@ impl CustomOp1 for MaxPool3x3s2 {
         }
         let (ho, wo) = (Self::out_len(h), Self::out_len(w));
         let mut out = vec![0f32; b * c * ho * wo];
+        // Per output row: the largest of its (up to) three input rows, column by column (a
+        // pass that vectorises), then the largest of each window's (up to) three columns.
         let pool = |(plane, dst): (&[f32], &mut [f32])| {
+            let mut rows_max = vec![0f32; w];
             for oy in 0..ho {
                 let (y0, y1) = ((2 * oy).saturating_sub(1), (2 * oy + 2).min(h));
-                for ox in 0..wo {
-                    let (x0, x1) = ((2 * ox).saturating_sub(1), (2 * ox + 2).min(w));
-                    let mut m = f32::NEG_INFINITY;
-                    for row in plane[y0 * w..y1 * w].chunks_exact(w) {
-                        for v in &row[x0..x1] {
-                            m = m.max(*v);
-                        }
+                rows_max.copy_from_slice(&plane[y0 * w..(y0 + 1) * w]);
+                for row in plane[(y0 + 1) * w..y1 * w].chunks_exact(w) {
+                    for (m, v) in rows_max.iter_mut().zip(row) {
+                        *m = m.max(*v);
                     }
-                    dst[oy * wo + ox] = m;
+                }
+                for (ox, d) in dst[oy * wo..(oy + 1) * wo].iter_mut().enumerate() {
+                    let (x0, x1) = ((2 * ox).saturating_sub(1), (2 * ox + 2).min(w));
+                    *d = rows_max[x0..x1]
+                        .iter()
+                        .fold(f32::NEG_INFINITY, |m, v| m.max(*v));
                 }
             }
         };

@@ -169,6 +169,11 @@ impl ConvGeometry {
             for iy in 0..h {
                 let src = &x[(ci * h + iy) * w..(ci * h + iy + 1) * w];
                 let row = (ci * hp + iy + p) * s;
+                if s == 1 {
+                    let at = row * wq + p;
+                    data[at..at + w].copy_from_slice(src);
+                    continue;
+                }
                 // Input column ix is padded column ix + p: phase (ix + p) % s, index (ix + p) / s.
                 for phase in 0..s {
                     let first = (phase + s - p % s) % s;
