@@ -288,6 +288,9 @@ mod tests {
             (4, 20, 3, 2, 1, 9, 32),
             (4, 16, 1, 2, 0, 6, 32),
             (2, 9, 3, 1, 1, 3, 32),
+            // More patch rows than one chunk holds, direct and through panels.
+            (20, 9, 3, 1, 1, 3, 16),
+            (20, 9, 3, 1, 1, 4, 6),
             // Output rows of 8 (two per register).
             (3, 17, 3, 1, 1, 6, 8),
             (4, 16, 3, 2, 1, 4, 16),
