@@ -127,16 +127,29 @@ fn a_20_s_recorded_run_is_clean_when_inspected() {
         "{line}"
     );
 
+    // The servo's own tick count, from the summary ("ticks N (M streamed), …").
+    let servo_ticks: u64 = stdout
+        .lines()
+        .find_map(|l| l.trim_start().strip_prefix("ticks"))
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .expect("summary counts the ticks");
+
     let pca = dir.join("pca.rrd");
     let report = inspect_json(&["--pca-out", pca.to_str().unwrap()], &rrd);
     let run = &report["runs"][0];
-    let duration = run["duration_s"].as_f64().unwrap();
-    assert!((19.0..21.5).contains(&duration), "{run:#}");
+    // Every tick the servo ran is in the recording. Robot time is bounded by the 20 s of wall
+    // time from above, and from below by the ticks themselves (one 2 ms controller cycle each):
+    // when a stall of this machine makes the simulator drop cycles, robot time falls behind wall
+    // time, so a wall-time floor would fail a complete recording.
     let ticks = run["ticks"].as_u64().unwrap();
+    assert_eq!(ticks, servo_ticks, "every tick recorded: {run:#}");
+    let duration = run["duration_s"].as_f64().unwrap();
     assert!(
-        ticks as f64 > 0.95 * duration / 0.002,
-        "every tick recorded: {run:#}"
+        duration <= 21.5 && duration >= 0.99 * (ticks as f64 - 1.0) * 0.002,
+        "{run:#}"
     );
+    assert!(ticks > 5000, "the run lasted: {run:#}");
     assert_eq!(run["starvations"], 0, "{run:#}");
     assert_eq!(run["chunks_rejected"], 0, "{run:#}");
     assert_eq!(run["faults"].as_array().unwrap().len(), 0, "{run:#}");
