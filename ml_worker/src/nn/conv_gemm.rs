@@ -259,7 +259,8 @@ impl ConvGemm {
     /// The product for an output width that is a multiple of 16 (and a kernel wider than 1×1,
     /// whose patch matrix is no larger than its input): every register of a tile
     /// is 16 positions of one output row, read from the input's [`PhaseSplit`] with no unfolding
-    /// at all. A task is one slab (up to three output-row pieces of 16).
+    /// at all. A task is one slab (up to three output-row pieces of 16) against a group of
+    /// blocks.
     fn matmul_direct(
         &self,
         kernel: Kernel,
@@ -275,7 +276,15 @@ impl ConvGemm {
         let reach = split.offsets.iter().max().copied().unwrap_or(0) + if halves { 8 } else { 16 };
         let mut out = vec![0f32; rows * p];
         let dst = SharedOut(out.as_mut_ptr());
-        (0..p.div_ceil(TILE)).into_par_iter().for_each(|slab| {
+        let slabs = p.div_ceil(TILE);
+        // A small map has few slabs: its blocks are split across tasks too, so that a pass
+        // alone still keeps every thread busy.
+        let groups = (2 * rayon::current_num_threads())
+            .div_ceil(slabs)
+            .clamp(1, blocks);
+        let per_group = blocks.div_ceil(groups);
+        (0..slabs * groups).into_par_iter().for_each(|task| {
+            let (slab, group) = (task / groups, task % groups);
             let j0 = slab * TILE;
             let n = (p - j0).min(TILE);
             // Where lanes 0 and 8 of each register read (registers past the slab's positions
@@ -295,7 +304,7 @@ impl ConvGemm {
                 (0..n.div_ceil(16)).all(|v| read(v).iter().all(|b| b + reach <= split.data.len())),
                 "conv gemm direct: reads inside the input"
             );
-            for b in 0..blocks {
+            for b in group * per_group..((group + 1) * per_group).min(blocks) {
                 let r0 = b * ROWS;
                 let valid = (rows - r0).min(ROWS);
                 let blk = &self.packed[b * self.cols * ROWS..(b + 1) * self.cols * ROWS];
