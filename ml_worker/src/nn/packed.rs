@@ -157,9 +157,17 @@ impl PackedMatrix {
                 });
             return out;
         }
-        out.par_chunks_mut(BLOCK * n)
-            .enumerate()
-            .for_each(|(b, dst)| run_block(b, dst));
+        if rows * cols * n < SEQUENTIAL_MACS {
+            // A product this small (the LSTM's recurrence: 0.26 M multiply-adds, its weights in
+            // L2) takes less time than handing its blocks to the pool.
+            out.chunks_mut(BLOCK * n)
+                .enumerate()
+                .for_each(|(b, dst)| run_block(b, dst));
+        } else {
+            out.par_chunks_mut(BLOCK * n)
+                .enumerate()
+                .for_each(|(b, dst)| run_block(b, dst));
+        }
         out
     }
 }
@@ -187,6 +195,9 @@ pub(crate) fn weight_buffer(len: usize) -> Vec<f32> {
     }
     v
 }
+
+/// Products of fewer multiply-adds than this run on the calling thread.
+const SEQUENTIAL_MACS: usize = 512 * 1024;
 
 /// A weight as the kernel widens it.
 trait Weight: Copy + Send + Sync {
