@@ -1,8 +1,10 @@
-//! 2-D convolutions at batch 1 as im2col plus one matrix product with a kernel packed at load
-//! time: [`ConvGemm`] (vectorised along positions) for feature maps of more than
-//! [`NARROW_MAX_POSITIONS`] positions, [`PackedMatrix`] (vectorised along output channels)
-//! for the small maps of ResNet18's last stage. Eval BatchNorm, the residual and ReLU can run
-//! in the product's epilogue ([`GemmConv2d::forward_fused`]).
+//! 2-D convolutions at batch 1 as one matrix product with a kernel packed on first use:
+//! [`ConvGemm`] (vectorised along positions) for feature maps of more than
+//! [`NARROW_MAX_POSITIONS`] positions, reading the input directly where the output width allows
+//! (see `conv_gemm`) and unfolding it slab by slab otherwise; [`PackedMatrix`] (vectorised along
+//! output channels) on the whole im2col matrix for the small maps of ResNet18's last stage. Eval
+//! BatchNorm, the residual and ReLU can run in the product's epilogue
+//! ([`GemmConv2d::forward_fused`]).
 
 use std::sync::OnceLock;
 
@@ -19,9 +21,9 @@ use crate::nn::unfold::ConvGeometry;
 /// 12 at the paper's crop).
 pub const NARROW_MAX_POSITIONS: usize = 16;
 
-/// A bias-free 2-D convolution: im2col + one packed matrix product at batch 1 (each packing
-/// built on first use, so only the one the input size needs is held), candle's convolution
-/// for batch > 1.
+/// A bias-free 2-D convolution: one packed matrix product at batch 1 (each packing built on
+/// first use, so only the one the input size needs is held), candle's convolution for batch
+/// > 1.
 #[derive(Debug, Clone)]
 pub struct GemmConv2d {
     wide: OnceLock<ConvGemm>,

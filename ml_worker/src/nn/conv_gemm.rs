@@ -7,6 +7,10 @@
 //! loads'. W is packed once at load time in blocks of [`ROWS`] rows, column by column, so a
 //! block's weights for one K step are 32 contiguous bytes.
 //!
+//! X is never written whole. Where the output width is a multiple of 16 (or is 8), the kernel
+//! reads it straight from the input's [`PhaseSplit`] copy; otherwise each task unfolds its slab
+//! of positions, a chunk of K at a time, into a small panel that stays in L1.
+//!
 //! An optional epilogue applies, per output channel, eval BatchNorm's `y·α + β`, then adds a
 //! residual map, then ReLU, while the tile is still in registers: a ResNet block's
 //! normalisation, skip connection and activation then cost no pass of their own.
