@@ -424,24 +424,17 @@ enum Kernel {
 
 impl Kernel {
     fn detect() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Kernel::Avx512;
-            }
+        if crate::nn::packed::has_avx512_fma() {
+            Kernel::Avx512
+        } else {
+            Kernel::Portable
         }
-        Kernel::Portable
     }
 
     #[cfg(test)]
     fn available() -> Vec<Self> {
         let mut all = vec![Kernel::Portable];
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("fma")
-        {
+        if crate::nn::packed::has_avx512_fma() {
             all.push(Kernel::Avx512);
         }
         all
@@ -537,13 +530,7 @@ unsafe fn tile_avx512(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOu
                     for (v, xv) in xv.iter_mut().enumerate() {
                         *xv = _mm512_loadu_ps(xr.add(16 * v));
                     }
-                    let wk = w.add(k * ROWS);
-                    for (i, a) in acc.iter_mut().enumerate() {
-                        let wi = _mm512_set1_ps(*wk.add(i));
-                        for v in 0..$NV {
-                            a[v] = _mm512_fmadd_ps(wi, xv[v], a[v]);
-                        }
-                    }
+                    rows_times_positions(&mut acc, w.add(k * ROWS), &xv);
                 }
             }
         };
@@ -555,6 +542,29 @@ unsafe fn tile_avx512(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOu
     }
     // SAFETY: AVX-512F (this function's); the tile as the caller guarantees.
     unsafe { store_avx512(&acc, out) };
+}
+
+/// One step of a tile's sum: each of the block's ROWS weights for this patch row (`wk`),
+/// broadcast, times each register of positions, into its accumulators.
+///
+/// # Safety
+/// AVX-512F and FMA; `wk` points at ROWS readable weights.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn rows_times_positions<const NV: usize>(
+    acc: &mut [[std::arch::x86_64::__m512; 3]; ROWS],
+    wk: *const f32,
+    xv: &[std::arch::x86_64::__m512; NV],
+) {
+    use std::arch::x86_64::*;
+    for (i, a) in acc.iter_mut().enumerate() {
+        // SAFETY: `wk` points at ROWS weights (the caller's guarantee).
+        let wi = _mm512_set1_ps(unsafe { *wk.add(i) });
+        for v in 0..NV {
+            a[v] = _mm512_fmadd_ps(wi, xv[v], a[v]);
+        }
+    }
 }
 
 /// Stores a tile's accumulators (the epilogue applied when `out.last`), masked to its
@@ -648,13 +658,7 @@ unsafe fn tile_direct_avx512<const HALVES: bool>(
                             _mm512_loadu_ps(xs.add(bases[v][0] + off))
                         };
                     }
-                    let wk = w.add(k * ROWS);
-                    for (i, a) in acc.iter_mut().enumerate() {
-                        let wi = _mm512_set1_ps(*wk.add(i));
-                        for v in 0..$NV {
-                            a[v] = _mm512_fmadd_ps(wi, xv[v], a[v]);
-                        }
-                    }
+                    rows_times_positions(&mut acc, w.add(k * ROWS), &xv);
                 }
             }
         };
@@ -781,6 +785,47 @@ mod tests {
                             want.to_bits(),
                             "{kernel:?} p {p} ({r}, {j}): {} vs {want}",
                             got[r * p + j]
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn images_read_directly_or_through_panels_give_the_in_order_sums_on_every_kernel() {
+        // Output widths of 16 and 32 and 8 (read from the phase split), 6 and 12 (unfolded
+        // into panels), strides 1 and 2, patches longer than one panel chunk.
+        for (channels, h, w, k, stride, padding) in [
+            (3, 5, 16, 3, 1, 1),
+            (2, 9, 32, 7, 2, 3),
+            (20, 6, 8, 3, 1, 1),
+            (4, 4, 16, 3, 2, 1),
+            (20, 4, 6, 3, 1, 1),
+            (3, 7, 12, 3, 1, 1),
+        ] {
+            let g = ConvGeometry {
+                channels,
+                h,
+                w,
+                k,
+                stride,
+                padding,
+            };
+            let (rows, cols, p) = (11, g.patch_len(), g.positions());
+            let wt = values(rows * cols, 4);
+            let x = values(channels * h * w, 6);
+            let unfolded = g.unfold(&x);
+            let m = ConvGemm::new(&wt, rows, cols);
+            for kernel in Kernel::available() {
+                let got = m.matmul_on(kernel, Patches::Image(&x, g), Epilogue::default());
+                for r in 0..rows {
+                    for j in 0..p {
+                        let want = reference(&wt, &unfolded, cols, p, r, j);
+                        assert_eq!(
+                            got[r * p + j].to_bits(),
+                            want.to_bits(),
+                            "{kernel:?} {g:?} ({r}, {j})"
                         );
                     }
                 }

@@ -196,6 +196,27 @@ pub(crate) fn weight_buffer(len: usize) -> Vec<f32> {
     v
 }
 
+/// Whether the CPU runs the AVX-512 kernels (checked at run time: the crate is built for
+/// baseline x86-64).
+pub(crate) fn has_avx512_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Whether the CPU runs the AVX2 kernels.
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// Products of fewer multiply-adds than this run on the calling thread.
 const SEQUENTIAL_MACS: usize = 512 * 1024;
 
@@ -260,35 +281,24 @@ enum Kernel {
 impl Kernel {
     /// The widest the CPU has.
     fn detect() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Kernel::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-            {
-                return Kernel::Avx2;
-            }
+        if has_avx512_fma() {
+            Kernel::Avx512
+        } else if has_avx2_fma() {
+            Kernel::Avx2
+        } else {
+            Kernel::Portable
         }
-        Kernel::Portable
     }
 
     /// Every kernel this CPU can run (tests run each).
     #[cfg(test)]
     fn available() -> Vec<Self> {
         let mut all = vec![Kernel::Portable];
-        #[cfg(target_arch = "x86_64")]
-        {
-            let fma = std::arch::is_x86_feature_detected!("fma");
-            if fma && std::arch::is_x86_feature_detected!("avx2") {
-                all.push(Kernel::Avx2);
-            }
-            if fma && std::arch::is_x86_feature_detected!("avx512f") {
-                all.push(Kernel::Avx512);
-            }
+        if has_avx2_fma() {
+            all.push(Kernel::Avx2);
+        }
+        if has_avx512_fma() {
+            all.push(Kernel::Avx512);
         }
         all
     }
