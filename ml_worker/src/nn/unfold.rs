@@ -4,6 +4,10 @@
 //! positions can be unfolded into rows of any stride: the whole matrix (stride Ho·Wo) or a slab
 //! of a few dozen positions into a small panel that stays in L1 while the product reads it.
 
+/// Output widths below this unfold by gathering from the [`PhaseSplit`] rather than by run
+/// copies.
+const GATHER_BELOW_WIDTH: usize = 8;
+
 /// The shape of a 2-D convolution's input and window (batch 1, square kernel, zero padding).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ConvGeometry {
@@ -119,6 +123,17 @@ impl ConvGeometry {
     /// The whole patch matrix, `patch_len × positions`, row-major.
     pub fn unfold(&self, x: &[f32]) -> Vec<f32> {
         let cols = self.positions();
+        if self.out_hw().1 < GATHER_BELOW_WIDTH {
+            // Output rows this short make run copies a few values each (ResNet18's last
+            // stage: 4): gathering from the phase split, one index per value, is cheaper.
+            let split = self.phase_split(x);
+            let bases: Vec<usize> = (0..cols).map(|j| split.base(j)).collect();
+            let mut out = Vec::with_capacity(self.patch_len() * cols);
+            for off in &split.offsets {
+                out.extend(bases.iter().map(|b| split.data[off + b]));
+            }
+            return out;
+        }
         let mut out = vec![0f32; self.patch_len() * cols];
         self.unfold_into(x, 0, cols, &mut out, cols);
         out
