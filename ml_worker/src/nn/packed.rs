@@ -128,33 +128,45 @@ impl PackedMatrix {
             }
         };
         #[cfg(target_arch = "x86_64")]
-        if matches!(kernel, Kernel::Avx512) && n == PAIRED_WIDTH {
-            // Two full blocks at a time: two weight streams in flight, and each broadcast
-            // value of X feeds both.
-            let full = rows / BLOCK;
-            out.par_chunks_mut(2 * BLOCK * n)
-                .enumerate()
-                .for_each(|(pair, dst)| {
-                    let b = 2 * pair;
-                    if b + 1 < full {
-                        let (d0, d1) = dst.split_at_mut(BLOCK * n);
-                        let blk = |b: usize| b * cols * BLOCK..(b + 1) * cols * BLOCK;
-                        match &self.values {
-                            // SAFETY: the CPU has AVX-512F and FMA (the kernel detected).
-                            Values::F32(v) => unsafe {
-                                pair_avx512(&v[blk(b)], &v[blk(b + 1)], x, d0, d1)
-                            },
-                            // SAFETY: as above.
-                            Values::Bf16(v) => unsafe {
-                                pair_avx512(&v[blk(b)], &v[blk(b + 1)], x, d0, d1)
-                            },
+        #[cfg(target_arch = "x86_64")]
+        if matches!(kernel, Kernel::Avx512) && (n == 12 || n == 1) {
+            macro_rules! grouped {
+                ($NB:literal, $N:literal) => {{
+                    let full = rows / BLOCK;
+                    let each = |(g, dst): (usize, &mut [f32])| {
+                        let b = $NB * g;
+                        if b + $NB <= full {
+                            let span = b * cols * BLOCK..(b + $NB) * cols * BLOCK;
+                            match &self.values {
+                                // SAFETY: the CPU has AVX-512F and FMA (the kernel detected).
+                                Values::F32(v) => unsafe {
+                                    blocks_avx512::<_, $NB, $N>(&v[span], x, dst)
+                                },
+                                // SAFETY: as above.
+                                Values::Bf16(v) => unsafe {
+                                    blocks_avx512::<_, $NB, $N>(&v[span], x, dst)
+                                },
+                            }
+                        } else {
+                            for (i, d) in dst.chunks_mut(BLOCK * n).enumerate() {
+                                run_block(b + i, d);
+                            }
                         }
+                    };
+                    if rows * cols * n < SEQUENTIAL_MACS {
+                        out.chunks_mut($NB * BLOCK * n).enumerate().for_each(each);
                     } else {
-                        for (i, d) in dst.chunks_mut(BLOCK * n).enumerate() {
-                            run_block(b + i, d);
-                        }
+                        out.par_chunks_mut($NB * BLOCK * n)
+                            .enumerate()
+                            .for_each(each);
                     }
-                });
+                }};
+            }
+            if n == 12 {
+                grouped!(2, 12);
+            } else {
+                grouped!(8, 1);
+            }
             return out;
         }
         if rows * cols * n < SEQUENTIAL_MACS {
@@ -384,49 +396,52 @@ unsafe fn block_avx512<T: Weight, const N: usize>(
     out
 }
 
-/// The width whose products run two blocks at a time (ResNet18's last stage at the paper's
-/// crop: 12 positions, 24 accumulators; the weights stream from L3 or memory).
-const PAIRED_WIDTH: usize = 12;
-
-/// Two full blocks against all PAIRED_WIDTH columns of `x`, the same fused sums in the same
-/// order as [`block_avx512`] for each, into `d0` and `d1` (each BLOCK × PAIRED_WIDTH).
+/// Several full blocks against all N columns of `x` in one pass over the columns, the same
+/// fused sums in the same order as [`block_avx512`] for each, into `dst` (the blocks' rows ×
+/// N, row-major): NB weight streams in flight, and each broadcast value of X feeds all of them.
+/// Used where one block alone leaves the core waiting: width 12 (ResNet18's last stage, whose
+/// weights stream from memory) two blocks at a time, width 1 (the LSTM's products, one FMA
+/// chain per block) eight.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
-unsafe fn pair_avx512<T: Weight>(b0: &[T], b1: &[T], x: &[f32], d0: &mut [f32], d1: &mut [f32]) {
+unsafe fn blocks_avx512<T: Weight, const NB: usize, const N: usize>(
+    blocks: &[T],
+    x: &[f32],
+    dst: &mut [f32],
+) {
     use std::arch::x86_64::*;
-    const N: usize = PAIRED_WIDTH;
-    let cols = b0.len() / BLOCK;
+    let cols = blocks.len() / (NB * BLOCK);
     assert!(
-        b1.len() == b0.len()
-            && x.len() >= cols * N
-            && d0.len() >= BLOCK * N
-            && d1.len() >= BLOCK * N,
-        "packed pair: sizes"
+        blocks.len() == NB * cols * BLOCK && x.len() >= cols * N && dst.len() >= NB * BLOCK * N,
+        "packed blocks: sizes"
     );
-    let mut a0 = [_mm512_setzero_ps(); N];
-    let mut a1 = [_mm512_setzero_ps(); N];
-    let (w0, w1, xs) = (b0.as_ptr(), b1.as_ptr(), x.as_ptr());
+    let mut acc = [[_mm512_setzero_ps(); N]; NB];
+    let (w, xs) = (blocks.as_ptr(), x.as_ptr());
     for c in 0..cols {
-        // SAFETY: column c's 16 weights lie inside each block, x[c·N + j] inside `x`
-        // (asserted).
+        // SAFETY: column c's 16 weights of each block lie inside `blocks`, x[c·N + j] inside
+        // `x` (asserted).
         unsafe {
-            let v0 = T::load16(w0.add(c * BLOCK));
-            let v1 = T::load16(w1.add(c * BLOCK));
+            let mut wv = [_mm512_setzero_ps(); NB];
+            for (b, v) in wv.iter_mut().enumerate() {
+                *v = T::load16(w.add((b * cols + c) * BLOCK));
+            }
             let xr = xs.add(c * N);
             for j in 0..N {
                 let xv = _mm512_set1_ps(*xr.add(j));
-                a0[j] = _mm512_fmadd_ps(v0, xv, a0[j]);
-                a1[j] = _mm512_fmadd_ps(v1, xv, a1[j]);
+                for b in 0..NB {
+                    acc[b][j] = _mm512_fmadd_ps(wv[b], xv, acc[b][j]);
+                }
             }
         }
     }
-    for (acc, dst) in [(a0, d0), (a1, d1)] {
-        let mut col = [0f32; BLOCK];
-        for (j, a) in acc.iter().enumerate() {
+    let mut col = [0f32; BLOCK];
+    for (b, acc_b) in acc.iter().enumerate() {
+        let d = &mut dst[b * BLOCK * N..(b + 1) * BLOCK * N];
+        for (j, a) in acc_b.iter().enumerate() {
             // SAFETY: `col` holds 16 f32.
             unsafe { _mm512_storeu_ps(col.as_mut_ptr(), *a) };
             for (i, v) in col.iter().enumerate() {
-                dst[i * N + j] = *v;
+                d[i * N + j] = *v;
             }
         }
     }
@@ -577,8 +592,9 @@ mod tests {
     fn f32_products_are_the_in_order_fused_sums() {
         // Each output is Σ_c w·x accumulated with fused multiply-adds in column order: the same
         // bits as that loop written out, whatever the block or width.
-        // 86 rows at width 12: two pairs of blocks, then a lone full block and a ragged one.
-        for (rows, cols, n) in [(20, 300, 12), (86, 300, 12), (40, 100, 7)] {
+        // 86 rows at width 12: two pairs of blocks, then a lone full block and a ragged one;
+        // 150 rows at width 1: a group of eight blocks, then one full and one ragged.
+        for (rows, cols, n) in [(20, 300, 12), (86, 300, 12), (40, 100, 7), (150, 40, 1)] {
             let w = values(rows * cols, 5);
             let x = values(cols * n, 9);
             let m = PackedMatrix::from_f32(&w, rows, cols);
