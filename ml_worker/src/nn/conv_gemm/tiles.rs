@@ -1,0 +1,421 @@
+//! The tile kernels of [`super::ConvGemm`]: one tile of ROWS output channels × up to TILE
+//! positions, its sum over a chunk of patch rows (from an L1 panel, or straight from a
+//! [`PhaseSplit`] input), and its epilogue and store, in AVX-512 and in plain arithmetic with the
+//! same fused multiply-adds in the same order.
+
+use std::ops::Range;
+
+use super::{ROWS, TILE};
+use crate::nn::unfold::PhaseSplit;
+
+/// The output as the tasks write it: each owns disjoint tiles.
+#[derive(Clone, Copy)]
+pub(super) struct SharedOut(pub(super) *mut f32);
+
+// SAFETY: tasks write disjoint elements only (see `write`'s callers), and the output outlives
+// the parallel loop that uses it.
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// The output's first element.
+    pub(super) fn ptr(self) -> *mut f32 {
+        self.0
+    }
+
+    /// # Safety
+    /// `at` must be inside the output, and written by no other task.
+    pub(super) unsafe fn read(self, at: usize) -> f32 {
+        // SAFETY: as the caller guarantees.
+        unsafe { *self.0.add(at) }
+    }
+
+    /// # Safety
+    /// `at` must be inside the output, and written by no other task.
+    pub(super) unsafe fn write(self, at: usize, v: f32) {
+        // SAFETY: as the caller guarantees.
+        unsafe { *self.0.add(at) = v };
+    }
+}
+
+/// Where and how a tile is written: rows `r0 ..` (`valid` of them), positions `j0 .. j0 + n`
+/// of the `rows × p` output.
+pub(super) struct TileOut<'a> {
+    pub(super) dst: SharedOut,
+    pub(super) p: usize,
+    pub(super) j0: usize,
+    pub(super) n: usize,
+    pub(super) valid: usize,
+    pub(super) ep: &'a BlockEpilogue<'a>,
+    pub(super) r0: usize,
+    /// The chunk starts the sum (the accumulators start at zero, not at the stored partials).
+    pub(super) first: bool,
+    /// The chunk ends the sum (the epilogue runs and the final values are stored).
+    pub(super) last: bool,
+}
+
+impl TileOut<'_> {
+    /// Output index of block row `i`, tile position `q`.
+    #[inline(always)]
+    pub(super) fn at(&self, i: usize, q: usize) -> usize {
+        (self.r0 + i) * self.p + self.j0 + q
+    }
+}
+
+/// The epilogue restricted to one block's rows.
+pub(super) struct BlockEpilogue<'a> {
+    pub(super) affine: Option<(&'a [f32], &'a [f32])>,
+    pub(super) residual: Option<&'a [f32]>,
+    pub(super) relu: bool,
+}
+
+impl BlockEpilogue<'_> {
+    /// Finishes row `i`'s accumulator at position `j` (block-relative row, absolute position).
+    #[inline(always)]
+    pub(super) fn apply(&self, i: usize, j: usize, p: usize, mut y: f32) -> f32 {
+        if let Some((s, t)) = self.affine {
+            y = y.mul_add(s[i], t[i]);
+        }
+        if let Some(res) = self.residual {
+            y += res[i * p + j];
+        }
+        if self.relu { y.max(0.0) } else { y }
+    }
+}
+
+/// Which SIMD the CPU has.
+#[derive(Debug, Clone, Copy)]
+pub(super) enum Kernel {
+    Avx512,
+    Portable,
+}
+
+impl Kernel {
+    pub(super) fn detect() -> Self {
+        if crate::nn::packed::has_avx512_fma() {
+            Kernel::Avx512
+        } else {
+            Kernel::Portable
+        }
+    }
+
+    #[cfg(test)]
+    pub(super) fn available() -> Vec<Self> {
+        let mut all = vec![Kernel::Portable];
+        if crate::nn::packed::has_avx512_fma() {
+            all.push(Kernel::Avx512);
+        }
+        all
+    }
+
+    /// The block's ROWS rows against the first `n` (≤ TILE) positions of `chunk` (patch rows
+    /// `ks`, TILE each): the sum continued from the stored partials unless `out.first`, the
+    /// epilogue applied when `out.last`.
+    ///
+    /// # Safety
+    /// `out`'s tile must lie inside the output and be written by no other task.
+    #[inline(always)]
+    pub(super) unsafe fn tile(
+        self,
+        blk: &[f32],
+        chunk: &[f32],
+        ks: Range<usize>,
+        out: &TileOut<'_>,
+    ) {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`); the tile as the
+            // caller guarantees.
+            Kernel::Avx512 => unsafe { tile_avx512(blk, chunk, ks, out) },
+            // SAFETY: as the caller guarantees.
+            _ => unsafe { tile_portable(blk, chunk, ks, out) },
+        }
+    }
+
+    /// The block against positions read straight from a [`PhaseSplit`] (see
+    /// [`tile_direct_avx512`]), the whole sum in one go.
+    ///
+    /// # Safety
+    /// As [`tile_direct_avx512`]'s, but for the CPU features.
+    #[inline(always)]
+    pub(super) unsafe fn tile_direct(
+        self,
+        blk: &[f32],
+        split: &PhaseSplit,
+        bases: [[usize; 2]; 3],
+        halves: bool,
+        out: &TileOut<'_>,
+    ) {
+        let (data, offsets) = (&split.data[..], &split.offsets[..]);
+        match (self, halves) {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`); the rest as the
+            // caller guarantees.
+            (Kernel::Avx512, false) => unsafe {
+                tile_direct_avx512::<false>(blk, data, offsets, bases, out)
+            },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            (Kernel::Avx512, true) => unsafe {
+                tile_direct_avx512::<true>(blk, data, offsets, bases, out)
+            },
+            // SAFETY: as the caller guarantees.
+            _ => unsafe { tile_direct_portable(blk, data, offsets, bases, halves, out) },
+        }
+    }
+}
+
+/// The tile in 24 AVX-512 registers: ROWS rows × (up to) three registers of positions (only
+/// those that hold positions are computed), the epilogue applied in registers and the rows
+/// stored with masks.
+///
+/// # Safety
+/// AVX-512F and FMA; `out`'s tile inside the output and this task's alone.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn tile_avx512(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOut<'_>) {
+    use std::arch::x86_64::*;
+    let n = out.n;
+    assert!(
+        n <= TILE && ks.end * ROWS <= blk.len() && chunk.len() >= ks.len() * TILE,
+        "conv gemm tile"
+    );
+    let registers = n.div_ceil(16);
+    let mask = |v: usize| ((1u32 << (n - 16 * v).min(16)) - 1) as __mmask16;
+    let mut acc = [[_mm512_setzero_ps(); 3]; ROWS];
+    if !out.first {
+        for (i, a) in acc.iter_mut().enumerate().take(out.valid) {
+            for (v, av) in a.iter_mut().enumerate().take(registers) {
+                // SAFETY: the lanes read are this tile's outputs (the caller's guarantee).
+                *av =
+                    unsafe { _mm512_maskz_loadu_ps(mask(v), out.dst.ptr().add(out.at(i, 16 * v))) };
+            }
+        }
+    }
+    let (w, xs) = (blk.as_ptr(), chunk.as_ptr());
+    macro_rules! steps {
+        ($NV:literal) => {
+            for (at, k) in ks.clone().enumerate() {
+                // SAFETY: chunk row `at` holds TILE values and block column k ROWS weights,
+                // both inside their slices (asserted).
+                unsafe {
+                    let xr = xs.add(at * TILE);
+                    let mut xv = [_mm512_setzero_ps(); $NV];
+                    for (v, xv) in xv.iter_mut().enumerate() {
+                        *xv = _mm512_loadu_ps(xr.add(16 * v));
+                    }
+                    rows_times_positions(&mut acc, w.add(k * ROWS), &xv);
+                }
+            }
+        };
+    }
+    match registers {
+        3 => steps!(3),
+        2 => steps!(2),
+        _ => steps!(1),
+    }
+    // SAFETY: AVX-512F (this function's); the tile as the caller guarantees.
+    unsafe { store_avx512(&acc, out) };
+}
+
+/// One step of a tile's sum: each of the block's ROWS weights for this patch row (`wk`),
+/// broadcast, times each register of positions, into its accumulators.
+///
+/// # Safety
+/// AVX-512F and FMA; `wk` points at ROWS readable weights.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn rows_times_positions<const NV: usize>(
+    acc: &mut [[std::arch::x86_64::__m512; 3]; ROWS],
+    wk: *const f32,
+    xv: &[std::arch::x86_64::__m512; NV],
+) {
+    use std::arch::x86_64::*;
+    for (i, a) in acc.iter_mut().enumerate() {
+        // SAFETY: `wk` points at ROWS weights (the caller's guarantee).
+        let wi = _mm512_set1_ps(unsafe { *wk.add(i) });
+        for v in 0..NV {
+            a[v] = _mm512_fmadd_ps(wi, xv[v], a[v]);
+        }
+    }
+}
+
+/// Stores a tile's accumulators (the epilogue applied when `out.last`), masked to its
+/// positions.
+///
+/// # Safety
+/// AVX-512F and FMA; `out`'s tile inside the output and this task's alone.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn store_avx512(acc: &[[std::arch::x86_64::__m512; 3]; ROWS], out: &TileOut<'_>) {
+    use std::arch::x86_64::*;
+    let n = out.n;
+    let registers = n.div_ceil(16);
+    let mask = |v: usize| ((1u32 << (n - 16 * v).min(16)) - 1) as __mmask16;
+    let ep = out.ep;
+    let zero = _mm512_setzero_ps();
+    for (i, a) in acc.iter().enumerate().take(out.valid) {
+        let affine = ep
+            .affine
+            .map(|(s, t)| (_mm512_set1_ps(s[i]), _mm512_set1_ps(t[i])));
+        for (v, av) in a.iter().enumerate().take(registers) {
+            let m = mask(v);
+            let mut y = *av;
+            if out.last {
+                if let Some((s, t)) = affine {
+                    y = _mm512_fmadd_ps(y, s, t);
+                }
+                if let Some(res) = ep.residual {
+                    let from = i * out.p + out.j0 + 16 * v;
+                    assert!(
+                        from + (n - 16 * v).min(16) <= res.len(),
+                        "conv gemm residual"
+                    );
+                    // SAFETY: the lanes read lie inside `res` (asserted), the rest masked.
+                    y = _mm512_add_ps(y, unsafe {
+                        _mm512_maskz_loadu_ps(m, res.as_ptr().add(from))
+                    });
+                }
+                if ep.relu {
+                    y = _mm512_max_ps(y, zero);
+                }
+            }
+            // SAFETY: the lanes written are this tile's outputs (the caller's guarantee), the
+            // rest masked.
+            unsafe { _mm512_mask_storeu_ps(out.dst.ptr().add(out.at(i, 16 * v)), m, y) };
+        }
+    }
+}
+
+/// [`tile_avx512`] reading its operand from a [`PhaseSplit`] input: register v of the tile
+/// loads, for each patch row k, the 16 values at `bases[v][0] + offsets[k]` (16 positions of
+/// one output row are 16 consecutive values there) or, with `HALVES` (output rows of 8), 8 at
+/// `bases[v][0] + offsets[k]` and 8 at `bases[v][1] + offsets[k]` by two masked loads.
+///
+/// # Safety
+/// AVX-512F and FMA; every value read (16, or 8 from each half, past each base plus each
+/// offset) within `data`; `out`'s tile inside the output and this task's alone.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn tile_direct_avx512<const HALVES: bool>(
+    blk: &[f32],
+    data: &[f32],
+    offsets: &[usize],
+    bases: [[usize; 2]; 3],
+    out: &TileOut<'_>,
+) {
+    use std::arch::x86_64::*;
+    let registers = out.n.div_ceil(16);
+    assert!(
+        out.n <= TILE && offsets.len() * ROWS <= blk.len(),
+        "conv gemm direct tile"
+    );
+    let mut acc = [[_mm512_setzero_ps(); 3]; ROWS];
+    let (w, xs) = (blk.as_ptr(), data.as_ptr());
+    macro_rules! steps {
+        ($NV:literal) => {
+            for (k, off) in offsets.iter().enumerate() {
+                // SAFETY: each register's 16 values lie inside `data` (the caller's
+                // guarantee), block column k's ROWS weights inside `blk` (asserted).
+                unsafe {
+                    let mut xv = [_mm512_setzero_ps(); $NV];
+                    for (v, xv) in xv.iter_mut().enumerate() {
+                        *xv = if HALVES {
+                            // Lanes 8–15 from the second half's base: the masked load's
+                            // address is 8 values before it, and its lanes 0–7 are not read.
+                            let lo = _mm512_maskz_loadu_ps(0x00ff, xs.add(bases[v][0] + off));
+                            let hi = xs.wrapping_add(bases[v][1] + off).wrapping_sub(8);
+                            _mm512_mask_loadu_ps(lo, 0xff00, hi)
+                        } else {
+                            _mm512_loadu_ps(xs.add(bases[v][0] + off))
+                        };
+                    }
+                    rows_times_positions(&mut acc, w.add(k * ROWS), &xv);
+                }
+            }
+        };
+    }
+    match registers {
+        3 => steps!(3),
+        2 => steps!(2),
+        _ => steps!(1),
+    }
+    // SAFETY: AVX-512F (this function's); the tile as the caller guarantees.
+    unsafe { store_avx512(&acc, out) };
+}
+
+/// [`tile_direct_avx512`] in plain arithmetic.
+///
+/// # Safety
+/// `out`'s tile inside the output and this task's alone.
+unsafe fn tile_direct_portable(
+    blk: &[f32],
+    data: &[f32],
+    offsets: &[usize],
+    bases: [[usize; 2]; 3],
+    halves: bool,
+    out: &TileOut<'_>,
+) {
+    let n = out.n;
+    let mut acc = [[0f32; TILE]; ROWS];
+    for (k, off) in offsets.iter().enumerate() {
+        let wk = &blk[k * ROWS..(k + 1) * ROWS];
+        for (a, w) in acc.iter_mut().zip(wk) {
+            for (q, av) in a.iter_mut().enumerate().take(n) {
+                let lane = q % 16;
+                let at = match (halves, lane) {
+                    (true, 8..) => bases[q / 16][1] + lane - 8,
+                    _ => bases[q / 16][0] + lane,
+                };
+                let x = data[at + off];
+                *av = w.mul_add(x, *av);
+            }
+        }
+    }
+    for (i, a) in acc.iter().enumerate().take(out.valid) {
+        for (q, av) in a.iter().enumerate().take(n) {
+            let y = out.ep.apply(i, out.j0 + q, out.p, *av);
+            // SAFETY: as the caller guarantees.
+            unsafe { out.dst.write(out.at(i, q), y) };
+        }
+    }
+}
+
+/// The tile in plain arithmetic: the same fused multiply-adds in the same order.
+///
+/// # Safety
+/// `out`'s tile inside the output and this task's alone.
+unsafe fn tile_portable(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOut<'_>) {
+    let n = out.n;
+    let mut acc = [[0f32; TILE]; ROWS];
+    if !out.first {
+        for (i, a) in acc.iter_mut().enumerate().take(out.valid) {
+            for (q, av) in a.iter_mut().enumerate().take(n) {
+                // SAFETY: as the caller guarantees.
+                *av = unsafe { out.dst.read(out.at(i, q)) };
+            }
+        }
+    }
+    for (at, k) in ks.enumerate() {
+        let xr = &chunk[at * TILE..at * TILE + n];
+        let wk = &blk[k * ROWS..(k + 1) * ROWS];
+        for (a, w) in acc.iter_mut().zip(wk) {
+            for (av, xv) in a.iter_mut().zip(xr) {
+                *av = w.mul_add(*xv, *av);
+            }
+        }
+    }
+    for (i, a) in acc.iter().enumerate().take(out.valid) {
+        for (q, av) in a.iter().enumerate().take(n) {
+            let y = if out.last {
+                out.ep.apply(i, out.j0 + q, out.p, *av)
+            } else {
+                *av
+            };
+            // SAFETY: as the caller guarantees.
+            unsafe { out.dst.write(out.at(i, q), y) };
+        }
+    }
+}
