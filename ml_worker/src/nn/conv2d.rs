@@ -168,14 +168,7 @@ impl GemmConv2d {
         };
         for (r, row) in y.chunks_mut(n).enumerate() {
             for (j, v) in row.iter_mut().enumerate() {
-                let mut o = *v;
-                if let Some((s, t)) = ep.affine {
-                    o = o.mul_add(s[r], t[r]);
-                }
-                if let Some(res) = ep.residual {
-                    o += res[r * n + j];
-                }
-                *v = if ep.relu { o.max(0.0) } else { o };
+                *v = ep.apply(r, j, n, *v);
             }
         }
         y
@@ -253,21 +246,7 @@ impl CustomOp2 for ConvProduct<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn vals(n: usize, salt: usize) -> Vec<f32> {
-        (0..n)
-            .map(|i| ((i * 7919 + salt) % 1000) as f32 / 500.0 - 1.0)
-            .collect()
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .and_then(|d| d.abs())
-            .and_then(|d| d.flatten_all())
-            .and_then(|d| d.max(0))
-            .and_then(|d| d.to_scalar::<f32>())
-            .expect("difference")
-    }
+    use crate::nn::test_values::{max_abs_diff, values as vals};
 
     #[test]
     fn convolutions_match_candles_for_every_stride_padding_size_and_epilogue() {

@@ -513,19 +513,7 @@ impl GemmConvTranspose1d {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::nn::test_values::{max_abs_diff, values as vals};
 
     #[test]
     fn one_exponential_mish_is_the_three_function_one_to_rounding() {
@@ -569,11 +557,6 @@ mod tests {
     fn transposed_convolution_as_a_product_matches_candles() {
         let dev = candle_core::Device::Cpu;
         let (c_in, c_out, k, l) = (5, 3, 4, 6);
-        let vals = |n: usize, s: usize| -> Vec<f32> {
-            (0..n)
-                .map(|i| ((i * 7919 + s) % 1000) as f32 / 500.0 - 1.0)
-                .collect()
-        };
         let w = Tensor::from_vec(vals(c_in * c_out * k, 1), (c_in, c_out, k), &dev).unwrap();
         let b = Tensor::from_vec(vals(c_out, 2), c_out, &dev).unwrap();
         let x = Tensor::from_vec(vals(2 * c_in * l, 3), (2, c_in, l), &dev).unwrap();

@@ -10,6 +10,8 @@ pub mod lstm;
 pub mod packed;
 pub mod resnet;
 pub mod spatial_softmax;
+#[cfg(test)]
+mod test_values;
 pub mod unet1d;
 pub mod unfold;
 pub mod visual_core;

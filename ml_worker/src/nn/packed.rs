@@ -44,18 +44,10 @@ impl PackedMatrix {
     /// Packs `values` (`rows × cols`, row-major), in f32.
     pub fn from_f32(values: &[f32], rows: usize, cols: usize) -> Self {
         assert_eq!(values.len(), rows * cols, "packed matrix size");
-        let blocks = rows.div_ceil(BLOCK);
-        let mut packed = weight_buffer(blocks * cols * BLOCK);
-        for r in 0..rows {
-            let (b, i) = (r / BLOCK, r % BLOCK);
-            for c in 0..cols {
-                packed[(b * cols + c) * BLOCK + i] = values[r * cols + c];
-            }
-        }
         Self {
             rows,
             cols,
-            values: Values::F32(std::sync::Arc::new(packed)),
+            values: Values::F32(std::sync::Arc::new(pack_blocks(values, rows, cols, BLOCK))),
         }
     }
 
@@ -182,6 +174,19 @@ impl PackedMatrix {
         }
         out
     }
+}
+
+/// `values` (`rows × cols`, row-major) in blocks of `block` rows, column by column: `W[b·block
+/// + i, c]` at `(b·cols + c)·block + i`, rows past `rows` zero, in a [`weight_buffer`].
+pub(crate) fn pack_blocks(values: &[f32], rows: usize, cols: usize, block: usize) -> Vec<f32> {
+    let mut packed = weight_buffer(rows.div_ceil(block) * cols * block);
+    for r in 0..rows {
+        let (b, i) = (r / block, r % block);
+        for c in 0..cols {
+            packed[(b * cols + c) * block + i] = values[r * cols + c];
+        }
+    }
+    packed
 }
 
 /// A zeroed buffer for packed weights. Products stream their weights, hundreds of MB per
@@ -542,12 +547,7 @@ impl CustomOp1 for PackedMatMul {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn values(len: usize, salt: usize) -> Vec<f32> {
-        (0..len)
-            .map(|i| ((i * 7919 + salt) % 1000) as f32 / 500.0 - 1.0)
-            .collect()
-    }
+    use crate::nn::test_values::values;
 
     #[test]
     fn matmul_matches_the_plain_product_for_every_width_and_ragged_rows() {

@@ -27,7 +27,7 @@ use crate::nn::unfold::ConvGeometry;
 
 mod tiles;
 
-use tiles::{BlockEpilogue, Kernel, SharedOut, TileOut};
+use tiles::{Kernel, SharedOut, TileOut};
 
 /// Output channels per tile (and per packed block).
 pub const ROWS: usize = 8;
@@ -45,6 +45,31 @@ pub struct Epilogue<'a> {
     pub residual: Option<&'a [f32]>,
     /// Clamp at zero last.
     pub relu: bool,
+}
+
+impl<'a> Epilogue<'a> {
+    /// The epilogue of output rows `r0 .. r0 + count` of a `· × p` output, re-indexed from 0.
+    pub fn rows(&self, r0: usize, count: usize, p: usize) -> Epilogue<'a> {
+        Epilogue {
+            affine: self
+                .affine
+                .map(|(s, t)| (&s[r0..r0 + count], &t[r0..r0 + count])),
+            residual: self.residual.map(|res| &res[r0 * p..(r0 + count) * p]),
+            relu: self.relu,
+        }
+    }
+
+    /// Finishes output row `r`'s sum `y` at position `j` of `p`.
+    #[inline(always)]
+    pub fn apply(&self, r: usize, j: usize, p: usize, mut y: f32) -> f32 {
+        if let Some((s, t)) = self.affine {
+            y = y.mul_add(s[r], t[r]);
+        }
+        if let Some(res) = self.residual {
+            y += res[r * p + j];
+        }
+        if self.relu { y.max(0.0) } else { y }
+    }
 }
 
 /// The right-hand side of a product, `cols × p`.
@@ -99,6 +124,16 @@ impl Patches<'_> {
 /// block's 4 KB of weights for the chunk while every block of the task reads it.
 const CHUNK_ROWS: usize = 160;
 
+/// How a product's row blocks are grouped into tasks beside its `slabs`: `(groups, blocks per
+/// group)`. A small map has few slabs, so its blocks are split too, to give every thread of
+/// the pool (twice over) a task even when one pass runs alone.
+fn block_groups(slabs: usize, blocks: usize) -> (usize, usize) {
+    let groups = (2 * rayon::current_num_threads())
+        .div_ceil(slabs)
+        .clamp(1, blocks.max(1));
+    (groups, blocks.div_ceil(groups))
+}
+
 /// `0 .. cols` in chunks of at most [`CHUNK_ROWS`], as even as possible.
 fn chunks(cols: usize) -> impl Iterator<Item = Range<usize>> {
     let count = cols.div_ceil(CHUNK_ROWS).max(1);
@@ -126,18 +161,10 @@ impl ConvGemm {
     /// Packs `values` (`rows × cols`, row-major).
     pub fn new(values: &[f32], rows: usize, cols: usize) -> Self {
         assert_eq!(values.len(), rows * cols, "conv gemm: weight size");
-        let blocks = rows.div_ceil(ROWS);
-        let mut packed = crate::nn::packed::weight_buffer(blocks * cols * ROWS);
-        for r in 0..rows {
-            let (b, i) = (r / ROWS, r % ROWS);
-            for k in 0..cols {
-                packed[(b * cols + k) * ROWS + i] = values[r * cols + k];
-            }
-        }
         Self {
             rows,
             cols,
-            packed: std::sync::Arc::new(packed),
+            packed: std::sync::Arc::new(crate::nn::packed::pack_blocks(values, rows, cols, ROWS)),
         }
     }
 
@@ -191,13 +218,7 @@ impl ConvGemm {
                 let r0 = b * ROWS;
                 let valid = (rows - r0).min(ROWS);
                 let blk = &self.packed[b * cols * ROWS..(b + 1) * cols * ROWS];
-                let block_ep = BlockEpilogue {
-                    affine: ep
-                        .affine
-                        .map(|(s, t)| (&s[r0..r0 + valid], &t[r0..r0 + valid])),
-                    residual: ep.residual.map(|res| &res[r0 * p..(r0 + valid) * p]),
-                    relu: ep.relu,
-                };
+                let block_ep = ep.rows(r0, valid, p);
                 let out = TileOut {
                     dst,
                     p,
@@ -237,20 +258,14 @@ impl ConvGemm {
             for (slab, panel) in panels.chunks_mut(cols * TILE).enumerate() {
                 let j0 = slab * TILE;
                 let n = (p - j0).min(TILE);
-                let parts: Vec<_> = chunks(cols).collect();
-                let mut rest = &mut panel[..];
-                let mut pieces = Vec::with_capacity(parts.len());
-                for ks in &parts {
-                    let (head, tail) = rest.split_at_mut(ks.len() * TILE);
-                    pieces.push((ks.clone(), head));
-                    rest = tail;
-                }
-                pieces
-                    .into_par_iter()
-                    .for_each(|(ks, piece)| x.fill_rows(piece, ks, j0, n));
+                // Every chunk but the last has the first one's length.
+                let parts: Vec<Range<usize>> = chunks(cols).collect();
+                panel
+                    .par_chunks_mut(parts[0].len() * TILE)
+                    .zip(parts)
+                    .for_each(|(piece, ks)| x.fill_rows(piece, ks, j0, n));
             }
-            let groups = (2 * threads).div_ceil(slabs).clamp(1, blocks);
-            let per_group = blocks.div_ceil(groups);
+            let (groups, per_group) = block_groups(slabs, blocks);
             (0..slabs * groups).into_par_iter().for_each(|task| {
                 let (slab, group) = (task / groups, task % groups);
                 let panel = &panels[slab * cols * TILE..(slab + 1) * cols * TILE];
@@ -285,12 +300,7 @@ impl ConvGemm {
         let mut out = vec![0f32; rows * p];
         let dst = SharedOut(out.as_mut_ptr());
         let slabs = p.div_ceil(TILE);
-        // A small map has few slabs: its blocks are split across tasks too, so that a pass
-        // alone still keeps every thread busy.
-        let groups = (2 * rayon::current_num_threads())
-            .div_ceil(slabs)
-            .clamp(1, blocks);
-        let per_group = blocks.div_ceil(groups);
+        let (groups, per_group) = block_groups(slabs, blocks);
         (0..slabs * groups).into_par_iter().for_each(|task| {
             let (slab, group) = (task / groups, task % groups);
             let j0 = slab * TILE;
@@ -316,13 +326,7 @@ impl ConvGemm {
                 let r0 = b * ROWS;
                 let valid = (rows - r0).min(ROWS);
                 let blk = &self.packed[b * self.cols * ROWS..(b + 1) * self.cols * ROWS];
-                let block_ep = BlockEpilogue {
-                    affine: ep
-                        .affine
-                        .map(|(s, t)| (&s[r0..r0 + valid], &t[r0..r0 + valid])),
-                    residual: ep.residual.map(|res| &res[r0 * p..(r0 + valid) * p]),
-                    relu: ep.relu,
-                };
+                let block_ep = ep.rows(r0, valid, p);
                 let tile = TileOut {
                     dst,
                     p,
@@ -347,12 +351,7 @@ impl ConvGemm {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn values(len: usize, salt: usize) -> Vec<f32> {
-        (0..len)
-            .map(|i| ((i * 7919 + salt) % 1000) as f32 / 500.0 - 1.0)
-            .collect()
-    }
+    use crate::nn::test_values::values;
 
     /// The in-order fused sum for output (r, j), then the epilogue written out.
     fn reference(w: &[f32], x: &[f32], cols: usize, p: usize, r: usize, j: usize) -> f32 {

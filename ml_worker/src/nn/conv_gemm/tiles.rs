@@ -5,7 +5,7 @@
 
 use std::ops::Range;
 
-use super::{ROWS, TILE};
+use super::{Epilogue, ROWS, TILE};
 use crate::nn::unfold::PhaseSplit;
 
 /// The output as the tasks write it: each owns disjoint tiles.
@@ -46,7 +46,8 @@ pub(super) struct TileOut<'a> {
     pub(super) j0: usize,
     pub(super) n: usize,
     pub(super) valid: usize,
-    pub(super) ep: &'a BlockEpilogue<'a>,
+    /// The epilogue of the tile's block, its rows from 0.
+    pub(super) ep: &'a Epilogue<'a>,
     pub(super) r0: usize,
     /// The chunk starts the sum (the accumulators start at zero, not at the stored partials).
     pub(super) first: bool,
@@ -59,27 +60,6 @@ impl TileOut<'_> {
     #[inline(always)]
     pub(super) fn at(&self, i: usize, q: usize) -> usize {
         (self.r0 + i) * self.p + self.j0 + q
-    }
-}
-
-/// The epilogue restricted to one block's rows.
-pub(super) struct BlockEpilogue<'a> {
-    pub(super) affine: Option<(&'a [f32], &'a [f32])>,
-    pub(super) residual: Option<&'a [f32]>,
-    pub(super) relu: bool,
-}
-
-impl BlockEpilogue<'_> {
-    /// Finishes row `i`'s accumulator at position `j` (block-relative row, absolute position).
-    #[inline(always)]
-    pub(super) fn apply(&self, i: usize, j: usize, p: usize, mut y: f32) -> f32 {
-        if let Some((s, t)) = self.affine {
-            y = y.mul_add(s[i], t[i]);
-        }
-        if let Some(res) = self.residual {
-            y += res[i * p + j];
-        }
-        if self.relu { y.max(0.0) } else { y }
     }
 }
 
