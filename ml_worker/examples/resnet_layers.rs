@@ -30,7 +30,13 @@ fn main() {
     let dev = Device::Cpu;
     let mut total = 0.0;
     println!("layer                       ms/conv   GFLOP/s  count");
+    // An argument such as `1×1/2` keeps only the layers whose label contains it (for perf).
+    let only = std::env::args().nth(1);
     for &(ci, co, k, s, p, h, w, count) in layers {
+        let label = format!("{ci:>4}→{co:<4} {k}×{k}/{s} at {h:>3}×{w:<3}");
+        if only.as_ref().is_some_and(|o| !label.contains(o.as_str())) {
+            continue;
+        }
         let weight = Tensor::randn(0f32, 0.05, (co, ci, k, k), &dev).expect("weight");
         let conv = GemmConv2d::new(weight, s, p).expect("conv");
         let x = Tensor::randn(0f32, 1.0, (1, ci, h, w), &dev).expect("input");
@@ -43,7 +49,10 @@ fn main() {
         for _ in 0..5 {
             run();
         }
-        let reps = 50;
+        let reps: usize = std::env::var("REPS")
+            .ok()
+            .and_then(|r| r.parse().ok())
+            .unwrap_or(50);
         let t = Instant::now();
         for _ in 0..reps {
             std::hint::black_box(run());
@@ -51,10 +60,7 @@ fn main() {
         let ms = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
         let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
         let flops = 2.0 * (co * ci * k * k * ho * wo) as f64;
-        println!(
-            "{ci:>4}→{co:<4} {k}×{k}/{s} at {h:>3}×{w:<3}  {ms:>7.3}  {:>8.1}  ×{count}",
-            flops / ms / 1e6
-        );
+        println!("{label}  {ms:>7.3}  {:>8.1}  ×{count}", flops / ms / 1e6);
         total += ms * count as f64;
     }
     println!("all convolutions of one pass: {total:.2} ms");

@@ -81,6 +81,14 @@ impl GemmConv2d {
             .expect("conv2d: the kernel is a contiguous f32 tensor (checked when built)")
     }
 
+    /// The packed kernels built so far, as bytes (what a pass at batch 1 reads; see
+    /// [`crate::nn::prefetch`]). Empty before the first pass.
+    pub fn packed_bytes(&self) -> impl Iterator<Item = &[u8]> {
+        let wide = self.wide.get().map(ConvGemm::bytes);
+        let narrow = self.narrow.get().map(PackedMatrix::bytes);
+        wide.into_iter().chain(narrow)
+    }
+
     /// `(B, C_in, H, W)` → `(B, C_out, Ho, Wo)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.forward_fused(x, None, None, false)

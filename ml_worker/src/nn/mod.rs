@@ -8,6 +8,7 @@ pub mod fused;
 pub mod layers;
 pub mod lstm;
 pub mod packed;
+pub mod prefetch;
 pub mod resnet;
 pub mod spatial_softmax;
 #[cfg(test)]

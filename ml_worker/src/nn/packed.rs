@@ -68,6 +68,14 @@ impl PackedMatrix {
         }
     }
 
+    /// The packed weights as bytes (what a pass reads; see [`crate::nn::prefetch`]).
+    pub fn bytes(&self) -> &[u8] {
+        match &self.values {
+            Values::F32(v) => as_bytes(v),
+            Values::Bf16(v) => as_bytes(v),
+        }
+    }
+
     /// How the weights are held.
     pub fn precision(&self) -> WeightPrecision {
         match self.values {
@@ -211,6 +219,13 @@ pub(crate) fn weight_buffer(len: usize) -> Vec<f32> {
         }
     }
     v
+}
+
+/// A slice of plain numbers as its bytes.
+pub(crate) fn as_bytes<T: Copy>(v: &[T]) -> &[u8] {
+    // SAFETY: f32 and u16 (the only callers' types) have no padding and every byte of them is
+    // initialised; the length is the slice's size in bytes.
+    unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), std::mem::size_of_val(v)) }
 }
 
 /// Whether the CPU runs the AVX-512 kernels (checked at run time: the crate is built for

@@ -10,6 +10,7 @@ use candle_core::Tensor;
 
 use crate::nn::conv2d::GemmConv2d as Conv2d;
 use crate::nn::fused::MaxPool3x3s2;
+use crate::nn::prefetch::{self, Prefetch};
 
 use crate::error::Result;
 use crate::nn::layers::{ChannelNorm, NormKind, conv2d_no_bias};
@@ -72,6 +73,15 @@ impl BasicBlock {
             bn2: ChannelNorm::load(&s.pp("bn2"), out, norm)?,
             downsample,
         })
+    }
+
+    /// The packed kernels in the order the block reads them.
+    fn packed_bytes(&self) -> impl Iterator<Item = &[u8]> {
+        let down = self.downsample.iter().flat_map(|(c, _)| c.packed_bytes());
+        self.conv1
+            .packed_bytes()
+            .chain(down)
+            .chain(self.conv2.packed_bytes())
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
@@ -166,7 +176,17 @@ impl ResNet18 {
         let h = conv_norm(&self.conv1, &self.bn1, x, None, true)?;
         // Max-pool 3/2 with padding 1.
         let mut h = h.contiguous()?.apply_op1_no_bwd(&MaxPool3x3s2)?;
-        for b in &self.blocks {
+        // The last stage's weights (three quarters of the trunk's) are read for few
+        // multiply-adds, so they are fetched into the cache while stages 2 and 3 compute (from
+        // the second pass on: the kernels are packed by the first).
+        let (early, rest) = self.blocks.split_at(2);
+        let (middle, last) = rest.split_at(rest.len().saturating_sub(2));
+        for b in early {
+            h = b.forward(&h)?;
+        }
+        let plan = Prefetch::new(last.iter().flat_map(BasicBlock::packed_bytes));
+        h = prefetch::during(&plan, || middle.iter().try_fold(h, |h, b| b.forward(&h)))?;
+        for b in last {
             h = b.forward(&h)?;
         }
         Ok(h)

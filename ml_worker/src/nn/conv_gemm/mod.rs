@@ -23,6 +23,7 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
+use crate::nn::prefetch::{self, Lines, Prefetch};
 use crate::nn::unfold::ConvGeometry;
 
 mod tiles;
@@ -178,12 +179,28 @@ impl ConvGemm {
         self.cols
     }
 
+    /// The packed weights as bytes (what a product reads; see [`crate::nn::prefetch`]).
+    pub fn bytes(&self) -> &[u8] {
+        crate::nn::packed::as_bytes(&self.packed)
+    }
+
     /// `epilogue(W · x)`: `rows × p`, row-major. Tiles run in parallel on rayon's pool.
     pub fn matmul(&self, x: Patches<'_>, epilogue: Epilogue<'_>) -> Vec<f32> {
         self.matmul_on(Kernel::detect(), x, epilogue)
     }
 
     fn matmul_on(&self, kernel: Kernel, x: Patches<'_>, ep: Epilogue<'_>) -> Vec<f32> {
+        // The kernels prefetch for a later layer when the pass on this thread has a plan.
+        prefetch::with_current(|plan| self.matmul_planned(kernel, x, ep, plan))
+    }
+
+    fn matmul_planned(
+        &self,
+        kernel: Kernel,
+        x: Patches<'_>,
+        ep: Epilogue<'_>,
+        plan: Option<&Prefetch>,
+    ) -> Vec<f32> {
         x.check(self.cols);
         let p = x.positions();
         if let Some((s, t)) = ep.affine {
@@ -201,7 +218,7 @@ impl ConvGemm {
             && p > 0
             && self.rows > 0
         {
-            return self.matmul_direct(kernel, image, &g, ep);
+            return self.matmul_direct(kernel, image, &g, ep, plan);
         }
         let mut out = vec![0f32; self.rows * p];
         if p == 0 || self.rows == 0 {
@@ -211,6 +228,7 @@ impl ConvGemm {
         let blocks = rows.div_ceil(ROWS);
         let slabs = p.div_ceil(TILE);
         let dst = SharedOut(out.as_mut_ptr());
+        let claim = |lines| plan.and_then(|p| p.claim(lines)).unwrap_or(Lines::NONE);
         // Blocks `range` against one slab's panel chunk (patch rows `ks`), written to `out`.
         let run = |chunk: &[f32], j0: usize, ks: Range<usize>, range: Range<usize>| {
             let n = (p - j0).min(TILE);
@@ -229,6 +247,7 @@ impl ConvGemm {
                     r0,
                     first: ks.start == 0,
                     last: ks.end == cols,
+                    prefetch: claim(ks.len()),
                 };
                 // SAFETY: the tile's outputs (rows r0 .. r0 + valid, positions j0 .. j0 + n)
                 // lie inside the rows × p output and belong to this task alone.
@@ -290,6 +309,7 @@ impl ConvGemm {
         x: &[f32],
         g: &ConvGeometry,
         ep: Epilogue<'_>,
+        plan: Option<&Prefetch>,
     ) -> Vec<f32> {
         let p = g.positions();
         let (rows, blocks) = (self.rows, self.rows.div_ceil(ROWS));
@@ -299,6 +319,7 @@ impl ConvGemm {
         let reach = split.offsets.iter().max().copied().unwrap_or(0) + if halves { 8 } else { 16 };
         let mut out = vec![0f32; rows * p];
         let dst = SharedOut(out.as_mut_ptr());
+        let claim = |lines| plan.and_then(|p| p.claim(lines)).unwrap_or(Lines::NONE);
         let slabs = p.div_ceil(TILE);
         let (groups, per_group) = block_groups(slabs, blocks);
         (0..slabs * groups).into_par_iter().for_each(|task| {
@@ -337,6 +358,7 @@ impl ConvGemm {
                     r0,
                     first: true,
                     last: true,
+                    prefetch: claim(self.cols),
                 };
                 // SAFETY: the reads lie inside the split input (asserted above: 16 positions
                 // of one output row are consecutive there); the tile's outputs lie inside the
@@ -426,6 +448,43 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn a_prefetch_plan_is_claimed_by_every_path_and_changes_no_value() {
+        // Direct (output width 16), panels with many slabs, panels with few slabs.
+        let later = vec![0u8; 1 << 20];
+        for (channels, h, w, k, stride, padding) in [
+            (3, 5, 16, 3, 1, 1),
+            (4, 9, 30, 3, 1, 1),
+            (20, 4, 6, 3, 1, 1),
+        ] {
+            let g = ConvGeometry {
+                channels,
+                h,
+                w,
+                k,
+                stride,
+                padding,
+            };
+            let (rows, cols) = (11, g.patch_len());
+            let m = ConvGemm::new(&values(rows * cols, 4), rows, cols);
+            let x = values(channels * h * w, 6);
+            for kernel in Kernel::available() {
+                let plain = m.matmul_on(kernel, Patches::Image(&x, g), Epilogue::default());
+                let plan = Prefetch::new([&later[..]]);
+                let before = plan.remaining();
+                let planned = prefetch::during(&plan, || {
+                    m.matmul_on(kernel, Patches::Image(&x, g), Epilogue::default())
+                });
+                assert!(
+                    plan.remaining() < before,
+                    "{kernel:?} {g:?}: nothing claimed"
+                );
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&planned), bits(&plain), "{kernel:?} {g:?}");
             }
         }
     }

@@ -6,6 +6,7 @@
 use std::ops::Range;
 
 use super::{Epilogue, ROWS, TILE};
+use crate::nn::prefetch::Lines;
 use crate::nn::unfold::PhaseSplit;
 
 /// The output as the tasks write it: each owns disjoint tiles.
@@ -53,6 +54,9 @@ pub(super) struct TileOut<'a> {
     pub(super) first: bool,
     /// The chunk ends the sum (the epilogue runs and the final values are stored).
     pub(super) last: bool,
+    /// Cache lines to prefetch for a later layer, one per step of the sum (the AVX-512
+    /// kernels; see [`crate::nn::prefetch`]).
+    pub(super) prefetch: Lines,
 }
 
 impl TileOut<'_> {
@@ -176,6 +180,9 @@ unsafe fn tile_avx512(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOu
     macro_rules! steps {
         ($NV:literal) => {
             for (at, k) in ks.clone().enumerate() {
+                if at < out.prefetch.count {
+                    out.prefetch.fetch(at);
+                }
                 // SAFETY: chunk row `at` holds TILE values and block column k ROWS weights,
                 // both inside their slices (asserted).
                 unsafe {
@@ -297,6 +304,9 @@ unsafe fn tile_direct_avx512<const HALVES: bool>(
     macro_rules! steps {
         ($NV:literal) => {
             for (k, off) in offsets.iter().enumerate() {
+                if k < out.prefetch.count {
+                    out.prefetch.fetch(k);
+                }
                 // SAFETY: each register's 16 values lie inside `data` (the caller's
                 // guarantee), block column k's ROWS weights inside `blk` (asserted).
                 unsafe {
