@@ -174,11 +174,7 @@ impl GemmConv2d {
         } else {
             packed.matmul(&g.unfold(x), n)
         };
-        for (r, row) in y.chunks_mut(n).enumerate() {
-            for (j, v) in row.iter_mut().enumerate() {
-                *v = ep.apply(r, j, n, *v);
-            }
-        }
+        ep.apply_in_place(&mut y, n);
         y
     }
 }
@@ -261,7 +257,7 @@ mod tests {
         let dev = candle_core::Device::Cpu;
         // (C_in, C_out, k, stride, padding, H, W): ResNet18's shapes in miniature, maps on both
         // sides of NARROW_MAX_POSITIONS, ragged channel counts and tiles, a 1×1 identity, and
-        // output widths that take the direct path (multiples of 16).
+        // output widths of 16s (the phase split) and others (the shifted split).
         for (ci, co, k, s, p, h, w) in [
             (3, 8, 7, 2, 3, 19, 24),
             (4, 8, 3, 1, 1, 9, 7),
@@ -277,10 +273,11 @@ mod tests {
             (4, 20, 3, 2, 1, 9, 32),
             (4, 16, 1, 2, 0, 6, 32),
             (2, 9, 3, 1, 1, 3, 32),
-            // More patch rows than one chunk holds, direct and through panels.
+            // More patch rows than one chunk holds, direct and through panels (1×1).
             (20, 9, 3, 1, 1, 3, 16),
             (20, 9, 3, 1, 1, 4, 6),
-            // Output rows of 8 (two per register).
+            (200, 9, 1, 1, 0, 4, 6),
+            // Output rows of 8: two per register.
             (3, 17, 3, 1, 1, 6, 8),
             (4, 16, 3, 2, 1, 4, 16),
         ] {

@@ -4,10 +4,6 @@
 //! positions can be unfolded into rows of any stride: the whole matrix (stride Ho·Wo) or a slab
 //! of a few dozen positions into a small panel that stays in L1 while the product reads it.
 
-/// Output widths below this unfold by gathering from the [`PhaseSplit`] rather than by run
-/// copies.
-const GATHER_BELOW_WIDTH: usize = 8;
-
 /// The shape of a 2-D convolution's input and window (batch 1, square kernel, zero padding).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ConvGeometry {
@@ -122,20 +118,14 @@ impl ConvGeometry {
 
     /// The whole patch matrix, `patch_len × positions`, row-major.
     pub fn unfold(&self, x: &[f32]) -> Vec<f32> {
+        // Each row is consecutive in the shifted split: one copy per row, however short the
+        // output rows are (ResNet18's last stage has 4).
         let cols = self.positions();
-        if self.out_hw().1 < GATHER_BELOW_WIDTH {
-            // Output rows this short make run copies a few values each (ResNet18's last
-            // stage: 4): gathering from the phase split, one index per value, is cheaper.
-            let split = self.phase_split(x);
-            let bases: Vec<usize> = (0..cols).map(|j| split.base(j)).collect();
-            let mut out = Vec::with_capacity(self.patch_len() * cols);
-            for off in &split.offsets {
-                out.extend(bases.iter().map(|b| split.data[off + b]));
-            }
-            return out;
+        let split = self.shifted_split(x);
+        let mut out = Vec::with_capacity(self.patch_len() * cols);
+        for off in &split.offsets {
+            out.extend_from_slice(&split.data[*off..*off + cols]);
         }
-        let mut out = vec![0f32; self.patch_len() * cols];
-        self.unfold_into(x, 0, cols, &mut out, cols);
         out
     }
 }
@@ -218,6 +208,68 @@ impl ConvGeometry {
             wo: self.out_hw().1,
         }
     }
+
+    /// `x` as a [`PhaseSplit`] whose patch rows are consecutive across output rows too
+    /// (`base(j) = j`): one copy of the padded input per kernel column `kx` and row phase,
+    /// holding for each padded row `iy` the Wo values `padded[iy][ox·s + kx]`. Patch row
+    /// (ci, ky, kx) over positions `j …` is then `data[offsets[·] + j …]`, so 16 positions
+    /// are one plain load whatever the output width (rows of 8 take no masked halves). About
+    /// k / s times the input; 16 values of slack at the end let the last register read whole.
+    pub fn shifted_split(&self, x: &[f32]) -> PhaseSplit {
+        let (c, h, w, k, s, p) = (
+            self.channels,
+            self.h,
+            self.w,
+            self.k,
+            self.stride,
+            self.padding,
+        );
+        assert_eq!(x.len(), c * h * w, "shifted split: input size");
+        let (_, wo) = self.out_hw();
+        // Padded rows per phase: row iy + p of the padded input is phase (iy + p) % s, index
+        // (iy + p) / s.
+        let rows = (h + 2 * p).div_ceil(s);
+        let plane = rows * wo;
+        let mut data = vec![0f32; c * k * s * plane + 16];
+        for ci in 0..c {
+            for kx in 0..k {
+                // Output column ox reads input column ox·s + kx − p: those inside the image.
+                let lo = p.saturating_sub(kx).div_ceil(s);
+                let hi = (w + p).saturating_sub(kx).div_ceil(s).min(wo);
+                if lo >= hi {
+                    continue;
+                }
+                for iy in 0..h {
+                    let (phase, index) = ((iy + p) % s, (iy + p) / s);
+                    let src = &x[(ci * h + iy) * w..(ci * h + iy + 1) * w];
+                    let at = ((ci * k + kx) * s + phase) * plane + index * wo;
+                    let dst = &mut data[at + lo..at + hi];
+                    let first = lo * s + kx - p;
+                    if s == 1 {
+                        dst.copy_from_slice(&src[first..first + (hi - lo)]);
+                    } else {
+                        for (d, v) in dst.iter_mut().zip(src[first..].iter().step_by(s)) {
+                            *d = *v;
+                        }
+                    }
+                }
+            }
+        }
+        let mut offsets = Vec::with_capacity(self.patch_len());
+        for ci in 0..c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    offsets.push(((ci * k + kx) * s + ky % s) * plane + (ky / s) * wo);
+                }
+            }
+        }
+        PhaseSplit {
+            data,
+            offsets,
+            row_step: wo,
+            wo,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -265,14 +317,23 @@ mod tests {
                     assert_eq!(whole[r * cols + j], patch(&g, &x, r, j), "{g:?} ({r}, {j})");
                 }
             }
-            // The phase split reads the same values.
-            let split = g.phase_split(&x);
-            for r in 0..rows {
-                for j in 0..cols {
-                    let v = split.data[split.offsets[r] + split.base(j)];
-                    assert_eq!(v, patch(&g, &x, r, j), "{g:?} split ({r}, {j})");
+            // The phase split and the shifted split read the same values, the shifted one at
+            // consecutive places across output rows too.
+            for split in [g.phase_split(&x), g.shifted_split(&x)] {
+                for r in 0..rows {
+                    for j in 0..cols {
+                        let v = split.data[split.offsets[r] + split.base(j)];
+                        assert_eq!(v, patch(&g, &x, r, j), "{g:?} split ({r}, {j})");
+                    }
                 }
             }
+            let shifted = g.shifted_split(&x);
+            assert!((0..cols).all(|j| shifted.base(j) == j), "{g:?}");
+            let reach = shifted.offsets.iter().max().unwrap() + cols.next_multiple_of(16);
+            assert!(
+                reach <= shifted.data.len(),
+                "{g:?}: whole registers read inside"
+            );
             // Slabs of 5 positions into rows of stride 8: the same values, padding untouched.
             for j0 in (0..cols).step_by(5) {
                 let n = (cols - j0).min(5);

@@ -7,9 +7,10 @@
 //! loads'. W is packed once at load time in blocks of [`ROWS`] rows, column by column, so a
 //! block's weights for one K step are 32 contiguous bytes.
 //!
-//! X is never written whole. Where the output width is a multiple of 16 (or is 8), the kernel
-//! reads it straight from the input's [`PhaseSplit`](crate::nn::unfold::PhaseSplit) copy; otherwise each task unfolds its slab
-//! of positions, a chunk of K at a time, into a small panel that stays in L1.
+//! X is never written whole. For kernels wider than 1×1 the kernel reads it straight from a
+//! [`PhaseSplit`](crate::nn::unfold::PhaseSplit) copy of the input (the phase split where the output width is a multiple of
+//! 16, the shifted split otherwise); a 1×1 kernel's tasks unfold their slab of positions, a
+//! chunk of K at a time, into a small panel that stays in L1.
 //!
 //! An optional epilogue applies, per output channel, eval BatchNorm's `y·α + β`, then adds a
 //! residual map, then ReLU, while the tile is still in registers: a ResNet block's
@@ -70,6 +71,29 @@ impl<'a> Epilogue<'a> {
             y += res[r * p + j];
         }
         if self.relu { y.max(0.0) } else { y }
+    }
+
+    /// Finishes every sum of a `· × p` output (row-major) in place, as [`Self::apply`] does
+    /// one: sixteen positions at a time where the CPU has AVX-512.
+    pub fn apply_in_place(&self, y: &mut [f32], p: usize) {
+        if self.affine.is_none() && self.residual.is_none() && !self.relu {
+            return;
+        }
+        if let Some(res) = self.residual {
+            assert_eq!(res.len(), y.len(), "epilogue residual size");
+        }
+        match Kernel::detect() {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX-512F and FMA (detected).
+            Kernel::Avx512 => unsafe { tiles::epilogue_avx512(self, y, p) },
+            _ => {
+                for (r, row) in y.chunks_mut(p.max(1)).enumerate() {
+                    for (j, v) in row.iter_mut().enumerate() {
+                        *v = self.apply(r, j, p, *v);
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -213,7 +237,6 @@ impl ConvGemm {
             assert_eq!(res.len(), self.rows * p, "epilogue residual size");
         }
         if let Patches::Image(image, g) = x
-            && (g.out_hw().1.is_multiple_of(16) || (g.out_hw().1 == 8 && p.is_multiple_of(16)))
             && g.k > 1
             && p > 0
             && self.rows > 0
@@ -298,11 +321,10 @@ impl ConvGemm {
         out
     }
 
-    /// The product for an output width that is a multiple of 16 (and a kernel wider than 1×1,
-    /// whose patch matrix is no larger than its input): every register of a tile
-    /// is 16 positions of one output row, read from the input's [`PhaseSplit`](crate::nn::unfold::PhaseSplit) with no unfolding
-    /// at all. A task is one slab (up to three output-row pieces of 16) against a group of
-    /// blocks.
+    /// The product for a kernel wider than 1×1 (whose patch matrix is larger than its input):
+    /// every register of a tile is 16 consecutive values of a
+    /// [`PhaseSplit`](crate::nn::unfold::PhaseSplit) of the input, read
+    /// with no unfolding at all. A task is one slab against a group of blocks.
     fn matmul_direct(
         &self,
         kernel: Kernel,
@@ -313,10 +335,14 @@ impl ConvGemm {
     ) -> Vec<f32> {
         let p = g.positions();
         let (rows, blocks) = (self.rows, self.rows.div_ceil(ROWS));
-        let split = g.phase_split(x);
-        // Output rows of 8: each register holds two of them, as two halves.
-        let halves = g.out_hw().1 == 8;
-        let reach = split.offsets.iter().max().copied().unwrap_or(0) + if halves { 8 } else { 16 };
+        // Output widths of 16s read the phase split (about the input's size); any other width
+        // the shifted split (k / s times it), whose positions run on across output rows.
+        let split = if g.out_hw().1.is_multiple_of(16) {
+            g.phase_split(x)
+        } else {
+            g.shifted_split(x)
+        };
+        let reach = split.offsets.iter().max().copied().unwrap_or(0) + 16;
         let mut out = vec![0f32; rows * p];
         let dst = SharedOut(out.as_mut_ptr());
         let claim = |lines| plan.and_then(|p| p.claim(lines)).unwrap_or(Lines::NONE);
@@ -326,21 +352,13 @@ impl ConvGemm {
             let (slab, group) = (task / groups, task % groups);
             let j0 = slab * TILE;
             let n = (p - j0).min(TILE);
-            // Where lanes 0 and 8 of each register read (registers past the slab's positions
-            // are not loaded; their bases are unused).
-            let bases = [0, 1, 2].map(|v| {
-                let j = (j0 + 16 * v).min(p - 1);
-                [split.base(j), split.base((j + 8).min(p - 1))]
-            });
-            let read = |v: usize| {
-                if halves {
-                    &bases[v][..]
-                } else {
-                    &bases[v][..1]
-                }
-            };
+            // Where each register reads (registers past the slab's positions are not loaded;
+            // their bases are unused).
+            let bases = [0, 1, 2].map(|v| split.base((j0 + 16 * v).min(p - 1)));
             assert!(
-                (0..n.div_ceil(16)).all(|v| read(v).iter().all(|b| b + reach <= split.data.len())),
+                bases[..n.div_ceil(16)]
+                    .iter()
+                    .all(|b| b + reach <= split.data.len()),
                 "conv gemm direct: reads inside the input"
             );
             for b in group * per_group..((group + 1) * per_group).min(blocks) {
@@ -361,9 +379,9 @@ impl ConvGemm {
                     prefetch: claim(self.cols),
                 };
                 // SAFETY: the reads lie inside the split input (asserted above: 16 positions
-                // of one output row are consecutive there); the tile's outputs lie inside the
+                // from each base are consecutive there); the tile's outputs lie inside the
                 // output and belong to this task alone.
-                unsafe { kernel.tile_direct(blk, &split, bases, halves, &tile) };
+                unsafe { kernel.tile_direct(blk, &split, bases, &tile) };
             }
         });
         out
@@ -413,8 +431,10 @@ mod tests {
 
     #[test]
     fn images_read_directly_or_through_panels_give_the_in_order_sums_on_every_kernel() {
-        // Output widths of 16 and 32 and 8 (read from the phase split), 6 and 12 (unfolded
-        // into panels), strides 1 and 2, patches longer than one panel chunk.
+        // Output widths of 16 and 32 (read from the phase split), 8, 6, 12 and 5 (from the
+        // shifted split, registers running across output rows and past the last position),
+        // strides 1 and 2, 1×1 kernels (unfolded into panels, with few slabs and many), patches
+        // longer than one panel chunk.
         for (channels, h, w, k, stride, padding) in [
             (3, 5, 16, 3, 1, 1),
             (2, 9, 32, 7, 2, 3),
@@ -422,6 +442,9 @@ mod tests {
             (4, 4, 16, 3, 2, 1),
             (20, 4, 6, 3, 1, 1),
             (3, 7, 12, 3, 1, 1),
+            (4, 13, 10, 3, 2, 1),
+            (5, 6, 9, 1, 2, 0),
+            (3, 12, 40, 1, 1, 0),
         ] {
             let g = ConvGeometry {
                 channels,
@@ -447,6 +470,36 @@ mod tests {
                             "{kernel:?} {g:?} ({r}, {j})"
                         );
                     }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_epilogue_in_place_gives_each_values_epilogue_bit_for_bit() {
+        let rows = 5;
+        for p in [1, 12, 16, 17, 33] {
+            let y = values(rows * p, p);
+            let scale: Vec<f32> = (0..rows).map(|r| 0.5 + r as f32 * 0.3).collect();
+            let shift: Vec<f32> = (0..rows).map(|r| r as f32 * 0.2 - 0.5).collect();
+            let residual = values(rows * p, 2 * p);
+            for (affine, res, relu) in [
+                (true, false, false),
+                (true, true, true),
+                (false, true, false),
+                (false, false, true),
+                (false, false, false),
+            ] {
+                let ep = Epilogue {
+                    affine: affine.then_some((&scale[..], &shift[..])),
+                    residual: res.then_some(&residual[..]),
+                    relu,
+                };
+                let mut got = y.clone();
+                ep.apply_in_place(&mut got, p);
+                for (at, (g, v)) in got.iter().zip(&y).enumerate() {
+                    let want = ep.apply(at / p, at % p, p, *v);
+                    assert_eq!(g.to_bits(), want.to_bits(), "p {p} at {at}: {g} vs {want}");
                 }
             }
         }

@@ -126,25 +126,17 @@ impl Kernel {
         self,
         blk: &[f32],
         split: &PhaseSplit,
-        bases: [[usize; 2]; 3],
-        halves: bool,
+        bases: [usize; 3],
         out: &TileOut<'_>,
     ) {
         let (data, offsets) = (&split.data[..], &split.offsets[..]);
-        match (self, halves) {
+        match self {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`); the rest as the
             // caller guarantees.
-            (Kernel::Avx512, false) => unsafe {
-                tile_direct_avx512::<false>(blk, data, offsets, bases, out)
-            },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above.
-            (Kernel::Avx512, true) => unsafe {
-                tile_direct_avx512::<true>(blk, data, offsets, bases, out)
-            },
+            Kernel::Avx512 => unsafe { tile_direct_avx512(blk, data, offsets, bases, out) },
             // SAFETY: as the caller guarantees.
-            _ => unsafe { tile_direct_portable(blk, data, offsets, bases, halves, out) },
+            _ => unsafe { tile_direct_portable(blk, data, offsets, bases, out) },
         }
     }
 }
@@ -276,21 +268,55 @@ unsafe fn store_avx512(acc: &[[std::arch::x86_64::__m512; 3]; ROWS], out: &TileO
     }
 }
 
-/// [`tile_avx512`] reading its operand from a [`PhaseSplit`] input: register v of the tile
-/// loads, for each patch row k, the 16 values at `bases[v][0] + offsets[k]` (16 positions of
-/// one output row are 16 consecutive values there) or, with `HALVES` (output rows of 8), 8 at
-/// `bases[v][0] + offsets[k]` and 8 at `bases[v][1] + offsets[k]` by two masked loads.
+/// [`Epilogue::apply_in_place`] in AVX-512 registers: each row of `p` sixteen positions at a
+/// time, the last ones masked; the same operations as [`store_avx512`]'s.
 ///
 /// # Safety
-/// AVX-512F and FMA; every value read (16, or 8 from each half, past each base plus each
-/// offset) within `data`; `out`'s tile inside the output and this task's alone.
+/// AVX-512F and FMA; `ep.residual`, when given, as long as `y`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
-unsafe fn tile_direct_avx512<const HALVES: bool>(
+pub(super) unsafe fn epilogue_avx512(ep: &Epilogue<'_>, y: &mut [f32], p: usize) {
+    use std::arch::x86_64::*;
+    let zero = _mm512_setzero_ps();
+    for (r, row) in y.chunks_mut(p.max(1)).enumerate() {
+        let affine = ep
+            .affine
+            .map(|(s, t)| (_mm512_set1_ps(s[r]), _mm512_set1_ps(t[r])));
+        for j0 in (0..row.len()).step_by(16) {
+            let m = ((1u32 << (row.len() - j0).min(16)) - 1) as __mmask16;
+            // SAFETY: the lanes read and written lie inside `row` (and, at the same index, in
+            // the residual, as long as `y`), the rest masked.
+            unsafe {
+                let at = row.as_mut_ptr().add(j0);
+                let mut v = _mm512_maskz_loadu_ps(m, at);
+                if let Some((s, t)) = affine {
+                    v = _mm512_fmadd_ps(v, s, t);
+                }
+                if let Some(res) = ep.residual {
+                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(m, res.as_ptr().add(r * p + j0)));
+                }
+                if ep.relu {
+                    v = _mm512_max_ps(v, zero);
+                }
+                _mm512_mask_storeu_ps(at, m, v);
+            }
+        }
+    }
+}
+
+/// [`tile_avx512`] reading its operand from a [`PhaseSplit`] input: register v of the tile
+/// loads, for each patch row k, the 16 values at `bases[v] + offsets[k]`.
+///
+/// # Safety
+/// AVX-512F and FMA; every value read (16 past each base plus each offset) within `data`;
+/// `out`'s tile inside the output and this task's alone.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+unsafe fn tile_direct_avx512(
     blk: &[f32],
     data: &[f32],
     offsets: &[usize],
-    bases: [[usize; 2]; 3],
+    bases: [usize; 3],
     out: &TileOut<'_>,
 ) {
     use std::arch::x86_64::*;
@@ -312,15 +338,7 @@ unsafe fn tile_direct_avx512<const HALVES: bool>(
                 unsafe {
                     let mut xv = [_mm512_setzero_ps(); $NV];
                     for (v, xv) in xv.iter_mut().enumerate() {
-                        *xv = if HALVES {
-                            // Lanes 8–15 from the second half's base: the masked load's
-                            // address is 8 values before it, and its lanes 0–7 are not read.
-                            let lo = _mm512_maskz_loadu_ps(0x00ff, xs.add(bases[v][0] + off));
-                            let hi = xs.wrapping_add(bases[v][1] + off).wrapping_sub(8);
-                            _mm512_mask_loadu_ps(lo, 0xff00, hi)
-                        } else {
-                            _mm512_loadu_ps(xs.add(bases[v][0] + off))
-                        };
+                        *xv = _mm512_loadu_ps(xs.add(bases[v] + off));
                     }
                     rows_times_positions(&mut acc, w.add(k * ROWS), &xv);
                 }
@@ -344,8 +362,7 @@ unsafe fn tile_direct_portable(
     blk: &[f32],
     data: &[f32],
     offsets: &[usize],
-    bases: [[usize; 2]; 3],
-    halves: bool,
+    bases: [usize; 3],
     out: &TileOut<'_>,
 ) {
     let n = out.n;
@@ -354,12 +371,7 @@ unsafe fn tile_direct_portable(
         let wk = &blk[k * ROWS..(k + 1) * ROWS];
         for (a, w) in acc.iter_mut().zip(wk) {
             for (q, av) in a.iter_mut().enumerate().take(n) {
-                let lane = q % 16;
-                let at = match (halves, lane) {
-                    (true, 8..) => bases[q / 16][1] + lane - 8,
-                    _ => bases[q / 16][0] + lane,
-                };
-                let x = data[at + off];
+                let x = data[bases[q / 16] + q % 16 + off];
                 *av = w.mul_add(x, *av);
             }
         }
