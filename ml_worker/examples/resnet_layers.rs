@@ -14,6 +14,15 @@ use ml_worker::nn::conv2d::GemmConv2d;
 type Layer = (usize, usize, usize, usize, usize, usize, usize, usize);
 
 fn main() {
+    // On a pool thread, as the passes run: a product called from outside the pool pays a
+    // cross-thread wake-up (tens of µs in this VM) that the trunk's own calls never see.
+    rayon::ThreadPoolBuilder::new()
+        .build()
+        .expect("thread pool")
+        .install(time_layers);
+}
+
+fn time_layers() {
     let layers: &[Layer] = &[
         (3, 64, 7, 2, 3, 96, 128, 1),
         (64, 64, 3, 1, 1, 24, 32, 4),

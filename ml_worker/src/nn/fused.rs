@@ -276,30 +276,103 @@ impl CustomOp1 for MaxPool3x3s2 {
         }
         let (ho, wo) = (Self::out_len(h), Self::out_len(w));
         let mut out = vec![0f32; b * c * ho * wo];
-        // Per output row: the largest of its (up to) three input rows, column by column (a
-        // pass that vectorises), then the largest of each window's (up to) three columns.
-        let pool = |(plane, dst): (&[f32], &mut [f32])| {
-            let mut rows_max = vec![0f32; w];
-            for oy in 0..ho {
-                let (y0, y1) = ((2 * oy).saturating_sub(1), (2 * oy + 2).min(h));
-                rows_max.copy_from_slice(&plane[y0 * w..(y0 + 1) * w]);
-                for row in plane[(y0 + 1) * w..y1 * w].chunks_exact(w) {
-                    for (m, v) in rows_max.iter_mut().zip(row) {
-                        *m = m.max(*v);
+        let avx512 = crate::nn::packed::has_avx512_fma();
+        // A few planes per task: one 64×48 plane is too little work to hand to a thread.
+        let per_task = (4096 / (h * w)).max(1);
+        x.par_chunks(per_task * h * w)
+            .zip(out.par_chunks_mut(per_task * ho * wo))
+            .for_each(|(planes, dsts)| {
+                for (plane, dst) in planes
+                    .chunks_exact(h * w)
+                    .zip(dsts.chunks_exact_mut(ho * wo))
+                {
+                    #[cfg(target_arch = "x86_64")]
+                    if avx512 {
+                        // SAFETY: the CPU has AVX-512F (checked above).
+                        unsafe { max_pool_plane_avx512(plane, h, w, dst) };
+                        continue;
                     }
+                    let _ = avx512;
+                    max_pool_plane(plane, h, w, dst);
                 }
-                for (ox, d) in dst[oy * wo..(oy + 1) * wo].iter_mut().enumerate() {
-                    let (x0, x1) = ((2 * ox).saturating_sub(1), (2 * ox + 2).min(w));
-                    *d = rows_max[x0..x1]
-                        .iter()
-                        .fold(f32::NEG_INFINITY, |m, v| m.max(*v));
-                }
-            }
-        };
-        x.par_chunks(h * w)
-            .zip(out.par_chunks_mut(ho * wo))
-            .for_each(pool);
+            });
         Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
+    }
+}
+
+/// One `h × w` plane of [`MaxPool3x3s2`]: per output row, the largest of its (up to) three
+/// input rows column by column, then the largest of each window's (up to) three columns.
+fn max_pool_plane(plane: &[f32], h: usize, w: usize, dst: &mut [f32]) {
+    let (ho, wo) = (MaxPool3x3s2::out_len(h), MaxPool3x3s2::out_len(w));
+    let mut rows_max = vec![0f32; w];
+    for oy in 0..ho {
+        let (y0, y1) = ((2 * oy).saturating_sub(1), (2 * oy + 2).min(h));
+        rows_max.copy_from_slice(&plane[y0 * w..(y0 + 1) * w]);
+        for row in plane[(y0 + 1) * w..y1 * w].chunks_exact(w) {
+            for (m, v) in rows_max.iter_mut().zip(row) {
+                *m = m.max(*v);
+            }
+        }
+        for (ox, d) in dst[oy * wo..(oy + 1) * wo].iter_mut().enumerate() {
+            let (x0, x1) = ((2 * ox).saturating_sub(1), (2 * ox + 2).min(w));
+            *d = rows_max[x0..x1]
+                .iter()
+                .fold(f32::NEG_INFINITY, |m, v| m.max(*v));
+        }
+    }
+}
+
+/// [`max_pool_plane`] sixteen columns at a time: the rows' maxima go into a buffer with −∞ on
+/// both sides, the window maxima are three shifted loads of it, and the even columns (the
+/// windows' centres) are compressed into the output. The running maximum starts at −∞ and is
+/// the second operand of every `max`, so a NaN input is passed over as `f32::max` does.
+///
+/// # Safety
+/// AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn max_pool_plane_avx512(plane: &[f32], h: usize, w: usize, dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (ho, wo) = (MaxPool3x3s2::out_len(h), MaxPool3x3s2::out_len(w));
+    assert!(
+        plane.len() == h * w && dst.len() == ho * wo,
+        "max pool plane sizes"
+    );
+    // buf[1 + x] is column x's maximum over the window's rows; the rest is −∞, with room for
+    // whole registers past the end.
+    let mut buf = vec![f32::NEG_INFINITY; w + 2 + 32];
+    let mask = |n: usize| ((1u32 << n.min(16)) - 1) as __mmask16;
+    let ninf = _mm512_set1_ps(f32::NEG_INFINITY);
+    for oy in 0..ho {
+        let (y0, y1) = ((2 * oy).saturating_sub(1), (2 * oy + 2).min(h));
+        for x0 in (0..w).step_by(16) {
+            let m = mask(w - x0);
+            let mut acc = ninf;
+            for y in y0..y1 {
+                // SAFETY: lanes x0 .. x0 + 16 of row y, those past the row masked.
+                let v = unsafe { _mm512_maskz_loadu_ps(m, plane.as_ptr().add(y * w + x0)) };
+                acc = _mm512_max_ps(v, acc);
+            }
+            // SAFETY: buf holds w + 2 + 32 values; lanes past the row masked.
+            unsafe { _mm512_mask_storeu_ps(buf.as_mut_ptr().add(1 + x0), m, acc) };
+        }
+        let row = &mut dst[oy * wo..(oy + 1) * wo];
+        for ox0 in (0..wo).step_by(8) {
+            let x = 2 * ox0;
+            // SAFETY: x + 2 + 16 ≤ 2·wo + 16 ≤ w + 2 + 32 values of buf.
+            let (l, c, r) = unsafe {
+                (
+                    _mm512_loadu_ps(buf.as_ptr().add(x)),
+                    _mm512_loadu_ps(buf.as_ptr().add(x + 1)),
+                    _mm512_loadu_ps(buf.as_ptr().add(x + 2)),
+                )
+            };
+            let window = _mm512_max_ps(r, _mm512_max_ps(c, _mm512_max_ps(l, ninf)));
+            let centres = _mm512_maskz_compress_ps(0x5555, window);
+            let n = (wo - ox0).min(8);
+            // SAFETY: the first n lanes go to outputs ox0 .. ox0 + n of this row.
+            unsafe { _mm512_mask_storeu_ps(row.as_mut_ptr().add(ox0), mask(n), centres) };
+        }
     }
 }
 
@@ -534,7 +607,7 @@ mod tests {
     #[test]
     fn the_stem_max_pool_matches_candles_with_minus_infinity_padding() {
         let dev = candle_core::Device::Cpu;
-        for (h, w) in [(48, 64), (7, 5), (2, 3)] {
+        for (h, w) in [(48, 64), (7, 5), (2, 3), (9, 33), (6, 17), (5, 16), (4, 2)] {
             let v: Vec<f32> = (0..2 * 3 * h * w)
                 .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
                 .collect();
@@ -550,6 +623,17 @@ mod tests {
             assert_eq!(ours.dims(), reference.dims(), "{h}×{w}");
             let d = max_abs_diff(&ours, &reference);
             assert_eq!(d, 0.0, "{h}×{w}");
+            // The portable plane loop (which this CPU may not take on its own) agrees.
+            let (ho, wo) = (MaxPool3x3s2::out_len(h), MaxPool3x3s2::out_len(w));
+            let input = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let mut portable = vec![0f32; 6 * ho * wo];
+            for (plane, dst) in input.chunks(h * w).zip(portable.chunks_mut(ho * wo)) {
+                max_pool_plane(plane, h, w, dst);
+            }
+            assert_eq!(
+                ours.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                portable
+            );
         }
     }
 
