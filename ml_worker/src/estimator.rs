@@ -135,29 +135,32 @@ impl MaterialEstimator {
 
     /// Adds one observation (one prepared image per camera, the joint state) and estimates
     /// over the window. Until the window is full the first observation stands in for the
-    /// missing older ones, as the reference's buffers do at start-up.
+    /// missing older ones, as the reference's buffers do at start-up. Runs on the compute pool
+    /// ([`crate::pool::on_pool`]).
     pub fn update(&mut self, images: &[Tensor], joints: &[f64]) -> Result<Estimate> {
-        if joints.len() != self.net.joint_dim() || joints.iter().any(|v| !v.is_finite()) {
-            return Err(ModelError::Input {
-                name: "estimator joints".into(),
-                what: format!("{} finite values needed", self.net.joint_dim()),
-            });
-        }
-        let j: Vec<f32> = joints.iter().map(|v| *v as f32).collect();
-        let j = Tensor::from_vec(j, (1, joints.len()), &Device::Cpu)?;
-        let f = self.net.frame_features(images, &j)?;
-        // The window keeps each frame's LSTM input projection, computed once.
-        let z = self.net.project(&f)?;
-        if self.frames.is_empty() {
-            for _ in 1..self.meta.window {
-                self.frames.push_back(z.clone());
+        crate::pool::on_pool(|| {
+            if joints.len() != self.net.joint_dim() || joints.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::Input {
+                    name: "estimator joints".into(),
+                    what: format!("{} finite values needed", self.net.joint_dim()),
+                });
             }
-        }
-        self.frames.push_back(z);
-        while self.frames.len() > self.meta.window {
-            self.frames.pop_front();
-        }
-        let window: Vec<&[f32]> = self.frames.iter().map(Vec::as_slice).collect();
-        self.net.classify_projected(&window)
+            let j: Vec<f32> = joints.iter().map(|v| *v as f32).collect();
+            let j = Tensor::from_vec(j, (1, joints.len()), &Device::Cpu)?;
+            let f = self.net.frame_features(images, &j)?;
+            // The window keeps each frame's LSTM input projection, computed once.
+            let z = self.net.project(&f)?;
+            if self.frames.is_empty() {
+                for _ in 1..self.meta.window {
+                    self.frames.push_back(z.clone());
+                }
+            }
+            self.frames.push_back(z);
+            while self.frames.len() > self.meta.window {
+                self.frames.pop_front();
+            }
+            let window: Vec<&[f32]> = self.frames.iter().map(Vec::as_slice).collect();
+            self.net.classify_projected(&window)
+        })
     }
 }

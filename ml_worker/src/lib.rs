@@ -12,6 +12,7 @@ pub mod image;
 pub mod nn;
 pub mod normalize;
 pub mod policy;
+pub mod pool;
 pub mod schedulers;
 pub mod sim_camera;
 pub mod synth;

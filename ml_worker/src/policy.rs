@@ -325,13 +325,16 @@ impl DiffusionPolicy {
         self.sampler = sampler;
     }
 
-    /// Features of camera `camera` for a prepared image.
+    /// Features of camera `camera` for a prepared image (computed on the compute pool, see
+    /// [`crate::pool::on_pool`]).
     pub fn encode(&self, camera: usize, image: &Tensor) -> Result<Tensor> {
-        let enc = self.encoders.get(camera).ok_or_else(|| ModelError::Input {
-            name: format!("camera {camera}"),
-            what: format!("the policy has {} cameras", self.encoders.len()),
-        })?;
-        Ok(enc.forward(image)?)
+        crate::pool::on_pool(|| {
+            let enc = self.encoders.get(camera).ok_or_else(|| ModelError::Input {
+                name: format!("camera {camera}"),
+                what: format!("the policy has {} cameras", self.encoders.len()),
+            })?;
+            Ok(enc.forward(image)?)
+        })
     }
 
     /// Number of noise values one inference needs: the initial sample (plus one per DDPM step
@@ -449,6 +452,7 @@ impl DiffusionPolicy {
     /// One inference. `noise` holds the initial sample (`sample_len()` standard-normal values)
     /// followed, for DDPM, by one such block per step with t > 0. `inpaint` holds a prefix
     /// fixed before every model call and in the result. `trace` keeps ε and x of every step.
+    /// Runs on the compute pool ([`crate::pool::on_pool`]).
     pub fn predict(
         &self,
         steps: &[ObsStep],
@@ -456,91 +460,93 @@ impl DiffusionPolicy {
         inpaint: Option<&Inpaint>,
         trace: bool,
     ) -> Result<Prediction> {
-        let t0 = Instant::now();
-        let (global_cond, features) = self.global_condition(steps)?;
-        let encode_s = t0.elapsed().as_secs_f64();
-        let t1 = Instant::now();
-        let n = self.sample_len();
-        let ts = self.sampler.timesteps().to_vec();
-        let needed = self.noise_len();
-        if noise.len() < needed {
-            return Err(ModelError::Input {
-                name: "noise".into(),
-                what: format!("{} values given, {needed} needed", noise.len()),
-            });
-        }
-        let (h, a) = (self.spec.horizon, self.spec.action_dim);
-        let held: Option<(usize, Vec<f32>)> = match inpaint {
-            None => None,
-            Some(p) => {
-                if p.start + p.actions.len() > h {
-                    return Err(ModelError::Input {
-                        name: "inpaint".into(),
-                        what: format!(
-                            "rows {}..{} exceed the horizon {h}",
-                            p.start,
-                            p.start + p.actions.len()
-                        ),
-                    });
-                }
-                let mut v = Vec::with_capacity(p.actions.len() * a);
-                for row in &p.actions {
-                    if row.len() != a || row.iter().any(|x| !x.is_finite()) {
+        crate::pool::on_pool(|| {
+            let t0 = Instant::now();
+            let (global_cond, features) = self.global_condition(steps)?;
+            let encode_s = t0.elapsed().as_secs_f64();
+            let t1 = Instant::now();
+            let n = self.sample_len();
+            let ts = self.sampler.timesteps().to_vec();
+            let needed = self.noise_len();
+            if noise.len() < needed {
+                return Err(ModelError::Input {
+                    name: "noise".into(),
+                    what: format!("{} values given, {needed} needed", noise.len()),
+                });
+            }
+            let (h, a) = (self.spec.horizon, self.spec.action_dim);
+            let held: Option<(usize, Vec<f32>)> = match inpaint {
+                None => None,
+                Some(p) => {
+                    if p.start + p.actions.len() > h {
                         return Err(ModelError::Input {
                             name: "inpaint".into(),
-                            what: format!("each row needs {a} finite values"),
+                            what: format!(
+                                "rows {}..{} exceed the horizon {h}",
+                                p.start,
+                                p.start + p.actions.len()
+                            ),
                         });
                     }
-                    v.extend(self.spec.action_norm.normalize(row));
+                    let mut v = Vec::with_capacity(p.actions.len() * a);
+                    for row in &p.actions {
+                        if row.len() != a || row.iter().any(|x| !x.is_finite()) {
+                            return Err(ModelError::Input {
+                                name: "inpaint".into(),
+                                what: format!("each row needs {a} finite values"),
+                            });
+                        }
+                        v.extend(self.spec.action_norm.normalize(row));
+                    }
+                    Some((p.start, v))
                 }
-                Some((p.start, v))
-            }
-        };
-        let apply_hold = |x: &mut [f32]| {
-            if let Some((start, v)) = &held {
-                x[start * a..start * a + v.len()].copy_from_slice(v);
-            }
-        };
-        let dev = Device::Cpu;
-        let gc = Tensor::from_vec(global_cond.clone(), (1, global_cond.len()), &dev)?;
-        let prepared = self.unet.prepare(&gc)?;
-        let mut x = noise[..n].to_vec();
-        let mut eps_trace = Vec::new();
-        let mut x_trace = Vec::new();
-        let mut z_at = n;
-        for &t in &ts {
-            apply_hold(&mut x);
-            let xt = Tensor::from_vec(x.clone(), (1, h, a), &dev)?;
-            let eps = self.unet.forward(&xt, t, &prepared)?;
-            let eps = eps.flatten_all()?.to_vec1::<f32>()?;
-            let z = match self.sampler {
-                Sampler::Ddpm(_) if t > 0 => {
-                    let z = &noise[z_at..z_at + n];
-                    z_at += n;
-                    Some(z)
-                }
-                _ => None,
             };
-            self.sampler.step(&eps, t, &mut x, z);
-            if trace {
-                eps_trace.push(eps);
-                x_trace.push(x.clone());
+            let apply_hold = |x: &mut [f32]| {
+                if let Some((start, v)) = &held {
+                    x[start * a..start * a + v.len()].copy_from_slice(v);
+                }
+            };
+            let dev = Device::Cpu;
+            let gc = Tensor::from_vec(global_cond.clone(), (1, global_cond.len()), &dev)?;
+            let prepared = self.unet.prepare(&gc)?;
+            let mut x = noise[..n].to_vec();
+            let mut eps_trace = Vec::new();
+            let mut x_trace = Vec::new();
+            let mut z_at = n;
+            for &t in &ts {
+                apply_hold(&mut x);
+                let xt = Tensor::from_vec(x.clone(), (1, h, a), &dev)?;
+                let eps = self.unet.forward(&xt, t, &prepared)?;
+                let eps = eps.flatten_all()?.to_vec1::<f32>()?;
+                let z = match self.sampler {
+                    Sampler::Ddpm(_) if t > 0 => {
+                        let z = &noise[z_at..z_at + n];
+                        z_at += n;
+                        Some(z)
+                    }
+                    _ => None,
+                };
+                self.sampler.step(&eps, t, &mut x, z);
+                if trace {
+                    eps_trace.push(eps);
+                    x_trace.push(x.clone());
+                }
             }
-        }
-        apply_hold(&mut x);
-        let first = self.spec.n_obs_steps - 1;
-        let actions = (first..first + self.spec.n_action_steps)
-            .map(|r| self.spec.action_norm.denormalize(&x[r * a..(r + 1) * a]))
-            .collect();
-        Ok(Prediction {
-            actions,
-            sample: x,
-            global_cond,
-            features,
-            eps_trace,
-            x_trace,
-            encode_s,
-            denoise_s: t1.elapsed().as_secs_f64(),
+            apply_hold(&mut x);
+            let first = self.spec.n_obs_steps - 1;
+            let actions = (first..first + self.spec.n_action_steps)
+                .map(|r| self.spec.action_norm.denormalize(&x[r * a..(r + 1) * a]))
+                .collect();
+            Ok(Prediction {
+                actions,
+                sample: x,
+                global_cond,
+                features,
+                eps_trace,
+                x_trace,
+                encode_s,
+                denoise_s: t1.elapsed().as_secs_f64(),
+            })
         })
     }
 }

@@ -786,9 +786,9 @@ pub fn spawn<C: CameraSource + 'static>(
                     std::thread::sleep(Duration::from_millis(1));
                     continue;
                 };
+                // Each model call runs on the compute pool (see `crate::pool`).
                 let result = if worker.chunk_due(&status) {
-                    worker
-                        .plan(&status)
+                    crate::pool::on_pool(|| worker.plan(&status))
                         .map(|planned| {
                             let now = rings.latest_status().unwrap_or(status);
                             latest = Some(now);
@@ -797,9 +797,9 @@ pub fn spawn<C: CameraSource + 'static>(
                                 let _ = latency.record((total * 1e6) as u64);
                             }
                         })
-                        .and_then(|()| worker.catch_up())
+                        .and_then(|()| crate::pool::on_pool(|| worker.catch_up()))
                 } else if worker.observation_due(&status) {
-                    worker.observe(&status)
+                    crate::pool::on_pool(|| worker.observe(&status))
                 } else {
                     std::thread::sleep(Duration::from_millis(1));
                     Ok(())

@@ -160,37 +160,40 @@ impl EstimatorNet {
     }
 
     /// One frame's LSTM input: `images[c]` is `(1, 3, H, W)` normalised for camera `c`, `joints`
-    /// is `(1, joint_dim)`. Returns `(1, frame_dim)`.
+    /// is `(1, joint_dim)`. Returns `(1, frame_dim)`. Runs on the compute pool
+    /// ([`crate::pool::on_pool`]).
     pub fn frame_features(&self, images: &[Tensor], joints: &Tensor) -> Result<Tensor> {
-        if images.len() != self.encoders.len() {
-            return Err(ModelError::Input {
-                name: "estimator images".into(),
-                what: format!(
-                    "{} camera images given, the estimator has {} encoders",
-                    images.len(),
-                    self.encoders.len()
-                ),
-            });
-        }
-        // The cameras' encoders run side by side on rayon's pool (each pass's own operations
-        // are too small to keep two threads busy alone).
-        use rayon::prelude::*;
-        let mut parts = self
-            .encoders
-            .par_iter()
-            .zip(images)
-            .map(|(enc, img)| {
-                let f = enc.forward(img)?;
-                // Global average pool (torchvision's AdaptiveAvgPool2d(1)) and flatten.
-                f.mean(D::Minus1)?.mean(D::Minus1)
-            })
-            .collect::<candle_core::Result<Vec<Tensor>>>()?;
-        let j = self
-            .joint2
-            .forward(&self.joint1.forward(joints)?.relu()?)?
-            .relu()?;
-        parts.push(j);
-        Ok(Tensor::cat(&parts, 1)?)
+        crate::pool::on_pool(|| {
+            if images.len() != self.encoders.len() {
+                return Err(ModelError::Input {
+                    name: "estimator images".into(),
+                    what: format!(
+                        "{} camera images given, the estimator has {} encoders",
+                        images.len(),
+                        self.encoders.len()
+                    ),
+                });
+            }
+            // The cameras' encoders run side by side on rayon's pool (each pass's own operations
+            // are too small to keep two threads busy alone).
+            use rayon::prelude::*;
+            let mut parts = self
+                .encoders
+                .par_iter()
+                .zip(images)
+                .map(|(enc, img)| {
+                    let f = enc.forward(img)?;
+                    // Global average pool (torchvision's AdaptiveAvgPool2d(1)) and flatten.
+                    f.mean(D::Minus1)?.mean(D::Minus1)
+                })
+                .collect::<candle_core::Result<Vec<Tensor>>>()?;
+            let j = self
+                .joint2
+                .forward(&self.joint1.forward(joints)?.relu()?)?
+                .relu()?;
+            parts.push(j);
+            Ok(Tensor::cat(&parts, 1)?)
+        })
     }
 
     /// One frame's LSTM input projection (`W_ih x + b_ih + b_hh`), which a window keeps with

@@ -294,39 +294,42 @@ impl UNet1D {
             .forward(&mish(&self.step_lin1.forward(&pe)?)?)
     }
 
-    /// ε prediction for `x (B, horizon, input_dim)` at timestep `t`.
+    /// ε prediction for `x (B, horizon, input_dim)` at timestep `t` (on the compute pool, see
+    /// [`crate::pool::on_pool`]).
     pub fn forward(
         &self,
         x: &Tensor,
         t: u32,
         cond: &PreparedCondition,
     ) -> candle_core::Result<Tensor> {
-        let b = x.dims()[0];
-        let temb = self.step_embedding(t, b)?;
-        let mt = mish(&temb)?;
-        let mut x = x.transpose(1, 2)?.contiguous()?;
-        let mut skips = Vec::with_capacity(self.down.len());
-        for (lvl, c) in self.down.iter().zip(&cond.down) {
-            x = lvl.res[0].forward(&x, &mt, &c[0])?;
-            x = lvl.res[1].forward(&x, &mt, &c[1])?;
-            skips.push(x.clone());
-            if let Some(d) = &lvl.resample {
-                x = d.forward(&x)?;
+        crate::pool::on_pool(|| {
+            let b = x.dims()[0];
+            let temb = self.step_embedding(t, b)?;
+            let mt = mish(&temb)?;
+            let mut x = x.transpose(1, 2)?.contiguous()?;
+            let mut skips = Vec::with_capacity(self.down.len());
+            for (lvl, c) in self.down.iter().zip(&cond.down) {
+                x = lvl.res[0].forward(&x, &mt, &c[0])?;
+                x = lvl.res[1].forward(&x, &mt, &c[1])?;
+                skips.push(x.clone());
+                if let Some(d) = &lvl.resample {
+                    x = d.forward(&x)?;
+                }
             }
-        }
-        x = self.mid[0].forward(&x, &mt, &cond.mid[0])?;
-        x = self.mid[1].forward(&x, &mt, &cond.mid[1])?;
-        for (lvl, c) in self.up.iter().zip(&cond.up) {
-            let skip = skips.pop().expect("one skip per down level");
-            x = Tensor::cat(&[&x, &skip], 1)?;
-            x = lvl.res[0].forward(&x, &mt, &c[0])?;
-            x = lvl.res[1].forward(&x, &mt, &c[1])?;
-            if let Some(u) = &lvl.resample {
-                x = u.forward(&x)?;
+            x = self.mid[0].forward(&x, &mt, &cond.mid[0])?;
+            x = self.mid[1].forward(&x, &mt, &cond.mid[1])?;
+            for (lvl, c) in self.up.iter().zip(&cond.up) {
+                let skip = skips.pop().expect("one skip per down level");
+                x = Tensor::cat(&[&x, &skip], 1)?;
+                x = lvl.res[0].forward(&x, &mt, &c[0])?;
+                x = lvl.res[1].forward(&x, &mt, &c[1])?;
+                if let Some(u) = &lvl.resample {
+                    x = u.forward(&x)?;
+                }
             }
-        }
-        let x = self.final_conv.forward(&self.final_block.forward(&x)?)?;
-        x.transpose(1, 2)?.contiguous()
+            let x = self.final_conv.forward(&self.final_block.forward(&x)?)?;
+            x.transpose(1, 2)?.contiguous()
+        })
     }
 
     /// Number of parameters (for reports).
