@@ -1,9 +1,12 @@
 //! `dlo-servo bench policy`: the paper-size policy and estimator in candle, timed beside the
-//! PyTorch reference (`tools/bench_policy_torch.py`) on the same weights, machine and thread count.
+//! PyTorch reference (`tools/bench_policy_torch.py`) on the same weights, machine and thread count,
+//! the two sides' batches alternating (the reference runs as a child process serving timing
+//! requests).
 
-use std::path::PathBuf;
-use std::process::{Command, ExitCode};
-use std::time::Instant;
+use std::io::{BufRead, BufReader, Lines, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, ChildStdout, Command, ExitCode, Stdio};
+use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use ml_worker::checkpoint::rmb;
@@ -34,21 +37,162 @@ struct Stat {
     p90_ms: f64,
 }
 
-fn timed(n: usize, mut f: impl FnMut()) -> Stat {
-    f();
-    f();
-    let mut ts: Vec<f64> = (0..n)
-        .map(|_| {
+impl Stat {
+    /// Median and p90 of samples in ms (none: no statistic).
+    fn of(mut ts: Vec<f64>) -> Option<Stat> {
+        if ts.is_empty() {
+            return None;
+        }
+        ts.sort_by(f64::total_cmp);
+        let n = ts.len();
+        Some(Stat {
+            median_ms: ts[n / 2],
+            p90_ms: ts[(n * 9 / 10).min(n - 1)],
+        })
+    }
+}
+
+/// The PyTorch reference as a child process answering timing requests
+/// (`tools/bench_policy_torch.py --serve`), so that its batches interleave with ours.
+struct Reference {
+    child: Child,
+    stdin: ChildStdin,
+    lines: Lines<BufReader<ChildStdout>>,
+}
+
+impl Reference {
+    /// Starts the reference and waits until its models are built.
+    fn start(python: &Path, threads: usize) -> Result<Self, String> {
+        let mut child = Command::new(python)
+            .args([
+                "tools/bench_policy_torch.py",
+                "--serve",
+                "--threads",
+                &threads.to_string(),
+            ])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .map_err(|e| format!("{} did not start: {e}", python.display()))?;
+        let stdin = child.stdin.take().expect("piped stdin");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let mut reference = Reference {
+            child,
+            stdin,
+            lines: BufReader::new(stdout).lines(),
+        };
+        reference.answer("ready")?;
+        Ok(reference)
+    }
+
+    /// The next answer's `key`.
+    fn answer(&mut self, key: &str) -> Result<serde_json::Value, String> {
+        let line = match self.lines.next() {
+            Some(Ok(l)) => l,
+            Some(Err(e)) => return Err(format!("reading its answer: {e}")),
+            None => return Err("it exited (its error is above)".into()),
+        };
+        let v: serde_json::Value =
+            serde_json::from_str(&line).map_err(|e| format!("answer {line:?}: {e}"))?;
+        v.get(key)
+            .cloned()
+            .ok_or_else(|| format!("answer {line:?} has no {key:?}"))
+    }
+
+    fn request(&mut self, req: serde_json::Value, key: &str) -> Result<serde_json::Value, String> {
+        writeln!(self.stdin, "{req}")
+            .and_then(|()| self.stdin.flush())
+            .map_err(|e| format!("sending {req}: {e}"))?;
+        self.answer(key)
+    }
+
+    /// `n` timed runs of `op` (after one untimed), in ms.
+    fn time(&mut self, op: &str, n: usize) -> Result<Vec<f64>, String> {
+        let ms = self.request(serde_json::json!({"op": op, "n": n}), "ms")?;
+        ms.as_array()
+            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect())
+            .ok_or_else(|| format!("{op}: no list of times"))
+    }
+
+    /// Its peak resident memory, MiB.
+    fn peak_rss_mib(&mut self) -> Option<f64> {
+        self.request(serde_json::json!({"op": "rss"}), "peak_rss_mib")
+            .ok()?
+            .as_f64()
+    }
+}
+
+impl Drop for Reference {
+    fn drop(&mut self) {
+        // End of input ends its loop.
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Batches per operation and side: each side's runs are split into this many batches, ours
+/// and the reference's alternating, so that this VM's drift (±25 % within minutes) reaches
+/// both alike.
+const ROUNDS: usize = 4;
+
+/// Times `f` `n` times beside the reference's `torch_op` (when there is a reference), in
+/// [`ROUNDS`] alternating batches, each after one untimed run. A reference that fails is
+/// reported and dropped.
+fn side_by_side(
+    reference: &mut Option<Reference>,
+    torch_op: &str,
+    n: usize,
+    mut f: impl FnMut(),
+) -> (Stat, Option<Stat>) {
+    let k = n.div_ceil(ROUNDS);
+    let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+    for _ in 0..ROUNDS {
+        f();
+        for _ in 0..k {
             let t0 = Instant::now();
             f();
-            t0.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    ts.sort_by(f64::total_cmp);
-    Stat {
-        median_ms: ts[n / 2],
-        p90_ms: ts[(n * 9 / 10).min(n - 1)],
+            ours.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        if let Some(r) = reference.as_mut() {
+            // Each side's idle threads stop spinning before the other's batch starts.
+            std::thread::sleep(Duration::from_millis(20));
+            match r.time(torch_op, k) {
+                Ok(ms) => theirs.extend(ms),
+                Err(e) => {
+                    eprintln!("PyTorch reference failed: {e}");
+                    *reference = None;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
+    (Stat::of(ours).expect("runs"), Stat::of(theirs))
+}
+
+/// One operation: its name, our statistic, the reference's.
+type Row = (&'static str, Stat, Option<Stat>);
+
+/// The reference's operation that `name` is compared with.
+fn torch_key(name: &str) -> &str {
+    match name {
+        "full_inference_reusing_features"
+        | "full_inference_bf16"
+        | "full_inference_reusing_features_bf16" => "full_inference",
+        "unet_step_bf16" => "unet_step",
+        "estimator_update" => "estimator_update_cached",
+        k => k,
+    }
+}
+
+/// [`side_by_side`] for a named row.
+fn timed_row(
+    reference: &mut Option<Reference>,
+    name: &'static str,
+    n: usize,
+    f: impl FnMut(),
+) -> Row {
+    let (ours, theirs) = side_by_side(reference, torch_key(name), n, f);
+    (name, ours, theirs)
 }
 
 fn rand_tensor(shape: &[usize], seed: u64) -> Tensor {
@@ -116,32 +260,33 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         .to_vec1::<f32>()
         .expect("noise");
     let n = args.runs.max(3);
-    let mut rows: Vec<(&str, Stat)> = Vec::new();
+    let mut reference =
+        args.torch_python
+            .as_ref()
+            .and_then(|py| match Reference::start(py, args.threads) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    eprintln!("PyTorch reference: {e}");
+                    None
+                }
+            });
+    let mut rows: Vec<Row> = Vec::new();
     let img = crop(1);
-    rows.push((
-        "encoder",
-        timed(2 * n, || {
-            policy.encode(0, &img).expect("encode");
-        }),
-    ));
+    rows.push(timed_row(&mut reference, "encoder", 2 * n, || {
+        policy.encode(0, &img).expect("encode");
+    }));
     let (gc, _) = policy.global_condition(&steps).expect("condition");
     let gct = Tensor::from_vec(gc.clone(), (1, gc.len()), &Device::Cpu).expect("gc");
     let prepared = policy.unet().prepare(&gct).expect("prepare");
     let x = rand_tensor(&[1, spec.horizon, spec.action_dim], 5);
-    rows.push((
-        "unet_step",
-        timed(2 * n, || {
-            policy.unet().forward(&x, 84, &prepared).expect("step");
-        }),
-    ));
-    rows.push((
-        "full_inference",
-        timed(n, || {
-            policy
-                .predict(&steps, &noise, None, false)
-                .expect("predict");
-        }),
-    ));
+    rows.push(timed_row(&mut reference, "unet_step", 2 * n, || {
+        policy.unet().forward(&x, 84, &prepared).expect("step");
+    }));
+    rows.push(timed_row(&mut reference, "full_inference", n, || {
+        policy
+            .predict(&steps, &noise, None, false)
+            .expect("predict");
+    }));
     // The worker's way: the older step's features come from the previous inference.
     let prev = policy
         .predict(&steps, &noise, None, false)
@@ -151,49 +296,44 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         .iter()
         .map(|f| CameraInput::Features(f.clone()))
         .collect();
-    rows.push((
+    rows.push(timed_row(
+        &mut reference,
         "full_inference_reusing_features",
-        timed(n, || {
+        n,
+        || {
             policy
                 .predict(&cached, &noise, None, false)
                 .expect("predict");
-        }),
+        },
     ));
     let est_imgs = vec![crop(3), crop(4)];
     let joints = [0.1, -1.2, 1.0, -1.3, -1.5, 0.4, 40.0];
-    rows.push((
-        "estimator_update",
-        timed(n, || {
-            estimator.update(&est_imgs, &joints).expect("estimate");
-        }),
-    ));
+    rows.push(timed_row(&mut reference, "estimator_update", n, || {
+        estimator.update(&est_imgs, &joints).expect("estimate");
+    }));
     // The opt-in bf16 weights: the same operations, and how far the actions move.
     let mut policy16 = policy.clone();
     if let Err(e) = policy16.use_bf16_weights() {
         eprintln!("error: bf16 weights: {e}");
         return ExitCode::from(1);
     }
-    rows.push((
-        "unet_step_bf16",
-        timed(2 * n, || {
-            policy16.unet().forward(&x, 84, &prepared).expect("step");
-        }),
-    ));
-    rows.push((
-        "full_inference_bf16",
-        timed(n, || {
-            policy16
-                .predict(&steps, &noise, None, false)
-                .expect("predict");
-        }),
-    ));
-    rows.push((
+    rows.push(timed_row(&mut reference, "unet_step_bf16", 2 * n, || {
+        policy16.unet().forward(&x, 84, &prepared).expect("step");
+    }));
+    rows.push(timed_row(&mut reference, "full_inference_bf16", n, || {
+        policy16
+            .predict(&steps, &noise, None, false)
+            .expect("predict");
+    }));
+    rows.push(timed_row(
+        &mut reference,
         "full_inference_reusing_features_bf16",
-        timed(n, || {
+        n,
+        || {
             policy16
                 .predict(&cached, &noise, None, false)
                 .expect("predict");
-        }),
+        },
     ));
     let exact = policy
         .predict(&steps, &noise, None, false)
@@ -214,41 +354,13 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
     let ours_rss = peak_rss_mib();
-    let torch = args.torch_python.as_ref().map(|py| {
-        let out = Command::new(py)
-            .args([
-                "tools/bench_policy_torch.py",
-                "--threads",
-                &args.threads.to_string(),
-                "--runs",
-                &n.to_string(),
-            ])
-            .output();
-        match out {
-            Ok(o) if o.status.success() => {
-                serde_json::from_slice::<serde_json::Value>(&o.stdout).ok()
-            }
-            Ok(o) => {
-                eprintln!(
-                    "PyTorch reference failed: {}",
-                    String::from_utf8_lossy(&o.stderr)
-                );
-                None
-            }
-            Err(e) => {
-                eprintln!("PyTorch reference did not start: {e}");
-                None
-            }
-        }
+    let naive = reference.as_mut().and_then(|r| {
+        r.time("estimator_update_naive", (n / 2).max(5))
+            .map_err(|e| eprintln!("PyTorch reference failed: {e}"))
+            .ok()
+            .and_then(Stat::of)
     });
-    let torch = torch.flatten();
-    let tget = |k: &str| -> Option<Stat> {
-        let v = torch.as_ref()?.get(k)?;
-        Some(Stat {
-            median_ms: v.get("median_ms")?.as_f64()?,
-            p90_ms: v.get("p90_ms")?.as_f64()?,
-        })
-    };
+    let torch_rss = reference.as_mut().and_then(Reference::peak_rss_mib);
     println!(
         "policy bench: {} threads, UNet {} params, down_dims {:?}, {} cameras at {}×{} crop, {} DDIM steps",
         args.threads,
@@ -267,18 +379,7 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         "{:<34} {:>16} {:>16} {:>8}",
         "", "p50 / p90", "p50 / p90", "p50"
     );
-    fn torch_key(k: &str) -> &str {
-        match k {
-            "full_inference_reusing_features"
-            | "full_inference_bf16"
-            | "full_inference_reusing_features_bf16" => "full_inference",
-            "unet_step_bf16" => "unet_step",
-            "estimator_update" => "estimator_update_cached",
-            k => k,
-        }
-    }
-    for (name, s) in &rows {
-        let t = tget(torch_key(name));
+    for (name, s, t) in &rows {
         println!(
             "{:<34} {:>7.1} / {:>6.1} {:>16} {:>8}",
             name,
@@ -291,7 +392,7 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
             t.map_or("-".into(), |t| format!("{:.2}", s.median_ms / t.median_ms)),
         );
     }
-    if let Some(t) = tget("estimator_update_naive") {
+    if let Some(t) = naive {
         let ours = rows
             .iter()
             .find(|r| r.0 == "estimator_update")
@@ -311,10 +412,7 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
     );
     println!(
         "peak RSS: dlo-servo {ours_rss:.0} MiB (both precisions loaded), PyTorch {}",
-        torch
-            .as_ref()
-            .and_then(|t| t.get("peak_rss_mib")?.as_f64())
-            .map_or("-".into(), |v| format!("{v:.0} MiB"))
+        torch_rss.map_or("-".into(), |v| format!("{v:.0} MiB"))
     );
     ExitCode::SUCCESS
 }

@@ -5,7 +5,8 @@
 With --write it first saves the randomly initialised (seeded) policy as RoboManipBaselines writes
 it (policy_last.ckpt + model_meta_info.pkl) and the estimator (estimator.safetensors +
 estimator_meta.json), so the Rust side times the very same weights. Prints one JSON object with
-median / p90 latencies in ms and the peak RSS.
+median / p90 latencies in ms and the peak RSS; with --serve it instead times batches on request
+(`dlo-servo bench policy` interleaves them with its own).
 """
 
 import argparse
@@ -44,6 +45,7 @@ def main():
     ap.add_argument("--write", default=None)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--serve", action="store_true", help="answer timing requests on stdin (see below)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -68,40 +70,68 @@ def main():
     }
     crop = torch.rand(1, 3, CH, CW) * 2 - 1
     vc = pol.obs_encoder.obs_nets["front_rgb_image"]
-    out = {"threads": a.threads, "torch": torch.__version__}
     with torch.inference_mode():
         gc = pol.global_cond(obs)
-        x = torch.randn(1, 16, 7)
-        t84 = torch.tensor(84)
-        out["encoder"] = timed(lambda: vc(crop), a.runs * 2)
-        out["unet_step"] = timed(lambda: pol.model(x, t84, gc), a.runs * 2)
+    x = torch.randn(1, 16, 7)
+    t84 = torch.tensor(84)
 
-        def full():
-            g = pol.global_cond(obs)
-            s = torch.randn(1, 16, 7)
-            for t in sched.timesteps:
-                s = sched.step(pol.model(s, t, g), t, s).prev_sample
-            return s
+    def full():
+        g = pol.global_cond(obs)
+        s = torch.randn(1, 16, 7)
+        for t in sched.timesteps:
+            s = sched.step(pol.model(s, t, g), t, s).prev_sample
+        return s
 
+    frames_img = [torch.rand(1, 3, CH, CW) for _ in range(2)]
+    joints = torch.rand(1, 7)
+    window = torch.randn(1, 10, 512 * 2 + 64)
+
+    def est_naive():
+        fs = [est.frame(frames_img, joints) for _ in range(10)]
+        return est(torch.stack(fs, 1))
+
+    def est_cached():
+        f = est.frame(frames_img, joints)
+        w = torch.cat([window[:, 1:], f[:, None]], 1)
+        return est(w)
+
+    ops = {
+        "encoder": lambda: vc(crop),
+        "unet_step": lambda: pol.model(x, t84, gc),
+        "full_inference": full,
+        "estimator_update_cached": est_cached,
+        "estimator_update_naive": est_naive,
+    }
+    rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # noqa: E731
+    if a.serve:
+        # One JSON request per line on stdin, {"op": NAME, "n": N}: N timed runs after one
+        # untimed, answered with {"ms": [...]}; {"op": "rss"} answers {"peak_rss_mib": ...}. The
+        # Rust side interleaves these batches with its own, so both see the same machine.
+        print(json.dumps({"ready": True, "threads": a.threads, "torch": torch.__version__}), flush=True)
+        with torch.inference_mode():
+            for line in sys.stdin:
+                req = json.loads(line)
+                if req["op"] == "rss":
+                    print(json.dumps({"peak_rss_mib": rss()}), flush=True)
+                    continue
+                fn = ops[req["op"]]
+                fn()
+                ms = []
+                for _ in range(req["n"]):
+                    t0 = time.perf_counter()
+                    fn()
+                    ms.append((time.perf_counter() - t0) * 1e3)
+                print(json.dumps({"ms": ms}), flush=True)
+        return
+    out = {"threads": a.threads, "torch": torch.__version__}
+    with torch.inference_mode():
+        for name in ["encoder", "unet_step"]:
+            out[name] = timed(ops[name], a.runs * 2)
         out["full_inference"] = timed(full, a.runs)
-        frames_img = [torch.rand(1, 3, CH, CW) for _ in range(2)]
-        joints = torch.rand(1, 7)
-        window = torch.randn(1, 10, 512 * 2 + 64)
-
-        def est_naive():
-            fs = [est.frame(frames_img, joints) for _ in range(10)]
-            return est(torch.stack(fs, 1))
-
-        def est_cached():
-            f = est.frame(frames_img, joints)
-            w = torch.cat([window[:, 1:], f[:, None]], 1)
-            return est(w)
-
         out["estimator_update_naive"] = timed(est_naive, max(5, a.runs // 2))
         out["estimator_update_cached"] = timed(est_cached, a.runs)
-    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["peak_rss_mib"] = rss()
     print(json.dumps(out))
-
 
 if __name__ == "__main__":
     main()
