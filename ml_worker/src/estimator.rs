@@ -147,20 +147,45 @@ impl MaterialEstimator {
             }
             let j: Vec<f32> = joints.iter().map(|v| *v as f32).collect();
             let j = Tensor::from_vec(j, (1, joints.len()), &Device::Cpu)?;
-            let f = self.net.frame_features(images, &j)?;
-            // The window keeps each frame's LSTM input projection, computed once.
-            let z = self.net.project(&f)?;
+            // The frames that stay in the window (all but the oldest, once it is full): the
+            // LSTM's run over them does not depend on the new frame, so it goes beside the
+            // cameras' encoder passes, on whichever thread is free first.
+            let window = self.meta.window;
+            let kept = if self.frames.is_empty() {
+                0
+            } else {
+                (self.frames.len() + 1).min(window) - 1
+            };
+            let older: Vec<&[f32]> = self
+                .frames
+                .iter()
+                .skip(self.frames.len() - kept)
+                .map(Vec::as_slice)
+                .collect();
+            let (z, prefix) = rayon::join(
+                || {
+                    let f = self.net.frame_features(images, &j)?;
+                    // The window keeps each frame's LSTM input projection, computed once.
+                    self.net.project(&f)
+                },
+                || self.net.window_prefix(&older),
+            );
+            let (z, prefix) = (z?, prefix?);
             if self.frames.is_empty() {
-                for _ in 1..self.meta.window {
+                for _ in 1..window {
                     self.frames.push_back(z.clone());
                 }
             }
             self.frames.push_back(z);
-            while self.frames.len() > self.meta.window {
+            while self.frames.len() > window {
                 self.frames.pop_front();
             }
-            let window: Vec<&[f32]> = self.frames.iter().map(Vec::as_slice).collect();
-            self.net.classify_projected(&window)
+            let all: Vec<&[f32]> = self.frames.iter().map(Vec::as_slice).collect();
+            if kept == 0 {
+                // The first observation stands in for the older ones: nothing ran ahead.
+                return self.net.classify_projected(&all);
+            }
+            self.net.classify_after(prefix, &all[all.len() - 1..])
         })
     }
 }

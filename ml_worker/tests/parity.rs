@@ -361,6 +361,51 @@ fn estimator_matches_pytorch_per_frame_and_per_window() {
     );
 }
 
+/// The estimator as the worker runs it, one observation at a time (each frame encoded once,
+/// the LSTM over the kept frames run beside the encoders): after 10 observations its window is
+/// frames 0–9, after 12 frames 2–11, and it gives the whole-window classification of those
+/// exactly, and PyTorch's to 1e-4.
+#[test]
+fn the_running_estimator_gives_the_whole_window_classification() {
+    let dir = fixtures().join("estimator");
+    let mut running = ml_worker::estimator::MaterialEstimator::load(&dir).expect("loads");
+    let store = load_safetensors(&dir.join("estimator.safetensors")).unwrap();
+    let est = EstimatorNet::load(&store.pp("")).unwrap();
+    let exp = expected("estimator_expected.safetensors");
+    let mut frames = vec![];
+    for i in 0..12 {
+        let imgs: Vec<Tensor> = (0..2)
+            .map(|c| {
+                image(&exp, &format!("image.{i}.{c}"))
+                    .to_tensor((160, 120), (96, 128), &ImageNorm::IMAGENET)
+                    .unwrap()
+            })
+            .collect();
+        let joints: Vec<f64> = f32s(&exp.get_any(&format!("joints.{i}")).unwrap())
+            .iter()
+            .map(|v| *v as f64)
+            .collect();
+        let jt = exp.get_any(&format!("joints.{i}")).unwrap();
+        frames.push(est.frame_features(&imgs, &jt).unwrap());
+        let got = running.update(&imgs, &joints).unwrap();
+        // The window so far, the first frame standing in for the missing older ones.
+        let window: Vec<Tensor> = (0..10)
+            .map(|k: usize| frames[(i + k + 1).saturating_sub(10)].clone())
+            .collect();
+        let whole = est.classify(&window).unwrap();
+        assert_eq!(got.probabilities, whole.probabilities, "observation {i}");
+        assert_eq!(got.pooled, whole.pooled, "observation {i}");
+        if i == 9 || i == 11 {
+            assert_close(
+                &format!("running window after observation {i}"),
+                &got.probabilities,
+                &f32s(&exp.get_any(&format!("probs.{}", i - 9)).unwrap()),
+                TOL,
+            );
+        }
+    }
+}
+
 /// A RoboManipBaselines checkpoint from before 2025-04-01, as the trainer wrote it then:
 /// statistics without `norm_config` (gaussian), no `crop_shape` (so images in [0, 1], whole),
 /// scheduler `ddpm` without `num_inference_steps` (all 100 training steps). The real loader

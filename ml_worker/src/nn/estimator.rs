@@ -15,7 +15,7 @@ use candle_nn::Linear;
 
 use crate::error::{ModelError, Result};
 use crate::nn::layers::{NormKind, linear, softmax_last};
-use crate::nn::lstm::SplitLstm;
+use crate::nn::lstm::{LstmState, SplitLstm};
 use crate::nn::resnet::{ResNet18, ResNetKeys};
 use crate::weights::Scope;
 
@@ -26,6 +26,15 @@ enum Attention {
     Additive { w: Linear, v: Linear },
     /// `wᵀ h + b`.
     Linear(Linear),
+}
+
+/// The LSTM's run over a window's older frames ([`EstimatorNet::window_prefix`]).
+#[derive(Debug, Clone)]
+pub struct WindowPrefix {
+    /// Their hidden states, oldest first (steps × hidden).
+    hidden: Vec<f32>,
+    /// The state after the last of them.
+    state: LstmState,
 }
 
 /// The estimator's output for one window.
@@ -196,6 +205,21 @@ impl EstimatorNet {
         })
     }
 
+    /// Refuses projections of the wrong width.
+    fn check_projections(&self, projected: &[&[f32]]) -> Result<()> {
+        match projected.iter().find(|z| z.len() != 4 * self.hidden) {
+            Some(bad) => Err(ModelError::Input {
+                name: "estimator window".into(),
+                what: format!(
+                    "a projection of {} values, {} needed",
+                    bad.len(),
+                    4 * self.hidden
+                ),
+            }),
+            None => Ok(()),
+        }
+    }
+
     /// One frame's LSTM input projection (`W_ih x + b_ih + b_hh`), which a window keeps with
     /// the frame: `frame` is `(1, frame_dim)`.
     pub fn project(&self, frame: &Tensor) -> Result<Vec<f32>> {
@@ -227,18 +251,35 @@ impl EstimatorNet {
                 what: "no frames".into(),
             });
         }
-        if let Some(bad) = projected.iter().find(|z| z.len() != 4 * self.hidden) {
+        self.classify_after(self.window_prefix(&[])?, projected)
+    }
+
+    /// The LSTM over a window's older frames (given by their projections), which does not
+    /// depend on the frames still to come: [`Self::classify_after`] finishes the window.
+    pub fn window_prefix(&self, projected: &[&[f32]]) -> Result<WindowPrefix> {
+        self.check_projections(projected)?;
+        let mut state = LstmState::zero(self.hidden);
+        let hidden = self.lstm.steps(projected, &mut state);
+        Ok(WindowPrefix { hidden, state })
+    }
+
+    /// Runs the LSTM on from `prefix` over `rest` (at least one frame), pools and classifies:
+    /// the same values as [`Self::classify_projected`] over the whole window.
+    pub fn classify_after(&self, prefix: WindowPrefix, rest: &[&[f32]]) -> Result<Estimate> {
+        if rest.is_empty() {
             return Err(ModelError::Input {
                 name: "estimator window".into(),
-                what: format!(
-                    "a projection of {} values, {} needed",
-                    bad.len(),
-                    4 * self.hidden
-                ),
+                what: "no newest frame".into(),
             });
         }
-        let steps = projected.len();
-        let hs = Tensor::from_vec(self.lstm.run(projected), (steps, self.hidden), &Device::Cpu)?;
+        self.check_projections(rest)?;
+        let WindowPrefix {
+            mut hidden,
+            mut state,
+        } = prefix;
+        hidden.extend(self.lstm.steps(rest, &mut state));
+        let steps = hidden.len() / self.hidden;
+        let hs = Tensor::from_vec(hidden, (steps, self.hidden), &Device::Cpu)?;
         let scores = match &self.attention {
             Attention::Additive { w, v } => v.forward(&w.forward(&hs)?.tanh()?)?,
             Attention::Linear(l) => l.forward(&hs)?,

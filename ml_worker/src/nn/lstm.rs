@@ -66,13 +66,23 @@ impl SplitLstm {
     /// The hidden states `h_1 … h_T` (T × H, row-major) over frames given by their input
     /// projections, oldest first, from `h_0 = c_0 = 0`.
     pub fn run(&self, projected: &[&[f32]]) -> Vec<f32> {
+        let mut state = LstmState::zero(self.hidden);
+        self.steps(projected, &mut state)
+    }
+
+    /// [`Self::run`] continued from `state` (which it advances): the hidden states of these
+    /// steps. Running a window in two parts gives the same values as running it whole.
+    pub fn steps(&self, projected: &[&[f32]], state: &mut LstmState) -> Vec<f32> {
         let hd = self.hidden;
-        let mut h = vec![0f32; hd];
-        let mut c = vec![0f32; hd];
+        assert!(
+            state.h.len() == hd && state.c.len() == hd,
+            "lstm: state width"
+        );
+        let (h, c) = (&mut state.h, &mut state.c);
         let mut out = Vec::with_capacity(projected.len() * hd);
         for zin in projected {
             assert_eq!(zin.len(), 4 * hd, "lstm: projection width");
-            let zr = self.w_hh.matmul(&h, 1);
+            let zr = self.w_hh.matmul(h, 1);
             for u in 0..hd {
                 let gate = |g: usize| zin[g * hd + u] + zr[g * hd + u];
                 let i = sigmoid(gate(0));
@@ -82,9 +92,28 @@ impl SplitLstm {
                 c[u] = f * c[u] + i * g;
                 h[u] = o * c[u].tanh();
             }
-            out.extend_from_slice(&h);
+            out.extend_from_slice(h);
         }
         out
+    }
+}
+
+/// The recurrent state `(h, c)` between steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LstmState {
+    /// Hidden state.
+    pub h: Vec<f32>,
+    /// Cell state.
+    pub c: Vec<f32>,
+}
+
+impl LstmState {
+    /// `h = c = 0`, the state before a window's first frame.
+    pub fn zero(hidden: usize) -> Self {
+        Self {
+            h: vec![0.0; hidden],
+            c: vec![0.0; hidden],
+        }
     }
 }
 
@@ -131,6 +160,11 @@ mod tests {
         let refs: Vec<&[f32]> = projected.iter().map(Vec::as_slice).collect();
         let got = ours.run(&refs);
         assert_eq!(got.len(), want.len());
+        // In two parts, the state carried over: the same values.
+        let mut state = LstmState::zero(hidden);
+        let mut parts = ours.steps(&refs[..3], &mut state);
+        parts.extend(ours.steps(&refs[3..], &mut state));
+        assert_eq!(parts, got);
         for (a, b) in got.iter().zip(&want) {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }
