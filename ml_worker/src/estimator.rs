@@ -163,11 +163,8 @@ impl MaterialEstimator {
                 .map(Vec::as_slice)
                 .collect();
             let (z, prefix) = rayon::join(
-                || {
-                    let f = self.net.frame_features(images, &j)?;
-                    // The window keeps each frame's LSTM input projection, computed once.
-                    self.net.project(&f)
-                },
+                // The window keeps each frame's LSTM input projection, computed once.
+                || self.net.frame_projection(images, &j),
                 || self.net.window_prefix(&older),
             );
             let (z, prefix) = (z?, prefix?);

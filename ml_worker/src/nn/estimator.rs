@@ -96,12 +96,19 @@ impl EstimatorNet {
                 .flatten_all()?
                 .to_vec1::<f32>()?)
         };
-        let lstm = SplitLstm::new(
+        // One part of the input per camera and one for the joints: each camera's share of the
+        // projection is computed right after its encoder pass, on its thread.
+        let widths: Vec<usize> = encoders
+            .iter()
+            .map(ResNet18::out_channels)
+            .chain([joint_out])
+            .collect();
+        let lstm = SplitLstm::in_parts(
             &values("weight_ih_l0", &[four_h, frame_dim])?,
             &values("weight_hh_l0", &[four_h, hidden])?,
             &values("bias_ih_l0", &[four_h])?,
             &values("bias_hh_l0", &[four_h])?,
-            frame_dim,
+            &widths,
             hidden,
         );
         let attention = if s.contains("attn.0.weight") {
@@ -173,16 +180,7 @@ impl EstimatorNet {
     /// ([`crate::pool::on_pool`]).
     pub fn frame_features(&self, images: &[Tensor], joints: &Tensor) -> Result<Tensor> {
         crate::pool::on_pool(|| {
-            if images.len() != self.encoders.len() {
-                return Err(ModelError::Input {
-                    name: "estimator images".into(),
-                    what: format!(
-                        "{} camera images given, the estimator has {} encoders",
-                        images.len(),
-                        self.encoders.len()
-                    ),
-                });
-            }
+            self.check_images(images)?;
             // The cameras' encoders run side by side on rayon's pool (each pass's own operations
             // are too small to keep two threads busy alone).
             use rayon::prelude::*;
@@ -196,13 +194,59 @@ impl EstimatorNet {
                     f.mean(D::Minus1)?.mean(D::Minus1)
                 })
                 .collect::<candle_core::Result<Vec<Tensor>>>()?;
-            let j = self
-                .joint2
-                .forward(&self.joint1.forward(joints)?.relu()?)?
-                .relu()?;
-            parts.push(j);
+            parts.push(self.joint_features(joints)?);
             Ok(Tensor::cat(&parts, 1)?)
         })
+    }
+
+    /// [`Self::project`] of [`Self::frame_features`], the same values, with each camera's share
+    /// of the projection computed on its encoder's thread as soon as its pass ends.
+    pub fn frame_projection(&self, images: &[Tensor], joints: &Tensor) -> Result<Vec<f32>> {
+        crate::pool::on_pool(|| {
+            self.check_images(images)?;
+            use rayon::prelude::*;
+            let mut shares = self
+                .encoders
+                .par_iter()
+                .zip(images)
+                .enumerate()
+                .map(|(c, (enc, img))| {
+                    // Global average pool, as in `frame_features`, then this camera's share.
+                    let f = enc.forward(img)?.mean(D::Minus1)?.mean(D::Minus1)?;
+                    Ok(self
+                        .lstm
+                        .project_part(c, &f.flatten_all()?.to_vec1::<f32>()?))
+                })
+                .collect::<Result<Vec<Vec<f32>>>>()?;
+            let j = self.joint_features(joints)?;
+            shares.push(
+                self.lstm
+                    .project_part(self.encoders.len(), &j.flatten_all()?.to_vec1::<f32>()?),
+            );
+            Ok(self.lstm.combine(&shares))
+        })
+    }
+
+    /// The joint MLP: `(1, joint_dim)` → `(1, joint features)`.
+    fn joint_features(&self, joints: &Tensor) -> candle_core::Result<Tensor> {
+        self.joint2
+            .forward(&self.joint1.forward(joints)?.relu()?)?
+            .relu()
+    }
+
+    /// Refuses a camera count other than the encoders'.
+    fn check_images(&self, images: &[Tensor]) -> Result<()> {
+        if images.len() != self.encoders.len() {
+            return Err(ModelError::Input {
+                name: "estimator images".into(),
+                what: format!(
+                    "{} camera images given, the estimator has {} encoders",
+                    images.len(),
+                    self.encoders.len()
+                ),
+            });
+        }
+        Ok(())
     }
 
     /// Refuses projections of the wrong width.

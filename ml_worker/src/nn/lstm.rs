@@ -10,7 +10,10 @@ use crate::nn::packed::PackedMatrix;
 /// The LSTM's weights, packed for batch-1 products.
 #[derive(Debug, Clone)]
 pub struct SplitLstm {
-    w_ih: PackedMatrix,
+    /// `W_ih` by column ranges of the input (one per source: a camera's features, the joint
+    /// features), so each part's product can run where its source is computed.
+    w_ih: Vec<PackedMatrix>,
+    parts: Vec<std::ops::Range<usize>>,
     w_hh: PackedMatrix,
     /// `b_ih + b_hh`.
     bias: Vec<f32>,
@@ -28,6 +31,21 @@ impl SplitLstm {
         input: usize,
         hidden: usize,
     ) -> Self {
+        Self::in_parts(w_ih, w_hh, b_ih, b_hh, &[input], hidden)
+    }
+
+    /// [`Self::new`] with the input in consecutive parts of the given widths, whose shares of
+    /// the input projection are computed apart ([`Self::project_part`]) and summed in order
+    /// ([`Self::combine`]).
+    pub fn in_parts(
+        w_ih: &[f32],
+        w_hh: &[f32],
+        b_ih: &[f32],
+        b_hh: &[f32],
+        widths: &[usize],
+        hidden: usize,
+    ) -> Self {
+        let input: usize = widths.iter().sum();
         let four_h = 4 * hidden;
         assert_eq!(w_ih.len(), four_h * input, "lstm: weight_ih size");
         assert_eq!(w_hh.len(), four_h * hidden, "lstm: weight_hh size");
@@ -35,8 +53,26 @@ impl SplitLstm {
             b_ih.len() == four_h && b_hh.len() == four_h,
             "lstm: bias size"
         );
+        let mut parts = Vec::with_capacity(widths.len());
+        let mut start = 0;
+        for &w in widths {
+            parts.push(start..start + w);
+            start += w;
+        }
+        let w_ih = parts
+            .iter()
+            .map(|r| {
+                let cols: Vec<f32> = w_ih
+                    .chunks_exact(input)
+                    .flat_map(|row| &row[r.clone()])
+                    .copied()
+                    .collect();
+                PackedMatrix::from_f32(&cols, four_h, r.len())
+            })
+            .collect();
         Self {
-            w_ih: PackedMatrix::from_f32(w_ih, four_h, input),
+            w_ih,
+            parts,
             w_hh: PackedMatrix::from_f32(w_hh, four_h, hidden),
             bias: b_ih.iter().zip(b_hh).map(|(a, b)| a + b).collect(),
             hidden,
@@ -45,7 +81,7 @@ impl SplitLstm {
 
     /// Input width.
     pub fn input(&self) -> usize {
-        self.w_ih.cols()
+        self.parts.last().map_or(0, |r| r.end)
     }
 
     /// Hidden width.
@@ -53,10 +89,31 @@ impl SplitLstm {
         self.hidden
     }
 
-    /// One frame's input projection, `W_ih x + b_ih + b_hh` (4H).
+    /// One frame's input projection, `W_ih x + b_ih + b_hh` (4H): the parts' products summed
+    /// in order, then the bias.
     pub fn project(&self, x: &[f32]) -> Vec<f32> {
         assert_eq!(x.len(), self.input(), "lstm: input width");
-        let mut z = self.w_ih.matmul(x, 1);
+        let partials: Vec<Vec<f32>> = (0..self.parts.len())
+            .map(|k| self.project_part(k, &x[self.parts[k].clone()]))
+            .collect();
+        self.combine(&partials)
+    }
+
+    /// Part `k`'s share of the input projection, `W_ih[:, part k] · x_k`.
+    pub fn project_part(&self, k: usize, x_k: &[f32]) -> Vec<f32> {
+        assert_eq!(x_k.len(), self.parts[k].len(), "lstm: part {k} width");
+        self.w_ih[k].matmul(x_k, 1)
+    }
+
+    /// The input projection from every part's share ([`Self::project_part`], in part order).
+    pub fn combine(&self, partials: &[Vec<f32>]) -> Vec<f32> {
+        assert_eq!(partials.len(), self.parts.len(), "lstm: parts");
+        let mut z = partials[0].clone();
+        for p in &partials[1..] {
+            for (v, q) in z.iter_mut().zip(p) {
+                *v += q;
+            }
+        }
         for (v, b) in z.iter_mut().zip(&self.bias) {
             *v += b;
         }
@@ -160,6 +217,19 @@ mod tests {
         let refs: Vec<&[f32]> = projected.iter().map(Vec::as_slice).collect();
         let got = ours.run(&refs);
         assert_eq!(got.len(), want.len());
+        // The input in parts: each part's share computed apart and combined is the projection
+        // of the parts' matrix, and within rounding of the whole one.
+        let split = SplitLstm::in_parts(&w_ih, &w_hh, &b_ih, &b_hh, &[4, 5, 2], hidden);
+        let x = &xs[..input];
+        let shares: Vec<Vec<f32>> = [0..4, 4..9, 9..11]
+            .into_iter()
+            .enumerate()
+            .map(|(k, r)| split.project_part(k, &x[r]))
+            .collect();
+        assert_eq!(split.combine(&shares), split.project(x));
+        for (a, b) in split.project(x).iter().zip(ours.project(x)) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
         // In two parts, the state carried over: the same values.
         let mut state = LstmState::zero(hidden);
         let mut parts = ours.steps(&refs[..3], &mut state);
