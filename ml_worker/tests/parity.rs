@@ -310,6 +310,18 @@ fn lerobot_checkpoint_matches_pytorch() {
     }
 }
 
+/// Observation `i`'s two camera images of the estimator fixture, prepared as the estimator
+/// takes them.
+fn estimator_images(exp: &TensorStore, i: usize) -> Vec<Tensor> {
+    (0..2)
+        .map(|c| {
+            image(exp, &format!("image.{i}.{c}"))
+                .to_tensor((160, 120), (96, 128), &ImageNorm::IMAGENET)
+                .unwrap()
+        })
+        .collect()
+}
+
 #[test]
 fn estimator_matches_pytorch_per_frame_and_per_window() {
     let store = load_safetensors(&fixtures().join("estimator/estimator.safetensors")).unwrap();
@@ -319,13 +331,7 @@ fn estimator_matches_pytorch_per_frame_and_per_window() {
     let exp = expected("estimator_expected.safetensors");
     let mut frames = vec![];
     for i in 0..12 {
-        let imgs: Vec<Tensor> = (0..2)
-            .map(|c| {
-                image(&exp, &format!("image.{i}.{c}"))
-                    .to_tensor((160, 120), (96, 128), &ImageNorm::IMAGENET)
-                    .unwrap()
-            })
-            .collect();
+        let imgs = estimator_images(&exp, i);
         let joints = exp.get_any(&format!("joints.{i}")).unwrap();
         let f = est.frame_features(&imgs, &joints).unwrap();
         assert_close(
@@ -374,13 +380,7 @@ fn the_running_estimator_gives_the_whole_window_classification() {
     let exp = expected("estimator_expected.safetensors");
     let mut frames = vec![];
     for i in 0..12 {
-        let imgs: Vec<Tensor> = (0..2)
-            .map(|c| {
-                image(&exp, &format!("image.{i}.{c}"))
-                    .to_tensor((160, 120), (96, 128), &ImageNorm::IMAGENET)
-                    .unwrap()
-            })
-            .collect();
+        let imgs = estimator_images(&exp, i);
         let joints: Vec<f64> = f32s(&exp.get_any(&format!("joints.{i}")).unwrap())
             .iter()
             .map(|v| *v as f64)

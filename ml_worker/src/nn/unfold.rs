@@ -158,14 +158,14 @@ impl PhaseSplit {
 impl ConvGeometry {
     /// `x` (`C × H × W`, row-major) as a [`PhaseSplit`].
     pub fn phase_split(&self, x: &[f32]) -> PhaseSplit {
-        let (c, h, w, k, s, p) = (
-            self.channels,
-            self.h,
-            self.w,
-            self.k,
-            self.stride,
-            self.padding,
-        );
+        let ConvGeometry {
+            channels: c,
+            h,
+            w,
+            k,
+            stride: s,
+            padding: p,
+        } = *self;
         assert_eq!(x.len(), c * h * w, "phase split: input size");
         let (hp, wp) = (h + 2 * p, w + 2 * p);
         let wq = wp.div_ceil(s);
@@ -216,14 +216,14 @@ impl ConvGeometry {
     /// are one plain load whatever the output width (rows of 8 take no masked halves). About
     /// k / s times the input; 16 values of slack at the end let the last register read whole.
     pub fn shifted_split(&self, x: &[f32]) -> PhaseSplit {
-        let (c, h, w, k, s, p) = (
-            self.channels,
-            self.h,
-            self.w,
-            self.k,
-            self.stride,
-            self.padding,
-        );
+        let ConvGeometry {
+            channels: c,
+            h,
+            w,
+            k,
+            stride: s,
+            padding: p,
+        } = *self;
         assert_eq!(x.len(), c * h * w, "shifted split: input size");
         let (_, wo) = self.out_hw();
         // Padded rows per phase: row iy + p of the padded input is phase (iy + p) % s, index
