@@ -124,7 +124,7 @@ impl Reference {
 
 impl Drop for Reference {
     fn drop(&mut self) {
-        // End of input ends its loop.
+        // It would wait on its input for good: end it.
         let _ = self.child.kill();
         let _ = self.child.wait();
     }

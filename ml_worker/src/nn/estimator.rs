@@ -28,6 +28,12 @@ enum Attention {
     Linear(Linear),
 }
 
+/// A camera's trunk output, globally average-pooled (torchvision's `AdaptiveAvgPool2d(1)`) and
+/// flattened: `(1, channels)`.
+fn pooled_features(trunk: &ResNet18, image: &Tensor) -> candle_core::Result<Tensor> {
+    trunk.forward(image)?.mean(D::Minus1)?.mean(D::Minus1)
+}
+
 /// The LSTM's run over a window's older frames ([`EstimatorNet::window_prefix`]).
 #[derive(Debug, Clone)]
 pub struct WindowPrefix {
@@ -188,11 +194,7 @@ impl EstimatorNet {
                 .encoders
                 .par_iter()
                 .zip(images)
-                .map(|(enc, img)| {
-                    let f = enc.forward(img)?;
-                    // Global average pool (torchvision's AdaptiveAvgPool2d(1)) and flatten.
-                    f.mean(D::Minus1)?.mean(D::Minus1)
-                })
+                .map(|(enc, img)| pooled_features(enc, img))
                 .collect::<candle_core::Result<Vec<Tensor>>>()?;
             parts.push(self.joint_features(joints)?);
             Ok(Tensor::cat(&parts, 1)?)
@@ -211,8 +213,7 @@ impl EstimatorNet {
                 .zip(images)
                 .enumerate()
                 .map(|(c, (enc, img))| {
-                    // Global average pool, as in `frame_features`, then this camera's share.
-                    let f = enc.forward(img)?.mean(D::Minus1)?.mean(D::Minus1)?;
+                    let f = pooled_features(enc, img)?;
                     Ok(self
                         .lstm
                         .project_part(c, &f.flatten_all()?.to_vec1::<f32>()?))

@@ -77,6 +77,11 @@ impl Prefetch {
     }
 }
 
+/// `plan`'s next `lines` lines, or none without a plan (or once it is used up).
+pub fn claim(plan: Option<&Prefetch>, lines: usize) -> Lines {
+    plan.and_then(|p| p.claim(lines)).unwrap_or(Lines::NONE)
+}
+
 /// Consecutive cache lines to prefetch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Lines {

@@ -24,7 +24,7 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use crate::nn::prefetch::{self, Lines, Prefetch};
+use crate::nn::prefetch::{self, Prefetch};
 use crate::nn::unfold::ConvGeometry;
 
 mod tiles;
@@ -251,7 +251,7 @@ impl ConvGemm {
         let blocks = rows.div_ceil(ROWS);
         let slabs = p.div_ceil(TILE);
         let dst = SharedOut(out.as_mut_ptr());
-        let claim = |lines| plan.and_then(|p| p.claim(lines)).unwrap_or(Lines::NONE);
+        let claim = |lines| prefetch::claim(plan, lines);
         // Blocks `range` against one slab's panel chunk (patch rows `ks`), written to `out`.
         let run = |chunk: &[f32], j0: usize, ks: Range<usize>, range: Range<usize>| {
             let n = (p - j0).min(TILE);
@@ -345,7 +345,7 @@ impl ConvGemm {
         let reach = split.offsets.iter().max().copied().unwrap_or(0) + 16;
         let mut out = vec![0f32; rows * p];
         let dst = SharedOut(out.as_mut_ptr());
-        let claim = |lines| plan.and_then(|p| p.claim(lines)).unwrap_or(Lines::NONE);
+        let claim = |lines| prefetch::claim(plan, lines);
         let slabs = p.div_ceil(TILE);
         let (groups, per_group) = block_groups(slabs, blocks);
         (0..slabs * groups).into_par_iter().for_each(|task| {

@@ -168,22 +168,60 @@ unsafe fn tile_avx512(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOu
             }
         }
     }
-    let (w, xs) = (blk.as_ptr(), chunk.as_ptr());
+    // Chunk row `at` is TILE values from the panel's start; the block's weights for patch row
+    // k start at k·ROWS.
+    let rows = (0..ks.len()).map(|at| at * TILE);
+    // SAFETY: the panel's rows hold TILE values each and the block's columns ks ROWS weights
+    // each, inside their slices (asserted).
+    unsafe {
+        sum_steps(
+            &mut acc,
+            registers,
+            blk.as_ptr().add(ks.start * ROWS),
+            chunk.as_ptr(),
+            [0, 16, 32],
+            rows,
+            out.prefetch,
+        )
+    };
+    // SAFETY: AVX-512F (this function's); the tile as the caller guarantees.
+    unsafe { store_avx512(&acc, out) };
+}
+
+/// A tile's sum, step by step, for both AVX-512 kernels: at step k the first `registers` of
+/// its three registers of positions are loaded from `xs + bases[v] + offset_k` (the offsets in
+/// order, one per step) and multiplied by the block's ROWS weights at `w + k·ROWS`; line k of
+/// `prefetch` is requested first. One loop per register count, so the accumulators stay in
+/// registers.
+///
+/// # Safety
+/// AVX-512F and FMA; every register read (16 values) and every step's ROWS weights readable.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,fma")]
+#[inline]
+unsafe fn sum_steps(
+    acc: &mut [[std::arch::x86_64::__m512; 3]; ROWS],
+    registers: usize,
+    w: *const f32,
+    xs: *const f32,
+    bases: [usize; 3],
+    offsets: impl Iterator<Item = usize>,
+    prefetch: Lines,
+) {
+    use std::arch::x86_64::*;
     macro_rules! steps {
         ($NV:literal) => {
-            for (at, k) in ks.clone().enumerate() {
-                if at < out.prefetch.count {
-                    out.prefetch.fetch(at);
+            for (k, off) in offsets.enumerate() {
+                if k < prefetch.count {
+                    prefetch.fetch(k);
                 }
-                // SAFETY: chunk row `at` holds TILE values and block column k ROWS weights,
-                // both inside their slices (asserted).
+                // SAFETY: as the caller guarantees.
                 unsafe {
-                    let xr = xs.add(at * TILE);
                     let mut xv = [_mm512_setzero_ps(); $NV];
                     for (v, xv) in xv.iter_mut().enumerate() {
-                        *xv = _mm512_loadu_ps(xr.add(16 * v));
+                        *xv = _mm512_loadu_ps(xs.add(bases[v] + off));
                     }
-                    rows_times_positions(&mut acc, w.add(k * ROWS), &xv);
+                    rows_times_positions(acc, w.add(k * ROWS), &xv);
                 }
             }
         };
@@ -193,8 +231,6 @@ unsafe fn tile_avx512(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOu
         2 => steps!(2),
         _ => steps!(1),
     }
-    // SAFETY: AVX-512F (this function's); the tile as the caller guarantees.
-    unsafe { store_avx512(&acc, out) };
 }
 
 /// One step of a tile's sum: each of the block's ROWS weights for this patch row (`wk`),
@@ -326,30 +362,19 @@ unsafe fn tile_direct_avx512(
         "conv gemm direct tile"
     );
     let mut acc = [[_mm512_setzero_ps(); 3]; ROWS];
-    let (w, xs) = (blk.as_ptr(), data.as_ptr());
-    macro_rules! steps {
-        ($NV:literal) => {
-            for (k, off) in offsets.iter().enumerate() {
-                if k < out.prefetch.count {
-                    out.prefetch.fetch(k);
-                }
-                // SAFETY: each register's 16 values lie inside `data` (the caller's
-                // guarantee), block column k's ROWS weights inside `blk` (asserted).
-                unsafe {
-                    let mut xv = [_mm512_setzero_ps(); $NV];
-                    for (v, xv) in xv.iter_mut().enumerate() {
-                        *xv = _mm512_loadu_ps(xs.add(bases[v] + off));
-                    }
-                    rows_times_positions(&mut acc, w.add(k * ROWS), &xv);
-                }
-            }
-        };
-    }
-    match registers {
-        3 => steps!(3),
-        2 => steps!(2),
-        _ => steps!(1),
-    }
+    // SAFETY: each register's 16 values lie inside `data` (the caller's guarantee), the
+    // block's columns ROWS weights each inside `blk` (asserted).
+    unsafe {
+        sum_steps(
+            &mut acc,
+            registers,
+            blk.as_ptr(),
+            data.as_ptr(),
+            bases,
+            offsets.iter().copied(),
+            out.prefetch,
+        )
+    };
     // SAFETY: AVX-512F (this function's); the tile as the caller guarantees.
     unsafe { store_avx512(&acc, out) };
 }
