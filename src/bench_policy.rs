@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use candle_core::{Device, Tensor};
 use ml_worker::checkpoint::rmb;
 use ml_worker::estimator::MaterialEstimator;
+use ml_worker::nn::kernel_set::KernelSet;
 use ml_worker::policy::{CameraInput, ObsStep};
 
 /// Arguments of `bench policy`.
@@ -29,6 +30,15 @@ pub struct PolicyBenchArgs {
     /// Threads for both (candle reads RAYON_NUM_THREADS; torch.set_num_threads).
     #[arg(long, default_value_t = 2)]
     threads: usize,
+    /// Kernel set for our side (avx512, avx2, portable, library); default: the widest this CPU
+    /// runs. Run the bench once per set to compare them on one machine.
+    #[arg(long, value_parser = parse_kernel_set)]
+    kernels: Option<KernelSet>,
+}
+
+/// A `--kernels` value.
+pub fn parse_kernel_set(s: &str) -> Result<KernelSet, String> {
+    KernelSet::from_name(s).map_err(|e| e.to_string())
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -226,6 +236,13 @@ fn peak_rss_mib() -> f64 {
 pub fn run(args: PolicyBenchArgs) -> ExitCode {
     // SAFETY: set before any thread of candle's pool exists (nothing has run yet).
     unsafe { std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string()) };
+    if let Some(set) = args.kernels
+        && let Err(e) = set.force()
+    {
+        eprintln!("error: --kernels: {e}");
+        return ExitCode::from(2);
+    }
+    eprintln!("{}", KernelSet::active().describe());
     let policy = match rmb::load(&args.model) {
         Ok(p) => p,
         Err(e) => {
@@ -361,6 +378,7 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
             .and_then(Stat::of)
     });
     let torch_rss = reference.as_mut().and_then(Reference::peak_rss_mib);
+    println!("{}", KernelSet::active().describe());
     println!(
         "policy bench: {} threads, UNet {} params, down_dims {:?}, {} cameras at {}×{} crop, {} DDIM steps",
         args.threads,

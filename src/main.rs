@@ -2,8 +2,10 @@
 //!
 //! Commands: `run` (the servo loop against the simulated UR5e by default), `sim-robot` (the
 //! simulated controller alone), `faults` (the fault-injection suite), `inspect` (analyses of
-//! recorded runs) and `bench servo|policy`. Exit codes: 0 success, 1 the run ended on a fault,
-//! 2 refused before any motion (bad configuration, unsupported robot).
+//! recorded runs), `bench servo|policy` and `kernels` (which compute kernels this CPU runs).
+//! Exit codes: 0 success, 1 the run ended on a fault, 2 refused before any motion (bad
+//! configuration, unsupported robot), 3 the run ended without a fault but the policy never or
+//! too rarely kept up with the servo.
 
 mod bench;
 mod bench_policy;
@@ -11,6 +13,7 @@ mod cameras;
 mod faults;
 mod gripper_link;
 mod inspect;
+mod keep_up;
 mod recording;
 mod run;
 mod signals;
@@ -45,6 +48,8 @@ enum Command {
     Faults(faults::FaultArgs),
     /// Summary and analyses of recorded runs (`.rrd` files `run` wrote).
     Inspect(inspect::InspectArgs),
+    /// The compute kernel sets and which of them this CPU runs (the default marked).
+    Kernels,
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -83,6 +88,31 @@ pub fn load_config(
     Ok(config)
 }
 
+/// `dlo-servo kernels`: one line per kernel set, whether this CPU runs it, the default marked.
+fn list_kernel_sets() -> ExitCode {
+    use ml_worker::nn::kernel_set::{self, KernelSet};
+    println!(
+        "CPU {} ({})",
+        kernel_set::cpu_model(),
+        kernel_set::cpu_flags()
+    );
+    let default = KernelSet::detect();
+    for set in KernelSet::ALL {
+        println!(
+            "  {:<9} {:<13} needs {}{}",
+            set.name(),
+            if set.supported() {
+                "runs here"
+            } else {
+                "NOT RUNNABLE"
+            },
+            set.requirement(),
+            if set == default { "  (default)" } else { "" }
+        );
+    }
+    ExitCode::SUCCESS
+}
+
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -96,6 +126,7 @@ fn main() -> ExitCode {
         Command::SimRobot(args) => sim_robot::run(args),
         Command::Faults(args) => faults::run(args),
         Command::Inspect(args) => inspect::run(args),
+        Command::Kernels => list_kernel_sets(),
         Command::Bench {
             what: BenchWhat::Servo(args),
         } => bench::servo(args),

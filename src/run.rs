@@ -25,9 +25,11 @@ use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
 
 use crate::gripper_link::GripperLink;
+use crate::keep_up::{KeepUp, KeepUpCounts};
 use crate::recording::{RecordArgs, Recording};
 use crate::supervisor::{LogSummary, Progress, SourceProbe, Supervisor};
 use crate::{signals, worker_setup};
+use ml_worker::nn::kernel_set::KernelSet;
 use ml_worker::worker::{self, WorkerOutcome};
 use rt_core::scripted::{self, SourceStats};
 
@@ -37,6 +39,10 @@ pub struct RunArgs {
     /// Configuration file (default: the built-in simulated UR5e profile).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Compute kernel set for the worker (avx512, avx2, portable, library; default: the
+    /// widest this CPU runs; `dlo-servo kernels` lists them).
+    #[arg(long, value_parser = crate::bench_policy::parse_kernel_set)]
+    kernels: Option<KernelSet>,
     /// Address of a real UR5e controller (overrides robot.host).
     #[arg(long)]
     robot_ip: Option<String>,
@@ -147,8 +153,18 @@ impl SourceProbe for Probe<'_> {
     }
 }
 
+/// Exit code of a run that ended without a fault but in which the policy never, or too rarely,
+/// kept up with the servo (see [`crate::keep_up`]).
+pub const EXIT_POLICY_BEHIND: u8 = 3;
+
 /// Runs the servo; see the module doc.
 pub fn run(args: RunArgs) -> ExitCode {
+    if let Some(set) = args.kernels
+        && let Err(e) = set.force()
+    {
+        eprintln!("error: --kernels: {e}. Nothing moved.");
+        return ExitCode::from(2);
+    }
     let config = match crate::load_config(args.config.as_ref(), args.robot_ip.as_deref()) {
         Ok(mut c) => {
             apply_overrides(&mut c, &args);
@@ -296,6 +312,7 @@ pub fn run(args: RunArgs) -> ExitCode {
         eprintln!("error: the servo published no status within 3 s of starting. Nothing moved.");
         return ExitCode::from(2);
     };
+    let mut first_inference_ms = f64::NAN;
     let source = match models {
         None => {
             tracing::warn!("policy: scripted wave (--scripted)");
@@ -308,6 +325,7 @@ pub fn run(args: RunArgs) -> ExitCode {
             ))
         }
         Some(models) => {
+            tracing::info!("{}", KernelSet::active().describe());
             let mut pose = [0.0; 7];
             pose[..6].copy_from_slice(&first_status.measured_q);
             pose[6] = first_status.gripper;
@@ -324,7 +342,10 @@ pub fn run(args: RunArgs) -> ExitCode {
                 Ok((w, latency))
             });
             let (w, latency) = match built {
-                Ok(x) => x,
+                Ok(x) => {
+                    first_inference_ms = x.1 * 1e3;
+                    x
+                }
                 Err(e) => {
                     stop_servo.store(true, Ordering::Relaxed);
                     let _ = servo_thread.join();
@@ -426,6 +447,7 @@ pub fn run(args: RunArgs) -> ExitCode {
     let sum = &p2.sum;
     print_summary(&outcome.servo, &outcome.timing, &outcome.setup, sum, sent);
     let mut worker_failed = false;
+    let mut keep_up = KeepUp::Kept;
     if let Some((w, ws)) = &worker_outcome {
         let ms = |q: f64| w.latency_us.value_at_quantile(q) as f64 / 1e3;
         println!(
@@ -442,6 +464,17 @@ pub fn run(args: RunArgs) -> ExitCode {
             println!("  worker stopped   {e}");
             worker_failed = true;
         }
+        println!("  kernels          {}", KernelSet::active().describe());
+        let counts = KeepUpCounts {
+            inferences: ws.inferences.load(Ordering::Relaxed),
+            accepted: outcome.servo.counters().chunks_accepted,
+            stale: ws.chunks_stale.load(Ordering::Relaxed),
+            starvations: outcome.servo.counters().starvations,
+            first_inference_ms,
+            max_chunk_age_ms: config.servo.max_chunk_age_s * 1e3,
+        };
+        println!("  policy           {}", counts.report());
+        keep_up = counts.verdict();
     }
     if let Some(r) = p2.recording.take() {
         println!("  recording        {}", r.finish());
@@ -477,10 +510,12 @@ pub fn run(args: RunArgs) -> ExitCode {
             println!("  controller log   {line}");
         }
     }
-    if sum.faults.is_empty() && outcome.error.is_none() && !worker_failed {
-        ExitCode::SUCCESS
-    } else {
+    if !(sum.faults.is_empty() && outcome.error.is_none() && !worker_failed) {
         ExitCode::from(1)
+    } else if keep_up != KeepUp::Kept {
+        ExitCode::from(EXIT_POLICY_BEHIND)
+    } else {
+        ExitCode::SUCCESS
     }
 }
 

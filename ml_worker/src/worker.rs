@@ -103,6 +103,9 @@ pub struct WorkerStats {
     pub chunks_sent: AtomicU64,
     /// Chunks that failed validation (never pushed).
     pub chunks_invalid: AtomicU64,
+    /// Of those, chunks whose observation was older than `servo.max_chunk_age_s` when the
+    /// inference finished: the worker did not keep up.
+    pub chunks_stale: AtomicU64,
     /// Chunks refused by a full ring.
     pub ring_full: AtomicU64,
     /// Observations taken.
@@ -705,6 +708,9 @@ impl<C: CameraSource> Worker<C> {
         ) {
             tracing::warn!("worker: chunk {} not sent: {e}", c.seq);
             self.stats.chunks_invalid.fetch_add(1, Ordering::Relaxed);
+            if matches!(e, chunk::ChunkError::TooOld { .. }) {
+                self.stats.chunks_stale.fetch_add(1, Ordering::Relaxed);
+            }
             return false;
         }
         let mut c = c;

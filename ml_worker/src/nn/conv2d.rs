@@ -12,6 +12,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 
 use crate::nn::conv_gemm::{ConvGemm, Epilogue, Patches};
 use crate::nn::fused::contiguous_f32;
+use crate::nn::kernel_set::KernelSet;
 use crate::nn::packed::PackedMatrix;
 use crate::nn::unfold::ConvGeometry;
 
@@ -23,7 +24,7 @@ pub const NARROW_MAX_POSITIONS: usize = 16;
 
 /// A bias-free 2-D convolution: one packed matrix product at batch 1 (each packing built on
 /// first use, so only the one the input size needs is held), candle's convolution for batch
-/// > 1.
+/// > 1 and under the `library` kernel set.
 #[derive(Debug, Clone)]
 pub struct GemmConv2d {
     wide: OnceLock<ConvGemm>,
@@ -113,7 +114,8 @@ impl GemmConv2d {
                 s.len()
             );
         }
-        if b != 1 {
+        // Batches, and every convolution under the library kernel set, run candle's own.
+        if b != 1 || KernelSet::active() == KernelSet::Library {
             let mut y = candle_nn::Module::forward(&self.fallback, x)?;
             if let Some((s, t)) = affine {
                 let shape = (1, self.c_out, 1, 1);

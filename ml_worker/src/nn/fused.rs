@@ -276,7 +276,7 @@ impl CustomOp1 for MaxPool3x3s2 {
         }
         let (ho, wo) = (Self::out_len(h), Self::out_len(w));
         let mut out = vec![0f32; b * c * ho * wo];
-        let avx512 = crate::nn::packed::has_avx512_fma();
+        let set = crate::nn::kernel_set::KernelSet::active();
         // A few planes per task: one 64×48 plane is too little work to hand to a thread.
         let per_task = (4096 / (h * w)).max(1);
         x.par_chunks(per_task * h * w)
@@ -286,17 +286,30 @@ impl CustomOp1 for MaxPool3x3s2 {
                     .chunks_exact(h * w)
                     .zip(dsts.chunks_exact_mut(ho * wo))
                 {
-                    #[cfg(target_arch = "x86_64")]
-                    if avx512 {
-                        // SAFETY: the CPU has AVX-512F (checked above).
-                        unsafe { max_pool_plane_avx512(plane, h, w, dst) };
-                        continue;
-                    }
-                    let _ = avx512;
-                    max_pool_plane(plane, h, w, dst);
+                    max_pool_plane_on(set, plane, h, w, dst);
                 }
             });
         Ok((CpuStorage::F32(out), Shape::from((b, c, ho, wo))))
+    }
+}
+
+/// One plane of [`MaxPool3x3s2`] on the kernels of `set`.
+fn max_pool_plane_on(
+    set: crate::nn::kernel_set::KernelSet,
+    plane: &[f32],
+    h: usize,
+    w: usize,
+    dst: &mut [f32],
+) {
+    use crate::nn::kernel_set::KernelSet;
+    match set {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU has AVX-512F (the kernel set is refused otherwise).
+        KernelSet::Avx512 => unsafe { max_pool_plane_avx512(plane, h, w, dst) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU has AVX2 (as above).
+        KernelSet::Avx2 => unsafe { max_pool_plane_avx2(plane, h, w, dst) },
+        _ => max_pool_plane(plane, h, w, dst),
     }
 }
 
@@ -372,6 +385,70 @@ unsafe fn max_pool_plane_avx512(plane: &[f32], h: usize, w: usize, dst: &mut [f3
             let n = (wo - ox0).min(8);
             // SAFETY: the first n lanes go to outputs ox0 .. ox0 + n of this row.
             unsafe { _mm512_mask_storeu_ps(row.as_mut_ptr().add(ox0), mask(n), centres) };
+        }
+    }
+}
+
+/// [`max_pool_plane_avx512`] in AVX2 registers, eight columns at a time: the same buffer of
+/// the rows' maxima with −∞ on both sides, the window maxima as three shifted loads, and the
+/// windows' centres (the even columns) of two registers gathered into one by a shuffle and a
+/// lane permutation. The running maximum is the second operand of every `max`, as there.
+///
+/// # Safety
+/// AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn max_pool_plane_avx2(plane: &[f32], h: usize, w: usize, dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let (ho, wo) = (MaxPool3x3s2::out_len(h), MaxPool3x3s2::out_len(w));
+    assert!(
+        plane.len() == h * w && dst.len() == ho * wo,
+        "max pool plane sizes"
+    );
+    let mut buf = vec![f32::NEG_INFINITY; w + 2 + 32];
+    let lanes = |n: usize| {
+        _mm256_cmpgt_epi32(
+            _mm256_set1_epi32(n.min(8) as i32),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        )
+    };
+    let ninf = _mm256_set1_ps(f32::NEG_INFINITY);
+    for oy in 0..ho {
+        let (y0, y1) = ((2 * oy).saturating_sub(1), (2 * oy + 2).min(h));
+        for x0 in (0..w).step_by(8) {
+            let m = lanes(w - x0);
+            let mut acc = ninf;
+            for y in y0..y1 {
+                // SAFETY: lanes x0 .. x0 + 8 of row y, those past the row masked.
+                let v = unsafe { _mm256_maskload_ps(plane.as_ptr().add(y * w + x0), m) };
+                acc = _mm256_max_ps(v, acc);
+            }
+            // Masked-off lanes of the load read 0, not −∞: only the row's lanes are stored.
+            // SAFETY: buf holds w + 2 + 32 values; lanes past the row masked.
+            unsafe { _mm256_maskstore_ps(buf.as_mut_ptr().add(1 + x0), m, acc) };
+        }
+        let row = &mut dst[oy * wo..(oy + 1) * wo];
+        let window = |x: usize| {
+            // SAFETY: x + 2 + 8 ≤ 2·wo + 16 ≤ w + 2 + 32 values of buf (x ≤ 2·ox0 + 8).
+            unsafe {
+                let l = _mm256_loadu_ps(buf.as_ptr().add(x));
+                let c = _mm256_loadu_ps(buf.as_ptr().add(x + 1));
+                let r = _mm256_loadu_ps(buf.as_ptr().add(x + 2));
+                _mm256_max_ps(r, _mm256_max_ps(c, _mm256_max_ps(l, ninf)))
+            }
+        };
+        for ox0 in (0..wo).step_by(8) {
+            let x = 2 * ox0;
+            let (lo, hi) = (window(x), window(x + 8));
+            // Even lanes of lo and hi, per 128-bit half: lo0 lo2 hi0 hi2 | lo4 lo6 hi4 hi6;
+            // then the 64-bit pairs in order 0 2 1 3.
+            let even = _mm256_shuffle_ps::<0b10_00_10_00>(lo, hi);
+            let centres = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(
+                _mm256_castps_pd(even),
+            ));
+            let n = (wo - ox0).min(8);
+            // SAFETY: the first n lanes go to outputs ox0 .. ox0 + n of this row.
+            unsafe { _mm256_maskstore_ps(row.as_mut_ptr().add(ox0), lanes(n), centres) };
         }
     }
 }
@@ -623,17 +700,17 @@ mod tests {
             assert_eq!(ours.dims(), reference.dims(), "{h}×{w}");
             let d = max_abs_diff(&ours, &reference);
             assert_eq!(d, 0.0, "{h}×{w}");
-            // The portable plane loop (which this CPU may not take on its own) agrees.
+            // Every kernel set this CPU runs (the default takes one of them) agrees.
             let (ho, wo) = (MaxPool3x3s2::out_len(h), MaxPool3x3s2::out_len(w));
             let input = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let mut portable = vec![0f32; 6 * ho * wo];
-            for (plane, dst) in input.chunks(h * w).zip(portable.chunks_mut(ho * wo)) {
-                max_pool_plane(plane, h, w, dst);
+            let want = reference.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for set in crate::nn::kernel_set::KernelSet::supported_sets() {
+                let mut got = vec![0f32; 6 * ho * wo];
+                for (plane, dst) in input.chunks(h * w).zip(got.chunks_mut(ho * wo)) {
+                    max_pool_plane_on(set, plane, h, w, dst);
+                }
+                assert_eq!(got, want, "{set:?} {h}×{w}");
             }
-            assert_eq!(
-                ours.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-                portable
-            );
         }
     }
 

@@ -5,6 +5,7 @@ pub mod conv2d;
 pub mod conv_gemm;
 pub mod estimator;
 pub mod fused;
+pub mod kernel_set;
 pub mod layers;
 pub mod lstm;
 pub mod packed;

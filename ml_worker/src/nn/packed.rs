@@ -13,6 +13,8 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape};
 use rayon::prelude::*;
 
+use crate::nn::kernel_set::{KernelSet, portable_madd};
+
 /// Rows per block: one AVX-512 register of f32.
 pub const BLOCK: usize = 16;
 
@@ -116,6 +118,10 @@ impl PackedMatrix {
             return out;
         }
         let (rows, cols) = (self.rows, self.cols);
+        if kernel == Kernel::Library {
+            self.matmul_library(x, n, &mut out);
+            return out;
+        }
         let run_block = |b: usize, dst: &mut [f32]| {
             let valid = (rows - b * BLOCK).min(BLOCK);
             let span = b * cols * BLOCK..(b + 1) * cols * BLOCK;
@@ -184,6 +190,63 @@ impl PackedMatrix {
     }
 }
 
+impl PackedMatrix {
+    /// The product on the `gemm` crate's kernels (the library kernel set): each block is a
+    /// column-major `16 × cols` matrix (column stride 16) as the packing stores it, multiplied
+    /// by `x` in one call per block; blocks in parallel on rayon's pool. bf16 weights are
+    /// widened block by block first.
+    fn matmul_library(&self, x: &[f32], n: usize, out: &mut [f32]) {
+        let (rows, cols) = (self.rows, self.cols);
+        let each = |(b, dst): (usize, &mut [f32])| {
+            let valid = (rows - b * BLOCK).min(BLOCK);
+            let span = b * cols * BLOCK..(b + 1) * cols * BLOCK;
+            let widened: Vec<f32>;
+            let blk: &[f32] = match &self.values {
+                Values::F32(v) => &v[span],
+                Values::Bf16(v) => {
+                    widened = v[span].iter().map(|w| widen(*w)).collect();
+                    &widened
+                }
+            };
+            assert!(
+                x.len() == cols * n && dst.len() >= valid * n && blk.len() == cols * BLOCK,
+                "packed library product: sizes"
+            );
+            // SAFETY: dst is valid × n (row stride n), the block valid × cols with row stride 1
+            // and column stride 16 inside `blk`, x cols × n with row stride n: every index the
+            // product touches lies inside its slice (asserted above).
+            unsafe {
+                gemm::gemm(
+                    valid,
+                    n,
+                    cols,
+                    dst.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    blk.as_ptr(),
+                    BLOCK as isize,
+                    1,
+                    x.as_ptr(),
+                    1,
+                    n as isize,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                )
+            };
+        };
+        if rows * cols * n < SEQUENTIAL_MACS {
+            out.chunks_mut(BLOCK * n).enumerate().for_each(each);
+        } else {
+            out.par_chunks_mut(BLOCK * n).enumerate().for_each(each);
+        }
+    }
+}
+
 /// `values` (`rows × cols`, row-major) in blocks of `block` rows, column by column: `W[b·block
 /// + i, c]` at `(b·cols + c)·block + i`, rows past `rows` zero, in a [`weight_buffer`].
 pub(crate) fn pack_blocks(values: &[f32], rows: usize, cols: usize, block: usize) -> Vec<f32> {
@@ -226,27 +289,6 @@ pub(crate) fn as_bytes<T: Copy>(v: &[T]) -> &[u8] {
     // SAFETY: f32 and u16 (the only callers' types) have no padding and every byte of them is
     // initialised; the length is the slice's size in bytes.
     unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), std::mem::size_of_val(v)) }
-}
-
-/// Whether the CPU runs the AVX-512 kernels (checked at run time: the crate is built for
-/// baseline x86-64).
-pub(crate) fn has_avx512_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
-}
-
-/// Whether the CPU runs the AVX2 kernels.
-fn has_avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
 }
 
 /// Products of fewer multiply-adds than this run on the calling thread.
@@ -302,34 +344,35 @@ fn widen(bits: u16) -> f32 {
     f32::from_bits((bits as u32) << 16)
 }
 
-/// Which SIMD the CPU has (checked at run time: the crate is built for baseline x86-64).
-#[derive(Debug, Clone, Copy)]
+/// Which block kernels run: the packed products' share of a [`KernelSet`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Kernel {
     Avx512,
     Avx2,
     Portable,
+    /// The `gemm` crate, block by block on the packed layout.
+    Library,
 }
 
 impl Kernel {
-    /// The widest the CPU has.
+    /// The kernels of the set in force.
     fn detect() -> Self {
-        if has_avx512_fma() {
-            Kernel::Avx512
-        } else if has_avx2_fma() {
-            Kernel::Avx2
-        } else {
-            Kernel::Portable
+        match KernelSet::active() {
+            KernelSet::Avx512 => Kernel::Avx512,
+            KernelSet::Avx2 => Kernel::Avx2,
+            KernelSet::Portable => Kernel::Portable,
+            KernelSet::Library => Kernel::Library,
         }
     }
 
     /// Every kernel this CPU can run (tests run each).
     #[cfg(test)]
     fn available() -> Vec<Self> {
-        let mut all = vec![Kernel::Portable];
-        if has_avx2_fma() {
+        let mut all = vec![Kernel::Portable, Kernel::Library];
+        if KernelSet::Avx2.supported() {
             all.push(Kernel::Avx2);
         }
-        if has_avx512_fma() {
+        if KernelSet::Avx512.supported() {
             all.push(Kernel::Avx512);
         }
         all
@@ -351,10 +394,11 @@ impl Kernel {
             ($N:literal) => {{
                 let acc: [[f32; BLOCK]; $N] = match self {
                     #[cfg(target_arch = "x86_64")]
-                    // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`).
+                    // SAFETY: the CPU has AVX-512F and FMA (the kernel set is refused
+                    // otherwise).
                     Kernel::Avx512 => unsafe { block_avx512::<T, $N>(blk, x, n, j0) },
                     #[cfg(target_arch = "x86_64")]
-                    // SAFETY: the CPU has AVX2 and FMA (checked in `detect`).
+                    // SAFETY: the CPU has AVX2 and FMA (as above).
                     Kernel::Avx2 => unsafe { block_avx2::<T, $N>(blk, x, n, j0) },
                     _ => block_body::<T, $N>(blk, x, n, j0),
                 };
@@ -506,8 +550,8 @@ unsafe fn block_avx2<T: Weight, const N: usize>(
 }
 
 /// One block of 16 rows against columns `j0 .. j0 + N` of `x` (`cols × n`): for each column
-/// of W, its 16 weights times each of the N broadcast values, accumulated (fused multiply-add)
-/// in column order. Inlined into each SIMD variant, which vectorises the 16 lanes.
+/// of W, its 16 weights times each of the N broadcast values, accumulated in column order with
+/// [`portable_madd`] (the portable kernel; the compiler vectorises the 16 lanes).
 #[inline(always)]
 fn block_body<T: Weight, const N: usize>(
     blk: &[T],
@@ -522,7 +566,7 @@ fn block_body<T: Weight, const N: usize>(
         let xr = &x[c * n + j0..c * n + j0 + N];
         for (a, xv) in acc.iter_mut().zip(xr) {
             for i in 0..BLOCK {
-                a[i] = wv[i].mul_add(*xv, a[i]);
+                a[i] = portable_madd(wv[i], *xv, a[i]);
             }
         }
     }
@@ -605,21 +649,28 @@ mod tests {
 
     #[test]
     fn f32_products_are_the_in_order_fused_sums() {
-        // Each output is Σ_c w·x accumulated with fused multiply-adds in column order: the same
-        // bits as that loop written out, whatever the block or width.
+        // Each output is Σ_c w·x accumulated in column order (fused multiply-adds, or the
+        // portable kernel's arithmetic): the same bits as that loop written out, whatever the
+        // block or width.
         // 86 rows at width 12: two pairs of blocks, then a lone full block and a ragged one;
         // 150 rows at width 1: a group of eight blocks, then one full and one ragged.
         for (rows, cols, n) in [(20, 300, 12), (86, 300, 12), (40, 100, 7), (150, 40, 1)] {
             let w = values(rows * cols, 5);
             let x = values(cols * n, 9);
             let m = PackedMatrix::from_f32(&w, rows, cols);
-            for kernel in Kernel::available() {
+            // The library sums in its own order: the tolerance test above covers it.
+            for kernel in Kernel::available()
+                .into_iter()
+                .filter(|k| *k != Kernel::Library)
+            {
+                let fused = kernel != Kernel::Portable || crate::nn::kernel_set::PORTABLE_FUSED;
                 let got = m.matmul_on(kernel, &x, n);
                 for r in 0..rows {
                     for j in 0..n {
                         let mut s = 0f32;
                         for c in 0..cols {
-                            s = w[r * cols + c].mul_add(x[c * n + j], s);
+                            let (a, b) = (w[r * cols + c], x[c * n + j]);
+                            s = if fused { a.mul_add(b, s) } else { a * b + s };
                         }
                         assert_eq!(
                             got[r * n + j].to_bits(),

@@ -27,6 +27,8 @@ use rayon::prelude::*;
 use crate::nn::prefetch::{self, Prefetch};
 use crate::nn::unfold::ConvGeometry;
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
 mod tiles;
 
 use tiles::{Kernel, SharedOut, TileOut};
@@ -61,11 +63,23 @@ impl<'a> Epilogue<'a> {
         }
     }
 
-    /// Finishes output row `r`'s sum `y` at position `j` of `p`.
+    /// Finishes output row `r`'s sum `y` at position `j` of `p` (the affine step one fused
+    /// multiply-add, as the vector kernels compute it).
     #[inline(always)]
-    pub fn apply(&self, r: usize, j: usize, p: usize, mut y: f32) -> f32 {
+    pub fn apply(&self, r: usize, j: usize, p: usize, y: f32) -> f32 {
+        self.apply_as(true, r, j, p, y)
+    }
+
+    /// [`Self::apply`] with the affine step fused or, when `fused` is false, a multiply and an
+    /// add (the portable kernels' arithmetic on a target without FMA).
+    #[inline(always)]
+    pub(crate) fn apply_as(&self, fused: bool, r: usize, j: usize, p: usize, mut y: f32) -> f32 {
         if let Some((s, t)) = self.affine {
-            y = y.mul_add(s[r], t[r]);
+            y = if fused {
+                y.mul_add(s[r], t[r])
+            } else {
+                y * s[r] + t[r]
+            };
         }
         if let Some(res) = self.residual {
             y += res[r * p + j];
@@ -74,22 +88,31 @@ impl<'a> Epilogue<'a> {
     }
 
     /// Finishes every sum of a `· × p` output (row-major) in place, as [`Self::apply`] does
-    /// one: sixteen positions at a time where the CPU has AVX-512.
+    /// one (as the portable kernels do under that set): in AVX-512 or AVX2 registers when the
+    /// kernel set in force has them.
     pub fn apply_in_place(&self, y: &mut [f32], p: usize) {
+        self.apply_in_place_on(Kernel::detect(), y, p)
+    }
+
+    fn apply_in_place_on(&self, kernel: Kernel, y: &mut [f32], p: usize) {
         if self.affine.is_none() && self.residual.is_none() && !self.relu {
             return;
         }
         if let Some(res) = self.residual {
             assert_eq!(res.len(), y.len(), "epilogue residual size");
         }
-        match Kernel::detect() {
+        match kernel {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: the CPU has AVX-512F and FMA (detected).
+            // SAFETY: the CPU has AVX-512F and FMA (the kernel set is refused otherwise).
             Kernel::Avx512 => unsafe { tiles::epilogue_avx512(self, y, p) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX2 and FMA (as above).
+            Kernel::Avx2 => unsafe { avx2::epilogue_avx2(self, y, p) },
             _ => {
+                let fused = crate::nn::kernel_set::PORTABLE_FUSED;
                 for (r, row) in y.chunks_mut(p.max(1)).enumerate() {
                     for (j, v) in row.iter_mut().enumerate() {
-                        *v = self.apply(r, j, p, *v);
+                        *v = self.apply_as(fused, r, j, p, *v);
                     }
                 }
             }
@@ -393,11 +416,20 @@ mod tests {
     use super::*;
     use crate::nn::test_values::values;
 
-    /// The in-order fused sum for output (r, j), then the epilogue written out.
-    fn reference(w: &[f32], x: &[f32], cols: usize, p: usize, r: usize, j: usize) -> f32 {
+    /// The in-order sum for output (r, j), fused or as a multiply and an add per step.
+    fn reference(
+        fused: bool,
+        w: &[f32],
+        x: &[f32],
+        cols: usize,
+        p: usize,
+        r: usize,
+        j: usize,
+    ) -> f32 {
         let mut s = 0f32;
         for k in 0..cols {
-            s = w[r * cols + k].mul_add(x[k * p + j], s);
+            let (a, b) = (w[r * cols + k], x[k * p + j]);
+            s = if fused { a.mul_add(b, s) } else { a * b + s };
         }
         s
     }
@@ -416,7 +448,7 @@ mod tests {
                 let got = m.matmul_on(kernel, Patches::Matrix(&x, p), Epilogue::default());
                 for r in 0..rows {
                     for j in 0..p {
-                        let want = reference(&w, &x, cols, p, r, j);
+                        let want = reference(kernel.fused(), &w, &x, cols, p, r, j);
                         assert_eq!(
                             got[r * p + j].to_bits(),
                             want.to_bits(),
@@ -463,7 +495,7 @@ mod tests {
                 let got = m.matmul_on(kernel, Patches::Image(&x, g), Epilogue::default());
                 for r in 0..rows {
                     for j in 0..p {
-                        let want = reference(&wt, &unfolded, cols, p, r, j);
+                        let want = reference(kernel.fused(), &wt, &unfolded, cols, p, r, j);
                         assert_eq!(
                             got[r * p + j].to_bits(),
                             want.to_bits(),
@@ -495,11 +527,17 @@ mod tests {
                     residual: res.then_some(&residual[..]),
                     relu,
                 };
-                let mut got = y.clone();
-                ep.apply_in_place(&mut got, p);
-                for (at, (g, v)) in got.iter().zip(&y).enumerate() {
-                    let want = ep.apply(at / p, at % p, p, *v);
-                    assert_eq!(g.to_bits(), want.to_bits(), "p {p} at {at}: {g} vs {want}");
+                for kernel in Kernel::available() {
+                    let mut got = y.clone();
+                    ep.apply_in_place_on(kernel, &mut got, p);
+                    for (at, (g, v)) in got.iter().zip(&y).enumerate() {
+                        let want = ep.apply_as(kernel.fused(), at / p, at % p, p, *v);
+                        assert_eq!(
+                            g.to_bits(),
+                            want.to_bits(),
+                            "{kernel:?} p {p} at {at}: {g} vs {want}"
+                        );
+                    }
                 }
             }
         }
@@ -568,9 +606,13 @@ mod tests {
                 let mut negatives = 0;
                 for r in 0..rows {
                     for j in 0..p {
-                        let mut y = reference(&w, &x, cols, p, r, j);
+                        let mut y = reference(kernel.fused(), &w, &x, cols, p, r, j);
                         if affine {
-                            y = y.mul_add(scale[r], shift[r]);
+                            y = if kernel.fused() {
+                                y.mul_add(scale[r], shift[r])
+                            } else {
+                                y * scale[r] + shift[r]
+                            };
                         }
                         if res {
                             y += residual[r * p + j];

@@ -6,6 +6,7 @@
 use std::ops::Range;
 
 use super::{Epilogue, ROWS, TILE};
+use crate::nn::kernel_set::{KernelSet, portable_madd};
 use crate::nn::prefetch::Lines;
 use crate::nn::unfold::PhaseSplit;
 
@@ -67,29 +68,51 @@ impl TileOut<'_> {
     }
 }
 
-/// Which SIMD the CPU has.
-#[derive(Debug, Clone, Copy)]
+/// Which tile kernels run: the conv products' share of a [`KernelSet`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(super) enum Kernel {
     Avx512,
+    Avx2,
     Portable,
 }
 
 impl Kernel {
+    /// The tiles of the kernel set in force (`library` never reaches them: its convolutions
+    /// are candle's; a product called directly under it runs the portable tiles).
     pub(super) fn detect() -> Self {
-        if crate::nn::packed::has_avx512_fma() {
-            Kernel::Avx512
-        } else {
-            Kernel::Portable
+        Self::of(KernelSet::active())
+    }
+
+    /// The tiles of `set`.
+    pub(super) fn of(set: KernelSet) -> Self {
+        match set {
+            KernelSet::Avx512 => Kernel::Avx512,
+            KernelSet::Avx2 => Kernel::Avx2,
+            KernelSet::Portable | KernelSet::Library => Kernel::Portable,
         }
     }
 
+    /// Every tile kernel this CPU runs (tests run each).
     #[cfg(test)]
     pub(super) fn available() -> Vec<Self> {
         let mut all = vec![Kernel::Portable];
-        if crate::nn::packed::has_avx512_fma() {
+        if KernelSet::Avx2.supported() {
+            all.push(Kernel::Avx2);
+        }
+        if KernelSet::Avx512.supported() {
             all.push(Kernel::Avx512);
         }
         all
+    }
+
+    /// Whether the kernel's sums are fused multiply-adds (the portable kernel's are where the
+    /// target has them natively; see [`crate::nn::kernel_set`]).
+    #[cfg(test)]
+    pub(super) fn fused(self) -> bool {
+        match self {
+            Kernel::Avx512 | Kernel::Avx2 => true,
+            Kernel::Portable => crate::nn::kernel_set::PORTABLE_FUSED,
+        }
     }
 
     /// The block's ROWS rows against the first `n` (≤ TILE) positions of `chunk` (patch rows
@@ -108,9 +131,12 @@ impl Kernel {
     ) {
         match self {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`); the tile as the
-            // caller guarantees.
+            // SAFETY: the CPU has AVX-512F and FMA (the kernel set is refused otherwise); the
+            // tile as the caller guarantees.
             Kernel::Avx512 => unsafe { tile_avx512(blk, chunk, ks, out) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX2 and FMA (as above); the tile as the caller guarantees.
+            Kernel::Avx2 => unsafe { super::avx2::tile_avx2(blk, chunk, ks, out) },
             // SAFETY: as the caller guarantees.
             _ => unsafe { tile_portable(blk, chunk, ks, out) },
         }
@@ -132,9 +158,14 @@ impl Kernel {
         let (data, offsets) = (&split.data[..], &split.offsets[..]);
         match self {
             #[cfg(target_arch = "x86_64")]
-            // SAFETY: the CPU has AVX-512F and FMA (checked in `detect`); the rest as the
-            // caller guarantees.
+            // SAFETY: the CPU has AVX-512F and FMA (the kernel set is refused otherwise); the
+            // rest as the caller guarantees.
             Kernel::Avx512 => unsafe { tile_direct_avx512(blk, data, offsets, bases, out) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX2 and FMA (as above); the rest as the caller guarantees.
+            Kernel::Avx2 => unsafe {
+                super::avx2::tile_direct_avx2(blk, data, offsets, bases, out)
+            },
             // SAFETY: as the caller guarantees.
             _ => unsafe { tile_direct_portable(blk, data, offsets, bases, out) },
         }
@@ -379,7 +410,68 @@ unsafe fn tile_direct_avx512(
     unsafe { store_avx512(&acc, out) };
 }
 
-/// [`tile_direct_avx512`] in plain arithmetic.
+/// Rows of a portable sub-tile.
+const SUB_ROWS: usize = 4;
+/// Positions of a portable sub-tile: small enough that its 32 sums stay in registers (eight
+/// SSE or NEON registers), so the compiler's vectorised loop reads each value once per step.
+const SUB_POSITIONS: usize = 8;
+
+/// A portable sub-tile's sums: rows `r0 .. r0 + SUB_ROWS` of the block, positions `q0 ..`, at
+/// step k the SUB_POSITIONS values `x(k)` times the block's weights for patch row `k0 + k`.
+#[inline(always)]
+fn portable_steps<'x>(
+    acc: &mut [[f32; SUB_POSITIONS]; SUB_ROWS],
+    blk: &[f32],
+    k0: usize,
+    r0: usize,
+    xs: impl Iterator<Item = &'x [f32]>,
+) {
+    for (k, x) in xs.enumerate() {
+        let x: &[f32; SUB_POSITIONS] = x[..SUB_POSITIONS].try_into().expect("sub-tile");
+        let at = (k0 + k) * ROWS + r0;
+        let wk: &[f32; SUB_ROWS] = blk[at..at + SUB_ROWS].try_into().expect("sub-tile");
+        for (a, w) in acc.iter_mut().zip(wk) {
+            for (av, xv) in a.iter_mut().zip(x) {
+                *av = portable_madd(*w, *xv, *av);
+            }
+        }
+    }
+}
+
+/// Stores a portable sub-tile (the epilogue applied when `last`), its valid rows and
+/// positions only.
+///
+/// # Safety
+/// The tile's outputs inside the output and this task's alone.
+#[inline(always)]
+unsafe fn portable_store(
+    acc: &[[f32; SUB_POSITIONS]; SUB_ROWS],
+    r0: usize,
+    q0: usize,
+    out: &TileOut<'_>,
+) {
+    let count = (out.n - q0).min(SUB_POSITIONS);
+    for (ii, a) in acc.iter().enumerate().take(out.valid - r0) {
+        for (l, av) in a.iter().enumerate().take(count) {
+            let (i, q) = (r0 + ii, q0 + l);
+            let y = if out.last {
+                out.ep.apply_as(
+                    crate::nn::kernel_set::PORTABLE_FUSED,
+                    i,
+                    out.j0 + q,
+                    out.p,
+                    *av,
+                )
+            } else {
+                *av
+            };
+            // SAFETY: as the caller guarantees.
+            unsafe { out.dst.write(out.at(i, q), y) };
+        }
+    }
+}
+
+/// [`tile_direct_avx512`] in plain arithmetic, sub-tile by sub-tile.
 ///
 /// # Safety
 /// `out`'s tile inside the output and this task's alone.
@@ -390,59 +482,43 @@ unsafe fn tile_direct_portable(
     bases: [usize; 3],
     out: &TileOut<'_>,
 ) {
-    let n = out.n;
-    let mut acc = [[0f32; TILE]; ROWS];
-    for (k, off) in offsets.iter().enumerate() {
-        let wk = &blk[k * ROWS..(k + 1) * ROWS];
-        for (a, w) in acc.iter_mut().zip(wk) {
-            for (q, av) in a.iter_mut().enumerate().take(n) {
-                let x = data[bases[q / 16] + q % 16 + off];
-                *av = w.mul_add(x, *av);
-            }
-        }
-    }
-    for (i, a) in acc.iter().enumerate().take(out.valid) {
-        for (q, av) in a.iter().enumerate().take(n) {
-            let y = out.ep.apply(i, out.j0 + q, out.p, *av);
+    for r0 in (0..out.valid).step_by(SUB_ROWS) {
+        for q0 in (0..out.n).step_by(SUB_POSITIONS) {
+            // Positions q0 .. q0 + 8 lie in one register of 16 of the AVX-512 layout.
+            let base = bases[q0 / 16] + q0 % 16;
+            let mut acc = [[0f32; SUB_POSITIONS]; SUB_ROWS];
+            let xs = offsets
+                .iter()
+                .map(|off| &data[base + off..base + off + SUB_POSITIONS]);
+            portable_steps(&mut acc, blk, 0, r0, xs);
             // SAFETY: as the caller guarantees.
-            unsafe { out.dst.write(out.at(i, q), y) };
+            unsafe { portable_store(&acc, r0, q0, out) };
         }
     }
 }
 
-/// The tile in plain arithmetic: the same fused multiply-adds in the same order.
+/// The tile in plain arithmetic, sub-tile by sub-tile: the same multiply-adds in the same
+/// order.
 ///
 /// # Safety
 /// `out`'s tile inside the output and this task's alone.
 unsafe fn tile_portable(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOut<'_>) {
-    let n = out.n;
-    let mut acc = [[0f32; TILE]; ROWS];
-    if !out.first {
-        for (i, a) in acc.iter_mut().enumerate().take(out.valid) {
-            for (q, av) in a.iter_mut().enumerate().take(n) {
-                // SAFETY: as the caller guarantees.
-                *av = unsafe { out.dst.read(out.at(i, q)) };
+    for r0 in (0..out.valid).step_by(SUB_ROWS) {
+        for q0 in (0..out.n).step_by(SUB_POSITIONS) {
+            let mut acc = [[0f32; SUB_POSITIONS]; SUB_ROWS];
+            if !out.first {
+                let count = (out.n - q0).min(SUB_POSITIONS);
+                for (ii, a) in acc.iter_mut().enumerate().take(out.valid - r0) {
+                    for (l, av) in a.iter_mut().enumerate().take(count) {
+                        // SAFETY: as the caller guarantees.
+                        *av = unsafe { out.dst.read(out.at(r0 + ii, q0 + l)) };
+                    }
+                }
             }
-        }
-    }
-    for (at, k) in ks.enumerate() {
-        let xr = &chunk[at * TILE..at * TILE + n];
-        let wk = &blk[k * ROWS..(k + 1) * ROWS];
-        for (a, w) in acc.iter_mut().zip(wk) {
-            for (av, xv) in a.iter_mut().zip(xr) {
-                *av = w.mul_add(*xv, *av);
-            }
-        }
-    }
-    for (i, a) in acc.iter().enumerate().take(out.valid) {
-        for (q, av) in a.iter().enumerate().take(n) {
-            let y = if out.last {
-                out.ep.apply(i, out.j0 + q, out.p, *av)
-            } else {
-                *av
-            };
+            let xs = (0..ks.len()).map(|at| &chunk[at * TILE + q0..at * TILE + q0 + SUB_POSITIONS]);
+            portable_steps(&mut acc, blk, ks.start, r0, xs);
             // SAFETY: as the caller guarantees.
-            unsafe { out.dst.write(out.at(i, q), y) };
+            unsafe { portable_store(&acc, r0, q0, out) };
         }
     }
 }
