@@ -34,6 +34,11 @@ pub struct PolicyBenchArgs {
     /// runs. Run the bench once per set to compare them on one machine.
     #[arg(long, value_parser = parse_kernel_set)]
     kernels: Option<KernelSet>,
+    /// Pause between the two sides' batches, ms: long enough that the side that just ran has
+    /// parked its threads (PyTorch's OpenMP workers spin-wait for a while after each parallel
+    /// region, and spinning threads on a 2-core machine slow the other side's batch).
+    #[arg(long, default_value_t = 250)]
+    pause_ms: u64,
 }
 
 /// A `--kernels` value.
@@ -140,6 +145,11 @@ impl Drop for Reference {
     }
 }
 
+thread_local! {
+    /// `--pause-ms` of this invocation.
+    static PAUSE: std::cell::Cell<Duration> = const { std::cell::Cell::new(Duration::from_millis(250)) };
+}
+
 /// Batches per operation and side: each side's runs are split into this many batches, ours
 /// and the reference's alternating, so that this VM's drift (±25 % within minutes) reaches
 /// both alike.
@@ -152,6 +162,7 @@ fn side_by_side(
     reference: &mut Option<Reference>,
     torch_op: &str,
     n: usize,
+    pause: Duration,
     mut f: impl FnMut(),
 ) -> (Stat, Option<Stat>) {
     let k = n.div_ceil(ROUNDS);
@@ -165,7 +176,7 @@ fn side_by_side(
         }
         if let Some(r) = reference.as_mut() {
             // Each side's idle threads stop spinning before the other's batch starts.
-            std::thread::sleep(Duration::from_millis(20));
+            std::thread::sleep(pause);
             match r.time(torch_op, k) {
                 Ok(ms) => theirs.extend(ms),
                 Err(e) => {
@@ -173,7 +184,7 @@ fn side_by_side(
                     *reference = None;
                 }
             }
-            std::thread::sleep(Duration::from_millis(20));
+            std::thread::sleep(pause);
         }
     }
     (Stat::of(ours).expect("runs"), Stat::of(theirs))
@@ -201,7 +212,8 @@ fn timed_row(
     n: usize,
     f: impl FnMut(),
 ) -> Row {
-    let (ours, theirs) = side_by_side(reference, torch_key(name), n, f);
+    let pause = PAUSE.with(|p| p.get());
+    let (ours, theirs) = side_by_side(reference, torch_key(name), n, pause, f);
     (name, ours, theirs)
 }
 
@@ -243,6 +255,7 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         return ExitCode::from(2);
     }
     eprintln!("{}", KernelSet::active().describe());
+    PAUSE.with(|p| p.set(Duration::from_millis(args.pause_ms)));
     let policy = match rmb::load(&args.model) {
         Ok(p) => p,
         Err(e) => {

@@ -9,7 +9,7 @@
 use std::fmt;
 
 /// What a run's worker and servo counted.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct KeepUpCounts {
     /// Inferences the worker finished.
     pub inferences: u64,

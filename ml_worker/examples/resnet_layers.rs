@@ -3,7 +3,7 @@
 //!
 //! `RAYON_NUM_THREADS=1 cargo run --release -p ml_worker --example resnet_layers` gives the
 //! figures of one thread (as each camera's pass gets in the estimator); the default uses every
-//! core.
+//! core. `KERNELS=avx2` (or avx512, portable, library) forces a kernel set.
 
 use std::time::Instant;
 
@@ -14,6 +14,14 @@ use ml_worker::nn::conv2d::GemmConv2d;
 type Layer = (usize, usize, usize, usize, usize, usize, usize, usize);
 
 fn main() {
+    if let Ok(name) = std::env::var("KERNELS") {
+        let set = ml_worker::nn::kernel_set::KernelSet::from_name(&name).expect("KERNELS");
+        set.force().expect("KERNELS");
+    }
+    println!(
+        "{}",
+        ml_worker::nn::kernel_set::KernelSet::active().describe()
+    );
     // On a pool thread, as the passes run: a product called from outside the pool pays a
     // cross-thread wake-up (tens of µs in this VM) that the trunk's own calls never see.
     rayon::ThreadPoolBuilder::new()

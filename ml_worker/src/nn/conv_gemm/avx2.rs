@@ -3,11 +3,12 @@
 //! bits.
 //!
 //! AVX2 has 16 registers of 8 lanes, so a tile's 8 × 48 accumulators (48 registers) do not fit
-//! at once. The tile is computed as up to four sub-tiles of 4 rows × 24 positions: 12
-//! accumulators, 3 registers of positions loaded per step and 1 broadcast weight, all 16
-//! registers. Each step then loads 7 values for 12 multiply-adds, which keeps two FMA units
-//! busy on a core that issues two or three loads per cycle. Sub-tiles whose rows are past the
-//! block's valid rows, or whose positions are past the tile's, are skipped.
+//! at once. The tile is computed as sub-tiles of 4 rows × 16 positions: 8 accumulators, 2
+//! registers of positions loaded per step and 1 broadcast weight, 11 registers. Each step loads
+//! 6 values for 8 multiply-adds, which keeps two FMA units busy on a core that issues two or
+//! three loads per cycle. (4 rows × 24 positions would load less per multiply-add, but needs 17
+//! registers: one accumulator spilled to the stack cost a third of the speed.) Sub-tiles whose
+//! rows are past the block's valid rows, or whose positions are past the tile's, are skipped.
 
 use std::arch::x86_64::*;
 
@@ -15,10 +16,6 @@ use super::tiles::TileOut;
 use super::{Epilogue, ROWS, TILE};
 use crate::nn::prefetch::Lines;
 
-/// Rows of a sub-tile.
-const SUB_ROWS: usize = 4;
-/// Registers of positions of a sub-tile (8 lanes each).
-const SUB_REGS: usize = 3;
 /// Registers of positions of a whole tile.
 const TILE_REGS: usize = TILE / 8;
 
@@ -98,7 +95,10 @@ pub(super) unsafe fn tile_direct_avx2(
 
 /// Every sub-tile of the tile with rows and positions: its accumulators (zero, or the stored
 /// partials), its sum over the steps (`xs + bases[u] + offset_k` for register u at step k,
-/// weights `w + k·ROWS`), its store. The first sub-tile issues the prefetches.
+/// weights `w + k·ROWS`), its store. Two registers of positions (16, one AVX-512 register's
+/// worth) go in sub-tiles of 4 rows, a lone last register in one of all 8 rows: 8 independent
+/// accumulators either way, as many as two FMA units of latency 4 keep in flight, and at most
+/// 11 registers live, so none is spilled. The first sub-tile issues the prefetches.
 ///
 /// # Safety
 /// AVX2 and FMA; every value read inside its allocation; the tile this task's alone.
@@ -113,43 +113,63 @@ unsafe fn sub_tiles(
 ) {
     let regs = out.n.div_ceil(8);
     let mut prefetch = out.prefetch;
-    for r0 in (0..out.valid).step_by(SUB_ROWS) {
-        for u0 in (0..regs).step_by(SUB_REGS) {
-            let nv = (regs - u0).min(SUB_REGS);
-            let mut acc = [[_mm256_setzero_ps(); SUB_REGS]; SUB_ROWS];
-            if !out.first {
-                // SAFETY: the lanes read are this tile's outputs (the caller's guarantee).
-                unsafe { load_partials(&mut acc, r0, u0, nv, out) };
+    for u0 in (0..regs).step_by(2) {
+        if regs - u0 >= 2 {
+            for r0 in (0..out.valid).step_by(4) {
+                // SAFETY: as the caller guarantees.
+                unsafe { sub_tile::<4, 2>(w, xs, bases, offsets.clone(), prefetch, r0, u0, out) };
+                prefetch = Lines::NONE;
             }
-            let b: [usize; SUB_REGS] = std::array::from_fn(|v| bases[(u0 + v).min(TILE_REGS - 1)]);
+        } else {
             // SAFETY: as the caller guarantees.
-            unsafe {
-                match nv {
-                    3 => steps::<3>(&mut acc, w.add(r0), xs, b, offsets.clone(), prefetch),
-                    2 => steps::<2>(&mut acc, w.add(r0), xs, b, offsets.clone(), prefetch),
-                    _ => steps::<1>(&mut acc, w.add(r0), xs, b, offsets.clone(), prefetch),
-                }
-            };
+            unsafe { sub_tile::<8, 1>(w, xs, bases, offsets.clone(), prefetch, 0, u0, out) };
             prefetch = Lines::NONE;
-            // SAFETY: as the caller guarantees.
-            unsafe { store(&acc, r0, u0, nv, out) };
         }
     }
 }
 
-/// A sub-tile's sum: at step k, NV registers of positions and, for each of the SUB_ROWS rows,
-/// its weight (`w + k·ROWS + i`) broadcast, one fused multiply-add per accumulator, steps in
+/// One sub-tile of R rows (from `r0`) × NV registers of positions (from register `u0`).
+///
+/// # Safety
+/// As [`sub_tiles`]'.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn sub_tile<const R: usize, const NV: usize>(
+    w: *const f32,
+    xs: *const f32,
+    bases: [usize; TILE_REGS],
+    offsets: impl Iterator<Item = usize>,
+    prefetch: Lines,
+    r0: usize,
+    u0: usize,
+    out: &TileOut<'_>,
+) {
+    let mut acc = [[_mm256_setzero_ps(); NV]; R];
+    if !out.first {
+        // SAFETY: the lanes read are this tile's outputs (the caller's guarantee).
+        unsafe { load_partials(&mut acc, r0, u0, out) };
+    }
+    let b: [usize; NV] = std::array::from_fn(|v| bases[u0 + v]);
+    // SAFETY: as the caller guarantees.
+    unsafe { steps(&mut acc, w.add(r0), xs, b, offsets, prefetch) };
+    // SAFETY: as the caller guarantees.
+    unsafe { store(&acc, r0, u0, out) };
+}
+
+/// A sub-tile's sum: at step k, NV registers of positions and, for each of the R rows, its
+/// weight (`w + k·ROWS + i`) broadcast, one fused multiply-add per accumulator, steps in
 /// order. Line k of `prefetch` is requested at step k.
 ///
 /// # Safety
 /// AVX2 and FMA; every register and weight read inside its allocation.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn steps<const NV: usize>(
-    acc: &mut [[__m256; SUB_REGS]; SUB_ROWS],
+unsafe fn steps<const R: usize, const NV: usize>(
+    acc: &mut [[__m256; NV]; R],
     w: *const f32,
     xs: *const f32,
-    bases: [usize; SUB_REGS],
+    bases: [usize; NV],
     offsets: impl Iterator<Item = usize>,
     prefetch: Lines,
 ) {
@@ -174,21 +194,20 @@ unsafe fn steps<const NV: usize>(
     }
 }
 
-/// The stored partial sums of a sub-tile (rows `r0 ..`, registers `u0 .. u0 + nv`).
+/// The stored partial sums of a sub-tile (rows `r0 ..`, registers `u0 ..`).
 ///
 /// # Safety
 /// AVX2; the lanes read are the tile's outputs.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn load_partials(
-    acc: &mut [[__m256; SUB_REGS]; SUB_ROWS],
+unsafe fn load_partials<const R: usize, const NV: usize>(
+    acc: &mut [[__m256; NV]; R],
     r0: usize,
     u0: usize,
-    nv: usize,
     out: &TileOut<'_>,
 ) {
     for (i, a) in acc.iter_mut().enumerate().take(out.valid - r0) {
-        for (v, av) in a.iter_mut().enumerate().take(nv) {
+        for (v, av) in a.iter_mut().enumerate() {
             let q = 8 * (u0 + v);
             // SAFETY: the first n − q lanes are this tile's outputs, the rest masked.
             *av = unsafe {
@@ -205,11 +224,10 @@ unsafe fn load_partials(
 /// AVX2 and FMA; the lanes written are the tile's outputs.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn store(
-    acc: &[[__m256; SUB_REGS]; SUB_ROWS],
+unsafe fn store<const R: usize, const NV: usize>(
+    acc: &[[__m256; NV]; R],
     r0: usize,
     u0: usize,
-    nv: usize,
     out: &TileOut<'_>,
 ) {
     let ep = out.ep;
@@ -219,7 +237,7 @@ unsafe fn store(
         let affine = ep
             .affine
             .map(|(s, t)| (_mm256_set1_ps(s[i]), _mm256_set1_ps(t[i])));
-        for (v, av) in a.iter().enumerate().take(nv) {
+        for (v, av) in a.iter().enumerate() {
             let q = 8 * (u0 + v);
             let count = (out.n - q).min(8);
             let m = lanes(count);
