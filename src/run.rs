@@ -464,7 +464,7 @@ pub fn run(args: RunArgs) -> ExitCode {
             println!("  worker stopped   {e}");
             worker_failed = true;
         }
-        println!("  kernels          {}", KernelSet::active().describe());
+        println!("  compute          {}", KernelSet::active().describe());
         let counts = KeepUpCounts {
             inferences: ws.inferences.load(Ordering::Relaxed),
             accepted: outcome.servo.counters().chunks_accepted,

@@ -418,24 +418,28 @@ const SUB_POSITIONS: usize = 8;
 
 /// A portable sub-tile's sums: rows `r0 .. r0 + SUB_ROWS` of the block, positions `q0 ..`, at
 /// step k the SUB_POSITIONS values `x(k)` times the block's weights for patch row `k0 + k`.
+/// The sums run on a local copy of the accumulators (written back at the end), so that the
+/// compiler keeps them in registers and vectorises the lanes.
 #[inline(always)]
 fn portable_steps<'x>(
-    acc: &mut [[f32; SUB_POSITIONS]; SUB_ROWS],
+    acc_out: &mut [[f32; SUB_POSITIONS]; SUB_ROWS],
     blk: &[f32],
     k0: usize,
     r0: usize,
     xs: impl Iterator<Item = &'x [f32]>,
 ) {
+    let mut acc = *acc_out;
     for (k, x) in xs.enumerate() {
-        let x: &[f32; SUB_POSITIONS] = x[..SUB_POSITIONS].try_into().expect("sub-tile");
+        let x: [f32; SUB_POSITIONS] = x[..SUB_POSITIONS].try_into().expect("sub-tile");
         let at = (k0 + k) * ROWS + r0;
-        let wk: &[f32; SUB_ROWS] = blk[at..at + SUB_ROWS].try_into().expect("sub-tile");
-        for (a, w) in acc.iter_mut().zip(wk) {
-            for (av, xv) in a.iter_mut().zip(x) {
-                *av = portable_madd(*w, *xv, *av);
+        let wk: [f32; SUB_ROWS] = blk[at..at + SUB_ROWS].try_into().expect("sub-tile");
+        for i in 0..SUB_ROWS {
+            for l in 0..SUB_POSITIONS {
+                acc[i][l] = portable_madd(wk[i], x[l], acc[i][l]);
             }
         }
     }
+    *acc_out = acc;
 }
 
 /// Stores a portable sub-tile (the epilogue applied when `last`), its valid rows and
@@ -471,10 +475,12 @@ unsafe fn portable_store(
     }
 }
 
-/// [`tile_direct_avx512`] in plain arithmetic, sub-tile by sub-tile.
+/// [`tile_direct_avx512`] in plain arithmetic, sub-tile by sub-tile. Never inlined: compiled
+/// alone, its sub-tile loop is vectorised (inlined into the product's task it was not).
 ///
 /// # Safety
 /// `out`'s tile inside the output and this task's alone.
+#[inline(never)]
 unsafe fn tile_direct_portable(
     blk: &[f32],
     data: &[f32],
@@ -502,6 +508,7 @@ unsafe fn tile_direct_portable(
 ///
 /// # Safety
 /// `out`'s tile inside the output and this task's alone.
+#[inline(never)]
 unsafe fn tile_portable(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOut<'_>) {
     for r0 in (0..out.valid).step_by(SUB_ROWS) {
         for q0 in (0..out.n).step_by(SUB_POSITIONS) {
