@@ -62,6 +62,22 @@ impl KeepUpCounts {
     }
 }
 
+/// Exit code of a run that ended without a fault but in which the policy never, or too rarely,
+/// kept up with the servo.
+pub const EXIT_POLICY_BEHIND: u8 = 3;
+
+/// A finished run's exit code: 1 when it ended on a fault (which says more than the policy's
+/// pace), else [`EXIT_POLICY_BEHIND`] when the policy did not keep up, else 0.
+pub fn exit_code(faulted: bool, keep_up: KeepUp) -> u8 {
+    if faulted {
+        1
+    } else if keep_up != KeepUp::Kept {
+        EXIT_POLICY_BEHIND
+    } else {
+        0
+    }
+}
+
 /// [`KeepUpCounts::report`]'s text.
 pub struct KeepUpReport<'a>(&'a KeepUpCounts);
 
@@ -138,6 +154,15 @@ mod tests {
             text.contains("FELL BEHIND") && text.contains("2 starvations"),
             "{text}"
         );
+    }
+
+    #[test]
+    fn a_fault_outranks_a_slow_policy_and_only_a_clean_run_exits_0() {
+        assert_eq!(exit_code(true, KeepUp::Never), 1);
+        assert_eq!(exit_code(true, KeepUp::Kept), 1);
+        assert_eq!(exit_code(false, KeepUp::Never), EXIT_POLICY_BEHIND);
+        assert_eq!(exit_code(false, KeepUp::Behind), EXIT_POLICY_BEHIND);
+        assert_eq!(exit_code(false, KeepUp::Kept), 0);
     }
 
     #[test]

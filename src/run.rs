@@ -25,7 +25,7 @@ use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
 
 use crate::gripper_link::GripperLink;
-use crate::keep_up::{KeepUp, KeepUpCounts};
+use crate::keep_up::{self, KeepUp, KeepUpCounts};
 use crate::recording::{RecordArgs, Recording};
 use crate::supervisor::{LogSummary, Progress, SourceProbe, Supervisor};
 use crate::{signals, worker_setup};
@@ -152,10 +152,6 @@ impl SourceProbe for Probe<'_> {
         }
     }
 }
-
-/// Exit code of a run that ended without a fault but in which the policy never, or too rarely,
-/// kept up with the servo (see [`crate::keep_up`]).
-pub const EXIT_POLICY_BEHIND: u8 = 3;
 
 /// Runs the servo; see the module doc.
 pub fn run(args: RunArgs) -> ExitCode {
@@ -447,7 +443,7 @@ pub fn run(args: RunArgs) -> ExitCode {
     let sum = &p2.sum;
     print_summary(&outcome.servo, &outcome.timing, &outcome.setup, sum, sent);
     let mut worker_failed = false;
-    let mut keep_up = KeepUp::Kept;
+    let mut pace = KeepUp::Kept;
     if let Some((w, ws)) = &worker_outcome {
         let ms = |q: f64| w.latency_us.value_at_quantile(q) as f64 / 1e3;
         println!(
@@ -474,7 +470,7 @@ pub fn run(args: RunArgs) -> ExitCode {
             max_chunk_age_ms: config.servo.max_chunk_age_s * 1e3,
         };
         println!("  policy           {}", counts.report());
-        keep_up = counts.verdict();
+        pace = counts.verdict();
     }
     if let Some(r) = p2.recording.take() {
         println!("  recording        {}", r.finish());
@@ -510,13 +506,8 @@ pub fn run(args: RunArgs) -> ExitCode {
             println!("  controller log   {line}");
         }
     }
-    if !(sum.faults.is_empty() && outcome.error.is_none() && !worker_failed) {
-        ExitCode::from(1)
-    } else if keep_up != KeepUp::Kept {
-        ExitCode::from(EXIT_POLICY_BEHIND)
-    } else {
-        ExitCode::SUCCESS
-    }
+    let faulted = !(sum.faults.is_empty() && outcome.error.is_none() && !worker_failed);
+    ExitCode::from(keep_up::exit_code(faulted, pace))
 }
 
 /// A material index as its name.

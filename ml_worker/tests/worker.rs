@@ -494,3 +494,38 @@ fn observations_take_the_measured_gripper_when_a_link_reports_it() {
     let g = w.newest_observed_joints().unwrap()[6];
     assert!((g - 0.8).abs() < 1e-6, "measured: {g}");
 }
+
+#[test]
+fn a_chunk_whose_inference_outlasted_the_age_limit_is_counted_stale_and_never_sent() {
+    // A worker too slow for the servo, made deterministic: the chunk is planned at t = 10 s and
+    // pushed against a status 2 s later, past servo.max_chunk_age_s (0.8 s in the sim profile),
+    // as if the inference had taken 2 s.
+    let max_age = config().servo.max_chunk_age_s;
+    let rings = Rings::new(RingSizes::with_chunks(4));
+    let mut worker_side = rings.worker;
+    let mut servo_side = rings.servo;
+    let mut w = tiny_worker(None);
+    let stats = w.stats();
+    let planned = w.plan(&status(10.0, ServoState::Holding)).expect("plan");
+    let late = status(10.0 + max_age + 1.2, ServoState::Holding);
+    assert!(
+        !w.push(planned, &late, &mut worker_side),
+        "a stale chunk went out"
+    );
+    assert_eq!(stats.chunks_stale.load(Ordering::Relaxed), 1);
+    assert_eq!(stats.chunks_invalid.load(Ordering::Relaxed), 1);
+    assert_eq!(stats.chunks_sent.load(Ordering::Relaxed), 0);
+    assert!(
+        servo_side.chunks.try_pop().is_none(),
+        "nothing reached the ring"
+    );
+    // One in time goes out and leaves the stale count alone.
+    let s = status(20.0, ServoState::Holding);
+    let planned = w.plan(&s).expect("plan");
+    assert!(
+        w.push(planned, &s, &mut worker_side),
+        "a fresh chunk is sent"
+    );
+    assert_eq!(stats.chunks_stale.load(Ordering::Relaxed), 1);
+    assert_eq!(stats.chunks_sent.load(Ordering::Relaxed), 1);
+}

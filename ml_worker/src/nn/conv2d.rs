@@ -24,11 +24,13 @@ pub const NARROW_MAX_POSITIONS: usize = 16;
 
 /// A bias-free 2-D convolution: one packed matrix product at batch 1 (each packing built on
 /// first use, so only the one the input size needs is held), candle's convolution for batch
-/// > 1 and under the `library` kernel set.
+/// > 1; under the `library` kernel set, the `gemm` crate's product on the unfolded patches.
 #[derive(Debug, Clone)]
 pub struct GemmConv2d {
     wide: OnceLock<ConvGemm>,
     narrow: OnceLock<PackedMatrix>,
+    /// The kernel row-major, for the library kernel set's product (built on first use).
+    rows: OnceLock<Vec<f32>>,
     fallback: candle_nn::Conv2d,
     c_in: usize,
     k: usize,
@@ -59,6 +61,7 @@ impl GemmConv2d {
         Ok(Self {
             wide: OnceLock::new(),
             narrow: OnceLock::new(),
+            rows: OnceLock::new(),
             fallback,
             c_in,
             k,
@@ -114,8 +117,7 @@ impl GemmConv2d {
                 s.len()
             );
         }
-        // Batches, and every convolution under the library kernel set, run candle's own.
-        if b != 1 || KernelSet::active() == KernelSet::Library {
+        if b != 1 {
             let mut y = candle_nn::Module::forward(&self.fallback, x)?;
             if let Some((s, t)) = affine {
                 let shape = (1, self.c_out, 1, 1);
@@ -154,8 +156,12 @@ impl GemmConv2d {
         y.reshape((1, self.c_out, ho, wo))
     }
 
-    /// `epilogue(W · patches(x))` on the packing for the map's size.
+    /// `epilogue(W · patches(x))` on the packing for the map's size (the library kernel set:
+    /// the `gemm` crate on the unfolded patches).
     fn product(&self, x: &[f32], g: &ConvGeometry, ep: Epilogue<'_>) -> Vec<f32> {
+        if KernelSet::active() == KernelSet::Library {
+            return self.library_product(x, g, ep);
+        }
         let n = g.positions();
         if n > NARROW_MAX_POSITIONS {
             let gemm = self
@@ -175,6 +181,60 @@ impl GemmConv2d {
             packed.matmul(x, n)
         } else {
             packed.matmul(&g.unfold(x), n)
+        };
+        ep.apply_in_place(&mut y, n);
+        y
+    }
+}
+
+impl GemmConv2d {
+    /// The product on the `gemm` crate's kernels: the whole patch matrix unfolded (`K × P`),
+    /// one call for `W (C_out × K) · X`, on rayon's pool, then the epilogue (the portable
+    /// arithmetic, see [`Epilogue::apply_in_place`]).
+    fn library_product(&self, x: &[f32], g: &ConvGeometry, ep: Epilogue<'_>) -> Vec<f32> {
+        let (n, k, m) = (g.positions(), self.patch(), self.c_out);
+        let w = self.rows.get_or_init(|| self.kernel_rows());
+        let unfolded;
+        let patches: &[f32] = if g.is_identity() {
+            x
+        } else {
+            unfolded = g.unfold(x);
+            &unfolded
+        };
+        let mut y = vec![0f32; m * n];
+        assert!(
+            w.len() == m * k && patches.len() == k * n,
+            "conv2d library product: sizes"
+        );
+        let threads = rayon::current_num_threads();
+        // SAFETY: y is m × n, w m × k and the patches k × n, all row-major (column stride 1,
+        // row stride the width), each inside its slice (asserted above).
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                y.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                w.as_ptr(),
+                1,
+                k as isize,
+                patches.as_ptr(),
+                1,
+                n as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                if threads > 1 {
+                    gemm::Parallelism::Rayon(threads)
+                } else {
+                    gemm::Parallelism::None
+                },
+            )
         };
         ep.apply_in_place(&mut y, n);
         y
@@ -322,6 +382,42 @@ mod tests {
                 .unwrap();
             let d = max_abs_diff(&got.get(1).unwrap(), &want.get(0).unwrap());
             assert!(d < 1e-4, "batch 2 k{k} s{s} p{p}: {d}");
+        }
+    }
+
+    #[test]
+    fn the_library_product_matches_candles_convolution() {
+        // The library kernel set's path, called directly (forcing the set would change the
+        // kernels of every test running beside this one).
+        let dev = candle_core::Device::Cpu;
+        for (ci, co, k, s, p, h, w) in [
+            (3, 8, 7, 2, 3, 19, 24),
+            (4, 20, 3, 2, 1, 9, 8),
+            (5, 9, 1, 1, 0, 7, 9),
+            (3, 16, 3, 1, 1, 3, 4),
+        ] {
+            let wt = Tensor::from_vec(vals(co * ci * k * k, 1), (co, ci, k, k), &dev).unwrap();
+            let x = Tensor::from_vec(vals(ci * h * w, 2), (1, ci, h, w), &dev).unwrap();
+            let conv = GemmConv2d::new(wt.clone(), s, p).unwrap();
+            let reference = x.conv2d(&wt, p, s, 1, 1).unwrap();
+            let g = ConvGeometry {
+                channels: ci,
+                h,
+                w,
+                k,
+                stride: s,
+                padding: p,
+            };
+            let xs = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let got = conv.library_product(&xs, &g, Epilogue::default());
+            let want = reference.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let d = got
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert_eq!(got.len(), want.len());
+            assert!(d < 1e-4, "k{k} s{s} p{p} {h}×{w}: {d}");
         }
     }
 
