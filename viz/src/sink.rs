@@ -80,7 +80,22 @@ pub fn open(app_id: &'static str, target: &SinkTarget) -> Result<rerun::Recordin
                     what: e.to_string(),
                 })?;
             }
-            builder.save(path).map_err(|e| VizError::File {
+            // Without the footer: its manifest (one entry per chunk written, for random access)
+            // is held in memory until the file closes, and a run logs a few hundred chunks a
+            // second, so a recording's process grew by ≈ 25 MB a minute (a one-hour run: 1.5
+            // GB). The file is still a complete recording, read by the viewer and by `inspect`;
+            // `rerun rrd optimize` adds the footer afterwards.
+            let file = rerun::sink::FileSink::with_options(
+                path,
+                rerun::sink::FileSinkOptions {
+                    write_footer: false,
+                },
+            )
+            .map_err(|e| VizError::File {
+                path: path.clone(),
+                what: e.to_string(),
+            })?;
+            builder.set_sinks((file,)).map_err(|e| VizError::File {
                 path: path.clone(),
                 what: e.to_string(),
             })
