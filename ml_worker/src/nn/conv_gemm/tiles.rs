@@ -479,7 +479,7 @@ unsafe fn portable_store(
 /// alone, its sub-tile loop is vectorised (inlined into the product's task it was not).
 ///
 /// # Safety
-/// `out`'s tile inside the output and this task's alone.
+/// As [`tile_direct_avx512`]'s (every value read within `data`), but for the CPU features.
 #[inline(never)]
 unsafe fn tile_direct_portable(
     blk: &[f32],
@@ -493,9 +493,12 @@ unsafe fn tile_direct_portable(
             // Positions q0 .. q0 + 8 lie in one register of 16 of the AVX-512 layout.
             let base = bases[q0 / 16] + q0 % 16;
             let mut acc = [[0f32; SUB_POSITIONS]; SUB_ROWS];
+            // SAFETY: 16 values from each base that holds positions, plus every offset, lie
+            // inside `data` (the caller's guarantee), and these 8 are among them. Unchecked:
+            // a bounds check per step was a third of the loop's instructions.
             let xs = offsets
                 .iter()
-                .map(|off| &data[base + off..base + off + SUB_POSITIONS]);
+                .map(|off| unsafe { data.get_unchecked(base + off..base + off + SUB_POSITIONS) });
             portable_steps(&mut acc, blk, 0, r0, xs);
             // SAFETY: as the caller guarantees.
             unsafe { portable_store(&acc, r0, q0, out) };
