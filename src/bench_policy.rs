@@ -145,9 +145,10 @@ impl Drop for Reference {
     }
 }
 
-thread_local! {
-    /// `--pause-ms` of this invocation.
-    static PAUSE: std::cell::Cell<Duration> = const { std::cell::Cell::new(Duration::from_millis(250)) };
+/// The reference, while there is one, and the pause between the two sides' batches.
+struct Sides {
+    reference: Option<Reference>,
+    pause: Duration,
 }
 
 /// Batches per operation and side: each side's runs are split into this many batches, ours
@@ -159,12 +160,12 @@ const ROUNDS: usize = 4;
 /// [`ROUNDS`] alternating batches, each after one untimed run. A reference that fails is
 /// reported and dropped.
 fn side_by_side(
-    reference: &mut Option<Reference>,
+    sides: &mut Sides,
     torch_op: &str,
     n: usize,
-    pause: Duration,
     mut f: impl FnMut(),
 ) -> (Stat, Option<Stat>) {
+    let (reference, pause) = (&mut sides.reference, sides.pause);
     let k = n.div_ceil(ROUNDS);
     let (mut ours, mut theirs) = (Vec::new(), Vec::new());
     for _ in 0..ROUNDS {
@@ -206,14 +207,8 @@ fn torch_key(name: &str) -> &str {
 }
 
 /// [`side_by_side`] for a named row.
-fn timed_row(
-    reference: &mut Option<Reference>,
-    name: &'static str,
-    n: usize,
-    f: impl FnMut(),
-) -> Row {
-    let pause = PAUSE.with(|p| p.get());
-    let (ours, theirs) = side_by_side(reference, torch_key(name), n, pause, f);
+fn timed_row(sides: &mut Sides, name: &'static str, n: usize, f: impl FnMut()) -> Row {
+    let (ours, theirs) = side_by_side(sides, torch_key(name), n, f);
     (name, ours, theirs)
 }
 
@@ -255,7 +250,6 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         return ExitCode::from(2);
     }
     eprintln!("{}", KernelSet::active().describe());
-    PAUSE.with(|p| p.set(Duration::from_millis(args.pause_ms)));
     let policy = match rmb::load(&args.model) {
         Ok(p) => p,
         Err(e) => {
@@ -290,7 +284,7 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         .to_vec1::<f32>()
         .expect("noise");
     let n = args.runs.max(3);
-    let mut reference =
+    let reference =
         args.torch_python
             .as_ref()
             .and_then(|py| match Reference::start(py, args.threads) {
@@ -300,19 +294,23 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
                     None
                 }
             });
+    let mut sides = Sides {
+        reference,
+        pause: Duration::from_millis(args.pause_ms),
+    };
     let mut rows: Vec<Row> = Vec::new();
     let img = crop(1);
-    rows.push(timed_row(&mut reference, "encoder", 2 * n, || {
+    rows.push(timed_row(&mut sides, "encoder", 2 * n, || {
         policy.encode(0, &img).expect("encode");
     }));
     let (gc, _) = policy.global_condition(&steps).expect("condition");
     let gct = Tensor::from_vec(gc.clone(), (1, gc.len()), &Device::Cpu).expect("gc");
     let prepared = policy.unet().prepare(&gct).expect("prepare");
     let x = rand_tensor(&[1, spec.horizon, spec.action_dim], 5);
-    rows.push(timed_row(&mut reference, "unet_step", 2 * n, || {
+    rows.push(timed_row(&mut sides, "unet_step", 2 * n, || {
         policy.unet().forward(&x, 84, &prepared).expect("step");
     }));
-    rows.push(timed_row(&mut reference, "full_inference", n, || {
+    rows.push(timed_row(&mut sides, "full_inference", n, || {
         policy
             .predict(&steps, &noise, None, false)
             .expect("predict");
@@ -327,7 +325,7 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         .map(|f| CameraInput::Features(f.clone()))
         .collect();
     rows.push(timed_row(
-        &mut reference,
+        &mut sides,
         "full_inference_reusing_features",
         n,
         || {
@@ -338,7 +336,7 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
     ));
     let est_imgs = vec![crop(3), crop(4)];
     let joints = [0.1, -1.2, 1.0, -1.3, -1.5, 0.4, 40.0];
-    rows.push(timed_row(&mut reference, "estimator_update", n, || {
+    rows.push(timed_row(&mut sides, "estimator_update", n, || {
         estimator.update(&est_imgs, &joints).expect("estimate");
     }));
     // The opt-in bf16 weights: the same operations, and how far the actions move.
@@ -347,16 +345,16 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         eprintln!("error: bf16 weights: {e}");
         return ExitCode::from(1);
     }
-    rows.push(timed_row(&mut reference, "unet_step_bf16", 2 * n, || {
+    rows.push(timed_row(&mut sides, "unet_step_bf16", 2 * n, || {
         policy16.unet().forward(&x, 84, &prepared).expect("step");
     }));
-    rows.push(timed_row(&mut reference, "full_inference_bf16", n, || {
+    rows.push(timed_row(&mut sides, "full_inference_bf16", n, || {
         policy16
             .predict(&steps, &noise, None, false)
             .expect("predict");
     }));
     rows.push(timed_row(
-        &mut reference,
+        &mut sides,
         "full_inference_reusing_features_bf16",
         n,
         || {
@@ -384,13 +382,13 @@ pub fn run(args: PolicyBenchArgs) -> ExitCode {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
     let ours_rss = peak_rss_mib();
-    let naive = reference.as_mut().and_then(|r| {
+    let naive = sides.reference.as_mut().and_then(|r| {
         r.time("estimator_update_naive", (n / 2).max(5))
             .map_err(|e| eprintln!("PyTorch reference failed: {e}"))
             .ok()
             .and_then(Stat::of)
     });
-    let torch_rss = reference.as_mut().and_then(Reference::peak_rss_mib);
+    let torch_rss = sides.reference.as_mut().and_then(Reference::peak_rss_mib);
     println!("{}", KernelSet::active().describe());
     println!(
         "policy bench: {} threads, UNet {} params, down_dims {:?}, {} cameras at {}×{} crop, {} DDIM steps",

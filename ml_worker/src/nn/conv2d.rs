@@ -202,40 +202,14 @@ impl GemmConv2d {
             &unfolded
         };
         let mut y = vec![0f32; m * n];
-        assert!(
-            w.len() == m * k && patches.len() == k * n,
-            "conv2d library product: sizes"
+        crate::nn::kernel_set::library_product(
+            &mut y,
+            w,
+            (k, 1),
+            patches,
+            (m, n, k),
+            rayon::current_num_threads(),
         );
-        let threads = rayon::current_num_threads();
-        // SAFETY: y is m × n, w m × k and the patches k × n, all row-major (column stride 1,
-        // row stride the width), each inside its slice (asserted above).
-        unsafe {
-            gemm::gemm(
-                m,
-                n,
-                k,
-                y.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                w.as_ptr(),
-                1,
-                k as isize,
-                patches.as_ptr(),
-                1,
-                n as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                if threads > 1 {
-                    gemm::Parallelism::Rayon(threads)
-                } else {
-                    gemm::Parallelism::None
-                },
-            )
-        };
         ep.apply_in_place(&mut y, n);
         y
     }

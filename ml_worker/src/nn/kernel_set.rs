@@ -193,6 +193,57 @@ pub fn portable_madd(a: f32, b: f32, c: f32) -> f32 {
     }
 }
 
+/// `dst = lhs · rhs` on the `gemm` crate's kernels (the library set's products): `dst` is
+/// `m × n` and `rhs` `k × n`, both row-major; `lhs` is `m × k` with row stride `lhs_rs` and
+/// column stride `lhs_cs` (1 and k for row-major, or a packed block's 1 and 16). On rayon's
+/// pool with `threads` > 1.
+pub(crate) fn library_product(
+    dst: &mut [f32],
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (m, n, k): (usize, usize, usize),
+    threads: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let lhs_reach = (m - 1) * lhs_rs + k.saturating_sub(1) * lhs_cs;
+    assert!(
+        dst.len() >= m * n && rhs.len() >= k * n && (k == 0 || lhs_reach < lhs.len()),
+        "library product: operand sizes"
+    );
+    // SAFETY: every index the product touches lies inside its slice (asserted above): dst
+    // (i, j) at i·n + j, lhs (i, c) at i·lhs_rs + c·lhs_cs, rhs (c, j) at c·n + j.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            1,
+            n as isize,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            },
+        )
+    }
+}
+
 /// Whether the CPU runs AVX-512F with FMA.
 pub(crate) fn cpu_has_avx512_fma() -> bool {
     #[cfg(target_arch = "x86_64")]

@@ -208,36 +208,8 @@ impl PackedMatrix {
                     &widened
                 }
             };
-            assert!(
-                x.len() == cols * n && dst.len() >= valid * n && blk.len() == cols * BLOCK,
-                "packed library product: sizes"
-            );
-            // SAFETY: dst is valid × n (row stride n), the block valid × cols with row stride 1
-            // and column stride 16 inside `blk`, x cols × n with row stride n: every index the
-            // product touches lies inside its slice (asserted above).
-            unsafe {
-                gemm::gemm(
-                    valid,
-                    n,
-                    cols,
-                    dst.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    false,
-                    blk.as_ptr(),
-                    BLOCK as isize,
-                    1,
-                    x.as_ptr(),
-                    1,
-                    n as isize,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                )
-            };
+            // Block row i, column c at c·16 + i: row stride 1, column stride 16.
+            crate::nn::kernel_set::library_product(dst, blk, (1, BLOCK), x, (valid, n, cols), 1);
         };
         if rows * cols * n < SEQUENTIAL_MACS {
             out.chunks_mut(BLOCK * n).enumerate().for_each(each);

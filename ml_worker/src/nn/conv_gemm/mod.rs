@@ -17,7 +17,9 @@
 //! normalisation, skip connection and activation then cost no pass of their own.
 //!
 //! Each output is the in-order fused-multiply-add sum over K, the same bits whichever kernel
-//! (AVX-512 or portable) computes it.
+//! computes it: AVX-512 (`tiles.rs`), AVX2 (`avx2.rs`, the tile in sub-tiles that fit its 16
+//! registers), or portable where the target has FMA natively; on baseline x86-64 the portable
+//! kernel multiplies and adds in two roundings (see [`crate::nn::kernel_set`]).
 
 use std::cell::RefCell;
 use std::ops::Range;

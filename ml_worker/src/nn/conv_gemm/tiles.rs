@@ -1,7 +1,8 @@
 //! The tile kernels of [`super::ConvGemm`]: one tile of ROWS output channels × up to TILE
 //! positions, its sum over a chunk of patch rows (from an L1 panel, or straight from a
 //! [`PhaseSplit`] input), and its epilogue and store, in AVX-512 and in plain arithmetic with the
-//! same fused multiply-adds in the same order.
+//! same multiply-adds in the same order (the AVX2 kernels are in `avx2.rs`); which one runs is
+//! the kernel set's choice ([`Kernel`]).
 
 use std::ops::Range;
 
