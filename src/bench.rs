@@ -21,13 +21,13 @@ use rt_core::scripted::{self, SourceStats};
 #[derive(Debug, clap::Args)]
 pub struct ServoBenchArgs {
     /// Seconds per configuration.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 30.0, value_parser = crate::cli_numbers::bench_seconds)]
     seconds: f64,
     /// Leave the other core idle.
     #[arg(long)]
     no_load: bool,
     /// CPU the servo (and cyclictest) run on; the load runs on every other CPU.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 1, value_parser = crate::cli_numbers::cpu_index)]
     cpu: usize,
 }
 

@@ -22,13 +22,13 @@ pub struct PolicyBenchArgs {
     #[arg(long, default_value = "target/bench_model")]
     model: PathBuf,
     /// Timed runs of the full inference (the short operations run twice as often).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 20, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=100_000))]
     runs: usize,
     /// Python with torch and diffusers: also run the PyTorch reference in this invocation.
     #[arg(long)]
     torch_python: Option<PathBuf>,
     /// Threads for both (candle reads RAYON_NUM_THREADS; torch.set_num_threads).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 2, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=1024))]
     threads: usize,
     /// Kernel set for our side (avx512, avx2, portable, library); default: the widest this CPU
     /// runs. Run the bench once per set to compare them on one machine.
@@ -37,7 +37,7 @@ pub struct PolicyBenchArgs {
     /// Pause between the two sides' batches, ms: long enough that the side that just ran has
     /// parked its threads (PyTorch's OpenMP workers spin-wait for a while after each parallel
     /// region, and spinning threads on a 2-core machine slow the other side's batch).
-    #[arg(long, default_value_t = 250)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 250, value_parser = clap::value_parser!(u64).range(0..=60_000))]
     pause_ms: u64,
 }
 

@@ -43,7 +43,7 @@ pub struct FaultArgs {
     #[arg(long)]
     record: Option<PathBuf>,
     /// Seed of the injection moments.
-    #[arg(long, default_value_t = 7)]
+    #[arg(long, default_value_t = 7, allow_negative_numbers = true)]
     seed: u64,
     /// Test-only hook: disable the limiter's braking look-ahead to show the suite catches it.
     #[arg(long, hide = true)]

@@ -18,10 +18,10 @@ pub struct InspectArgs {
     #[arg(long)]
     json: bool,
     /// A condition whose material probabilities moved by at most this counts as still.
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.01, value_parser = crate::cli_numbers::probability)]
     still_below: f64,
     /// Window of the estimator accuracy, s.
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 2.0, value_parser = crate::cli_numbers::window_seconds)]
     window_s: f64,
     /// Where the PCA projection is written (default: beside the first run, `.pca.rrd`).
     #[arg(long)]

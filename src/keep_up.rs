@@ -18,6 +18,8 @@ pub struct KeepUpCounts {
     /// Chunks the worker refused to send because their observation was older than
     /// `servo.max_chunk_age_s` (the inference took too long).
     pub stale: u64,
+    /// Chunks the worker refused for breaking the servo's checks (a jump, a limit), not for age.
+    pub refused: u64,
     /// Times the servo's queue ran dry while it was tracking.
     pub starvations: u64,
     /// The first inference (the warm-up), ms.
@@ -84,9 +86,16 @@ pub struct KeepUpReport<'a>(&'a KeepUpCounts);
 impl fmt::Display for KeepUpReport<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let c = self.0;
-        let fix = "the machine is too slow for this model: check the kernel set above (a CPU \
-                   without AVX2+FMA runs the library kernels), keep other load off its cores, \
-                   or raise servo.max_chunk_age_s (README: what a machine needs)";
+        let fix = if c.refused > c.stale {
+            // The chunks came in time but broke the servo's checks: not a question of speed.
+            "most chunks broke the servo's checks (the warnings above say which): the \
+             checkpoint's actions do not fit this robot's pose or limits; check the input \
+             mapping and gripper units printed at start-up"
+        } else {
+            "the machine is too slow for this model: check the kernel set above (a CPU \
+             without AVX2+FMA runs the library kernels), keep other load off its cores, \
+             or raise servo.max_chunk_age_s (README: what a machine needs)"
+        };
         match c.verdict() {
             KeepUp::Kept => write!(
                 f,
@@ -96,9 +105,9 @@ impl fmt::Display for KeepUpReport<'_> {
             KeepUp::Never => write!(
                 f,
                 "NEVER KEPT UP: 0 chunks reached the servo in time ({} inferences, {} refused as \
-                 older than servo.max_chunk_age_s = {:.0} ms; first inference {:.0} ms), so the \
-                 arm did not follow the policy; {fix}",
-                c.inferences, c.stale, c.max_chunk_age_ms, c.first_inference_ms
+                 older than servo.max_chunk_age_s = {:.0} ms, {} refused by the checks; first \
+                 inference {:.0} ms), so the arm did not follow the policy; {fix}",
+                c.inferences, c.stale, c.max_chunk_age_ms, c.refused, c.first_inference_ms
             ),
             KeepUp::Behind => write!(
                 f,
@@ -119,6 +128,7 @@ mod tests {
             inferences,
             accepted,
             stale,
+            refused: 0,
             starvations,
             first_inference_ms: 4079.0,
             max_chunk_age_ms: 800.0,
@@ -141,6 +151,19 @@ mod tests {
         assert!(text.contains("max_chunk_age_s"), "{text}");
         // No inference at all is no better.
         assert_eq!(counts(0, 0, 0, 0).verdict(), KeepUp::Never);
+        // Chunks in time that broke the servo's checks are not a slow machine.
+        let refused = KeepUpCounts {
+            refused: 259,
+            ..counts(260, 0, 0, 0)
+        };
+        let text = refused.report().to_string();
+        assert!(
+            text.contains("259 refused by the checks")
+                && text.contains("do not fit")
+                && !text.contains("too slow"),
+            "{text}"
+        );
+        assert!(c.report().to_string().contains("too slow"));
     }
 
     #[test]

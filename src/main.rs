@@ -10,6 +10,7 @@
 mod bench;
 mod bench_policy;
 mod cameras;
+mod cli_numbers;
 mod faults;
 mod gripper_link;
 mod inspect;
@@ -72,10 +73,7 @@ pub fn load_config(
     robot_ip: Option<&str>,
 ) -> Result<dlo_config::Config, String> {
     let (mut config, origin) = match path {
-        Some(p) => (
-            dlo_config::Config::load(p).map_err(|e| e.to_string())?,
-            p.display().to_string(),
-        ),
+        Some(p) => dlo_config::Config::load_layered(p).map_err(|e| e.to_string())?,
         None => (
             dlo_config::Config::builtin(dlo_config::Profile::Sim),
             "built-in profile config/sim.toml".to_string(),
@@ -85,6 +83,7 @@ pub fn load_config(
         config.robot.host = ip.to_string();
     }
     config.validate(&origin).map_err(|e| e.to_string())?;
+    tracing::info!("configuration: {origin}");
     Ok(config)
 }
 

@@ -47,7 +47,7 @@ pub struct RunArgs {
     #[arg(long)]
     robot_ip: Option<String>,
     /// Stop after this many seconds (default: run until Ctrl-C).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::cli_numbers::run_seconds)]
     duration: Option<f64>,
     /// Task (overrides worker.task).
     #[arg(long)]
@@ -465,6 +465,10 @@ pub fn run(args: RunArgs) -> ExitCode {
             inferences: ws.inferences.load(Ordering::Relaxed),
             accepted: outcome.servo.counters().chunks_accepted,
             stale: ws.chunks_stale.load(Ordering::Relaxed),
+            refused: ws
+                .chunks_invalid
+                .load(Ordering::Relaxed)
+                .saturating_sub(ws.chunks_stale.load(Ordering::Relaxed)),
             starvations: outcome.servo.counters().starvations,
             first_inference_ms,
             max_chunk_age_ms: config.servo.max_chunk_age_s * 1e3,

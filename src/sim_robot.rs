@@ -16,20 +16,20 @@ pub struct SimRobotArgs {
     #[arg(long, default_value = "127.0.0.1")]
     bind: IpAddr,
     /// Shift every port (RTDE 30004, dashboard 29999, script 30001–30003, gripper 63352) by N.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=crate::cli_numbers::MAX_PORT_OFFSET as i64))]
     port_offset: u16,
     /// SCHED_FIFO priority of the controller clock (0: normal scheduling).
-    #[arg(long, default_value_t = 70)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 70, value_parser = clap::value_parser!(i32).range(0..=99))]
     fifo_priority: i32,
     /// CPU to pin the controller clock and RTDE threads to.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::cli_numbers::cpu_index)]
     cpu: Option<usize>,
     /// Stop after this many seconds (default: until Ctrl-C).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::cli_numbers::run_seconds)]
     duration: Option<f64>,
     /// Wake this many µs before each controller step and spin to it (0: sleep to it). On a VM
     /// it cuts the clock's wake-up tail at that share of a CPU (BENCHMARKS.md).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=2000))]
     spin_us: u32,
     /// Faults to inject, each NAME[=VALUE]@SECONDS: protective-stop, estop, estop-release,
     /// stop-program, drop-connections, freeze, unfreeze, delay-outputs=MS, drop-outputs=N,
@@ -44,9 +44,7 @@ pub(crate) fn parse_fault(s: &str) -> Result<(f64, SimFault), String> {
     let (what, at) = s
         .rsplit_once('@')
         .ok_or_else(|| format!("{s:?}: expected NAME[=VALUE]@SECONDS"))?;
-    let at: f64 = at
-        .parse()
-        .map_err(|_| format!("{s:?}: {at:?} is not a time in seconds"))?;
+    let at = crate::cli_numbers::moment_seconds(at).map_err(|e| format!("{s:?}: {e}"))?;
     let (name, value) = match what.split_once('=') {
         Some((n, v)) => (n, Some(v)),
         None => (what, None),
@@ -54,7 +52,13 @@ pub(crate) fn parse_fault(s: &str) -> Result<(f64, SimFault), String> {
     let num = |v: Option<&str>| -> Result<u64, String> {
         v.ok_or_else(|| format!("{name} needs a value: {name}=N@{at}"))?
             .parse()
-            .map_err(|_| format!("{s:?}: value is not a number"))
+            .map_err(|_| format!("{s:?}: value is not a whole number"))
+    };
+    let ms = |v: Option<&str>| -> Result<Duration, String> {
+        let v = v.ok_or_else(|| format!("{name} needs a value in ms: {name}=MS@{at}"))?;
+        crate::cli_numbers::delay_ms(v)
+            .map(Duration::from_millis)
+            .map_err(|e| format!("{s:?}: {e}"))
     };
     let fault = match name {
         "protective-stop" => SimFault::ProtectiveStop,
@@ -64,9 +68,12 @@ pub(crate) fn parse_fault(s: &str) -> Result<(f64, SimFault), String> {
         "drop-connections" => SimFault::DropConnections,
         "freeze" => SimFault::FreezeClock(true),
         "unfreeze" => SimFault::FreezeClock(false),
-        "delay-outputs" => SimFault::DelayOutputs(Duration::from_millis(num(value)?)),
-        "drop-outputs" => SimFault::DropOutputs(num(value)? as u32),
-        "slow-network" => SimFault::SlowNetwork(Duration::from_millis(num(value)?)),
+        "delay-outputs" => SimFault::DelayOutputs(ms(value)?),
+        "drop-outputs" => SimFault::DropOutputs(
+            u32::try_from(num(value)?)
+                .map_err(|_| format!("{s:?}: drop at most {} outputs", u32::MAX))?,
+        ),
+        "slow-network" => SimFault::SlowNetwork(ms(value)?),
         "clear-network" => SimFault::ClearNetwork,
         "speed-slider" => match num(value)? {
             p @ 0..=100 => SimFault::SpeedSlider(p as f64 / 100.0),

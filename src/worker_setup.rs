@@ -4,8 +4,9 @@
 
 use std::path::Path;
 
-use dlo_config::{Config, SyntheticSize, WorkerConfig};
+use dlo_config::{Config, StatePart, SyntheticSize, WorkerConfig};
 use ml_worker::estimator::MaterialEstimator;
+use ml_worker::inputs::InputOptions;
 use ml_worker::policy::DiffusionPolicy;
 use ml_worker::sim_camera::SimSceneCamera;
 use ml_worker::synth::SyntheticModel;
@@ -49,27 +50,57 @@ pub fn load(config: &Config) -> Result<Models, String> {
         PolicySource::Synthetic(synthetic.clone())
     } else {
         let path = Path::new(&cfg.checkpoint);
+        let options = InputOptions::from_config(cfg);
         let loaded = if path.join("config.json").exists() {
-            ml_worker::checkpoint::lerobot::load(path)
+            ml_worker::checkpoint::lerobot::load_with(path, &options)
         } else {
-            ml_worker::checkpoint::rmb::load(path)
+            ml_worker::checkpoint::rmb::load_with(path, &options)
         };
-        PolicySource::Checkpoint(Box::new(
-            loaded.map_err(|e| format!("worker.checkpoint = {:?}: {e}", cfg.checkpoint))?,
-        ))
+        let policy =
+            loaded.map_err(|e| format!("worker.checkpoint = {:?}: {e}", cfg.checkpoint))?;
+        for line in policy.spec().describe_inputs() {
+            tracing::info!("policy {line}");
+        }
+        PolicySource::Checkpoint(Box::new(policy))
     };
+    // What the checkpoint conditions on decides what the run must supply.
+    let (needs_material, needs_task) = match &policy {
+        PolicySource::Checkpoint(p) => (
+            p.spec().uses(StatePart::Material),
+            p.spec().uses(StatePart::Task),
+        ),
+        PolicySource::Synthetic(_) => (true, true),
+    };
+    if !needs_material && cfg.material.is_some() {
+        tracing::warn!(
+            "worker.material / --material is ignored: the checkpoint has no material input (a Task-only or Specialist policy)"
+        );
+    }
+    if !needs_task {
+        tracing::info!(
+            "the checkpoint has no task input (a Specialist policy): worker.task = {} is only recorded",
+            cfg.task
+        );
+    }
     let estimator = if !cfg.estimator.trim().is_empty() {
-        Some(
-            MaterialEstimator::load(Path::new(&cfg.estimator))
-                .map_err(|e| format!("worker.estimator = {:?}: {e}", cfg.estimator))?,
-        )
+        let e = MaterialEstimator::load(Path::new(&cfg.estimator))
+            .map_err(|e| format!("worker.estimator = {:?}: {e}", cfg.estimator))?;
+        tracing::info!(
+            "estimator: cameras {:?}, {} features per camera, {:?} pooling over {} observations, gripper in {}",
+            e.meta().cameras,
+            e.net().camera_width(),
+            e.net().pooling(),
+            e.meta().window,
+            e.meta().gripper_scale().describe()
+        );
+        Some(e)
     } else if matches!(policy, PolicySource::Synthetic(_)) {
         Some(
             synthetic
                 .estimator()
                 .map_err(|e| format!("synthetic estimator: {e}"))?,
         )
-    } else if cfg.material.is_some() {
+    } else if cfg.material.is_some() || !needs_material {
         None
     } else {
         return Err(

@@ -344,15 +344,110 @@ fn a_real_robot_run_refuses_missing_cameras_before_contacting_the_robot() {
     }
     assert!(!stderr.contains("cannot reach the robot"), "{stderr}");
 
+    // Over the UR5e base an empty [cameras] table removes the profile's cameras.
     let without = profile
         .split("\n[cameras.front]")
         .next()
         .unwrap()
-        .to_string();
+        .to_string()
+        + "\n[cameras]\n";
     let (code, stderr) = run("without.toml", &without);
     assert_eq!(code, Some(2), "{stderr}");
     assert!(
         stderr.contains("[cameras] is empty") && stderr.contains("--scripted"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Every number an operator types is checked before anything starts: a bad one is exit 2 with
+/// the argument named, never a panic after the servo is armed.
+#[test]
+fn bad_numbers_on_the_command_line_are_refused_naming_the_argument() {
+    let cases: &[(&[&str], &str)] = &[
+        (&["run", "--duration", "nan"], "--duration"),
+        (&["run", "--duration", "1e30"], "--duration"),
+        (&["run", "--duration", "-1"], "--duration"),
+        (&["run", "--duration", "0"], "--duration"),
+        (&["run", "--inject", "freeze@inf"], "--inject"),
+        (&["run", "--inject", "slow-network=1e9@1"], "--inject"),
+        (&["sim-robot", "--duration", "inf"], "--duration"),
+        (&["sim-robot", "--fifo-priority", "120"], "--fifo-priority"),
+        (&["sim-robot", "--port-offset", "9000"], "--port-offset"),
+        (&["sim-robot", "--cpu", "99999"], "--cpu"),
+        (&["sim-robot", "--spin-us", "5000"], "--spin-us"),
+        (
+            &["sim-robot", "--inject", "delay-outputs=999999@1"],
+            "--inject",
+        ),
+        (
+            &["sim-robot", "--inject", "drop-outputs=99999999999@1"],
+            "--inject",
+        ),
+        (&["bench", "servo", "--seconds", "nan"], "--seconds"),
+        (&["bench", "servo", "--cpu", "99999"], "--cpu"),
+        (&["bench", "policy", "--runs", "0"], "--runs"),
+        (&["bench", "policy", "--threads", "0"], "--threads"),
+        (&["bench", "policy", "--pause-ms", "1e9"], "--pause-ms"),
+        (&["inspect", "--window-s", "nan", "x.rrd"], "--window-s"),
+        (&["inspect", "--still-below", "2", "x.rrd"], "--still-below"),
+        (&["faults", "--seed", "-1"], "--seed"),
+    ];
+    for (args, named) in cases {
+        let out = dlo_servo().args(*args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(named), "{args:?} names {named}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+        assert!(out.stdout.is_empty(), "{args:?}: nothing ran");
+    }
+}
+
+/// An override file sets only what it changes over the sim profile; here a Specialist
+/// checkpoint (no material and no task input), which starts without an estimator or a forced
+/// material.
+#[test]
+fn an_override_file_with_a_specialist_checkpoint_runs_without_an_estimator() {
+    let dir = std::env::temp_dir().join(format!("dlo-servo-cli-override-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("specialist.toml");
+    let checkpoint = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/ml_worker/tests/fixtures/lerobot"
+    );
+    std::fs::write(
+        &path,
+        format!("[robot]\nport_offset = 1750\n\n[worker]\ncheckpoint = \"{checkpoint}\"\n"),
+    )
+    .unwrap();
+    let out = dlo_servo()
+        .args(["run", "--duration", "2", "--no-record", "--config"])
+        .arg(&path)
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_ne!(out.status.code(), Some(2), "started: {stderr}");
+    assert!(
+        stderr.contains("specialist.toml over built-in profile config/sim.toml")
+            && stderr.contains("policy input `observation.state` (7) = joints 6 + gripper 1")
+            && stderr.contains("no task input"),
+        "{stderr}"
+    );
+    assert!(stdout.contains("dlo-servo run summary"), "{stdout}");
+    // An invalid merged value is refused with the file and the key named.
+    std::fs::write(&path, "[servo]\nmax_chunk_age_s = -1\n").unwrap();
+    let out = dlo_servo()
+        .args(["run", "--duration", "1", "--config"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("specialist.toml over built-in profile config/sim.toml")
+            && stderr.contains("servo.max_chunk_age_s = -1 s"),
         "{stderr}"
     );
     std::fs::remove_dir_all(&dir).ok();

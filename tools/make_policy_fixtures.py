@@ -14,7 +14,12 @@ Everything runs on the CPU in float32 (no TF32). Written:
   rmb_legacy/, rmb_legacy_expected.safetensors     an older RMB checkpoint: gaussian statistics, images
                                                    in [0, 1], no crop, DDPM without num_inference_steps
 Widths are reduced (ResNet base width 4, U-Net [16, 32, 64]) so the files stay small.
-`tools/make_policy_fixtures.py legacy` writes only the older checkpoint (it has its own seed).
+  rmb_state14/, rmb_state14_expected.safetensors  the method trained with RMB unchanged: one 14-value state
+                                                   (joints, gripper, material, task), gripper 0-255
+  lerobot_env/, lerobot_env_expected.safetensors  LeRobot with observation.environment_state = material + task
+  estimator_last_proj/, estimator_mean/ (+ _expected)  the estimator ablations: last-state or mean pooling
+                                                   instead of attention, a projection after the ResNet
+`tools/make_policy_fixtures.py legacy` (or `state14`, `lerobot_env`, `estimator_variants`) writes only that checkpoint (each has its own seed).
 """
 
 import json
@@ -174,10 +179,14 @@ def rmb_fixture():
     fmt.write_rmb(os.path.join(OUT, "rmb"), pol, meta)
 
 
-def lerobot_fixture():
-    """One camera, LeRobot (>= v0.4) layout: model.safetensors + config.json + processor stats."""
+def lerobot_fixture(name="lerobot", env_state=False, down=DOWN):
+    """One camera, LeRobot (>= v0.4) layout: model.safetensors + config.json + processor stats.
+    With `env_state`, also an `observation.environment_state` of the material probabilities and
+    the task one-hot (7 values, MIN_MAX over [0, 1]), which LeRobot conditions on after the cameras."""
     shape_meta = {"state": {"shape": [7], "type": "low_dim"}, "front_rgb_image": {"shape": [3, H, W], "type": "rgb"}}
-    pol = ref.HybridImagePolicy(shape_meta, WIDTH, GROUP_SIZE, (CH, CW), DOWN, K, NG, DSED, TO)
+    if env_state:
+        shape_meta["env"] = {"shape": [7], "type": "low_dim"}
+    pol = ref.HybridImagePolicy(shape_meta, WIDTH, GROUP_SIZE, (CH, CW), down, K, NG, DSED, TO)
     perturb_norms(pol)
     pol.eval()
     sd = pol.state_dict()
@@ -200,7 +209,7 @@ def lerobot_fixture():
                 out["diffusion.rgb_encoder.out." + r[len("nets.3."):]] = v
     vc = pol.obs_encoder.obs_nets["front_rgb_image"]
     out["diffusion.rgb_encoder.pool.pos_grid"] = torch.cat([vc.pool.pos_x.t(), vc.pool.pos_y.t()], 1).contiguous()
-    d = os.path.join(OUT, "lerobot")
+    d = os.path.join(OUT, name)
     os.makedirs(d, exist_ok=True)
     save_file({k: v.clone().contiguous() for k, v in out.items()}, os.path.join(d, "model.safetensors"))
     smin = torch.tensor([-1.0, -2.5, 0.2, -2.0, -1.7, 0.3, 0.0])
@@ -211,12 +220,18 @@ def lerobot_fixture():
     pre = {"observation.state.min": smin, "observation.state.max": smax,
            "observation.images.front_rgb.mean": mean, "observation.images.front_rgb.std": std,
            "action.min": amin, "action.max": amax}
+    if env_state:
+        pre["observation.environment_state.min"] = torch.zeros(7)
+        pre["observation.environment_state.max"] = torch.ones(7)
     save_file(pre, os.path.join(d, "policy_preprocessor_step_3_normalizer_processor.safetensors"))
     save_file({"action.min": amin, "action.max": amax},
               os.path.join(d, "policy_postprocessor_step_0_unnormalizer_processor.safetensors"))
     norm_map = {"VISUAL": "MEAN_STD", "STATE": "MIN_MAX", "ACTION": "MIN_MAX"}
     feats = {"observation.state": {"type": "STATE", "shape": [7]},
              "observation.images.front_rgb": {"type": "VISUAL", "shape": [3, H, W]}}
+    if env_state:
+        norm_map["ENV"] = "MIN_MAX"
+        feats["observation.environment_state"] = {"type": "ENV", "shape": [7]}
     with open(os.path.join(d, "policy_preprocessor.json"), "w") as f:
         json.dump({"name": "policy_preprocessor", "steps": [
             {"registry_name": "rename_observations_processor", "config": {"rename_map": {}}},
@@ -238,7 +253,7 @@ def lerobot_fixture():
         "vision_backbone": "resnet18", "resize_shape": None, "crop_ratio": 1.0, "crop_shape": [CH, CW],
         "crop_is_random": True, "pretrained_backbone_weights": None, "use_group_norm": True,
         "spatial_softmax_num_keypoints": 32, "use_separate_rgb_encoder_per_camera": False,
-        "down_dims": DOWN, "kernel_size": K, "n_groups": NG, "diffusion_step_embed_dim": DSED,
+        "down_dims": down, "kernel_size": K, "n_groups": NG, "diffusion_step_embed_dim": DSED,
         "use_film_scale_modulation": True, "noise_scheduler_type": "DDIM", "num_train_timesteps": 100,
         "beta_schedule": "squaredcos_cap_v2", "beta_start": 1e-4, "beta_end": 0.02, "prediction_type": "epsilon",
         "clip_sample": True, "clip_sample_range": 1.0, "num_inference_steps": 8,
@@ -254,7 +269,13 @@ def lerobot_fixture():
         ims = torch.stack([torch.from_numpy(im).permute(2, 0, 1).float() / 255.0 for im in imgs])
         ims = (ims - mean) / (std + 1e-8)
         st = 2 * (state_raw - smin) / (smax - smin) - 1
-        gc = pol.global_cond({"state": st[None], "front_rgb_image": ims[None]})
+        obs = {"state": st[None], "front_rgb_image": ims[None]}
+        if env_state:
+            # Material thin acrylic, task SV, normalised to [-1, 1] by MIN_MAX over [0, 1].
+            env = torch.tensor([[0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0]] * 2)
+            exp["env_state"] = env
+            obs["env"] = (2 * env - 1)[None]
+        gc = pol.global_cond(obs)
         exp["global_cond"] = gc
         noise = torch.randn(1, HORIZON, 7)
         exp["noise"] = noise
@@ -266,7 +287,7 @@ def lerobot_fixture():
             x = sched.step(pol.model(x, t, gc), t, x).prev_sample
         an = x[0, TO - 1:TO - 1 + TA]
         exp["actions"] = ((an + 1) / 2 * (amax - amin) + amin).double()
-    save_file({k: v.clone().contiguous() for k, v in exp.items()}, os.path.join(OUT, "lerobot_expected.safetensors"))
+    save_file({k: v.clone().contiguous() for k, v in exp.items()}, os.path.join(OUT, f"{name}_expected.safetensors"))
 
 
 def estimator_fixture():
@@ -364,14 +385,126 @@ def rmb_legacy_fixture():
     fmt.write_rmb(os.path.join(OUT, "rmb_legacy"), pol, meta)
 
 
+def rmb_state14_fixture():
+    """A checkpoint trained with RMB unchanged on the method's conditioning: one 14-value `state`
+    (state/keys measured_joint_pos, material, task: 6 joints + gripper, 4 material probabilities,
+    3 task values), the gripper in Robotiq register units (0-255) in both the state and the
+    action, as RMB's UR5e environments record it. The action statistics are a +-0.02 rad box
+    around the worker tests' pose, so whatever the untrained network outputs passes the servo's
+    chunk checks, and the worker test can run the checkpoint end to end. One camera, a narrow
+    U-Net, its own seed."""
+    torch.manual_seed(20261217)
+    np.random.seed(20261217)
+    cams = ["front"]
+    down = [8, 16, 32]
+    shape_meta = {"state": {"shape": [14], "type": "low_dim"},
+                  "front_rgb_image": {"shape": [3, H, W], "type": "rgb"}}
+    pol = ref.HybridImagePolicy(shape_meta, WIDTH, GROUP_SIZE, (CH, CW), down, K, NG, DSED, TO)
+    perturb_norms(pol)
+    pol.eval()
+    pose = np.array([0.0, -1.4, 1.6, -1.8, -1.57, 0.0])
+    # Joints, gripper (register units), material one-hot, task one-hot.
+    s_lo = np.concatenate([pose - np.pi, [0.0], np.zeros(4), np.zeros(3)])
+    s_hi = np.concatenate([pose + np.pi, [255.0], np.ones(4), np.ones(3)])
+    st = fmt.limits_stats(["measured_joint_pos", "material", "task"], s_lo, s_hi)
+    act = fmt.limits_stats(["command_joint_pos"], np.concatenate([pose - 0.02, [0.0]]),
+                           np.concatenate([pose + 0.02, [255.0]]))
+    state_raw = np.array([np.concatenate([pose + 0.01, [127.5], [0, 0, 1, 0], [0, 1, 0]]),
+                          np.concatenate([pose + 0.012, [130.0], [0, 0, 1, 0], [0, 1, 0]])], np.float64)
+    imgs = images(2)
+    state_n = (2.0 * (state_raw - st["min"]) / st["range"] - 1.0).astype(np.float32)
+    obs = {"state": torch.from_numpy(state_n)[None],
+           "front_rgb_image": torch.stack([to_tensor(imgs[0]), to_tensor(imgs[1])])[None]}
+    exp = {}
+    with torch.no_grad():
+        gc = pol.global_cond(obs)
+        exp["global_cond"] = gc
+        noise = torch.randn(1, HORIZON, 7)
+        exp["noise"] = noise
+        sched = DDIMScheduler(num_train_timesteps=100, beta_start=1e-4, beta_end=0.02,
+                              beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
+                              steps_offset=0, prediction_type="epsilon")
+        sched.set_timesteps(8)
+        x = noise.clone()
+        for t in sched.timesteps:
+            x = sched.step(pol.model(x, t, gc), t, x).prev_sample
+        a = x[0, TO - 1:TO - 1 + TA].double().numpy()
+        exp["actions"] = torch.from_numpy(act["range"] / 2.0 * (a + 1.0) + act["min"])
+    for i, im in enumerate(imgs):
+        exp[f"image.{i}"] = torch.from_numpy(im.copy())
+    exp["state_raw"] = torch.from_numpy(state_raw)
+    save_file({k: v.clone().contiguous() for k, v in exp.items()},
+              os.path.join(OUT, "rmb_state14_expected.safetensors"))
+    meta = fmt.rmb_meta_info("state14", shape_meta, cams, (W, H), (CW, CH), down, DSED, K, NG, st, act,
+                             horizon=HORIZON, n_obs_steps=TO, n_action_steps=TA,
+                             extra_args={"obs_encoder_group_size": GROUP_SIZE})
+    meta["env"] = {"dt": 0.02}
+    fmt.write_rmb(os.path.join(OUT, "rmb_state14"), pol, meta)
+
+
+def estimator_variant_fixture(name, pooling, proj_dim, seed):
+    """The paper's estimator ablations: `pooling` "last" or "mean" instead of attention, and a
+    projection after the ResNet (`proj_dim`). One camera and a window of 4 keep it small. Written:
+    the estimator directory and, per frame of a 6-frame run, its image, joints, LSTM input and the
+    running estimator's probabilities over the last 4 frames (`probs.<i>`)."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    est = ref.MaterialEstimator(cams=1, width=WIDTH, hidden=24, attn_dim=8, cls_hidden=16, norm="batch",
+                                pooling=pooling, proj_dim=proj_dim)
+    perturb_norms(est)
+    est.eval()
+    window_len = 4
+    fmt.write_estimator(os.path.join(OUT, name), est, ["front"], (W, H), (CW, CH), window=window_len,
+                        pooling=pooling)
+    mean = torch.tensor([0.485, 0.456, 0.406]).reshape(3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).reshape(3, 1, 1)
+    exp, frames = {}, []
+    with torch.no_grad():
+        for i in range(window_len + 2):
+            im = images(1)[0]
+            joints = torch.tensor([[0.1 * i, -1.2 + 0.05 * i, 1.0, -1.3, -1.5, 0.4, 0.05 * i]])
+            exp[f"joints.{i}"] = joints
+            exp[f"image.{i}"] = torch.from_numpy(im.copy())
+            x = torch.from_numpy(im).permute(2, 0, 1).float() / 255.0
+            x = ((x - mean) / std)[:, 12:12 + CH, 16:16 + CW][None]
+            f = est.frame([x], joints)
+            exp[f"frame.{i}"] = f
+            frames.append(f)
+            # The running estimator: until the window is full the first frame stands in for the
+            # older ones.
+            window = [frames[0]] * max(0, window_len - len(frames)) + frames[-window_len:]
+            p, pooled = est(torch.stack(window, 1))
+            exp[f"probs.{i}"] = p
+            exp[f"pooled.{i}"] = pooled
+    save_file({k: v.clone().contiguous() for k, v in exp.items()}, os.path.join(OUT, f"{name}_expected.safetensors"))
+
+
 if __name__ == "__main__":
     if sys.argv[1:] == ["legacy"]:
         rmb_legacy_fixture()
+        sys.exit(0)
+    if sys.argv[1:] == ["state14"]:
+        rmb_state14_fixture()
+        sys.exit(0)
+    if sys.argv[1:] == ["estimator_variants"]:
+        estimator_variant_fixture("estimator_last_proj", "last", 8, 20261219)
+        estimator_variant_fixture("estimator_mean", "mean", None, 20261220)
+        sys.exit(0)
+    if sys.argv[1:] == ["lerobot_env"]:
+        torch.manual_seed(20261218)
+        np.random.seed(20261218)
+        lerobot_fixture("lerobot_env", env_state=True, down=[8, 16, 32])
         sys.exit(0)
     rmb_fixture()
     lerobot_fixture()
     estimator_fixture()
     rmb_legacy_fixture()
+    rmb_state14_fixture()
+    torch.manual_seed(20261218)
+    np.random.seed(20261218)
+    lerobot_fixture("lerobot_env", env_state=True, down=[8, 16, 32])
+    estimator_variant_fixture("estimator_last_proj", "last", 8, 20261219)
+    estimator_variant_fixture("estimator_mean", "mean", None, 20261220)
     for root, _, files in os.walk(OUT):
         for fn in sorted(files):
             p = os.path.join(root, fn)

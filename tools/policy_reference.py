@@ -286,10 +286,13 @@ class HybridImagePolicy(nn.Module):
 # --- material estimator ------------------------------------------------------------------------
 
 class MaterialEstimator(nn.Module):
-    """Section 5 of policy.md: ResNet18 (avg-pooled) per camera + joint MLP → LSTM → attention → MLP."""
+    """ResNet18 (avg-pooled) per camera + joint MLP → LSTM → attention → MLP, and the paper's
+    ablations: `pooling` "last" (the LSTM's last hidden state) or "mean" (its mean over the
+    window) instead of attention, and `proj_dim` (a Linear after each camera's ResNet,
+    `image_projections.<i>`, narrowing the LSTM's input)."""
 
     def __init__(self, cams, width, hidden, attn_dim, cls_hidden, joint_dim=7, joint_feat=64, materials=4,
-                 norm="batch"):
+                 norm="batch", pooling="attention", proj_dim=None):
         super().__init__()
         normf = nn.BatchNorm2d if norm == "batch" else group_norm(16)
         self.image_encoders = nn.ModuleList()
@@ -299,20 +302,32 @@ class MaterialEstimator(nn.Module):
             self.image_encoders.append(r)
         self.joint_mlp = nn.Sequential(nn.Linear(joint_dim, joint_feat), nn.ReLU(), nn.Linear(joint_feat, joint_feat),
                                        nn.ReLU())
-        self.lstm = nn.LSTM(width * 8 * cams + joint_feat, hidden, num_layers=1, batch_first=True)
-        self.attn = nn.Sequential(nn.Linear(hidden, attn_dim), nn.Tanh(), nn.Linear(attn_dim, 1, bias=False))
+        if proj_dim is not None:
+            self.image_projections = nn.ModuleList([nn.Linear(width * 8, proj_dim) for _ in range(cams)])
+        image_dim = proj_dim if proj_dim is not None else width * 8
+        self.lstm = nn.LSTM(image_dim * cams + joint_feat, hidden, num_layers=1, batch_first=True)
+        self.pooling = pooling
+        if pooling == "attention":
+            self.attn = nn.Sequential(nn.Linear(hidden, attn_dim), nn.Tanh(), nn.Linear(attn_dim, 1, bias=False))
         self.classifier = nn.Sequential(nn.Linear(hidden, cls_hidden), nn.ReLU(), nn.Dropout(0.1),
                                         nn.Linear(cls_hidden, materials))
 
     def frame(self, images, joints):
         parts = [torch.flatten(enc.avgpool(enc.trunk(img)), 1) for enc, img in zip(self.image_encoders, images)]
+        if hasattr(self, "image_projections"):
+            parts = [p(x) for p, x in zip(self.image_projections, parts)]
         parts.append(self.joint_mlp(joints))
         return torch.cat(parts, 1)
 
     def forward(self, frames):
         """frames: (B, T, I) → (probabilities (B, M), pooled (B, H))."""
         hs, _ = self.lstm(frames)
-        e = self.attn(hs)  # (B, T, 1)
-        a = torch.softmax(e, dim=1)
-        ctx = (a * hs).sum(1)
+        if self.pooling == "last":
+            ctx = hs[:, -1]
+        elif self.pooling == "mean":
+            ctx = hs.mean(1)
+        else:
+            e = self.attn(hs)  # (B, T, 1)
+            a = torch.softmax(e, dim=1)
+            ctx = (a * hs).sum(1)
         return torch.softmax(self.classifier(ctx), -1), ctx

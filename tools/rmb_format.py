@@ -69,12 +69,16 @@ def write_rmb(directory, policy, meta):
         pickle.dump(meta, f)
 
 
-def write_estimator(directory, est, cams, image_wh, crop_wh, window=10):
-    """estimator.safetensors + estimator_meta.json (format dlo-servo-estimator-1)."""
+def write_estimator(directory, est, cams, image_wh, crop_wh, window=10, pooling=None):
+    """estimator.safetensors + estimator_meta.json (format dlo-servo-estimator-1); `pooling` is
+    written when given (absent means attention)."""
     os.makedirs(directory, exist_ok=True)
     save_file({k: v.clone().contiguous() for k, v in est.state_dict().items()},
               os.path.join(directory, "estimator.safetensors"))
+    meta = {"format": "dlo-servo-estimator-1", "window": window, "cameras": list(cams),
+            "materials": MATERIALS, "image_size": list(image_wh), "image_crop_size": list(crop_wh),
+            "image_norm": "imagenet", "joint_norm": "none"}
+    if pooling is not None:
+        meta["pooling"] = pooling
     with open(os.path.join(directory, "estimator_meta.json"), "w") as f:
-        json.dump({"format": "dlo-servo-estimator-1", "window": window, "cameras": list(cams),
-                   "materials": MATERIALS, "image_size": list(image_wh), "image_crop_size": list(crop_wh),
-                   "image_norm": "imagenet", "joint_norm": "none"}, f, indent=2)
+        json.dump(meta, f, indent=2)

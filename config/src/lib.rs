@@ -7,10 +7,12 @@
 //!
 //! This crate uses only serde and toml; every other crate of the workspace depends on it.
 
+mod layered;
 mod schema;
 pub mod ur5e;
 mod validate;
 
+pub use layered::BASE_KEY;
 pub use schema::*;
 pub use validate::Violation;
 
@@ -62,48 +64,63 @@ pub enum Profile {
 }
 
 impl Config {
-    /// Parses TOML text without range checks; `origin` names it in errors. Call
-    /// [`Config::validate`] after applying command-line overrides.
+    /// Parses TOML text without range checks; `origin` names it in errors. The text is an
+    /// override file: it sets only what it changes over its base profile (its `base` key, else
+    /// the profile of its `robot.kind`, else sim), and a complete profile is one that changes
+    /// everything. Call [`Config::validate`] after applying command-line overrides.
     pub fn parse_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|e| ConfigError::Parse {
-            origin: origin.to_string(),
-            message: e.to_string(),
-        })
+        Self::parse_layered(text, origin).map(|(config, _)| config)
     }
 
-    /// Reads and parses a TOML file without range checks.
+    /// [`Config::parse_toml`], also returning how errors should name the merged result
+    /// (`FILE over built-in profile config/sim.toml`).
+    pub fn parse_layered(text: &str, origin: &str) -> Result<(Self, String), ConfigError> {
+        let layered = layered::layer(text, origin)?;
+        let described = format!("{origin} over {}", layered.base.origin());
+        match toml::Value::Table(layered.merged).try_into::<Config>() {
+            Ok(config) => Ok((config, described)),
+            Err(e) => Err(ConfigError::Parse {
+                origin: described,
+                message: e.to_string().trim_end().to_string(),
+            }),
+        }
+    }
+
+    /// Reads and parses a TOML file (an override file, see [`Config::parse_toml`]) without
+    /// range checks.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        Self::load_layered(path).map(|(config, _)| config)
+    }
+
+    /// [`Config::load`], also returning how errors should name the merged result.
+    pub fn load_layered(path: &Path) -> Result<(Self, String), ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::parse_toml(&text, &path.display().to_string())
+        Self::parse_layered(&text, &path.display().to_string())
     }
 
     /// Parses and validates TOML text.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let config = Self::parse_toml(text, origin)?;
-        config.validate(origin)?;
+        let (config, described) = Self::parse_layered(text, origin)?;
+        config.validate(&described)?;
         Ok(config)
     }
 
     /// Reads, parses and validates a TOML file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let config = Self::load(path)?;
-        config.validate(&path.display().to_string())?;
+        let (config, described) = Self::load_layered(path)?;
+        config.validate(&described)?;
         Ok(config)
     }
 
     /// One of the built-in profiles, parsed but not validated: the UR5e profile needs the
     /// controller's address before it validates.
     pub fn builtin(profile: Profile) -> Self {
-        let (text, name) = match profile {
-            Profile::Sim => (SIM_PROFILE, "built-in profile config/sim.toml"),
-            Profile::Ur5e => (UR5E_PROFILE, "built-in profile config/ur5e.toml"),
-        };
-        match Self::parse_toml(text, name) {
+        match toml::from_str(profile.text()) {
             Ok(c) => c,
-            Err(e) => panic!("{e}"),
+            Err(e) => panic!("{}: {e}", profile.origin()),
         }
     }
 

@@ -188,6 +188,64 @@ impl std::str::FromStr for Material {
     }
 }
 
+/// One part of a checkpoint's low-dimensional state input, as the robot supplies it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StatePart {
+    /// The six arm joints, rad.
+    Joints,
+    /// The gripper position, in the checkpoint's gripper units.
+    Gripper,
+    /// The four material probabilities (one-hot in training, the estimate at run time).
+    Material,
+    /// The three-value task one-hot (C, SV, SH).
+    Task,
+}
+
+impl StatePart {
+    /// Every part, in the order a detected layout uses them.
+    pub const ALL: [StatePart; 4] = [
+        StatePart::Joints,
+        StatePart::Gripper,
+        StatePart::Material,
+        StatePart::Task,
+    ];
+
+    /// How many values the part has.
+    pub const fn width(self) -> usize {
+        match self {
+            StatePart::Joints => 6,
+            StatePart::Gripper => 1,
+            StatePart::Material => 4,
+            StatePart::Task => 3,
+        }
+    }
+
+    /// The name as configured.
+    pub const fn name(self) -> &'static str {
+        match self {
+            StatePart::Joints => "joints",
+            StatePart::Gripper => "gripper",
+            StatePart::Material => "material",
+            StatePart::Task => "task",
+        }
+    }
+}
+
+/// The units a checkpoint gives the gripper in (its state input and its action output).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GripperUnits {
+    /// Read from the checkpoint's statistics: a gripper column reaching above 1.5 is in
+    /// register units, otherwise a fraction.
+    #[default]
+    Auto,
+    /// Fraction of the stroke, 0 open to 1 closed (this runtime's own unit).
+    Fraction,
+    /// Robotiq register units, 0 open to 255 closed (RoboManipBaselines' UR5e environments).
+    Register,
+}
+
 /// Size of the seeded random-initialised model used when no checkpoint is configured.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -241,6 +299,11 @@ pub struct WorkerConfig {
     pub threads: usize,
     /// U-Net convolution weights: `f32` (default) or the opt-in `bf16` approximation.
     pub precision: Precision,
+    /// What the checkpoint's state input holds, in order (`["joints", "gripper", "material",
+    /// "task"]`). Empty: detected from the checkpoint (its recorded state keys, else its width).
+    pub state_layout: Vec<StatePart>,
+    /// The checkpoint's gripper units; `auto` reads them from its statistics.
+    pub gripper_units: GripperUnits,
 }
 
 impl Default for WorkerConfig {
@@ -257,6 +320,8 @@ impl Default for WorkerConfig {
             cpus: vec![],
             threads: 0,
             precision: Precision::F32,
+            state_layout: vec![],
+            gripper_units: GripperUnits::Auto,
         }
     }
 }

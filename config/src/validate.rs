@@ -351,6 +351,28 @@ pub(crate) fn check(config: &Config) -> Vec<Violation> {
         dlo,
     );
 
+    for (i, part) in wk.state_layout.iter().enumerate() {
+        if wk.state_layout[..i].contains(part) {
+            c.found.push(Violation {
+                key: format!("worker.state_layout[{i}]"),
+                value: format!("\"{}\"", part.name()),
+                message: "is listed twice: name each part of the state once".into(),
+            });
+        }
+    }
+    if !wk.state_layout.is_empty() && !wk.state_layout.contains(&crate::StatePart::Joints) {
+        c.found.push(Violation {
+            key: "worker.state_layout".into(),
+            value: format!(
+                "{:?}",
+                wk.state_layout.iter().map(|p| p.name()).collect::<Vec<_>>()
+            ),
+            message:
+                "has no \"joints\": every policy this runtime drives observes the arm's joints"
+                    .into(),
+        });
+    }
+
     for (name, cam) in &config.cameras {
         let key = |k: &str| format!("cameras.{name}.{k}");
         if cam.device.trim().is_empty() {

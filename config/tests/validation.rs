@@ -196,7 +196,10 @@ fn all_violations_are_reported_together() {
     let e = Config::from_toml_str(&text, "run.toml")
         .unwrap_err()
         .to_string();
-    assert!(e.starts_with("run.toml: 3 invalid value(s):"), "{e}");
+    assert!(
+        e.starts_with("run.toml over built-in profile config/sim.toml: 3 invalid value(s):"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -350,4 +353,99 @@ fn cameras_are_read_with_defaults_and_bad_values_are_named() {
     let text =
         format!("{SIM_PROFILE}\n[cameras.front]\ndevice = \"/dev/video2\"\nformat = \"MJPG\"\n");
     assert!(parse_error_of(&text).contains("format"));
+}
+
+#[test]
+fn an_override_file_sets_only_what_it_changes_over_the_sim_profile() {
+    let c = Config::from_toml_str(
+        "[servo.limits]\nvelocity = [1.0, 1.0, 1.0, 2, 2, 2]\n",
+        "slow.toml",
+    )
+    .expect("a partial file over the sim profile");
+    let sim = Config::builtin(Profile::Sim);
+    assert_eq!(c.servo.limits.velocity, [1.0, 1.0, 1.0, 2.0, 2.0, 2.0]);
+    assert_eq!(c.servo.limits.acceleration, sim.servo.limits.acceleration);
+    assert_eq!(c.servo.period_s, sim.servo.period_s);
+    assert_eq!(c.robot, sim.robot);
+    assert_eq!(c.worker, sim.worker);
+    // A complete profile is an override file that changes everything.
+    assert_eq!(
+        Config::parse_toml(UR5E_PROFILE, "copy.toml").unwrap(),
+        Config::builtin(Profile::Ur5e)
+    );
+}
+
+#[test]
+fn an_override_file_names_its_base_or_gets_the_profile_of_its_robot_kind() {
+    let ur5e = Config::builtin(Profile::Ur5e);
+    let text = "base = \"ur5e\"\n[robot]\nhost = \"192.168.1.10\"\n";
+    let c = Config::from_toml_str(text, "cell.toml").unwrap();
+    assert_eq!(c.robot.host, "192.168.1.10");
+    assert_eq!(
+        c.servo.limits, ur5e.servo.limits,
+        "the UR5e's tighter limits"
+    );
+    assert_eq!(c.cameras, ur5e.cameras);
+    let by_kind = "[robot]\nkind = \"ur5e\"\nhost = \"192.168.1.10\"\n";
+    assert_eq!(Config::from_toml_str(by_kind, "cell.toml").unwrap(), c);
+    // Over the sim profile, robot.kind = "sim" keeps sim's values.
+    let c = Config::from_toml_str("base = \"sim\"\n[servo]\nmax_chunk_age_s = 0.6\n", "t.toml")
+        .unwrap();
+    assert_eq!(c.servo.max_chunk_age_s, 0.6);
+    assert_eq!(c.robot.kind, dlo_config::RobotKind::Sim);
+    let e = parse_error_of("base = \"ur10\"\n");
+    assert!(
+        e.contains("test.toml") && e.contains("ur10") && e.contains("\"sim\" or \"ur5e\""),
+        "{e}"
+    );
+}
+
+#[test]
+fn cameras_in_an_override_file_replace_the_base_set() {
+    let text =
+        "base = \"ur5e\"\n[robot]\nhost = \"10.0.0.2\"\n[cameras.side]\ndevice = \"/dev/video0\"\n";
+    let c = Config::from_toml_str(text, "cams.toml").unwrap();
+    assert_eq!(c.cameras.keys().collect::<Vec<_>>(), ["side"]);
+    // Every other table merges key by key.
+    let text = "base = \"ur5e\"\n[robot]\nhost = \"10.0.0.2\"\n[cameras.front]\ndevice = \"/dev/video2\"\nfps = 15\n";
+    let c = Config::from_toml_str(text, "cams.toml").unwrap();
+    assert_eq!(c.cameras.keys().collect::<Vec<_>>(), ["front"]);
+    assert_eq!(
+        (c.cameras["front"].fps, c.cameras["front"].width),
+        (15, 640)
+    );
+}
+
+#[test]
+fn an_invalid_merged_value_is_refused_naming_the_file_the_base_and_the_key() {
+    let e = Config::from_toml_str(
+        "[servo.limits]\nvelocity = [4.0, 1, 1, 1, 1, 1]\n",
+        "fast.toml",
+    )
+    .unwrap_err();
+    let text = e.to_string();
+    assert!(
+        matches!(e, ConfigError::Invalid { .. })
+            && text.contains("fast.toml over built-in profile config/sim.toml")
+            && text.contains("servo.limits.velocity[0] = 4 rad/s"),
+        "{text}"
+    );
+    // The real-robot base needs its address, wherever the rest came from.
+    let e = Config::from_toml_str("base = \"ur5e\"\n", "empty.toml").unwrap_err();
+    assert!(e.to_string().contains("robot.host"), "{e}");
+    // A misspelt key is refused with its dotted path, and a value of the wrong type too.
+    let e = parse_error_of("[servo.limits]\nvelocty = [1.0, 1, 1, 1, 1, 1]\n");
+    assert!(
+        e.contains("test.toml over built-in profile config/sim.toml")
+            && e.contains("unknown field `velocty`")
+            && e.contains("in `servo.limits`"),
+        "{e}"
+    );
+    let e = parse_error_of("[servo]\nperiod_s = \"2 ms\"\n");
+    assert!(
+        e.contains("2 ms") && e.contains("in `servo.period_s`"),
+        "{e}"
+    );
+    let e = parse_error_of("[servo.limits]\nvelocity = [1.0, 1.0]\n");
+    assert!(e.contains("velocity") && e.contains("length"), "{e}");
 }

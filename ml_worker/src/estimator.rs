@@ -12,9 +12,11 @@ use serde::Deserialize;
 use crate::checkpoint::{load_safetensors, read_file};
 use crate::error::{ModelError, Result};
 use crate::image::RgbImage;
-use crate::nn::estimator::{Estimate, EstimatorNet};
+use crate::inputs::GripperScale;
+use crate::nn::estimator::{Estimate, EstimatorNet, Pooling};
 use crate::normalize::ImageNorm;
 use crate::weights::TensorStore;
+use dlo_config::GripperUnits;
 
 /// `estimator_meta.json`, written beside `estimator.safetensors` by the estimator's trainer
 /// (format `dlo-servo-estimator-1`, see `tools/policy_reference.py, `MaterialEstimator``).
@@ -37,6 +39,32 @@ pub struct EstimatorMeta {
     pub image_norm: String,
     /// `none`: raw joint positions (rad) and gripper.
     pub joint_norm: String,
+    /// The gripper's units in the joint input: `fraction` (0–1, the default) or `register`
+    /// (Robotiq 0–255, as RoboManipBaselines' UR5e datasets store it).
+    #[serde(default = "EstimatorMeta::default_gripper_units")]
+    pub gripper_units: GripperUnits,
+    /// How the LSTM's outputs are pooled: `attention` (the default), or the ablations `last`
+    /// (its last hidden state) and `mean` (its mean over the window).
+    #[serde(default = "EstimatorMeta::default_pooling")]
+    pub pooling: String,
+}
+
+impl EstimatorMeta {
+    fn default_gripper_units() -> GripperUnits {
+        GripperUnits::Fraction
+    }
+
+    fn default_pooling() -> String {
+        "attention".into()
+    }
+
+    /// The resolved gripper scale (`auto` is refused when the estimator is loaded).
+    pub fn gripper_scale(&self) -> GripperScale {
+        match self.gripper_units {
+            GripperUnits::Register => GripperScale::Register,
+            GripperUnits::Fraction | GripperUnits::Auto => GripperScale::Fraction,
+        }
+    }
 }
 
 /// The running estimator.
@@ -83,12 +111,18 @@ impl MaterialEstimator {
                 meta.joint_norm
             )));
         }
+        if meta.gripper_units == GripperUnits::Auto {
+            return Err(bad(
+                "gripper_units \"auto\": an estimator states its units, \"fraction\" or \"register\"".into(),
+            ));
+        }
         let norm = match meta.image_norm.as_str() {
             "imagenet" => ImageNorm::IMAGENET,
             "minus_one_one" => ImageNorm::MinusOneToOne,
             other => return Err(bad(format!("image_norm {other:?} is not supported"))),
         };
-        let net = EstimatorNet::load(&store.pp(""))?;
+        let pooling = Pooling::parse(&meta.pooling).map_err(bad)?;
+        let net = EstimatorNet::load_pooled(&store.pp(""), pooling)?;
         if net.cameras() != meta.cameras.len() {
             return Err(bad(format!(
                 "{} cameras listed, the weights have {} encoders",
@@ -133,7 +167,8 @@ impl MaterialEstimator {
         image.to_tensor((w, h), (ch, cw), &self.norm)
     }
 
-    /// Adds one observation (one prepared image per camera, the joint state) and estimates
+    /// Adds one observation (one prepared image per camera, the joints in rad and the gripper as
+    /// a fraction of the stroke) and estimates
     /// over the window. Until the window is full the first observation stands in for the
     /// missing older ones, as the reference's buffers do at start-up. Runs on the compute pool
     /// ([`crate::pool::on_pool`]).
@@ -145,7 +180,14 @@ impl MaterialEstimator {
                     what: format!("{} finite values needed", self.net.joint_dim()),
                 });
             }
-            let j: Vec<f32> = joints.iter().map(|v| *v as f32).collect();
+            // Joints in rad, the gripper (index 6) from the runtime's fraction to the
+            // estimator's units.
+            let scale = self.meta.gripper_scale();
+            let j: Vec<f32> = joints
+                .iter()
+                .enumerate()
+                .map(|(i, v)| if i == 6 { scale.from_fraction(*v) } else { *v } as f32)
+                .collect();
             let j = Tensor::from_vec(j, (1, joints.len()), &Device::Cpu)?;
             // The frames that stay in the window (all but the oldest, once it is full): the
             // LSTM's run over them does not depend on the new frame, so it goes beside the

@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod error;
 pub mod estimator;
 pub mod image;
+pub mod inputs;
 pub mod nn;
 pub mod normalize;
 pub mod policy;

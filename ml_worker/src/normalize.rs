@@ -53,6 +53,19 @@ impl Normalizer {
         }
     }
 
+    /// A high value dimension `i` took in the training data, from the statistics: the maximum
+    /// where they keep one, else mean + std. None for the identity or past the width.
+    pub fn typical_high(&self, i: usize) -> Option<f64> {
+        match self {
+            Self::Limits { min, range } => Some(min.get(i)? + range.get(i)?),
+            Self::MinMax { max, .. } => max.get(i).copied(),
+            Self::Gaussian { mean, std } | Self::MeanStd { mean, std } => {
+                Some(mean.get(i)? + std.get(i)?)
+            }
+            Self::Identity => None,
+        }
+    }
+
     /// Normalises `x` (f64 math, f32 result).
     pub fn normalize(&self, x: &[f64]) -> Vec<f32> {
         x.iter()

@@ -6,24 +6,16 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 
+use dlo_config::StatePart;
+
 use crate::error::{ModelError, Result};
+use crate::inputs::{GripperScale, InputOptions, StateLayout};
 use crate::nn::layers::NormKind;
 use crate::nn::unet1d::{UNet1D, UNetSpec};
 use crate::nn::visual_core::RgbEncoder;
 use crate::normalize::{ImageNorm, Normalizer};
 use crate::schedulers::{Ddim, Ddpm, NoiseSchedule, Sampler};
 use crate::weights::TensorStore;
-
-/// What a low-dimensional observation key carries.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum LowDimSource {
-    /// Joint positions and gripper (RMB `state`, LeRobot `observation.state`).
-    JointState,
-    /// Material probabilities (the estimator's output, one-hot in training).
-    Material,
-    /// Task one-hot.
-    Task,
-}
 
 /// One entry of the per-step observation vector, in the checkpoint's order.
 #[derive(Debug, Clone, PartialEq)]
@@ -34,9 +26,9 @@ pub enum ObsEntry {
         key: String,
         /// Width.
         dim: usize,
-        /// Which input feeds it.
-        source: LowDimSource,
-        /// Its normalisation.
+        /// What its values are, in order (see [`crate::inputs`]).
+        layout: StateLayout,
+        /// Its normalisation (of the whole vector, as the trainer normalised it).
         norm: Normalizer,
     },
     /// A camera: its encoder's features.
@@ -136,7 +128,17 @@ pub struct PolicySpec {
     pub action_norm: Normalizer,
     /// Time between actions, s (`skip · env dt`).
     pub action_dt: f64,
+    /// The units of the gripper in the state input and the action.
+    pub gripper: GripperScale,
+    /// How `gripper` was decided (printed at start-up).
+    pub gripper_origin: String,
 }
+
+/// The action column of the gripper: actions are six joints and the gripper.
+pub const ACTION_GRIPPER: usize = 6;
+
+/// The names the state input goes by: RoboManipBaselines' and LeRobot's.
+pub const STATE_KEYS: [&str; 2] = ["state", "observation.state"];
 
 impl PolicySpec {
     /// Camera names in the order the condition uses them.
@@ -148,6 +150,178 @@ impl PolicySpec {
                 _ => None,
             })
             .collect()
+    }
+
+    /// Whether any low-dimensional input carries `part` (a Specialist has no material or task).
+    pub fn uses(&self, part: StatePart) -> bool {
+        self.obs.iter().any(|e| match e {
+            ObsEntry::LowDim { layout, .. } => layout.has(part),
+            ObsEntry::Camera { .. } => false,
+        })
+    }
+
+    /// Applies `[worker] state_layout` and `gripper_units` to the spec a loader read: the
+    /// configured layout replaces the detected one of the state input, and the gripper units
+    /// are resolved from the configuration or the action statistics. Then checks that every
+    /// low-dimensional input has a layout of its width.
+    pub fn configure_inputs(&mut self, options: &InputOptions) -> Result<()> {
+        let source = self.source.clone();
+        let err = |what: String| ModelError::Metadata {
+            source_name: source.clone(),
+            what,
+        };
+        if !options.state_layout.is_empty() {
+            let layout = StateLayout::configured(&options.state_layout);
+            let entry = self.obs.iter_mut().find_map(|e| match e {
+                ObsEntry::LowDim {
+                    key,
+                    layout: l,
+                    dim,
+                    ..
+                } if STATE_KEYS.contains(&key.as_str()) => Some((l, *dim)),
+                _ => None,
+            });
+            match entry {
+                Some((l, dim)) if layout.width() == dim => *l = layout,
+                Some((_, dim)) => {
+                    return Err(err(format!(
+                        "worker.state_layout is {} = {} values; the checkpoint's state has {dim}",
+                        layout.describe(),
+                        layout.width()
+                    )));
+                }
+                None => {
+                    return Err(err(
+                        "worker.state_layout is set but the checkpoint has no state input".into(),
+                    ));
+                }
+            }
+        }
+        self.check_layouts()?;
+        let index = (self.action_dim > ACTION_GRIPPER).then_some(ACTION_GRIPPER);
+        let (scale, origin) =
+            GripperScale::resolve(options.gripper_units, &self.action_norm, index);
+        // The state's gripper column must agree: one scale serves both.
+        for e in &self.obs {
+            if let ObsEntry::LowDim {
+                key, layout, norm, ..
+            } = e
+                && options.gripper_units == dlo_config::GripperUnits::Auto
+                && let Some(at) = layout.offset(StatePart::Gripper)
+                && let Some(high) = norm.typical_high(at)
+                && (high > crate::inputs::REGISTER_DETECT_ABOVE)
+                    != (scale == GripperScale::Register)
+            {
+                return Err(err(format!(
+                    "the gripper in `{key}` reaches {high:.3} but the action's is read as {}; set [worker] gripper_units = \"fraction\" or \"register\"",
+                    scale.describe()
+                )));
+            }
+        }
+        self.gripper = scale;
+        self.gripper_origin = origin;
+        Ok(())
+    }
+
+    /// Every low-dimensional input has a layout of its width.
+    pub fn check_layouts(&self) -> Result<()> {
+        for e in &self.obs {
+            if let ObsEntry::LowDim {
+                key, dim, layout, ..
+            } = e
+                && layout.width() != *dim
+            {
+                return Err(ModelError::Metadata {
+                    source_name: self.source.clone(),
+                    what: format!(
+                        "cannot tell what the {dim} values of `{key}` are ({}); say it with [worker] state_layout = [\"joints\", \"gripper\", \"material\", \"task\"] (the parts it has, in order)",
+                        layout.origin
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The lines that say how the checkpoint's inputs are fed (printed at start-up).
+    pub fn describe_inputs(&self) -> Vec<String> {
+        let mut lines: Vec<String> = self
+            .obs
+            .iter()
+            .map(|e| match e {
+                ObsEntry::LowDim {
+                    key, dim, layout, ..
+                } => format!(
+                    "input `{key}` ({dim}) = {} ({})",
+                    layout.describe(),
+                    layout.origin
+                ),
+                ObsEntry::Camera { key, camera } => format!("input `{key}` = camera {camera}"),
+            })
+            .collect();
+        lines.push(format!(
+            "gripper in {} ({})",
+            self.gripper.describe(),
+            self.gripper_origin
+        ));
+        lines
+    }
+
+    /// One action row of the network's normalised sample in the runtime's units (joints in
+    /// rad, the gripper as a fraction of the stroke).
+    pub fn action_from_normalized(&self, row: &[f32]) -> Vec<f64> {
+        let mut a = self.action_norm.denormalize(row);
+        if let Some(g) = a.get_mut(ACTION_GRIPPER) {
+            *g = self.gripper.to_fraction(*g);
+        }
+        a
+    }
+
+    /// One action row in the runtime's units, normalised as the network sees it.
+    pub fn action_to_normalized(&self, row: &[f64]) -> Vec<f32> {
+        let mut a = row.to_vec();
+        if let Some(g) = a.get_mut(ACTION_GRIPPER) {
+            *g = self.gripper.from_fraction(*g);
+        }
+        self.action_norm.normalize(&a)
+    }
+
+    /// A low-dimensional input's values for `step` in the checkpoint's units, before its
+    /// normalisation; None when the step lacks a part (reported by the caller).
+    fn assemble(
+        &self,
+        layout: &StateLayout,
+        step: &ObsStep,
+    ) -> std::result::Result<Vec<f64>, String> {
+        let mut v = Vec::with_capacity(layout.width());
+        for part in &layout.parts {
+            match part {
+                StatePart::Joints => {
+                    let j = step.joints.get(..6).ok_or("fewer than 6 joints observed")?;
+                    v.extend_from_slice(j);
+                }
+                StatePart::Gripper => {
+                    let g = step.joints.get(6).ok_or("no gripper position observed")?;
+                    v.push(self.gripper.from_fraction(*g));
+                }
+                StatePart::Material => {
+                    if step.material.len() != part.width() {
+                        return Err(format!(
+                            "{} material probabilities given",
+                            step.material.len()
+                        ));
+                    }
+                    v.extend(step.material.iter().map(|&p| p as f64));
+                }
+                StatePart::Task => {
+                    if step.task.len() != part.width() {
+                        return Err(format!("{} task values given", step.task.len()));
+                    }
+                    v.extend(step.task.iter().map(|&p| p as f64));
+                }
+            }
+        }
+        Ok(v)
     }
 
     /// Width of one step's observation features, given the encoders' feature width.
@@ -165,7 +339,8 @@ impl PolicySpec {
 /// One observation step as the policy consumes it.
 #[derive(Debug, Clone)]
 pub struct ObsStep {
-    /// Joint positions (rad) and the gripper, in physical units.
+    /// Joint positions (rad) and the gripper as a fraction of the stroke (the runtime's units;
+    /// the policy converts the gripper to the checkpoint's).
     pub joints: Vec<f64>,
     /// Material probabilities.
     pub material: Vec<f32>,
@@ -191,14 +366,14 @@ pub enum CameraInput {
 pub struct Inpaint {
     /// First horizon row held.
     pub start: usize,
-    /// The held rows, in physical units (denormalised actions).
+    /// The held rows, in the runtime's units (joints rad, gripper fraction).
     pub actions: Vec<Vec<f64>>,
 }
 
 /// What one inference produced, with its intermediate values for inspection and parity tests.
 #[derive(Debug, Clone)]
 pub struct Prediction {
-    /// The executed actions (`n_action_steps` of them), physical units.
+    /// The executed actions (`n_action_steps` of them), in the runtime's units.
     pub actions: Vec<Vec<f64>>,
     /// The full normalised sample `(horizon, action_dim)`, row-major.
     pub sample: Vec<f32>,
@@ -265,6 +440,7 @@ impl DiffusionPolicy {
         }
         // The global condition's width follows from the entries and the encoders' widths (read
         // from the weights); the U-Net's FiLM weights are then checked against it.
+        spec.check_layouts()?;
         let mut spec = spec;
         spec.unet.global_cond_dim = spec.obs_feature_dim(feature_dim) * spec.n_obs_steps;
         if spec.image_norm.len() != cameras.len() {
@@ -397,14 +573,17 @@ impl DiffusionPolicy {
                     ObsEntry::LowDim {
                         key,
                         dim,
-                        source,
+                        layout,
                         norm,
                     } => {
-                        let v: Vec<f32> = match source {
-                            LowDimSource::JointState => norm.normalize(&step.joints),
-                            LowDimSource::Material => step.material.clone(),
-                            LowDimSource::Task => step.task.clone(),
-                        };
+                        let raw =
+                            self.spec
+                                .assemble(layout, step)
+                                .map_err(|what| ModelError::Input {
+                                    name: format!("{key} (step {si})"),
+                                    what,
+                                })?;
+                        let v = norm.normalize(&raw);
                         if v.len() != *dim {
                             return Err(ModelError::Input {
                                 name: format!("{key} (step {si})"),
@@ -496,7 +675,7 @@ impl DiffusionPolicy {
                                 what: format!("each row needs {a} finite values"),
                             });
                         }
-                        v.extend(self.spec.action_norm.normalize(row));
+                        v.extend(self.spec.action_to_normalized(row));
                     }
                     Some((p.start, v))
                 }
@@ -535,7 +714,7 @@ impl DiffusionPolicy {
             apply_hold(&mut x);
             let first = self.spec.n_obs_steps - 1;
             let actions = (first..first + self.spec.n_action_steps)
-                .map(|r| self.spec.action_norm.denormalize(&x[r * a..(r + 1) * a]))
+                .map(|r| self.spec.action_from_normalized(&x[r * a..(r + 1) * a]))
                 .collect();
             Ok(Prediction {
                 actions,

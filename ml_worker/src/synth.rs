@@ -6,16 +6,16 @@
 //! still passes the servo's limits.
 
 use candle_core::{Device, Tensor};
+use dlo_config::StatePart;
 
 use crate::error::Result;
 use crate::estimator::{EstimatorMeta, MaterialEstimator};
+use crate::inputs::{GripperScale, StateLayout};
 use crate::nn::layers::NormKind;
 use crate::nn::resnet::ResNet18;
 use crate::nn::unet1d::UNetSpec;
 use crate::normalize::{ImageNorm, Normalizer};
-use crate::policy::{
-    DiffusionPolicy, EncoderLayout, LowDimSource, ObsEntry, PolicySpec, SamplerSpec,
-};
+use crate::policy::{DiffusionPolicy, EncoderLayout, ObsEntry, PolicySpec, SamplerSpec};
 use crate::weights::TensorStore;
 
 /// The widths of a synthetic model.
@@ -113,19 +113,19 @@ impl SyntheticModel {
             ObsEntry::LowDim {
                 key: "state".into(),
                 dim: 7,
-                source: LowDimSource::JointState,
+                layout: StateLayout::new(vec![StatePart::Joints, StatePart::Gripper], "synthetic"),
                 norm: Normalizer::limits(state_min, state_range),
             },
             ObsEntry::LowDim {
                 key: "material".into(),
                 dim: MATERIALS.len(),
-                source: LowDimSource::Material,
+                layout: StateLayout::new(vec![StatePart::Material], "synthetic"),
                 norm: Normalizer::Identity,
             },
             ObsEntry::LowDim {
                 key: "task".into(),
                 dim: 3,
-                source: LowDimSource::Task,
+                layout: StateLayout::new(vec![StatePart::Task], "synthetic"),
                 norm: Normalizer::Identity,
             },
         ];
@@ -166,6 +166,8 @@ impl SyntheticModel {
             },
             action_norm: Normalizer::limits(min, vec![2.0 * h; 7]),
             action_dt: self.action_dt,
+            gripper: GripperScale::Fraction,
+            gripper_origin: "synthetic model".into(),
         }
     }
 
@@ -241,6 +243,8 @@ impl SyntheticModel {
             image_crop_size: [self.crop_hw.1, self.crop_hw.0],
             image_norm: "imagenet".into(),
             joint_norm: "none".into(),
+            gripper_units: dlo_config::GripperUnits::Fraction,
+            pooling: "attention".into(),
         };
         MaterialEstimator::from_parts(meta, &store, "synthetic estimator")
     }

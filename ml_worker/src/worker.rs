@@ -27,6 +27,7 @@ use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use candle_core::Tensor;
+use dlo_config::StatePart;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -261,6 +262,11 @@ impl<C: CameraSource> Worker<C> {
                 });
             }
             (None, Some(_)) => [1.0 / MATERIALS as f32; MATERIALS],
+            // A policy without a material input (Task-only, Specialist) needs no estimate; the
+            // uniform vector only fills the chunk's record of the condition.
+            (None, None) if !policy.spec().uses(StatePart::Material) => {
+                [1.0 / MATERIALS as f32; MATERIALS]
+            }
             (None, None) => {
                 return Err(ModelError::Input {
                     name: "estimator".into(),
@@ -598,7 +604,7 @@ impl<C: CameraSource> Worker<C> {
         let rows = (spec.horizon - first).min(chunk::MAX_ACTIONS);
         let mut flat = Vec::with_capacity(rows * a);
         for r in first..first + rows {
-            flat.extend(spec.action_norm.denormalize(&p.sample[r * a..(r + 1) * a]));
+            flat.extend(spec.action_from_normalized(&p.sample[r * a..(r + 1) * a]));
         }
         self.seq += 1;
         let mut c =

@@ -61,6 +61,22 @@ fn image(store: &TensorStore, key: &str) -> RgbImage {
     RgbImage::new(w, h, data).unwrap()
 }
 
+/// A fixture's state row (the checkpoint's units: gripper in Robotiq register units 0–255) in
+/// the runtime's units (gripper as a fraction of the stroke), as the worker observes it.
+fn runtime_joints(spec: &ml_worker::policy::PolicySpec, row: &[f64]) -> Vec<f64> {
+    let mut j = row.to_vec();
+    j[6] = spec.gripper.to_fraction(j[6]);
+    j
+}
+
+/// An action row of the runtime (gripper fraction) in the checkpoint's units, to compare with
+/// the reference.
+fn checkpoint_action(spec: &ml_worker::policy::PolicySpec, row: &[f64]) -> Vec<f64> {
+    let mut a = row.to_vec();
+    a[6] = spec.gripper.from_fraction(a[6]);
+    a
+}
+
 fn rmb_steps(
     policy: &ml_worker::policy::DiffusionPolicy,
     exp: &TensorStore,
@@ -81,7 +97,7 @@ fn rmb_steps(
                 .collect();
             crops.push(cams.clone());
             ObsStep {
-                joints: state[s * 7..(s + 1) * 7].to_vec(),
+                joints: runtime_joints(spec, &state[s * 7..(s + 1) * 7]),
                 material: material[s * 4..(s + 1) * 4].to_vec(),
                 task: task[s * 3..(s + 1) * 3].to_vec(),
                 cameras: cams.into_iter().map(CameraInput::Image).collect(),
@@ -101,6 +117,11 @@ fn rmb_checkpoint_matches_pytorch_at_every_stage_of_ddim() {
     assert_eq!(spec.crop_hw, (96, 128));
     assert_eq!(spec.unet.global_cond_dim, 2 * (7 + 4 + 3 + 64 * 2));
     assert!((spec.action_dt - 0.06).abs() < 1e-12, "skip 3 × 0.02 s");
+    assert_eq!(
+        spec.gripper,
+        ml_worker::inputs::GripperScale::Register,
+        "the fixture's gripper statistics reach 255: RMB's register units"
+    );
     assert_eq!(
         policy.sampler().timesteps(),
         &[84, 72, 60, 48, 36, 24, 12, 0]
@@ -168,6 +189,7 @@ fn rmb_checkpoint_matches_pytorch_at_every_stage_of_ddim() {
         other => panic!("{other:?}"),
     };
     for (k, row) in pred.actions.iter().enumerate() {
+        let row = checkpoint_action(spec, row);
         for d in 0..7 {
             let tol = TOL as f64 * ranges[d] / 2.0 + 1e-9;
             let delta = (row[d] - want[k * 7 + d]).abs();
@@ -215,7 +237,7 @@ fn inpainting_holds_the_prefix_and_matches_pytorch() {
     // The API takes physical actions; the fixture's prefix is normalised.
     let rows: Vec<Vec<f64>> = prefix_n
         .chunks(7)
-        .map(|r| policy.spec().action_norm.denormalize(r))
+        .map(|r| policy.spec().action_from_normalized(r))
         .collect();
     let pred = policy
         .predict(
@@ -279,7 +301,7 @@ fn lerobot_checkpoint_matches_pytorch() {
     let state = f64s(&exp.get_raw("state_raw").unwrap());
     let steps: Vec<ObsStep> = (0..2)
         .map(|s| ObsStep {
-            joints: state[s * 7..(s + 1) * 7].to_vec(),
+            joints: runtime_joints(spec, &state[s * 7..(s + 1) * 7]),
             material: vec![],
             task: vec![],
             cameras: vec![CameraInput::Image(
@@ -299,6 +321,7 @@ fn lerobot_checkpoint_matches_pytorch() {
     );
     let want = f64s(&exp.get_raw("actions").unwrap());
     for (k, row) in pred.actions.iter().enumerate() {
+        let row = checkpoint_action(spec, row);
         for d in 0..7 {
             let w = want[k * 7 + d];
             assert!(
@@ -432,7 +455,7 @@ fn an_older_rmb_checkpoint_with_gaussian_statistics_and_ddpm_matches_pytorch() {
     let task = f32s(&exp.get_any("task").unwrap());
     let steps: Vec<ObsStep> = (0..2)
         .map(|s| ObsStep {
-            joints: state[s * 7..(s + 1) * 7].to_vec(),
+            joints: runtime_joints(spec, &state[s * 7..(s + 1) * 7]),
             material: material[s * 4..(s + 1) * 4].to_vec(),
             task: task[s * 3..(s + 1) * 3].to_vec(),
             cameras: vec![CameraInput::Image(
@@ -460,10 +483,243 @@ fn an_older_rmb_checkpoint_with_gaussian_statistics_and_ddpm_matches_pytorch() {
         TOL,
     );
     let want = f64s(&exp.get_raw("ddpm.actions").unwrap());
-    let got: Vec<f64> = pred.actions.concat();
+    let got: Vec<f64> = pred
+        .actions
+        .iter()
+        .flat_map(|r| checkpoint_action(spec, r))
+        .collect();
     assert_eq!(got.len(), want.len());
     for (i, (g, w)) in got.iter().zip(&want).enumerate() {
         // std · y + mean: a 1e-4 sample tolerance times the largest std (70, the gripper).
         assert!((g - w).abs() < 1e-2, "action {i}: {g} vs {w}");
     }
+}
+
+/// One observation step of a one-camera fixture, the state given in the checkpoint's units.
+fn one_camera_step(
+    spec: &ml_worker::policy::PolicySpec,
+    exp: &TensorStore,
+    s: usize,
+    joints: Vec<f64>,
+    material: Vec<f32>,
+    task: Vec<f32>,
+) -> ObsStep {
+    ObsStep {
+        joints: runtime_joints(spec, &joints),
+        material,
+        task,
+        cameras: vec![CameraInput::Image(
+            image(exp, &format!("image.{s}"))
+                .to_tensor(spec.image_size, spec.crop_hw, &spec.image_norm[0])
+                .unwrap(),
+        )],
+    }
+}
+
+#[track_caller]
+fn assert_actions(spec: &ml_worker::policy::PolicySpec, got: &[Vec<f64>], want: &[f64]) {
+    for (k, row) in got.iter().enumerate() {
+        let row = checkpoint_action(spec, row);
+        for d in 0..7 {
+            let w = want[k * 7 + d];
+            // A 2e-4 normalised tolerance scaled by the dimension's range (255 for the gripper).
+            let scale = if d == 6 { 255.0 } else { 1.0 };
+            assert!(
+                (row[d] - w).abs() <= 2e-4 * scale * (1.0 + w.abs() / scale),
+                "action {k}[{d}]: {} vs {w}",
+                row[d]
+            );
+        }
+    }
+}
+
+/// RMB trained unchanged on the method: one 14-value `state` whose recorded keys say it holds
+/// the joints, the gripper (register units), the material and the task.
+#[test]
+fn an_rmb_state_of_joints_gripper_material_and_task_is_mapped_from_its_keys_and_matches_pytorch() {
+    let policy = rmb::load(&fixtures().join("rmb_state14")).expect("loads");
+    let spec = policy.spec();
+    let lines = spec.describe_inputs();
+    assert!(
+        lines[0].contains("`state` (14) = joints 6 + gripper 1 + material 4 + task 3")
+            && lines[0].contains("recorded state keys"),
+        "{lines:?}"
+    );
+    assert!(
+        lines.last().unwrap().contains("Robotiq register units"),
+        "{lines:?}"
+    );
+    assert!(spec.uses(dlo_config::StatePart::Material) && spec.uses(dlo_config::StatePart::Task));
+    let exp = expected("rmb_state14_expected.safetensors");
+    let state = f64s(&exp.get_raw("state_raw").unwrap());
+    // The state row is [joints 6, gripper, material 4, task 3]: the step carries each part.
+    let steps: Vec<ObsStep> = (0..2)
+        .map(|s| {
+            let row = &state[s * 14..(s + 1) * 14];
+            let material = row[7..11].iter().map(|&v| v as f32).collect();
+            let task = row[11..14].iter().map(|&v| v as f32).collect();
+            one_camera_step(spec, &exp, s, row[..7].to_vec(), material, task)
+        })
+        .collect();
+    let noise = f32s(&exp.get_any("noise").unwrap());
+    let pred = policy.predict(&steps, &noise, None, false).unwrap();
+    assert_close(
+        "global condition",
+        &pred.global_cond,
+        &f32s(&exp.get_any("global_cond").unwrap()),
+        TOL,
+    );
+    assert_actions(spec, &pred.actions, &f64s(&exp.get_raw("actions").unwrap()));
+    for row in &pred.actions {
+        assert!(
+            (0.0..=1.0).contains(&row[6]),
+            "the runtime sees the gripper as a fraction: {row:?}"
+        );
+    }
+}
+
+/// LeRobot conditions on `observation.environment_state` after the cameras: here the material
+/// probabilities and the task one-hot, normalised by their statistics.
+#[test]
+fn a_lerobot_environment_state_of_material_and_task_is_conditioned_after_the_cameras() {
+    let policy = lerobot::load(&fixtures().join("lerobot_env")).expect("loads");
+    let spec = policy.spec();
+    let lines = spec.describe_inputs();
+    assert_eq!(lines.len(), 4, "{lines:?}");
+    assert!(
+        lines[0].contains("`observation.state` (7) = joints 6 + gripper 1"),
+        "{lines:?}"
+    );
+    assert!(lines[1].contains("camera front"), "{lines:?}");
+    assert!(
+        lines[2].contains("`observation.environment_state` (7) = material 4 + task 3"),
+        "{lines:?}"
+    );
+    let exp = expected("lerobot_env_expected.safetensors");
+    let state = f64s(&exp.get_raw("state_raw").unwrap());
+    let env = f32s(&exp.get_any("env_state").unwrap());
+    let steps: Vec<ObsStep> = (0..2)
+        .map(|s| {
+            let e = &env[s * 7..(s + 1) * 7];
+            one_camera_step(
+                spec,
+                &exp,
+                s,
+                state[s * 7..(s + 1) * 7].to_vec(),
+                e[..4].to_vec(),
+                e[4..].to_vec(),
+            )
+        })
+        .collect();
+    let noise = f32s(&exp.get_any("noise").unwrap());
+    let pred = policy.predict(&steps, &noise, None, false).unwrap();
+    assert_close(
+        "global condition",
+        &pred.global_cond,
+        &f32s(&exp.get_any("global_cond").unwrap()),
+        TOL,
+    );
+    assert_actions(spec, &pred.actions, &f64s(&exp.get_raw("actions").unwrap()));
+}
+
+/// `[worker] state_layout` and `gripper_units` override what the checkpoint says, and a layout
+/// of the wrong width is refused naming both widths.
+#[test]
+fn a_configured_layout_and_gripper_units_override_detection_and_a_wrong_width_is_refused() {
+    use dlo_config::{GripperUnits, StatePart::*};
+    use ml_worker::inputs::{GripperScale, InputOptions};
+    let dir = fixtures().join("rmb_state14");
+    let options = InputOptions {
+        state_layout: vec![Joints, Gripper, Task, Material],
+        gripper_units: GripperUnits::Fraction,
+    };
+    let policy = rmb::load_with(&dir, &options).expect("loads");
+    let lines = policy.spec().describe_inputs();
+    assert!(
+        lines[0].contains("joints 6 + gripper 1 + task 3 + material 4")
+            && lines[0].contains("worker.state_layout"),
+        "{lines:?}"
+    );
+    assert_eq!(policy.spec().gripper, GripperScale::Fraction);
+    let bad = InputOptions {
+        state_layout: vec![Joints, Gripper],
+        ..InputOptions::default()
+    };
+    let e = rmb::load_with(&dir, &bad).unwrap_err().to_string();
+    assert!(
+        e.contains("joints 6 + gripper 1 = 7 values") && e.contains("state has 14"),
+        "{e}"
+    );
+}
+
+/// The paper's estimator ablations, run as the worker runs them (one observation at a time):
+/// `last` and `mean` pooling instead of attention, and a Linear after the ResNet that narrows
+/// the LSTM's input. Each frame's LSTM input and each step's probabilities and pooled feature
+/// match PyTorch's.
+#[test]
+fn the_estimator_ablations_load_and_match_pytorch_step_by_step() {
+    use ml_worker::nn::estimator::Pooling;
+    for (name, pooling, camera_width) in [
+        ("estimator_last_proj", Pooling::Last, 8),
+        ("estimator_mean", Pooling::Mean, 32),
+    ] {
+        let dir = fixtures().join(name);
+        let mut running = ml_worker::estimator::MaterialEstimator::load(&dir).expect(name);
+        let net = running.net().clone();
+        assert_eq!(net.pooling(), pooling, "{name}");
+        assert_eq!(net.camera_width(), camera_width, "{name}");
+        let exp = expected(&format!("{name}_expected.safetensors"));
+        for i in 0..6 {
+            let img = image(&exp, &format!("image.{i}"))
+                .to_tensor((160, 120), (96, 128), &ImageNorm::IMAGENET)
+                .unwrap();
+            let jt = exp.get_any(&format!("joints.{i}")).unwrap();
+            let f = net.frame_features(std::slice::from_ref(&img), &jt).unwrap();
+            assert_close(
+                &format!("{name} frame {i}"),
+                &f32s(&f),
+                &f32s(&exp.get_any(&format!("frame.{i}")).unwrap()),
+                TOL,
+            );
+            let joints: Vec<f64> = f32s(&jt).iter().map(|v| *v as f64).collect();
+            let got = running.update(&[img], &joints).unwrap();
+            assert_close(
+                &format!("{name} probabilities at {i}"),
+                &got.probabilities,
+                &f32s(&exp.get_any(&format!("probs.{i}")).unwrap()),
+                TOL,
+            );
+            assert_close(
+                &format!("{name} pooled at {i}"),
+                &got.pooled,
+                &f32s(&exp.get_any(&format!("pooled.{i}")).unwrap()),
+                TOL,
+            );
+        }
+    }
+}
+
+/// Pooling the metadata names must agree with the weights: attention needs `attn.*` keys, and
+/// an attention-pooled estimator is not read as `last`.
+#[test]
+fn an_estimator_whose_pooling_disagrees_with_its_weights_is_refused_by_name() {
+    use ml_worker::nn::estimator::Pooling;
+    let store = load_safetensors(&fixtures().join("estimator_mean/estimator.safetensors")).unwrap();
+    let e = EstimatorNet::load_pooled(&store.pp(""), Pooling::Attention)
+        .expect_err("no attn keys")
+        .to_string();
+    assert!(
+        e.contains("no attn.* keys") && e.contains("\"pooling\""),
+        "{e}"
+    );
+    let store = load_safetensors(&fixtures().join("estimator/estimator.safetensors")).unwrap();
+    let e = EstimatorNet::load_pooled(&store.pp(""), Pooling::Last)
+        .expect_err("attn keys present")
+        .to_string();
+    assert!(e.contains("attn.* keys"), "{e}");
+    assert!(
+        Pooling::parse("max")
+            .unwrap_err()
+            .contains("attention, last, mean")
+    );
 }

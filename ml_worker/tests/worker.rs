@@ -529,3 +529,94 @@ fn a_chunk_whose_inference_outlasted_the_age_limit_is_counted_stale_and_never_se
     assert_eq!(stats.chunks_stale.load(Ordering::Relaxed), 1);
     assert_eq!(stats.chunks_sent.load(Ordering::Relaxed), 1);
 }
+
+fn fixture(name: &str) -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
+}
+
+/// A RoboManipBaselines checkpoint in the Robotiq register units (0–255) of its UR5e datasets,
+/// run end to end by the worker thread: the servo's gripper fraction goes in as register units
+/// and the chunks come out in fractions the servo's checks accept (in register units every
+/// gripper target above 1 would be refused).
+#[test]
+fn a_checkpoint_in_register_units_runs_end_to_end_with_the_servo_in_fractions() {
+    let policy = ml_worker::checkpoint::rmb::load(&fixture("rmb_state14")).expect("loads");
+    assert_eq!(
+        policy.spec().gripper,
+        ml_worker::inputs::GripperScale::Register
+    );
+    let w = Worker::new(
+        policy,
+        None,
+        SimSceneCamera::new([0.0, 0.0, 0.15]),
+        settings(Some(2)),
+    )
+    .expect("oracle mode on a material-conditioned checkpoint");
+    let stats = w.stats();
+    let rings = Rings::new(RingSizes::with_chunks(4));
+    let mut servo_side = rings.servo;
+    let stop = Arc::new(AtomicBool::new(false));
+    let handle = worker::spawn(w, rings.worker, WorkerThread::default(), stop.clone()).unwrap();
+    let started = Instant::now();
+    let (mut t, mut last_seq, mut got) = (0.0, 0, vec![]);
+    while got.len() < 3 && started.elapsed() < Duration::from_secs(60) {
+        t += 0.002;
+        let mut s = status(t, ServoState::Holding);
+        s.last_seq = last_seq;
+        servo_side.publish_status(s);
+        while let Some(c) = servo_side.chunks.try_pop() {
+            last_seq = c.seq;
+            got.push(c);
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    stop.store(true, Ordering::Relaxed);
+    let outcome = handle.join().unwrap();
+    assert!(outcome.error.is_none(), "{:?}", outcome.error);
+    assert!(got.len() >= 3, "chunks received: {}", got.len());
+    assert_eq!(stats.chunks_invalid.load(Ordering::Relaxed), 0);
+    let set = settings(None);
+    let grippers: Vec<f64> = got
+        .iter()
+        .flat_map(|c| c.actions().iter().map(|a| a[6]).collect::<Vec<_>>())
+        .collect();
+    assert!(
+        grippers.iter().all(|g| (0.0..=1.0).contains(g)),
+        "{grippers:?}"
+    );
+    for c in &got {
+        validate(c, &set.rules, &set.limits, c.t_obs, &POSE).expect("a valid chunk");
+        assert_eq!(c.condition.material, [0.0, 0.0, 1.0, 0.0]);
+    }
+}
+
+/// A Specialist (no material and no task input) needs neither an estimator nor a forced
+/// material: the inputs a checkpoint has decide what the worker must supply.
+#[test]
+fn a_policy_without_material_input_starts_without_an_estimator_or_a_forced_material() {
+    let policy = ml_worker::checkpoint::lerobot::load(&fixture("lerobot")).expect("loads");
+    assert!(!policy.spec().uses(dlo_config::StatePart::Material));
+    assert!(!policy.spec().uses(dlo_config::StatePart::Task));
+    let mut w = Worker::new(
+        policy,
+        None,
+        SimSceneCamera::new([0.0, 0.0, 0.15]),
+        settings(None),
+    )
+    .expect("a Specialist needs no material");
+    let p = w.plan(&status(3.0, ServoState::Holding)).expect("plans");
+    assert_eq!(p.chunk.len, 15);
+    // A material-conditioned policy without either is still refused by name.
+    let conditioned = ml_worker::checkpoint::rmb::load(&fixture("rmb_state14")).unwrap();
+    let e = Worker::new(
+        conditioned,
+        None,
+        SimSceneCamera::new([0.0, 0.0, 0.15]),
+        settings(None),
+    )
+    .err()
+    .expect("material needed");
+    assert!(e.to_string().contains("estimator"), "{e}");
+}

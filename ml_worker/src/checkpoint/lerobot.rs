@@ -10,19 +10,28 @@ use serde_json::Value;
 
 use crate::checkpoint::{load_safetensors, read_file};
 use crate::error::{ModelError, Result};
+use crate::inputs::{GripperScale, InputOptions, StateLayout};
 use crate::nn::layers::NormKind;
 use crate::nn::unet1d::UNetSpec;
 use crate::normalize::{ImageNorm, Normalizer};
-use crate::policy::{
-    DiffusionPolicy, EncoderLayout, LowDimSource, ObsEntry, PolicySpec, SamplerSpec,
-};
+use crate::policy::{DiffusionPolicy, EncoderLayout, ObsEntry, PolicySpec, SamplerSpec};
 use crate::weights::TensorStore;
 
 /// LeRobot's recording rate when a dataset does not say otherwise (RMB's converter uses 30 fps).
 pub const DEFAULT_FPS: f64 = 30.0;
 
-/// Loads a LeRobot `pretrained_model` directory.
+/// The state input LeRobot's diffusion policy reads (other `STATE` features are not its inputs).
+pub const OBS_STATE: &str = "observation.state";
+/// The environment-state input, conditioned on after the cameras; here the material and task.
+pub const OBS_ENV_STATE: &str = "observation.environment_state";
+
+/// Loads a LeRobot `pretrained_model` directory, its inputs detected.
 pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
+    load_with(dir, &InputOptions::default())
+}
+
+/// Loads a LeRobot `pretrained_model` directory with the configured input mapping.
+pub fn load_with(dir: &Path, options: &InputOptions) -> Result<DiffusionPolicy> {
     let cfg_path = dir.join("config.json");
     let cfg: Value =
         serde_json::from_slice(&read_file(&cfg_path)?).map_err(|e| ModelError::File {
@@ -70,6 +79,7 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
             err("`input_features` is missing (configs before 2025 are not supported)".into())
         })?;
     let mut obs = Vec::new();
+    let mut env_state = None;
     let mut image_norm = Vec::new();
     let mut image_shape = None;
     // LeRobot's condition order: state, then the cameras in config order (then env state).
@@ -80,16 +90,22 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
                 "`input_features.{name}.shape` is not a list of sizes"
             ))
         })?;
-        if ty == "STATE" {
+        if ty == "STATE" && name == OBS_STATE {
             let norm = low_dim_norm(&stats, name, &mode("STATE", "MIN_MAX"), &source)?;
+            let dim: usize = shape.iter().product();
             obs.insert(
                 0,
                 ObsEntry::LowDim {
                     key: name.clone(),
-                    dim: shape.iter().product(),
-                    source: LowDimSource::JointState,
+                    dim,
+                    layout: StateLayout::detect(dim)
+                        .unwrap_or_else(|why| StateLayout::new(vec![], why)),
                     norm,
                 },
+            );
+        } else if ty == "STATE" {
+            tracing::warn!(
+                "{source}: input feature `{name}` is ignored, as LeRobot's diffusion policy does (its state is `{OBS_STATE}` alone)"
             );
         } else if ty == "VISUAL" {
             let camera = name
@@ -128,12 +144,27 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
                 key: name.clone(),
                 camera,
             });
+        } else if ty == "ENV" && name == OBS_ENV_STATE {
+            let dim: usize = shape.iter().product();
+            let layout = StateLayout::detect_conditioning(dim).map_err(|why| {
+                err(format!(
+                    "`{name}`: {why}; this runtime supplies the material probabilities and the task one-hot there"
+                ))
+            })?;
+            env_state = Some(ObsEntry::LowDim {
+                key: name.clone(),
+                dim,
+                layout,
+                norm: low_dim_norm(&stats, name, &mode("ENV", "MIN_MAX"), &source)?,
+            });
         } else if ty == "ENV" {
-            return Err(err(format!(
-                "`{name}`: environment-state inputs are not supported"
-            )));
+            tracing::warn!(
+                "{source}: input feature `{name}` is ignored, as LeRobot's diffusion policy does (its environment state is `{OBS_ENV_STATE}` alone)"
+            );
         }
     }
+    // LeRobot's condition: state, the cameras, then the environment state.
+    obs.extend(env_state);
     let shape = image_shape.ok_or_else(|| err("no VISUAL input feature".into()))?;
     let (h, w) = (shape[1], shape[2]);
     // Both are [height, width] in LeRobot's config; absent (null) means the input's size.
@@ -223,7 +254,7 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
     }
     let down_dims = usize_list(cfg.get("down_dims"))
         .ok_or_else(|| err("`down_dims` is missing or not a list of sizes".into()))?;
-    let spec = PolicySpec {
+    let mut spec = PolicySpec {
         source: source.clone(),
         obs,
         action_dim,
@@ -246,7 +277,11 @@ pub fn load(dir: &Path) -> Result<DiffusionPolicy> {
         sampler,
         action_norm,
         action_dt: 1.0 / num("fps", DEFAULT_FPS),
+        // Resolved by `PolicySpec::configure_inputs` from the action statistics.
+        gripper: GripperScale::Fraction,
+        gripper_origin: "not resolved".into(),
     };
+    spec.configure_inputs(options)?;
     remap_unet(&mut store);
     DiffusionPolicy::new(spec, &store)
 }

@@ -6,13 +6,13 @@ use std::path::{Path, PathBuf};
 use crate::checkpoint::pickle::{self, PyValue};
 use crate::checkpoint::{load_pth, read_file};
 use crate::error::{ModelError, Result};
+use crate::inputs::{GripperScale, InputOptions, StateLayout};
 use crate::nn::layers::NormKind;
 use crate::nn::unet1d::UNetSpec;
 use crate::normalize::{ImageNorm, Normalizer};
-use crate::policy::{
-    DiffusionPolicy, EncoderLayout, LowDimSource, ObsEntry, PolicySpec, SamplerSpec,
-};
+use crate::policy::{DiffusionPolicy, EncoderLayout, ObsEntry, PolicySpec, SamplerSpec};
 use crate::weights::TensorStore;
+use dlo_config::StatePart;
 
 /// The real UR5e environment's step (RealEnvBase: `dt = 0.02` s), used when the metadata does
 /// not state one.
@@ -54,11 +54,17 @@ impl RmbFiles {
     }
 }
 
-/// Loads the policy of an RMB checkpoint.
+/// Loads the policy of an RMB checkpoint, its inputs detected.
 pub fn load(path: &Path) -> Result<DiffusionPolicy> {
+    load_with(path, &InputOptions::default())
+}
+
+/// Loads the policy of an RMB checkpoint with the configured input mapping.
+pub fn load_with(path: &Path, options: &InputOptions) -> Result<DiffusionPolicy> {
     let files = RmbFiles::locate(path)?;
     let meta = read_meta(&files.meta)?;
-    let spec = spec_from_meta(&meta, &files.meta.display().to_string())?;
+    let mut spec = spec_from_meta(&meta, &files.meta.display().to_string())?;
+    spec.configure_inputs(options)?;
     let store = load_pth(&files.ckpt)?;
     check_no_normalizer(&store)?;
     DiffusionPolicy::new(spec, &store)
@@ -159,10 +165,16 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
             }
             "low_dim" => {
                 let dim = shape.iter().product::<f64>() as usize;
-                let (source_kind, norm) = match key {
-                    "state" => (LowDimSource::JointState, state_norm.clone()),
-                    "material" | "material_probs" => (LowDimSource::Material, Normalizer::Identity),
-                    "task" | "task_onehot" => (LowDimSource::Task, Normalizer::Identity),
+                let (layout, norm) = match key {
+                    "state" => (state_layout(meta, dim, source)?, state_norm.clone()),
+                    "material" | "material_probs" => (
+                        StateLayout::new(vec![StatePart::Material], format!("the key `{key}`")),
+                        Normalizer::Identity,
+                    ),
+                    "task" | "task_onehot" => (
+                        StateLayout::new(vec![StatePart::Task], format!("the key `{key}`")),
+                        Normalizer::Identity,
+                    ),
                     other => {
                         return Err(err(format!(
                             "low-dim observation `{other}` is not one this runtime can supply (state, material, task)"
@@ -179,7 +191,7 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
                 obs.push(ObsEntry::LowDim {
                     key: key.to_string(),
                     dim,
-                    source: source_kind,
+                    layout,
                     norm,
                 });
             }
@@ -329,7 +341,30 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
         sampler,
         action_norm,
         action_dt: skip * env_dt,
+        // Resolved by `PolicySpec::configure_inputs` from the action statistics.
+        gripper: GripperScale::Fraction,
+        gripper_origin: "not resolved".into(),
     })
+}
+
+/// What the `state` input holds: the trainer's recorded `state/keys` (RMB concatenates them in
+/// that order), else detected from its width. An undetectable width is kept with the reason,
+/// for `[worker] state_layout` to settle.
+fn state_layout(meta: &PyValue, dim: usize, source: &str) -> Result<StateLayout> {
+    let keys = meta
+        .get("state")
+        .and_then(|s| s.get("keys"))
+        .and_then(PyValue::as_str_vec);
+    let layout = match keys {
+        Some(keys) if !keys.is_empty() => {
+            StateLayout::from_keys(&keys).map_err(|what| ModelError::Metadata {
+                source_name: source.to_string(),
+                what,
+            })?
+        }
+        _ => StateLayout::detect(dim).unwrap_or_else(|why| StateLayout::new(vec![], why)),
+    };
+    Ok(layout)
 }
 
 fn norm_from(meta: &PyValue, which: &str, source: &str) -> Result<Normalizer> {

@@ -9,6 +9,11 @@
 //! (`attn.0` Linear(H, A), tanh, `attn.2` Linear(A, 1, bias=False)) or linear (`attn` Linear(H, 1)),
 //! and `classifier.{0,3}` (Linear, ReLU, Dropout, Linear). Every width is read from the weights.
 //! When the classifier's input is 2H it sees `[context, h_T]`.
+//!
+//! The paper's ablations load too: without attention pooling the context is the LSTM's last
+//! hidden state or its mean over the window ([`Pooling`], which the metadata names, since no
+//! key tells them apart), and a reduced encoder width is a Linear after each camera's ResNet
+//! (`image_projections.<i>`, detected by its keys) that narrows the LSTM's input.
 
 use candle_core::{D, Device, Module, Tensor};
 use candle_nn::Linear;
@@ -18,6 +23,31 @@ use crate::nn::layers::{NormKind, linear, softmax_last};
 use crate::nn::lstm::{LstmState, SplitLstm};
 use crate::nn::resnet::{ResNet18, ResNetKeys};
 use crate::weights::Scope;
+
+/// How the LSTM's outputs over the window become one context vector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pooling {
+    /// Attention pooling (`attn.*` keys): `Σ_t α_t h_t`.
+    Attention,
+    /// The last hidden state `h_T` (no attention).
+    Last,
+    /// The mean of the hidden states over the window (no attention).
+    Mean,
+}
+
+impl Pooling {
+    /// The pooling a metadata file names: `attention`, `last` or `mean`.
+    pub fn parse(name: &str) -> std::result::Result<Self, String> {
+        match name {
+            "attention" => Ok(Self::Attention),
+            "last" => Ok(Self::Last),
+            "mean" => Ok(Self::Mean),
+            other => Err(format!(
+                "pooling {other:?} is not one of attention, last, mean"
+            )),
+        }
+    }
+}
 
 /// How the attention scores are computed.
 #[derive(Debug, Clone)]
@@ -29,9 +59,17 @@ enum Attention {
 }
 
 /// A camera's trunk output, globally average-pooled (torchvision's `AdaptiveAvgPool2d(1)`) and
-/// flattened: `(1, channels)`.
-fn pooled_features(trunk: &ResNet18, image: &Tensor) -> candle_core::Result<Tensor> {
-    trunk.forward(image)?.mean(D::Minus1)?.mean(D::Minus1)
+/// flattened, then projected where the estimator narrows it: `(1, width)`.
+fn camera_features(
+    trunk: &ResNet18,
+    projection: Option<&Linear>,
+    image: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let pooled = trunk.forward(image)?.mean(D::Minus1)?.mean(D::Minus1)?;
+    match projection {
+        Some(p) => p.forward(&pooled),
+        None => Ok(pooled),
+    }
 }
 
 /// The LSTM's run over a window's older frames ([`EstimatorNet::window_prefix`]).
@@ -56,10 +94,14 @@ pub struct Estimate {
 #[derive(Debug, Clone)]
 pub struct EstimatorNet {
     encoders: Vec<ResNet18>,
+    /// Per camera, the Linear after its ResNet (all or none).
+    projections: Vec<Linear>,
     joint1: Linear,
     joint2: Linear,
     lstm: SplitLstm,
-    attention: Attention,
+    /// None: pooling without weights ([`Pooling::Last`] or [`Pooling::Mean`]).
+    attention: Option<Attention>,
+    pooling: Pooling,
     cls1: Linear,
     cls2: Linear,
     hidden: usize,
@@ -69,8 +111,14 @@ pub struct EstimatorNet {
 }
 
 impl EstimatorNet {
-    /// Loads the estimator under `s`; cameras are `image_encoders.0`, `.1`, … as present.
+    /// Loads an estimator with attention pooling under `s` ([`Self::load_pooled`]).
     pub fn load(s: &Scope) -> Result<Self> {
+        Self::load_pooled(s, Pooling::Attention)
+    }
+
+    /// Loads the estimator under `s` with `pooling`; cameras are `image_encoders.0`, `.1`, …
+    /// as present, each with `image_projections.<i>` when the estimator narrows its features.
+    pub fn load_pooled(s: &Scope, pooling: Pooling) -> Result<Self> {
         let mut encoders = Vec::new();
         while s.contains(&format!("image_encoders.{}.conv1.weight", encoders.len())) {
             let es = s.pp(format!("image_encoders.{}", encoders.len()));
@@ -81,11 +129,30 @@ impl EstimatorNet {
             };
             encoders.push(ResNet18::load(&es, ResNetKeys::Named, norm)?);
         }
+        let projections = if s.contains("image_projections.0.weight") {
+            (0..encoders.len())
+                .map(|i| {
+                    let key = format!("image_projections.{i}");
+                    let out = s
+                        .shape_of(&format!("{key}.weight"))
+                        .and_then(|d| d.first().copied())
+                        .unwrap_or(0);
+                    crate::nn::layers::linear_sized(&s.pp(key), encoders[i].out_channels(), out)
+                })
+                .collect::<Result<Vec<_>>>()?
+        } else {
+            vec![]
+        };
+        let camera_widths: Vec<usize> = if projections.is_empty() {
+            encoders.iter().map(ResNet18::out_channels).collect()
+        } else {
+            projections.iter().map(|p| p.weight().dims()[0]).collect()
+        };
         let joint1 = linear(&s.pp("joint_mlp.0"), true)?;
         let joint2 = linear(&s.pp("joint_mlp.2"), true)?;
         let joint_dim = joint1.weight().dims()[1];
         let joint_out = joint2.weight().dims()[0];
-        let image_dim: usize = encoders.iter().map(ResNet18::out_channels).sum();
+        let image_dim: usize = camera_widths.iter().sum();
         let frame_dim = image_dim + joint_out;
         let w_ih = s.get_any("lstm.weight_ih_l0")?;
         let (four_h, input) = w_ih.dims2()?;
@@ -104,11 +171,7 @@ impl EstimatorNet {
         };
         // One part of the input per camera and one for the joints: each camera's share of the
         // projection is computed right after its encoder pass, on its thread.
-        let widths: Vec<usize> = encoders
-            .iter()
-            .map(ResNet18::out_channels)
-            .chain([joint_out])
-            .collect();
+        let widths: Vec<usize> = camera_widths.iter().copied().chain([joint_out]).collect();
         let lstm = SplitLstm::in_parts(
             &values("weight_ih_l0", &[four_h, frame_dim])?,
             &values("weight_hh_l0", &[four_h, hidden])?,
@@ -117,15 +180,39 @@ impl EstimatorNet {
             &widths,
             hidden,
         );
-        let attention = if s.contains("attn.0.weight") {
-            let w = linear(&s.pp("attn.0"), true)?;
-            let a = w.weight().dims()[0];
-            Attention::Additive {
-                w,
-                v: Linear::new(s.get("attn.2.weight", &[1, a])?, None),
+        let has_attention = s.contains("attn.0.weight") || s.contains("attn.weight");
+        let attention = match (pooling, has_attention) {
+            (Pooling::Attention, _) if s.contains("attn.0.weight") => {
+                let w = linear(&s.pp("attn.0"), true)?;
+                let a = w.weight().dims()[0];
+                Some(Attention::Additive {
+                    w,
+                    v: Linear::new(s.get("attn.2.weight", &[1, a])?, None),
+                })
             }
-        } else {
-            Attention::Linear(crate::nn::layers::linear_sized(&s.pp("attn"), hidden, 1)?)
+            (Pooling::Attention, true) => Some(Attention::Linear(crate::nn::layers::linear_sized(
+                &s.pp("attn"),
+                hidden,
+                1,
+            )?)),
+            (Pooling::Attention, false) => {
+                return Err(ModelError::Metadata {
+                    source_name: s.source_name().to_string(),
+                    what: "no attn.* keys: an estimator without attention pooling names its \
+                           pooling in its metadata (\"pooling\": \"last\" or \"mean\")"
+                        .into(),
+                });
+            }
+            (_, true) => {
+                return Err(ModelError::Metadata {
+                    source_name: s.source_name().to_string(),
+                    what: format!(
+                        "the metadata says pooling {pooling:?} but the weights have attn.* keys: \
+                         an attention-pooled estimator says \"pooling\": \"attention\""
+                    ),
+                });
+            }
+            (_, false) => None,
         };
         let cls1 = linear(&s.pp("classifier.0"), true)?;
         let cls2 = linear(&s.pp("classifier.3"), true)?;
@@ -143,10 +230,12 @@ impl EstimatorNet {
         };
         Ok(Self {
             encoders,
+            projections,
             joint1,
             joint2,
             lstm,
             attention,
+            pooling,
             cls1,
             cls2,
             hidden,
@@ -169,6 +258,20 @@ impl EstimatorNet {
     /// Width of one frame's LSTM input.
     pub fn frame_dim(&self) -> usize {
         self.frame_dim
+    }
+
+    /// How the window is pooled.
+    pub fn pooling(&self) -> Pooling {
+        self.pooling
+    }
+
+    /// Width of each camera's features in the LSTM input (narrower than the ResNet's where the
+    /// estimator projects them).
+    pub fn camera_width(&self) -> usize {
+        self.projections.first().map_or_else(
+            || self.encoders.first().map_or(0, ResNet18::out_channels),
+            |p| p.weight().dims()[0],
+        )
     }
 
     /// LSTM hidden width (the pooled feature's width).
@@ -194,7 +297,8 @@ impl EstimatorNet {
                 .encoders
                 .par_iter()
                 .zip(images)
-                .map(|(enc, img)| pooled_features(enc, img))
+                .enumerate()
+                .map(|(c, (enc, img))| camera_features(enc, self.projections.get(c), img))
                 .collect::<candle_core::Result<Vec<Tensor>>>()?;
             parts.push(self.joint_features(joints)?);
             Ok(Tensor::cat(&parts, 1)?)
@@ -213,7 +317,7 @@ impl EstimatorNet {
                 .zip(images)
                 .enumerate()
                 .map(|(c, (enc, img))| {
-                    let f = pooled_features(enc, img)?;
+                    let f = camera_features(enc, self.projections.get(c), img)?;
                     Ok(self
                         .lstm
                         .project_part(c, &f.flatten_all()?.to_vec1::<f32>()?))
@@ -325,12 +429,18 @@ impl EstimatorNet {
         hidden.extend(self.lstm.steps(rest, &mut state));
         let steps = hidden.len() / self.hidden;
         let hs = Tensor::from_vec(hidden, (steps, self.hidden), &Device::Cpu)?;
-        let scores = match &self.attention {
-            Attention::Additive { w, v } => v.forward(&w.forward(&hs)?.tanh()?)?,
-            Attention::Linear(l) => l.forward(&hs)?,
-        }; // (T, 1)
-        let alpha = softmax_last(&scores.t()?)?; // (1, T)
-        let context = alpha.matmul(&hs)?; // (1, H)
+        let context = match (&self.attention, self.pooling) {
+            (Some(attention), _) => {
+                let scores = match attention {
+                    Attention::Additive { w, v } => v.forward(&w.forward(&hs)?.tanh()?)?,
+                    Attention::Linear(l) => l.forward(&hs)?,
+                }; // (T, 1)
+                let alpha = softmax_last(&scores.t()?)?; // (1, T)
+                alpha.matmul(&hs)? // (1, H)
+            }
+            (None, Pooling::Mean) => hs.mean_keepdim(0)?,
+            (None, _) => hs.narrow(0, steps - 1, 1)?,
+        };
         let cls_in = if self.concat_last {
             let last = hs.narrow(0, steps - 1, 1)?;
             Tensor::cat(&[&context, &last], 1)?
