@@ -87,6 +87,11 @@ pub fn cpu_index(s: &str) -> Result<usize, String> {
         .trim()
         .parse()
         .map_err(|_| format!("{s:?} is not a CPU index (0, 1, …)"))?;
+    check_cpu(cpu)
+}
+
+/// `cpu` if this machine has it.
+pub fn check_cpu(cpu: usize) -> Result<usize, String> {
     // SAFETY: sysconf reads a constant of the running system.
     let configured = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_CONF) };
     if configured > 0 && cpu >= configured as usize {

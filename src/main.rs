@@ -83,6 +83,12 @@ pub fn load_config(
         config.robot.host = ip.to_string();
     }
     config.validate(&origin).map_err(|e| e.to_string())?;
+    // The configuration crate checks values against the UR5e; the CPUs are this machine's.
+    let cpus = config.rt.cpu.iter().map(|c| ("rt.cpu", *c));
+    let worker = config.worker.cpus.iter().map(|c| ("worker.cpus", *c));
+    for (key, cpu) in cpus.chain(worker) {
+        cli_numbers::check_cpu(cpu).map_err(|e| format!("{origin}: {key}: {e}"))?;
+    }
     tracing::info!("configuration: {origin}");
     Ok(config)
 }

@@ -436,6 +436,19 @@ fn an_override_file_with_a_specialist_checkpoint_runs_without_an_estimator() {
         "{stderr}"
     );
     assert!(stdout.contains("dlo-servo run summary"), "{stdout}");
+    // A CPU this machine lacks is refused before anything starts.
+    std::fs::write(&path, "[rt]\ncpu = 99999\n").unwrap();
+    let out = dlo_servo()
+        .args(["run", "--duration", "1", "--config"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("rt.cpu: CPU 99999 does not exist"),
+        "{stderr}"
+    );
     // An invalid merged value is refused with the file and the key named.
     std::fs::write(&path, "[servo]\nmax_chunk_age_s = -1\n").unwrap();
     let out = dlo_servo()
@@ -451,4 +464,37 @@ fn an_override_file_with_a_specialist_checkpoint_runs_without_an_estimator() {
         "{stderr}"
     );
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A run in which no chunk reached the servo in time is not a clean run: the summary says
+/// why and the exit code is 3. No worker computes a chunk within 0.1 ms, so every chunk is
+/// refused as too old whatever the machine.
+#[test]
+fn a_run_whose_policy_never_kept_up_says_so_and_exits_3() {
+    let cfg = tiny_sim_config("starved", 1760);
+    let text = std::fs::read_to_string(&cfg).unwrap().replacen(
+        "max_chunk_age_s = 0.8",
+        "max_chunk_age_s = 0.0001",
+        1,
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let out = dlo_servo()
+        .args(["run", "--duration", "2", "--no-record", "--config"])
+        .arg(&cfg)
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(3), "{stdout}");
+    let policy = stdout
+        .lines()
+        .find(|l| l.trim_start().starts_with("policy "))
+        .expect("policy line");
+    assert!(
+        policy.contains("NEVER KEPT UP")
+            && policy.contains("refused as older than servo.max_chunk_age_s = 0 ms")
+            && policy.contains("too slow"),
+        "{policy}"
+    );
+    assert!(stdout.contains("faults           none"), "{stdout}");
 }
