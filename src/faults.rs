@@ -15,13 +15,13 @@ use std::time::{Duration, Instant};
 use ringbuf::traits::Consumer;
 use rt_core::chunk::{Chunk, ChunkError};
 use rt_core::rings::{RingSizes, Rings, ServoRequest};
-use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
-use rt_core::robot::sim::{SimController, SimFault, SimOptions};
 use rt_core::robot::{BackendError, RobotBackend};
 use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::scripted::ScriptedPolicy;
 use rt_core::servo::{RobotFeedback, Servo, ServoOutput, ServoParams};
 use rt_core::telemetry::{FaultCause, ServoEvent, ServoState, TickTelemetry};
+use sim::{SimController, SimFault, SimOptions};
+use ur_link::rtde_backend::{RtdeBackend, RtdeBackendConfig};
 
 /// Arguments of `faults`.
 #[derive(Debug, clap::Args)]
@@ -472,7 +472,7 @@ fn run_scenario(
     let true_params = ServoParams::from_config(&config.servo);
     let sim = match SimController::start(SimOptions {
         port_offset: config.robot.port_offset,
-        clock_fifo_priority: 70,
+        clock_fifo_priority: crate::priorities::SIM_CLOCK_FIFO,
         cpu: config.rt.cpu,
         ..SimOptions::default()
     }) {

@@ -10,10 +10,10 @@ use std::sync::{Arc, OnceLock};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use rt_core::robot::gripper::GripperClient;
+use ur_link::gripper::GripperClient;
 
 /// How often the command is sent and the position read.
-const PERIOD: Duration = Duration::from_millis(40);
+const PERIOD: Duration = crate::priorities::GRIPPER_LINK;
 /// Speed and force of every move (0–255): half speed, a light grip for cables.
 const SPEED: u8 = 128;
 const FORCE: u8 = 50;
@@ -128,7 +128,7 @@ fn serve(
             }
             let p = client.position()?;
             measured.store((p as f32 / 255.0).to_bits(), Ordering::Relaxed);
-            Ok::<(), rt_core::robot::gripper::GripperError>(())
+            Ok::<(), ur_link::gripper::GripperError>(())
         })();
         if let Err(e) = result {
             tracing::error!("gripper link stopped: {e}");

@@ -15,6 +15,7 @@ mod faults;
 mod gripper_link;
 mod inspect;
 mod keep_up;
+mod priorities;
 mod recording;
 mod run;
 mod signals;

@@ -18,11 +18,11 @@ use rt_core::chunk::ChunkRules;
 use rt_core::limiter::Limits;
 use rt_core::rings::{RingSizes, Rings, ServoRequest};
 use rt_core::robot::RobotBackend;
-use rt_core::robot::dashboard::DashboardClient;
-use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
-use rt_core::robot::sim::{Ports, SimController, SimOptions};
 use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::servo::{Servo, ServoParams};
+use sim::{Ports, SimController, SimOptions};
+use ur_link::dashboard::DashboardClient;
+use ur_link::rtde_backend::{RtdeBackend, RtdeBackendConfig};
 
 use crate::gripper_link::GripperLink;
 use crate::keep_up::{self, KeepUp, KeepUpCounts};
@@ -78,7 +78,7 @@ pub struct RunArgs {
     /// Inject a fault into the in-process simulated UR5e, NAME[=VALUE]@SECONDS after arming
     /// (the names of `sim-robot --inject`), to see the whole loop react.
     #[arg(long = "inject", value_parser = crate::sim_robot::parse_fault)]
-    inject: Vec<(f64, rt_core::robot::sim::SimFault)>,
+    inject: Vec<(f64, sim::SimFault)>,
 }
 
 /// Applies the command line's overrides of `[worker]`.
@@ -171,6 +171,9 @@ pub fn run(args: RunArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    for task in crate::priorities::TASKS {
+        tracing::debug!("task {}", task.describe());
+    }
     // The models are loaded and checked before anything connects to the robot.
     let placement = worker_setup::placement(&config);
     let models = if args.scripted {
@@ -215,7 +218,7 @@ pub fn run(args: RunArgs) -> ExitCode {
         dlo_config::RobotKind::Sim => match SimController::start(SimOptions {
             port_offset: config.robot.port_offset,
             // Below the servo (80), above everything else: a controller keeps its own time.
-            clock_fifo_priority: 70,
+            clock_fifo_priority: crate::priorities::SIM_CLOCK_FIFO,
             cpu: config.rt.cpu,
             ..SimOptions::default()
         }) {

@@ -5,7 +5,7 @@ use std::net::IpAddr;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use rt_core::robot::sim::{SimController, SimFault, SimOptions};
+use sim::{SimController, SimFault, SimOptions};
 
 use crate::signals;
 
@@ -19,7 +19,7 @@ pub struct SimRobotArgs {
     #[arg(long, allow_negative_numbers = true, default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=crate::cli_numbers::MAX_PORT_OFFSET as i64))]
     port_offset: u16,
     /// SCHED_FIFO priority of the controller clock (0: normal scheduling).
-    #[arg(long, allow_negative_numbers = true, default_value_t = 70, value_parser = clap::value_parser!(i32).range(0..=99))]
+    #[arg(long, allow_negative_numbers = true, default_value_t = crate::priorities::SIM_CLOCK_FIFO, value_parser = clap::value_parser!(i32).range(0..=99))]
     fifo_priority: i32,
     /// CPU to pin the controller clock and RTDE threads to.
     #[arg(long, allow_negative_numbers = true, value_parser = crate::cli_numbers::cpu_index)]

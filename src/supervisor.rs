@@ -1,4 +1,4 @@
-//! The non-real-time side of a run (priority P2 in DESIGN.md): one tokio runtime on the main
+//! The non-real-time side of a run (priority P2 in ARCHITECTURE.md): one tokio runtime on the main
 //! thread whose timers schedule the run's periodic tasks, RTIC-style: drain the servo's telemetry
 //! and event rings into the summary and the recording (every 20 ms), inject due faults into the
 //! simulator, print the progress line (every second), and watch the stop conditions (Ctrl-C or
@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 
 use ringbuf::traits::{Consumer, Observer};
 use rt_core::rings::LoggerRings;
-use rt_core::robot::sim::{SimController, SimFault};
 use rt_core::telemetry::{ServoEvent, ServoState};
+use sim::{SimController, SimFault};
 use std::sync::atomic::Ordering;
 use tokio::time::MissedTickBehavior;
 
@@ -19,7 +19,7 @@ use crate::recording::Recording;
 use crate::signals;
 
 /// How often the rings are drained.
-const DRAIN_PERIOD: Duration = Duration::from_millis(20);
+const DRAIN_PERIOD: Duration = crate::priorities::SUPERVISOR_DRAIN;
 /// How long a requested stop may take to brake to a hold.
 const BRAKE_TIMEOUT: Duration = Duration::from_secs(3);
 
@@ -137,8 +137,8 @@ impl<'a> Supervisor<'a> {
             let mut drain_every = tokio::time::interval(DRAIN_PERIOD);
             drain_every.set_missed_tick_behavior(MissedTickBehavior::Delay);
             let mut progress_every = tokio::time::interval_at(
-                tokio::time::Instant::now() + Duration::from_secs(1),
-                Duration::from_secs(1),
+                tokio::time::Instant::now() + crate::priorities::PROGRESS,
+                crate::priorities::PROGRESS,
             );
             progress_every.set_missed_tick_behavior(MissedTickBehavior::Skip);
             let until = deadline.map(|d| tokio::time::Instant::from_std(started + d));

@@ -323,7 +323,7 @@ def estimator_fixture():
 
 
 def rmb_legacy_fixture():
-    """A checkpoint from before 2025-04-01 (policy.md §1.3's version drift): state and action
+    """A checkpoint from before 2025-04-01 (docs/policy.md section 2.1, version drift): state and action
     statistics without norm_config (gaussian: (x − mean)/std), images x/255 in [0, 1], no
     crop_shape, DDPM with 100 steps and no num_inference_steps (diffusion_policy then uses
     num_train_timesteps). One camera and a narrower U-Net keep it small."""

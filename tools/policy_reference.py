@@ -1,6 +1,6 @@
 """Reference PyTorch modules for dlo-servo's ml_worker parity tests.
 
-They follow ../shared/reference/policy.md (robomimic 0.2.0 VisualCore with GroupNorm, diffusion_policy's
+They follow docs/policy.md (robomimic 0.2.0 VisualCore with GroupNorm, diffusion_policy's
 ConditionalUnet1D with FiLM, the LSTM material estimator of section 5) with the same module names, so
 that `state_dict()` gives the keys RoboManipBaselines checkpoints have. Widths are parameters so that
 the committed fixtures stay small; the code paths are the ones the full-size networks use.

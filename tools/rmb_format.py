@@ -1,5 +1,5 @@
 """The files trainers write, as dlo-servo reads them: RoboManipBaselines checkpoints
-(policy_last.ckpt + model_meta_info.pkl, policy.md section 1.7) and the estimator's
+(policy_last.ckpt + model_meta_info.pkl, docs/policy.md section 2.1) and the estimator's
 (estimator.safetensors + estimator_meta.json). Used by make_policy_fixtures.py and bench_policy_torch.py.
 """
 

@@ -3,8 +3,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use rt_core::robot::rtde::codec::{ClientPackage, ControllerPackage, FrameReader, PROTOCOL_V1, PROTOCOL_V2, Recipe};
-use rt_core::robot::rtde::types::{RtdeType, Value};
+use ur_link::rtde::codec::{ClientPackage, ControllerPackage, FrameReader, PROTOCOL_V1, PROTOCOL_V2, Recipe};
+use ur_link::rtde::types::{RtdeType, Value};
 
 fuzz_target!(|data: &[u8]| {
     let recipe = Recipe::new(1, RtdeType::ALL.iter().map(|t| t.name().to_string()).collect(), RtdeType::ALL.to_vec());
@@ -22,7 +22,7 @@ fuzz_target!(|data: &[u8]| {
                         let _ = recipe.decode_values(rest, &mut values);
                     }
                 }
-                Err(rt_core::robot::rtde::RtdeError::Closed) => break,
+                Err(ur_link::rtde::RtdeError::Closed) => break,
                 Err(_) => {
                     if reader.buffered() == 0 && src.is_empty() {
                         break;

@@ -3,7 +3,7 @@
 //!
 //! It never touches the robot: it reads robot state and the servo's committed prefix from the
 //! state ring and hands validated chunks to the servo through the chunk ring.
-//! `../shared/reference/policy.md` is the specification it follows.
+//! `docs/policy.md` is the specification it follows.
 
 pub mod checkpoint;
 pub mod error;

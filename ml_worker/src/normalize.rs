@@ -1,4 +1,4 @@
-//! The normalisations each checkpoint format defines (`../shared/reference/policy.md` §1.5, §4.1),
+//! The normalisations each checkpoint format defines (`docs/policy.md` §3),
 //! computed in f64 and cast to f32 as the reference does.
 
 /// A per-dimension normalisation of a low-dimensional vector (state or action).

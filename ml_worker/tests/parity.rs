@@ -1,6 +1,6 @@
 //! Parity with the PyTorch reference: the fixtures in `tests/fixtures` were written by
 //! `tools/make_policy_fixtures.py` (torch 2.15 and diffusers 0.11.1 on the CPU, f32) from reference
-//! modules that follow `../shared/reference/policy.md`; every stage must match to 1e-4.
+//! modules that follow `docs/policy.md`; every stage must match to 1e-4.
 
 use std::path::PathBuf;
 
@@ -213,7 +213,7 @@ fn schedule_and_sinusoidal_embedding_match_the_reference_values() {
         &f32s(&exp.get_any("alphas_cumprod").unwrap()),
         1e-7,
     );
-    // policy.md §3.1 test values.
+    // The reference values of the schedule and the embedding (diffusers 0.11.1).
     assert!((s.betas[0] - 6.312_816e-4).abs() < 1e-10);
     assert!((s.betas[99] - 0.999).abs() < 1e-7);
     assert!((s.alphas_cumprod[99] - 2.4285407e-7).abs() < 1e-12);

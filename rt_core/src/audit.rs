@@ -27,6 +27,22 @@ pub struct Audit {
 }
 
 impl Audit {
+    /// `Ok` when something was streamed and nothing broke a limit; else what went wrong, with
+    /// the first violations.
+    pub fn verdict(&self) -> Result<(), String> {
+        if self.samples == 0 {
+            Err("nothing was streamed".into())
+        } else if !self.violations.is_empty() {
+            Err(format!(
+                "{} violations, first: {:?}",
+                self.violations.len(),
+                &self.violations[..self.violations.len().min(5)]
+            ))
+        } else {
+            Ok(())
+        }
+    }
+
     /// Audits the streamed samples: finite, inside the position and workspace boxes, within the
     /// velocity, acceleration and jerk limits, and continuous between consecutive controller
     /// cycles (Δq/h = v, Δv/h = a). Across a gap in robot time (the robot dead-reckoned while the

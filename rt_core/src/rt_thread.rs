@@ -3,7 +3,7 @@
 //! Set-up (each step is attempted; what the process may not do is reported once and the thread
 //! runs anyway, recording what it got): SCHED_FIFO at the configured priority, pinning to the
 //! configured CPU, `mlockall(MCL_CURRENT | MCL_FUTURE)`, and `/dev/cpu_dma_latency` held at 0
-//! while running (keeps the CPUs out of deep idle states; crates.md measured p99 halved by it).
+//! while running (keeps the CPUs out of deep idle states; measured: it halves the tick period's p99 on the development VM).
 //!
 //! Clocking: absolute deadlines on CLOCK_MONOTONIC with `clock_nanosleep(TIMER_ABSTIME)`; or the
 //! robot's packets, when the backend blocks until the controller's next cycle. A tick that ends

@@ -107,7 +107,7 @@ fn a_requested_stop_brakes_to_a_hold_that_is_neither_starvation_nor_fault() {
     assert_eq!(h.servo.state(), ServoState::Tracking);
 }
 
-/// The speed slider (rt.md §2.3, "scale interpolator time by the same product"): lowered to
+/// The speed slider (`docs/ur_link.md` §3: the trajectory clock scales with the slider): lowered to
 /// 30 %, the motion runs at 30 % of its speed and the command still follows the policy's
 /// trajectory in trajectory time; at 0 the arm comes to rest and waits without starving or
 /// faulting; back at 100 % it goes on where it stopped, without falling behind.

@@ -2,7 +2,7 @@
 //! normaliser statistics, either in the processor files of LeRobot ≥ 0.4 (named by the
 //! `state_file` entries of `policy_preprocessor.json` / `policy_postprocessor.json`) or inside
 //! `model.safetensors` (≤ 0.3). The U-Net keys are mapped onto the RoboManipBaselines layout
-//! (`../shared/reference/policy.md` §4.3) so one implementation serves both.
+//! (`docs/policy.md` §2.2) so one implementation serves both.
 
 use std::path::Path;
 

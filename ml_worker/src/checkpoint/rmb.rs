@@ -1,5 +1,5 @@
 //! RoboManipBaselines checkpoints: `policy_{last,best}.ckpt` (`torch.save(policy.state_dict())`)
-//! and `model_meta_info.pkl` next to it (`../shared/reference/policy.md` §1.7).
+//! and `model_meta_info.pkl` next to it (`docs/policy.md` §2.1).
 
 use std::path::{Path, PathBuf};
 
@@ -307,7 +307,7 @@ pub fn spec_from_meta(meta: &PyValue, source: &str) -> Result<PolicySpec> {
     let skip = num("data/skip").unwrap_or(1.0);
     let env_dt = num("env/dt").unwrap_or(DEFAULT_ENV_DT);
     let action_norm = norm_from(meta, "action", source)?;
-    // Images were in [0, 1] before 2025-04-03 (policy.md §1.3). Gaussian statistics date a
+    // Images were in [0, 1] before 2025-04-03 (`docs/policy.md` §2.1, version drift). Gaussian statistics date a
     // checkpoint before 2025-04-01, so [0, 1] for certain; no crop dates it before 2025-04-04,
     // which is [0, 1] for all but that last day.
     let zero_one = matches!(action_norm, Normalizer::Gaussian { .. }) || !has_crop;

@@ -1,4 +1,4 @@
-//! The online material estimator (`../shared/reference/policy.md` §5): per observation a ResNet18
+//! The online material estimator (`docs/policy.md` §4): per observation a ResNet18
 //! feature (global average pool) per camera and an MLP on the joint state, concatenated and fed
 //! to a single-layer LSTM over the last observations (zero initial state), attention pooling over
 //! its outputs, and an MLP to the material logits.

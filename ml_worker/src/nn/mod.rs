@@ -1,4 +1,4 @@
-//! The networks, layer by layer as `../shared/reference/policy.md` §2 and §5 specify them, built from
+//! The networks, layer by layer as `docs/policy.md` §1 and §4 specify them, built from
 //! a [`crate::weights::TensorStore`] so that every weight is looked up by its PyTorch key.
 
 pub mod conv2d;

@@ -1,5 +1,5 @@
 //! The noise schedulers of diffusers 0.11.1 that the reference uses, reproduced in f32 exactly as
-//! PyTorch computes them (`../shared/reference/policy.md` §3): the `squaredcos_cap_v2` schedule,
+//! PyTorch computes them (`docs/policy.md` §1.4): the `squaredcos_cap_v2` schedule,
 //! DDIM (eta 0, `leading` spacing) and DDPM (`fixed_small` variance), epsilon prediction with the
 //! predicted sample clipped to [−1, 1].
 //!

@@ -1,13 +1,8 @@
 //! The robot side of the servo: the backend trait the RT thread drives, and the in-process
 //! virtual UR5e (a deterministic simulated controller on a virtual clock, for tests and benches).
-//! The RTDE client and the simulated controller on loopback come with the RTDE work.
+//! The real UR link (RTDE, our servo program, dashboard, gripper) is the `ur_link` crate, the
+//! simulated controller on loopback the `sim` crate.
 
-pub mod dashboard;
-pub mod gripper;
-pub mod rtde;
-pub mod rtde_backend;
-pub mod sim;
-pub mod urscript;
 pub mod virtual_ur5e;
 
 use crate::servo::{RobotFeedback, ServoOutput};

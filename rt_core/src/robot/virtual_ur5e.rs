@@ -1,7 +1,7 @@
 //! A virtual UR5e: the joints follow `servoj` targets with the controller's lag, on a virtual
 //! clock that advances one controller period per cycle, with faults that tests can inject.
 //!
-//! The joint model is `servoj`'s observable behaviour (rt.md §2.1): the arm tracks the streamed
+//! The joint model is `servoj`'s observable behaviour (`docs/ur_link.md` §3): the arm tracks the streamed
 //! target with a first-order lag of about the lookahead time, and never faster than π rad/s. Like
 //! the real controller it enforces its safety limits: a target step that needs more than the
 //! UR5e's joint speed (plus its 1.15°/s tolerance) raises a protective stop.

@@ -262,12 +262,7 @@ pub fn relative_wave_source(t0: f64, first_seq: u64) -> impl FnMut(f64, &Joints)
 /// Checks a recorded telemetry stream with [`rt_core::audit::Audit`]: every streamed command
 /// finite and inside every limit, consecutive cycles continuous.
 pub fn check_telemetry(params: &ServoParams, samples: &[TickTelemetry]) {
-    let audit = rt_core::audit::Audit::of(&params.limits, samples);
-    assert!(audit.samples > 0, "nothing was streamed");
-    assert!(
-        audit.violations.is_empty(),
-        "{} violations, first: {:?}",
-        audit.violations.len(),
-        &audit.violations[..audit.violations.len().min(5)]
-    );
+    if let Err(e) = rt_core::audit::Audit::of(&params.limits, samples).verdict() {
+        panic!("{e}");
+    }
 }

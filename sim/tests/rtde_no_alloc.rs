@@ -10,12 +10,13 @@ use ringbuf::traits::Consumer;
 use rt_core::chunk::{ACTION_DIM, Chunk};
 use rt_core::rings::{RingSizes, Rings, ServoRequest};
 use rt_core::robot::RobotBackend;
-use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
-use rt_core::robot::sim::{SimController, SimOptions};
 use rt_core::servo::{Servo, ServoParams};
 use rt_core::telemetry::ServoState;
+use sim::{SimController, SimOptions};
+use ur_link::rtde_backend::{RtdeBackend, RtdeBackendConfig};
 
-#[path = "support/counting_alloc.rs"]
+// The counting allocator the servo's own no-allocation test uses.
+#[path = "../../rt_core/tests/support/counting_alloc.rs"]
 mod counting_alloc;
 
 #[test]

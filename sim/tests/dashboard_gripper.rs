@@ -3,9 +3,9 @@
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::time::Duration;
 
-use rt_core::robot::dashboard::{DashboardClient, DashboardError};
-use rt_core::robot::gripper::GripperClient;
-use rt_core::robot::sim::{SimController, SimFault, SimOptions};
+use sim::{SimController, SimFault, SimOptions};
+use ur_link::dashboard::{DashboardClient, DashboardError};
+use ur_link::gripper::GripperClient;
 
 const LOCAL: IpAddr = IpAddr::V4(Ipv4Addr::LOCALHOST);
 

@@ -1,4 +1,4 @@
-//! The standard RTDE field names and their types (rt.md §1.5; UR's RTDE guide; URCL's
+//! The standard RTDE field names and their types (`docs/ur_link.md` §2; UR's RTDE guide; URCL's
 //! `g_type_list`). Registers are generated: `input_int_register_0..47`, `output_double_register_0..47`,
 //! `input_bit_register_64..127`, and so on.
 

@@ -2,26 +2,35 @@
 //! program uploaded on the secondary port and run by the simulator, and the faults of the link
 //! and the robot.
 
-mod common;
-
 use std::net::{IpAddr, Ipv4Addr};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::*;
+use dlo_config::{Config, Profile};
 use ringbuf::traits::Consumer;
 use rt_core::chunk::ChunkRules;
 use rt_core::limiter::Limits;
 use rt_core::rings::{RingSizes, Rings, ServoRequest};
 use rt_core::robot::BackendError;
-use rt_core::robot::rtde_backend::{RtdeBackend, RtdeBackendConfig};
-use rt_core::robot::sim::state::runtime_state;
-use rt_core::robot::sim::{Ports, SimController, SimFault, SimOptions};
 use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::scripted::{self, SourceStats};
 use rt_core::servo::{Servo, ServoParams};
 use rt_core::telemetry::{FaultCause, ServoEvent, ServoState, TickTelemetry};
+use sim::state::runtime_state;
+use sim::{Ports, SimController, SimFault, SimOptions};
+use ur_link::rtde_backend::{RtdeBackend, RtdeBackendConfig};
+
+fn sim_config() -> Config {
+    Config::builtin(Profile::Sim)
+}
+
+/// Every streamed command finite and inside every limit, consecutive cycles continuous.
+fn check_telemetry(params: &ServoParams, samples: &[TickTelemetry]) {
+    if let Err(e) = rt_core::audit::Audit::of(&params.limits, samples).verdict() {
+        panic!("{e}");
+    }
+}
 
 const LOCAL: IpAddr = IpAddr::V4(Ipv4Addr::LOCALHOST);
 
@@ -356,8 +365,7 @@ fn protective_stop_mid_motion_faults_then_recovers_after_5_s_via_the_dashboard()
     dash.write_all(b"safetystatus\n").unwrap();
     assert_eq!(lines.next().unwrap().unwrap(), "Safetystatus: NORMAL");
     // Re-upload the program and re-arm: the servo holds again, reseeded from the measured pose.
-    rt_core::robot::rtde_backend::upload_program(LOCAL, ports.secondary, &Default::default())
-        .unwrap();
+    ur_link::rtde_backend::upload_program(LOCAL, ports.secondary, &Default::default()).unwrap();
     assert!(l.wait_for(
         |_| sim.with_state(|s| s.program_running()),
         Duration::from_secs(1)

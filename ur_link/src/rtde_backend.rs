@@ -8,26 +8,51 @@ use std::time::Duration;
 
 use hdrhistogram::Histogram;
 
-use super::rtde::client::RtdeClient;
-use super::rtde::codec::RtdeError;
-use super::rtde::types::Value;
-use super::sim::Ports;
-use super::urscript::{self, ServoProgramParams};
-use super::{BackendError, RobotBackend};
-use crate::JOINTS;
-use crate::rt_thread::now_ns;
-use crate::servo::{OutputMode, RobotFeedback, RobotSafety, ServoOutput};
+use crate::Ports;
+use crate::rtde::client::RtdeClient;
+use crate::rtde::codec::RtdeError;
+use crate::rtde::types::Value;
+use crate::status;
+use crate::urscript::{self, ServoProgramParams};
+use rt_core::JOINTS;
+use rt_core::robot::{BackendError, RobotBackend};
+use rt_core::rt_thread::now_ns;
+use rt_core::servo::{OutputMode, RobotFeedback, RobotSafety, ServoOutput};
 
-/// The output recipe the servo reads every cycle.
-pub const OUTPUTS: [&str; 13] = [
+/// The output fields the servo reads every cycle, in recipe order: the recipe ([`OUTPUTS`]) and
+/// the positions the backend reads the values at come from this one list.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(usize)]
+enum Out {
+    /// Controller time, s.
+    Timestamp,
+    /// Measured joint positions.
+    ActualQ,
+    /// Measured joint velocities.
+    ActualQd,
+    /// [`status::safety_mode`].
+    SafetyMode,
+    /// [`status::runtime_state`].
+    RuntimeState,
+    /// [`status::safety_status`] bits.
+    SafetyStatusBits,
+    /// The trajectory limiter's speed scaling.
+    SpeedScaling,
+    /// Our servo program's echo of the last applied sequence number.
+    Echo,
+    /// Our servo program's state (1 running).
+    ProgramState,
+    /// The speed slider.
+    SpeedFraction,
+}
+
+/// The output recipe the servo reads every cycle, indexed by [`Out`].
+pub const OUTPUTS: [&str; 10] = [
     "timestamp",
     "actual_q",
     "actual_qd",
-    "target_q",
-    "robot_mode",
     "safety_mode",
     "runtime_state",
-    "robot_status_bits",
     "safety_status_bits",
     "speed_scaling",
     "output_int_register_24",
@@ -91,17 +116,26 @@ pub fn upload_program(host: IpAddr, port: u16, params: &ServoProgramParams) -> s
     s.flush()
 }
 
-/// Positions of the output fields.
-const T: usize = 0;
-const Q: usize = 1;
-const QD: usize = 2;
-const SAFETY_MODE: usize = 5;
-const RUNTIME: usize = 6;
-const SAFETY_BITS: usize = 8;
-const SPEED_SCALING: usize = 9;
-const ECHO: usize = 10;
-const PROGRAM: usize = 11;
-const SPEED_FRACTION: usize = 12;
+/// Positions of the output fields in a received package.
+const T: usize = Out::Timestamp as usize;
+const Q: usize = Out::ActualQ as usize;
+const QD: usize = Out::ActualQd as usize;
+const SAFETY_MODE: usize = Out::SafetyMode as usize;
+const RUNTIME: usize = Out::RuntimeState as usize;
+const SAFETY_BITS: usize = Out::SafetyStatusBits as usize;
+const SPEED_SCALING: usize = Out::SpeedScaling as usize;
+const ECHO: usize = Out::Echo as usize;
+const PROGRAM: usize = Out::ProgramState as usize;
+const SPEED_FRACTION: usize = Out::SpeedFraction as usize;
+
+/// Our servo program's output register values ([`urscript::OUT_STATE`]).
+const PROGRAM_RUNNING: i64 = 1;
+
+/// The controller's program is playing and ours says it runs.
+fn servo_program_running(v: &[Value]) -> bool {
+    v[RUNTIME].as_i64() == Some(status::runtime_state::PLAYING as i64)
+        && v[PROGRAM].as_i64() == Some(PROGRAM_RUNNING)
+}
 
 /// The RTDE backend.
 pub struct RtdeBackend {
@@ -176,7 +210,7 @@ impl RtdeBackend {
         .map_err(|e| RtdeError::Io(format!("cannot upload the servo program: {e}")))?;
         for _ in 0..1000 {
             let v = self.client.receive()?;
-            let running = v[RUNTIME].as_i64() == Some(2) && v[PROGRAM].as_i64() == Some(1);
+            let running = servo_program_running(v);
             self.client.send(self.in_id, &self.inputs)?;
             if running {
                 return Ok(());
@@ -230,9 +264,14 @@ impl RobotBackend for RtdeBackend {
         let safety_mode = v[SAFETY_MODE].as_i64().unwrap_or(0);
         let bits = v[SAFETY_BITS].as_i64().unwrap_or(0);
         let safety = RobotSafety {
-            protective_stop: safety_mode == 3 || bits & (1 << 2) != 0,
-            emergency_stop: matches!(safety_mode, 6 | 7) || bits & (1 << 6 | 1 << 7) != 0,
-            program_running: v[RUNTIME].as_i64() == Some(2) && v[PROGRAM].as_i64() == Some(1),
+            protective_stop: safety_mode == status::safety_mode::PROTECTIVE_STOP as i64
+                || bits & status::safety_status::PROTECTIVE_STOPPED as i64 != 0,
+            emergency_stop: status::safety_mode::is_emergency_stop(safety_mode)
+                || bits
+                    & (status::safety_status::ROBOT_EMERGENCY_STOPPED
+                        | status::safety_status::EMERGENCY_STOPPED) as i64
+                    != 0,
+            program_running: servo_program_running(v),
             connected: true,
         };
         let echo = v[ECHO].as_i64().unwrap_or(0) as i32;
@@ -293,5 +332,35 @@ impl RobotBackend for RtdeBackend {
         self.client
             .send(self.in_id, &self.inputs)
             .map_err(|_| BackendError::Disconnected("cannot write to the RTDE connection"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_output_recipe_and_its_positions_are_one_list() {
+        assert_eq!(OUTPUTS.len(), Out::SpeedFraction as usize + 1);
+        assert_eq!(
+            OUTPUTS[ECHO],
+            format!("output_int_register_{}", urscript::OUT_ECHO)
+        );
+        assert_eq!(
+            OUTPUTS[PROGRAM],
+            format!("output_int_register_{}", urscript::OUT_STATE)
+        );
+        for (i, name) in [
+            (T, "timestamp"),
+            (Q, "actual_q"),
+            (QD, "actual_qd"),
+            (SAFETY_MODE, "safety_mode"),
+            (RUNTIME, "runtime_state"),
+            (SAFETY_BITS, "safety_status_bits"),
+            (SPEED_SCALING, "speed_scaling"),
+            (SPEED_FRACTION, "target_speed_fraction"),
+        ] {
+            assert_eq!(OUTPUTS[i], name);
+        }
     }
 }

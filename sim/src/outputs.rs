@@ -1,10 +1,10 @@
 //! Output fields of the simulated controller: each standard name resolved once, at setup, to
 //! the piece of state it reads.
 
-use crate::robot::rtde::fields;
-use crate::robot::rtde::types::{RtdeType, Value};
+use ur_link::rtde::fields;
+use ur_link::rtde::types::{RtdeType, Value};
 
-use super::state::{SimState, Snapshot};
+use crate::state::{SimState, Snapshot};
 
 /// A resolved output field.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,4 +1,4 @@
-//! RTDE data types and values (rt.md §1.4): name, wire size, big-endian encoding.
+//! RTDE data types and values (`docs/ur_link.md` §2): name, wire size, big-endian encoding.
 
 /// An RTDE data type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

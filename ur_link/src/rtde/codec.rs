@@ -1,4 +1,4 @@
-//! RTDE framing and packages (rt.md §1.1–1.2): `u16 size (incl. header) | u8 type | payload`,
+//! RTDE framing and packages (`docs/ur_link.md` §2): `u16 size (incl. header) | u8 type | payload`,
 //! big-endian, protocol v2 with the v1 layouts where they differ.
 //!
 //! Handshake packages are decoded into owned values (they happen once). Data packages are encoded

@@ -1,4 +1,4 @@
-//! A blocking RTDE client (rt.md §1): handshake `V → v → O → I → S`, TCP_NODELAY, every package
+//! A blocking RTDE client (`docs/ur_link.md` §2): handshake `V → v → O → I → S`, TCP_NODELAY, every package
 //! read in order. After set-up, [`RtdeClient::receive`] and [`RtdeClient::send`] work in
 //! preallocated buffers (no allocation per package).
 

@@ -6,12 +6,10 @@ use std::io::Write;
 use std::net::{IpAddr, Ipv4Addr, SocketAddr, TcpStream};
 use std::time::{Duration, Instant};
 
-use rt_core::robot::rtde::client::RtdeClient;
-use rt_core::robot::rtde::codec::{
-    ClientPackage, ControllerPackage, FrameReader, PROTOCOL_V1, RtdeError,
-};
-use rt_core::robot::rtde::types::Value;
-use rt_core::robot::sim::{SimController, SimOptions};
+use sim::{SimController, SimOptions};
+use ur_link::rtde::client::RtdeClient;
+use ur_link::rtde::codec::{ClientPackage, ControllerPackage, FrameReader, PROTOCOL_V1, RtdeError};
+use ur_link::rtde::types::Value;
 
 fn client(sim: &SimController) -> RtdeClient {
     let addr = SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), sim.ports().rtde);

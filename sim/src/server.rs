@@ -13,15 +13,16 @@ use std::time::Duration;
 
 use hdrhistogram::Histogram;
 
-use super::outputs::{OutField, apply_input};
-use super::state::{ScriptVerdict, SimState, Snapshot};
-use crate::Joints;
-use crate::robot::rtde::codec::{
+use crate::outputs::{OutField, apply_input};
+use crate::state::{ScriptVerdict, SimState, Snapshot};
+use rt_core::Joints;
+use rt_core::rt_thread::{now_ns, sleep_until};
+use ur_link::Ports;
+use ur_link::rtde::codec::{
     ClientPackage, ControllerPackage, FrameReader, PROTOCOL_V2, Recipe, RtdeError, UrVersion,
 };
-use crate::robot::rtde::fields;
-use crate::robot::rtde::types::Value;
-use crate::rt_thread::{now_ns, sleep_until};
+use ur_link::rtde::fields;
+use ur_link::rtde::types::Value;
 
 /// Where and how the simulator runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -53,7 +54,7 @@ impl Default for SimOptions {
         Self {
             bind: IpAddr::V4(Ipv4Addr::LOCALHOST),
             port_offset: 0,
-            initial_q: crate::robot::virtual_ur5e::VirtualUr5e::home(),
+            initial_q: rt_core::robot::virtual_ur5e::VirtualUr5e::home(),
             period: 0.002,
             version: UrVersion {
                 major: 5,
@@ -64,37 +65,6 @@ impl Default for SimOptions {
             clock_fifo_priority: 0,
             cpu: None,
             spin_us: 0,
-        }
-    }
-}
-
-/// The controller's ports.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Ports {
-    /// RTDE.
-    pub rtde: u16,
-    /// Dashboard server.
-    pub dashboard: u16,
-    /// Primary interface (script).
-    pub primary: u16,
-    /// Secondary interface (script).
-    pub secondary: u16,
-    /// Real-time interface (script).
-    pub realtime: u16,
-    /// Robotiq gripper socket.
-    pub gripper: u16,
-}
-
-impl Ports {
-    /// The standard ports shifted by `offset`.
-    pub fn with_offset(offset: u16) -> Self {
-        Self {
-            rtde: 30004 + offset,
-            dashboard: 29999 + offset,
-            primary: 30001 + offset,
-            secondary: 30002 + offset,
-            realtime: 30003 + offset,
-            gripper: 63352u16.wrapping_add(offset),
         }
     }
 }
@@ -391,15 +361,15 @@ struct Stream {
 /// Gives the calling thread the simulator's real-time priority and CPU, when configured (a
 /// refusal leaves the thread as it was).
 fn raise_priority(s: &Shared) -> Option<std::fs::File> {
-    let settings = crate::rt_thread::RtSettings {
+    let settings = rt_core::rt_thread::RtSettings {
         period_ns: 0,
         fifo_priority: s.fifo_priority,
         cpu: s.cpu,
         lock_memory: false,
         hold_dma_latency: s.fifo_priority > 0,
-        clocking: crate::rt_thread::Clocking::Deadline,
+        clocking: rt_core::rt_thread::Clocking::Deadline,
     };
-    crate::rt_thread::prepare_current_thread(&settings).1
+    rt_core::rt_thread::prepare_current_thread(&settings).1
 }
 
 fn rtde_connection(s: Arc<Shared>, stream: TcpStream) {
@@ -474,7 +444,7 @@ fn rtde_connection(s: Arc<Shared>, stream: TcpStream) {
             }
             ClientPackage::SetupOutputs { frequency, names } => {
                 let freq = frequency.unwrap_or(500.0);
-                let resolved: Vec<Option<(OutField, crate::robot::rtde::types::RtdeType)>> =
+                let resolved: Vec<Option<(OutField, ur_link::rtde::types::RtdeType)>> =
                     names.iter().map(|n| OutField::resolve(n)).collect();
                 let valid_freq = freq.is_finite() && (1.0..=500.0).contains(&freq);
                 let types: Vec<String> = resolved
@@ -610,7 +580,7 @@ fn stream_outputs(
     let _rt = raise_priority(s);
     let mut last_step = *lock(&s.clock);
     let mut values: Vec<Value> = Vec::new();
-    let mut pkg = vec![0u8; crate::robot::rtde::codec::MAX_PACKAGE];
+    let mut pkg = vec![0u8; ur_link::rtde::codec::MAX_PACKAGE];
     let mut batch: Vec<u8> = Vec::with_capacity(1 << 16);
     let mut due: Vec<Snapshot> = Vec::with_capacity(HISTORY);
     let mut sent_slot = u64::MAX;

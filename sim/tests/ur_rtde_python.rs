@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use rt_core::robot::sim::{SimController, SimOptions};
+use sim::{SimController, SimOptions};
 
 fn venv() -> Option<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"))

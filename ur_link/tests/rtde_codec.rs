@@ -3,11 +3,11 @@
 //! 2048 bytes) that never panics and always yields a named error.
 
 use proptest::prelude::*;
-use rt_core::robot::rtde::codec::{
+use ur_link::rtde::codec::{
     ClientPackage, ControllerPackage, FrameReader, MAX_RECIPE_NAMES, PROTOCOL_V1, PROTOCOL_V2,
     Recipe, RtdeError, TextMessage, UrVersion, resolve_types, split_package,
 };
-use rt_core::robot::rtde::types::{RtdeType, Value};
+use ur_link::rtde::types::{RtdeType, Value};
 
 fn value_of(t: RtdeType) -> BoxedStrategy<Value> {
     let f = || any::<f64>().prop_filter("NaN never round-trips by ==", |x| !x.is_nan());
@@ -308,7 +308,7 @@ fn protocol_v1_layouts() {
 
 #[test]
 fn ur_rtde_first_bytes_and_trailing_comma() {
-    // The first bytes ur_rtde sends (ur_rtde_client.md §2.3): size 5, 'V', version 2.
+    // The first bytes ur_rtde sends (its handshake's first package): size 5, 'V', version 2.
     let mut buf = Vec::new();
     ClientPackage::RequestProtocolVersion(2)
         .encode(PROTOCOL_V2, &mut buf)

@@ -4,39 +4,11 @@
 
 use std::f64::consts::PI;
 
-use crate::kinematics::Ur5eKinematics;
-use crate::robot::urscript::{self, ServoProgramParams};
-use crate::{JOINTS, Joints};
+use rt_core::kinematics::Ur5eKinematics;
+use rt_core::{JOINTS, Joints};
+use ur_link::urscript::{self, ServoProgramParams};
 
-/// `robot_mode` values (rt.md §1.6).
-pub mod robot_mode {
-    /// POWER_OFF.
-    pub const POWER_OFF: i32 = 3;
-    /// IDLE (powered, brakes on).
-    pub const IDLE: i32 = 5;
-    /// RUNNING.
-    pub const RUNNING: i32 = 7;
-}
-
-/// `safety_mode` values.
-pub mod safety_mode {
-    /// NORMAL.
-    pub const NORMAL: i32 = 1;
-    /// PROTECTIVE_STOP.
-    pub const PROTECTIVE_STOP: i32 = 3;
-    /// ROBOT_EMERGENCY_STOP.
-    pub const ROBOT_EMERGENCY_STOP: i32 = 7;
-}
-
-/// `runtime_state` values.
-pub mod runtime_state {
-    /// STOPPED.
-    pub const STOPPED: u32 = 1;
-    /// PLAYING.
-    pub const PLAYING: u32 = 2;
-    /// PAUSED.
-    pub const PAUSED: u32 = 4;
-}
+pub use ur_link::status::{robot_mode, runtime_state, safety_mode, safety_status};
 
 /// UR5e joint speed limit plus the safety system's tolerance (1.15°/s), rad/s.
 pub const SPEED_LIMIT: f64 = PI + 1.15 * PI / 180.0;
@@ -312,19 +284,31 @@ impl SimState {
 
     /// `robot_status_bits`: bit 0 power on, bit 1 program running.
     pub fn robot_status_bits(&self) -> u32 {
-        let power = (self.robot_mode != robot_mode::POWER_OFF) as u32;
-        let running = (self.runtime_state == runtime_state::PLAYING) as u32;
-        power | running << 1
+        use ur_link::status::robot_status;
+        let mut bits = 0;
+        if self.robot_mode != robot_mode::POWER_OFF {
+            bits |= robot_status::POWER_ON;
+        }
+        if self.runtime_state == runtime_state::PLAYING {
+            bits |= robot_status::PROGRAM_RUNNING;
+        }
+        bits
     }
 
     /// `safety_status_bits`: bit 0 normal, 2 protective stop, 6 robot e-stop, 7 e-stopped,
     /// 10 stopped due to safety.
     pub fn safety_status_bits(&self) -> u32 {
         match self.safety_mode {
-            safety_mode::NORMAL => 1,
-            safety_mode::PROTECTIVE_STOP => 1 << 2 | 1 << 10,
-            safety_mode::ROBOT_EMERGENCY_STOP => 1 << 6 | 1 << 7 | 1 << 10,
-            _ => 1 << 10,
+            safety_mode::NORMAL => safety_status::NORMAL,
+            safety_mode::PROTECTIVE_STOP => {
+                safety_status::PROTECTIVE_STOPPED | safety_status::STOPPED_DUE_TO_SAFETY
+            }
+            safety_mode::ROBOT_EMERGENCY_STOP => {
+                safety_status::ROBOT_EMERGENCY_STOPPED
+                    | safety_status::EMERGENCY_STOPPED
+                    | safety_status::STOPPED_DUE_TO_SAFETY
+            }
+            _ => safety_status::STOPPED_DUE_TO_SAFETY,
         }
     }
 
