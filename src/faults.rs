@@ -45,7 +45,8 @@ pub struct FaultArgs {
     /// Seed of the injection moments.
     #[arg(long, default_value_t = 7, allow_negative_numbers = true)]
     seed: u64,
-    /// Test-only hook: disable the limiter's braking look-ahead to show the suite catches it.
+    /// Test-only hook: give the limiter ten times the jerk it may use (so it commands more than
+    /// the configured limit) to show the suite catches it.
     #[arg(long, hide = true)]
     sabotage_limits: bool,
     /// Test-only hook: hide the controller's speed scale from the servo (it then runs at full

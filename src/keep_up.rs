@@ -94,7 +94,7 @@ impl fmt::Display for KeepUpReport<'_> {
         } else {
             "the machine is too slow for this model: check the kernel set above (a CPU \
              without AVX2+FMA runs the library kernels), keep other load off its cores, \
-             or raise servo.max_chunk_age_s (README: what a machine needs)"
+             or raise servo.max_chunk_age_s (docs/machine.md)"
         };
         match c.verdict() {
             KeepUp::Kept => write!(
