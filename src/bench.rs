@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use hdrhistogram::Histogram;
 use rt_core::chunk::ChunkRules;
-use rt_core::limiter::Limits;
+use rt_core::contract::Limits;
 use rt_core::rings::{RingSizes, Rings, ServoRequest};
 use rt_core::robot::virtual_ur5e::VirtualUr5e;
 use rt_core::rt_thread::{self, RtSettings};

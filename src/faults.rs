@@ -849,7 +849,7 @@ struct SlowDown {
 
 fn slow_down(telemetry: &[TickTelemetry], t_inject: f64, scale: f64, within: f64) -> SlowDown {
     let lag = |t: &TickTelemetry| {
-        (0..rt_core::JOINTS)
+        (0..rt_core::contract::JOINTS)
             .map(|i| (t.cmd_q[i] - t.measured_q[i]).abs())
             .fold(0.0, f64::max)
     };

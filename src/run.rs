@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use ringbuf::traits::Split;
 use rt_core::chunk::ChunkRules;
-use rt_core::limiter::Limits;
+use rt_core::contract::Limits;
 use rt_core::rings::{RingSizes, Rings, ServoRequest};
 use rt_core::robot::RobotBackend;
 use rt_core::rt_thread::{self, Clocking, RtSettings};

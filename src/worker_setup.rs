@@ -12,7 +12,7 @@ use ml_worker::sim_camera::SimSceneCamera;
 use ml_worker::synth::SyntheticModel;
 use ml_worker::worker::{CameraSource, Worker, WorkerSettings, WorkerThread};
 use rt_core::chunk::ChunkRules;
-use rt_core::limiter::Limits;
+use rt_core::contract::Limits;
 
 /// Where the policy comes from.
 pub enum PolicySource {

@@ -88,7 +88,7 @@ fn a_slow_logger_drops_and_counts_while_the_servo_keeps_its_period() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// Issue 6's end-to-end check: simulator + servo + worker (tiny model) + recording for 20 s of
+/// The end-to-end check: simulator + servo + worker (tiny model) + recording for 20 s of
 /// robot time, then `inspect` reads the recording back: no limit exceeded, no starvation, every
 /// chunk spliced (so every boundary is C² by construction and the acceleration stays inside its
 /// limit), the estimator scored against the run's ground truth, and the PCA written.

@@ -1,8 +1,10 @@
 //! Typed configuration of dlo-servo.
 //!
-//! A run is configured by one TOML file. Every table refuses unknown keys (a misspelt limit must
-//! never be silently ignored), and [`Config::validate`] checks every value against the UR5e's
-//! published limits: configured limits may be tighter than the robot's, never looser. Errors name
+//! A run is configured by one TOML file, which sets only what it changes over a built-in
+//! profile (its [`BASE_KEY`] names which; `docs/configuration.md` describes the merge). Every
+//! table refuses unknown keys (a misspelt limit must never be silently ignored), and
+//! [`Config::validate`] checks every value of the merged result against the UR5e's published
+//! limits: configured limits may be tighter than the robot's, never looser. Errors name the file,
 //! the key, the value, the allowed range and where the bound comes from.
 //!
 //! This crate uses only serde and toml; every other crate of the workspace depends on it.

@@ -33,11 +33,8 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use ringbuf::HeapProd;
 use ringbuf::traits::Producer;
-use rt_core::JOINTS;
-use rt_core::chunk::{
-    self, ACTION_DIM, Chunk, ChunkRules, Condition, MATERIALS, TASKS, WorkerLatency,
-};
-use rt_core::limiter::Limits;
+use rt_core::chunk::{self, Chunk, ChunkRules, Condition, WorkerLatency};
+use rt_core::contract::{ACTION_DIM, JOINTS, Limits, MATERIALS, TASKS};
 use rt_core::rings::WorkerRings;
 use rt_core::telemetry::{ServoState, ServoStatus};
 

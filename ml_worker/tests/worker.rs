@@ -13,7 +13,7 @@ use ml_worker::weights::TensorStore;
 use ml_worker::worker::{self, CameraError, CameraSource, Worker, WorkerSettings, WorkerThread};
 use ringbuf::traits::Consumer;
 use rt_core::chunk::{ChunkRules, validate};
-use rt_core::limiter::Limits;
+use rt_core::contract::Limits;
 use rt_core::rings::{RingSizes, Rings};
 use rt_core::telemetry::{PREFIX_LEN, ServoState, ServoStatus};
 

@@ -130,7 +130,7 @@ fn criterion_ticks(c: &mut Criterion) {
     });
 }
 
-/// Per-tick percentiles, the figure the goal names (p99 < 5 µs).
+/// Per-tick percentiles, the figure the tick's goal names (p99 < 5 µs).
 fn percentiles() {
     for (name, splice, near) in [
         ("tracking", false, false),

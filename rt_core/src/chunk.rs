@@ -4,17 +4,11 @@
 //! read in the servo tick without allocating. Timing contract: action `i` is due at
 //! `t_obs + (i + 1)·dt` on the robot clock.
 
-use crate::limiter::Limits;
-use crate::{JOINTS, Joints};
+pub use crate::contract::{ACTION_DIM, MATERIALS, TASKS};
+use crate::contract::{JOINTS, Joints, Limits};
 
 /// Most actions one chunk can carry.
 pub const MAX_ACTIONS: usize = 32;
-/// Values per action: 6 joint targets (rad) and the gripper target (fraction of stroke, 0 = open).
-pub const ACTION_DIM: usize = JOINTS + 1;
-/// Materials the estimator tells apart (silicone, thick acrylic, thin acrylic, cotton).
-pub const MATERIALS: usize = 4;
-/// Tasks of the method (crank groove, vertical S, horizontal S).
-pub const TASKS: usize = 3;
 
 /// The condition vector a chunk was computed with.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -9,15 +9,11 @@
 //! needs is allocated when the servo is built; `tests/no_alloc.rs` proves it with a counting
 //! allocator.
 
-pub mod kinematics;
-pub mod limiter;
-
-/// Number of arm joints.
-pub const JOINTS: usize = 6;
-/// Joint values of the arm, base to wrist 3.
-pub type Joints = [f64; JOINTS];
 pub mod audit;
 pub mod chunk;
+pub mod contract;
+pub mod kinematics;
+pub mod limiter;
 pub mod rings;
 pub mod robot;
 pub mod rt_thread;
@@ -26,3 +22,5 @@ pub mod servo;
 pub mod telemetry;
 pub mod tracking;
 pub mod trajectory;
+
+pub use contract::{JOINTS, Joints};

@@ -13,7 +13,7 @@
 //! | `servo/joints/{measured,commanded,reference}` | Scalars ×6 | joint positions, rad, every tick |
 //! | `servo/joints/{velocity,acceleration,jerk}` | Scalars ×6 | commanded derivatives, every tick |
 //! | `servo/limits/{velocity,acceleration,jerk}` | Scalars ×12 | ± the configured limits, as reference lines (every flush) |
-//! | `servo/active_limits` | Scalars | bits of [`rt_core::limiter::ActiveLimits`] that shaped the tick |
+//! | `servo/active_limits` | Scalars | bits of [`rt_core::contract::ActiveLimits`] that shaped the tick |
 //! | `servo/gripper` | Scalars | gripper command, every tick |
 //! | `run/info` | AnyValues (static) | task, material names, ground truth (−1: none), tool offset, limits, period, commit horizon |
 //! | `servo/queue_horizon_s` | Scalars | motion queued ahead of the servo, s |

@@ -10,7 +10,7 @@ use rerun::{
     AnyValues, AsComponents, BarChart, Color, Image, LineStrips3D, Points3D, RecordingStream,
     Scalars, SeriesLines, TextLog, TimeColumn,
 };
-use rt_core::JOINTS;
+use rt_core::contract::JOINTS;
 use rt_core::kinematics::Ur5eKinematics;
 use rt_core::telemetry::{ServoEvent, TickTelemetry};
 

@@ -6,7 +6,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use re_chunk::{Chunk, ComponentIdentifier, RowId, TimelineName};
-use rt_core::JOINTS;
+use rt_core::contract::JOINTS;
 
 use crate::logger::LimitLines;
 use crate::record::RunInfo;

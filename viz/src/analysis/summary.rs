@@ -169,11 +169,11 @@ pub fn summarize(run: &RecordedRun) -> RunSummary {
             .map(|e| e.text.clone())
             .collect(),
         limit_activity: LimitActivity {
-            jerk: fraction(rt_core::limiter::ActiveLimits::JERK),
-            acceleration: fraction(rt_core::limiter::ActiveLimits::ACCELERATION),
-            velocity: fraction(rt_core::limiter::ActiveLimits::VELOCITY),
-            ahead: fraction(rt_core::limiter::ActiveLimits::AHEAD),
-            workspace: fraction(rt_core::limiter::ActiveLimits::WORKSPACE),
+            jerk: fraction(rt_core::contract::ActiveLimits::JERK),
+            acceleration: fraction(rt_core::contract::ActiveLimits::ACCELERATION),
+            velocity: fraction(rt_core::contract::ActiveLimits::VELOCITY),
+            ahead: fraction(rt_core::contract::ActiveLimits::AHEAD),
+            workspace: fraction(rt_core::contract::ActiveLimits::WORKSPACE),
         },
         peak_ratios: PeakRatios {
             velocity: peak(&ticks.velocity, &limits.velocity),
