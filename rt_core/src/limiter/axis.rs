@@ -102,13 +102,6 @@ pub fn brake_step(s: AxisState, l: &AxisLimits, h: f64) -> AxisState {
     step(s, j, h)
 }
 
-/// The jerk that [`brake_step`] applies (its landing step included), for blending with a desired
-/// jerk.
-#[inline]
-pub fn brake_jerk(s: AxisState, l: &AxisLimits, h: f64) -> f64 {
-    (brake_step(s, l, h).a - s.a) / h
-}
-
 /// Most ticks braking can take from any state within the limits before it is at rest.
 ///
 /// Braking first turns the acceleration round (at most `2·a_max/j_max`), then sheds the peak

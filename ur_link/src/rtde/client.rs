@@ -68,11 +68,6 @@ impl RtdeClient {
         self.version
     }
 
-    /// The output recipe, once set up.
-    pub fn output_recipe(&self) -> Option<&Recipe> {
-        self.outputs.as_ref()
-    }
-
     /// Sends a request and returns the reply package (text messages in between are counted).
     fn request(&mut self, p: ClientPackage) -> Result<ControllerPackage, RtdeError> {
         let mut buf = Vec::new();
