@@ -436,28 +436,26 @@ fn an_override_file_with_a_specialist_checkpoint_runs_without_an_estimator() {
         "{stderr}"
     );
     assert!(stdout.contains("dlo-servo run summary"), "{stdout}");
-    // A CPU this machine lacks is refused before anything starts.
-    std::fs::write(&path, "[rt]\ncpu = 99999\n").unwrap();
-    let out = dlo_servo()
-        .args(["run", "--duration", "1", "--config"])
-        .arg(&path)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    // Refused before anything starts, exit 2: what it says on stderr.
+    let refused = |text: &str| -> String {
+        std::fs::write(&path, text).unwrap();
+        let out = dlo_servo()
+            .args(["run", "--duration", "1", "--config"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert_eq!(out.status.code(), Some(2), "{stderr}");
+        stderr
+    };
+    // A CPU this machine lacks.
+    let stderr = refused("[rt]\ncpu = 99999\n");
     assert!(
         stderr.contains("rt.cpu: CPU 99999 does not exist"),
         "{stderr}"
     );
-    // An invalid merged value is refused with the file and the key named.
-    std::fs::write(&path, "[servo]\nmax_chunk_age_s = -1\n").unwrap();
-    let out = dlo_servo()
-        .args(["run", "--duration", "1", "--config"])
-        .arg(&path)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    // An invalid merged value, with the file and the key named.
+    let stderr = refused("[servo]\nmax_chunk_age_s = -1\n");
     assert!(
         stderr.contains("specialist.toml over built-in profile config/sim.toml")
             && stderr.contains("servo.max_chunk_age_s = -1 s"),

@@ -75,6 +75,16 @@ def to_tensor(img_u8):
     return torch.from_numpy(img_u8).permute(2, 0, 1).float() / 255.0 * 2.0 - 1.0
 
 
+def ddim8():
+    """The DDIM scheduler of RMB's default checkpoints (squaredcos_cap_v2, 100 training steps),
+    set to 8 inference steps."""
+    sched = DDIMScheduler(num_train_timesteps=100, beta_start=1e-4, beta_end=0.02,
+                          beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
+                          steps_offset=0, prediction_type="epsilon")
+    sched.set_timesteps(8)
+    return sched
+
+
 def ddpm_sample(pol, noise, gc, seed):
     """DDPM over 100 steps, fixed_small variance, from `noise`; the per-step noise is captured
     from the generator. Returns (x after the first step, the per-step noise, the final x)."""
@@ -134,10 +144,7 @@ def rmb_fixture():
         exp["global_cond"] = gc
         noise = torch.randn(1, HORIZON, 7)
         exp["noise"] = noise
-        sched = DDIMScheduler(num_train_timesteps=100, beta_start=1e-4, beta_end=0.02,
-                              beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
-                              steps_offset=0, prediction_type="epsilon")
-        sched.set_timesteps(8)
+        sched = ddim8()
         exp["ddim.timesteps"] = sched.timesteps.to(torch.int64)
         exp["alphas_cumprod"] = sched.alphas_cumprod.clone()
         x = noise.clone()
@@ -421,10 +428,7 @@ def rmb_state14_fixture():
         exp["global_cond"] = gc
         noise = torch.randn(1, HORIZON, 7)
         exp["noise"] = noise
-        sched = DDIMScheduler(num_train_timesteps=100, beta_start=1e-4, beta_end=0.02,
-                              beta_schedule="squaredcos_cap_v2", clip_sample=True, set_alpha_to_one=True,
-                              steps_offset=0, prediction_type="epsilon")
-        sched.set_timesteps(8)
+        sched = ddim8()
         x = noise.clone()
         for t in sched.timesteps:
             x = sched.step(pol.model(x, t, gc), t, x).prev_sample

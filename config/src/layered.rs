@@ -92,12 +92,4 @@ impl Profile {
             Profile::Ur5e => "built-in profile config/ur5e.toml",
         }
     }
-
-    /// The name a file's `base` key gives it.
-    pub fn name(self) -> &'static str {
-        match self {
-            Profile::Sim => "sim",
-            Profile::Ur5e => "ur5e",
-        }
-    }
 }

@@ -533,6 +533,30 @@ fn assert_actions(spec: &ml_worker::policy::PolicySpec, got: &[Vec<f64>], want: 
     }
 }
 
+/// One inference on `steps` from the fixture's noise: its global condition and its actions
+/// (compared in the checkpoint's units) match the reference's.
+#[track_caller]
+fn assert_inference_matches(
+    policy: &ml_worker::policy::DiffusionPolicy,
+    exp: &TensorStore,
+    steps: &[ObsStep],
+) -> ml_worker::policy::Prediction {
+    let noise = f32s(&exp.get_any("noise").unwrap());
+    let pred = policy.predict(steps, &noise, None, false).unwrap();
+    assert_close(
+        "global condition",
+        &pred.global_cond,
+        &f32s(&exp.get_any("global_cond").unwrap()),
+        TOL,
+    );
+    assert_actions(
+        policy.spec(),
+        &pred.actions,
+        &f64s(&exp.get_raw("actions").unwrap()),
+    );
+    pred
+}
+
 /// RMB trained unchanged on the method: one 14-value `state` whose recorded keys say it holds
 /// the joints, the gripper (register units), the material and the task.
 #[test]
@@ -561,15 +585,7 @@ fn an_rmb_state_of_joints_gripper_material_and_task_is_mapped_from_its_keys_and_
             one_camera_step(spec, &exp, s, row[..7].to_vec(), material, task)
         })
         .collect();
-    let noise = f32s(&exp.get_any("noise").unwrap());
-    let pred = policy.predict(&steps, &noise, None, false).unwrap();
-    assert_close(
-        "global condition",
-        &pred.global_cond,
-        &f32s(&exp.get_any("global_cond").unwrap()),
-        TOL,
-    );
-    assert_actions(spec, &pred.actions, &f64s(&exp.get_raw("actions").unwrap()));
+    let pred = assert_inference_matches(&policy, &exp, &steps);
     for row in &pred.actions {
         assert!(
             (0.0..=1.0).contains(&row[6]),
@@ -611,15 +627,7 @@ fn a_lerobot_environment_state_of_material_and_task_is_conditioned_after_the_cam
             )
         })
         .collect();
-    let noise = f32s(&exp.get_any("noise").unwrap());
-    let pred = policy.predict(&steps, &noise, None, false).unwrap();
-    assert_close(
-        "global condition",
-        &pred.global_cond,
-        &f32s(&exp.get_any("global_cond").unwrap()),
-        TOL,
-    );
-    assert_actions(spec, &pred.actions, &f64s(&exp.get_raw("actions").unwrap()));
+    assert_inference_matches(&policy, &exp, &steps);
 }
 
 /// `[worker] state_layout` and `gripper_units` override what the checkpoint says, and a layout

@@ -359,20 +359,20 @@ fn the_paper_size_synthetic_policy_has_the_papers_shapes() {
     assert_eq!(e.net().cameras(), 2);
 }
 
-#[test]
-fn the_worker_thread_feeds_the_chunk_ring_from_the_status_ring() {
+/// Runs `w` on its own thread against a played servo (holding, a status every 2 ms of robot
+/// time, every chunk acknowledged) until it has sent `wanted` chunks or 60 s passed; returns the
+/// chunks, in order, and the thread's outcome.
+fn play_holding_servo<C: CameraSource + 'static>(
+    w: Worker<C>,
+    wanted: usize,
+) -> (Vec<rt_core::chunk::Chunk>, worker::WorkerOutcome) {
     let rings = Rings::new(RingSizes::with_chunks(4));
     let mut servo_side = rings.servo;
-    let w = tiny_worker(None);
-    let stats = w.stats();
     let stop = Arc::new(AtomicBool::new(false));
     let handle = worker::spawn(w, rings.worker, WorkerThread::default(), stop.clone()).unwrap();
-    // Play the servo: hold, publish a status every 2 ms of robot time, acknowledge chunks.
     let started = Instant::now();
-    let mut t = 0.0;
-    let mut last_seq = 0;
-    let mut got = vec![];
-    while got.len() < 3 && started.elapsed() < Duration::from_secs(60) {
+    let (mut t, mut last_seq, mut got) = (0.0, 0, vec![]);
+    while got.len() < wanted && started.elapsed() < Duration::from_secs(60) {
         t += 0.002;
         let mut s = status(t, ServoState::Holding);
         s.last_seq = last_seq;
@@ -388,6 +388,14 @@ fn the_worker_thread_feeds_the_chunk_ring_from_the_status_ring() {
     stop.store(true, Ordering::Relaxed);
     let outcome = handle.join().unwrap();
     assert!(outcome.error.is_none(), "{:?}", outcome.error);
+    (got, outcome)
+}
+
+#[test]
+fn the_worker_thread_feeds_the_chunk_ring_from_the_status_ring() {
+    let w = tiny_worker(None);
+    let stats = w.stats();
+    let (got, outcome) = play_holding_servo(w, 3);
     assert!(got.len() >= 3, "chunks received: {}", got.len());
     assert_eq!(
         stats.chunks_sent.load(Ordering::Relaxed) as usize,
@@ -555,26 +563,7 @@ fn a_checkpoint_in_register_units_runs_end_to_end_with_the_servo_in_fractions() 
     )
     .expect("oracle mode on a material-conditioned checkpoint");
     let stats = w.stats();
-    let rings = Rings::new(RingSizes::with_chunks(4));
-    let mut servo_side = rings.servo;
-    let stop = Arc::new(AtomicBool::new(false));
-    let handle = worker::spawn(w, rings.worker, WorkerThread::default(), stop.clone()).unwrap();
-    let started = Instant::now();
-    let (mut t, mut last_seq, mut got) = (0.0, 0, vec![]);
-    while got.len() < 3 && started.elapsed() < Duration::from_secs(60) {
-        t += 0.002;
-        let mut s = status(t, ServoState::Holding);
-        s.last_seq = last_seq;
-        servo_side.publish_status(s);
-        while let Some(c) = servo_side.chunks.try_pop() {
-            last_seq = c.seq;
-            got.push(c);
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    stop.store(true, Ordering::Relaxed);
-    let outcome = handle.join().unwrap();
-    assert!(outcome.error.is_none(), "{:?}", outcome.error);
+    let (got, _) = play_holding_servo(w, 3);
     assert!(got.len() >= 3, "chunks received: {}", got.len());
     assert_eq!(stats.chunks_invalid.load(Ordering::Relaxed), 0);
     let set = settings(None);

@@ -336,7 +336,7 @@ impl SimState {
         }
         self.runtime_state = runtime_state::STOPPED;
         if let Program::DloServo(_) = self.program {
-            self.outputs.int[urscript::OUT_STATE] = 0;
+            self.outputs.int[urscript::OUT_STATE] = urscript::STATE_STOPPED;
         }
         self.program = Program::None;
         self.watchdog = None;
@@ -396,7 +396,7 @@ impl SimState {
                 missed: 0,
                 started: false,
             });
-            self.outputs.int[urscript::OUT_STATE] = 1;
+            self.outputs.int[urscript::OUT_STATE] = urscript::STATE_RUNNING;
             self.watchdog = Some((urscript::IN_SEQ, params.watchdog_hz));
             self.input_int_written[urscript::IN_SEQ] = self.t;
             self.runtime_state = runtime_state::PLAYING;

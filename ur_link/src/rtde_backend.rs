@@ -128,13 +128,10 @@ const ECHO: usize = Out::Echo as usize;
 const PROGRAM: usize = Out::ProgramState as usize;
 const SPEED_FRACTION: usize = Out::SpeedFraction as usize;
 
-/// Our servo program's output register values ([`urscript::OUT_STATE`]).
-const PROGRAM_RUNNING: i64 = 1;
-
 /// The controller's program is playing and ours says it runs.
 fn servo_program_running(v: &[Value]) -> bool {
     v[RUNTIME].as_i64() == Some(status::runtime_state::PLAYING as i64)
-        && v[PROGRAM].as_i64() == Some(PROGRAM_RUNNING)
+        && v[PROGRAM].as_i64() == Some(urscript::STATE_RUNNING as i64)
 }
 
 /// The RTDE backend.

@@ -24,6 +24,11 @@ pub const OUT_ECHO: usize = 24;
 /// Output int register: program state (1 running, 0 stopped).
 pub const OUT_STATE: usize = 25;
 
+/// Program-state value: running.
+pub const STATE_RUNNING: i32 = 1;
+/// Program-state value: stopped.
+pub const STATE_STOPPED: i32 = 0;
+
 /// Mode value: stream targets.
 pub const MODE_SERVO: i32 = 1;
 /// Mode value: stop (`stopj`) and halt.
