@@ -8,14 +8,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use hdrhistogram::Histogram;
-use rt_core::chunk::ChunkRules;
-use rt_core::contract::Limits;
-use rt_core::rings::{RingSizes, Rings, ServoRequest};
 use rt_core::robot::virtual_ur5e::VirtualUr5e;
 use rt_core::rt_thread::{self, RtSettings};
-use rt_core::servo::{Servo, ServoParams};
 
-use rt_core::scripted::{self, SourceStats};
+use crate::stack::{ChunkSource, ServoSetup, ServoStack};
 
 /// Arguments of `bench servo`.
 #[derive(Debug, clap::Args)]
@@ -106,38 +102,24 @@ impl Drop for Load {
 }
 
 fn run_servo(config: &dlo_config::Config, seconds: f64, fifo: bool) -> (Row, Row, Row) {
-    let servo_cfg = &config.servo;
-    let rings = Rings::new(RingSizes::with_chunks(servo_cfg.chunk_ring_capacity));
-    let servo = Servo::new(ServoParams::from_config(servo_cfg), rings.servo);
-    let robot = VirtualUr5e::new(VirtualUr5e::home(), servo_cfg.period_s, 0.0).follow_wall_clock();
-    let mut requests = rings.requests;
-    requests
-        .send(ServoRequest::Arm)
-        .expect("empty request ring");
-    let mut settings = RtSettings::from_config(config);
+    let robot =
+        VirtualUr5e::new(VirtualUr5e::home(), config.servo.period_s, 0.0).follow_wall_clock();
+    let mut setup = ServoSetup::from_config(config);
+    // The virtual arm has no clock of its own: the servo keeps its deadlines.
+    setup.rt.clocking = rt_thread::Clocking::Deadline;
     if !fifo {
-        settings.fifo_priority = 0;
+        setup.rt.fifo_priority = 0;
     }
-    let stop = Arc::new(AtomicBool::new(false));
-    let stop_src = Arc::new(AtomicBool::new(false));
-    let handle =
-        rt_thread::spawn(servo, robot, settings, stop.clone()).expect("spawn servo thread");
-    let stats = Arc::new(SourceStats::default());
-    let src = scripted::spawn(
-        rings.worker,
-        ChunkRules::from_config(servo_cfg),
-        Limits::from_config(servo_cfg),
-        stop_src.clone(),
-        stats,
-    );
+    let period_ns = setup.rt.period_ns;
+    let mut stack = ServoStack::start(robot, setup).expect("spawn servo thread");
+    stack.arm();
+    stack
+        .start_source(|rings, stop| Ok(ChunkSource::scripted(rings, config, stop)))
+        .expect("spawn the scripted wave");
     // The logger side is left undrained on purpose: full rings must cost the servo nothing.
     std::thread::sleep(Duration::from_secs_f64(seconds));
-    stop_src.store(true, Ordering::Relaxed);
-    let _ = src.join();
-    stop.store(true, Ordering::Relaxed);
-    let out = handle.join().expect("servo thread panicked");
+    let out = stack.finish();
     let t = &out.timing;
-    let period_ns = settings.period_ns;
     let mut jitter = Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).expect("bounds");
     for v in t.period.iter_recorded() {
         let dev = (v.value_iterated_to() as i64 - period_ns as i64)

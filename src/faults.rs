@@ -4,24 +4,22 @@
 //! at any tick, nothing non-finite sent, the declared safe state reached within the declared
 //! time, and every fault logged with its cause.
 
-use std::fmt::Write as _;
-use std::net::{IpAddr, Ipv4Addr};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use crate::stack::{ChunkSource, Robot, ServoSetup, ServoStack, SourceEnd};
 use ringbuf::traits::Consumer;
 use rt_core::chunk::{Chunk, ChunkError};
-use rt_core::rings::{RingSizes, Rings, ServoRequest};
 use rt_core::robot::{BackendError, RobotBackend};
 use rt_core::rt_thread::{self, Clocking, RtSettings};
 use rt_core::scripted::ScriptedPolicy;
-use rt_core::servo::{RobotFeedback, Servo, ServoOutput, ServoParams};
+use rt_core::servo::{RobotFeedback, ServoOutput, ServoParams};
 use rt_core::telemetry::{FaultCause, ServoEvent, ServoState, TickTelemetry};
-use sim::{SimController, SimFault, SimOptions};
-use ur_link::rtde_backend::{RtdeBackend, RtdeBackendConfig};
+use sim::SimFault;
+use ur_link::rtde_backend::RtdeBackend;
 
 /// Arguments of `faults`.
 #[derive(Debug, clap::Args)]
@@ -471,57 +469,45 @@ fn run_scenario(
         }
     }
     let true_params = ServoParams::from_config(&config.servo);
-    let sim = match SimController::start(SimOptions {
-        port_offset: config.robot.port_offset,
-        clock_fifo_priority: crate::priorities::SIM_CLOCK_FIFO,
-        cpu: config.rt.cpu,
-        ..SimOptions::default()
-    }) {
+    let robot = match Robot::start(&config) {
+        Ok(r) => r,
+        Err(e) => {
+            out.failures.push(e);
+            return out;
+        }
+    };
+    let backend = match robot.connect_rtde() {
+        Ok(b) => SpeedScaleHook {
+            inner: b,
+            hide: sabotage.speed_scale,
+        },
+        Err(e) => {
+            out.failures.push(e);
+            return out;
+        }
+    };
+    let mut setup = ServoSetup::from_config(&config);
+    setup.params = params;
+    // A 1 s telemetry ring, so that the logger-stall scenario overflows it within its window.
+    setup.rings.telemetry = 500;
+    setup.rt.lock_memory = false;
+    let mut stack = match ServoStack::start(backend, setup) {
         Ok(s) => s,
         Err(e) => {
-            out.failures.push(format!("simulator did not start: {e}"));
+            out.failures.push(e);
             return out;
         }
     };
-    let local = IpAddr::V4(Ipv4Addr::LOCALHOST);
-    let backend = match RtdeBackend::connect(RtdeBackendConfig::new(local, sim.ports())) {
-        Ok(b) => b,
-        Err(e) => {
-            out.failures.push(format!("RTDE connect: {e}"));
-            return out;
-        }
-    };
-    // A 1 s telemetry ring, so that the logger-stall scenario overflows it within its window.
-    let rings = Rings::new(RingSizes {
-        telemetry: 500,
-        ..RingSizes::with_chunks(config.servo.chunk_ring_capacity)
-    });
-    let backend = SpeedScaleHook {
-        inner: backend,
-        hide: sabotage.speed_scale,
-    };
-    let params = params.reserve_dead_reckoning(backend.max_dead_reckoning());
-    let servo = Servo::new(params, rings.servo);
-    let mut requests = rings.requests;
-    requests
-        .send(ServoRequest::Arm)
-        .expect("empty request ring");
-    let settings = RtSettings {
-        clocking: Clocking::Robot,
-        lock_memory: false,
-        ..RtSettings::from_config(&config)
-    };
-    let stop_servo = Arc::new(AtomicBool::new(false));
-    let servo_thread =
-        rt_thread::spawn(servo, backend, settings, stop_servo.clone()).expect("servo thread");
+    stack.arm();
+    let sim = robot
+        .sim()
+        .expect("the fault suite runs on the simulated UR5e");
 
     // The scripted worker, with its faults.
     let control = Arc::new(Mutex::new(WorkerControl::default()));
-    let stop_worker = Arc::new(AtomicBool::new(false));
-    let worker = {
-        let (control, stop) = (control.clone(), stop_worker.clone());
-        let mut rings = rings.worker;
-        std::thread::Builder::new()
+    let started = stack.start_source(|mut rings, stop| {
+        let control = control.clone();
+        let thread = std::thread::Builder::new()
             .name("faulty-worker".into())
             .spawn(move || {
                 let mut policy = ScriptedPolicy::new();
@@ -560,9 +546,13 @@ fn run_scenario(
                         let _ = rings.chunks.send(c);
                     }
                 }
-            })
-            .expect("worker thread")
-    };
+            })?;
+        Ok(ChunkSource::Custom(thread))
+    });
+    if let Err(e) = started {
+        out.failures.push(e);
+        return out;
+    }
     // The logger.
     let telemetry = Arc::new(Mutex::new(Vec::<TickTelemetry>::new()));
     let events = Arc::new(Mutex::new(Vec::<ServoEvent>::new()));
@@ -575,7 +565,9 @@ fn run_scenario(
             logger_stall.clone(),
             stop_logger.clone(),
         );
-        let mut l = rings.logger;
+        let mut l = stack
+            .take_logger()
+            .expect("the logger's rings are taken once");
         std::thread::spawn(move || {
             loop {
                 let stalled = stall.lock().unwrap().is_some_and(|u| Instant::now() < u);
@@ -626,7 +618,7 @@ fn run_scenario(
         Action::Sim(f) => sim.inject(f),
         Action::FreezeHost => {
             // Everything on the host stops at once: the servo sends nothing more, not even a stop.
-            stop_servo.store(true, Ordering::Relaxed);
+            stack.halt_servo_thread();
             host_frozen = true;
         }
         Action::CpuHog(d) => {
@@ -670,14 +662,11 @@ fn run_scenario(
     if let Some(h) = hog {
         let _ = h.join();
     }
-    stop_worker.store(true, Ordering::Relaxed);
-    let worker_panic = worker.join().err().map(|p| {
-        p.downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .unwrap_or_else(|| "panic".into())
-    });
-    stop_servo.store(true, Ordering::Relaxed);
-    let run = servo_thread.join().expect("servo thread");
+    let worker_panic = match stack.stop_source() {
+        Some(SourceEnd::Custom(Err(p))) => Some(p),
+        _ => None,
+    };
+    let run = stack.finish();
     stop_logger.store(true, Ordering::Relaxed);
     *logger_stall.lock().unwrap() = None;
     let dropped = logger.join().unwrap_or(0);
@@ -830,7 +819,7 @@ fn run_scenario(
     {
         out.failures.push(format!("recording not written: {e}"));
     }
-    sim.shutdown();
+    drop(robot);
     out
 }
 
@@ -919,22 +908,6 @@ fn expected_text(e: &Expect) -> String {
     }
 }
 
-fn json_str(s: &str) -> String {
-    let mut o = String::from("\"");
-    for c in s.chars() {
-        match c {
-            '"' => o.push_str("\\\""),
-            '\\' => o.push_str("\\\\"),
-            c if (c as u32) < 0x20 => {
-                let _ = write!(o, "\\u{:04x}", c as u32);
-            }
-            c => o.push(c),
-        }
-    }
-    o.push('"');
-    o
-}
-
 /// Runs the suite.
 pub fn run(args: FaultArgs) -> ExitCode {
     let all = scenarios();
@@ -977,27 +950,32 @@ pub fn run(args: FaultArgs) -> ExitCode {
     }
     let passed = |o: &Outcome| o.failures.is_empty() && o.violations.is_empty();
     if args.json {
-        let items: Vec<String> = rows
+        let round = |x: f64, places: i32| {
+            let k = 10f64.powi(places);
+            (x * k).round() / k
+        };
+        let items: Vec<serde_json::Value> = rows
             .iter()
             .map(|(s, o)| {
-                format!(
-                    "{{\"scenario\":{},\"injected\":{},\"expected\":{},\"observed\":{},\"time_to_safe_s\":{},\"peak_qd\":{:.4},\"peak_qdd\":{:.4},\"peak_jerk\":{:.3},\"box_margin\":{},\"violations\":[{}],\"failures\":[{}],\"pass\":{}}}",
-                    json_str(s.name),
-                    json_str(s.injected),
-                    json_str(&expected_text(&s.expect)),
-                    json_str(&o.observed),
-                    o.time_to_safe_s.map(|t| format!("{t:.4}")).unwrap_or("null".into()),
-                    o.peak_v,
-                    o.peak_a,
-                    o.peak_j,
-                    if o.box_margin.is_finite() { format!("{:.4}", o.box_margin) } else { "null".into() },
-                    o.violations.iter().map(|v| json_str(v)).collect::<Vec<_>>().join(","),
-                    o.failures.iter().map(|v| json_str(v)).collect::<Vec<_>>().join(","),
-                    passed(o)
-                )
+                serde_json::json!({
+                    "scenario": s.name,
+                    "injected": s.injected,
+                    "expected": expected_text(&s.expect),
+                    "observed": o.observed,
+                    "time_to_safe_s": o.time_to_safe_s.map(|t| round(t, 4)),
+                    "peak_qd": round(o.peak_v, 4),
+                    "peak_qdd": round(o.peak_a, 4),
+                    "peak_jerk": round(o.peak_j, 3),
+                    "box_margin": o.box_margin.is_finite().then(|| round(o.box_margin, 4)),
+                    "violations": o.violations,
+                    "failures": o.failures,
+                    "pass": passed(o),
+                })
             })
             .collect();
-        println!("[{}]", items.join(",\n"));
+        // One scenario per line: readable, and each line greps on its own.
+        let lines: Vec<String> = items.iter().map(|v| v.to_string()).collect();
+        println!("[{}]", lines.join(",\n"));
     } else {
         println!(
             "| {:<22} | {:<40} | {:<40} | {:>7} | {:>6} | {:>6} | {:>6} | {:>7} | result | observed",

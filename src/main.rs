@@ -20,6 +20,7 @@ mod recording;
 mod run;
 mod signals;
 mod sim_robot;
+mod stack;
 mod supervisor;
 mod worker_setup;
 

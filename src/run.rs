@@ -2,36 +2,28 @@
 //! in-process on loopback) by default, or a real UR5e with `robot.kind = "ur5e"`. Start-up order:
 //! configuration validated, models loaded and checked, robot reachable and ready, RTDE set up
 //! and the servo program running, the servo thread started (disarmed), the worker built around
-//! the measured pose and warmed up (one inference, so its latency is known), then the servo
-//! armed and the worker started. Chunks come from the ML worker (`--scripted`: the scripted
-//! wave, for servo checks without cameras). The Rerun sink plugs into the same rings when it
-//! lands.
+//! the measured pose and warmed up (one inference, so its latency is known) and started, then
+//! the servo armed; the bring-up itself is [`crate::stack`]'s. Chunks come from the ML worker
+//! (`--scripted`: the scripted wave, for servo checks without cameras). The supervisor drains
+//! the telemetry into the summary and the Rerun recording.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use ringbuf::traits::Split;
-use rt_core::chunk::ChunkRules;
-use rt_core::contract::Limits;
-use rt_core::rings::{RingSizes, Rings, ServoRequest};
-use rt_core::robot::RobotBackend;
-use rt_core::rt_thread::{self, Clocking, RtSettings};
-use rt_core::servo::{Servo, ServoParams};
-use sim::{Ports, SimController, SimOptions};
-use ur_link::dashboard::DashboardClient;
-use ur_link::rtde_backend::{RtdeBackend, RtdeBackendConfig};
+use rt_core::rt_thread;
+use rt_core::servo::Servo;
 
 use crate::gripper_link::GripperLink;
 use crate::keep_up::{self, KeepUp, KeepUpCounts};
 use crate::recording::{RecordArgs, Recording};
-use crate::supervisor::{LogSummary, Progress, SourceProbe, Supervisor};
+use crate::stack::{ChunkSource, Robot, ServoSetup, ServoStack, SourceEnd};
+use crate::supervisor::{LogSummary, Progress, Supervisor};
 use crate::{signals, worker_setup};
 use ml_worker::nn::kernel_set::KernelSet;
-use ml_worker::worker::{self, WorkerOutcome};
-use rt_core::scripted::{self, SourceStats};
+use ml_worker::worker;
 
 /// Arguments of `run`.
 #[derive(Debug, clap::Args)]
@@ -94,65 +86,6 @@ fn apply_overrides(config: &mut dlo_config::Config, args: &RunArgs) {
     }
 }
 
-/// The thread that makes chunks.
-enum Source {
-    /// The scripted wave.
-    Scripted(std::thread::JoinHandle<()>),
-    /// The ML worker.
-    Worker(
-        std::thread::JoinHandle<WorkerOutcome>,
-        Arc<ml_worker::worker::WorkerStats>,
-    ),
-}
-
-impl Source {
-    /// Chunks pushed so far.
-    fn sent(&self, scripted: &SourceStats) -> u64 {
-        match self {
-            Source::Scripted(_) => scripted.sent.load(Ordering::Relaxed),
-            Source::Worker(_, s) => s.chunks_sent.load(Ordering::Relaxed),
-        }
-    }
-
-    /// Whether the thread has ended (the worker gave up).
-    fn finished(&self) -> bool {
-        match self {
-            Source::Scripted(h) => h.is_finished(),
-            Source::Worker(h, _) => h.is_finished(),
-        }
-    }
-}
-
-/// The chunk source as the supervisor's progress line sees it.
-struct Probe<'a> {
-    source: &'a Source,
-    scripted: &'a SourceStats,
-}
-
-impl SourceProbe for Probe<'_> {
-    fn sent(&self) -> u64 {
-        self.source.sent(self.scripted)
-    }
-
-    fn finished(&self) -> bool {
-        self.source.finished()
-    }
-
-    fn latency_ms(&self) -> Option<f64> {
-        match self.source {
-            Source::Worker(_, w) => Some(w.last_latency_us.load(Ordering::Relaxed) as f64 / 1e3),
-            Source::Scripted(_) => None,
-        }
-    }
-
-    fn material(&self) -> Option<&'static str> {
-        match self.source {
-            Source::Worker(_, w) => Some(material_name(w.material.load(Ordering::Relaxed))),
-            Source::Scripted(_) => None,
-        }
-    }
-}
-
 /// Runs the servo; see the module doc.
 pub fn run(args: RunArgs) -> ExitCode {
     if let Some(set) = args.kernels
@@ -212,58 +145,25 @@ pub fn run(args: RunArgs) -> ExitCode {
         }
     };
     signals::install();
-    let ports = Ports::with_offset(config.robot.port_offset);
-    // The simulated controller runs in this process, on loopback, on its own 500 Hz clock.
-    let sim = match config.robot.kind {
-        dlo_config::RobotKind::Sim => match SimController::start(SimOptions {
-            port_offset: config.robot.port_offset,
-            // Below the servo (80), above everything else: a controller keeps its own time.
-            clock_fifo_priority: crate::priorities::SIM_CLOCK_FIFO,
-            cpu: config.rt.cpu,
-            ..SimOptions::default()
-        }) {
-            Ok(s) => Some(s),
-            Err(e) => {
-                eprintln!(
-                    "error: cannot start the simulated UR5e: {e} (another simulator or controller on these ports? set robot.port_offset). Nothing moved."
-                );
-                return ExitCode::from(2);
-            }
-        },
-        dlo_config::RobotKind::Ur5e => None,
+    let robot = match Robot::start(&config) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}. Nothing moved.");
+            return ExitCode::from(2);
+        }
     };
-    let host: std::net::IpAddr = match sim.as_ref() {
-        Some(_) => std::net::Ipv4Addr::LOCALHOST.into(),
-        None => match config.robot.host.parse() {
-            Ok(ip) => ip,
-            Err(_) => {
-                eprintln!(
-                    "error: robot.host = {:?} is not an IP address: give the controller's address with --robot-ip. Nothing moved.",
-                    config.robot.host
-                );
-                return ExitCode::from(2);
-            }
-        },
-    };
-    if let Err(e) = check_robot_ready(host, ports) {
-        eprintln!("error: {e}. Nothing moved.");
-        return ExitCode::from(2);
-    }
-    let backend = match RtdeBackend::connect(RtdeBackendConfig::new(host, ports)) {
+    let backend = match robot.connect_rtde() {
         Ok(b) => b,
         Err(e) => {
-            eprintln!(
-                "error: RTDE set-up with {host}:{} failed: {e}. Nothing moved.",
-                ports.rtde
-            );
+            eprintln!("error: {e}. Nothing moved.");
             return ExitCode::from(2);
         }
     };
     // The gripper: the simulated controller always serves one; a real one without the Robotiq
     // URCap's socket runs on, said loudly (the worker then observes the commanded gripper).
-    let gripper = match GripperLink::start(std::net::SocketAddr::new(host, ports.gripper)) {
+    let gripper = match GripperLink::start(robot.addr(robot.ports().gripper)) {
         Ok(g) => Some(g),
-        Err(e) if sim.is_some() => {
+        Err(e) if robot.is_simulated() => {
             eprintln!("error: {e}. Nothing moved.");
             return ExitCode::from(2);
         }
@@ -274,54 +174,26 @@ pub fn run(args: RunArgs) -> ExitCode {
             None
         }
     };
-
-    let servo_cfg = &config.servo;
-    let rings = Rings::new(RingSizes::with_chunks(servo_cfg.chunk_ring_capacity));
-    let params =
-        ServoParams::from_config(servo_cfg).reserve_dead_reckoning(backend.max_dead_reckoning());
-    let servo = Servo::new(params, rings.servo);
-    let mut requests = rings.requests;
-    let mut worker_rings = rings.worker;
-
-    let stop_servo = Arc::new(AtomicBool::new(false));
-    let stop_source = Arc::new(AtomicBool::new(false));
-    let stats = Arc::new(SourceStats::default());
-    // The controller's 500 Hz output package clocks the servo.
-    let settings = RtSettings {
-        clocking: Clocking::Robot,
-        ..RtSettings::from_config(&config)
-    };
-    let servo_thread = match rt_thread::spawn(servo, backend, settings, stop_servo.clone()) {
-        Ok(h) => h,
+    let mut stack = match ServoStack::start(backend, ServoSetup::from_config(&config)) {
+        Ok(s) => s,
         Err(e) => {
-            eprintln!("error: cannot start the servo thread: {e}");
+            eprintln!("error: {e}. Nothing moved.");
             return ExitCode::from(2);
         }
     };
     // The worker is built around the pose the servo reports before it arms.
-    let mut first_status = None;
-    let wait_until = Instant::now() + Duration::from_secs(3);
-    while first_status.is_none() && Instant::now() < wait_until {
-        first_status = worker_rings.latest_status();
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    let Some(first_status) = first_status else {
-        stop_servo.store(true, Ordering::Relaxed);
-        let _ = servo_thread.join();
-        eprintln!("error: the servo published no status within 3 s of starting. Nothing moved.");
-        return ExitCode::from(2);
+    let first_status = match stack.first_status(Duration::from_secs(3)) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}. Nothing moved.");
+            return ExitCode::from(2);
+        }
     };
     let mut first_inference_ms = f64::NAN;
-    let source = match models {
+    let started = match models {
         None => {
             tracing::warn!("policy: scripted wave (--scripted)");
-            Source::Scripted(scripted::spawn(
-                worker_rings,
-                ChunkRules::from_config(servo_cfg),
-                Limits::from_config(servo_cfg),
-                stop_source.clone(),
-                stats.clone(),
-            ))
+            stack.start_source(|rings, stop| Ok(ChunkSource::scripted(rings, &config, stop)))
         }
         Some(models) => {
             tracing::info!("{}", KernelSet::active().describe());
@@ -340,65 +212,54 @@ pub fn run(args: RunArgs) -> ExitCode {
                     .map_err(|e| format!("worker warm-up: {e}"))?;
                 Ok((w, latency))
             });
-            let (w, latency) = match built {
-                Ok(x) => {
-                    first_inference_ms = x.1 * 1e3;
-                    x
-                }
-                Err(e) => {
-                    stop_servo.store(true, Ordering::Relaxed);
-                    let _ = servo_thread.join();
-                    eprintln!("error: {e}. Nothing moved.");
-                    return ExitCode::from(2);
-                }
-            };
-            tracing::info!(
-                "worker ready in {:.1} s: first inference {:.0} ms, replanning below {:.0} ms of queued horizon, on CPUs {:?}",
-                started.elapsed().as_secs_f64(),
-                latency * 1e3,
-                w.replan_threshold() * 1e3,
-                placement.cpus
-            );
-            let wstats = w.stats();
-            let mut w = w;
-            if let Some(g) = &gripper {
-                w.observe_gripper_from(g.measured());
-            }
-            if let Some(r) = recording.as_mut() {
-                let (tx, rx) = ringbuf::HeapRb::<ml_worker::worker::WorkerReport>::new(64).split();
-                w.report_to(tx);
-                r.take_reports(rx);
-            }
-            match worker::spawn(w, worker_rings, placement.clone(), stop_source.clone()) {
-                Ok(h) => Source::Worker(h, wstats),
-                Err(e) => {
-                    stop_servo.store(true, Ordering::Relaxed);
-                    let _ = servo_thread.join();
-                    eprintln!("error: cannot start the worker thread: {e}. Nothing moved.");
-                    return ExitCode::from(2);
+            match built {
+                Err(e) => Err(e),
+                Ok((mut w, latency)) => {
+                    first_inference_ms = latency * 1e3;
+                    tracing::info!(
+                        "worker ready in {:.1} s: first inference {:.0} ms, replanning below {:.0} ms of queued horizon, on CPUs {:?}",
+                        started.elapsed().as_secs_f64(),
+                        latency * 1e3,
+                        w.replan_threshold() * 1e3,
+                        placement.cpus
+                    );
+                    if let Some(g) = &gripper {
+                        w.observe_gripper_from(g.measured());
+                    }
+                    if let Some(r) = recording.as_mut() {
+                        let (tx, rx) =
+                            ringbuf::HeapRb::<ml_worker::worker::WorkerReport>::new(64).split();
+                        w.report_to(tx);
+                        r.take_reports(rx);
+                    }
+                    let stats = w.stats();
+                    stack.start_source(|rings, stop| {
+                        let thread = worker::spawn(w, rings, placement.clone(), stop)?;
+                        Ok(ChunkSource::Worker { thread, stats })
+                    })
                 }
             }
         }
     };
-    requests
-        .send(ServoRequest::Arm)
-        .expect("empty request ring");
+    if let Err(e) = started {
+        eprintln!("error: {e}. Nothing moved.");
+        return ExitCode::from(2);
+    }
+    stack.arm();
 
     let mut injections = args.inject.clone();
-    if !injections.is_empty() && sim.is_none() {
+    if !injections.is_empty() && !robot.is_simulated() {
         tracing::warn!("--inject acts on the simulated UR5e only; ignored for a real robot");
         injections.clear();
     }
-    let mut p2 = match Supervisor::new(rings.logger, recording.take(), sim.as_ref()) {
+    let logger = stack
+        .take_logger()
+        .expect("the logger's rings are taken once");
+    let mut p2 = match Supervisor::new(logger, recording.take(), robot.sim()) {
         Ok(p) => p,
         Err(e) => {
-            // The servo is armed: stop it the controlled way before giving up.
+            // Dropping the armed stack brakes the servo to a hold before it stops.
             tracing::error!("cannot start the tokio runtime: {e}");
-            let _ = requests.send(ServoRequest::Stop);
-            std::thread::sleep(Duration::from_secs(3));
-            stop_source.store(true, Ordering::Relaxed);
-            stop_servo.store(true, Ordering::Relaxed);
-            let _ = servo_thread.join();
             return ExitCode::from(1);
         }
     };
@@ -413,41 +274,39 @@ pub fn run(args: RunArgs) -> ExitCode {
         Progress::Line
     };
     let why = p2.run_until_stop(
-        &Probe {
-            source: &source,
-            scripted: &stats,
-        },
+        stack.source().expect("started above"),
         args.duration.map(Duration::from_secs_f64),
         injections,
         progress,
     );
     tracing::info!("stopping: {why:?}");
     // Controlled stop: no more chunks, then the servo brakes to a hold within its limits.
-    stop_source.store(true, Ordering::Relaxed);
-    let worker_outcome = match source {
-        Source::Scripted(h) => {
-            let _ = h.join();
-            None
-        }
-        Source::Worker(h, w) => Some((h.join().expect("worker thread panicked"), w)),
-    };
-    let sent = match &worker_outcome {
-        Some((_, w)) => w.chunks_sent.load(Ordering::Relaxed),
-        None => stats.sent.load(Ordering::Relaxed),
-    };
+    let source_end = stack.stop_source().expect("started above");
+    let sent = source_end.sent();
     // A requested stop: braking to a hold is neither starvation nor a fault.
-    if requests.send(ServoRequest::Stop).is_err() {
+    if !stack.request_stop() {
         tracing::warn!("request ring full: the servo brakes when its queue runs dry instead");
     }
     p2.wait_for_hold();
-    stop_servo.store(true, Ordering::Relaxed);
-    let outcome = servo_thread.join().expect("servo thread panicked");
+    let outcome = stack.finish();
     p2.drain_rest();
     let sum = &p2.sum;
     print_summary(&outcome.servo, &outcome.timing, &outcome.setup, sum, sent);
     let mut worker_failed = false;
     let mut pace = KeepUp::Kept;
-    if let Some((w, ws)) = &worker_outcome {
+    if let SourceEnd::Worker {
+        outcome: Err(panic),
+        ..
+    } = &source_end
+    {
+        println!("  worker stopped   its thread panicked: {panic}");
+        worker_failed = true;
+    }
+    if let SourceEnd::Worker {
+        outcome: Ok(w),
+        stats: ws,
+    } = &source_end
+    {
         let ms = |q: f64| w.latency_us.value_at_quantile(q) as f64 / 1e3;
         println!(
             "  worker           {} observations, {} inferences, {} invalid chunks, {} errors; chunk latency p50 {:.0} ms, p99 {:.0} ms, max {:.0} ms",
@@ -508,47 +367,13 @@ pub fn run(args: RunArgs) -> ExitCode {
     if let Some(e) = &outcome.error {
         println!("  robot link       {e}");
     }
-    if let Some(sim) = sim.as_ref() {
+    if let Some(sim) = robot.sim() {
         for line in sim.with_state(|s| s.log.clone()) {
             println!("  controller log   {line}");
         }
     }
     let faulted = !(sum.faults.is_empty() && outcome.error.is_none() && !worker_failed);
     ExitCode::from(keep_up::exit_code(faulted, pace))
-}
-
-/// A material index as its name.
-fn material_name(i: u64) -> &'static str {
-    dlo_config::Material::NAMES
-        .get(i as usize)
-        .copied()
-        .unwrap_or("(none yet)")
-}
-
-/// Start-up checks on the dashboard: reachable, in remote control, running, no safety stop.
-fn check_robot_ready(host: std::net::IpAddr, ports: Ports) -> Result<(), String> {
-    let addr = std::net::SocketAddr::new(host, ports.dashboard);
-    let mut d = DashboardClient::connect(addr, Duration::from_secs(2))
-        .map_err(|e| format!("cannot reach the robot: {e}"))?;
-    if !d.is_in_remote_control().map_err(|e| e.to_string())? {
-        return Err(
-            "the robot is not in remote control: switch it to Remote Control on the teach pendant"
-                .into(),
-        );
-    }
-    let safety = d.safety_status().map_err(|e| e.to_string())?;
-    if safety != "NORMAL" {
-        return Err(format!(
-            "the robot reports safety status {safety}: clear it on the pendant or with `unlock protective stop` after 5 s"
-        ));
-    }
-    let mode = d.robot_mode().map_err(|e| e.to_string())?;
-    if mode != "RUNNING" {
-        return Err(format!(
-            "the robot is in mode {mode}, not RUNNING: power it on and release the brakes"
-        ));
-    }
-    Ok(())
 }
 
 fn print_summary(

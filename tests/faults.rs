@@ -17,13 +17,16 @@ fn every_scenario_passes_and_a_broken_limiter_is_caught() {
         "suite failed:\n{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let scenarios = stdout.matches("\"scenario\":").count();
-    assert!(scenarios >= 27, "{scenarios} scenarios ran");
-    assert_eq!(
-        stdout.matches("\"pass\":true").count(),
-        scenarios,
-        "{stdout}"
-    );
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&stdout).expect("a JSON array");
+    assert!(rows.len() >= 27, "{} scenarios ran", rows.len());
+    for row in &rows {
+        assert_eq!(row["pass"], serde_json::Value::Bool(true), "{row:#}");
+        assert!(row["failures"].as_array().unwrap().is_empty(), "{row:#}");
+    }
+    let names: Vec<&str> = rows
+        .iter()
+        .map(|r| r["scenario"].as_str().unwrap())
+        .collect();
     for name in [
         "worker-stall-3s",
         "chunk-nan",
@@ -34,10 +37,7 @@ fn every_scenario_passes_and_a_broken_limiter_is_caught() {
         "config-limits",
         "config-missing-checkpoint",
     ] {
-        assert!(
-            stdout.contains(&format!("\"scenario\":\"{name}\"")),
-            "{name} missing"
-        );
+        assert!(names.contains(&name), "{name} missing from {names:?}");
     }
 
     // The suite detects what it claims to: with the limiter allowed 10× the jerk, it fails; and
@@ -57,10 +57,14 @@ fn every_scenario_passes_and_a_broken_limiter_is_caught() {
             .unwrap();
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert_eq!(out.status.code(), Some(1), "{hook}: {stdout}");
-        assert!(
-            stdout.contains("\"pass\":false") && stdout.contains(finding),
+        let rows: Vec<serde_json::Value> = serde_json::from_str(&stdout).expect("a JSON array");
+        assert_eq!(
+            rows[0]["pass"],
+            serde_json::Value::Bool(false),
             "{hook}: {stdout}"
         );
+        let said = rows[0]["failures"].to_string() + &rows[0]["violations"].to_string();
+        assert!(said.contains(finding), "{hook}: {stdout}");
     }
 }
 
