@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use hdrhistogram::Histogram;
 use rt_core::robot::virtual_ur5e::VirtualUr5e;
-use rt_core::rt_thread::{self, RtSettings};
+use rt_core::rt_thread;
 
 use crate::stack::{ChunkSource, ServoSetup, ServoStack};
 
@@ -68,15 +68,7 @@ impl Load {
             .map(|c| {
                 let stop = stop.clone();
                 std::thread::spawn(move || {
-                    let s = RtSettings {
-                        period_ns: 0,
-                        fifo_priority: 0,
-                        cpu: Some(c),
-                        lock_memory: false,
-                        hold_dma_latency: false,
-                        clocking: rt_thread::Clocking::Deadline,
-                    };
-                    let _ = rt_thread::prepare_current_thread(&s);
+                    let _ = rt_thread::pin_current_thread(&[c]);
                     let mut x = 1u64;
                     while !stop.load(Ordering::Relaxed) {
                         for _ in 0..10_000 {

@@ -241,8 +241,10 @@ fn peak_rss_mib() -> f64 {
 
 /// Runs the benchmark.
 pub fn run(args: PolicyBenchArgs) -> ExitCode {
-    // SAFETY: set before any thread of candle's pool exists (nothing has run yet).
-    unsafe { std::env::set_var("RAYON_NUM_THREADS", args.threads.to_string()) };
+    crate::worker_setup::prepare_compute(&ml_worker::worker::WorkerThread {
+        cpus: Vec::new(),
+        threads: args.threads,
+    });
     if let Some(set) = args.kernels
         && let Err(e) = set.force()
     {

@@ -12,9 +12,12 @@ use std::process::ExitCode;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
+use ml_worker::worker::WorkerThread;
 use ringbuf::traits::Split;
-use rt_core::rt_thread;
+use rt_core::rt_thread::{self, RunOutcome};
 use rt_core::servo::Servo;
+use rt_core::telemetry::ServoStatus;
+use ur_link::rtde_backend::RtdeBackend;
 
 use crate::gripper_link::GripperLink;
 use crate::keep_up::{self, KeepUp, KeepUpCounts};
@@ -88,22 +91,31 @@ fn apply_overrides(config: &mut dlo_config::Config, args: &RunArgs) {
 
 /// Runs the servo; see the module doc.
 pub fn run(args: RunArgs) -> ExitCode {
-    if let Some(set) = args.kernels
-        && let Err(e) = set.force()
-    {
-        eprintln!("error: --kernels: {e}. Nothing moved.");
-        return ExitCode::from(2);
+    match run_checked(args) {
+        Ok(code) => code,
+        Err(Refused(e)) => {
+            eprintln!("error: {e}. Nothing moved.");
+            ExitCode::from(2)
+        }
     }
-    let config = match crate::load_config(args.config.as_ref(), args.robot_ip.as_deref()) {
-        Ok(mut c) => {
-            apply_overrides(&mut c, &args);
-            c
-        }
-        Err(e) => {
-            eprintln!("error: {e}");
-            return ExitCode::from(2);
-        }
-    };
+}
+
+/// A start-up refusal: the run ends before the servo arms (exit 2).
+struct Refused(String);
+
+impl From<String> for Refused {
+    fn from(e: String) -> Self {
+        Refused(e)
+    }
+}
+
+/// The run, with every refusal before arming returned as [`Refused`].
+fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
+    if let Some(set) = args.kernels {
+        set.force().map_err(|e| format!("--kernels: {e}"))?;
+    }
+    let mut config = crate::load_config(args.config.as_ref(), args.robot_ip.as_deref())?;
+    apply_overrides(&mut config, &args);
     for task in crate::priorities::TASKS {
         tracing::debug!("task {}", task.describe());
     }
@@ -112,61 +124,23 @@ pub fn run(args: RunArgs) -> ExitCode {
     let models = if args.scripted {
         None
     } else {
-        // candle splits each GEMM into RAYON_NUM_THREADS parts: match the pool.
-        let threads = match placement.threads {
-            0 => placement.cpus.len().max(1),
-            n => n,
-        };
-        if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-            // SAFETY: no other thread exists yet (the simulator and the servo start below).
-            unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
-        }
-        if let Err(e) = worker::init_compute_pool(&placement) {
-            tracing::warn!("{e}");
-        }
-        match worker_setup::load(&config) {
-            Ok(m) => Some(m),
-            Err(e) => {
-                eprintln!("error: {e}. Nothing moved.");
-                return ExitCode::from(2);
-            }
-        }
+        worker_setup::prepare_compute(&placement);
+        Some(worker_setup::load(&config)?)
     };
     // The recording is opened before anything moves, so a bad path is refused up front.
-    let mut recording = match Recording::open(
+    let mut recording = Recording::open(
         &args.recording,
         &config,
         args.ground_truth.or(config.worker.material),
-    ) {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: {e}. Nothing moved.");
-            return ExitCode::from(2);
-        }
-    };
+    )?;
     signals::install();
-    let robot = match Robot::start(&config) {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: {e}. Nothing moved.");
-            return ExitCode::from(2);
-        }
-    };
-    let backend = match robot.connect_rtde() {
-        Ok(b) => b,
-        Err(e) => {
-            eprintln!("error: {e}. Nothing moved.");
-            return ExitCode::from(2);
-        }
-    };
+    let robot = Robot::start(&config)?;
+    let backend = robot.connect_rtde()?;
     // The gripper: the simulated controller always serves one; a real one without the Robotiq
     // URCap's socket runs on, said loudly (the worker then observes the commanded gripper).
     let gripper = match GripperLink::start(robot.addr(robot.ports().gripper)) {
         Ok(g) => Some(g),
-        Err(e) if robot.is_simulated() => {
-            eprintln!("error: {e}. Nothing moved.");
-            return ExitCode::from(2);
-        }
+        Err(e) if robot.is_simulated() => return Err(Refused(e.to_string())),
         Err(e) => {
             tracing::warn!(
                 "{e}: running without the gripper; the worker observes the commanded gripper position"
@@ -174,77 +148,25 @@ pub fn run(args: RunArgs) -> ExitCode {
             None
         }
     };
-    let mut stack = match ServoStack::start(backend, ServoSetup::from_config(&config)) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("error: {e}. Nothing moved.");
-            return ExitCode::from(2);
-        }
-    };
-    // The worker is built around the pose the servo reports before it arms.
-    let first_status = match stack.first_status(Duration::from_secs(3)) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("error: {e}. Nothing moved.");
-            return ExitCode::from(2);
-        }
-    };
-    let mut first_inference_ms = f64::NAN;
-    let started = match models {
+    let mut stack = ServoStack::start(backend, ServoSetup::from_config(&config))?;
+    // The worker is built around the pose the servo holds before it arms.
+    let first_status = stack.first_status(Duration::from_secs(3))?;
+    let first_inference_ms = match models {
         None => {
             tracing::warn!("policy: scripted wave (--scripted)");
-            stack.start_source(|rings, stop| Ok(ChunkSource::scripted(rings, &config, stop)))
+            stack.start_source(|rings, stop| Ok(ChunkSource::scripted(rings, &config, stop)))?;
+            f64::NAN
         }
-        Some(models) => {
-            tracing::info!("{}", KernelSet::active().describe());
-            let mut pose = [0.0; 7];
-            pose[..6].copy_from_slice(&first_status.measured_q);
-            pose[6] = first_status.gripper;
-            tracing::info!(
-                "measured pose {:?} rad, gripper {:.2}",
-                first_status.measured_q,
-                first_status.gripper
-            );
-            let started = Instant::now();
-            let built = worker_setup::build(models, pose, &config).and_then(|mut w| {
-                let latency = w
-                    .warm_up(&first_status)
-                    .map_err(|e| format!("worker warm-up: {e}"))?;
-                Ok((w, latency))
-            });
-            match built {
-                Err(e) => Err(e),
-                Ok((mut w, latency)) => {
-                    first_inference_ms = latency * 1e3;
-                    tracing::info!(
-                        "worker ready in {:.1} s: first inference {:.0} ms, replanning below {:.0} ms of queued horizon, on CPUs {:?}",
-                        started.elapsed().as_secs_f64(),
-                        latency * 1e3,
-                        w.replan_threshold() * 1e3,
-                        placement.cpus
-                    );
-                    if let Some(g) = &gripper {
-                        w.observe_gripper_from(g.measured());
-                    }
-                    if let Some(r) = recording.as_mut() {
-                        let (tx, rx) =
-                            ringbuf::HeapRb::<ml_worker::worker::WorkerReport>::new(64).split();
-                        w.report_to(tx);
-                        r.take_reports(rx);
-                    }
-                    let stats = w.stats();
-                    stack.start_source(|rings, stop| {
-                        let thread = worker::spawn(w, rings, placement.clone(), stop)?;
-                        Ok(ChunkSource::Worker { thread, stats })
-                    })
-                }
-            }
-        }
+        Some(models) => start_worker(
+            &mut stack,
+            &first_status,
+            models,
+            &config,
+            &placement,
+            gripper.as_ref(),
+            recording.as_mut(),
+        )?,
     };
-    if let Err(e) = started {
-        eprintln!("error: {e}. Nothing moved.");
-        return ExitCode::from(2);
-    }
     stack.arm();
 
     let mut injections = args.inject.clone();
@@ -260,7 +182,7 @@ pub fn run(args: RunArgs) -> ExitCode {
         Err(e) => {
             // Dropping the armed stack brakes the servo to a hold before it stops.
             tracing::error!("cannot start the tokio runtime: {e}");
-            return ExitCode::from(1);
+            return Ok(ExitCode::from(1));
         }
     };
     if let Some(g) = &gripper {
@@ -281,8 +203,7 @@ pub fn run(args: RunArgs) -> ExitCode {
     );
     tracing::info!("stopping: {why:?}");
     // Controlled stop: no more chunks, then the servo brakes to a hold within its limits.
-    let source_end = stack.stop_source().expect("started above");
-    let sent = source_end.sent();
+    let source = stack.stop_source().expect("started above");
     // A requested stop: braking to a hold is neither starvation nor a fault.
     if !stack.request_stop() {
         tracing::warn!("request ring full: the servo brakes when its queue runs dry instead");
@@ -290,58 +211,139 @@ pub fn run(args: RunArgs) -> ExitCode {
     p2.wait_for_hold();
     let outcome = stack.finish();
     p2.drain_rest();
+    let ended = Ended {
+        outcome: &outcome,
+        source: &source,
+        first_inference_ms,
+        max_chunk_age_ms: config.servo.max_chunk_age_s * 1e3,
+    };
+    Ok(report(&ended, &mut p2, gripper.as_ref(), &robot))
+}
+
+/// Builds the worker around `first_status`, the pose the servo holds before it arms, warms it
+/// up (one inference, so its latency is known) and starts it. Returns that latency, ms.
+fn start_worker(
+    stack: &mut ServoStack<RtdeBackend>,
+    first_status: &ServoStatus,
+    models: worker_setup::Models,
+    config: &dlo_config::Config,
+    placement: &WorkerThread,
+    gripper: Option<&GripperLink>,
+    recording: Option<&mut Recording>,
+) -> Result<f64, String> {
+    tracing::info!("{}", KernelSet::active().describe());
+    let mut pose = [0.0; 7];
+    pose[..6].copy_from_slice(&first_status.measured_q);
+    pose[6] = first_status.gripper;
+    tracing::info!(
+        "measured pose {:?} rad, gripper {:.2}",
+        first_status.measured_q,
+        first_status.gripper
+    );
+    let started = Instant::now();
+    let mut w = worker_setup::build(models, pose, config)?;
+    let latency = w
+        .warm_up(first_status)
+        .map_err(|e| format!("worker warm-up: {e}"))?;
+    tracing::info!(
+        "worker ready in {:.1} s: first inference {:.0} ms, replanning below {:.0} ms of queued horizon, on CPUs {:?}",
+        started.elapsed().as_secs_f64(),
+        latency * 1e3,
+        w.replan_threshold() * 1e3,
+        placement.cpus
+    );
+    if let Some(g) = gripper {
+        w.observe_gripper_from(g.measured());
+    }
+    if let Some(r) = recording {
+        let (tx, rx) = ringbuf::HeapRb::<ml_worker::worker::WorkerReport>::new(64).split();
+        w.report_to(tx);
+        r.take_reports(rx);
+    }
+    let stats = w.stats();
+    stack.start_source(|rings, stop| {
+        let thread = worker::spawn(w, rings, placement.clone(), stop)?;
+        Ok(ChunkSource::Worker { thread, stats })
+    })?;
+    Ok(latency * 1e3)
+}
+
+/// What a finished run hands to its report.
+struct Ended<'a> {
+    outcome: &'a RunOutcome<RtdeBackend>,
+    source: &'a SourceEnd,
+    first_inference_ms: f64,
+    max_chunk_age_ms: f64,
+}
+
+/// Prints the run's summary and returns its exit code (a fault, a failed worker or a worker
+/// that could not keep up is not a clean run).
+fn report(
+    ended: &Ended,
+    p2: &mut Supervisor,
+    gripper: Option<&GripperLink>,
+    robot: &Robot,
+) -> ExitCode {
+    let outcome = ended.outcome;
     let sum = &p2.sum;
-    print_summary(&outcome.servo, &outcome.timing, &outcome.setup, sum, sent);
+    print_summary(
+        &outcome.servo,
+        &outcome.timing,
+        &outcome.setup,
+        sum,
+        ended.source.sent(),
+    );
     let mut worker_failed = false;
     let mut pace = KeepUp::Kept;
-    if let SourceEnd::Worker {
-        outcome: Err(panic),
-        ..
-    } = &source_end
-    {
-        println!("  worker stopped   its thread panicked: {panic}");
-        worker_failed = true;
-    }
-    if let SourceEnd::Worker {
-        outcome: Ok(w),
-        stats: ws,
-    } = &source_end
-    {
-        let ms = |q: f64| w.latency_us.value_at_quantile(q) as f64 / 1e3;
-        println!(
-            "  worker           {} observations, {} inferences, {} invalid chunks, {} errors; chunk latency p50 {:.0} ms, p99 {:.0} ms, max {:.0} ms",
-            ws.observations.load(Ordering::Relaxed),
-            ws.inferences.load(Ordering::Relaxed),
-            ws.chunks_invalid.load(Ordering::Relaxed),
-            ws.errors.load(Ordering::Relaxed),
-            ms(0.5),
-            ms(0.99),
-            w.latency_us.max() as f64 / 1e3
-        );
-        if let Some(e) = &w.error {
-            println!("  worker stopped   {e}");
+    match ended.source {
+        SourceEnd::Worker {
+            outcome: Err(panic),
+            ..
+        } => {
+            println!("  worker stopped   its thread panicked: {panic}");
             worker_failed = true;
         }
-        println!("  compute          {}", KernelSet::active().describe());
-        let counts = KeepUpCounts {
-            inferences: ws.inferences.load(Ordering::Relaxed),
-            accepted: outcome.servo.counters().chunks_accepted,
-            stale: ws.chunks_stale.load(Ordering::Relaxed),
-            refused: ws
-                .chunks_invalid
-                .load(Ordering::Relaxed)
-                .saturating_sub(ws.chunks_stale.load(Ordering::Relaxed)),
-            starvations: outcome.servo.counters().starvations,
-            first_inference_ms,
-            max_chunk_age_ms: config.servo.max_chunk_age_s * 1e3,
-        };
-        println!("  policy           {}", counts.report());
-        pace = counts.verdict();
+        SourceEnd::Worker {
+            outcome: Ok(w),
+            stats: ws,
+        } => {
+            let ms = |q: f64| w.latency_us.value_at_quantile(q) as f64 / 1e3;
+            println!(
+                "  worker           {} observations, {} inferences, {} invalid chunks, {} errors; chunk latency p50 {:.0} ms, p99 {:.0} ms, max {:.0} ms",
+                ws.observations.load(Ordering::Relaxed),
+                ws.inferences.load(Ordering::Relaxed),
+                ws.chunks_invalid.load(Ordering::Relaxed),
+                ws.errors.load(Ordering::Relaxed),
+                ms(0.5),
+                ms(0.99),
+                w.latency_us.max() as f64 / 1e3
+            );
+            if let Some(e) = &w.error {
+                println!("  worker stopped   {e}");
+                worker_failed = true;
+            }
+            println!("  compute          {}", KernelSet::active().describe());
+            let counts = KeepUpCounts {
+                inferences: ws.inferences.load(Ordering::Relaxed),
+                accepted: outcome.servo.counters().chunks_accepted,
+                stale: ws.chunks_stale.load(Ordering::Relaxed),
+                refused: ws
+                    .chunks_invalid
+                    .load(Ordering::Relaxed)
+                    .saturating_sub(ws.chunks_stale.load(Ordering::Relaxed)),
+                starvations: outcome.servo.counters().starvations,
+                first_inference_ms: ended.first_inference_ms,
+                max_chunk_age_ms: ended.max_chunk_age_ms,
+            };
+            println!("  policy           {}", counts.report());
+            pace = counts.verdict();
+        }
+        SourceEnd::Scripted { .. } | SourceEnd::Custom(_) => {}
     }
     if let Some(r) = p2.recording.take() {
         println!("  recording        {}", r.finish());
     }
-    match &gripper {
+    match gripper {
         Some(g) => {
             let at = g
                 .position()

@@ -149,6 +149,20 @@ pub fn placement(config: &Config) -> WorkerThread {
     }
 }
 
+/// Sizes and pins candle's thread pool for `placement`. Call it first thing, before any other
+/// thread exists (the simulator, the servo and the pool all start after it).
+pub fn prepare_compute(placement: &WorkerThread) {
+    // candle splits each GEMM into RAYON_NUM_THREADS parts: the same number as the pool has.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: setting the environment races only with other threads reading it, and the
+        // callers run this before starting any thread.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", placement.compute_threads().to_string()) };
+    }
+    if let Err(e) = ml_worker::worker::init_compute_pool(placement) {
+        tracing::warn!("{e}");
+    }
+}
+
 /// The worker, its synthetic policy (if any) confined around `pose` (6 joints + gripper),
 /// observing the real cameras or the simulated scene.
 pub fn build(

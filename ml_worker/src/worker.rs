@@ -750,9 +750,21 @@ pub struct WorkerThread {
     /// servo's core out of it.
     pub cpus: Vec<usize>,
     /// candle (rayon) threads; 0 = one per CPU in `cpus` (or all CPUs). candle splits each
-    /// GEMM into `RAYON_NUM_THREADS` parts: the binary sets that variable to the same number
-    /// at start-up, before any thread exists.
+    /// GEMM into `RAYON_NUM_THREADS` parts: the binary sets that variable to
+    /// [`compute_threads`](Self::compute_threads) at start-up, before any thread exists.
     pub threads: usize,
+}
+
+impl WorkerThread {
+    /// The number of compute threads this placement runs: `threads`, else one per CPU in
+    /// `cpus`, else one per CPU of the machine. The pool and `RAYON_NUM_THREADS` both use it.
+    pub fn compute_threads(&self) -> usize {
+        match self.threads {
+            0 if !self.cpus.is_empty() => self.cpus.len(),
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        }
+    }
 }
 
 /// How the worker thread ended.
@@ -836,12 +848,9 @@ pub fn spawn<C: CameraSource + 'static>(
 /// Builds candle's (rayon's global) thread pool with `p.threads` threads pinned to `p.cpus`.
 /// Call it once, before the first model is built or run: the pool cannot be rebuilt.
 pub fn init_compute_pool(p: &WorkerThread) -> std::result::Result<(), String> {
-    let threads = match p.threads {
-        0 if !p.cpus.is_empty() => p.cpus.len(),
-        n => n,
-    };
+    let threads = p.compute_threads();
     let cpus = p.cpus.clone();
-    let mut builder = rayon::ThreadPoolBuilder::new()
+    rayon::ThreadPoolBuilder::new()
         .thread_name(|i| format!("dlo-servo-candle-{i}"))
         .start_handler(move |_| {
             if !cpus.is_empty()
@@ -849,33 +858,14 @@ pub fn init_compute_pool(p: &WorkerThread) -> std::result::Result<(), String> {
             {
                 tracing::warn!("candle thread: {e}");
             }
-        });
-    if threads > 0 {
-        builder = builder.num_threads(threads);
-    }
-    builder
+        })
+        .num_threads(threads)
         .build_global()
         .map_err(|e| format!("candle's thread pool existed before it could be pinned: {e}"))
 }
 
 /// Restricts the calling thread to `cpus`.
 fn pin_to(cpus: &[usize]) -> std::result::Result<(), String> {
-    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET stays within it for indices
-    // below CPU_SETSIZE, checked here.
-    unsafe {
-        let mut set: libc::cpu_set_t = std::mem::zeroed();
-        for &c in cpus {
-            if c >= libc::CPU_SETSIZE as usize {
-                return Err(format!("CPU {c} does not exist"));
-            }
-            libc::CPU_SET(c, &mut set);
-        }
-        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
-            return Err(format!(
-                "cannot pin the worker to CPUs {cpus:?}: {}",
-                std::io::Error::last_os_error()
-            ));
-        }
-    }
-    Ok(())
+    rt_core::rt_thread::pin_current_thread(cpus)
+        .map_err(|e| format!("cannot pin the worker to CPUs {cpus:?}: {e}"))
 }

@@ -286,6 +286,30 @@ pub enum ChunkError {
     },
 }
 
+impl ChunkError {
+    /// The variant's name, stable across message wording (reports and tests match on it).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ChunkError::Empty => "Empty",
+            ChunkError::TooManyActions { .. } => "TooManyActions",
+            ChunkError::WrongActionDim { .. } => "WrongActionDim",
+            ChunkError::RaggedActions { .. } => "RaggedActions",
+            ChunkError::NonFinite { .. } => "NonFinite",
+            ChunkError::BadSpacing { .. } => "BadSpacing",
+            ChunkError::NonFiniteTimestamp { .. } => "NonFiniteTimestamp",
+            ChunkError::FromTheFuture { .. } => "FromTheFuture",
+            ChunkError::TooOld { .. } => "TooOld",
+            ChunkError::AllActionsPast { .. } => "AllActionsPast",
+            ChunkError::OutsidePositionBox { .. } => "OutsidePositionBox",
+            ChunkError::GripperOutOfRange { .. } => "GripperOutOfRange",
+            ChunkError::OutsideWorkspace { .. } => "OutsideWorkspace",
+            ChunkError::StepTooFast { .. } => "StepTooFast",
+            ChunkError::FarFromPose { .. } => "FarFromPose",
+            ChunkError::StaleSequence { .. } => "StaleSequence",
+        }
+    }
+}
+
 /// Validation settings, from the servo configuration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ChunkRules {

@@ -154,6 +154,33 @@ pub struct RunOutcome<B> {
     pub error: Option<BackendError>,
 }
 
+/// Restricts the calling thread to `cpus` (the one pinning call of the project: the servo, the
+/// simulated controller's clock, the worker and candle's pool all pin through it).
+pub fn pin_current_thread(cpus: &[usize]) -> std::io::Result<()> {
+    if let Some(&c) = cpus.iter().find(|&&c| c >= libc::CPU_SETSIZE as usize) {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!(
+                "CPU {c} is beyond the {} a CPU set holds",
+                libc::CPU_SETSIZE
+            ),
+        ));
+    }
+    // SAFETY: a zeroed cpu_set_t is a valid empty set, and every index is below CPU_SETSIZE
+    // (checked above), so CPU_SET stays inside it.
+    let rc = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for &c in cpus {
+            libc::CPU_SET(c, &mut set);
+        }
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
+    };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
+}
+
 /// Monotonic clock, ns.
 #[inline]
 pub fn now_ns() -> u64 {
@@ -208,21 +235,10 @@ pub fn prepare_current_thread(s: &RtSettings) -> (RtSetup, Option<File>) {
             ));
         }
     }
-    if let Some(cpu) = s.cpu {
-        // SAFETY: zeroed cpu_set_t is a valid empty set; CPU_SET stays inside it for cpu < 1024.
-        let rc = unsafe {
-            let mut set: libc::cpu_set_t = std::mem::zeroed();
-            if cpu < libc::CPU_SETSIZE as usize {
-                libc::CPU_SET(cpu, &mut set);
-            }
-            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set)
-        };
-        if rc != 0 {
-            setup.pinning = Some(format!(
-                "pinning to CPU {cpu} refused ({})",
-                std::io::Error::last_os_error()
-            ));
-        }
+    if let Some(cpu) = s.cpu
+        && let Err(e) = pin_current_thread(&[cpu])
+    {
+        setup.pinning = Some(format!("pinning to CPU {cpu} refused ({e})"));
     }
     if s.lock_memory {
         // SAFETY: plain syscall.

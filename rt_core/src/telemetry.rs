@@ -72,6 +72,22 @@ pub enum FaultCause {
     },
 }
 
+impl FaultCause {
+    /// The variant's name, stable across message wording (reports and tests match on it).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            FaultCause::Starvation { .. } => "Starvation",
+            FaultCause::TrackingDeviation { .. } => "TrackingDeviation",
+            FaultCause::ProtectiveStop => "ProtectiveStop",
+            FaultCause::EmergencyStop => "EmergencyStop",
+            FaultCause::ProgramNotRunning => "ProgramNotRunning",
+            FaultCause::ConnectionLost => "ConnectionLost",
+            FaultCause::BadMeasurement { .. } => "BadMeasurement",
+            FaultCause::NonFiniteCommand { .. } => "NonFiniteCommand",
+        }
+    }
+}
+
 /// A discrete event, in the order it happened.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ServoEvent {
