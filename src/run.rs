@@ -420,7 +420,7 @@ fn print_summary(
     );
     println!(
         "  peak command     |q̇| {:.3} rad/s, |q̈| {:.3} rad/s², |jerk| {:.1} rad/s³",
-        sum.peak_v, sum.peak_a, sum.peak_j
+        sum.peaks.v, sum.peaks.a, sum.peaks.j
     );
     println!("  limited ticks    {}", c.limited_ticks);
     println!(

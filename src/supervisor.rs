@@ -30,12 +30,8 @@ pub struct LogSummary {
     pub samples: u64,
     /// Samples with the servo streaming targets.
     pub streamed: u64,
-    /// Largest |commanded velocity| while streaming, rad/s.
-    pub peak_v: f64,
-    /// Largest |commanded acceleration| while streaming, rad/s².
-    pub peak_a: f64,
-    /// Largest |commanded jerk| while streaming, rad/s³.
-    pub peak_j: f64,
+    /// Peak commands while streaming.
+    pub peaks: rt_core::audit::Peaks,
     /// Fault causes.
     pub faults: Vec<String>,
     /// Chunks the servo refused.
@@ -296,11 +292,7 @@ fn drain(
             }
             sum.last_gripper = t.gripper;
             sum.streamed += 1;
-            for i in 0..6 {
-                sum.peak_v = sum.peak_v.max(t.cmd_v[i].abs());
-                sum.peak_a = sum.peak_a.max(t.cmd_a[i].abs());
-                sum.peak_j = sum.peak_j.max(t.cmd_j[i].abs());
-            }
+            sum.peaks.record(&t);
         }
     }
     while let Some(e) = logger.events.try_pop() {

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{dlo_servo, tiny_sim_config};
+use common::{dlo_servo, summary_field, tiny_sim_config};
 
 #[test]
 fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
@@ -26,9 +26,10 @@ fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
         out.status,
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(stdout.contains("faults           none"), "{stdout}");
-    assert!(
-        stdout.contains("servo state      Holding"),
+    assert_eq!(summary_field(&stdout, "faults"), Some("none"), "{stdout}");
+    assert_eq!(
+        summary_field(&stdout, "servo state"),
+        Some("Holding"),
         "braked to a hold at the end: {stdout}"
     );
     let accepted: u64 = stdout
@@ -223,11 +224,15 @@ fn a_fault_injected_mid_run_stops_the_whole_loop_with_exit_1_and_names_it() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_eq!(out.status.code(), Some(1), "{stdout}");
-    assert!(
-        stdout.contains("faults           robot in protective stop"),
+    assert_eq!(
+        summary_field(&stdout, "faults"),
+        Some("robot in protective stop"),
         "{stdout}"
     );
-    assert!(stdout.contains("servo state      Faulted"), "{stdout}");
+    assert!(
+        summary_field(&stdout, "servo state").is_some_and(|s| s.starts_with("Faulted")),
+        "{stdout}"
+    );
     // It stopped on the fault, not at --duration.
     let ticks: u64 = stdout
         .lines()
@@ -494,5 +499,5 @@ fn a_run_whose_policy_never_kept_up_says_so_and_exits_3() {
             && policy.contains("too slow"),
         "{policy}"
     );
-    assert!(stdout.contains("faults           none"), "{stdout}");
+    assert_eq!(summary_field(&stdout, "faults"), Some("none"), "{stdout}");
 }

@@ -1,7 +1,7 @@
 //! Times the estimator's per-observation update and its parts (the cameras' trunks side by
 //! side, the LSTM projection, the window's classification) on the model that
 //! `tools/bench_policy_torch.py --write DIR` saves, and the update with and without the last
-//! stage's prefetch ([`ml_worker::nn::prefetch`]).
+//! stage's prefetch (`MaterialEstimator::set_prefetch`).
 //!
 //! `cargo run --release -p ml_worker --example estimator_parts -- target/bench_model`
 
@@ -40,13 +40,13 @@ fn main() {
     // more than the difference within a minute).
     let mut means = [0.0; 2];
     for round in 0..16 {
-        ml_worker::nn::prefetch::set_enabled(round % 2 == 0);
+        est.set_prefetch(round % 2 == 0);
         let u = median_ms(25, || {
             est.update(&imgs, &joints).expect("update");
         });
         means[round % 2] += u / 8.0;
     }
-    ml_worker::nn::prefetch::set_enabled(true);
+    est.set_prefetch(true);
     println!(
         "update with the last stage prefetched {:.2} ms, without {:.2} ms (means of 8 medians of 25)",
         means[0], means[1]

@@ -155,6 +155,12 @@ impl MaterialEstimator {
         &self.net
     }
 
+    /// Turns the trunks' last-stage prefetch on (the default) or off: a measurement switch
+    /// (`examples/estimator_parts.rs` times the update both ways); values never depend on it.
+    pub fn set_prefetch(&mut self, on: bool) {
+        self.net.set_prefetch(on);
+    }
+
     /// Forgets the window (a new episode).
     pub fn reset(&mut self) {
         self.frames.clear();

@@ -9,17 +9,43 @@ use crate::telemetry::TickTelemetry;
 /// Tolerance of the limit checks (absolute; jerk also relative).
 pub const TOLERANCE: f64 = 1e-9;
 
+/// The largest commanded |velocity|, |acceleration| and |jerk| over any joint of the streamed
+/// samples seen so far: the one place peaks are taken (the audit, the run's summary and the
+/// fault suite's table all read it). Non-finite commands are left out (the audit reports them).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Peaks {
+    /// Largest commanded |velocity|, rad/s.
+    pub v: f64,
+    /// Largest commanded |acceleration|, rad/s².
+    pub a: f64,
+    /// Largest commanded |jerk|, rad/s³.
+    pub j: f64,
+}
+
+impl Peaks {
+    /// Takes in one tick (a tick that streamed nothing changes nothing).
+    pub fn record(&mut self, t: &TickTelemetry) {
+        if !t.streaming {
+            return;
+        }
+        for i in 0..JOINTS {
+            let (v, a, j) = (t.cmd_v[i], t.cmd_a[i], t.cmd_j[i]);
+            if v.is_finite() && a.is_finite() && j.is_finite() && t.cmd_q[i].is_finite() {
+                self.v = self.v.max(v.abs());
+                self.a = self.a.max(a.abs());
+                self.j = self.j.max(j.abs());
+            }
+        }
+    }
+}
+
 /// What an audit found.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Audit {
     /// Every violation, as text naming the joint and the robot time.
     pub violations: Vec<String>,
-    /// Largest commanded |velocity|, rad/s.
-    pub peak_v: f64,
-    /// Largest commanded |acceleration|, rad/s².
-    pub peak_a: f64,
-    /// Largest commanded |jerk|, rad/s³.
-    pub peak_j: f64,
+    /// Peak commands.
+    pub peaks: Peaks,
     /// Smallest distance of any commanded joint to its box, rad (∞ when nothing was streamed).
     pub box_margin: f64,
     /// Streamed samples audited.
@@ -61,6 +87,7 @@ impl Audit {
                 continue;
             }
             a.samples += 1;
+            a.peaks.record(t);
             for i in 0..JOINTS {
                 let l = &limits.axes[i];
                 let (q, v, acc, j) = (t.cmd_q[i], t.cmd_v[i], t.cmd_a[i], t.cmd_j[i]);
@@ -69,9 +96,6 @@ impl Audit {
                         .push(format!("joint {i}: non-finite command at t = {:.4} s", t.t));
                     continue;
                 }
-                a.peak_v = a.peak_v.max(v.abs());
-                a.peak_a = a.peak_a.max(acc.abs());
-                a.peak_j = a.peak_j.max(j.abs());
                 a.box_margin = a.box_margin.min(q - l.q_min).min(l.q_max - q);
                 if q < l.q_min - tol || q > l.q_max + tol {
                     a.violations.push(format!(

@@ -15,12 +15,8 @@ pub(super) struct Outcome {
     pub(super) observed: String,
     /// From the injection to the declared safe state, s.
     pub(super) time_to_safe_s: Option<f64>,
-    /// Peak |q̇| commanded, rad/s.
-    pub(super) peak_v: f64,
-    /// Peak |q̈| commanded, rad/s².
-    pub(super) peak_a: f64,
-    /// Peak |jerk| commanded, rad/s³.
-    pub(super) peak_j: f64,
+    /// Peak commands.
+    pub(super) peaks: rt_core::audit::Peaks,
     /// Smallest distance to the position box, rad.
     pub(super) box_margin: f64,
     /// Limit violations found by the audit (the first five).
@@ -217,9 +213,7 @@ pub(super) fn judge(sc: &Scenario, true_params: &ServoParams, seen: &Seen, out: 
 /// Audits the recorded stream against the configured limits (not the sabotaged ones).
 fn check_limits(params: &ServoParams, samples: &[TickTelemetry], out: &mut Outcome) {
     let audit = rt_core::audit::Audit::of(&params.limits, samples);
-    out.peak_v = audit.peak_v;
-    out.peak_a = audit.peak_a;
-    out.peak_j = audit.peak_j;
+    out.peaks = audit.peaks;
     out.box_margin = audit.box_margin;
     out.violations = audit.violations;
     out.violations.truncate(5);

@@ -103,9 +103,9 @@ pub fn run(args: FaultArgs) -> ExitCode {
                     "expected": expected_text(&s.expect),
                     "observed": o.observed,
                     "time_to_safe_s": o.time_to_safe_s.map(|t| round(t, 4)),
-                    "peak_qd": round(o.peak_v, 4),
-                    "peak_qdd": round(o.peak_a, 4),
-                    "peak_jerk": round(o.peak_j, 3),
+                    "peak_qd": round(o.peaks.v, 4),
+                    "peak_qdd": round(o.peaks.a, 4),
+                    "peak_jerk": round(o.peaks.j, 3),
                     "box_margin": o.box_margin.is_finite().then(|| round(o.box_margin, 4)),
                     "violations": o.violations,
                     "failures": o.failures,
@@ -130,9 +130,9 @@ pub fn run(args: FaultArgs) -> ExitCode {
                 o.time_to_safe_s
                     .map(|t| format!("{t:.3}"))
                     .unwrap_or("–".into()),
-                o.peak_v,
-                o.peak_a,
-                o.peak_j,
+                o.peaks.v,
+                o.peaks.a,
+                o.peaks.j,
                 if o.box_margin.is_finite() {
                     format!("{:.3}", o.box_margin)
                 } else {

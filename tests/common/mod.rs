@@ -45,3 +45,11 @@ pub fn inspect_json(args: &[&str], rrd: &std::path::Path) -> serde_json::Value {
     );
     serde_json::from_slice(&out.stdout).expect("JSON on stdout")
 }
+
+/// The value of one line of `run`'s summary (`  NAME   VALUE`), whatever the column width.
+pub fn summary_field<'a>(stdout: &'a str, name: &str) -> Option<&'a str> {
+    stdout.lines().find_map(|l| {
+        let rest = l.trim_start().strip_prefix(name)?;
+        rest.starts_with(char::is_whitespace).then(|| rest.trim())
+    })
+}

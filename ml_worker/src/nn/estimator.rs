@@ -265,6 +265,13 @@ impl EstimatorNet {
         self.pooling
     }
 
+    /// Turns each camera trunk's last-stage prefetch on (the default) or off.
+    pub fn set_prefetch(&mut self, on: bool) {
+        for e in &mut self.encoders {
+            e.set_prefetch(on);
+        }
+    }
+
     /// Width of each camera's features in the LSTM input (narrower than the ResNet's where the
     /// estimator projects them).
     pub fn camera_width(&self) -> usize {

@@ -256,11 +256,9 @@ pub(crate) fn weight_buffer(len: usize) -> Vec<f32> {
     v
 }
 
-/// A slice of plain numbers as its bytes.
-pub(crate) fn as_bytes<T: Copy>(v: &[T]) -> &[u8] {
-    // SAFETY: f32 and u16 (the only callers' types) have no padding and every byte of them is
-    // initialised; the length is the slice's size in bytes.
-    unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), std::mem::size_of_val(v)) }
+/// A slice of plain numbers as its bytes (`Pod`: no padding, every byte initialised).
+pub(crate) fn as_bytes<T: bytemuck::Pod>(v: &[T]) -> &[u8] {
+    bytemuck::cast_slice(v)
 }
 
 /// Products of fewer multiply-adds than this run on the calling thread.

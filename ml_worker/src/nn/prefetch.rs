@@ -9,7 +9,7 @@
 //! Prefetching changes which level of memory a value comes from, never a value.
 
 use std::cell::Cell;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Bytes per cache line.
 pub const LINE: usize = 64;
@@ -110,16 +110,6 @@ impl Lines {
     }
 }
 
-/// Whether [`during`] installs its plan (see [`set_enabled`]).
-static ENABLED: AtomicBool = AtomicBool::new(true);
-
-/// Turns prefetching on (the default) or off for the whole process: a measurement switch
-/// (`examples/estimator_parts.rs` times the update both ways, interleaved). Values never
-/// depend on it.
-pub fn set_enabled(on: bool) {
-    ENABLED.store(on, Ordering::Relaxed);
-}
-
 thread_local! {
     /// The plan of the pass running on this thread, if any.
     static CURRENT: Cell<*const Prefetch> = const { Cell::new(std::ptr::null()) };
@@ -128,9 +118,6 @@ thread_local! {
 /// Runs `f` with `plan` as this thread's prefetch plan (the kernels `f` calls on this thread
 /// claim from it), restoring the previous plan afterwards.
 pub fn during<R>(plan: &Prefetch, f: impl FnOnce() -> R) -> R {
-    if !ENABLED.load(Ordering::Relaxed) {
-        return f();
-    }
     struct Restore(*const Prefetch);
     impl Drop for Restore {
         fn drop(&mut self) {

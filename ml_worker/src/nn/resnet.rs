@@ -124,6 +124,9 @@ pub struct ResNet18 {
     bn1: ChannelNorm,
     blocks: Vec<BasicBlock>,
     width: usize,
+    /// Whether the last stage's weights are prefetched while the middle stages run (on by
+    /// default; a measurement switch, values never depend on it).
+    prefetch_last_stage: bool,
 }
 
 impl ResNet18 {
@@ -152,7 +155,13 @@ impl ResNet18 {
             bn1,
             blocks,
             width,
+            prefetch_last_stage: true,
         })
+    }
+
+    /// Turns the last stage's prefetch on (the default) or off (to measure what it buys).
+    pub fn set_prefetch(&mut self, on: bool) {
+        self.prefetch_last_stage = on;
     }
 
     /// Channels of the output feature map (512 for the standard width).
@@ -184,8 +193,13 @@ impl ResNet18 {
         for b in early {
             h = b.forward(&h)?;
         }
-        let plan = Prefetch::new(last.iter().flat_map(BasicBlock::packed_bytes));
-        h = prefetch::during(&plan, || middle.iter().try_fold(h, |h, b| b.forward(&h)))?;
+        let run_middle = |h: Tensor| middle.iter().try_fold(h, |h, b| b.forward(&h));
+        h = if self.prefetch_last_stage {
+            let plan = Prefetch::new(last.iter().flat_map(BasicBlock::packed_bytes));
+            prefetch::during(&plan, || run_middle(h))?
+        } else {
+            run_middle(h)?
+        };
         for b in last {
             h = b.forward(&h)?;
         }
