@@ -8,7 +8,6 @@ use dlo_config::{Config, StatePart, SyntheticSize, WorkerConfig};
 use ml_worker::estimator::MaterialEstimator;
 use ml_worker::inputs::InputOptions;
 use ml_worker::policy::DiffusionPolicy;
-use ml_worker::sim_camera::SimSceneCamera;
 use ml_worker::synth::SyntheticModel;
 use ml_worker::worker::{CameraSource, Worker, WorkerSettings, WorkerThread};
 use rt_core::chunk::ChunkRules;
@@ -198,7 +197,7 @@ pub fn build(
     };
     let camera: Box<dyn CameraSource> = match models.cameras {
         Some(c) => c,
-        None => Box::new(SimSceneCamera::new(config.servo.workspace.tool_offset)),
+        None => crate::cameras::simulated(config.servo.workspace.tool_offset),
     };
     Worker::new(policy, models.estimator, camera, settings).map_err(|e| format!("worker: {e}"))
 }

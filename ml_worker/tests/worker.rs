@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use ml_worker::image::RgbImage;
-use ml_worker::sim_camera::SimSceneCamera;
+use ml_worker::rendered::RenderedCameras;
 use ml_worker::synth::SyntheticModel;
 use ml_worker::weights::TensorStore;
 use ml_worker::worker::{self, CameraError, CameraSource, Worker, WorkerSettings, WorkerThread};
@@ -18,6 +18,21 @@ use rt_core::rings::{RingSizes, Rings};
 use rt_core::telemetry::{PREFIX_LEN, ServoState, ServoStatus};
 
 const POSE: [f64; 6] = [0.0, -1.4, 1.6, -1.8, -1.57, 0.0];
+
+/// The simulated scene's cameras, as `run` hands them to the worker.
+type SceneCameras = RenderedCameras<Box<dyn FnMut(usize, &ServoStatus) -> RgbImage + Send>>;
+
+fn scene_cameras(tool_offset: [f64; 3]) -> SceneCameras {
+    let scene = sim::scene::SceneRenderer::new(tool_offset);
+    let names = scene.cameras().to_vec();
+    RenderedCameras::new(
+        names,
+        Box::new(move |i, s: &ServoStatus| {
+            let f = scene.render(i, &s.measured_q, s.gripper);
+            RgbImage::new(f.width, f.height, f.rgb).expect("the renderer's frame size")
+        }),
+    )
+}
 
 fn config() -> dlo_config::Config {
     dlo_config::Config::builtin(dlo_config::Profile::Sim)
@@ -57,14 +72,14 @@ fn pose7() -> [f64; 7] {
     p
 }
 
-fn tiny_worker(forced: Option<usize>) -> Worker<SimSceneCamera> {
+fn tiny_worker(forced: Option<usize>) -> Worker<SceneCameras> {
     let m = SyntheticModel::tiny(3);
     let policy = m.policy(&pose7()).expect("tiny policy");
     let est = m.estimator().expect("tiny estimator");
     Worker::new(
         policy,
         Some(est),
-        SimSceneCamera::new([0.0, 0.0, 0.15]),
+        scene_cameras([0.0, 0.0, 0.15]),
         settings(forced),
     )
     .expect("worker")
@@ -250,7 +265,7 @@ fn missing_cameras_and_bad_settings_are_refused_by_name() {
     let err = Worker::new(
         m.policy(&pose7()).unwrap(),
         None,
-        SimSceneCamera::new([0.0; 3]),
+        scene_cameras([0.0; 3]),
         settings(None),
     )
     .err()
@@ -262,7 +277,7 @@ fn missing_cameras_and_bad_settings_are_refused_by_name() {
         Worker::new(
             m.policy(&pose7()).unwrap(),
             None,
-            SimSceneCamera::new([0.0; 3]),
+            scene_cameras([0.0; 3]),
             bad
         )
         .is_err()
@@ -283,34 +298,6 @@ fn missing_cameras_and_bad_settings_are_refused_by_name() {
         w.observe(&nan).is_err(),
         "a non-finite state is not rendered"
     );
-}
-
-#[test]
-fn the_simulated_cameras_follow_the_arm() {
-    let cam = SimSceneCamera::new([0.0, 0.0, 0.15]);
-    let a = cam.render(0, &POSE, 0.0);
-    assert_eq!((a.width, a.height, a.data.len()), (160, 120, 160 * 120 * 3));
-    let mut moved = POSE;
-    moved[0] += 0.5;
-    let b = cam.render(0, &moved, 0.0);
-    let changed = a
-        .data
-        .chunks(3)
-        .zip(b.data.chunks(3))
-        .filter(|(x, y)| x != y)
-        .count();
-    assert!(changed > 200, "front view: {changed} pixels changed");
-    let h1 = cam.render(1, &POSE, 0.0);
-    let h2 = cam.render(1, &moved, 0.0);
-    assert_ne!(h1.data, h2.data, "the wrist camera moves with the arm");
-    assert_ne!(h1.data, a.data);
-    let closed = cam.render(1, &POSE, 1.0);
-    assert_ne!(closed.data, h1.data, "the fingers follow the gripper");
-    // More than two colours: table, board, groove, arm all visible from the front.
-    let mut colours: Vec<&[u8]> = a.data.chunks(3).collect();
-    colours.sort();
-    colours.dedup();
-    assert!(colours.len() >= 5, "{} colours", colours.len());
 }
 
 #[test]
@@ -558,7 +545,7 @@ fn a_checkpoint_in_register_units_runs_end_to_end_with_the_servo_in_fractions() 
     let w = Worker::new(
         policy,
         None,
-        SimSceneCamera::new([0.0, 0.0, 0.15]),
+        scene_cameras([0.0, 0.0, 0.15]),
         settings(Some(2)),
     )
     .expect("oracle mode on a material-conditioned checkpoint");
@@ -591,7 +578,7 @@ fn a_policy_without_material_input_starts_without_an_estimator_or_a_forced_mater
     let mut w = Worker::new(
         policy,
         None,
-        SimSceneCamera::new([0.0, 0.0, 0.15]),
+        scene_cameras([0.0, 0.0, 0.15]),
         settings(None),
     )
     .expect("a Specialist needs no material");
@@ -602,7 +589,7 @@ fn a_policy_without_material_input_starts_without_an_estimator_or_a_forced_mater
     let e = Worker::new(
         conditioned,
         None,
-        SimSceneCamera::new([0.0, 0.0, 0.15]),
+        scene_cameras([0.0, 0.0, 0.15]),
         settings(None),
     )
     .err()

@@ -1,6 +1,6 @@
 //! Real cameras for a run on a UR5e: V4L2 capture threads (`v4l2`), the newest stamped frame of
-//! each (`live`), and their pixel formats turned into RGB (`pixels`). The simulated robot's
-//! cameras are rendered in `ml_worker::sim_camera` instead.
+//! each (`live`), and their pixel formats turned into RGB (`pixels`); and the simulated
+//! robot's cameras, rendered from the robot state by `sim::scene` ([`simulated`]).
 
 // Without the `v4l2` feature only their tests use the frame slots and the pixel conversions.
 #[cfg_attr(not(feature = "v4l2"), allow(dead_code))]
@@ -24,4 +24,22 @@ pub fn open(
         let _ = cameras;
         Err("this dlo-servo was built without camera capture: rebuild it with `cargo build --release --features v4l2` (needs libclang-dev for the V4L2 bindings), or drive the scripted wave with --scripted".into())
     }
+}
+
+/// The simulated scene's cameras (`front`, `hand`) as the worker's camera source, for the TCP
+/// `tool_offset` from the flange (m).
+pub fn simulated(tool_offset: [f64; 3]) -> Box<dyn ml_worker::worker::CameraSource> {
+    let scene = sim::scene::SceneRenderer::new(tool_offset);
+    let names = scene.cameras().to_vec();
+    Box::new(ml_worker::rendered::RenderedCameras::new(
+        names,
+        move |i, status: &rt_core::telemetry::ServoStatus| {
+            let f = scene.render(i, &status.measured_q, status.gripper);
+            ml_worker::image::RgbImage {
+                width: f.width,
+                height: f.height,
+                data: f.rgb,
+            }
+        },
+    ))
 }

@@ -1,14 +1,22 @@
-//! A camera source that renders the simulated scene from the robot state: the table, the groove
-//! board with its groove, the arm's links from UR5e forward kinematics and the gripper's fingers,
-//! seen by a fixed `front` camera and a wrist-mounted `hand` camera, at 160×120. Simple flat
-//! shading, but every pixel follows the simulated state, so the encoders see the arm move.
+//! The simulated scene's cameras: the table, the groove board with its groove, the arm's links
+//! from UR5e forward kinematics and the gripper's fingers, seen by a fixed `front` camera and a
+//! wrist-mounted `hand` camera, at 160×120. Simple flat shading with a depth buffer, but every
+//! pixel follows the simulated state, so the encoders see the arm move. The binary hands the
+//! frames to the worker as its camera source.
 
 use nalgebra::{Isometry3, Point3, Vector3};
 use rt_core::kinematics::Ur5eKinematics;
-use rt_core::telemetry::ServoStatus;
 
-use crate::image::RgbImage;
-use crate::worker::{CameraError, CameraSource};
+/// One rendered frame: RGB, 8 bits per channel, rows top to bottom, pixels interleaved (HWC).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Width, pixels.
+    pub width: usize,
+    /// Height, pixels.
+    pub height: usize,
+    /// `height · width · 3` bytes.
+    pub rgb: Vec<u8>,
+}
 
 /// A pinhole camera.
 #[derive(Debug, Clone, Copy)]
@@ -131,15 +139,14 @@ impl Canvas {
     }
 }
 
-/// The simulated cameras.
+/// The renderer of the simulated scene's cameras.
 #[derive(Debug, Clone)]
-pub struct SimSceneCamera {
+pub struct SceneRenderer {
     names: Vec<String>,
     kin: Ur5eKinematics,
     width: usize,
     height: usize,
     front: Pinhole,
-    frames: u64,
 }
 
 /// Board corners on the table, m (base frame).
@@ -154,7 +161,7 @@ const GROOVE: [[f64; 2]; 6] = [
     [0.40, 0.20],
 ];
 
-impl SimSceneCamera {
+impl SceneRenderer {
     /// `front` and `hand` at 160×120, the TCP `tool_offset` from the flange (m).
     pub fn new(tool_offset: [f64; 3]) -> Self {
         Self {
@@ -168,18 +175,17 @@ impl SimSceneCamera {
                 Vector3::z(),
                 140.0,
             ),
-            frames: 0,
         }
     }
 
-    /// Frames rendered so far.
-    pub fn frames(&self) -> u64 {
-        self.frames
+    /// Camera names, in the order of `which` in [`render`](Self::render).
+    pub fn cameras(&self) -> &[String] {
+        &self.names
     }
 
     /// Renders the scene at joint positions `q` and gripper opening `gripper` (0 open) through
     /// camera `which` (0 front, 1 hand).
-    pub fn render(&self, which: usize, q: &[f64; 6], gripper: f64) -> RgbImage {
+    pub fn render(&self, which: usize, q: &[f64; 6], gripper: f64) -> Frame {
         let links = self.kin.link_frames(q);
         let flange = links[5];
         let cam = if which == 0 {
@@ -233,29 +239,10 @@ impl SimSceneCamera {
             c.line(&cam, &base, &tip, 0.008, [30, 30, 30]);
         }
         c.line(&cam, &prev, &palm, 0.03, [50, 50, 55]);
-        RgbImage {
+        Frame {
             width: self.width,
             height: self.height,
-            data: c.rgb,
+            rgb: c.rgb,
         }
-    }
-}
-
-impl CameraSource for SimSceneCamera {
-    fn cameras(&self) -> &[String] {
-        &self.names
-    }
-
-    fn capture(&mut self, status: &ServoStatus) -> Result<Vec<RgbImage>, CameraError> {
-        if let Some(j) = status.measured_q.iter().position(|v| !v.is_finite()) {
-            return Err(CameraError {
-                camera: "front".into(),
-                what: format!("joint {j} of the robot state is not finite; nothing to render"),
-            });
-        }
-        self.frames += 1;
-        Ok((0..self.names.len())
-            .map(|i| self.render(i, &status.measured_q, status.gripper))
-            .collect())
     }
 }
