@@ -8,7 +8,7 @@
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use ml_worker::nn::conv2d::GemmConv2d;
+use ml_worker::nn::layers::conv2d::GemmConv2d;
 
 /// One convolution shape: (C_in, C_out, k, stride, padding, H, W, how many in the trunk).
 type Layer = (usize, usize, usize, usize, usize, usize, usize, usize);

@@ -13,7 +13,7 @@ use crate::checkpoint::{load_safetensors, read_file};
 use crate::error::{ModelError, Result};
 use crate::image::RgbImage;
 use crate::inputs::GripperScale;
-use crate::nn::estimator::{Estimate, EstimatorNet, Pooling};
+use crate::nn::models::estimator_net::{Estimate, EstimatorNet, Pooling};
 use crate::normalize::ImageNorm;
 use crate::weights::TensorStore;
 use dlo_config::GripperUnits;

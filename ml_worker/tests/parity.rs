@@ -7,8 +7,8 @@ use std::path::PathBuf;
 use candle_core::Tensor;
 use ml_worker::checkpoint::{lerobot, load_safetensors, rmb};
 use ml_worker::image::RgbImage;
-use ml_worker::nn::estimator::EstimatorNet;
-use ml_worker::nn::unet1d::sinusoidal_embedding;
+use ml_worker::nn::models::estimator_net::EstimatorNet;
+use ml_worker::nn::models::unet1d::sinusoidal_embedding;
 use ml_worker::normalize::ImageNorm;
 use ml_worker::policy::{CameraInput, Inpaint, ObsStep};
 use ml_worker::schedulers::{Ddpm, NoiseSchedule, Sampler};
@@ -666,7 +666,7 @@ fn a_configured_layout_and_gripper_units_override_detection_and_a_wrong_width_is
 /// match PyTorch's.
 #[test]
 fn the_estimator_ablations_load_and_match_pytorch_step_by_step() {
-    use ml_worker::nn::estimator::Pooling;
+    use ml_worker::nn::models::estimator_net::Pooling;
     for (name, pooling, camera_width) in [
         ("estimator_last_proj", Pooling::Last, 8),
         ("estimator_mean", Pooling::Mean, 32),
@@ -711,7 +711,7 @@ fn the_estimator_ablations_load_and_match_pytorch_step_by_step() {
 /// an attention-pooled estimator is not read as `last`.
 #[test]
 fn an_estimator_whose_pooling_disagrees_with_its_weights_is_refused_by_name() {
-    use ml_worker::nn::estimator::Pooling;
+    use ml_worker::nn::models::estimator_net::Pooling;
     let store = load_safetensors(&fixtures().join("estimator_mean/estimator.safetensors")).unwrap();
     let e = EstimatorNet::load_pooled(&store.pp(""), Pooling::Attention)
         .expect_err("no attn keys")

@@ -12,7 +12,7 @@ use crate::checkpoint::{load_safetensors, read_file};
 use crate::error::{ModelError, Result};
 use crate::inputs::{GripperScale, InputOptions, StateLayout};
 use crate::nn::layers::NormKind;
-use crate::nn::unet1d::UNetSpec;
+use crate::nn::models::unet1d::UNetSpec;
 use crate::normalize::{ImageNorm, Normalizer};
 use crate::policy::{DiffusionPolicy, EncoderLayout, ObsEntry, PolicySpec, SamplerSpec};
 use crate::weights::TensorStore;

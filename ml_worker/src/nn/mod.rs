@@ -1,19 +1,13 @@
 //! The networks, layer by layer as `docs/policy.md` §1 and §4 specify them, built from
 //! a [`crate::weights::TensorStore`] so that every weight is looked up by its PyTorch key.
+//!
+//! Three levels: [`models`] (the networks), [`layers`] (linear, convolutions, normalisations,
+//! LSTM, SpatialSoftmax, each loaded from a checkpoint scope) and the crate-private kernels under
+//! them. [`kernel_set`] chooses and reports which kernel set runs.
 
-pub mod conv2d;
-pub mod conv_gemm;
-pub mod estimator;
-pub mod fused;
 pub mod kernel_set;
+pub(crate) mod kernels;
 pub mod layers;
-pub mod lstm;
-pub mod packed;
-pub mod prefetch;
-pub mod resnet;
-pub mod spatial_softmax;
+pub mod models;
 #[cfg(test)]
 mod test_values;
-pub mod unet1d;
-pub mod unfold;
-pub mod visual_core;

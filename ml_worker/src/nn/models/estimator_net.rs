@@ -19,9 +19,9 @@ use candle_core::{D, Device, Module, Tensor};
 use candle_nn::Linear;
 
 use crate::error::{ModelError, Result};
+use crate::nn::layers::lstm::{LstmState, SplitLstm};
 use crate::nn::layers::{NormKind, linear, softmax_last};
-use crate::nn::lstm::{LstmState, SplitLstm};
-use crate::nn::resnet::{ResNet18, ResNetKeys};
+use crate::nn::models::resnet::{ResNet18, ResNetKeys};
 use crate::weights::Scope;
 
 /// How the LSTM's outputs over the window become one context vector.

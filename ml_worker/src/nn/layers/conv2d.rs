@@ -10,11 +10,11 @@ use std::sync::OnceLock;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
-use crate::nn::conv_gemm::{ConvGemm, Epilogue, Patches};
-use crate::nn::fused::contiguous_f32;
 use crate::nn::kernel_set::KernelSet;
-use crate::nn::packed::PackedMatrix;
-use crate::nn::unfold::ConvGeometry;
+use crate::nn::kernels::contiguous_f32;
+use crate::nn::kernels::conv_gemm::{ConvGemm, Epilogue, Patches};
+use crate::nn::kernels::packed::PackedMatrix;
+use crate::nn::kernels::unfold::ConvGeometry;
 
 /// Feature maps of at most this many positions use [`PackedMatrix`]: with one register of 16
 /// output channels per weight load and the positions broadcast, it keeps every lane busy where
@@ -86,7 +86,7 @@ impl GemmConv2d {
     }
 
     /// The packed kernels built so far, as bytes (what a pass at batch 1 reads; see
-    /// [`crate::nn::prefetch`]). Empty before the first pass.
+    /// [`crate::nn::kernels::prefetch`]). Empty before the first pass.
     pub fn packed_bytes(&self) -> impl Iterator<Item = &[u8]> {
         let wide = self.wide.get().map(ConvGemm::bytes);
         let narrow = self.narrow.get().map(PackedMatrix::bytes);

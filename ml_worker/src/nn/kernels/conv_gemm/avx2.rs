@@ -14,7 +14,7 @@ use std::arch::x86_64::*;
 
 use super::tiles::TileOut;
 use super::{Epilogue, ROWS, TILE};
-use crate::nn::prefetch::Lines;
+use crate::nn::kernels::prefetch::Lines;
 
 /// Registers of positions of a whole tile.
 const TILE_REGS: usize = TILE / 8;

@@ -8,9 +8,9 @@
 
 use candle_core::Tensor;
 
-use crate::nn::conv2d::GemmConv2d as Conv2d;
-use crate::nn::fused::MaxPool3x3s2;
-use crate::nn::prefetch::{self, Prefetch};
+use crate::nn::kernels::max_pool::MaxPool3x3s2;
+use crate::nn::kernels::prefetch::{self, Prefetch};
+use crate::nn::layers::conv2d::GemmConv2d as Conv2d;
 
 use crate::error::Result;
 use crate::nn::layers::{ChannelNorm, NormKind, conv2d_no_bias};

@@ -11,7 +11,8 @@ use candle_core::{Module, Tensor};
 use candle_nn::Linear;
 
 use crate::error::{ModelError, Result};
-use crate::nn::fused::{Activation, FusedGroupNorm, GemmConv1d as Conv1d, GemmConvTranspose1d};
+use crate::nn::kernels::norm::{Activation, FusedGroupNorm};
+use crate::nn::layers::conv1d::{GemmConv1d as Conv1d, GemmConvTranspose1d};
 use crate::nn::layers::{conv_transpose1d, conv1d, group_norm, linear_sized, mish};
 use crate::weights::Scope;
 

@@ -1,13 +1,17 @@
 //! Small layers shared by the networks: linear, 1-D and 2-D convolutions, normalisations and the
 //! activations, each loaded from a checkpoint scope with its expected shape.
 
+pub mod conv1d;
+pub mod conv2d;
+pub mod lstm;
+pub mod spatial_softmax;
+
 use candle_core::{D, Tensor};
 use candle_nn::Linear;
 
-use crate::nn::conv2d::{ChannelAffine, GemmConv2d};
-use crate::nn::fused::{
-    Activation, FusedBatchNorm, FusedGroupNorm, GemmConv1d, GemmConvTranspose1d,
-};
+use crate::nn::kernels::norm::{Activation, FusedBatchNorm, FusedGroupNorm};
+use conv1d::{GemmConv1d, GemmConvTranspose1d};
+use conv2d::{ChannelAffine, GemmConv2d};
 
 use crate::error::Result;
 use crate::weights::Scope;

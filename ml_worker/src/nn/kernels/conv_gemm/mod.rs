@@ -8,7 +8,7 @@
 //! block's weights for one K step are 32 contiguous bytes.
 //!
 //! X is never written whole. For kernels wider than 1×1 the kernel reads it straight from a
-//! [`PhaseSplit`](crate::nn::unfold::PhaseSplit) copy of the input (the phase split where the output width is a multiple of
+//! [`PhaseSplit`](crate::nn::kernels::unfold::PhaseSplit) copy of the input (the phase split where the output width is a multiple of
 //! 16, the shifted split otherwise); a 1×1 kernel's tasks unfold their slab of positions, a
 //! chunk of K at a time, into a small panel that stays in L1.
 //!
@@ -26,8 +26,8 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use crate::nn::prefetch::{self, Prefetch};
-use crate::nn::unfold::ConvGeometry;
+use crate::nn::kernels::prefetch::{self, Prefetch};
+use crate::nn::kernels::unfold::ConvGeometry;
 
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -65,15 +65,9 @@ impl<'a> Epilogue<'a> {
         }
     }
 
-    /// Finishes output row `r`'s sum `y` at position `j` of `p` (the affine step one fused
-    /// multiply-add, as the vector kernels compute it).
-    #[inline(always)]
-    pub fn apply(&self, r: usize, j: usize, p: usize, y: f32) -> f32 {
-        self.apply_as(true, r, j, p, y)
-    }
-
-    /// [`Self::apply`] with the affine step fused or, when `fused` is false, a multiply and an
-    /// add (the portable kernels' arithmetic on a target without FMA).
+    /// Finishes output row `r`'s sum `y` at position `j` of `p`: the affine step one fused
+    /// multiply-add (as the vector kernels compute it) or, when `fused` is false, a multiply
+    /// and an add (the portable kernels' arithmetic on a target without FMA).
     #[inline(always)]
     pub(crate) fn apply_as(&self, fused: bool, r: usize, j: usize, p: usize, mut y: f32) -> f32 {
         if let Some((s, t)) = self.affine {
@@ -214,23 +208,27 @@ impl ConvGemm {
         Self {
             rows,
             cols,
-            packed: std::sync::Arc::new(crate::nn::packed::pack_blocks(values, rows, cols, ROWS)),
+            packed: std::sync::Arc::new(crate::nn::kernels::packed::pack_blocks(
+                values, rows, cols, ROWS,
+            )),
         }
     }
 
+    #[cfg(test)]
     /// Rows (output channels).
     pub fn rows(&self) -> usize {
         self.rows
     }
 
+    #[cfg(test)]
     /// Columns (the patch length K).
     pub fn cols(&self) -> usize {
         self.cols
     }
 
-    /// The packed weights as bytes (what a product reads; see [`crate::nn::prefetch`]).
+    /// The packed weights as bytes (what a product reads; see [`crate::nn::kernels::prefetch`]).
     pub fn bytes(&self) -> &[u8] {
-        crate::nn::packed::as_bytes(&self.packed)
+        crate::nn::kernels::packed::as_bytes(&self.packed)
     }
 
     /// `epilogue(W · x)`: `rows × p`, row-major. Tiles run in parallel on rayon's pool.
@@ -348,7 +346,7 @@ impl ConvGemm {
 
     /// The product for a kernel wider than 1×1 (whose patch matrix is larger than its input):
     /// every register of a tile is 16 consecutive values of a
-    /// [`PhaseSplit`](crate::nn::unfold::PhaseSplit) of the input, read
+    /// [`PhaseSplit`](crate::nn::kernels::unfold::PhaseSplit) of the input, read
     /// with no unfolding at all. A task is one slab against a group of blocks.
     fn matmul_direct(
         &self,

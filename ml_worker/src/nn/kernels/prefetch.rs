@@ -40,6 +40,7 @@ impl Prefetch {
         }
     }
 
+    #[cfg(test)]
     /// Cache lines not yet handed out.
     pub fn remaining(&self) -> usize {
         self.total

@@ -5,7 +5,7 @@
 //! products, where running the LSTM over the window from scratch streams `W_ih` (4.5 MB at the
 //! paper's size) T times per observation.
 
-use crate::nn::packed::PackedMatrix;
+use crate::nn::kernels::packed::PackedMatrix;
 
 /// The LSTM's weights, packed for batch-1 products.
 #[derive(Debug, Clone)]

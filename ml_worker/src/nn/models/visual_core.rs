@@ -6,9 +6,9 @@ use candle_core::{Module, Tensor};
 use candle_nn::Linear;
 
 use crate::error::Result;
+use crate::nn::layers::spatial_softmax::SpatialSoftmax;
 use crate::nn::layers::{NormKind, linear};
-use crate::nn::resnet::{ResNet18, ResNetKeys};
-use crate::nn::spatial_softmax::SpatialSoftmax;
+use crate::nn::models::resnet::{ResNet18, ResNetKeys};
 use crate::weights::Scope;
 
 /// A camera encoder.

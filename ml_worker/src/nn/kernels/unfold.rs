@@ -44,6 +44,7 @@ impl ConvGeometry {
         self.k == 1 && self.stride == 1 && self.padding == 0
     }
 
+    #[cfg(test)]
     /// Writes columns `j0 .. j0 + n` of the patch matrix of `x` (`C × H × W`, row-major) into
     /// `dst`: patch row r at `dst[r·row_stride .. r·row_stride + n]` (the rest of each row is
     /// left as it is). Runs of positions that read one input row are copied as runs.

@@ -33,6 +33,7 @@ pub struct PackedMatrix {
     values: Values,
 }
 
+#[cfg(test)]
 /// How the weights are held.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum WeightPrecision {
@@ -70,7 +71,7 @@ impl PackedMatrix {
         }
     }
 
-    /// The packed weights as bytes (what a pass reads; see [`crate::nn::prefetch`]).
+    /// The packed weights as bytes (what a pass reads; see [`crate::nn::kernels::prefetch`]).
     pub fn bytes(&self) -> &[u8] {
         match &self.values {
             Values::F32(v) => as_bytes(v),
@@ -78,6 +79,7 @@ impl PackedMatrix {
         }
     }
 
+    #[cfg(test)]
     /// How the weights are held.
     pub fn precision(&self) -> WeightPrecision {
         match self.values {
@@ -86,16 +88,7 @@ impl PackedMatrix {
         }
     }
 
-    /// Rows.
-    pub fn rows(&self) -> usize {
-        self.rows
-    }
-
-    /// Columns.
-    pub fn cols(&self) -> usize {
-        self.cols
-    }
-
+    #[cfg(test)]
     /// The stored value at (`r`, `c`) (widened from bf16 if so held).
     pub fn get(&self, r: usize, c: usize) -> f32 {
         let at = ((r / BLOCK) * self.cols + c) * BLOCK + r % BLOCK;

@@ -8,8 +8,8 @@ use std::ops::Range;
 
 use super::{Epilogue, ROWS, TILE};
 use crate::nn::kernel_set::{KernelSet, portable_madd};
-use crate::nn::prefetch::Lines;
-use crate::nn::unfold::PhaseSplit;
+use crate::nn::kernels::prefetch::Lines;
+use crate::nn::kernels::unfold::PhaseSplit;
 
 /// The output as the tasks write it: each owns disjoint tiles.
 #[derive(Clone, Copy)]
@@ -57,7 +57,7 @@ pub(super) struct TileOut<'a> {
     /// The chunk ends the sum (the epilogue runs and the final values are stored).
     pub(super) last: bool,
     /// Cache lines to prefetch for a later layer, one per step of the sum (the AVX-512
-    /// kernels; see [`crate::nn::prefetch`]).
+    /// kernels; see [`crate::nn::kernels::prefetch`]).
     pub(super) prefetch: Lines,
 }
 
