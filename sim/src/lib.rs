@@ -7,6 +7,7 @@
 //! stops when dropped. It speaks the protocols with `ur_link`'s codec, from the controller's
 //! side.
 
+pub mod dlo;
 pub mod outputs;
 pub mod scene;
 pub mod server;

@@ -1,0 +1,131 @@
+//! The four DLOs' parameters, from `sim/data/materials.toml` (compiled in; each number's
+//! derivation is written beside it there).
+
+use dlo_config::Material;
+use serde::Deserialize;
+
+/// Standard gravity, m/s².
+pub const GRAVITY: f64 = 9.81;
+
+/// One DLO as the rod model takes it.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DloParams {
+    /// Outer diameter, m (contact and rendering; the rod itself is a centreline).
+    pub diameter: f64,
+    /// Length, m.
+    pub length: f64,
+    /// Mass per length ρA, kg/m.
+    pub linear_density: f64,
+    /// Bending stiffness EI, N·m².
+    pub bending_stiffness: f64,
+    /// Stretch stiffness EA, N (the inextensibility constraint's compliance is l/EA).
+    pub stretch_stiffness: f64,
+    /// Damping ratio of the first bending mode of a 0.2 m cantilever (sets the Rayleigh term).
+    pub damping_ratio: f64,
+    /// Static friction coefficient on the board.
+    pub friction_static: f64,
+    /// Kinetic friction coefficient on the board.
+    pub friction_kinetic: f64,
+}
+
+/// The four parameter sets as the data file holds them.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MaterialsFile {
+    silicone: DloParams,
+    thick_acrylic: DloParams,
+    thin_acrylic: DloParams,
+    cotton: DloParams,
+}
+
+/// The data file, as compiled in.
+pub const MATERIALS_TOML: &str = include_str!("../../data/materials.toml");
+
+impl DloParams {
+    /// The built-in parameters of `m`.
+    pub fn of(m: Material) -> Self {
+        let f: MaterialsFile =
+            toml::from_str(MATERIALS_TOML).expect("sim/data/materials.toml is checked by its test");
+        match m {
+            Material::Silicone => f.silicone,
+            Material::ThickAcrylic => f.thick_acrylic,
+            Material::ThinAcrylic => f.thin_acrylic,
+            Material::Cotton => f.cotton,
+        }
+    }
+
+    /// Bending length (EI / (ρA·g))^(1/3), m: the length over which gravity and stiffness balance.
+    pub fn bending_length(&self) -> f64 {
+        (self.bending_stiffness / (self.linear_density * GRAVITY)).cbrt()
+    }
+
+    /// Radius, m.
+    pub fn radius(&self) -> f64 {
+        self.diameter / 2.0
+    }
+
+    /// Checks that every value is finite and physical; names the first that is not.
+    pub fn check(&self) -> Result<(), String> {
+        let positive = [
+            ("diameter", self.diameter),
+            ("length", self.length),
+            ("linear_density", self.linear_density),
+            ("bending_stiffness", self.bending_stiffness),
+            ("stretch_stiffness", self.stretch_stiffness),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{name} = {v}: must be a positive number"));
+            }
+        }
+        let non_negative = [
+            ("damping_ratio", self.damping_ratio),
+            ("friction_static", self.friction_static),
+            ("friction_kinetic", self.friction_kinetic),
+        ];
+        for (name, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("{name} = {v}: must be zero or positive"));
+            }
+        }
+        if self.friction_kinetic > self.friction_static {
+            return Err(format!(
+                "friction_kinetic = {} exceeds friction_static = {}: sliding never grips more than sticking",
+                self.friction_kinetic, self.friction_static
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_data_file_parses_and_every_set_is_physical() {
+        for m in Material::ALL {
+            let p = DloParams::of(m);
+            p.check().unwrap_or_else(|e| panic!("{m:?}: {e}"));
+        }
+    }
+
+    #[test]
+    fn the_four_look_alike_and_bend_differently() {
+        let lb: Vec<f64> = Material::ALL
+            .iter()
+            .map(|m| DloParams::of(*m).bending_length())
+            .collect();
+        // Silicone, thick acrylic, thin acrylic, cotton: strictly decreasing bending length,
+        // 11, 8, 5 and 2.4 cm to the millimetre.
+        for (got, want) in lb.iter().zip([0.114, 0.080, 0.050, 0.024]) {
+            assert!((got - want).abs() < 1.5e-3, "{lb:?}");
+        }
+        for m in Material::ALL {
+            let p = DloParams::of(m);
+            assert_eq!(p.length, 0.55);
+            assert!((0.002..=0.008).contains(&p.diameter));
+        }
+    }
+}

@@ -1,0 +1,407 @@
+//! The rod model against theory: beam sag, a large deflection against the elastica,
+//! inextensibility, energy, determinism, friction and the groove's contact.
+
+use dlo_config::Material;
+use sim::dlo::board::{Centreline, Profile};
+use sim::dlo::material::GRAVITY;
+use sim::dlo::{
+    Board, DloParams, FreeSpace, Locale, Obstacle, Rod, RodSettings, Vec3, crank_centreline,
+};
+
+const H: f64 = 0.002;
+
+/// A horizontal cantilever of `params` (its length taken as is): nodes 0 and 1 clamped, along
+/// +x. The discrete bending energy sits at the interior nodes, each standing for the half
+/// segments on its two sides, so the first segment's middle is where the bending starts: the
+/// free length is (N − ½)·l from there.
+fn cantilever(params: DloParams, segments: usize) -> Rod {
+    let settings = RodSettings {
+        segments,
+        sweeps: 8,
+        ..RodSettings::default()
+    };
+    let mut rod = Rod::straight(params, settings, [0.0; 3], [1.0, 0.0, 0.0]);
+    for i in 0..2 {
+        let at = rod.nodes()[i];
+        rod.pin(i, Some(at));
+    }
+    rod
+}
+
+fn mid3(a: Vec3, b: Vec3) -> Vec3 {
+    [
+        (a[0] + b[0]) / 2.0,
+        (a[1] + b[1]) / 2.0,
+        (a[2] + b[2]) / 2.0,
+    ]
+}
+
+fn settle(rod: &mut Rod, seconds: f64, obstacle: &dyn Obstacle) {
+    for _ in 0..(seconds / H) as usize {
+        rod.step(H, obstacle);
+    }
+}
+
+#[test]
+fn a_cantilever_sags_as_euler_bernoulli_says_for_every_material() {
+    for m in Material::ALL {
+        let mut p = DloParams::of(m);
+        let segments = 40;
+        // Short enough for small deflection: δ/L = (L/L_b)³/8 ≈ 1.6 %.
+        let free = 0.5 * p.bending_length();
+        p.length = free * segments as f64 / (segments as f64 - 0.5);
+        let mut rod = cantilever(p, segments);
+        settle(&mut rod, 4.0, &FreeSpace);
+        let tip = *rod.nodes().last().unwrap();
+        let clamp = mid3(rod.nodes()[0], rod.nodes()[1]);
+        let sag = clamp[2] - tip[2];
+        let theory = p.linear_density * GRAVITY * free.powi(4) / (8.0 * p.bending_stiffness);
+        let ratio = sag / theory;
+        assert!(
+            (ratio - 1.0).abs() < 0.02,
+            "{m:?}: sag {sag:.6} m, Euler–Bernoulli {theory:.6} m (ratio {ratio:.4})"
+        );
+        assert!(rod.kinetic_energy() < 1e-12, "{m:?} settled");
+    }
+}
+
+/// The heavy cantilever's elastica: EI·θ'' = −w·(L − s)·cos θ, θ(0) = 0, θ'(L) = 0, solved by
+/// shooting on θ'(0) with RK4 over 20 000 steps. Returns the tip (x, z).
+fn elastica_tip(ei: f64, w: f64, l: f64) -> (f64, f64) {
+    let n = 20_000;
+    let ds = l / n as f64;
+    let shoot = |k0: f64| {
+        // State: θ, θ', x, z.
+        let f = |s: f64, y: [f64; 4]| {
+            [
+                y[1],
+                -w * (l - s) * y[0].cos() / ei,
+                y[0].cos(),
+                -y[0].sin(),
+            ]
+        };
+        let mut y = [0.0, k0, 0.0, 0.0];
+        for i in 0..n {
+            let s = i as f64 * ds;
+            let k1 = f(s, y);
+            let add = |y: [f64; 4], k: [f64; 4], a: f64| {
+                [
+                    y[0] + a * k[0],
+                    y[1] + a * k[1],
+                    y[2] + a * k[2],
+                    y[3] + a * k[3],
+                ]
+            };
+            let k2 = f(s + ds / 2.0, add(y, k1, ds / 2.0));
+            let k3 = f(s + ds / 2.0, add(y, k2, ds / 2.0));
+            let k4 = f(s + ds, add(y, k3, ds));
+            for j in 0..4 {
+                y[j] += ds / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j]);
+            }
+        }
+        y
+    };
+    // θ'(L) as a function of the initial curvature: bisect for zero between 0 and the
+    // small-deflection value times 2.
+    let (mut lo, mut hi) = (0.0, 2.0 * w * l * l / (2.0 * ei));
+    for _ in 0..80 {
+        let mid = 0.5 * (lo + hi);
+        if shoot(mid)[1] > 0.0 {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    let y = shoot(0.5 * (lo + hi));
+    (y[2], y[3])
+}
+
+#[test]
+fn a_large_deflection_matches_the_elastica() {
+    // The silicone tube, 0.3 m free: w·L³/EI ≈ 18, the tip droops by most of its length.
+    let mut p = DloParams::of(Material::Silicone);
+    let segments = 60;
+    let free = 0.3;
+    p.length = free * segments as f64 / (segments as f64 - 0.5);
+    let mut rod = cantilever(p, segments);
+    settle(&mut rod, 30.0, &FreeSpace);
+    assert!(
+        rod.kinetic_energy() < 1e-10,
+        "settled: {}",
+        rod.kinetic_energy()
+    );
+    let tip = *rod.nodes().last().unwrap();
+    let clamp = mid3(rod.nodes()[0], rod.nodes()[1]);
+    let (ex, ez) = elastica_tip(p.bending_stiffness, p.linear_density * GRAVITY, free);
+    let (gx, gz) = (tip[0] - clamp[0], tip[2] - clamp[2]);
+    let err = ((gx - ex).powi(2) + (gz - ez).powi(2)).sqrt();
+    assert!(
+        ez < -0.15,
+        "a large deflection: elastica tip at ({ex:.4}, {ez:.4})"
+    );
+    assert!(
+        err < 0.002 * free,
+        "tip ({gx:.4}, {gz:.4}) vs elastica ({ex:.4}, {ez:.4}): {err:.5} m apart"
+    );
+}
+
+#[test]
+fn dragging_keeps_the_length_and_an_over_pull_stretches_without_exploding() {
+    for m in Material::ALL {
+        let p = DloParams::of(m);
+        let mut rod = Rod::straight(p, RodSettings::default(), [0.0, 0.0, 0.3], [1.0, 0.0, 0.0]);
+        let n = rod.nodes().len();
+        rod.pin(0, Some(rod.nodes()[0]));
+        // The held end first comes to 0.7 L from the fixed one over a second (the DLO hangs
+        // between them), then swings on a 10 cm circle at one revolution per 2 s.
+        let start = rod.nodes()[0];
+        let centre = [start[0] + 0.6 * p.length, start[1], start[2]];
+        let end0 = rod.nodes()[n - 1];
+        let mut worst: f64 = 0.0;
+        for k in 0..500 {
+            let u = (k + 1) as f64 / 500.0;
+            let u = u * u * (3.0 - 2.0 * u);
+            let target = [centre[0] + 0.1, centre[1], centre[2]];
+            let at = [end0[0] + u * (target[0] - end0[0]), end0[1], end0[2]];
+            rod.pin(n - 1, Some(at));
+            rod.step(H, &FreeSpace);
+        }
+        for k in 0..1500 {
+            let a = std::f64::consts::PI * k as f64 * H;
+            let at = [
+                centre[0] + 0.1 * a.cos(),
+                centre[1] + 0.1 * a.sin(),
+                centre[2],
+            ];
+            rod.pin(n - 1, Some(at));
+            rod.step(H, &FreeSpace);
+            worst = worst.max(rod.report().max_strain);
+        }
+        assert!(worst < 5e-3, "{m:?}: strain {worst}");
+        // Pull the ends 10 % further apart than the DLO is long.
+        let start = rod.nodes()[0];
+        let far = [start[0] + 1.1 * p.length, start[1], start[2]];
+        rod.pin(n - 1, Some(far));
+        for _ in 0..500 {
+            rod.step(H, &FreeSpace);
+        }
+        let r = rod.report();
+        assert!(
+            rod.nodes().iter().flatten().all(|v| v.is_finite()),
+            "{m:?}: finite"
+        );
+        assert!(
+            r.max_strain > 0.05,
+            "{m:?}: the over-pull shows as strain: {r:?}"
+        );
+        // The projection's tension is the pull the stretch stiffness resists: EA·strain.
+        let expected = p.stretch_stiffness * 0.1;
+        assert!(
+            r.max_tension > 0.5 * expected && r.max_tension < 2.0 * expected,
+            "{m:?}: tension {} N for a 10 % over-pull of EA = {} N",
+            r.max_tension,
+            p.stretch_stiffness
+        );
+    }
+}
+
+#[test]
+fn without_input_the_energy_never_grows() {
+    for m in Material::ALL {
+        let p = DloParams::of(m);
+        let settings = RodSettings {
+            gravity: false,
+            ..RodSettings::default()
+        };
+        // Bent into a quarter circle, at rest, free: it springs back and rings down.
+        let n = settings.segments + 1;
+        // Chords of exactly the rest length, so the first projection has nothing to correct.
+        let step = std::f64::consts::FRAC_PI_2 / (n - 1) as f64;
+        let radius = p.length / (n - 1) as f64 / (2.0 * (step / 2.0).sin());
+        let nodes: Vec<Vec3> = (0..n)
+            .map(|i| {
+                let a = std::f64::consts::FRAC_PI_2 * i as f64 / (n - 1) as f64;
+                [radius * a.sin(), 0.0, radius * (1.0 - a.cos())]
+            })
+            .collect();
+        let mut rod = Rod::from_nodes(p, settings, nodes);
+        let energy = |r: &Rod| r.kinetic_energy() + r.bending_energy();
+        let e0 = energy(&rod);
+        let mut last = e0;
+        for k in 0..2000 {
+            rod.step(H, &FreeSpace);
+            let e = energy(&rod);
+            assert!(
+                e <= last * (1.0 + 1e-9) + 1e-15,
+                "{m:?}: energy grew at step {k}: {last} → {e}"
+            );
+            last = e;
+        }
+        assert!(last < 0.5 * e0, "{m:?}: {e0} → {last}");
+    }
+}
+
+#[test]
+fn the_same_inputs_give_the_same_bits() {
+    let run = || {
+        let board = Board::new([0.0; 3], 0.0, crank_centreline());
+        let p = DloParams::of(Material::ThickAcrylic);
+        let mut rod = Rod::straight(p, RodSettings::default(), [0.0, 0.0, 0.05], [1.0, 0.0, 0.0]);
+        let n = rod.nodes().len();
+        rod.pin(0, Some(rod.nodes()[0]));
+        for k in 0..3000 {
+            let t = k as f64 * H;
+            rod.pin(
+                n - 1,
+                Some([0.5 + 0.05 * (3.0 * t).sin(), 0.1 * (2.0 * t).sin(), 0.05]),
+            );
+            rod.step(H, &board);
+        }
+        rod.nodes()
+            .iter()
+            .flatten()
+            .map(|v| v.to_bits())
+            .collect::<Vec<u64>>()
+    };
+    assert_eq!(run(), run());
+}
+
+/// A plane through the origin, tilted about the y axis by `angle` (rises towards −x).
+struct Slope {
+    angle: f64,
+}
+
+impl Obstacle for Slope {
+    fn locate(&self, _: Vec3, _: f64, _: Option<Locale>) -> Option<Locale> {
+        Some(Locale(0))
+    }
+
+    fn distance_at(&self, p: Vec3, _: Locale) -> (f64, Vec3) {
+        let (s, c) = self.angle.sin_cos();
+        let n = [s, 0.0, c];
+        (p[0] * n[0] + p[2] * n[2], n)
+    }
+}
+
+/// How far a short rod laid on `slope` slides down it in one second, m.
+fn slide(p: DloParams, angle: f64) -> f64 {
+    let mut q = p;
+    q.length = 0.1;
+    let settings = RodSettings {
+        segments: 10,
+        ..RodSettings::default()
+    };
+    let (s, c) = angle.sin_cos();
+    let r = q.radius();
+    // Along the slope's downhill direction (+x, −z), resting on it.
+    let start = [r * s, 0.2, r * c];
+    let mut rod = Rod::straight(q, settings, start, [0.0, 1.0, 0.0]);
+    let slope = Slope { angle };
+    settle(&mut rod, 0.1, &slope);
+    let before = rod.nodes()[5];
+    settle(&mut rod, 1.0, &slope);
+    let after = rod.nodes()[5];
+    ((after[0] - before[0]).powi(2) + (after[2] - before[2]).powi(2)).sqrt()
+}
+
+#[test]
+fn friction_holds_below_the_static_coefficient_and_lets_go_above() {
+    for m in Material::ALL {
+        let p = DloParams::of(m);
+        let held = slide(p, (0.8 * p.friction_static).atan());
+        let slid = slide(p, (1.25 * p.friction_static).atan());
+        assert!(held < 1e-3, "{m:?}: slid {held} m at tan θ = 0.8 μ_s");
+        assert!(slid > 0.05, "{m:?}: only {slid} m at tan θ = 1.25 μ_s");
+    }
+}
+
+#[test]
+fn a_dlo_laid_into_the_groove_stays_in_it_and_never_sinks_into_the_wood() {
+    let board = Board::new([0.4, -0.1, 0.0], 0.3, crank_centreline());
+    let line = &board.centreline;
+    for m in Material::ALL {
+        let mut p = DloParams::of(m);
+        let segments = 50;
+        p.length = line.length() - 0.01;
+        let l = p.length / segments as f64;
+        let floor = -board.profile.depth;
+        // On the groove's centreline, its surface touching the bottom.
+        let nodes: Vec<Vec3> = (0..=segments)
+            .map(|i| {
+                let (q, _) = line.at(i as f64 * l);
+                board.to_base([q[0], q[1], floor + p.radius() + 1e-4])
+            })
+            .collect();
+        let settings = RodSettings {
+            segments,
+            ..RodSettings::default()
+        };
+        let mut rod = Rod::from_nodes(p, settings, nodes);
+        rod.pin(0, Some(rod.nodes()[0]));
+        rod.pin(1, Some(rod.nodes()[1]));
+        let mut deepest: f64 = 0.0;
+        for _ in 0..1000 {
+            rod.step(H, &board);
+            deepest = deepest.max(rod.report().max_penetration);
+        }
+        for (i, x) in rod.nodes().iter().enumerate() {
+            let q = board.to_board(*x);
+            let c = line.closest_exhaustive([q[0], q[1]]);
+            assert!(
+                c.distance <= board.profile.half_width,
+                "{m:?}: node {i} {:.1} mm off the centreline",
+                c.distance * 1e3
+            );
+            assert!(
+                q[2] < 0.0,
+                "{m:?}: node {i} left the groove (z {:.4})",
+                q[2]
+            );
+        }
+        assert!(
+            deepest < 5e-4,
+            "{m:?}: a sample sank {:.2} mm into the wood",
+            deepest * 1e3
+        );
+    }
+}
+
+#[test]
+fn the_groove_distance_matches_brute_force() {
+    let prof = Profile::standard();
+    // The profile's boundary, sampled densely: the top, the wall, the bottom arc.
+    let mut boundary: Vec<[f64; 2]> = Vec::new();
+    for i in 0..=20_000 {
+        let d = i as f64 * 0.03 / 20_000.0;
+        boundary.push([d, prof.surface(d)]);
+    }
+    // (The walls are 10° from vertical: a 1.5 µm step in d is a 9 µm step up them.)
+    for i in 0..40 {
+        for j in 0..40 {
+            let d = 0.02 * i as f64 / 39.0;
+            let z = -0.015 + 0.025 * j as f64 / 39.0;
+            let (phi, n) = prof.distance(d, z);
+            let brute = boundary
+                .iter()
+                .map(|b| ((b[0] - d).powi(2) + (b[1] - z).powi(2)).sqrt())
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                (phi.abs() - brute).abs() < 5e-5,
+                "({d:.4}, {z:.4}): {phi} vs {brute}"
+            );
+            assert_eq!(phi < 0.0, z < prof.surface(d), "sign at ({d:.4}, {z:.4})");
+            assert!(((n[0] * n[0] + n[1] * n[1]).sqrt() - 1.0).abs() < 1e-9);
+        }
+    }
+    let line = Centreline::new(crank_centreline(), 0.03);
+    for i in 0..60 {
+        for j in 0..60 {
+            let p = [-0.05 + 0.3 * i as f64 / 59.0, -0.05 + 0.2 * j as f64 / 59.0];
+            let exact = line.closest_exhaustive(p);
+            match line.closest(p) {
+                Some(c) => assert!((c.distance - exact.distance).abs() < 1e-12, "{p:?}"),
+                None => assert!(exact.distance > 0.03, "{p:?}: {exact:?}"),
+            }
+        }
+    }
+}
