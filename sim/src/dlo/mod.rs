@@ -1,12 +1,16 @@
 //! The DLO world's physics: the four materials ([`material`]), the rod model ([`rod`], its
-//! banded solver in [`banded`]) and the groove boards it lies on ([`board`]).
+//! banded solver in [`banded`]), the groove boards it lies on ([`board`]), the success test
+//! of a laid DLO ([`success`]) and one episode's world of all of them ([`world`]).
 //! `docs/dlo_world.md` describes the models, their parameters and their tests.
 
 pub mod banded;
 pub mod board;
 pub mod material;
 pub mod rod;
+pub mod success;
+pub mod world;
 
 pub use board::{Board, Profile, crank_centreline, s_centreline};
 pub use material::DloParams;
 pub use rod::{FreeSpace, Locale, Obstacle, Rod, RodSettings, StepReport, Vec3};
+pub use world::{InitialState, World, WorldEvent};

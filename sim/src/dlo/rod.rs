@@ -101,8 +101,11 @@ impl Default for RodSettings {
 /// What the last step measured.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StepReport {
-    /// Largest |edge length − rest length| / rest length after the projection.
+    /// Largest |edge length − rest length| / rest length after the projection (stretch or
+    /// compression).
     pub max_strain: f64,
+    /// Largest elongation (edge length / rest length − 1, 0 when every edge is compressed).
+    pub max_elongation: f64,
     /// Largest edge tension, EA × the largest elongation, N.
     pub max_tension: f64,
     /// Contact samples touching the obstacle at the end of the step.
@@ -290,6 +293,12 @@ impl Rod {
     /// What the last step measured.
     pub fn report(&self) -> StepReport {
         self.report
+    }
+
+    /// Changes the air damping (1/s), e.g. to settle a drawn shape quickly before an episode.
+    pub fn set_air_damping(&mut self, per_second: f64) {
+        self.settings.air_damping = per_second;
+        self.factored = None;
     }
 
     /// Pins node `i` to `at` at the end of every following step (None releases it). The node's
@@ -513,6 +522,7 @@ impl Rod {
             max_stretch = max_stretch.max(strain);
         }
         self.report.max_strain = max_strain;
+        self.report.max_elongation = max_stretch.max(0.0);
         // The constitutive law of the stretch compliance: tension = EA·strain.
         self.report.max_tension = self.params.stretch_stiffness * max_stretch;
         let (deepest, contacts) = self.finish_contacts(obstacle);
@@ -554,10 +564,15 @@ impl Rod {
                 };
                 let now = mid(self.p[a], self.p[b]);
                 let (phi, nrm) = obstacle.distance_at(now, locale);
-                if phi >= r {
+                // A unilateral contact with a warm start: the carried push (in the prediction
+                // already) plus this step's is the contact's whole push, which may shrink back
+                // to zero when the gap reopens but never pull.
+                let whole = dot(self.carry[s], nrm).max(0.0) + self.pushed[s];
+                let want = r - phi;
+                let pen = if want > 0.0 { want } else { want.max(-whole) };
+                if pen == 0.0 {
                     continue;
                 }
-                let pen = r - phi;
                 self.pushed[s] += pen;
                 self.normal[s] = nrm;
                 let delta = [nrm[0] * pen, nrm[1] * pen, nrm[2] * pen];
@@ -602,10 +617,10 @@ impl Rod {
         let n = self.p.len();
         for s in 0..2 * n - 1 {
             let nrm = self.normal[s];
-            // The normal push of this step, the carried one included (at rest the prediction
+            // The contact's whole normal push, the carried one included (at rest the prediction
             // already holds it and this step pushes almost nothing).
-            let pushed = self.pushed[s] + dot(self.carry[s], nrm).max(0.0);
-            if self.pushed[s] == 0.0 && self.carry[s] == [0.0; 3] {
+            let pushed = (self.pushed[s] + dot(self.carry[s], nrm).max(0.0)).max(0.0);
+            if pushed == 0.0 {
                 continue;
             }
             let (a, b) = sample_nodes(s, n);
@@ -760,8 +775,8 @@ impl Rod {
     }
 
     /// Deepest penetration of the rod's surface into the obstacle at the projected positions;
-    /// also decides which contacts carry their correction into the next step (those touching,
-    /// within a micrometre, at the end of this one).
+    /// also decides which contacts carry their correction into the next step (those still
+    /// pressing at the end of this one).
     fn finish_contacts(&mut self, obstacle: &dyn Obstacle) -> (f64, usize) {
         let n = self.p.len();
         let r = self.params.radius();
@@ -773,7 +788,8 @@ impl Rod {
                 Some(locale) => {
                     let (phi, _) = obstacle.distance_at(mid(self.p[a], self.p[b]), locale);
                     worst = worst.max(r - phi);
-                    phi < r + 1e-6
+                    // Still pressing: the contact's whole push is positive.
+                    dot(self.carry[s], self.normal[s]).max(0.0) + self.pushed[s] > 1e-12
                 }
                 None => false,
             };
