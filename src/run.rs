@@ -27,6 +27,7 @@ use crate::supervisor::{LogSummary, Progress, Supervisor};
 use crate::{signals, worker_setup};
 use ml_worker::nn::kernel_set::KernelSet;
 use ml_worker::worker;
+use sim::WorldSpec;
 
 /// Arguments of `run`.
 #[derive(Debug, clap::Args)]
@@ -134,7 +135,27 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
         args.ground_truth.or(config.worker.material),
     )?;
     signals::install();
-    let robot = Robot::start(&config)?;
+    // The DLO on the simulated table: the material actually there (the ground truth, or the
+    // oracle's material), on the task's board.
+    let world = args
+        .ground_truth
+        .or(config.worker.material)
+        .filter(|_| config.robot.kind == dlo_config::RobotKind::Sim)
+        .map(|material| WorldSpec {
+            task: config.worker.task,
+            material,
+            seed: config.worker.seed,
+            tool_offset: config.servo.workspace.tool_offset,
+        });
+    if let Some(w) = &world {
+        tracing::info!(
+            "simulated world: {} on the {} board (seed {}); the arm starts holding its end",
+            w.material.name(),
+            w.task.name(),
+            w.seed
+        );
+    }
+    let robot = Robot::start_with_world(&config, world)?;
     let backend = robot.connect_rtde()?;
     // The gripper: the simulated controller always serves one; a real one without the Robotiq
     // URCap's socket runs on, said loudly (the worker then observes the commanded gripper).
@@ -370,12 +391,31 @@ fn report(
         println!("  robot link       {e}");
     }
     if let Some(sim) = robot.sim() {
+        if let Some(line) = sim.with_state(|s| s.world.as_ref().map(world_summary)) {
+            println!("  DLO world        {line}");
+        }
         for line in sim.with_state(|s| s.log.clone()) {
             println!("  controller log   {line}");
         }
     }
     let faulted = !(sum.faults.is_empty() && outcome.error.is_none() && !worker_failed);
     ExitCode::from(keep_up::exit_code(faulted, pace))
+}
+
+/// The DLO world's outcome in one line.
+fn world_summary(w: &sim::dlo::World) -> String {
+    let what = format!("{} on the {} board", w.material().name(), w.task().name());
+    match (w.held(), w.verdict()) {
+        (true, _) => format!("{what}: still held at the end (not judged)"),
+        (false, None) => format!("{what}: released, still settling at the end (not judged)"),
+        (false, Some(v)) => format!(
+            "{what}: {} (strict {}), {:.0} % inside the groove, deviation up to {:.1} mm",
+            if v.success { "SUCCESS" } else { "failure" },
+            if v.strict { "yes" } else { "no" },
+            v.inside_fraction * 100.0,
+            v.max_deviation * 1e3
+        ),
+    }
 }
 
 fn print_summary(

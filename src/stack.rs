@@ -29,7 +29,7 @@ use rt_core::rt_thread::{self, Clocking, RtSettings, RunOutcome};
 use rt_core::scripted::{self, SourceStats};
 use rt_core::servo::{Servo, ServoParams};
 use rt_core::telemetry::ServoStatus;
-use sim::{Ports, SimController, SimOptions};
+use sim::{Ports, SimController, SimOptions, WorldSpec};
 use ur_link::dashboard::DashboardClient;
 use ur_link::rtde_backend::{RtdeBackend, RtdeBackendConfig};
 
@@ -51,6 +51,12 @@ impl Robot {
     /// (`robot.host`), then checks on the dashboard that it is ready to be driven. Every error
     /// names what to do; nothing has moved when one is returned.
     pub fn start(config: &Config) -> Result<Self, String> {
+        Self::start_with_world(config, None)
+    }
+
+    /// [`start`](Self::start), the simulated UR5e holding the DLO of `world` on its board (a
+    /// real robot has its own table: `world` is ignored there).
+    pub fn start_with_world(config: &Config, world: Option<WorldSpec>) -> Result<Self, String> {
         let ports = Ports::with_offset(config.robot.port_offset);
         let robot = match config.robot.kind {
             RobotKind::Sim => {
@@ -58,6 +64,7 @@ impl Robot {
                     port_offset: config.robot.port_offset,
                     clock_fifo_priority: crate::priorities::SIM_CLOCK_FIFO,
                     cpu: config.rt.cpu,
+                    world,
                     ..SimOptions::default()
                 })
                 .map_err(|e| {

@@ -501,3 +501,40 @@ fn a_run_whose_policy_never_kept_up_says_so_and_exits_3() {
     );
     assert_eq!(summary_field(&stdout, "faults"), Some("none"), "{stdout}");
 }
+
+#[test]
+fn a_run_with_a_dlo_on_the_table_reports_the_world_and_its_outcome() {
+    let cfg = tiny_sim_config("world", 1770);
+    let out = dlo_servo()
+        .args([
+            "run",
+            "--scripted",
+            "--duration",
+            "3",
+            "--task",
+            "SV",
+            "--ground-truth",
+            "thin_acrylic",
+            "--no-record",
+            "--quiet",
+            "--config",
+        ])
+        .arg(&cfg)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert_eq!(summary_field(&stdout, "faults"), Some("none"), "{stdout}");
+    let world = summary_field(&stdout, "DLO world").expect("the world's line");
+    assert!(
+        world.starts_with("thin_acrylic on the SV board: "),
+        "{world}"
+    );
+    // The scripted wave opens the fingers within its first second: the DLO is released, and
+    // judged once it has settled (whatever the verdict: the wave lays nothing).
+    assert!(
+        stdout.contains("controller log   DLO released at t = "),
+        "{stdout}"
+    );
+}

@@ -8,10 +8,11 @@
 //! side.
 
 pub mod dlo;
+pub mod ik;
 pub mod outputs;
 pub mod scene;
 pub mod server;
 pub mod state;
 
-pub use server::{SimController, SimFault, SimOptions};
+pub use server::{SimController, SimFault, SimOptions, WorldSpec};
 pub use ur_link::Ports;

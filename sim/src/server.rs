@@ -13,9 +13,11 @@ use std::time::Duration;
 
 use hdrhistogram::Histogram;
 
+use crate::dlo::DloParams;
 use crate::outputs::{OutField, apply_input};
 use crate::state::{ScriptVerdict, SimState, Snapshot};
 use rt_core::Joints;
+use rt_core::kinematics::Ur5eKinematics;
 use rt_core::rt_thread::{now_ns, sleep_until};
 use ur_link::Ports;
 use ur_link::rtde::codec::{
@@ -47,6 +49,22 @@ pub struct SimOptions {
     /// virtual machine most of the wake-up tail is the path out of an idle vCPU; spinning the
     /// last stretch keeps the vCPU running through it, at that share of a CPU.
     pub spin_us: u32,
+    /// A DLO world on the table: the arm starts (tool down) holding the DLO's end where the
+    /// task's seeded start puts it, instead of at `initial_q`.
+    pub world: Option<WorldSpec>,
+}
+
+/// Which DLO world to place.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WorldSpec {
+    /// The task (its board and start).
+    pub task: dlo_config::Task,
+    /// The DLO.
+    pub material: dlo_config::Material,
+    /// The seed of its start.
+    pub seed: u64,
+    /// Fingertip centre in the flange frame, m.
+    pub tool_offset: [f64; 3],
 }
 
 impl Default for SimOptions {
@@ -65,6 +83,7 @@ impl Default for SimOptions {
             clock_fifo_priority: 0,
             cpu: None,
             spin_us: 0,
+            world: None,
         }
     }
 }
@@ -156,8 +175,29 @@ impl SimController {
             listen(ports.realtime)?,
         ];
         let gripper = listen(ports.gripper)?;
+        let state = match opts.world {
+            None => SimState::new(opts.initial_q, opts.period),
+            Some(w) => {
+                let start = crate::dlo::InitialState::draw(
+                    w.task,
+                    DloParams::of(w.material).length,
+                    w.seed,
+                )
+                .start_tcp(w.task);
+                let kin = Ur5eKinematics::new(w.tool_offset);
+                let q = crate::ik::tool_down(&kin, opts.initial_q, start).ok_or_else(|| {
+                    std::io::Error::other(format!(
+                        "the {} start at {start:?} is out of the UR5e's reach tool down",
+                        w.task.name()
+                    ))
+                })?;
+                let mut s = SimState::new(q, opts.period);
+                s.place_world(w.task, w.material, w.seed, w.tool_offset);
+                s
+            }
+        };
         let shared = Arc::new(Shared {
-            state: Mutex::new(SimState::new(opts.initial_q, opts.period)),
+            state: Mutex::new(state),
             history: Mutex::new(std::collections::VecDeque::with_capacity(HISTORY)),
             clock: Mutex::new(0),
             tick: Condvar::new(),

@@ -4,7 +4,10 @@
 
 use std::f64::consts::PI;
 
+use dlo_config::{Material, Task};
 use rt_core::kinematics::Ur5eKinematics;
+
+use crate::dlo::world::{World, WorldEvent};
 use rt_core::{JOINTS, Joints};
 use ur_link::urscript::{self, ServoProgramParams};
 
@@ -198,7 +201,14 @@ pub struct SimState {
     motion: Motion,
     program: Program,
     kin: Ur5eKinematics,
+    /// The DLO world on the table, when one is placed ([`SimState::place_world`]).
+    pub world: Option<World>,
+    /// The TCP the world's gripper holds the DLO at (fingertip centre in the flange frame).
+    world_tool: Ur5eKinematics,
 }
+
+/// The Robotiq position (0–255) at or above which the fingers hold the DLO.
+pub const FINGERS_HOLD: f64 = 0.8 * 255.0;
 
 impl SimState {
     /// A powered, running, idle UR5e at `q`.
@@ -233,7 +243,42 @@ impl SimState {
             motion: Motion::Still,
             program: Program::None,
             kin: Ur5eKinematics::new([0.0; 3]),
+            world: None,
+            world_tool: Ur5eKinematics::new([0.0; 3]),
         }
+    }
+
+    /// The TCP (fingertip centre `tool_offset` from the flange) and the tool's z axis at the
+    /// current joints, base frame.
+    fn tool(&self) -> ([f64; 3], [f64; 3]) {
+        let flange = self.world_tool.link_frames(&self.q)[JOINTS - 1];
+        let tcp = flange * nalgebra::Point3::from(self.world_tool.tool_offset);
+        let z = flange.rotation * nalgebra::Vector3::z();
+        ([tcp.x, tcp.y, tcp.z], [z.x, z.y, z.z])
+    }
+
+    /// Puts the DLO world of `task` with `material` (drawn from `seed`) on the table around the
+    /// gripper's TCP (fingertip centre `tool_offset` from the flange), the gripper activated and
+    /// closed on the DLO's end.
+    pub fn place_world(
+        &mut self,
+        task: Task,
+        material: Material,
+        seed: u64,
+        tool_offset: [f64; 3],
+    ) {
+        self.world_tool = Ur5eKinematics::new(tool_offset);
+        let (tcp, z) = self.tool();
+        self.world = Some(World::new(task, material, seed, tcp, z));
+        self.gripper.active = true;
+        self.gripper.go = true;
+        self.gripper.target = 255;
+        self.gripper.position = 255.0;
+        self.note(format!(
+            "DLO world: {} on the {} board, seed {seed}",
+            material.name(),
+            task.name()
+        ));
     }
 
     fn note(&mut self, msg: String) {
@@ -469,6 +514,29 @@ impl SimState {
         self.run_program();
         self.move_joints();
         self.move_gripper();
+        self.step_world();
+    }
+
+    /// One step of the DLO world from the arm and the fingers as they are now; what it notices
+    /// goes to the controller log.
+    fn step_world(&mut self) {
+        if self.world.is_none() {
+            return;
+        }
+        let (tcp, z) = self.tool();
+        let closed = self.gripper.position >= FINGERS_HOLD;
+        let Some(world) = self.world.as_mut() else {
+            return;
+        };
+        let before = world.events().len();
+        world.step(tcp, z, closed);
+        let fresh: Vec<String> = world.events()[before..]
+            .iter()
+            .map(describe_world_event)
+            .collect();
+        for line in fresh {
+            self.note(line);
+        }
     }
 
     fn check_watchdog(&mut self) {
@@ -837,6 +905,29 @@ impl SimState {
             _ if cmd.starts_with("load ") => format!("Loading program: {}", &cmd[5..]),
             _ => format!("could not understand: '{cmd}'"),
         })
+    }
+}
+
+/// A world event as a controller log line.
+fn describe_world_event(e: &WorldEvent) -> String {
+    match e {
+        WorldEvent::OverTension { t, strain, tension } => format!(
+            "DLO over-tension at t = {t:.3} s: stretched {:.1} %, {tension:.1} N",
+            strain * 100.0
+        ),
+        WorldEvent::Released { t } => format!("DLO released at t = {t:.3} s"),
+        WorldEvent::Judged { t, verdict } => format!(
+            "DLO judged at t = {t:.3} s: {} (strict {}), {:.0} % inside the groove, deviation up to {:.1} mm, {:.0} % down in it",
+            if verdict.success {
+                "success"
+            } else {
+                "failure"
+            },
+            if verdict.strict { "yes" } else { "no" },
+            verdict.inside_fraction * 100.0,
+            verdict.max_deviation * 1e3,
+            verdict.down_fraction * 100.0
+        ),
     }
 }
 

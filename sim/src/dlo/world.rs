@@ -10,7 +10,7 @@
 //! - **C** (crank board) and **SH** (S board): the DLO starts lying out straight from its fixed
 //!   end along +x, its other end in the gripper 2–4 cm above the board, 90–96 % of the DLO's
 //!   length away, up to 2 cm to either side.
-//! - **SV** (S board): the DLO starts hanging down from the gripper, held 85–92 % of its length
+//! - **SV** (S board): the DLO starts hanging down from the gripper, held 82–88 % of its length
 //!   above the fixed end, swayed up to 2 cm in x and y.
 //! - The board's yaw is drawn within ±3° and its position within ±1 cm around that placement.
 //!
@@ -85,7 +85,7 @@ impl InitialState {
             Task::SV => [
                 r.uniform(-0.02, 0.02),
                 r.uniform(-0.02, 0.02),
-                r.uniform(0.85, 0.92) * length,
+                r.uniform(0.82, 0.88) * length,
             ],
         };
         Self {
@@ -93,6 +93,32 @@ impl InitialState {
             board_shift,
             held_end,
         }
+    }
+}
+
+/// Where each task's board nominally lies in the robot's base frame (its groove's start, on the
+/// board's top, m): in front of the UR5e at table height, within comfortable reach of the whole
+/// groove and of the start pose (the hanging start of SV needs the gripper half a metre up).
+pub fn nominal_board_origin(task: Task) -> Vec3 {
+    match task {
+        Task::C | Task::SH => [-0.60, -0.35, 0.02],
+        Task::SV => [-0.35, -0.30, 0.02],
+    }
+}
+
+impl InitialState {
+    /// Where the gripper's TCP starts (base frame, m): the drawn held end over the board at its
+    /// nominal place. The robot is put there (tool down) before the episode; [`World::new`]
+    /// then puts the board at its nominal place plus the drawn shift.
+    pub fn start_tcp(&self, task: Task) -> Vec3 {
+        let o = nominal_board_origin(task);
+        let (s, c) = self.board_yaw.sin_cos();
+        let h = self.held_end;
+        [
+            o[0] + c * h[0] - s * h[1],
+            o[1] + s * h[0] + c * h[1],
+            o[2] + h[2],
+        ]
     }
 }
 
@@ -379,7 +405,7 @@ mod tests {
                 assert!(d.board_shift.iter().all(|v| v.abs() <= 0.01));
                 let h = d.held_end;
                 match task {
-                    Task::SV => assert!((0.85 * 0.55..=0.92 * 0.55).contains(&h[2])),
+                    Task::SV => assert!((0.82 * 0.55..=0.88 * 0.55).contains(&h[2])),
                     _ => assert!((0.02..=0.04).contains(&h[2]) && h[1].abs() <= 0.02),
                 }
             }

@@ -1,0 +1,95 @@
+//! Joint positions that put the TCP at a point with the tool pointing straight down: where the
+//! simulated UR5e starts an episode of the DLO world. Damped least squares on the forward
+//! kinematics (a numerical Jacobian; this runs once per episode, never in a control step).
+
+use nalgebra::{Matrix6, Rotation3, Vector3, Vector6};
+use rt_core::contract::{JOINTS, Joints};
+use rt_core::kinematics::Ur5eKinematics;
+
+/// The TCP's position error and the orientation error (rotation vector, rad) from tool-down of
+/// joint configuration `q`.
+fn error(kin: &Ur5eKinematics, q: &Joints, target: Vector3<f64>) -> Vector6<f64> {
+    let flange = kin.link_frames(q)[JOINTS - 1];
+    let tcp = flange * nalgebra::Point3::from(kin.tool_offset);
+    // Tool down as in the home pose: the flange's z axis along the base's −z, its x axis along
+    // the base's +y.
+    let want = Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+        0.0, 1.0, 0.0, //
+        1.0, 0.0, 0.0, //
+        0.0, 0.0, -1.0,
+    ));
+    let r = want * flange.rotation.to_rotation_matrix().inverse();
+    let rv = r.scaled_axis();
+    let p = tcp.coords - target;
+    Vector6::new(p.x, p.y, p.z, rv.x, rv.y, rv.z)
+}
+
+/// Joints near `start` whose TCP is at `tcp` (base frame, m) with the tool pointing down, or
+/// None when the point is out of reach (the error stays above 0.1 mm).
+pub fn tool_down(kin: &Ur5eKinematics, start: Joints, tcp: [f64; 3]) -> Option<Joints> {
+    let target = Vector3::from(tcp);
+    let mut q = start;
+    for _ in 0..200 {
+        let e = error(kin, &q, target);
+        if e.norm() < 1e-7 {
+            return Some(q);
+        }
+        let mut jac = Matrix6::zeros();
+        let h = 1e-6;
+        for j in 0..JOINTS {
+            let mut qp = q;
+            qp[j] += h;
+            let col = (error(kin, &qp, target) - e) / h;
+            jac.set_column(j, &col);
+        }
+        let lambda = 1e-4;
+        let jt = jac.transpose();
+        let step = (jt * jac + Matrix6::identity() * lambda).try_inverse()? * (jt * e);
+        if !step.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        for j in 0..JOINTS {
+            q[j] -= step[j].clamp(-0.2, 0.2);
+        }
+    }
+    let e = error(kin, &q, target);
+    (e.fixed_rows::<3>(0).norm() < 1e-4 && e.fixed_rows::<3>(3).norm() < 1e-3).then_some(q)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_home_pose_is_tool_down_and_a_point_nearby_is_reached_tool_down() {
+        let kin = Ur5eKinematics::new([0.0, 0.0, 0.15]);
+        let home = [
+            0.0,
+            -std::f64::consts::FRAC_PI_2,
+            std::f64::consts::FRAC_PI_2,
+            -std::f64::consts::FRAC_PI_2,
+            -std::f64::consts::FRAC_PI_2,
+            0.0,
+        ];
+        let t = kin.tcp(&home);
+        let e = error(&kin, &home, t);
+        assert!(
+            e.fixed_rows::<3>(3).norm() < 1e-6,
+            "home is tool down: {e:?}"
+        );
+        for target in [[-0.09, -0.35, 0.05], [-0.35, -0.3, 0.5], [-0.45, 0.1, 0.2]] {
+            let q = tool_down(&kin, home, target).expect("reachable");
+            let got = kin.tcp(&q);
+            assert!(
+                (got - Vector3::from(target)).norm() < 1e-4,
+                "{target:?}: {got:?}"
+            );
+            let z = kin.link_frames(&q)[JOINTS - 1].rotation * Vector3::z();
+            assert!((z + Vector3::z()).norm() < 1e-3, "tool down: {z:?}");
+        }
+        assert!(
+            tool_down(&kin, home, [2.0, 0.0, 0.3]).is_none(),
+            "out of reach"
+        );
+    }
+}
