@@ -12,7 +12,6 @@ use std::process::ExitCode;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
-use ml_worker::worker::WorkerThread;
 use ringbuf::traits::Split;
 use rt_core::rt_thread::{self, RunOutcome};
 use rt_core::servo::Servo;
@@ -183,9 +182,9 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
             &first_status,
             models,
             &config,
-            &placement,
             gripper.as_ref(),
             recording.as_mut(),
+            robot.sim().map(sim::SimController::handle),
         )?,
     };
     stack.arm();
@@ -248,9 +247,9 @@ fn start_worker(
     first_status: &ServoStatus,
     models: worker_setup::Models,
     config: &dlo_config::Config,
-    placement: &WorkerThread,
     gripper: Option<&GripperLink>,
     recording: Option<&mut Recording>,
+    sim: Option<sim::SimHandle>,
 ) -> Result<f64, String> {
     tracing::info!("{}", KernelSet::active().describe());
     let mut pose = [0.0; 7];
@@ -262,7 +261,8 @@ fn start_worker(
         first_status.gripper
     );
     let started = Instant::now();
-    let mut w = worker_setup::build(models, pose, config)?;
+    let placement = worker_setup::placement(config);
+    let mut w = worker_setup::build(models, pose, config, sim)?;
     let latency = w
         .warm_up(first_status)
         .map_err(|e| format!("worker warm-up: {e}"))?;
@@ -283,7 +283,7 @@ fn start_worker(
     }
     let stats = w.stats();
     stack.start_source(|rings, stop| {
-        let thread = worker::spawn(w, rings, placement.clone(), stop)?;
+        let thread = worker::spawn(w, rings, placement, stop)?;
         Ok(ChunkSource::Worker { thread, stats })
     })?;
     Ok(latency * 1e3)

@@ -163,11 +163,12 @@ pub fn prepare_compute(placement: &WorkerThread) {
 }
 
 /// The worker, its synthetic policy (if any) confined around `pose` (6 joints + gripper),
-/// observing the real cameras or the simulated scene.
+/// observing the real cameras or the simulated scene (with `sim`'s DLO world, if any).
 pub fn build(
     models: Models,
     pose: [f64; 7],
     config: &Config,
+    sim: Option<sim::SimHandle>,
 ) -> Result<Worker<Box<dyn CameraSource>>, String> {
     let mut policy = match models.policy {
         PolicySource::Checkpoint(p) => *p,
@@ -197,7 +198,7 @@ pub fn build(
     };
     let camera: Box<dyn CameraSource> = match models.cameras {
         Some(c) => c,
-        None => crate::cameras::simulated(config.servo.workspace.tool_offset),
+        None => crate::cameras::simulated(config.servo.workspace.tool_offset, sim),
     };
     Worker::new(policy, models.estimator, camera, settings).map_err(|e| format!("worker: {e}"))
 }

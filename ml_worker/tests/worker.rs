@@ -28,7 +28,7 @@ fn scene_cameras(tool_offset: [f64; 3]) -> SceneCameras {
     RenderedCameras::new(
         names,
         Box::new(move |i, s: &ServoStatus| {
-            let f = scene.render(i, &s.measured_q, s.gripper);
+            let f = scene.render(i, &s.measured_q, s.gripper, None);
             RgbImage::new(f.width, f.height, f.rgb).expect("the renderer's frame size")
         }),
     )

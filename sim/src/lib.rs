@@ -14,5 +14,5 @@ pub mod scene;
 pub mod server;
 pub mod state;
 
-pub use server::{SimController, SimFault, SimOptions, WorldSpec};
+pub use server::{SimController, SimFault, SimHandle, SimOptions, WorldSpec};
 pub use ur_link::Ports;

@@ -1,11 +1,21 @@
-//! The simulated scene's cameras: the table, the groove board with its groove, the arm's links
-//! from UR5e forward kinematics and the gripper's fingers, seen by a fixed `front` camera and a
-//! wrist-mounted `hand` camera, at 160×120. Simple flat shading with a depth buffer, but every
-//! pixel follows the simulated state, so the encoders see the arm move. The binary hands the
-//! frames to the worker as its camera source.
+//! The simulated scene's cameras: the table, the groove board with its groove, the DLO, the
+//! arm's links from UR5e forward kinematics and the gripper's fingers, seen by a fixed `front`
+//! camera and a wrist-mounted `hand` camera, at 160×120. Simple flat shading with a depth buffer,
+//! but every pixel follows the simulated state, so the encoders see the arm and the DLO move. The
+//! binary hands the frames to the worker as its camera source.
+//!
+//! With a DLO world ([`crate::dlo::World`]) the board, its groove and the DLO are the world's, and
+//! the front camera looks at that board; without one a fixed crank board is drawn. All four
+//! materials are drawn in the same colour by default: telling them apart from how they respond,
+//! not from how they look, is the method's premise.
 
 use nalgebra::{Isometry3, Point3, Vector3};
 use rt_core::kinematics::Ur5eKinematics;
+
+use crate::dlo::World;
+
+/// The DLO's colour (the same for every material).
+pub const DLO_COLOUR: [u8; 3] = [232, 122, 40];
 
 /// One rendered frame: RGB, 8 bits per channel, rows top to bottom, pixels interleaved (HWC).
 #[derive(Debug, Clone, PartialEq)]
@@ -80,11 +90,13 @@ impl Canvas {
         }
     }
 
-    /// Fills the convex polygon `pts` (projected) at their mean depth.
+    /// Fills the convex polygon `pts` (projected) as background: painted over earlier
+    /// background, never over anything drawn with depth, and writing no depth itself (the table
+    /// and the boards are flat and under everything else; one depth for a whole tilted board
+    /// would hide a DLO lying on it).
     fn fill(&mut self, cam: &Pinhole, pts: &[Point3<f64>], c: [u8; 3]) {
         let proj: Option<Vec<_>> = pts.iter().map(|p| cam.project(p, self.w, self.h)).collect();
         let Some(proj) = proj else { return };
-        let z = proj.iter().map(|p| p.2).sum::<f64>() / proj.len() as f64;
         let (y0, y1) = proj
             .iter()
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
@@ -101,9 +113,12 @@ impl Canvas {
                     xr = xr.max(x);
                 }
             }
-            if xl <= xr {
-                for x in (xl.max(0.0) as isize)..=(xr.min(self.w as f64 - 1.0) as isize) {
-                    self.plot(x, y as isize, z, c);
+            if xl <= xr && xr >= 0.0 && xl <= self.w as f64 - 1.0 {
+                for x in (xl.max(0.0) as usize)..=(xr.min(self.w as f64 - 1.0) as usize) {
+                    let i = y * self.w + x;
+                    if self.depth[i] == f64::INFINITY {
+                        self.rgb[3 * i..3 * i + 3].copy_from_slice(&c);
+                    }
                 }
             }
         }
@@ -149,6 +164,15 @@ pub struct SceneRenderer {
     front: Pinhole,
 }
 
+/// The board's colour.
+const BOARD_COLOUR: [u8; 3] = [225, 220, 205];
+/// The groove's colour (its shadowed inside).
+const GROOVE_COLOUR: [u8; 3] = [40, 40, 40];
+
+/// A world's board outline in its frame, m: 70 × 45 cm from just behind the groove's start, so
+/// that a DLO lying out straight from its fixed end stays on it.
+const BOARD_OUTLINE: [[f64; 2]; 4] = [[-0.05, -0.15], [0.65, -0.15], [0.65, 0.30], [-0.05, 0.30]];
+
 /// Board corners on the table, m (base frame).
 const BOARD: [[f64; 2]; 4] = [[0.30, -0.25], [0.65, -0.25], [0.65, 0.25], [0.30, 0.25]];
 /// The crank groove's centre line on the board, m.
@@ -178,22 +202,82 @@ impl SceneRenderer {
         }
     }
 
+    /// The fixed environment camera of a world: 0.9 m in front of its board (towards −y of the
+    /// base) and 0.7 m above it, looking at the board's middle.
+    fn front_for(w: &World) -> Pinhole {
+        let b = w.board();
+        let pts = b.centreline.points();
+        let n = pts.len() as f64;
+        let (cx, cy) = pts
+            .iter()
+            .fold((0.0, 0.0), |(x, y), p| (x + p[0] / n, y + p[1] / n));
+        let centre = b.to_base([cx, cy, 0.0]);
+        let target = Point3::new(centre[0], centre[1], centre[2]);
+        let eye = Point3::new(centre[0], centre[1] - 0.9, centre[2] + 0.7);
+        Pinhole::look_at(eye, target, Vector3::z(), 140.0)
+    }
+
+    /// The world's board, its groove and the DLO.
+    fn draw_world(c: &mut Canvas, cam: &Pinhole, w: &World) {
+        let b = w.board();
+        let pts = b.centreline.points();
+        // The board's outline (board frame): wide enough for the whole DLO lying out straight.
+        let corners: Vec<Point3<f64>> = BOARD_OUTLINE
+            .iter()
+            .map(|p| {
+                let q = b.to_base([p[0], p[1], 0.0]);
+                Point3::new(q[0], q[1], q[2])
+            })
+            .collect();
+        c.fill(cam, &corners, BOARD_COLOUR);
+        // The groove: a band of its width at its bottom (the DLO lying in it is in front).
+        let bottom = -b.profile.depth;
+        for k in 0..pts.len() - 1 {
+            let a = b.to_base([pts[k][0], pts[k][1], bottom]);
+            let e = b.to_base([pts[k + 1][0], pts[k + 1][1], bottom]);
+            c.line(
+                cam,
+                &Point3::new(a[0], a[1], a[2]),
+                &Point3::new(e[0], e[1], e[2]),
+                b.profile.half_width,
+                GROOVE_COLOUR,
+            );
+        }
+        // The DLO: a tube of its radius along its nodes.
+        let r = w.rod().params().radius();
+        let nodes = w.rod().nodes();
+        for pair in nodes.windows(2) {
+            c.line(
+                cam,
+                &Point3::new(pair[0][0], pair[0][1], pair[0][2]),
+                &Point3::new(pair[1][0], pair[1][1], pair[1][2]),
+                r,
+                DLO_COLOUR,
+            );
+        }
+    }
+
     /// Camera names, in the order of `which` in [`render`](Self::render).
     pub fn cameras(&self) -> &[String] {
         &self.names
     }
 
     /// Renders the scene at joint positions `q` and gripper opening `gripper` (0 open) through
-    /// camera `which` (0 front, 1 hand).
-    pub fn render(&self, which: usize, q: &[f64; 6], gripper: f64) -> Frame {
+    /// camera `which` (0 front, 1 hand), with the DLO world `world` on the table if there is one.
+    pub fn render(&self, which: usize, q: &[f64; 6], gripper: f64, world: Option<&World>) -> Frame {
         let links = self.kin.link_frames(q);
         let flange = links[5];
         let cam = if which == 0 {
-            self.front
+            match world {
+                Some(w) => Self::front_for(w),
+                None => self.front,
+            }
         } else {
             // On the wrist, 7 cm off the tool axis beside the finger plane, looking along the
-            // tool at the work 0.5 m ahead (the fingers stay at the image's edge).
-            let eye = flange * Point3::new(0.0, 0.07, 0.0);
+            // tool at the work 0.5 m ahead (the fingers stay at the image's edge). It sits on the
+            // side the DLO leaves towards its fixed end (the flange's −y is the base's −x when
+            // the tool points down, along the boards' grooves), so the fingers do not hide it.
+            let eye = flange * Point3::new(0.0, -0.07, 0.0);
             let target = flange * Point3::new(0.0, 0.0, 0.5);
             Pinhole::look_at(eye, target, flange * Vector3::x(), 110.0)
         };
@@ -209,17 +293,23 @@ impl SceneRenderer {
             ],
             [120, 96, 72],
         );
-        let board: Vec<Point3<f64>> = BOARD.iter().map(|p| on_table(p[0], p[1], 0.002)).collect();
-        c.fill(&cam, &board, [225, 220, 205]);
-        for k in 0..GROOVE.len() - 1 {
-            let (a, b) = (GROOVE[k], GROOVE[k + 1]);
-            c.line(
-                &cam,
-                &on_table(a[0], a[1], 0.004),
-                &on_table(b[0], b[1], 0.004),
-                0.006,
-                [40, 40, 40],
-            );
+        match world {
+            Some(w) => Self::draw_world(&mut c, &cam, w),
+            None => {
+                let board: Vec<Point3<f64>> =
+                    BOARD.iter().map(|p| on_table(p[0], p[1], 0.002)).collect();
+                c.fill(&cam, &board, BOARD_COLOUR);
+                for k in 0..GROOVE.len() - 1 {
+                    let (a, b) = (GROOVE[k], GROOVE[k + 1]);
+                    c.line(
+                        &cam,
+                        &on_table(a[0], a[1], 0.004),
+                        &on_table(b[0], b[1], 0.004),
+                        0.006,
+                        GROOVE_COLOUR,
+                    );
+                }
+            }
         }
         // The arm: base column, then each link between successive frame origins.
         let mut prev = Point3::new(0.0, 0.0, 0.0);

@@ -54,6 +54,24 @@ pub struct SimOptions {
     pub world: Option<WorldSpec>,
 }
 
+/// A shared handle on a running simulator's state.
+#[derive(Clone)]
+pub struct SimHandle(Arc<Shared>);
+
+impl SimHandle {
+    /// Runs `f` on the simulation state (held locked meanwhile: keep `f` short, the 500 Hz
+    /// clock waits for it).
+    pub fn with_state<R>(&self, f: impl FnOnce(&mut SimState) -> R) -> R {
+        f(&mut lock(&self.0.state))
+    }
+}
+
+impl std::fmt::Debug for SimHandle {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("SimHandle")
+    }
+}
+
 /// Which DLO world to place.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WorldSpec {
@@ -279,6 +297,12 @@ impl SimController {
     /// Runs `f` on the simulation state (for tests and tools).
     pub fn with_state<R>(&self, f: impl FnOnce(&mut SimState) -> R) -> R {
         f(&mut lock(&self.shared.state))
+    }
+
+    /// A handle on the simulation state that other threads keep (the rendered cameras read the
+    /// DLO world through it).
+    pub fn handle(&self) -> SimHandle {
+        SimHandle(self.shared.clone())
     }
 
     /// The clock's period error so far (|period − nominal|, ns).

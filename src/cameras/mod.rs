@@ -27,14 +27,22 @@ pub fn open(
 }
 
 /// The simulated scene's cameras (`front`, `hand`) as the worker's camera source, for the TCP
-/// `tool_offset` from the flange (m).
-pub fn simulated(tool_offset: [f64; 3]) -> Box<dyn ml_worker::worker::CameraSource> {
+/// `tool_offset` from the flange (m), drawing the DLO world of `sim` when it has one.
+pub fn simulated(
+    tool_offset: [f64; 3],
+    sim: Option<sim::SimHandle>,
+) -> Box<dyn ml_worker::worker::CameraSource> {
     let scene = sim::scene::SceneRenderer::new(tool_offset);
     let names = scene.cameras().to_vec();
+    let mut world = None;
     Box::new(ml_worker::rendered::RenderedCameras::new(
         names,
         move |i, status: &rt_core::telemetry::ServoStatus| {
-            let f = scene.render(i, &status.measured_q, status.gripper);
+            // One copy of the world per capture (the first camera's), taken under the lock.
+            if i == 0 {
+                world = sim.as_ref().and_then(|h| h.with_state(|s| s.world.clone()));
+            }
+            let f = scene.render(i, &status.measured_q, status.gripper, world.as_ref());
             ml_worker::image::RgbImage {
                 width: f.width,
                 height: f.height,
