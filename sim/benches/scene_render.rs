@@ -1,0 +1,33 @@
+//! One observation of the simulated cameras: both views (`front`, `hand`) rendered at 160×120
+//! with the DLO world of each task on the table, as the worker's camera source does per capture
+//! (the world copied out of the simulator's state once, then both views). Reported, never
+//! asserted (BENCHMARKS.md).
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use dlo_config::{Material, Task};
+use sim::dlo::world::{InitialState, World};
+use sim::scene::SceneRenderer;
+
+fn scene_render(c: &mut Criterion) {
+    let tool = [0.0, 0.0, 0.15];
+    let kin = rt_core::kinematics::Ur5eKinematics::new(tool);
+    let cam = SceneRenderer::new(tool);
+    for task in Task::ALL {
+        let start = InitialState::draw(task, 0.55, 4).start_tcp(task);
+        let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+        let q = sim::ik::tool_down(&kin, home, start).expect("the start is reachable");
+        let z = kin.link_frames(&q)[5].rotation * nalgebra::Vector3::z();
+        let world = World::new(task, Material::Cotton, 4, start, [z.x, z.y, z.z]);
+        c.bench_function(&format!("both cameras, {} world", task.name()), |b| {
+            b.iter(|| {
+                let w = world.clone();
+                let a = cam.render(0, &q, 1.0, Some(&w));
+                let h = cam.render(1, &q, 1.0, Some(&w));
+                (a.rgb.len(), h.rgb.len())
+            })
+        });
+    }
+}
+
+criterion_group!(benches, scene_render);
+criterion_main!(benches);
