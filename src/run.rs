@@ -408,13 +408,7 @@ fn world_summary(w: &sim::dlo::World) -> String {
     match (w.held(), w.verdict()) {
         (true, _) => format!("{what}: still held at the end (not judged)"),
         (false, None) => format!("{what}: released, still settling at the end (not judged)"),
-        (false, Some(v)) => format!(
-            "{what}: {} (strict {}), {:.0} % inside the groove, deviation up to {:.1} mm",
-            if v.success { "SUCCESS" } else { "failure" },
-            if v.strict { "yes" } else { "no" },
-            v.inside_fraction * 100.0,
-            v.max_deviation * 1e3
-        ),
+        (false, Some(v)) => format!("{what}: {v}"),
     }
 }
 

@@ -5,19 +5,16 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use dlo_config::{Material, Task};
-use sim::dlo::world::{InitialState, World};
+use sim::dlo::world::{EpisodeStart, World};
 use sim::scene::SceneRenderer;
 
 fn scene_render(c: &mut Criterion) {
     let tool = [0.0, 0.0, 0.15];
-    let kin = rt_core::kinematics::Ur5eKinematics::new(tool);
     let cam = SceneRenderer::new(tool);
     for task in Task::ALL {
-        let start = InitialState::draw(task, 0.55, 4).start_tcp(task);
         let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
-        let q = sim::ik::tool_down(&kin, home, start).expect("the start is reachable");
-        let z = kin.link_frames(&q)[5].rotation * nalgebra::Vector3::z();
-        let world = World::new(task, Material::Cotton, 4, start, [z.x, z.y, z.z]);
+        let s = EpisodeStart::find(task, Material::Cotton, 4, tool, home).expect("reachable");
+        let (q, world) = (s.q, World::new(task, Material::Cotton, 4, s.tcp, s.tool_z));
         c.bench_function(&format!("both cameras, {} world", task.name()), |b| {
             b.iter(|| {
                 let w = world.clone();

@@ -4,21 +4,21 @@
 //! `cargo run -p sim --example render_views [OUT_DIR]`
 
 use dlo_config::{Material, Task};
-use sim::dlo::world::{InitialState, World};
+use sim::dlo::world::{EpisodeStart, World};
 use sim::scene::SceneRenderer;
 
 fn main() {
     let out = std::env::args().nth(1).unwrap_or("docs/images".into());
     std::fs::create_dir_all(&out).expect("output directory");
     let tool = [0.0, 0.0, 0.15];
-    let kin = rt_core::kinematics::Ur5eKinematics::new(tool);
     let cam = SceneRenderer::new(tool);
     for task in Task::ALL {
-        let start = InitialState::draw(task, 0.55, 4).start_tcp(task);
         let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
-        let q = sim::ik::tool_down(&kin, home, start).expect("the start is reachable");
-        let z = kin.link_frames(&q)[5].rotation * nalgebra::Vector3::z();
-        let world = World::new(task, Material::Silicone, 4, start, [z.x, z.y, z.z]);
+        let s = EpisodeStart::find(task, Material::Silicone, 4, tool, home).expect("reachable");
+        let (q, world) = (
+            s.q,
+            World::new(task, Material::Silicone, 4, s.tcp, s.tool_z),
+        );
         for (which, name) in cam.cameras().iter().enumerate() {
             let f = cam.render(which, &q, 1.0, Some(&world));
             let path = format!("{out}/view_{}_{name}.png", task.name());

@@ -13,11 +13,9 @@ use std::time::Duration;
 
 use hdrhistogram::Histogram;
 
-use crate::dlo::DloParams;
 use crate::outputs::{OutField, apply_input};
 use crate::state::{ScriptVerdict, SimState, Snapshot};
 use rt_core::Joints;
-use rt_core::kinematics::Ur5eKinematics;
 use rt_core::rt_thread::{now_ns, sleep_until};
 use ur_link::Ports;
 use ur_link::rtde::codec::{
@@ -196,19 +194,20 @@ impl SimController {
         let state = match opts.world {
             None => SimState::new(opts.initial_q, opts.period),
             Some(w) => {
-                let start = crate::dlo::InitialState::draw(
+                let start = crate::dlo::world::EpisodeStart::find(
                     w.task,
-                    DloParams::of(w.material).length,
+                    w.material,
                     w.seed,
+                    w.tool_offset,
+                    opts.initial_q,
                 )
-                .start_tcp(w.task);
-                let kin = Ur5eKinematics::new(w.tool_offset);
-                let q = crate::ik::tool_down(&kin, opts.initial_q, start).ok_or_else(|| {
+                .ok_or_else(|| {
                     std::io::Error::other(format!(
-                        "the {} start at {start:?} is out of the UR5e's reach tool down",
+                        "the {} start is out of the UR5e's reach tool down",
                         w.task.name()
                     ))
                 })?;
+                let q = start.q;
                 let mut s = SimState::new(q, opts.period);
                 s.place_world(w.task, w.material, w.seed, w.tool_offset);
                 s

@@ -916,18 +916,7 @@ fn describe_world_event(e: &WorldEvent) -> String {
             strain * 100.0
         ),
         WorldEvent::Released { t } => format!("DLO released at t = {t:.3} s"),
-        WorldEvent::Judged { t, verdict } => format!(
-            "DLO judged at t = {t:.3} s: {} (strict {}), {:.0} % inside the groove, deviation up to {:.1} mm, {:.0} % down in it",
-            if verdict.success {
-                "success"
-            } else {
-                "failure"
-            },
-            if verdict.strict { "yes" } else { "no" },
-            verdict.inside_fraction * 100.0,
-            verdict.max_deviation * 1e3,
-            verdict.down_fraction * 100.0
-        ),
+        WorldEvent::Judged { t, verdict } => format!("DLO judged at t = {t:.3} s: {verdict}"),
     }
 }
 

@@ -35,21 +35,16 @@ fn the_simulated_cameras_follow_the_arm() {
 #[test]
 fn the_dlo_is_visible_in_both_views_for_every_task() {
     use dlo_config::{Material, Task};
-    use sim::dlo::world::{InitialState, World};
-    use sim::ik::tool_down;
+    use sim::dlo::world::{EpisodeStart, World};
     use sim::scene::DLO_COLOUR;
 
     let tool = [0.0, 0.0, 0.15];
-    let kin = rt_core::kinematics::Ur5eKinematics::new(tool);
     let cam = SceneRenderer::new(tool);
     for task in Task::ALL {
         for m in [Material::Silicone, Material::ThinAcrylic] {
-            let start = InitialState::draw(task, 0.55, 4).start_tcp(task);
             let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
-            let q = tool_down(&kin, home, start).expect("the start is reachable");
-            let flange = kin.link_frames(&q)[5];
-            let z = flange.rotation * nalgebra::Vector3::z();
-            let world = World::new(task, m, 4, start, [z.x, z.y, z.z]);
+            let s = EpisodeStart::find(task, m, 4, tool, home).expect("the start is reachable");
+            let (q, world) = (s.q, World::new(task, m, 4, s.tcp, s.tool_z));
             for which in 0..2 {
                 let f = cam.render(which, &q, 1.0, Some(&world));
                 let dlo = f.rgb.chunks(3).filter(|p| *p == DLO_COLOUR).count();

@@ -219,22 +219,7 @@ impl Centreline {
 
     /// The closest point within the reach it was built with (None: farther).
     pub fn closest(&self, p: [f64; 2]) -> Option<Closest> {
-        let mut best: Option<(f64, usize, [f64; 2], f64)> = None;
-        for &k in self.grid.candidates(p) {
-            let k = k as usize;
-            let (d2, q, u) = closest_on_segment(p, self.points[k], self.points[k + 1]);
-            if best.is_none_or(|b| d2 < b.0) {
-                best = Some((d2, k, q, u));
-            }
-        }
-        let (d2, k, q, u) = best?;
-        let distance = d2.sqrt();
-        (distance <= self.grid.reach).then(|| Closest {
-            distance,
-            point: q,
-            arclength: self.arclength[k] + u * (self.arclength[k + 1] - self.arclength[k]),
-            segment: k,
-        })
+        self.closest_segment(p).map(|k| self.closest_near(p, k, 0))
     }
 
     /// The index of the segment closest to `p`, within the reach it was built with.

@@ -34,6 +34,20 @@ pub struct Verdict {
     pub samples: usize,
 }
 
+impl std::fmt::Display for Verdict {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} (strict {}), {:.0} % inside the groove, deviation up to {:.1} mm, {:.0} % down in it",
+            if self.success { "success" } else { "failure" },
+            if self.strict { "yes" } else { "no" },
+            self.inside_fraction * 100.0,
+            self.max_deviation * 1e3,
+            self.down_fraction * 100.0
+        )
+    }
+}
+
 /// Judges the DLO through `nodes` (fixed end first, base frame) of radius `radius` on `board`.
 pub fn judge(board: &Board, nodes: &[Vec3], radius: f64) -> Verdict {
     let w = board.profile.half_width;

@@ -19,6 +19,8 @@
 //! before the episode starts, so the first state a policy sees is at rest.
 
 use dlo_config::{Material, Task};
+use rt_core::contract::{JOINTS, Joints};
+use rt_core::kinematics::Ur5eKinematics;
 
 use super::board::{Board, crank_centreline, s_centreline};
 use super::material::DloParams;
@@ -119,6 +121,41 @@ impl InitialState {
             o[1] + s * h[0] + c * h[1],
             o[2] + h[2],
         ]
+    }
+}
+
+/// Where an episode starts: the arm tool down at the drawn start, its TCP and tool axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeStart {
+    /// The arm's joints.
+    pub q: Joints,
+    /// The TCP (fingertip centre), base frame, m.
+    pub tcp: Vec3,
+    /// The tool's z axis, base frame.
+    pub tool_z: Vec3,
+}
+
+impl EpisodeStart {
+    /// The start of `task` with `material` drawn from `seed`, the TCP `tool_offset` from the
+    /// flange, the inverse kinematics started from `near`; None when it is out of reach.
+    pub fn find(
+        task: Task,
+        material: Material,
+        seed: u64,
+        tool_offset: [f64; 3],
+        near: Joints,
+    ) -> Option<Self> {
+        let draw = InitialState::draw(task, DloParams::of(material).length, seed);
+        let kin = Ur5eKinematics::new(tool_offset);
+        let q = crate::ik::tool_down(&kin, near, draw.start_tcp(task))?;
+        let flange = kin.link_frames(&q)[JOINTS - 1];
+        let tcp = flange * nalgebra::Point3::from(kin.tool_offset);
+        let z = flange.rotation * nalgebra::Vector3::z();
+        Some(Self {
+            q,
+            tcp: [tcp.x, tcp.y, tcp.z],
+            tool_z: [z.x, z.y, z.z],
+        })
     }
 }
 
