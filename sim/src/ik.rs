@@ -29,8 +29,11 @@ fn error(kin: &Ur5eKinematics, q: &Joints, target: Vector3<f64>) -> Vector6<f64>
 pub fn tool_down(kin: &Ur5eKinematics, start: Joints, tcp: [f64; 3]) -> Option<Joints> {
     let target = Vector3::from(tcp);
     let mut q = start;
-    for _ in 0..200 {
-        let e = error(kin, &q, target);
+    let mut e = error(kin, &q, target);
+    // Levenberg–Marquardt: a step is taken only when it lowers the error, else the damping
+    // grows (plain damped least squares cycles near the wrist's singular poses).
+    let mut lambda = 1e-4;
+    for _ in 0..300 {
         if e.norm() < 1e-7 {
             return Some(q);
         }
@@ -42,17 +45,24 @@ pub fn tool_down(kin: &Ur5eKinematics, start: Joints, tcp: [f64; 3]) -> Option<J
             let col = (error(kin, &qp, target) - e) / h;
             jac.set_column(j, &col);
         }
-        let lambda = 1e-4;
         let jt = jac.transpose();
         let step = (jt * jac + Matrix6::identity() * lambda).try_inverse()? * (jt * e);
         if !step.iter().all(|v| v.is_finite()) {
             return None;
         }
-        for j in 0..JOINTS {
-            q[j] -= step[j].clamp(-0.2, 0.2);
+        let trial: Joints = std::array::from_fn(|j| q[j] - step[j].clamp(-0.2, 0.2));
+        let et = error(kin, &trial, target);
+        if et.norm() < e.norm() {
+            q = trial;
+            e = et;
+            lambda = (lambda * 0.3).max(1e-9);
+        } else {
+            lambda *= 10.0;
+            if lambda > 1e6 {
+                break;
+            }
         }
     }
-    let e = error(kin, &q, target);
     (e.fixed_rows::<3>(0).norm() < 1e-4 && e.fixed_rows::<3>(3).norm() < 1e-3).then_some(q)
 }
 

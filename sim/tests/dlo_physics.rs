@@ -206,6 +206,58 @@ fn dragging_keeps_the_length_and_an_over_pull_stretches_without_exploding() {
 }
 
 #[test]
+fn coming_back_from_an_over_pull_settles_instead_of_exploding() {
+    // Both ends held by two nodes, as the world holds them (fixed end and fingers); the held
+    // end is pulled 8 % beyond the DLO's length, then brought back through taut to slack: the
+    // rod must pass from the over-pulled projection to the global one without a kick.
+    for m in Material::ALL {
+        let p = DloParams::of(m);
+        let mut rod = Rod::straight(p, RodSettings::default(), [0.0, 0.0, 0.3], [1.0, 0.0, 0.0]);
+        let n = rod.nodes().len();
+        let l = rod.segment_length();
+        rod.pin(0, Some(rod.nodes()[0]));
+        rod.pin(1, Some(rod.nodes()[1]));
+        let start = rod.nodes()[0];
+        let at = |x: f64| {
+            (
+                [start[0] + x, start[1], start[2]],
+                [start[0] + x - l, start[1], start[2]],
+            )
+        };
+        let mut worst_after: f64 = 0.0;
+        let steps = 3000;
+        for k in 0..steps {
+            // Out to 1.08 L over the first third, held, then back to 0.95 L and held.
+            let u = k as f64 / steps as f64;
+            let x = if u < 0.3 {
+                p.length * (1.0 + 0.08 * u / 0.3)
+            } else if u < 0.4 {
+                1.08 * p.length
+            } else if u < 0.7 {
+                p.length * (1.08 - 0.13 * (u - 0.4) / 0.3)
+            } else {
+                0.95 * p.length
+            };
+            let (tip, next) = at(x);
+            rod.pin(n - 1, Some(tip));
+            rod.pin(n - 2, Some(next));
+            rod.step(H, &FreeSpace);
+            assert!(
+                rod.nodes().iter().flatten().all(|v| v.is_finite()),
+                "{m:?}: finite at step {k}"
+            );
+            if u > 0.75 {
+                worst_after = worst_after.max(rod.report().max_elongation);
+            }
+        }
+        assert!(
+            worst_after < 0.01,
+            "{m:?}: back within its length, the DLO is not stretched: {worst_after}"
+        );
+    }
+}
+
+#[test]
 fn without_input_the_energy_never_grows() {
     for m in Material::ALL {
         let p = DloParams::of(m);

@@ -546,27 +546,27 @@ impl PathBuilder {
     }
 }
 
-/// The crank groove of task C: 10 cm straight, a left 90° corner, 10 cm, a right 90° corner,
-/// 10 cm; corners of 2 cm radius. Starts at the board frame's origin heading +x.
+/// The crank groove of task C: 7 cm straight, a left 90° corner, 8 cm, a right 90° corner,
+/// 7 cm; corners of 4 cm radius (34.6 cm in all). Starts at the board frame's origin heading +x.
 pub fn crank_centreline() -> Vec<[f64; 2]> {
     use std::f64::consts::FRAC_PI_2;
     PathBuilder::new([0.0, 0.0], 0.0, 0.002)
-        .straight(0.10)
-        .arc(0.02, FRAC_PI_2)
-        .straight(0.10)
-        .arc(0.02, -FRAC_PI_2)
-        .straight(0.10)
+        .straight(0.07)
+        .arc(0.04, FRAC_PI_2)
+        .straight(0.08)
+        .arc(0.04, -FRAC_PI_2)
+        .straight(0.07)
         .build()
 }
 
-/// The S groove of tasks SV and SH: 4 cm straight, a left half circle and a right half circle of
-/// 5 cm radius, 4 cm straight. Starts at the board frame's origin heading +x.
+/// The S groove of tasks SV and SH: 3 cm straight, a left half circle and a right half circle of
+/// 5 cm radius, 3 cm straight (37.4 cm in all). Starts at the board frame's origin heading +x.
 pub fn s_centreline() -> Vec<[f64; 2]> {
     use std::f64::consts::PI;
     PathBuilder::new([0.0, 0.0], 0.0, 0.002)
-        .straight(0.04)
+        .straight(0.03)
         .arc(0.05, PI)
         .arc(0.05, -PI)
-        .straight(0.04)
+        .straight(0.03)
         .build()
 }

@@ -124,7 +124,7 @@ mod tests {
         }
         for m in Material::ALL {
             let p = DloParams::of(m);
-            assert_eq!(p.length, 0.55);
+            assert_eq!(p.length, 0.50);
             assert!((0.002..=0.008).contains(&p.diameter));
         }
     }

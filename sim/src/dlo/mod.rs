@@ -5,12 +5,14 @@
 
 pub mod banded;
 pub mod board;
+pub mod expert;
 pub mod material;
 pub mod rod;
 pub mod success;
 pub mod world;
 
 pub use board::{Board, Profile, crank_centreline, s_centreline};
+pub use expert::{Expert, ExpertCommand, ExpertPhase, ExpertSettings};
 pub use material::DloParams;
 pub use rod::{FreeSpace, Locale, Obstacle, Rod, RodSettings, StepReport, Vec3};
 pub use world::{InitialState, World, WorldEvent};

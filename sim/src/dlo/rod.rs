@@ -87,7 +87,7 @@ pub struct RodSettings {
 }
 
 impl Default for RodSettings {
-    /// 55 segments (1 cm for the 0.55 m DLOs), 6 sweeps, air damping 0.2 1/s.
+    /// 55 segments (9.1 mm for the 0.50 m DLOs), 6 sweeps, air damping 0.2 1/s.
     fn default() -> Self {
         Self {
             segments: 55,
@@ -117,6 +117,12 @@ pub struct StepReport {
 /// The damping ratio's reference: the first bending mode of a clamped cantilever this long.
 const DAMPING_REFERENCE_LENGTH: f64 = 0.2;
 
+/// Strain beyond which a rod is projected as an over-pulled one (edge by edge), 3 %.
+const STRETCHED: f64 = 0.03;
+
+/// Edge-by-edge passes per projection for a stretched rod within reach.
+const RELAX_PASSES: usize = 8;
+
 /// The rod.
 #[derive(Debug, Clone)]
 pub struct Rod {
@@ -142,6 +148,9 @@ pub struct Rod {
     winv: Vec<f64>,
     /// Whether this step found the rod over-pulled (its tensions are then not carried over).
     over_pull: bool,
+    /// Whether the rod is still stretched from an over-pull (relaxed edge by edge until no edge
+    /// is stretched beyond [`STRETCHED`]).
+    recovering: bool,
     /// Per contact sample, the obstacle's neighbourhood found at the step's prediction (None
     /// also for midpoints over a flat surface, which need no test).
     locales: Vec<Option<Locale>>,
@@ -247,6 +256,7 @@ impl Rod {
             p: vec![[0.0; 3]; n],
             lambda: vec![0.0; n - 1],
             over_pull: false,
+            recovering: false,
             winv: vec![0.0; n],
             locales: vec![None; 2 * n - 1],
             located: vec![None; 2 * n - 1],
@@ -587,7 +597,8 @@ impl Rod {
         self.project_lengths(compliance);
         if self.over_pull {
             // An over-pulled rod's multipliers are not an equilibrium's: carried into the next
-            // prediction they would yank the nodes beside the held ones.
+            // prediction (an explicit push of the stiff stretch spring) they would yank the
+            // nodes beside the held ones and grow from step to step.
             self.lambda.iter_mut().for_each(|l| *l = 0.0);
         }
     }
@@ -665,7 +676,20 @@ impl Rod {
     fn project_lengths(&mut self, compliance: f64) {
         if self.over_pulled() {
             self.over_pull = true;
+            self.recovering = true;
             self.project_lengths_locally(compliance);
+            return;
+        }
+        if self.recovering && !self.stretched() {
+            self.recovering = false;
+        }
+        if self.recovering {
+            // Within reach again but still stretched: relaxed edge by edge, a few passes per
+            // call so that it does not stay stretched for seconds.
+            self.over_pull = true;
+            for _ in 0..RELAX_PASSES {
+                self.project_lengths_locally(compliance);
+            }
             return;
         }
         let n = self.p.len();
@@ -746,6 +770,17 @@ impl Rod {
             last = Some(i);
         }
         false
+    }
+
+    /// Whether an edge is stretched by more than [`STRETCHED`]: what an over-pull leaves
+    /// behind for a while after the held ends come back within the rod's length. The global
+    /// solve of a stretched, nearly straight rod is nearly singular, and its damped steps leave
+    /// multipliers that, carried into the next prediction (an explicit push of the stiff
+    /// stretch spring), kick the rod harder every step; the local passes relax it instead.
+    fn stretched(&self) -> bool {
+        self.p
+            .windows(2)
+            .any(|e| norm(sub(e[1], e[0])) > (1.0 + STRETCHED) * self.rest_len)
     }
 
     /// One Gauss–Seidel XPBD pass over the edges, each on its own: what an over-pulled rod

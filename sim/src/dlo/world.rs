@@ -286,7 +286,14 @@ impl World {
             Task::SV => [1.0, 0.0, 0.0],
         };
         let mut path = vec![fixed[0]];
-        path.extend(arc_between(fixed[1], held, params.length - l, side, n - 1));
+        path.extend(arc_between(
+            fixed[1],
+            held,
+            params.length - 2.0 * l,
+            side,
+            n - 2,
+        ));
+        path.push(board.to_board(tcp));
         let nodes: Vec<Vec3> = path.iter().map(|p| board.to_base(*p)).collect();
         let mut rod = Rod::from_nodes(params, settings, nodes);
         rod.pin(0, Some(board.to_base(fixed[0])));
@@ -431,18 +438,18 @@ mod tests {
 
     #[test]
     fn the_draw_depends_on_the_seed_and_the_task_and_stays_in_its_ranges() {
-        let a = InitialState::draw(Task::C, 0.55, 7);
-        assert_eq!(a, InitialState::draw(Task::C, 0.55, 7));
-        assert_ne!(a, InitialState::draw(Task::C, 0.55, 8));
-        assert_ne!(a, InitialState::draw(Task::SH, 0.55, 7));
+        let a = InitialState::draw(Task::C, 0.50, 7);
+        assert_eq!(a, InitialState::draw(Task::C, 0.50, 7));
+        assert_ne!(a, InitialState::draw(Task::C, 0.50, 8));
+        assert_ne!(a, InitialState::draw(Task::SH, 0.50, 7));
         for seed in 0..200 {
             for task in Task::ALL {
-                let d = InitialState::draw(task, 0.55, seed);
+                let d = InitialState::draw(task, 0.50, seed);
                 assert!(d.board_yaw.abs() <= 3f64.to_radians());
                 assert!(d.board_shift.iter().all(|v| v.abs() <= 0.01));
                 let h = d.held_end;
                 match task {
-                    Task::SV => assert!((0.82 * 0.55..=0.88 * 0.55).contains(&h[2])),
+                    Task::SV => assert!((0.82 * 0.50..=0.88 * 0.50).contains(&h[2])),
                     _ => assert!((0.02..=0.04).contains(&h[2]) && h[1].abs() <= 0.02),
                 }
             }
@@ -473,7 +480,8 @@ mod tests {
                     .fold(0.0, f64::max);
                 assert!(
                     fastest < 0.05,
-                    "{task:?} {m:?}: still moving at {fastest} m/s"
+                    "{task:?} {m:?}: still moving at {fastest} m/s, {:?}",
+                    w.rod().report()
                 );
                 assert!(nodes.iter().flatten().all(|v| v.is_finite()));
                 // Not stretched; compressed at most by what a stiff DLO bent sharply near the

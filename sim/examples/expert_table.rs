@@ -1,0 +1,114 @@
+//! Runs the scripted expert kinematically (the TCP exactly where it is commanded) on every cell
+//! and prints success per cell and the cross-material table; a tuning aid, not the servo loop.
+//! `cargo run -p sim --release --example expert_table -- [seeds] [task]`
+
+use dlo_config::{Material, Task};
+use sim::dlo::world::EpisodeStart;
+use sim::dlo::{Expert, ExpertSettings, World};
+
+fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: bool) -> bool {
+    let tool = [0.0, 0.0, 0.15];
+    let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+    let s = EpisodeStart::find(task, material, seed, tool, home).expect("reachable");
+    let mut world = World::new(task, material, seed, s.tcp, s.tool_z);
+    let mut settings = ExpertSettings::for_material(tuned);
+    // Tuning overrides from the environment (LEAD, TAUT, TURN, NUDGE, HGAIN, SPEED).
+    let var = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
+    settings.lead = var("LEAD").unwrap_or(settings.lead);
+    settings.tautness = var("TAUT").unwrap_or(settings.tautness);
+    settings.turn_ahead = var("TURN").unwrap_or(settings.turn_ahead);
+    settings.anchor_nudge = var("NUDGE").unwrap_or(settings.anchor_nudge);
+    settings.height_gain = var("HGAIN").unwrap_or(settings.height_gain);
+    settings.lay_speed = var("SPEED").unwrap_or(settings.lay_speed);
+    let mut expert = Expert::new(settings, &world, s.tcp);
+    let mut last_phase = String::new();
+    for k in 0..30_000 {
+        let c = expert.step(&world);
+        world.step(c.tcp, c.tool_z, c.closed);
+        if verbose {
+            let ph = format!("{:?}", expert.phase());
+            let name = ph.split('(').next().unwrap().to_string();
+            let every = std::env::var("EVERY")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(500);
+            if name != last_phase || k % every == 0 {
+                let b = world.board().to_board(c.tcp);
+                println!(
+                    "  t={:.2} {ph} tcp=({:.3},{:.3},{:.3}) td={:.3} strain={:.4}",
+                    world.time(),
+                    b[0],
+                    b[1],
+                    b[2],
+                    Expert::touchdown(&world).along_dlo,
+                    world.rod().report().max_elongation
+                );
+                if std::env::var("RR").is_ok() {
+                    println!("     {:?}", world.rod().report());
+                }
+                last_phase = name;
+            }
+        }
+        if std::env::var("SNAP")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            == Some(k)
+        {
+            for (i, p) in world.rod().nodes().iter().enumerate().take(20) {
+                let b = world.board().to_board(*p);
+                println!("   snap node {i:2} ({:.4},{:.4},{:.4})", b[0], b[1], b[2]);
+            }
+        }
+        if expert.done() && world.verdict().is_some() {
+            break;
+        }
+    }
+    if std::env::var("NODES").is_ok() {
+        for (i, p) in world.rod().nodes().iter().enumerate().step_by(3) {
+            let b = world.board().to_board(*p);
+            let c = world.board().centreline.closest_exhaustive([b[0], b[1]]);
+            println!(
+                "   node {i:2} ({:.3},{:.3},{:.4}) d={:.4} s={:.3}",
+                b[0], b[1], b[2], c.distance, c.arclength
+            );
+        }
+    }
+    match world.verdict() {
+        Some(v) => {
+            if verbose {
+                println!("  {v} first outside {:?}", v.first_outside);
+            }
+            v.success
+        }
+        None => false,
+    }
+}
+
+fn main() {
+    let seeds: u64 = std::env::args().nth(1).map_or(5, |s| s.parse().unwrap());
+    let only: Option<String> = std::env::args().nth(2);
+    let verbose = std::env::var("VERBOSE").is_ok();
+    for task in Task::ALL {
+        if only.as_ref().is_some_and(|o| o != task.name()) {
+            continue;
+        }
+        println!(
+            "task {} (rows: tuned for, columns: material held)",
+            task.name()
+        );
+        for tuned in Material::ALL {
+            let mut row = format!("{:>14}", tuned.name());
+            for m in Material::ALL {
+                if std::env::var("DIAG").is_ok() && m != tuned {
+                    row += "      -";
+                    continue;
+                }
+                let ok = (0..seeds)
+                    .filter(|&seed| episode(task, m, tuned, seed, verbose))
+                    .count();
+                row += &format!(" {:>5.0}%", 100.0 * ok as f64 / seeds as f64);
+            }
+            println!("{row}");
+        }
+    }
+}

@@ -1,0 +1,445 @@
+//! The scripted expert: lays the held DLO into the groove from its fixed end on, the way a
+//! person pays a cord out of the hand into a slot.
+//!
+//! The part of the DLO that is not yet laid hangs between the touchdown point (where it meets the
+//! board) and the gripper. The expert keeps the gripper on the groove's tangent through a laying
+//! point σ (groove arclength): `g(σ) + D·t(σ) + H·e_z`, where the horizontal lead D and the
+//! height H put the suspended length L − σ on a chord at the material's angle above the board
+//! (`D = ratio·(L − σ)·cos α + lead`, `H = ratio·(L − σ)·sin α`). σ runs from the groove's start
+//! to past its end at the material's laying speed, never more than a few centimetres ahead of
+//! where the DLO really touches down (read from the world: the expert is privileged), and the
+//! gripper never faster than its speed limit. Past the groove's end the tail is laid along the
+//! last tangent on the board; with a short span left the gripper dwells, opens and lifts clear.
+//!
+//! What depends on the material is the shape of the span: a limp rope hangs close to under the
+//! gripper and wants a steep chord, a stiff cord touches down tangentially far behind it and
+//! wants a flat chord with an extra lead, so that the touchdown falls on the groove and, in the
+//! corners, the span swings out the way a stiff cord needs. The settings per material are
+//! [`ExpertSettings::for_material`]; running one material's settings on another lays it off the
+//! groove (the premise the method relies on: how to act depends on what is held).
+//!
+//! Before laying, the gripper swings from wherever the episode starts to the first laying pose
+//! around the fixed end, keeping its distance from it changing smoothly (the DLO neither goes
+//! slack on the board nor is pulled).
+
+use dlo_config::Material;
+
+use super::rod::Vec3;
+use super::world::{STEP, World};
+
+/// How a material is laid.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExpertSettings {
+    /// How far ahead of the touchdown point, along the groove's tangent, the gripper hangs the
+    /// DLO: the horizontal run the DLO needs to bend from the board up into the fingers, m.
+    pub lead: f64,
+    /// Height of the gripper as a share of what the suspended length would reach if it were
+    /// taut (just under 1: the span is kept slightly slack, never pulled).
+    pub tautness: f64,
+    /// How far the span's anchor may sit from the touchdown towards the laying point, m (large:
+    /// the anchor is the laying point itself, open loop along the groove).
+    pub anchor_nudge: f64,
+    /// How far ahead of the laying point the gripper takes the groove's direction, m.
+    pub turn_ahead: f64,
+    /// How much the gripper rises per metre the DLO lies down ahead of the laying point.
+    pub height_gain: f64,
+    /// How fast the laying point runs along the groove, m/s.
+    pub lay_speed: f64,
+    /// The gripper's top speed, m/s.
+    pub tcp_speed: f64,
+    /// How far the laying point may run ahead of the measured touchdown, m.
+    pub max_ahead: f64,
+    /// Suspended length left when the fingers open, m.
+    pub release_span: f64,
+    /// How long the gripper holds still before it opens, s.
+    pub dwell: f64,
+}
+
+impl ExpertSettings {
+    /// The settings for `material` (found by running the expert in the simulated world).
+    pub fn for_material(material: Material) -> Self {
+        let base = Self {
+            lead: 0.02,
+            tautness: 1.0,
+            anchor_nudge: 1.0,
+            turn_ahead: 0.0,
+            height_gain: 1.0,
+            lay_speed: 0.04,
+            tcp_speed: 0.10,
+            max_ahead: 0.03,
+            release_span: 0.03,
+            dwell: 0.3,
+        };
+        match material {
+            Material::Cotton => Self {
+                lead: 0.01,
+                tautness: 0.98,
+                ..base
+            },
+            Material::ThinAcrylic => Self {
+                lead: 0.03,
+                tautness: 0.98,
+                ..base
+            },
+            Material::ThickAcrylic => Self {
+                lead: 0.05,
+                tautness: 0.98,
+                lay_speed: 0.03,
+                ..base
+            },
+            Material::Silicone => Self {
+                lead: 0.07,
+                tautness: 0.98,
+                lay_speed: 0.03,
+                dwell: 0.5,
+                ..base
+            },
+        }
+    }
+}
+
+/// Where the expert is in its episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ExpertPhase {
+    /// Swinging from the start to the first laying pose; the share of the way done.
+    Approach(f64),
+    /// Laying: the laying point, groove arclength, m.
+    Lay(f64),
+    /// Holding still before opening, time left, s.
+    Dwell(f64),
+    /// Fingers open, waiting for the DLO to leave them, time left, s.
+    Open(f64),
+    /// Lifting clear, height gained, m.
+    Retract(f64),
+    /// Finished: holding still, open.
+    Done,
+}
+
+/// Where the DLO touches down.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Touchdown {
+    /// How far along the DLO from its fixed end, m.
+    pub along_dlo: f64,
+    /// The groove arclength of the closest centreline point, m.
+    pub along_groove: f64,
+}
+
+/// What the expert commands for the next step (base frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExpertCommand {
+    /// Where the TCP should be, m.
+    pub tcp: Vec3,
+    /// The tool's z axis (the expert keeps the tool pointing down).
+    pub tool_z: Vec3,
+    /// Whether the fingers stay closed.
+    pub closed: bool,
+}
+
+/// How far behind the end of what already lies in the groove laying starts, m.
+const FIRST_MARGIN: f64 = 0.01;
+/// How long the fingers stay open over the DLO before lifting, s.
+const OPEN_WAIT: f64 = 0.3;
+/// How high the gripper lifts after release, m.
+const RETRACT_HEIGHT: f64 = 0.05;
+/// A node counts as down when it is this close above the height of a DLO lying on the board's
+/// top, m (in the groove it is lower still).
+const DOWN_MARGIN: f64 = 0.003;
+
+/// The scripted expert of one episode.
+#[derive(Debug, Clone)]
+pub struct Expert {
+    settings: ExpertSettings,
+    phase: ExpertPhase,
+    /// Where the gripper started, board frame.
+    start: Vec3,
+    /// Where laying starts: what already lies in the groove at the start, groove arclength, m.
+    first: f64,
+    /// Where the DLO touched down at the start, as if laid up to `first`.
+    first_touchdown: Touchdown,
+    /// The last commanded TCP, board frame.
+    last: Vec3,
+}
+
+impl Expert {
+    /// The expert for `world` with `settings`, its gripper now at `tcp` (base frame).
+    pub fn new(settings: ExpertSettings, world: &World, tcp: Vec3) -> Self {
+        let start = world.board().to_board(tcp);
+        let first = (Self::laid_in_groove(world) - FIRST_MARGIN).max(0.0);
+        Self {
+            settings,
+            phase: ExpertPhase::Approach(0.0),
+            start,
+            first,
+            first_touchdown: Touchdown {
+                along_dlo: first,
+                along_groove: first,
+            },
+            last: start,
+        }
+    }
+
+    /// Its settings.
+    pub fn settings(&self) -> &ExpertSettings {
+        &self.settings
+    }
+
+    /// Where it is.
+    pub fn phase(&self) -> ExpertPhase {
+        self.phase
+    }
+
+    /// Whether it has finished (released and lifted clear).
+    pub fn done(&self) -> bool {
+        self.phase == ExpertPhase::Done
+    }
+
+    /// Where the DLO touches down: the last node of the part that lies on the board without a
+    /// break from the fixed end on.
+    pub fn touchdown(world: &World) -> Touchdown {
+        let rod = world.rod();
+        let board = world.board();
+        let r = rod.params().radius();
+        let down = rod
+            .nodes()
+            .iter()
+            .take_while(|p| board.to_board(**p)[2] < r + DOWN_MARGIN)
+            .count()
+            .max(1);
+        let p = board.to_board(rod.nodes()[down - 1]);
+        Touchdown {
+            along_dlo: (down - 1) as f64 * rod.segment_length(),
+            along_groove: board.centreline.closest_exhaustive([p[0], p[1]]).arclength,
+        }
+    }
+
+    /// The length laid in the groove: how far along the DLO, from its fixed end, it lies on the
+    /// groove's bottom within its outline without a break, m.
+    pub fn laid_in_groove(world: &World) -> f64 {
+        let rod = world.rod();
+        let board = world.board();
+        let w = board.profile.half_width;
+        let resting = -board.profile.depth + rod.params().radius();
+        let inside = rod
+            .nodes()
+            .iter()
+            .take_while(|p| {
+                let b = board.to_board(**p);
+                b[2] < resting + DOWN_MARGIN
+                    && board.centreline.closest_exhaustive([b[0], b[1]]).distance <= w
+            })
+            .count();
+        inside.saturating_sub(1) as f64 * rod.segment_length()
+    }
+
+    /// The gripper's laying pose for laying point `sigma` (how much of the DLO should lie down,
+    /// m) with the DLO touching down at `td`, board frame.
+    fn laying_pose(&self, world: &World, sigma: f64, td: Touchdown) -> Vec3 {
+        let s = &self.settings;
+        let line = &world.board().centreline;
+        let end = line.length();
+        // The gripper hangs the span along the groove's tangent where the DLO really touches
+        // down, nudged towards the laying point: the laid part then bends with the groove
+        // whatever the touchdown's lag.
+        let anchor = td.along_dlo + (sigma - td.along_dlo).clamp(-s.anchor_nudge, s.anchor_nudge);
+        let extended = |s: f64| {
+            if s <= end {
+                line.at(s)
+            } else {
+                let (p, t) = line.at(end);
+                ([p[0] + (s - end) * t[0], p[1] + (s - end) * t[1]], t)
+            }
+        };
+        let (g, _) = extended(anchor);
+        // The span's plane turns ahead of the laying point: a stiff DLO laid along the tangent
+        // at the touchdown would take the corner wider than the groove.
+        let (_, t) = extended(anchor + s.turn_ahead);
+        let dlo = world.rod().params();
+        // The span runs from the touchdown to the node the fingers hold one segment below the
+        // TCP (the last segment is in the fingers).
+        let l = world.rod().segment_length();
+        let span = (dlo.length - sigma - 2.0 * l).max(0.0);
+        // The span bends from the board up into the fingers over about a quarter circle of
+        // radius `lead`, then hangs straight up to them.
+        let d = s.lead.min(0.6 * span);
+        let floor = -world.board().profile.depth + dlo.radius();
+        // Raised by as much as the DLO lies down beyond the laying point (the hanging part is
+        // then that much longer), lowered by as much as it lags.
+        let ahead = (td.along_dlo - sigma).clamp(-0.03, 0.03);
+        let h = (s.tautness * (span - (std::f64::consts::FRAC_PI_2 - 1.0) * d)
+            + s.height_gain * ahead)
+            .max(dlo.radius() + 0.005);
+        [g[0] + d * t[0], g[1] + d * t[1], floor + h + l]
+    }
+
+    /// The point share `u` of the way from the start to the first laying pose: the straight
+    /// line between them, moved out or in from the fixed end so that the distance to it changes
+    /// linearly.
+    fn approach_point(&self, u: f64, first: Vec3) -> Vec3 {
+        let a = self.start;
+        let b = first;
+        let p: Vec3 = std::array::from_fn(|k| a[k] + u * (b[k] - a[k]));
+        let (ra, rb, rp) = (norm(a), norm(b), norm(p));
+        let want = ra + u * (rb - ra);
+        if rp < 1e-9 {
+            return p;
+        }
+        p.map(|v| v * want / rp)
+    }
+
+    /// The command for the next step of `world`, advancing the expert by one step.
+    pub fn step(&mut self, world: &World) -> ExpertCommand {
+        let s = self.settings;
+        let max_move = s.tcp_speed * STEP;
+        let (target, closed) = match self.phase {
+            ExpertPhase::Approach(u) => {
+                // Towards the first laying pose with the DLO still as it lies at the start.
+                let first = self.laying_pose(world, self.first, self.first_touchdown);
+                let length = norm(sub(first, self.start)) * 1.5;
+                let u = (u + max_move / length.max(1e-6)).min(1.0);
+                self.phase = if u >= 1.0 {
+                    ExpertPhase::Lay(self.first)
+                } else {
+                    ExpertPhase::Approach(u)
+                };
+                (self.approach_point(u, first), true)
+            }
+            ExpertPhase::Lay(sigma) => {
+                let dlo_length = world.rod().params().length;
+                let finish = dlo_length - s.release_span;
+                let td = Self::touchdown(world);
+                let cap = td.along_dlo + s.max_ahead;
+                let mut next = (sigma + s.lay_speed * STEP).min(finish).min(cap.max(sigma));
+                // Slower where the pose swings (the corners): the gripper's speed limit.
+                let here = self.laying_pose(world, sigma, td);
+                for _ in 0..20 {
+                    if norm(sub(self.laying_pose(world, next, td), here)) <= max_move {
+                        break;
+                    }
+                    next = sigma + 0.5 * (next - sigma);
+                }
+                self.phase = if next >= finish {
+                    ExpertPhase::Dwell(s.dwell)
+                } else {
+                    ExpertPhase::Lay(next)
+                };
+                (self.laying_pose(world, next, td), true)
+            }
+            ExpertPhase::Dwell(left) => {
+                self.phase = if left <= STEP {
+                    ExpertPhase::Open(OPEN_WAIT)
+                } else {
+                    ExpertPhase::Dwell(left - STEP)
+                };
+                (self.last, true)
+            }
+            ExpertPhase::Open(left) => {
+                self.phase = if left <= STEP {
+                    ExpertPhase::Retract(0.0)
+                } else {
+                    ExpertPhase::Open(left - STEP)
+                };
+                (self.last, false)
+            }
+            ExpertPhase::Retract(up) => {
+                let step = max_move.min(RETRACT_HEIGHT - up);
+                self.phase = if up + step >= RETRACT_HEIGHT - 1e-12 {
+                    ExpertPhase::Done
+                } else {
+                    ExpertPhase::Retract(up + step)
+                };
+                ([self.last[0], self.last[1], self.last[2] + step], false)
+            }
+            ExpertPhase::Done => (self.last, false),
+        };
+        // Never faster than the speed limit, whatever the phase asked for.
+        let d = sub(target, self.last);
+        let len = norm(d);
+        let target = if len > max_move {
+            std::array::from_fn(|k| self.last[k] + d[k] * max_move / len)
+        } else {
+            target
+        };
+        self.last = target;
+        ExpertCommand {
+            tcp: world.board().to_base(target),
+            tool_z: [0.0, 0.0, -1.0],
+            closed,
+        }
+    }
+}
+
+fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn norm(v: Vec3) -> f64 {
+    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dlo::world::EpisodeStart;
+    use dlo_config::Task;
+
+    /// Runs the expert kinematically (the TCP exactly where commanded) for up to `seconds`.
+    fn run(task: Task, material: Material, seconds: f64) -> (World, Expert, Vec<ExpertCommand>) {
+        let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+        let s = EpisodeStart::find(task, material, 1, [0.0, 0.0, 0.15], home).expect("reachable");
+        let mut world = World::new(task, material, 1, s.tcp, s.tool_z);
+        let mut expert = Expert::new(ExpertSettings::for_material(material), &world, s.tcp);
+        let mut commands = Vec::new();
+        for _ in 0..(seconds / STEP) as usize {
+            let c = expert.step(&world);
+            world.step(c.tcp, c.tool_z, c.closed);
+            commands.push(c);
+            if expert.done() && world.verdict().is_some() {
+                break;
+            }
+        }
+        (world, expert, commands)
+    }
+
+    #[test]
+    fn the_script_runs_through_to_release_and_a_verdict_within_its_speed_limit() {
+        for task in Task::ALL {
+            let (world, expert, commands) = run(task, Material::Cotton, 60.0);
+            assert!(expert.done(), "{task:?}: finished, at {:?}", expert.phase());
+            assert!(!world.held(), "{task:?}: released");
+            assert!(world.verdict().is_some(), "{task:?}: judged");
+            let limit = expert.settings().tcp_speed * STEP + 1e-9;
+            for pair in commands.windows(2) {
+                assert!(
+                    norm(sub(pair[1].tcp, pair[0].tcp)) <= limit,
+                    "{task:?}: speed"
+                );
+            }
+            // Closed until it opens, then open for good.
+            let opened = commands.iter().position(|c| !c.closed).expect("opens");
+            assert!(commands[opened..].iter().all(|c| !c.closed));
+            // It never pulls the DLO longer than it is.
+            assert!(
+                !world
+                    .events()
+                    .iter()
+                    .any(|e| matches!(e, crate::dlo::WorldEvent::OverTension { .. })),
+                "{task:?}: {:?}",
+                world.events()
+            );
+        }
+    }
+
+    #[test]
+    fn the_touchdown_and_the_laid_length_read_the_dlo_as_it_lies() {
+        let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+        let s = EpisodeStart::find(Task::C, Material::ThinAcrylic, 2, [0.0, 0.0, 0.15], home)
+            .expect("reachable");
+        let world = World::new(Task::C, Material::ThinAcrylic, 2, s.tcp, s.tool_z);
+        // The C start lies out straight: down on the board nearly to the gripper, in the
+        // groove along its first straight (7 cm) at most.
+        let td = Expert::touchdown(&world);
+        assert!(td.along_dlo > 0.3, "{td:?}");
+        let laid = Expert::laid_in_groove(&world);
+        assert!(laid > 0.02 && laid <= 0.08, "{laid}");
+    }
+}
