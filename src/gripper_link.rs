@@ -95,6 +95,20 @@ impl GripperLink {
         let p = f32::from_bits(self.measured.load(Ordering::Relaxed));
         p.is_finite().then_some(p as f64)
     }
+
+    /// The first measured position, waiting up to `timeout` for the link's first read.
+    pub fn first_position(&self, timeout: std::time::Duration) -> Option<f64> {
+        let until = std::time::Instant::now() + timeout;
+        loop {
+            if let Some(p) = self.position() {
+                return Some(p);
+            }
+            if std::time::Instant::now() >= until {
+                return None;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+    }
 }
 
 impl Drop for GripperLink {

@@ -1,7 +1,8 @@
 //! `dlo-servo`: safe real-time servoing of a UR5e with a learned policy.
 //!
 //! Commands: `run` (the servo loop against the simulated UR5e by default), `sim-robot` (the
-//! simulated controller alone), `faults` (the fault-injection suite), `inspect` (analyses of
+//! simulated controller alone), `faults` (the fault-injection suite), `expert` (the scripted
+//! expert laying the DLO in the simulated world, in lock-step), `inspect` (analyses of
 //! recorded runs), `bench servo|policy` and `kernels` (which compute kernels this CPU runs).
 //! Exit codes: 0 success, 1 the run ended on a fault, 2 refused before any motion (bad
 //! configuration, unsupported robot), 3 the run ended without a fault but the policy never or
@@ -11,6 +12,7 @@ mod bench;
 mod bench_policy;
 mod cameras;
 mod cli_numbers;
+mod expert;
 mod faults;
 mod gripper_link;
 mod inspect;
@@ -49,6 +51,9 @@ enum Command {
     SimRobot(sim_robot::SimRobotArgs),
     /// The fault-injection suite against the simulated UR5e.
     Faults(faults::FaultArgs),
+    /// The scripted expert lays the DLO through the servo, in lock-step with the simulated UR5e
+    /// and its DLO world (faster than real time); success per trial and per cell.
+    Expert(expert::ExpertArgs),
     /// Summary and analyses of recorded runs (`.rrd` files `run` wrote).
     Inspect(inspect::InspectArgs),
     /// The compute kernel sets and which of them this CPU runs (the default marked).
@@ -132,6 +137,7 @@ fn main() -> ExitCode {
         Command::Run(args) => run::run(args),
         Command::SimRobot(args) => sim_robot::run(args),
         Command::Faults(args) => faults::run(args),
+        Command::Expert(args) => expert::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Kernels => list_kernel_sets(),
         Command::Bench {

@@ -168,7 +168,16 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
             None
         }
     };
-    let mut stack = ServoStack::start(backend, ServoSetup::from_config(&config))?;
+    // The servo starts from where the gripper is: arming must not open fingers that hold the
+    // DLO.
+    let mut setup = ServoSetup::from_config(&config);
+    if let Some(p) = gripper
+        .as_ref()
+        .and_then(|g| g.first_position(Duration::from_millis(500)))
+    {
+        setup.params = setup.params.starting_gripper(p);
+    }
+    let mut stack = ServoStack::start(backend, setup)?;
     // The worker is built around the pose the servo holds before it arms.
     let first_status = stack.first_status(Duration::from_secs(3))?;
     let first_inference_ms = match models {

@@ -538,3 +538,49 @@ fn a_run_with_a_dlo_on_the_table_reports_the_world_and_its_outcome() {
         "{stdout}"
     );
 }
+
+#[test]
+fn the_expert_runs_a_trial_through_the_servo_and_reports_it_as_json() {
+    let out = dlo_servo()
+        .args([
+            "expert",
+            "--task",
+            "C",
+            "--material",
+            "cotton",
+            "--trials",
+            "1",
+            "--seed",
+            "3",
+            "--json",
+        ])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 1, "{stdout}");
+    let v: serde_json::Value = serde_json::from_str(lines[0]).expect("one JSON object");
+    assert_eq!(v["task"], "C");
+    assert_eq!(v["material"], "cotton");
+    assert_eq!(v["tuned_for"], "cotton");
+    assert_eq!(v["seed"], 3);
+    // The machinery, not the outcome: it ran to a verdict through the servo.
+    assert_eq!(v["finished"], true, "{v}");
+    assert!(v["inside_fraction"].is_number(), "{v}");
+    assert_eq!(v["chunks_refused"], 0, "{v}");
+    assert!(v["fault"].is_null(), "{v}");
+    assert!(v["sim_time_s"].as_f64().unwrap() > 5.0);
+}
+
+#[test]
+fn the_expert_refuses_a_bad_argument_before_running() {
+    let out = dlo_servo()
+        .args(["expert", "--material", "steel", "--trials", "1"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("steel"), "{stderr}");
+}

@@ -128,6 +128,10 @@ pub struct ServoParams {
     pub gains: TrackingGains,
     /// Re-arming needs every measured joint speed below this, rad/s.
     pub rearm_max_speed: f64,
+    /// The gripper command before any chunk, fraction of stroke (0 open, 1 closed): where the
+    /// gripper is when the servo starts, so that arming never opens a gripper that holds
+    /// something.
+    pub initial_gripper: f64,
 }
 
 impl ServoParams {
@@ -141,7 +145,19 @@ impl ServoParams {
             gripper_rate: servo.limits.gripper_rate,
             gains: TrackingGains::default(),
             rearm_max_speed: 0.02,
+            initial_gripper: 0.0,
         }
+    }
+
+    /// Starting with the gripper command at `fraction` (its measured position; non-finite or
+    /// out of 0..1 is taken as open, 0).
+    pub fn starting_gripper(mut self, fraction: f64) -> Self {
+        self.initial_gripper = if fraction.is_finite() {
+            fraction.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        self
     }
 
     /// For a robot that dead-reckons our last target for up to `cycles` controller cycles when
@@ -232,7 +248,7 @@ impl Servo {
             cmd: [AxisState::default(); JOINTS],
             jerk: [0.0; JOINTS],
             ref_q: [0.0; JOINTS],
-            gripper: 0.0,
+            gripper: params.initial_gripper,
             active: None,
             last_seq: None,
             starving_since: None,

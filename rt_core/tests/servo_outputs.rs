@@ -43,6 +43,29 @@ fn gripper_target_is_rate_limited() {
 }
 
 #[test]
+fn arming_keeps_a_closed_gripper_closed_until_a_chunk_moves_it() {
+    // A servo started with the gripper's measured position (closed on a DLO) commands that
+    // position while it holds, instead of opening the fingers on arming.
+    let config = sim_config();
+    let robot = rt_core::robot::virtual_ur5e::VirtualUr5e::new(
+        rt_core::robot::virtual_ur5e::VirtualUr5e::home(),
+        config.servo.period_s,
+        100.0,
+    );
+    let params = rt_core::servo::ServoParams::from_config(&config.servo).starting_gripper(1.0);
+    let mut h = Harness::with_params(&config, robot, params);
+    h.arm();
+    h.run_for(0.5);
+    assert_eq!(h.servo.state(), ServoState::Holding);
+    assert!(h.outputs.iter().all(|o| o.gripper == 1.0), "held closed");
+    // Out-of-range or unknown positions start open, as before.
+    let p = rt_core::servo::ServoParams::from_config(&config.servo);
+    assert_eq!(p.starting_gripper(f64::NAN).initial_gripper, 0.0);
+    assert_eq!(p.starting_gripper(3.0).initial_gripper, 1.0);
+    assert_eq!(p.initial_gripper, 0.0);
+}
+
+#[test]
 fn status_carries_the_committed_prefix_on_the_chunk_grid() {
     let config = sim_config();
     let mut h = Harness::new(&config);

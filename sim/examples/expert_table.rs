@@ -10,9 +10,13 @@ fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: 
     let tool = [0.0, 0.0, 0.15];
     let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
     let s = EpisodeStart::find(task, material, seed, tool, home).expect("reachable");
-    let mut world = World::new(task, material, seed, s.tcp, s.tool_z);
+    let mut params = sim::dlo::DloParams::of(material);
+    if let Some(k) = std::env::var("EI").ok().and_then(|v| v.parse::<f64>().ok()) {
+        params.bending_stiffness *= k;
+    }
+    let mut world = World::with_params(task, material, params, seed, s.tcp, s.tool_z);
     let mut settings = ExpertSettings::for_material(tuned);
-    // Tuning overrides from the environment (LEAD, TAUT, TURN, NUDGE, HGAIN, SPEED).
+    // Tuning overrides from the environment (LEAD, TAUT, TURN, NUDGE, HGAIN, SPEED, FOLLOW).
     let var = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
     settings.lead = var("LEAD").unwrap_or(settings.lead);
     settings.tautness = var("TAUT").unwrap_or(settings.tautness);
@@ -20,6 +24,10 @@ fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: 
     settings.anchor_nudge = var("NUDGE").unwrap_or(settings.anchor_nudge);
     settings.height_gain = var("HGAIN").unwrap_or(settings.height_gain);
     settings.lay_speed = var("SPEED").unwrap_or(settings.lay_speed);
+    settings.groove_follow = var("FOLLOW").unwrap_or(settings.groove_follow);
+    settings.tilt = var("TILT").map_or(settings.tilt, f64::to_radians);
+    settings.steer_gain = var("KP").unwrap_or(settings.steer_gain);
+    settings.steer_integral = var("KI").unwrap_or(settings.steer_integral);
     let mut expert = Expert::new(settings, &world, s.tcp);
     let mut last_phase = String::new();
     for k in 0..30_000 {
@@ -48,6 +56,30 @@ fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: 
                 }
                 last_phase = name;
             }
+        }
+        if let Ok(path) = std::env::var("TRACE")
+            && k % 250 == 0
+        {
+            use std::io::Write;
+            let mut f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .unwrap();
+            for p in world.rod().nodes() {
+                let b = world.board().to_board(*p);
+                writeln!(f, "{:.3},{:.5},{:.5},{:.5}", world.time(), b[0], b[1], b[2]).unwrap();
+            }
+            let b = world.board().to_board(c.tcp);
+            writeln!(
+                f,
+                "{:.3},{:.5},{:.5},{:.5},tcp",
+                world.time(),
+                b[0],
+                b[1],
+                b[2]
+            )
+            .unwrap();
         }
         if std::env::var("SNAP")
             .ok()
@@ -97,6 +129,9 @@ fn main() {
             task.name()
         );
         for tuned in Material::ALL {
+            if std::env::var("MAT").is_ok_and(|m| m != tuned.name()) {
+                continue;
+            }
             let mut row = format!("{:>14}", tuned.name());
             for m in Material::ALL {
                 if std::env::var("DIAG").is_ok() && m != tuned {

@@ -8,7 +8,9 @@
 //! side.
 
 pub mod dlo;
+pub mod expert_episode;
 pub mod ik;
+pub mod lockstep;
 pub mod outputs;
 pub mod scene;
 pub mod server;

@@ -44,8 +44,11 @@ impl Harness {
     }
 
     pub fn with_robot(config: &Config, robot: VirtualUr5e) -> Self {
+        Self::with_params(config, robot, ServoParams::from_config(&config.servo))
+    }
+
+    pub fn with_params(config: &Config, robot: VirtualUr5e, params: ServoParams) -> Self {
         let rings = Rings::new(RingSizes::with_chunks(config.servo.chunk_ring_capacity));
-        let params = ServoParams::from_config(&config.servo);
         Self {
             servo: Servo::new(params, rings.servo),
             robot,

@@ -39,6 +39,16 @@ pub struct ExpertSettings {
     /// How far the span's anchor may sit from the touchdown towards the laying point, m (large:
     /// the anchor is the laying point itself, open loop along the groove).
     pub anchor_nudge: f64,
+    /// Where the gripper hangs the span in a bend: 0 over the tangent at the laying point, 1 over
+    /// the groove itself, `lead` further along it.
+    pub groove_follow: f64,
+    /// Angle below the horizontal at which the DLO leaves the fingers towards the touchdown,
+    /// rad (π/2: tool down).
+    pub tilt: f64,
+    /// Sideways gripper move per metre the touchdown lies off the centreline.
+    pub steer_gain: f64,
+    /// Sideways gripper move per second per metre off, accumulated, 1/s.
+    pub steer_integral: f64,
     /// How far ahead of the laying point the gripper takes the groove's direction, m.
     pub turn_ahead: f64,
     /// How much the gripper rises per metre the DLO lies down ahead of the laying point.
@@ -62,6 +72,10 @@ impl ExpertSettings {
             lead: 0.02,
             tautness: 1.0,
             anchor_nudge: 1.0,
+            groove_follow: 0.0,
+            tilt: std::f64::consts::FRAC_PI_2,
+            steer_gain: 2.0,
+            steer_integral: 5.0,
             turn_ahead: 0.0,
             height_gain: 1.0,
             lay_speed: 0.04,
@@ -72,8 +86,9 @@ impl ExpertSettings {
         };
         match material {
             Material::Cotton => Self {
-                lead: 0.01,
+                lead: 0.05,
                 tautness: 0.98,
+                lay_speed: 0.03,
                 ..base
             },
             Material::ThinAcrylic => Self {
@@ -122,6 +137,9 @@ pub struct Touchdown {
     pub along_dlo: f64,
     /// The groove arclength of the closest centreline point, m.
     pub along_groove: f64,
+    /// How far the touchdown lies to the left of the groove's centreline (seen from above,
+    /// facing along the groove), m.
+    pub lateral: f64,
 }
 
 /// What the expert commands for the next step (base frame).
@@ -129,7 +147,7 @@ pub struct Touchdown {
 pub struct ExpertCommand {
     /// Where the TCP should be, m.
     pub tcp: Vec3,
-    /// The tool's z axis (the expert keeps the tool pointing down).
+    /// The tool's z axis (down, or tilted back towards the touchdown).
     pub tool_z: Vec3,
     /// Whether the fingers stay closed.
     pub closed: bool,
@@ -137,6 +155,16 @@ pub struct ExpertCommand {
 
 /// How far behind the end of what already lies in the groove laying starts, m.
 const FIRST_MARGIN: f64 = 0.01;
+/// Time constant of the smoothing of what the DLO's state feeds back, s.
+const FEEDBACK_SMOOTHING: f64 = 0.3;
+/// How long the laying point may stand still before the expert releases where it is, s.
+const STALL_LIMIT: f64 = 3.0;
+/// The largest sideways correction of the gripper, m.
+const MAX_STEER: f64 = 0.05;
+/// Steering stops this far before the groove's end, m.
+const STEER_END: f64 = 0.01;
+/// Time constant of the steering's fade past the groove's end, s.
+const STEER_FADE: f64 = 1.0;
 /// How long the fingers stay open over the DLO before lifting, s.
 const OPEN_WAIT: f64 = 0.3;
 /// How high the gripper lifts after release, m.
@@ -158,6 +186,16 @@ pub struct Expert {
     first_touchdown: Touchdown,
     /// The last commanded TCP, board frame.
     last: Vec3,
+    /// The last commanded tool axis, board frame.
+    last_z: Vec3,
+    /// How far the DLO lies down beyond the laying point, smoothed, m.
+    ahead: f64,
+    /// How far the touchdown lies to the groove's left, smoothed, m.
+    lateral: f64,
+    /// How long the laying point has not advanced, s.
+    stalled: f64,
+    /// The accumulated sideways correction of the gripper (to the groove's left), m.
+    steer: f64,
 }
 
 impl Expert {
@@ -173,7 +211,13 @@ impl Expert {
             first_touchdown: Touchdown {
                 along_dlo: first,
                 along_groove: first,
+                lateral: 0.0,
             },
+            steer: 0.0,
+            last_z: [0.0, 0.0, -1.0],
+            ahead: 0.0,
+            lateral: 0.0,
+            stalled: 0.0,
             last: start,
         }
     }
@@ -186,6 +230,11 @@ impl Expert {
     /// Where it is.
     pub fn phase(&self) -> ExpertPhase {
         self.phase
+    }
+
+    /// The TCP it commanded last, board frame.
+    pub fn commanded(&self) -> Vec3 {
+        self.last
     }
 
     /// Whether it has finished (released and lifted clear).
@@ -206,9 +255,12 @@ impl Expert {
             .count()
             .max(1);
         let p = board.to_board(rod.nodes()[down - 1]);
+        let c = board.centreline.closest_exhaustive([p[0], p[1]]);
+        let (_, t) = board.centreline.at(c.arclength);
         Touchdown {
             along_dlo: (down - 1) as f64 * rod.segment_length(),
-            along_groove: board.centreline.closest_exhaustive([p[0], p[1]]).arclength,
+            along_groove: c.arclength,
+            lateral: (p[0] - c.point[0]) * -t[1] + (p[1] - c.point[1]) * t[0],
         }
     }
 
@@ -232,8 +284,9 @@ impl Expert {
     }
 
     /// The gripper's laying pose for laying point `sigma` (how much of the DLO should lie down,
-    /// m) with the DLO touching down at `td`, board frame.
-    fn laying_pose(&self, world: &World, sigma: f64, td: Touchdown) -> Vec3 {
+    /// m) with the DLO touching down at `td`, board frame: the TCP and the tool's z axis.
+    fn laying_pose(&self, world: &World, sigma: f64, td: Touchdown) -> (Vec3, Vec3) {
+        let ahead = self.ahead;
         let s = &self.settings;
         let line = &world.board().centreline;
         let end = line.length();
@@ -260,15 +313,33 @@ impl Expert {
         let span = (dlo.length - sigma - 2.0 * l).max(0.0);
         // The span bends from the board up into the fingers over about a quarter circle of
         // radius `lead`, then hangs straight up to them.
-        let d = s.lead.min(0.6 * span);
+        // The span bends from the board up over a circular arc of radius `lead` through the
+        // tilt, then runs straight at the tilt into the fingers (tool down: a quarter circle,
+        // then straight up).
+        let rho = s.lead.min(0.6 * span);
+        let psi = s.tilt;
+        let straight = s.tautness * (span - rho * psi).max(0.0);
+        let d = rho * psi.sin() + straight * psi.cos();
         let floor = -world.board().profile.depth + dlo.radius();
         // Raised by as much as the DLO lies down beyond the laying point (the hanging part is
         // then that much longer), lowered by as much as it lags.
-        let ahead = (td.along_dlo - sigma).clamp(-0.03, 0.03);
-        let h = (s.tautness * (span - (std::f64::consts::FRAC_PI_2 - 1.0) * d)
-            + s.height_gain * ahead)
+        let h = (rho * (1.0 - psi.cos()) + straight * psi.sin() + s.height_gain * ahead)
             .max(dlo.radius() + 0.005);
-        [g[0] + d * t[0], g[1] + d * t[1], floor + h + l]
+        // Over the tangent `d` ahead, or over the groove itself `d` further along it (inside the
+        // tangent in a bend), or a blend.
+        let (on, _) = extended(anchor + d);
+        let b = s.groove_follow;
+        // The tool points back along the span at the tilt, the DLO leaving the fingers towards
+        // the touchdown.
+        let (c, sn) = (psi.cos(), psi.sin());
+        (
+            [
+                (1.0 - b) * (g[0] + d * t[0]) + b * on[0],
+                (1.0 - b) * (g[1] + d * t[1]) + b * on[1],
+                floor + h + l * sn,
+            ],
+            [-c * t[0], -c * t[1], -sn],
+        )
     }
 
     /// The point share `u` of the way from the start to the first laying pose: the straight
@@ -293,7 +364,7 @@ impl Expert {
         let (target, closed) = match self.phase {
             ExpertPhase::Approach(u) => {
                 // Towards the first laying pose with the DLO still as it lies at the start.
-                let first = self.laying_pose(world, self.first, self.first_touchdown);
+                let (first, first_z) = self.laying_pose(world, self.first, self.first_touchdown);
                 let length = norm(sub(first, self.start)) * 1.5;
                 let u = (u + max_move / length.max(1e-6)).min(1.0);
                 self.phase = if u >= 1.0 {
@@ -301,28 +372,63 @@ impl Expert {
                 } else {
                     ExpertPhase::Approach(u)
                 };
+                let down = [0.0, 0.0, -1.0];
+                self.last_z = normalise(std::array::from_fn(|k| {
+                    down[k] + u * (first_z[k] - down[k])
+                }));
                 (self.approach_point(u, first), true)
             }
             ExpertPhase::Lay(sigma) => {
                 let dlo_length = world.rod().params().length;
                 let finish = dlo_length - s.release_span;
                 let td = Self::touchdown(world);
+                // What the DLO's state feeds back is smoothed: the touchdown moves a node
+                // (9 mm) at a time.
+                let k = STEP / FEEDBACK_SMOOTHING;
+                self.ahead += ((td.along_dlo - sigma).clamp(-0.03, 0.03) - self.ahead) * k;
+                self.lateral += (td.lateral - self.lateral) * k;
                 let cap = td.along_dlo + s.max_ahead;
                 let mut next = (sigma + s.lay_speed * STEP).min(finish).min(cap.max(sigma));
                 // Slower where the pose swings (the corners): the gripper's speed limit.
-                let here = self.laying_pose(world, sigma, td);
+                let (here, _) = self.laying_pose(world, sigma, td);
                 for _ in 0..20 {
-                    if norm(sub(self.laying_pose(world, next, td), here)) <= max_move {
+                    if norm(sub(self.laying_pose(world, next, td).0, here)) <= max_move {
                         break;
                     }
                     next = sigma + 0.5 * (next - sigma);
                 }
-                self.phase = if next >= finish {
+                // A laying point that cannot advance (the DLO does not come down where it is
+                // laid) ends the laying: release where it is, and let the verdict say.
+                self.stalled = if next - sigma < 1e-9 {
+                    self.stalled + STEP
+                } else {
+                    0.0
+                };
+                self.phase = if next >= finish || self.stalled > STALL_LIMIT {
                     ExpertPhase::Dwell(s.dwell)
                 } else {
                     ExpertPhase::Lay(next)
                 };
-                (self.laying_pose(world, next, td), true)
+                // Steer the touchdown onto the centreline: the gripper moves to the other side
+                // of the groove by as much as the touchdown lies off it, and keeps what that
+                // took.
+                // Past the groove's end there is no centreline to steer to: the correction is
+                // kept as it was and fades out over the tail.
+                let groove_end = world.board().centreline.length();
+                let side = if td.along_groove < groove_end - STEER_END {
+                    self.steer = (self.steer - s.steer_integral * self.lateral * STEP)
+                        .clamp(-MAX_STEER, MAX_STEER);
+                    (self.steer - s.steer_gain * self.lateral).clamp(-MAX_STEER, MAX_STEER)
+                } else {
+                    self.steer *= 1.0 - STEP / STEER_FADE;
+                    self.steer
+                };
+                let (mut pose, z) = self.laying_pose(world, next, td);
+                self.last_z = z;
+                let (_, t) = world.board().centreline.at(next);
+                pose[0] -= side * t[1];
+                pose[1] += side * t[0];
+                (pose, true)
             }
             ExpertPhase::Dwell(left) => {
                 self.phase = if left <= STEP {
@@ -362,14 +468,36 @@ impl Expert {
         self.last = target;
         ExpertCommand {
             tcp: world.board().to_base(target),
-            tool_z: [0.0, 0.0, -1.0],
+            tool_z: world.board().dir_to_base(self.last_z),
             closed,
         }
     }
 }
 
+impl Expert {
+    /// What the expert would command `count` times every `every` steps from now on, with the
+    /// world as it is (the expert itself does not advance): the targets of an action chunk.
+    pub fn plan(&self, world: &World, count: usize, every: usize) -> Vec<ExpertCommand> {
+        let mut ahead = self.clone();
+        let mut out = Vec::with_capacity(count);
+        for _ in 0..count {
+            let mut c = None;
+            for _ in 0..every.max(1) {
+                c = Some(ahead.step(world));
+            }
+            out.extend(c);
+        }
+        out
+    }
+}
+
 fn sub(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn normalise(v: Vec3) -> Vec3 {
+    let n = norm(v).max(1e-12);
+    v.map(|x| x / n)
 }
 
 fn norm(v: Vec3) -> f64 {

@@ -259,7 +259,19 @@ impl World {
     /// The world of `task` with `material`, drawn from `seed`, placed around the gripper's TCP
     /// at `tcp` with its tool axis `tool_z` (base frame), settled with both ends held.
     pub fn new(task: Task, material: Material, seed: u64, tcp: Vec3, tool_z: Vec3) -> Self {
-        let params = DloParams::of(material);
+        Self::with_params(task, material, DloParams::of(material), seed, tcp, tool_z)
+    }
+
+    /// As [`World::new`] with the DLO's parameters given (a material's varied within its
+    /// tolerance, say); `material` labels it.
+    pub fn with_params(
+        task: Task,
+        material: Material,
+        params: DloParams,
+        seed: u64,
+        tcp: Vec3,
+        tool_z: Vec3,
+    ) -> Self {
         let settings = RodSettings::default();
         let initial = InitialState::draw(task, params.length, seed);
         let yaw = initial.board_yaw;

@@ -1,0 +1,179 @@
+//! One episode of the scripted expert through the servo: the DLO world placed on the simulated
+//! UR5e, the expert's plan turned into action chunks (inverse kinematics of each planned TCP
+//! pose, the gripper closed or open), the chunks checked, spliced and limited by the servo as a
+//! policy's are, all in lock-step ([`crate::lockstep`]) faster than real time.
+
+use std::time::{Duration, Instant};
+
+use dlo_config::{Config, Material, Task};
+use rt_core::chunk::{ACTION_DIM, Chunk};
+use rt_core::kinematics::Ur5eKinematics;
+use rt_core::telemetry::{ServoEvent, ServoState};
+use rt_core::{JOINTS, Joints};
+
+use crate::dlo::success::Verdict;
+use crate::dlo::world::{EpisodeStart, STEP};
+use crate::dlo::{Expert, ExpertSettings, WorldEvent};
+use crate::lockstep::Lockstep;
+
+/// Actions per chunk.
+pub const CHUNK_ACTIONS: usize = 16;
+/// Controller steps between two actions of a chunk (Δ = 32 ms).
+pub const STEPS_PER_ACTION: usize = 16;
+/// Controller steps between two chunks (every 100 ms).
+pub const STEPS_PER_CHUNK: usize = 50;
+
+/// What episode to run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeSpec {
+    /// The task.
+    pub task: Task,
+    /// The DLO on the board.
+    pub material: Material,
+    /// The material the expert's settings are for (the held one, or another for the
+    /// cross-material table).
+    pub tuned_for: Material,
+    /// The seed of the start's draw.
+    pub seed: u64,
+    /// Simulated time after which the episode is given up, s.
+    pub time_limit: f64,
+}
+
+/// How an episode ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeOutcome {
+    /// The verdict on the laid DLO (None: it never settled after release within the limit).
+    pub verdict: Option<Verdict>,
+    /// The expert finished its script (released and lifted clear).
+    pub finished: bool,
+    /// Simulated time, s.
+    pub sim_time: f64,
+    /// Wall time of the episode (without the world's start), s.
+    pub wall_time: Duration,
+    /// Chunks sent to the servo.
+    pub chunks_sent: u64,
+    /// Chunks the servo refused.
+    pub chunks_refused: u64,
+    /// Why the servo faulted, if it did.
+    pub fault: Option<String>,
+    /// The DLO was pulled longer than it is at some point.
+    pub over_tension: bool,
+    /// Planned poses the inverse kinematics could not reach.
+    pub unreachable: u64,
+    /// Where the expert was when the episode ended.
+    pub phase: crate::dlo::ExpertPhase,
+}
+
+impl EpisodeOutcome {
+    /// Laid into the groove (the success test after release).
+    pub fn success(&self) -> bool {
+        self.verdict.as_ref().is_some_and(|v| v.success) && self.fault.is_none()
+    }
+}
+
+/// Runs one episode with the servo of `config`.
+pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome, String> {
+    let tool = config.servo.workspace.tool_offset;
+    let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+    let start =
+        EpisodeStart::find(spec.task, spec.material, spec.seed, tool, home).ok_or_else(|| {
+            format!(
+                "the start of {} with {} (seed {}) is out of the arm's reach",
+                spec.task.name(),
+                spec.material.name(),
+                spec.seed
+            )
+        })?;
+    let mut ls = Lockstep::new(config, start.q, Some((spec.task, spec.material, spec.seed)))?;
+    let kin = Ur5eKinematics::new(tool);
+    let world = ls.controller.world.as_ref().expect("placed");
+    let mut expert = Expert::new(
+        ExpertSettings::for_material(spec.tuned_for),
+        world,
+        start.tcp,
+    );
+    ls.arm();
+    let began = Instant::now();
+    let mut q_guess: Joints = start.q;
+    let (mut seq, mut sent, mut unreachable) = (0u64, 0u64, 0u64);
+    let limit = (spec.time_limit / STEP) as u64;
+    let mut fault = None;
+    for k in 0..limit {
+        if k % STEPS_PER_CHUNK as u64 == 0
+            && let Some(status) = ls.latest_status()
+            && matches!(status.state, ServoState::Holding | ServoState::Tracking)
+        {
+            let world = ls.controller.world.as_ref().expect("placed");
+            let plan = expert.plan(world, CHUNK_ACTIONS, STEPS_PER_ACTION);
+            let mut rows = [[0.0; ACTION_DIM]; CHUNK_ACTIONS];
+            let mut ok = true;
+            for (row, c) in rows.iter_mut().zip(&plan) {
+                // From the last pose; failing that (a poor guess), from the episode's start.
+                let q = crate::ik::tool_along(&kin, q_guess, c.tcp, c.tool_z)
+                    .or_else(|| crate::ik::tool_along(&kin, start.q, c.tcp, c.tool_z));
+                match q {
+                    Some(q) => {
+                        row[..JOINTS].copy_from_slice(&q);
+                        row[JOINTS] = if c.closed { 1.0 } else { 0.0 };
+                        q_guess = q;
+                    }
+                    None => {
+                        unreachable += 1;
+                        ok = false;
+                        break;
+                    }
+                }
+            }
+            // The guess for the next chunk starts from this chunk's first pose.
+            q_guess = std::array::from_fn(|i| rows[0][i]);
+            if ok {
+                seq += 1;
+                let dt = STEPS_PER_ACTION as f64 * STEP;
+                let chunk = Chunk::from_actions(seq, status.t, dt, &rows)
+                    .map_err(|e| format!("the expert's chunk: {e}"))?;
+                if ls.send_chunk(chunk) {
+                    sent += 1;
+                }
+            }
+        }
+        {
+            // The expert advances with the world it sees, one step per controller period.
+            let world = ls.controller.world.as_ref().expect("placed");
+            expert.step(world);
+        }
+        ls.tick();
+        if ls.servo().state() == ServoState::Faulted {
+            fault = Some(
+                ls.servo()
+                    .fault()
+                    .map_or_else(|| "unknown".to_string(), |f| f.to_string()),
+            );
+            break;
+        }
+        let world = ls.controller.world.as_ref().expect("placed");
+        if expert.done() && world.verdict().is_some() {
+            break;
+        }
+    }
+    let world = ls.controller.world.as_ref().expect("placed");
+    let refused = ls
+        .events()
+        .iter()
+        .filter(|e| matches!(e, ServoEvent::ChunkRejected { .. }))
+        .count() as u64;
+    Ok(EpisodeOutcome {
+        verdict: world.verdict().cloned(),
+        finished: expert.done(),
+        sim_time: ls.controller.t,
+        wall_time: began.elapsed(),
+        chunks_sent: sent,
+        chunks_refused: refused,
+        fault,
+        over_tension: world
+            .events()
+            .iter()
+            .any(|e| matches!(e, WorldEvent::OverTension { .. })),
+        unreachable,
+        phase: expert.phase(),
+    })
+}

@@ -1,0 +1,35 @@
+//! The scripted expert through the servo in lock-step: the machinery (chunks made, accepted,
+//! limited, the world judged), not the expert's success rate (a result, reported by
+//! `dlo-servo expert`).
+
+use dlo_config::{Config, Material, Profile, Task};
+use sim::expert_episode::{EpisodeSpec, run_episode};
+
+#[test]
+fn an_episode_runs_through_the_servo_to_a_verdict() {
+    let config = Config::builtin(Profile::Sim);
+    for (task, material) in [
+        (Task::SH, Material::ThinAcrylic),
+        (Task::C, Material::Cotton),
+    ] {
+        let spec = EpisodeSpec {
+            task,
+            material,
+            tuned_for: material,
+            seed: 0,
+            time_limit: 60.0,
+        };
+        let out = run_episode(&config, &spec).expect("the episode starts");
+        eprintln!("{task:?} {material:?}: {out:?}");
+        assert!(out.finished, "{out:?}");
+        assert!(out.verdict.is_some(), "{out:?}");
+        assert_eq!(out.fault, None);
+        assert_eq!(out.chunks_refused, 0, "{out:?}");
+        assert_eq!(out.unreachable, 0, "{out:?}");
+        // Faster than real time with the servo in the loop (the figure is a benchmark's; this
+        // only says the harness does not wait on a clock).
+        assert!(out.wall_time.as_secs_f64() < out.sim_time, "{out:?}");
+        assert!(out.chunks_sent as f64 > 0.9 * out.sim_time / 0.1, "{out:?}");
+        assert!(!out.over_tension, "{out:?}");
+    }
+}
