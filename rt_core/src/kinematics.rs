@@ -103,7 +103,12 @@ impl Ur5eKinematics {
 
 fn to_isometry(t: &Matrix4<f64>) -> Isometry3<f64> {
     let r = t.fixed_view::<3, 3>(0, 0).into_owned();
-    let rot = nalgebra::UnitQuaternion::from_matrix(&r);
+    // A product of DH rotations is orthonormal to rounding: the closed-form conversion, not the
+    // iterative fit of an arbitrary matrix (which cost the simulated controller and the expert's
+    // inverse kinematics most of their time).
+    let rot = nalgebra::UnitQuaternion::from_rotation_matrix(
+        &nalgebra::Rotation3::from_matrix_unchecked(r),
+    );
     Isometry3::from_parts(Vector3::new(t[(0, 3)], t[(1, 3)], t[(2, 3)]).into(), rot)
 }
 

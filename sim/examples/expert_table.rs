@@ -30,9 +30,20 @@ fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: 
     settings.steer_integral = var("KI").unwrap_or(settings.steer_integral);
     let mut expert = Expert::new(settings, &world, s.tcp);
     let mut last_phase = String::new();
+    let delay = std::env::var("DELAY")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .unwrap_or(0);
+    let mut queue = std::collections::VecDeque::new();
     for k in 0..30_000 {
         let c = expert.step(&world);
-        world.step(c.tcp, c.tool_z, c.closed);
+        queue.push_back(c);
+        let applied = if queue.len() > delay {
+            queue.pop_front().unwrap()
+        } else {
+            *queue.front().unwrap()
+        };
+        world.step(applied.tcp, applied.tool_z, applied.closed);
         if verbose {
             let ph = format!("{:?}", expert.phase());
             let name = ph.split('(').next().unwrap().to_string();
