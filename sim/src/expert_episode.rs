@@ -142,21 +142,6 @@ pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome
             expert.step(world);
         }
         ls.tick();
-        if k % 500 == 0 && std::env::var("DBG").is_ok() {
-            let world = ls.controller.world.as_ref().expect("placed");
-            let tcp = world.board().to_board(*world.rod().nodes().last().unwrap());
-            let td = Expert::touchdown(world);
-            eprintln!(
-                "DBG t={:.2} {:?} tcp=({:.3},{:.3},{:.3}) td={:.3} lat={:.4}",
-                ls.controller.t,
-                expert.phase(),
-                tcp[0],
-                tcp[1],
-                tcp[2],
-                td.along_dlo,
-                td.lateral
-            );
-        }
         if ls.servo().state() == ServoState::Faulted {
             fault = Some(
                 ls.servo()

@@ -1,8 +1,10 @@
 //! The simulated scene's cameras: the table, the groove board with its groove, the DLO, the
 //! arm's links from UR5e forward kinematics and the gripper's fingers, seen by a fixed `front`
-//! camera and a wrist-mounted `hand` camera, at 160×120. Simple flat shading with a depth buffer,
-//! but every pixel follows the simulated state, so the encoders see the arm and the DLO move. The
-//! binary hands the frames to the worker as its camera source.
+//! camera and a wrist-mounted `hand` camera, at the sensors' 640×480 (the worker's pipeline then
+//! resizes them to the policy's 160×120 exactly as it does a real camera's frames: a 5 mm DLO is
+//! about one pixel wide at 160 px, and drawing it there directly would alias). Capsules with flat
+//! shading and a depth buffer, but every pixel follows the simulated state, so the encoders see
+//! the arm and the DLO move. The binary hands the frames to the worker as its camera source.
 //!
 //! With a DLO world ([`crate::dlo::World`]) the board, its groove and the DLO are the world's, and
 //! the front camera looks at that board; without one a fixed crank board is drawn. All four
@@ -66,7 +68,8 @@ struct Canvas {
     w: usize,
     h: usize,
     rgb: Vec<u8>,
-    depth: Vec<f64>,
+    /// Depth per pixel, m (f32: half the memory to clear and touch per frame).
+    depth: Vec<f32>,
 }
 
 impl Canvas {
@@ -75,7 +78,7 @@ impl Canvas {
             w,
             h,
             rgb: sky.repeat(w * h),
-            depth: vec![f64::INFINITY; w * h],
+            depth: vec![f32::INFINITY; w * h],
         }
     }
 
@@ -84,6 +87,7 @@ impl Canvas {
             return;
         }
         let i = y as usize * self.w + x as usize;
+        let z = z as f32;
         if z < self.depth[i] {
             self.depth[i] = z;
             self.rgb[3 * i..3 * i + 3].copy_from_slice(&c);
@@ -116,7 +120,7 @@ impl Canvas {
             if xl <= xr && xr >= 0.0 && xl <= self.w as f64 - 1.0 {
                 for x in (xl.max(0.0) as usize)..=(xr.min(self.w as f64 - 1.0) as usize) {
                     let i = y * self.w + x;
-                    if self.depth[i] == f64::INFINITY {
+                    if self.depth[i] == f32::INFINITY {
                         self.rgb[3 * i..3 * i + 3].copy_from_slice(&c);
                     }
                 }
@@ -124,7 +128,10 @@ impl Canvas {
         }
     }
 
-    /// Draws a segment `radius` pixels thick (at 1 m; thinner with distance).
+    /// Draws the capsule of radius `radius_m` (m) around segment ab: every pixel whose centre
+    /// lies within the projected radius of the projected segment, at the depth interpolated
+    /// along it. The segment is cut into pieces about as long as they are wide, each filled over
+    /// its own bounding box, so the work is proportional to the area drawn.
     fn line(&mut self, cam: &Pinhole, a: &Point3<f64>, b: &Point3<f64>, radius_m: f64, c: [u8; 3]) {
         let (Some(pa), Some(pb)) = (
             cam.project(a, self.w, self.h),
@@ -132,21 +139,41 @@ impl Canvas {
         ) else {
             return;
         };
+        let limit = 0.25 * self.w.max(self.h) as f64;
+        let ra = (cam.f * radius_m / pa.2).clamp(0.5, limit);
+        let rb = (cam.f * radius_m / pb.2).clamp(0.5, limit);
         let len = ((pb.0 - pa.0).powi(2) + (pb.1 - pa.1).powi(2)).sqrt();
-        let steps = (len.ceil() as usize).clamp(1, 4 * (self.w + self.h));
-        for s in 0..=steps {
-            let u = s as f64 / steps as f64;
-            let (x, y, z) = (
-                pa.0 + u * (pb.0 - pa.0),
-                pa.1 + u * (pb.1 - pa.1),
-                pa.2 + u * (pb.2 - pa.2),
-            );
-            let r = (cam.f * radius_m / z).clamp(0.5, 12.0);
-            let ri = r.ceil() as isize;
-            for dy in -ri..=ri {
-                for dx in -ri..=ri {
-                    if ((dx * dx + dy * dy) as f64) <= r * r {
-                        self.plot(x as isize + dx, y as isize + dy, z, c);
+        let pieces = ((len / (2.0 * ra.min(rb)).max(2.0)).ceil() as usize).clamp(1, 4096);
+        for k in 0..pieces {
+            let (u0, u1) = (k as f64 / pieces as f64, (k + 1) as f64 / pieces as f64);
+            let at = |u: f64| {
+                (
+                    pa.0 + u * (pb.0 - pa.0),
+                    pa.1 + u * (pb.1 - pa.1),
+                    pa.2 + u * (pb.2 - pa.2),
+                    ra + u * (rb - ra),
+                )
+            };
+            let (p0, p1) = (at(u0), at(u1));
+            let r = p0.3.max(p1.3);
+            let x0 = (p0.0.min(p1.0) - r).floor().max(0.0) as usize;
+            let y0 = (p0.1.min(p1.1) - r).floor().max(0.0) as usize;
+            let x1 = (p0.0.max(p1.0) + r).ceil().min(self.w as f64 - 1.0);
+            let y1 = (p0.1.max(p1.1) + r).ceil().min(self.h as f64 - 1.0);
+            if x1 < 0.0 || y1 < 0.0 {
+                continue;
+            }
+            let (dx, dy) = (p1.0 - p0.0, p1.1 - p0.1);
+            let d2 = (dx * dx + dy * dy).max(1e-12);
+            for y in y0..=y1 as usize {
+                let py = y as f64 + 0.5;
+                for x in x0..=x1 as usize {
+                    let px = x as f64 + 0.5;
+                    let t = (((px - p0.0) * dx + (py - p0.1) * dy) / d2).clamp(0.0, 1.0);
+                    let (qx, qy) = (p0.0 + t * dx, p0.1 + t * dy);
+                    let rr = p0.3 + t * (p1.3 - p0.3);
+                    if (px - qx).powi(2) + (py - qy).powi(2) <= rr * rr {
+                        self.plot(x as isize, y as isize, p0.2 + t * (p1.2 - p0.2), c);
                     }
                 }
             }
@@ -161,11 +188,24 @@ pub struct SceneRenderer {
     kin: Ur5eKinematics,
     width: usize,
     height: usize,
+    front_f: f64,
+    hand_f: f64,
     front: Pinhole,
+    dlo_colour: [u8; 3],
 }
 
+/// The cameras' sensor size, pixels (both streams of the real setup are 640×480).
+pub const SENSOR_WIDTH: usize = 640;
+/// See [`SENSOR_WIDTH`].
+pub const SENSOR_HEIGHT: usize = 480;
+/// The fixed camera's focal length at 640 px, pixels: a 60° horizontal field of view.
+const FRONT_FOCAL: f64 = 560.0;
+/// The wrist camera's focal length at 640 px, pixels: a 72° horizontal field of view (a short
+/// close-range camera).
+const HAND_FOCAL: f64 = 440.0;
+
 /// The board's colour.
-const BOARD_COLOUR: [u8; 3] = [225, 220, 205];
+pub const BOARD_COLOUR: [u8; 3] = [225, 220, 205];
 /// The groove's colour (its shadowed inside).
 const GROOVE_COLOUR: [u8; 3] = [40, 40, 40];
 
@@ -186,25 +226,47 @@ const GROOVE: [[f64; 2]; 6] = [
 ];
 
 impl SceneRenderer {
-    /// `front` and `hand` at 160×120, the TCP `tool_offset` from the flange (m).
+    /// `front` and `hand` at the sensors' 640×480, the TCP `tool_offset` from the flange (m).
     pub fn new(tool_offset: [f64; 3]) -> Self {
+        Self::with_size(tool_offset, SENSOR_WIDTH, SENSOR_HEIGHT)
+    }
+
+    /// As [`SceneRenderer::new`] at `width`×`height` (the intrinsics scaled with the width: the
+    /// same fields of view).
+    pub fn with_size(tool_offset: [f64; 3], width: usize, height: usize) -> Self {
+        let scale = width as f64 / SENSOR_WIDTH as f64;
         Self {
             names: vec!["front".into(), "hand".into()],
             kin: Ur5eKinematics::new(tool_offset),
-            width: 160,
-            height: 120,
+            width,
+            height,
+            front_f: FRONT_FOCAL * scale,
+            hand_f: HAND_FOCAL * scale,
             front: Pinhole::look_at(
                 Point3::new(1.6, 0.0, 0.9),
                 Point3::new(0.2, 0.0, 0.3),
                 Vector3::z(),
-                140.0,
+                FRONT_FOCAL * scale,
             ),
+            dlo_colour: DLO_COLOUR,
         }
+    }
+
+    /// Draws the DLO in `colour` instead of [`DLO_COLOUR`] (by default every material looks
+    /// the same: the method's premise is telling them apart by how they respond).
+    pub fn with_dlo_colour(mut self, colour: [u8; 3]) -> Self {
+        self.dlo_colour = colour;
+        self
+    }
+
+    /// The frame size, (width, height).
+    pub fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
     }
 
     /// The fixed environment camera of a world: 0.9 m in front of its board (towards −y of the
     /// base) and 0.7 m above it, looking at the board's middle.
-    fn front_for(w: &World) -> Pinhole {
+    fn front_for(&self, w: &World) -> Pinhole {
         let b = w.board();
         let pts = b.centreline.points();
         let n = pts.len() as f64;
@@ -214,11 +276,11 @@ impl SceneRenderer {
         let centre = b.to_base([cx, cy, 0.0]);
         let target = Point3::new(centre[0], centre[1], centre[2]);
         let eye = Point3::new(centre[0], centre[1] - 0.9, centre[2] + 0.7);
-        Pinhole::look_at(eye, target, Vector3::z(), 140.0)
+        Pinhole::look_at(eye, target, Vector3::z(), self.front_f)
     }
 
     /// The world's board, its groove and the DLO.
-    fn draw_world(c: &mut Canvas, cam: &Pinhole, w: &World) {
+    fn draw_world(&self, c: &mut Canvas, cam: &Pinhole, w: &World) {
         let b = w.board();
         let pts = b.centreline.points();
         // The board's outline (board frame): wide enough for the whole DLO lying out straight.
@@ -252,7 +314,7 @@ impl SceneRenderer {
                 &Point3::new(pair[0][0], pair[0][1], pair[0][2]),
                 &Point3::new(pair[1][0], pair[1][1], pair[1][2]),
                 r,
-                DLO_COLOUR,
+                self.dlo_colour,
             );
         }
     }
@@ -269,7 +331,7 @@ impl SceneRenderer {
         let flange = links[5];
         let cam = if which == 0 {
             match world {
-                Some(w) => Self::front_for(w),
+                Some(w) => self.front_for(w),
                 None => self.front,
             }
         } else {
@@ -279,7 +341,7 @@ impl SceneRenderer {
             // the tool points down, along the boards' grooves), so the fingers do not hide it.
             let eye = flange * Point3::new(0.0, -0.07, 0.0);
             let target = flange * Point3::new(0.0, 0.0, 0.5);
-            Pinhole::look_at(eye, target, flange * Vector3::x(), 110.0)
+            Pinhole::look_at(eye, target, flange * Vector3::x(), self.hand_f)
         };
         let mut c = Canvas::new(self.width, self.height, [178, 190, 205]);
         let on_table = |x: f64, y: f64, z: f64| Point3::new(x, y, z);
@@ -294,7 +356,7 @@ impl SceneRenderer {
             [120, 96, 72],
         );
         match world {
-            Some(w) => Self::draw_world(&mut c, &cam, w),
+            Some(w) => self.draw_world(&mut c, &cam, w),
             None => {
                 let board: Vec<Point3<f64>> =
                     BOARD.iter().map(|p| on_table(p[0], p[1], 0.002)).collect();

@@ -8,7 +8,7 @@ const POSE: [f64; 6] = [0.0, -1.4, 1.6, -1.8, -1.57, 0.0];
 fn the_simulated_cameras_follow_the_arm() {
     let cam = SceneRenderer::new([0.0, 0.0, 0.15]);
     let a = cam.render(0, &POSE, 0.0, None);
-    assert_eq!((a.width, a.height, a.rgb.len()), (160, 120, 160 * 120 * 3));
+    assert_eq!((a.width, a.height, a.rgb.len()), (640, 480, 640 * 480 * 3));
     let mut moved = POSE;
     moved[0] += 0.5;
     let b = cam.render(0, &moved, 0.0, None);
@@ -18,7 +18,7 @@ fn the_simulated_cameras_follow_the_arm() {
         .zip(b.rgb.chunks(3))
         .filter(|(x, y)| x != y)
         .count();
-    assert!(changed > 200, "front view: {changed} pixels changed");
+    assert!(changed > 3200, "front view: {changed} pixels changed");
     let h1 = cam.render(1, &POSE, 0.0, None);
     let h2 = cam.render(1, &moved, 0.0, None);
     assert_ne!(h1.rgb, h2.rgb, "the wrist camera moves with the arm");
@@ -48,9 +48,10 @@ fn the_dlo_is_visible_in_both_views_for_every_task() {
             for which in 0..2 {
                 let f = cam.render(which, &q, 1.0, Some(&world));
                 let dlo = f.rgb.chunks(3).filter(|p| *p == DLO_COLOUR).count();
+                // At the sensor's 640×480 (the pipeline's 160×120 is ml_worker's test).
                 assert!(
-                    dlo >= 15,
-                    "{task:?} {m:?} camera {which}: {dlo} DLO pixels at 160×120"
+                    dlo >= 240,
+                    "{task:?} {m:?} camera {which}: {dlo} DLO pixels at 640×480"
                 );
             }
         }

@@ -1,7 +1,8 @@
-//! Writes what the simulated cameras see at the start of each task (the silicone tube, seed 4):
-//! `docs/images/view_{C,SV,SH}_{front,hand}.png`, 160×120, as `docs/dlo_world.md` shows them.
+//! Writes what the policy sees of the simulated cameras at the start of each task (the silicone
+//! tube, seed 4): rendered at the sensors' 640×480, resized to 160×120 by the pipeline's own
+//! resize, `docs/images/view_{C,SV,SH}_{front,hand}.png`, as `docs/dlo_world.md` shows them.
 //!
-//! `cargo run -p sim --example render_views [OUT_DIR]`
+//! `cargo run -p ml_worker --release --example render_views [OUT_DIR]`
 
 use dlo_config::{Material, Task};
 use sim::dlo::world::{EpisodeStart, World};
@@ -21,6 +22,9 @@ fn main() {
         );
         for (which, name) in cam.cameras().iter().enumerate() {
             let f = cam.render(which, &q, 1.0, Some(&world));
+            let f = ml_worker::image::RgbImage::new(f.width, f.height, f.rgb)
+                .expect("a whole frame")
+                .resize_linear(160, 120);
             let path = format!("{out}/view_{}_{name}.png", task.name());
             let file = std::fs::File::create(&path).expect("create the picture");
             let mut enc = png::Encoder::new(
@@ -31,7 +35,7 @@ fn main() {
             enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
             enc.write_header()
-                .and_then(|mut w| w.write_image_data(&f.rgb))
+                .and_then(|mut w| w.write_image_data(&f.data))
                 .expect("write the picture");
             println!("{path}");
         }
