@@ -35,8 +35,25 @@ fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: 
         .and_then(|v| v.parse::<usize>().ok())
         .unwrap_or(0);
     let mut queue = std::collections::VecDeque::new();
+    let chunked = std::env::var("PLAN").is_ok();
+    let mut plan: Vec<sim::dlo::ExpertCommand> = Vec::new();
+    let mut plan_at = 0usize;
     for k in 0..30_000 {
-        let c = expert.step(&world);
+        if chunked && k % 50 == 0 {
+            let mut p = vec![expert.plan(&world, 1, 1)[0]];
+            p.extend(expert.plan(&world, 16, 16));
+            plan = p;
+            plan_at = k;
+        }
+        let mut c = expert.step(&world);
+        if chunked {
+            // Where the plan made at `plan_at` puts the TCP now (linear between its actions).
+            let j = (k - plan_at) as f64 / 16.0;
+            let (i, f) = (j.floor() as usize, j.fract());
+            let (a, b) = (plan[i.min(16)], plan[(i + 1).min(16)]);
+            c.tcp = std::array::from_fn(|d| a.tcp[d] + f * (b.tcp[d] - a.tcp[d]));
+            c.closed = a.closed;
+        }
         queue.push_back(c);
         let applied = if queue.len() > delay {
             queue.pop_front().unwrap()

@@ -258,6 +258,53 @@ fn coming_back_from_an_over_pull_settles_instead_of_exploding() {
 }
 
 #[test]
+fn a_held_end_that_jumps_never_makes_the_rod_explode() {
+    // A held end teleported by up to 2 cm every 0.1 s (what a TCP trajectory with seams asks
+    // for), hanging above the crank board: the rod follows, stays finite and keeps its length
+    // once the jumps stop.
+    let board = Board::new([0.0; 3], 0.0, crank_centreline());
+    for m in Material::ALL {
+        let p = DloParams::of(m);
+        let mut rod = Rod::straight(p, RodSettings::default(), [0.0, 0.0, 0.003], [1.0, 0.0, 0.0]);
+        let n = rod.nodes().len();
+        let l = rod.segment_length();
+        rod.pin(0, Some(rod.nodes()[0]));
+        rod.pin(1, Some(rod.nodes()[1]));
+        let mut seed = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let start = rod.nodes()[n - 1];
+        let mut tip = start;
+        for k in 0..4500 {
+            if k < 500 {
+                // Smoothly up to 0.25 m over the board first.
+                let u = (k + 1) as f64 / 500.0;
+                let goal = [0.25, 0.0, 0.30];
+                tip = std::array::from_fn(|d| start[d] + u * (goal[d] - start[d]));
+            } else if k < 3500 && k % 50 == 0 {
+                tip = [tip[0] + 0.04 * next(), tip[1] + 0.04 * next(), tip[2] + 0.04 * next()];
+                tip[2] = tip[2].clamp(0.05, 0.35);
+            }
+            rod.pin(n - 1, Some(tip));
+            rod.pin(n - 2, Some([tip[0], tip[1], tip[2] - l]));
+            rod.step(H, &board);
+            assert!(
+                rod.nodes().iter().flatten().all(|v| v.is_finite()),
+                "{m:?}: finite at step {k}"
+            );
+            // A 2 cm jump stretches the edges at the fingers for a step or two; an explosion
+            // is orders of magnitude more.
+            assert!(rod.report().max_strain < 3.0, "{m:?} step {k}: {:?}", rod.report());
+        }
+        assert!(rod.report().max_elongation < 0.01, "{m:?}: {:?}", rod.report());
+    }
+}
+
+#[test]
 fn without_input_the_energy_never_grows() {
     for m in Material::ALL {
         let p = DloParams::of(m);

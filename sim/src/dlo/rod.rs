@@ -737,6 +737,9 @@ impl Rod {
         }
         let limit = 4.0 * largest_error;
         let scale = if largest_move2 > limit * limit {
+            // A damped step leaves the multipliers short of an equilibrium's: carried into the
+            // next prediction they would push the stiff stretch spring explicitly.
+            self.over_pull = true;
             limit / largest_move2.sqrt()
         } else {
             1.0
