@@ -35,6 +35,9 @@ pub struct ExpertArgs {
     /// Simulated time after which a trial is given up, s.
     #[arg(long, default_value_t = 60.0, value_parser = crate::cli_numbers::run_seconds)]
     time_limit: f64,
+    /// How far ahead of the expert's clock its chunks run, s (the servo's lag made up for).
+    #[arg(long, default_value_t = sim::expert_episode::LEAD_TIME)]
+    lead_time: f64,
     /// One JSON object per trial on stdout instead of text.
     #[arg(long)]
     json: bool,
@@ -120,6 +123,7 @@ pub fn run(args: ExpertArgs) -> ExitCode {
                         tuned_for,
                         seed: args.seed + trial,
                         time_limit: args.time_limit,
+                        lead_time: args.lead_time,
                     };
                     let out = match run_episode(&config, &spec) {
                         Ok(o) => o,
@@ -210,6 +214,7 @@ fn print_json(spec: &EpisodeSpec, out: &EpisodeOutcome) {
         "chunks_sent": out.chunks_sent,
         "chunks_refused": out.chunks_refused,
         "unreachable": out.unreachable,
+        "max_tcp_lag_m": out.max_tcp_lag,
         "sim_time_s": out.sim_time,
         "wall_time_s": out.wall_time.as_secs_f64(),
     });

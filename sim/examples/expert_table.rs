@@ -40,8 +40,8 @@ fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: 
     let mut plan_at = 0usize;
     for k in 0..30_000 {
         if chunked && k % 50 == 0 {
-            let mut p = vec![expert.plan(&world, 1, 1)[0]];
-            p.extend(expert.plan(&world, 16, 16));
+            let mut p = vec![expert.plan(&world, 0, 1, 1)[0]];
+            p.extend(expert.plan(&world, 0, 16, 16));
             plan = p;
             plan_at = k;
         }

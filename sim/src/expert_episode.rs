@@ -22,6 +22,8 @@ pub const CHUNK_ACTIONS: usize = 16;
 pub const STEPS_PER_ACTION: usize = 16;
 /// Controller steps between two chunks (every 100 ms).
 pub const STEPS_PER_CHUNK: usize = 50;
+/// The default lead of the expert's chunks over its clock, s.
+pub const LEAD_TIME: f64 = 0.1;
 
 /// What episode to run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,6 +39,10 @@ pub struct EpisodeSpec {
     pub seed: u64,
     /// Simulated time after which the episode is given up, s.
     pub time_limit: f64,
+    /// How far ahead of the expert's own clock its chunks run, s: the servo's lag behind a
+    /// chunk (the commit horizon, the splice, `servoj`'s lookahead) made up for, so that the arm
+    /// is where the expert means it to be when it is.
+    pub lead_time: f64,
 }
 
 /// How an episode ended.
@@ -62,6 +68,9 @@ pub struct EpisodeOutcome {
     pub unreachable: u64,
     /// Where the expert was when the episode ended.
     pub phase: crate::dlo::ExpertPhase,
+    /// Largest distance between the TCP the expert commanded and where the arm had it, while
+    /// laying, m (the servo's lag and splicing).
+    pub max_tcp_lag: f64,
 }
 
 impl EpisodeOutcome {
@@ -97,14 +106,16 @@ pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome
     let mut q_guess: Joints = start.q;
     let (mut seq, mut sent, mut unreachable) = (0u64, 0u64, 0u64);
     let limit = (spec.time_limit / STEP) as u64;
+    let lead_steps = (spec.lead_time.max(0.0) / STEP).round() as usize;
     let mut fault = None;
+    let mut max_tcp_lag: f64 = 0.0;
     for k in 0..limit {
         if k % STEPS_PER_CHUNK as u64 == 0
             && let Some(status) = ls.latest_status()
             && matches!(status.state, ServoState::Holding | ServoState::Tracking)
         {
             let world = ls.controller.world.as_ref().expect("placed");
-            let plan = expert.plan(world, CHUNK_ACTIONS, STEPS_PER_ACTION);
+            let plan = expert.plan(world, lead_steps, CHUNK_ACTIONS, STEPS_PER_ACTION);
             let mut rows = [[0.0; ACTION_DIM]; CHUNK_ACTIONS];
             let mut ok = true;
             for (row, c) in rows.iter_mut().zip(&plan) {
@@ -142,6 +153,16 @@ pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome
             expert.step(world);
         }
         ls.tick();
+        if matches!(expert.phase(), crate::dlo::ExpertPhase::Lay(_)) {
+            let world = ls.controller.world.as_ref().expect("placed");
+            let held = *world.rod().nodes().last().expect("nodes");
+            let want = world.board().to_base(expert.commanded());
+            let d = (0..3)
+                .map(|i| (held[i] - want[i]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            max_tcp_lag = max_tcp_lag.max(d);
+        }
         if ls.servo().state() == ServoState::Faulted {
             fault = Some(
                 ls.servo()
@@ -175,5 +196,6 @@ pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome
             .any(|e| matches!(e, WorldEvent::OverTension { .. })),
         unreachable,
         phase: expert.phase(),
+        max_tcp_lag,
     })
 }

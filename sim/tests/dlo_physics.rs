@@ -265,7 +265,12 @@ fn a_held_end_that_jumps_never_makes_the_rod_explode() {
     let board = Board::new([0.0; 3], 0.0, crank_centreline());
     for m in Material::ALL {
         let p = DloParams::of(m);
-        let mut rod = Rod::straight(p, RodSettings::default(), [0.0, 0.0, 0.003], [1.0, 0.0, 0.0]);
+        let mut rod = Rod::straight(
+            p,
+            RodSettings::default(),
+            [0.0, 0.0, 0.003],
+            [1.0, 0.0, 0.0],
+        );
         let n = rod.nodes().len();
         let l = rod.segment_length();
         rod.pin(0, Some(rod.nodes()[0]));
@@ -286,7 +291,11 @@ fn a_held_end_that_jumps_never_makes_the_rod_explode() {
                 let goal = [0.25, 0.0, 0.30];
                 tip = std::array::from_fn(|d| start[d] + u * (goal[d] - start[d]));
             } else if k < 3500 && k % 50 == 0 {
-                tip = [tip[0] + 0.04 * next(), tip[1] + 0.04 * next(), tip[2] + 0.04 * next()];
+                tip = [
+                    tip[0] + 0.04 * next(),
+                    tip[1] + 0.04 * next(),
+                    tip[2] + 0.04 * next(),
+                ];
                 tip[2] = tip[2].clamp(0.05, 0.35);
             }
             rod.pin(n - 1, Some(tip));
@@ -298,9 +307,17 @@ fn a_held_end_that_jumps_never_makes_the_rod_explode() {
             );
             // A 2 cm jump stretches the edges at the fingers for a step or two; an explosion
             // is orders of magnitude more.
-            assert!(rod.report().max_strain < 3.0, "{m:?} step {k}: {:?}", rod.report());
+            assert!(
+                rod.report().max_strain < 3.0,
+                "{m:?} step {k}: {:?}",
+                rod.report()
+            );
         }
-        assert!(rod.report().max_elongation < 0.01, "{m:?}: {:?}", rod.report());
+        assert!(
+            rod.report().max_elongation < 0.01,
+            "{m:?}: {:?}",
+            rod.report()
+        );
     }
 }
 

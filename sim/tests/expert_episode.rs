@@ -18,6 +18,7 @@ fn an_episode_runs_through_the_servo_to_a_verdict() {
             tuned_for: material,
             seed: 0,
             time_limit: 60.0,
+            lead_time: sim::expert_episode::LEAD_TIME,
         };
         let out = run_episode(&config, &spec).expect("the episode starts");
         eprintln!("{task:?} {material:?}: {out:?}");

@@ -92,8 +92,9 @@ impl ExpertSettings {
                 ..base
             },
             Material::ThinAcrylic => Self {
-                lead: 0.03,
+                lead: 0.05,
                 tautness: 0.98,
+                lay_speed: 0.03,
                 ..base
             },
             Material::ThickAcrylic => Self {
@@ -475,10 +476,20 @@ impl Expert {
 }
 
 impl Expert {
-    /// What the expert would command `count` times every `every` steps from now on, with the
-    /// world as it is (the expert itself does not advance): the targets of an action chunk.
-    pub fn plan(&self, world: &World, count: usize, every: usize) -> Vec<ExpertCommand> {
+    /// What the expert would command `count` times every `every` steps from now on, `lead`
+    /// steps early (a servo's lag made up for), with the world as it is (the expert itself does
+    /// not advance): the targets of an action chunk.
+    pub fn plan(
+        &self,
+        world: &World,
+        lead: usize,
+        count: usize,
+        every: usize,
+    ) -> Vec<ExpertCommand> {
         let mut ahead = self.clone();
+        for _ in 0..lead {
+            ahead.step(world);
+        }
         let mut out = Vec::with_capacity(count);
         for _ in 0..count {
             let mut c = None;
