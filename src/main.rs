@@ -25,6 +25,7 @@ mod sim_robot;
 mod stack;
 mod supervisor;
 mod worker_setup;
+mod world_log;
 
 use std::path::PathBuf;
 use std::process::ExitCode;

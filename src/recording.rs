@@ -102,6 +102,24 @@ impl Recording {
         self.check(r);
     }
 
+    /// Logs the DLO world as placed.
+    pub fn world_setup(&mut self, w: &viz::WorldSetup) {
+        let r = self.logger.world_setup(w);
+        self.check(r);
+    }
+
+    /// Logs the DLO's shape.
+    pub fn dlo(&mut self, d: &viz::DloSample) {
+        let r = self.logger.dlo(d);
+        self.check(r);
+    }
+
+    /// Logs something the DLO world noticed.
+    pub fn world_note(&mut self, n: &viz::WorldNote) {
+        let r = self.logger.world_note(n);
+        self.check(r);
+    }
+
     /// Logs the ring drop counters with the next flush.
     pub fn set_drops(&mut self, telemetry: u64, events: u64) {
         self.logger.set_drops(telemetry, events);

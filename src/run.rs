@@ -240,6 +240,7 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
     p2.wait_for_hold();
     let outcome = stack.finish();
     p2.drain_rest();
+    p2.record_world_rest();
     let ended = Ended {
         outcome: &outcome,
         source: &source,

@@ -91,6 +91,7 @@ pub struct Supervisor<'a> {
     pub recording: Option<Recording>,
     sim: Option<&'a SimController>,
     gripper: Option<&'a GripperLink>,
+    world: crate::world_log::WorldLog,
 }
 
 impl<'a> Supervisor<'a> {
@@ -109,6 +110,7 @@ impl<'a> Supervisor<'a> {
             recording,
             sim,
             gripper: None,
+            world: crate::world_log::WorldLog::default(),
         })
     }
 
@@ -137,6 +139,9 @@ impl<'a> Supervisor<'a> {
                 crate::priorities::PROGRESS,
             );
             progress_every.set_missed_tick_behavior(MissedTickBehavior::Skip);
+            let mut world_every = tokio::time::interval(crate::world_log::DLO_PERIOD);
+            world_every.set_missed_tick_behavior(MissedTickBehavior::Skip);
+            let world_on = self.recording.is_some() && self.sim.is_some();
             let until = deadline.map(|d| tokio::time::Instant::from_std(started + d));
             let finish = async {
                 match until {
@@ -178,6 +183,9 @@ impl<'a> Supervisor<'a> {
                             }
                         }
                     }
+                    _ = world_every.tick(), if world_on => {
+                        record_world(self.sim, self.recording.as_mut(), &mut self.world);
+                    }
                     _ = progress_every.tick(), if progress != Progress::Quiet => {
                         print_progress(&mut self.sum, source, started, progress);
                     }
@@ -205,6 +213,11 @@ impl<'a> Supervisor<'a> {
         });
     }
 
+    /// A last record of the DLO world (its verdict may have come after the last tick).
+    pub fn record_world_rest(&mut self) {
+        record_world(self.sim, self.recording.as_mut(), &mut self.world);
+    }
+
     /// A last drain, once the servo thread has ended.
     pub fn drain_rest(&mut self) {
         drain(
@@ -213,6 +226,24 @@ impl<'a> Supervisor<'a> {
             self.recording.as_mut(),
             self.gripper,
         );
+    }
+}
+
+/// Records what is new in the simulator's DLO world (a copy taken under its lock, recorded
+/// outside it).
+fn record_world(
+    sim: Option<&SimController>,
+    rec: Option<&mut Recording>,
+    log: &mut crate::world_log::WorldLog,
+) {
+    let (Some(sim), Some(rec)) = (sim, rec) else {
+        return;
+    };
+    let copied = sim
+        .handle()
+        .with_state(|s| s.world.clone().map(|w| (s.t - w.time(), w)));
+    if let Some((t0, world)) = copied {
+        log.record(&world, t0, rec);
     }
 }
 

@@ -505,6 +505,7 @@ fn a_run_whose_policy_never_kept_up_says_so_and_exits_3() {
 #[test]
 fn a_run_with_a_dlo_on_the_table_reports_the_world_and_its_outcome() {
     let cfg = tiny_sim_config("world", 1770);
+    let rrd = cfg.with_file_name("world.rrd");
     let out = dlo_servo()
         .args([
             "run",
@@ -515,11 +516,12 @@ fn a_run_with_a_dlo_on_the_table_reports_the_world_and_its_outcome() {
             "SV",
             "--ground-truth",
             "thin_acrylic",
-            "--no-record",
             "--quiet",
             "--config",
         ])
         .arg(&cfg)
+        .arg("--record")
+        .arg(&rrd)
         .env("RUST_LOG", "warn")
         .output()
         .unwrap();
@@ -537,6 +539,20 @@ fn a_run_with_a_dlo_on_the_table_reports_the_world_and_its_outcome() {
         stdout.contains("controller log   DLO released at t = "),
         "{stdout}"
     );
+    // The recording holds the world: `inspect` reads its release and verdict back.
+    let out = dlo_servo()
+        .arg("inspect")
+        .arg(&rrd)
+        .arg("--no-pca-out")
+        .output()
+        .unwrap();
+    let report = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{report}");
+    assert!(
+        report.contains("DLO world        t = ") && report.contains(" released: "),
+        "{report}"
+    );
+    assert!(report.contains(" judged: "), "{report}");
 }
 
 #[test]

@@ -38,14 +38,20 @@
 //! | `worker/task` | TextLog | the task label (static) |
 //! | `worker/latency_ms` | Scalars | observation → push latency of each chunk |
 //! | `worker/queue_horizon_at_plan_s` | Scalars | queued horizon when each chunk was started |
+//! | `world/board`, `world/groove` | Mesh3D (static) | the DLO world's board top and its groove's outline, base frame |
+//! | `world/info` | TextLog (static) | task, material, seed of the world |
+//! | `world/dlo` | LineStrips3D | the DLO's centreline with its radius, 10 Hz |
+//! | `world/events` | TextLog + AnyValues | over-tension, release, the verdict; `kind`, and `success`/`inside_fraction` for the verdict |
 
 pub mod analysis;
 pub mod logger;
 pub mod record;
 pub mod recorded;
 pub mod sink;
+pub mod world;
 
 pub use logger::{LoggerStats, RolloutLogger};
 pub use record::{ChunkRecord, ObservationRecord, RunInfo, WorkerRecord};
 pub use recorded::RecordedRun;
 pub use sink::{SinkTarget, VizError};
+pub use world::{DloSample, MeshRecord, WorldNote, WorldSetup};

@@ -101,7 +101,7 @@ impl LimitLines {
 
 /// Logs one rollout to a recording stream.
 pub struct RolloutLogger {
-    rec: RecordingStream,
+    pub(crate) rec: RecordingStream,
     kin: Ur5eKinematics,
     limits: LimitLines,
     materials: Vec<String>,

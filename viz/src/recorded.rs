@@ -106,6 +106,24 @@ pub struct RecordedRun {
     pub observations: Vec<RecordedObservation>,
     /// Samples the telemetry and event rings dropped (their last logged counts).
     pub drops: [u64; 2],
+    /// What the DLO world noticed (over-tension, release, the verdict), in time order; empty
+    /// without a world.
+    pub world_events: Vec<RecordedWorldEvent>,
+}
+
+/// One entry of `world/events`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedWorldEvent {
+    /// Robot time, s.
+    pub t: f64,
+    /// `over_tension`, `released` or `judged`.
+    pub kind: String,
+    /// In words.
+    pub text: String,
+    /// For the verdict: whether the DLO was laid into the groove.
+    pub success: Option<bool>,
+    /// For the verdict: the share of it inside the groove's outline.
+    pub inside_fraction: Option<f64>,
 }
 
 /// One row of a numeric component: (robot time in ns, or the tick, on the component's timeline;
@@ -163,6 +181,8 @@ const NUMERIC: &[(&str, &str, &str)] = &[
     ("run/info", "jerk_limit", ROBOT_TIME),
     ("run/info", "period_s", ROBOT_TIME),
     ("run/info", "commit_horizon_s", ROBOT_TIME),
+    ("world/events", "success", ROBOT_TIME),
+    ("world/events", "inside_fraction", ROBOT_TIME),
 ];
 
 /// Text components the reader wants.
@@ -172,6 +192,8 @@ const TEXT: &[(&str, &str)] = &[
     ("servo/events", "kind"),
     ("run/info", "task"),
     ("run/info", "materials"),
+    ("world/events", "TextLog:text"),
+    ("world/events", "kind"),
 ];
 
 fn bad(path: &Path, what: impl std::fmt::Display) -> VizError {
@@ -419,6 +441,25 @@ fn assemble(path: &Path, mut c: Collected) -> Result<RecordedRun, VizError> {
         .collect();
     events.sort_by(|a, b| a.t.total_cmp(&b.t));
 
+    // The world's notes, joined by row.
+    let success = by_row(take("world/events", "success"));
+    let inside = by_row(take("world/events", "inside_fraction"));
+    let world_texts: HashMap<RowId, String> = text("world/events", "TextLog:text")
+        .into_iter()
+        .map(|(_, r, v)| (r, v))
+        .collect();
+    let mut world_events: Vec<RecordedWorldEvent> = text("world/events", "kind")
+        .into_iter()
+        .map(|(ns, row, kind)| RecordedWorldEvent {
+            t: ns as f64 * 1e-9,
+            kind,
+            text: world_texts.get(&row).cloned().unwrap_or_default(),
+            success: success.get(&row).map(|v| *v > 0.5),
+            inside_fraction: inside.get(&row).copied(),
+        })
+        .collect();
+    world_events.sort_by(|a, b| a.t.total_cmp(&b.t));
+
     // Chunks, joined by row.
     let condition = take("worker/condition", "BarChart:values");
     let seq = by_row(take("worker/condition", "seq"));
@@ -463,5 +504,6 @@ fn assemble(path: &Path, mut c: Collected) -> Result<RecordedRun, VizError> {
         chunks,
         observations,
         drops,
+        world_events,
     })
 }

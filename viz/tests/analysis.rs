@@ -289,6 +289,7 @@ fn planted_run(kick: f64) -> (RecordedRun, usize) {
         chunks,
         observations: vec![],
         drops: [0, 0],
+        world_events: vec![],
     };
     (run, switches)
 }

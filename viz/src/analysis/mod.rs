@@ -276,6 +276,9 @@ pub fn render(r: &Report) -> String {
                 s.speed_scale_min * 100.0
             );
         }
+        for w in &s.world {
+            let _ = writeln!(o, "  DLO world        {w}");
+        }
         for f in &s.faults {
             let _ = writeln!(o, "  FAULT            {f}");
         }

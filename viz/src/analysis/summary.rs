@@ -105,6 +105,10 @@ pub struct RunSummary {
     pub speed_scale_min: f64,
     /// Robot time spent below full speed, s.
     pub slowed_s: f64,
+    /// What the DLO world noticed, in order: `t kind: text` (empty without a world).
+    pub world: Vec<String>,
+    /// The DLO world's verdict: laid into the groove or not (None: no world, or never judged).
+    pub laid: Option<bool>,
 }
 
 /// The summary of `run`.
@@ -189,5 +193,16 @@ pub fn summarize(run: &RecordedRun) -> RunSummary {
         ring_drops: run.drops,
         speed_scale_min: ticks.speed_scale.iter().copied().fold(1.0, f64::min),
         slowed_s: ticks.speed_scale.iter().filter(|s| **s < 1.0).count() as f64 * run.info.period_s,
+        world: run
+            .world_events
+            .iter()
+            .map(|e| format!("t = {:.2} s {}: {}", e.t, e.kind, e.text))
+            .collect(),
+        laid: run
+            .world_events
+            .iter()
+            .rev()
+            .find(|e| e.kind == "judged")
+            .and_then(|e| e.success),
     }
 }
