@@ -37,6 +37,16 @@ pub struct SimRobotArgs {
     /// --inject freeze@8.
     #[arg(long = "inject", value_parser = parse_fault)]
     faults: Vec<(f64, SimFault)>,
+    /// Put the DLO world of this task (C, SV, SH) on the table, the arm at its start holding the
+    /// DLO (needs --material).
+    #[arg(long, requires = "material")]
+    task: Option<dlo_config::Task>,
+    /// The DLO on the board (silicone, thick_acrylic, thin_acrylic, cotton; needs --task).
+    #[arg(long, requires = "task")]
+    material: Option<dlo_config::Material>,
+    /// The seed of the world's start.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 /// Parses `NAME[=VALUE]@SECONDS`.
@@ -97,6 +107,19 @@ pub fn run(args: SimRobotArgs) -> ExitCode {
         clock_fifo_priority: args.fifo_priority,
         cpu: args.cpu,
         spin_us: args.spin_us,
+        // The TCP the world's gripper holds the DLO at: the built-in profile's fingertip centre.
+        world: args
+            .task
+            .zip(args.material)
+            .map(|(task, material)| sim::WorldSpec {
+                task,
+                material,
+                seed: args.seed,
+                tool_offset: dlo_config::Config::builtin(dlo_config::Profile::Sim)
+                    .servo
+                    .workspace
+                    .tool_offset,
+            }),
         ..SimOptions::default()
     };
     let sim = match SimController::start(opts) {
@@ -108,6 +131,14 @@ pub fn run(args: SimRobotArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
+    if let (Some(t), Some(m)) = (args.task, args.material) {
+        println!(
+            "DLO world: {} on the {} board (seed {}), the arm at its start holding it",
+            m.name(),
+            t.name(),
+            args.seed
+        );
+    }
     let p = sim.ports();
     println!(
         "simulated UR5e on {}: RTDE {}, dashboard {}, scripts {}/{}/{}, gripper {}",

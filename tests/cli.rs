@@ -600,3 +600,37 @@ fn the_expert_refuses_a_bad_argument_before_running() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("steel"), "{stderr}");
 }
+
+#[test]
+fn sim_robot_puts_a_dlo_world_on_the_table_when_asked() {
+    let out = dlo_servo()
+        .args([
+            "sim-robot",
+            "--task",
+            "SH",
+            "--material",
+            "silicone",
+            "--seed",
+            "2",
+            "--duration",
+            "0.3",
+            "--port-offset",
+            "1790",
+        ])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("DLO world: silicone on the SH board (seed 2)"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("controller: DLO world: silicone on the SH board, seed 2"));
+    // A task without a material is refused before anything starts.
+    let out = dlo_servo()
+        .args(["sim-robot", "--task", "C", "--duration", "0.1"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--material"));
+}
