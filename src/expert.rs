@@ -9,7 +9,10 @@ use std::time::Instant;
 
 use clap::Args;
 use dlo_config::{Material, Task};
-use sim::expert_episode::{EpisodeOutcome, EpisodeSpec, run_episode};
+use sim::expert_episode::{EpisodeOutcome, EpisodeRecord, EpisodeSpec, run_episode};
+
+use crate::recording::Recording;
+use crate::world_log;
 
 /// Arguments of `dlo-servo expert`.
 #[derive(Debug, Args)]
@@ -38,6 +41,11 @@ pub struct ExpertArgs {
     /// How far ahead of the expert's clock its chunks run, s (the servo's lag made up for).
     #[arg(long, default_value_t = sim::expert_episode::LEAD_TIME)]
     lead_time: f64,
+    /// Write each trial as a Rerun recording `DIR/TASK_MATERIAL_settings-TUNED_seed-S.rrd`: the
+    /// servo's telemetry and events, the board, the DLO at 10 Hz, its release and verdict
+    /// (`inspect` reads them).
+    #[arg(long)]
+    record: Option<PathBuf>,
     /// One JSON object per trial on stdout instead of text.
     #[arg(long)]
     json: bool,
@@ -124,6 +132,7 @@ pub fn run(args: ExpertArgs) -> ExitCode {
                         seed: args.seed + trial,
                         time_limit: args.time_limit,
                         lead_time: args.lead_time,
+                        record: args.record.is_some(),
                     };
                     let out = match run_episode(&config, &spec) {
                         Ok(o) => o,
@@ -132,6 +141,12 @@ pub fn run(args: ExpertArgs) -> ExitCode {
                             return ExitCode::from(2);
                         }
                     };
+                    if let (Some(dir), Some(r)) = (&args.record, &out.record) {
+                        if let Err(e) = write_recording(dir, &config, &spec, r) {
+                            eprintln!("{e}");
+                            return ExitCode::from(1);
+                        }
+                    }
                     sim_total += out.sim_time;
                     trials_total += 1;
                     ok += u64::from(out.success());
@@ -193,6 +208,43 @@ pub fn run(args: ExpertArgs) -> ExitCode {
         );
     }
     ExitCode::SUCCESS
+}
+
+/// Writes one trial's recording into `dir`.
+fn write_recording(
+    dir: &std::path::Path,
+    config: &dlo_config::Config,
+    spec: &EpisodeSpec,
+    r: &EpisodeRecord,
+) -> Result<(), String> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| format!("cannot create the recording directory {}: {e}", dir.display()))?;
+    let path = dir.join(format!(
+        "{}_{}_settings-{}_seed-{}.rrd",
+        spec.task.name(),
+        spec.material.name(),
+        spec.tuned_for.name(),
+        spec.seed
+    ));
+    let mut config = config.clone();
+    config.worker.task = spec.task;
+    let mut rec = Recording::to_file(&path, &config, Some(spec.material))?;
+    rec.world_setup(&world_log::setup(&r.world));
+    for t in &r.telemetry {
+        rec.tick(t);
+    }
+    for e in &r.events {
+        rec.event(e);
+    }
+    for (t, nodes) in &r.dlo {
+        rec.dlo(&world_log::dlo_sample(&r.world, *t, nodes));
+    }
+    for e in r.world.events() {
+        rec.world_note(&world_log::note_at(e, r.world_t0));
+    }
+    let summary = rec.finish();
+    tracing::info!("recording {summary}");
+    Ok(())
 }
 
 fn print_json(spec: &EpisodeSpec, out: &EpisodeOutcome) {

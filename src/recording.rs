@@ -67,6 +67,25 @@ impl Recording {
         }))
     }
 
+    /// A recording written to the file `path` (for commands that record without the run's
+    /// options, such as `expert --record`).
+    pub fn to_file(
+        path: &std::path::Path,
+        config: &dlo_config::Config,
+        ground_truth: Option<dlo_config::Material>,
+    ) -> Result<Self, String> {
+        let target = SinkTarget::Record(path.to_path_buf());
+        let rec = viz::sink::open("dlo-servo", &target).map_err(|e| e.to_string())?;
+        let info = viz::RunInfo::from_config(config, ground_truth);
+        let logger = RolloutLogger::new(rec, &info).map_err(|e| e.to_string())?;
+        Ok(Self {
+            logger,
+            reports: None,
+            target,
+            errors: 0,
+        })
+    }
+
     /// Where the recording goes, for the summary.
     pub fn describe(&self) -> String {
         match &self.target {

@@ -62,6 +62,37 @@ fn groove_mesh(w: &World) -> MeshRecord {
     }
 }
 
+/// The world as placed, for a recording.
+pub fn setup(world: &World) -> WorldSetup {
+    WorldSetup {
+        board: board_mesh(world),
+        groove: groove_mesh(world),
+        description: format!(
+            "{} on the {} board",
+            world.material().name(),
+            world.task().name()
+        ),
+    }
+}
+
+/// The DLO through `nodes` at robot time `t`.
+pub fn dlo_sample(world: &World, t: f64, nodes: &[sim::dlo::Vec3]) -> DloSample {
+    DloSample {
+        t,
+        nodes: nodes.iter().map(|p| p.map(|v| v as f32)).collect(),
+        radius: world.rod().params().radius() as f32,
+        colour: sim::scene::DLO_COLOUR,
+    }
+}
+
+/// Something the world noticed, on the robot clock (`t0`: the robot time the world's clock
+/// started at).
+pub fn note_at(e: &WorldEvent, t0: f64) -> WorldNote {
+    let mut n = note(e);
+    n.t += t0;
+    n
+}
+
 fn note(e: &WorldEvent) -> WorldNote {
     match e {
         WorldEvent::OverTension { t, strain, tension } => WorldNote {
@@ -93,32 +124,12 @@ impl WorldLog {
     /// `t0` is the robot time it was placed at).
     pub fn record(&mut self, world: &World, t0: f64, rec: &mut Recording) {
         if !self.setup_done {
-            rec.world_setup(&WorldSetup {
-                board: board_mesh(world),
-                groove: groove_mesh(world),
-                description: format!(
-                    "{} on the {} board",
-                    world.material().name(),
-                    world.task().name()
-                ),
-            });
+            rec.world_setup(&setup(world));
             self.setup_done = true;
         }
-        rec.dlo(&DloSample {
-            t: t0 + world.time(),
-            nodes: world
-                .rod()
-                .nodes()
-                .iter()
-                .map(|p| p.map(|v| v as f32))
-                .collect(),
-            radius: world.rod().params().radius() as f32,
-            colour: sim::scene::DLO_COLOUR,
-        });
+        rec.dlo(&dlo_sample(world, t0 + world.time(), world.rod().nodes()));
         for e in &world.events()[self.events_logged..] {
-            let mut n = note(e);
-            n.t += t0;
-            rec.world_note(&n);
+            rec.world_note(&note_at(e, t0));
         }
         self.events_logged = world.events().len();
     }

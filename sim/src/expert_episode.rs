@@ -43,10 +43,28 @@ pub struct EpisodeSpec {
     /// chunk (the commit horizon, the splice, `servoj`'s lookahead) made up for, so that the arm
     /// is where the expert means it to be when it is.
     pub lead_time: f64,
+    /// Keep what a recording needs ([`EpisodeOutcome::record`]).
+    pub record: bool,
+}
+
+/// What a recording of an episode needs: every tick's telemetry, the servo's events, the DLO's
+/// shape at 10 Hz and the world at the end (its board and what it noticed).
+#[derive(Debug, Clone)]
+pub struct EpisodeRecord {
+    /// The servo's telemetry, every tick.
+    pub telemetry: Vec<rt_core::telemetry::TickTelemetry>,
+    /// The servo's events.
+    pub events: Vec<ServoEvent>,
+    /// (robot time, the DLO's nodes) every 50 periods.
+    pub dlo: Vec<(f64, Vec<crate::dlo::Vec3>)>,
+    /// The world at the end.
+    pub world: crate::dlo::World,
+    /// Robot time at which the world's clock started, s.
+    pub world_t0: f64,
 }
 
 /// How an episode ended.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct EpisodeOutcome {
     /// The verdict on the laid DLO (None: it never settled after release within the limit).
     pub verdict: Option<Verdict>,
@@ -71,6 +89,8 @@ pub struct EpisodeOutcome {
     /// Largest distance between the TCP the expert commanded and where the arm had it, while
     /// laying, m (the servo's lag and splicing).
     pub max_tcp_lag: f64,
+    /// What a recording needs, when the spec asked for it.
+    pub record: Option<Box<EpisodeRecord>>,
 }
 
 impl EpisodeOutcome {
@@ -94,6 +114,8 @@ pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome
             )
         })?;
     let mut ls = Lockstep::new(config, start.q, Some((spec.task, spec.material, spec.seed)))?;
+    ls.keep_telemetry(spec.record);
+    let mut dlo = Vec::new();
     let kin = Ur5eKinematics::new(tool);
     let world = ls.controller.world.as_ref().expect("placed");
     let mut expert = Expert::new(
@@ -153,6 +175,10 @@ pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome
             expert.step(world);
         }
         ls.tick();
+        if spec.record && k % STEPS_PER_CHUNK as u64 == 0 {
+            let world = ls.controller.world.as_ref().expect("placed");
+            dlo.push((ls.controller.t, world.rod().nodes().to_vec()));
+        }
         if matches!(expert.phase(), crate::dlo::ExpertPhase::Lay(_)) {
             let world = ls.controller.world.as_ref().expect("placed");
             let held = *world.rod().nodes().last().expect("nodes");
@@ -197,5 +223,14 @@ pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome
         unreachable,
         phase: expert.phase(),
         max_tcp_lag,
+        record: spec.record.then(|| {
+            Box::new(EpisodeRecord {
+                telemetry: ls.telemetry().to_vec(),
+                events: ls.events().to_vec(),
+                dlo,
+                world_t0: ls.controller.t - world.time(),
+                world: world.clone(),
+            })
+        }),
     })
 }

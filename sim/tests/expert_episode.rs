@@ -19,6 +19,7 @@ fn an_episode_runs_through_the_servo_to_a_verdict() {
             seed: 0,
             time_limit: 60.0,
             lead_time: sim::expert_episode::LEAD_TIME,
+            record: material == Material::Cotton,
         };
         let out = run_episode(&config, &spec).expect("the episode starts");
         eprintln!("{task:?} {material:?}: {out:?}");
@@ -32,5 +33,15 @@ fn an_episode_runs_through_the_servo_to_a_verdict() {
         assert!(out.wall_time.as_secs_f64() < out.sim_time, "{out:?}");
         assert!(out.chunks_sent as f64 > 0.9 * out.sim_time / 0.1, "{out:?}");
         assert!(!out.over_tension, "{out:?}");
+        match &out.record {
+            Some(r) => {
+                // Every tick's telemetry, and the DLO every 100 ms.
+                let ticks = (out.sim_time / 0.002).round() as usize;
+                assert!(r.telemetry.len() + 2 >= ticks, "{} of {ticks}", r.telemetry.len());
+                assert!(r.dlo.len() + 1 >= ticks / 50);
+                assert!(r.world.verdict().is_some());
+            }
+            None => assert_ne!(material, Material::Cotton),
+        }
     }
 }
