@@ -217,8 +217,12 @@ fn write_recording(
     spec: &EpisodeSpec,
     r: &EpisodeRecord,
 ) -> Result<(), String> {
-    std::fs::create_dir_all(dir)
-        .map_err(|e| format!("cannot create the recording directory {}: {e}", dir.display()))?;
+    std::fs::create_dir_all(dir).map_err(|e| {
+        format!(
+            "cannot create the recording directory {}: {e}",
+            dir.display()
+        )
+    })?;
     let path = dir.join(format!(
         "{}_{}_settings-{}_seed-{}.rrd",
         spec.task.name(),

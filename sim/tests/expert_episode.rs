@@ -37,7 +37,11 @@ fn an_episode_runs_through_the_servo_to_a_verdict() {
             Some(r) => {
                 // Every tick's telemetry, and the DLO every 100 ms.
                 let ticks = (out.sim_time / 0.002).round() as usize;
-                assert!(r.telemetry.len() + 2 >= ticks, "{} of {ticks}", r.telemetry.len());
+                assert!(
+                    r.telemetry.len() + 2 >= ticks,
+                    "{} of {ticks}",
+                    r.telemetry.len()
+                );
                 assert!(r.dlo.len() + 1 >= ticks / 50);
                 assert!(r.world.verdict().is_some());
             }
