@@ -141,11 +141,11 @@ pub fn run(args: ExpertArgs) -> ExitCode {
                             return ExitCode::from(2);
                         }
                     };
-                    if let (Some(dir), Some(r)) = (&args.record, &out.record) {
-                        if let Err(e) = write_recording(dir, &config, &spec, r) {
-                            eprintln!("{e}");
-                            return ExitCode::from(1);
-                        }
+                    if let (Some(dir), Some(r)) = (&args.record, &out.record)
+                        && let Err(e) = write_recording(dir, &config, &spec, r)
+                    {
+                        eprintln!("{e}");
+                        return ExitCode::from(1);
                     }
                     sim_total += out.sim_time;
                     trials_total += 1;
