@@ -164,8 +164,6 @@ const STALL_LIMIT: f64 = 3.0;
 const MAX_STEER: f64 = 0.05;
 /// Steering stops this far before the groove's end, m.
 const STEER_END: f64 = 0.01;
-/// Time constant of the steering's fade past the groove's end, s.
-const STEER_FADE: f64 = 1.0;
 /// How long the fingers stay open over the DLO before lifting, s.
 const OPEN_WAIT: f64 = 0.3;
 /// How high the gripper lifts after release, m.
@@ -414,14 +412,14 @@ impl Expert {
                 // of the groove by as much as the touchdown lies off it, and keeps what that
                 // took.
                 // Past the groove's end there is no centreline to steer to: the correction is
-                // kept as it was and fades out over the tail.
+                // kept as it was (letting it go would drag the tail, and with it the laid end,
+                // sideways).
                 let groove_end = world.board().centreline.length();
                 let side = if td.along_groove < groove_end - STEER_END {
                     self.steer = (self.steer - s.steer_integral * self.lateral * STEP)
                         .clamp(-MAX_STEER, MAX_STEER);
                     (self.steer - s.steer_gain * self.lateral).clamp(-MAX_STEER, MAX_STEER)
                 } else {
-                    self.steer *= 1.0 - STEP / STEER_FADE;
                     self.steer
                 };
                 let (mut pose, z) = self.laying_pose(world, next, td);

@@ -1,7 +1,9 @@
 //! The success test of a laid DLO, as the benchmark judges a photograph from above: after release
-//! and settling, the part of the DLO that belongs in the groove (from its fixed end for the
-//! groove's length; a longer tail is not judged) lies inside the groove's outline seen from
-//! above, whatever its height. The strict variant asks for the whole cross-section inside; the
+//! and settling, the part of the DLO that belongs in the groove (from its fixed end until it
+//! reaches the groove's end; the tail beyond is not judged) lies inside the groove's outline seen
+//! from above, whatever its height. A DLO laid a little inside the bends is a few millimetres
+//! shorter along the groove than the centreline: judged by arclength alone, its last samples
+//! would fall past the groove's closed end, over wood a photograph shows as the tail. The strict variant asks for the whole cross-section inside; the
 //! depth check (reported, not part of success) says whether it is down in the groove or bridging
 //! over it. Every 2 mm of the centreline is one sample.
 
@@ -51,7 +53,12 @@ impl std::fmt::Display for Verdict {
 /// Judges the DLO through `nodes` (fixed end first, base frame) of radius `radius` on `board`.
 pub fn judge(board: &Board, nodes: &[Vec3], radius: f64) -> Verdict {
     let w = board.profile.half_width;
-    let judged_length = board.centreline.length();
+    let groove_length = board.centreline.length();
+    // Judged: up to the first sample whose closest centreline point is within the groove's
+    // half-width of its end, at most a fifth longer than the groove (a DLO that never gets
+    // there is judged over that length, and fails where it left).
+    let end_zone = groove_length - w;
+    let judged_length = 1.2 * groove_length;
     let resting = -board.profile.depth + radius;
     let mut samples = 0usize;
     let (mut inside, mut strict_inside, mut down) = (0usize, 0usize, 0usize);
@@ -77,7 +84,8 @@ pub fn judge(board: &Board, nodes: &[Vec3], radius: f64) -> Verdict {
                 a[1] + u * (b[1] - a[1]),
                 a[2] + u * (b[2] - a[2]),
             ];
-            let d = board.centreline.closest_exhaustive([q[0], q[1]]).distance;
+            let closest = board.centreline.closest_exhaustive([q[0], q[1]]);
+            let d = closest.distance;
             samples += 1;
             max_deviation = max_deviation.max(d);
             if d <= w {
@@ -90,6 +98,9 @@ pub fn judge(board: &Board, nodes: &[Vec3], radius: f64) -> Verdict {
             }
             if q[2] <= resting + DEPTH_TOLERANCE {
                 down += 1;
+            }
+            if closest.arclength >= end_zone && d <= w {
+                break 'edges;
             }
             k += 1;
         }
@@ -209,6 +220,50 @@ mod tests {
         assert_eq!(v.inside_fraction, 1.0);
         assert!(v.down_fraction > 0.99, "{v:?}");
         assert!(v.samples as f64 >= b.centreline.length() / SAMPLE_SPACING - 2.0);
+    }
+
+    #[test]
+    fn a_dlo_laid_a_little_inside_the_bends_is_judged_up_to_the_grooves_end_not_past_it() {
+        // 3 mm to the inside of every bend (the crank's first corner turns left, its second
+        // right): about 5 mm shorter along the groove than the centreline, its tail straight
+        // past the end. Judged by arclength alone its last samples would lie past the closed end.
+        let b = board();
+        let r = 0.003;
+        let line = b.centreline.clone();
+        let inside = |s: f64| {
+            // The crank's corners: 7–13.3 cm (left), 21.3–27.6 cm (right).
+            if (0.07..0.133).contains(&s) {
+                0.003
+            } else if (0.213..0.276).contains(&s) {
+                -0.003
+            } else {
+                0.0
+            }
+        };
+        let nodes = along(&b, inside, -b.profile.depth + r);
+        let v = judge(&b, &nodes, r);
+        assert!(v.success, "{v:?}");
+        // It stopped at the groove's end: the judged samples cover about the groove's length.
+        let judged = v.samples as f64 * SAMPLE_SPACING;
+        assert!(
+            (judged - line.length()).abs() < 0.02,
+            "{judged} of {}",
+            line.length()
+        );
+        // A DLO that turns off sideways before the end still fails there.
+        let off = |s: f64| {
+            if s > 0.30 {
+                0.02 * (s - 0.30) / 0.02
+            } else {
+                0.0
+            }
+        };
+        let v = judge(&b, &along(&b, off, -0.005), r);
+        assert!(!v.success, "{v:?}");
+        assert!(
+            v.first_outside.is_some_and(|s| s > 0.30 && s < 0.32),
+            "{v:?}"
+        );
     }
 
     #[test]
