@@ -46,12 +46,30 @@ pub struct ExpertArgs {
     /// (`inspect` reads them).
     #[arg(long)]
     record: Option<PathBuf>,
+    /// Vary each trial's DLO parameters (stiffness, weight, damping, friction) by up to this
+    /// share, drawn from its seed (0.2: ±20 %; default 0: the nominal values).
+    #[arg(long, default_value_t = 0.0, value_parser = parse_spread)]
+    vary: f64,
     /// One JSON object per trial on stdout instead of text.
     #[arg(long)]
     json: bool,
     /// Configuration file (default: the built-in sim profile).
     #[arg(long)]
     config: Option<PathBuf>,
+}
+
+/// A spread for `--vary`: a number from 0 to 0.5.
+fn parse_spread(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .parse()
+        .map_err(|_| format!("`{s}` is not a number (a share from 0 to 0.5, e.g. 0.2)"))?;
+    if (0.0..=0.5).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!(
+            "{v} is outside 0 to 0.5 (0.2 varies each parameter by up to ±20 %)"
+        ))
+    }
 }
 
 /// The 95 % Wilson score interval of `k` successes in `n` trials.
@@ -133,6 +151,7 @@ pub fn run(args: ExpertArgs) -> ExitCode {
                         time_limit: args.time_limit,
                         lead_time: args.lead_time,
                         record: args.record.is_some(),
+                        vary: args.vary,
                     };
                     let out = match run_episode(&config, &spec) {
                         Ok(o) => o,

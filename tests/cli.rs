@@ -599,6 +599,13 @@ fn the_expert_refuses_a_bad_argument_before_running() {
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("steel"), "{stderr}");
+    let out = dlo_servo()
+        .args(["expert", "--vary", "0.9", "--trials", "1"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("outside 0 to 0.5"), "{stderr}");
 }
 
 #[test]

@@ -45,6 +45,9 @@ pub struct EpisodeSpec {
     pub lead_time: f64,
     /// Keep what a recording needs ([`EpisodeOutcome::record`]).
     pub record: bool,
+    /// Vary the DLO's parameters by up to this share, drawn from the seed
+    /// ([`crate::dlo::DloParams::varied`]; 0: the material's nominal values).
+    pub vary: f64,
 }
 
 /// What a recording of an episode needs: every tick's telemetry, the servo's events, the DLO's
@@ -113,7 +116,9 @@ pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome
                 spec.seed
             )
         })?;
-    let mut ls = Lockstep::new(config, start.q, Some((spec.task, spec.material, spec.seed)))?;
+    let params = crate::dlo::DloParams::of(spec.material).varied(spec.vary, spec.seed);
+    let world = (spec.task, spec.material, params, spec.seed);
+    let mut ls = Lockstep::new(config, start.q, Some(world))?;
     ls.keep_telemetry(spec.record);
     let mut dlo = Vec::new();
     let kin = Ur5eKinematics::new(tool);

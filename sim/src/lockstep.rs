@@ -49,16 +49,22 @@ impl std::fmt::Debug for Lockstep {
 
 impl Lockstep {
     /// The servo of `config` on a simulated UR5e standing at `q`, our servo program running on
-    /// it; the DLO world of `world` (task, material, seed) placed around its TCP, the gripper
-    /// closed on the DLO.
+    /// it; the DLO world of `world` (task, material, its parameters, seed) placed around its
+    /// TCP, the gripper closed on the DLO.
     pub fn new(
         config: &Config,
         q: Joints,
-        world: Option<(dlo_config::Task, dlo_config::Material, u64)>,
+        world: Option<(
+            dlo_config::Task,
+            dlo_config::Material,
+            crate::dlo::DloParams,
+            u64,
+        )>,
     ) -> Result<Self, String> {
         let mut controller = SimState::new(q, PERIOD);
-        if let Some((task, material, seed)) = world {
-            controller.place_world(task, material, seed, config.servo.workspace.tool_offset);
+        if let Some((task, material, params, seed)) = world {
+            let tool = config.servo.workspace.tool_offset;
+            controller.place_world_with(task, material, params, seed, tool);
         }
         let gripper = controller.gripper.position / 255.0;
         let program = ServoProgramParams::default();

@@ -267,9 +267,22 @@ impl SimState {
         seed: u64,
         tool_offset: [f64; 3],
     ) {
+        let params = crate::dlo::DloParams::of(material);
+        self.place_world_with(task, material, params, seed, tool_offset);
+    }
+
+    /// As [`SimState::place_world`] with the DLO's parameters given (`material`'s varied, say).
+    pub fn place_world_with(
+        &mut self,
+        task: Task,
+        material: Material,
+        params: crate::dlo::DloParams,
+        seed: u64,
+        tool_offset: [f64; 3],
+    ) {
         self.world_tool = Ur5eKinematics::new(tool_offset);
         let (tcp, z) = self.tool();
-        self.world = Some(World::new(task, material, seed, tcp, z));
+        self.world = Some(World::with_params(task, material, params, seed, tcp, z));
         self.gripper.active = true;
         self.gripper.go = true;
         self.gripper.target = 255;

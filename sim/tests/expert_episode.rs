@@ -20,6 +20,11 @@ fn an_episode_runs_through_the_servo_to_a_verdict() {
             time_limit: 60.0,
             lead_time: sim::expert_episode::LEAD_TIME,
             record: material == Material::Cotton,
+            vary: if material == Material::Cotton {
+                0.2
+            } else {
+                0.0
+            },
         };
         let out = run_episode(&config, &spec).expect("the episode starts");
         eprintln!("{task:?} {material:?}: {out:?}");

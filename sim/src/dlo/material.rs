@@ -55,6 +55,28 @@ impl DloParams {
         }
     }
 
+    /// These parameters varied from `seed`: bending stiffness, linear density, damping ratio and
+    /// both friction coefficients each scaled by a factor drawn uniformly within ±`spread`
+    /// (0.2: ±20 %, a material's spread between samples and the parameters' own uncertainty);
+    /// the kinetic coefficient never above the static one. Size and stretch stiffness are kept.
+    /// The same seed gives the same variation; `spread` is clamped to 0..0.5.
+    pub fn varied(&self, spread: f64, seed: u64) -> Self {
+        let spread = if spread.is_finite() {
+            spread.clamp(0.0, 0.5)
+        } else {
+            0.0
+        };
+        let mut r = super::world::SplitMix(seed ^ 0x005E_ED0F_11A7_E5A1);
+        let mut f = || r.uniform(1.0 - spread, 1.0 + spread);
+        let mut p = *self;
+        p.bending_stiffness *= f();
+        p.linear_density *= f();
+        p.damping_ratio *= f();
+        p.friction_static *= f();
+        p.friction_kinetic = (p.friction_kinetic * f()).min(p.friction_static);
+        p
+    }
+
     /// Bending length (EI / (ρA·g))^(1/3), m: the length over which gravity and stiffness balance.
     pub fn bending_length(&self) -> f64 {
         (self.bending_stiffness / (self.linear_density * GRAVITY)).cbrt()
@@ -125,6 +147,24 @@ mod tests {
         for m in Material::ALL {
             let p = DloParams::of(m);
             assert_eq!(p.length, 0.50);
+            // Varied within its spread, the same for the same seed, valid, unvaried at 0.
+            for seed in 0..50 {
+                let v = p.varied(0.2, seed);
+                assert_eq!(v, p.varied(0.2, seed));
+                assert!(v.check().is_ok(), "{v:?}");
+                for (a, b) in [
+                    (v.bending_stiffness, p.bending_stiffness),
+                    (v.linear_density, p.linear_density),
+                    (v.damping_ratio, p.damping_ratio),
+                    (v.friction_static, p.friction_static),
+                ] {
+                    assert!((0.8 * b..=1.2 * b).contains(&a), "{a} from {b}");
+                }
+                assert!(v.friction_kinetic <= v.friction_static);
+                assert_eq!((v.diameter, v.length), (p.diameter, p.length));
+            }
+            assert_ne!(p.varied(0.2, 1), p.varied(0.2, 2));
+            assert_eq!(p.varied(0.0, 7), p);
             assert!((0.002..=0.008).contains(&p.diameter));
         }
     }
