@@ -17,12 +17,11 @@ pub struct WorldLog {
     events_logged: usize,
 }
 
-/// The board's top (its outline, board frame, m) as two triangles.
+/// The board's top (the outline the cameras draw, board frame, m) as two triangles.
 fn board_mesh(w: &World) -> MeshRecord {
     let b = w.board();
-    let corners = [[-0.05, -0.15], [0.65, -0.15], [0.65, 0.30], [-0.05, 0.30]];
     MeshRecord {
-        vertices: corners
+        vertices: sim::scene::BOARD_OUTLINE
             .iter()
             .map(|c| b.to_base([c[0], c[1], 0.0]).map(|v| v as f32))
             .collect(),
@@ -58,7 +57,7 @@ fn groove_mesh(w: &World) -> MeshRecord {
     MeshRecord {
         vertices,
         triangles,
-        colour: [40, 40, 40],
+        colour: sim::scene::GROOVE_COLOUR,
     }
 }
 

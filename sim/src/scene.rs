@@ -207,11 +207,12 @@ const HAND_FOCAL: f64 = 440.0;
 /// The board's colour.
 pub const BOARD_COLOUR: [u8; 3] = [225, 220, 205];
 /// The groove's colour (its shadowed inside).
-const GROOVE_COLOUR: [u8; 3] = [40, 40, 40];
+pub const GROOVE_COLOUR: [u8; 3] = [40, 40, 40];
 
 /// A world's board outline in its frame, m: 70 × 45 cm from just behind the groove's start, so
 /// that a DLO lying out straight from its fixed end stays on it.
-const BOARD_OUTLINE: [[f64; 2]; 4] = [[-0.05, -0.15], [0.65, -0.15], [0.65, 0.30], [-0.05, 0.30]];
+pub const BOARD_OUTLINE: [[f64; 2]; 4] =
+    [[-0.05, -0.15], [0.65, -0.15], [0.65, 0.30], [-0.05, 0.30]];
 
 /// Board corners on the table, m (base frame).
 const BOARD: [[f64; 2]; 4] = [[0.30, -0.25], [0.65, -0.25], [0.65, 0.25], [0.30, 0.25]];
