@@ -137,20 +137,20 @@ impl Lockstep {
     /// What the controller reports this period, as the RTDE backend reads it.
     fn feedback(&self) -> RobotFeedback {
         let c = &self.controller;
-        let snap = c.snapshot();
+        // What the RTDE backend reads of the snapshot, without building all of it (its FK).
         RobotFeedback {
             t: c.t,
             q: c.q,
             qd: c.qd,
             safety: RobotSafety {
                 protective_stop: c.safety_mode == safety_mode::PROTECTIVE_STOP
-                    || snap.safety_status_bits & safety_status::PROTECTIVE_STOPPED != 0,
+                    || c.safety_status_bits() & safety_status::PROTECTIVE_STOPPED != 0,
                 emergency_stop: safety_mode::is_emergency_stop(c.safety_mode as i64),
                 program_running: c.program_running()
                     && c.outputs.int[urscript::OUT_STATE] == urscript::STATE_RUNNING,
                 connected: true,
             },
-            speed_scale: snap.speed_scaling * snap.target_speed_fraction,
+            speed_scale: crate::state::SPEED_SCALING * c.speed_slider,
             extrapolated_cycles: 0,
         }
     }

@@ -207,6 +207,10 @@ pub struct SimState {
     world_tool: Ur5eKinematics,
 }
 
+/// `speed_scaling`: the simulated controller's trajectory limiter never slows a motion (the
+/// speed slider is reported apart, as `target_speed_fraction`).
+pub const SPEED_SCALING: f64 = 1.0;
+
 /// The Robotiq position (0–255) at or above which the fingers hold the DLO.
 pub const FINGERS_HOLD: f64 = 0.8 * 255.0;
 
@@ -318,7 +322,7 @@ impl SimState {
             safety_status_bits: self.safety_status_bits(),
             // The controller's trajectory limiter never slows anything here; the slider is
             // reported apart, as a real controller does (drivers use their product).
-            speed_scaling: 1.0,
+            speed_scaling: SPEED_SCALING,
             target_speed_fraction: self.speed_slider,
             inputs: self.inputs,
             outputs: self.outputs,

@@ -1,0 +1,103 @@
+//! What one frame of an episode holds, and what an episode is.
+
+use dlo_config::{Material, Task};
+
+/// Width of the state and the action: six joints and the gripper.
+pub const STATE_DIM: usize = 7;
+
+/// The names of the state's and the action's elements (the UR5e's joints, then the gripper).
+pub const STATE_NAMES: [&str; STATE_DIM] = [
+    "shoulder_pan",
+    "shoulder_lift",
+    "elbow",
+    "wrist_1",
+    "wrist_2",
+    "wrist_3",
+    "gripper",
+];
+
+/// One camera's image of a frame: RGB, 8 bits per channel, rows top to bottom (HWC).
+#[derive(Debug, Clone, Copy)]
+pub struct CameraImage<'a> {
+    /// Width, pixels.
+    pub width: usize,
+    /// Height, pixels.
+    pub height: usize,
+    /// `height · width · 3` bytes.
+    pub rgb: &'a [u8],
+}
+
+/// One frame: what the robot measured, what the servo commanded, what the cameras saw.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameData<'a> {
+    /// Measured joints (rad) and gripper (0 open … 1 closed).
+    pub state: [f64; STATE_DIM],
+    /// Commanded joints (rad) and gripper (0 open … 1 closed) at the frame's instant: what the
+    /// servo sent after its limits, so the data shows what the robot was told to do.
+    pub action: [f64; STATE_DIM],
+    /// One image per camera, in the dataset's camera order.
+    pub images: &'a [CameraImage<'a>],
+}
+
+/// What an episode was.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeMeta {
+    /// The task.
+    pub task: Task,
+    /// The DLO's material (the label the estimator learns).
+    pub material: Material,
+    /// The seed its start was drawn from (the same seed gives the same start).
+    pub seed: u64,
+    /// Who acted: `expert`, `spacemouse`, `policy:<checkpoint>`.
+    pub source: String,
+    /// Whether the success test passed (None: not judged).
+    pub success: Option<bool>,
+}
+
+impl EpisodeMeta {
+    /// The task string LeRobot stores with every frame (`task_index` points at it).
+    pub fn task_string(&self) -> String {
+        task_string(self.task, self.material)
+    }
+}
+
+/// The task string of `task` with `material`: what a language-conditioned trainer reads, naming
+/// both labels so that one string identifies one cell.
+pub fn task_string(task: Task, material: Material) -> String {
+    let groove = match task {
+        Task::C => "crank groove (C)",
+        Task::SV => "S groove, starting vertical (SV)",
+        Task::SH => "S groove, starting horizontal (SH)",
+    };
+    format!("lay the {} into the {groove}", material_words(material))
+}
+
+fn material_words(m: Material) -> &'static str {
+    match m {
+        Material::Silicone => "silicone tube",
+        Material::ThickAcrylic => "thick acrylic cord",
+        Material::ThinAcrylic => "thin acrylic cord",
+        Material::Cotton => "cotton rope",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_cell_has_its_own_task_string() {
+        let mut all: Vec<String> = Task::ALL
+            .iter()
+            .flat_map(|&t| Material::ALL.iter().map(move |&m| task_string(t, m)))
+            .collect();
+        let n = all.len();
+        all.sort();
+        all.dedup();
+        assert_eq!(all.len(), n);
+        assert_eq!(
+            task_string(Task::SV, Material::Cotton),
+            "lay the cotton rope into the S groove, starting vertical (SV)"
+        );
+    }
+}

@@ -1,0 +1,264 @@
+//! Reading a LeRobot v3.0 dataset's metadata and frames back.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use arrow_array::cast::AsArray;
+use arrow_array::types::Int64Type;
+use arrow_array::{Array, RecordBatch};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde_json::Value;
+
+use super::INFO_PATH;
+use crate::error::{DatasetError, Result};
+
+/// `meta/info.json`, parsed.
+pub fn read_info(root: &Path) -> Result<Value> {
+    let path = root.join(INFO_PATH);
+    let text = fs::read_to_string(&path).map_err(|e| DatasetError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| DatasetError::invalid(&path, format!("not JSON: {e}")))
+}
+
+/// Every record batch of a parquet file.
+pub fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
+    let file = fs::File::open(path).map_err(|e| DatasetError::io(path, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.build())
+        .map_err(|e| DatasetError::parquet(path, e))?;
+    reader
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| DatasetError::parquet(path, e))
+}
+
+/// The key-value metadata of a parquet file's Arrow schema (pandas keeps its index there).
+pub fn parquet_schema_metadata(path: &Path) -> Result<std::collections::HashMap<String, String>> {
+    let file = fs::File::open(path).map_err(|e| DatasetError::io(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| DatasetError::parquet(path, e))?;
+    Ok(builder.schema().metadata().clone())
+}
+
+/// The parquet files two levels under `dir` (`chunk-*/file-*.parquet`), sorted: the files
+/// LeRobot's reader loads.
+pub fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let chunks = match fs::read_dir(dir) {
+        Ok(c) => c,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+        Err(e) => return Err(DatasetError::io(dir, e)),
+    };
+    for chunk in chunks {
+        let chunk = chunk.map_err(|e| DatasetError::io(dir, e))?.path();
+        if !chunk.is_dir() {
+            continue;
+        }
+        for f in fs::read_dir(&chunk).map_err(|e| DatasetError::io(&chunk, e))? {
+            let f = f.map_err(|e| DatasetError::io(&chunk, e))?.path();
+            if f.extension().is_some_and(|x| x == "parquet") {
+                out.push(f);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// One row of `meta/episodes`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeRow {
+    /// `episode_index`.
+    pub index: i64,
+    /// `tasks`.
+    pub tasks: Vec<String>,
+    /// `length`, frames.
+    pub length: i64,
+    /// `dataset_from_index`.
+    pub from: i64,
+    /// `dataset_to_index` (exclusive).
+    pub to: i64,
+    /// `data/chunk_index`.
+    pub data_chunk: i64,
+    /// `data/file_index`.
+    pub data_file: i64,
+    /// `material` (this project's label; None in other datasets).
+    pub material: Option<String>,
+    /// `groove_task`.
+    pub groove_task: Option<String>,
+    /// `seed`.
+    pub seed: Option<i64>,
+    /// `source`.
+    pub source: Option<String>,
+    /// `success` (None: not judged, or not recorded).
+    pub success: Option<bool>,
+    /// The file the row came from.
+    pub file: PathBuf,
+}
+
+/// Every row of `meta/episodes`, in file order.
+pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRow>> {
+    let mut rows = Vec::new();
+    for file in parquet_files(&root.join("meta/episodes"))? {
+        for batch in read_parquet(&file)? {
+            let int = |name: &str| -> Result<Vec<i64>> {
+                let col = batch
+                    .column_by_name(name)
+                    .ok_or_else(|| DatasetError::invalid(&file, format!("no column {name:?}")))?;
+                let a = col.as_primitive_opt::<Int64Type>().ok_or_else(|| {
+                    DatasetError::invalid(&file, format!("column {name:?} is not int64"))
+                })?;
+                Ok(a.values().to_vec())
+            };
+            let text = |name: &str| -> Vec<Option<String>> {
+                match batch
+                    .column_by_name(name)
+                    .and_then(|c| c.as_string_opt::<i32>())
+                {
+                    Some(a) => (0..a.len())
+                        .map(|i| a.is_valid(i).then(|| a.value(i).to_string()))
+                        .collect(),
+                    None => vec![None; batch.num_rows()],
+                }
+            };
+            let index = int("episode_index")?;
+            let length = int("length")?;
+            let from = int("dataset_from_index")?;
+            let to = int("dataset_to_index")?;
+            let chunk = int("data/chunk_index")?;
+            let data = int("data/file_index")?;
+            let material = text("material");
+            let groove = text("groove_task");
+            let source = text("source");
+            let seed: Vec<Option<i64>> = match batch
+                .column_by_name("seed")
+                .and_then(|c| c.as_primitive_opt::<Int64Type>())
+            {
+                Some(a) => (0..a.len())
+                    .map(|i| a.is_valid(i).then(|| a.value(i)))
+                    .collect(),
+                None => vec![None; batch.num_rows()],
+            };
+            let success: Vec<Option<bool>> = match batch
+                .column_by_name("success")
+                .and_then(|c| c.as_boolean_opt())
+            {
+                Some(a) => (0..a.len())
+                    .map(|i| a.is_valid(i).then(|| a.value(i)))
+                    .collect(),
+                None => vec![None; batch.num_rows()],
+            };
+            let tasks: Vec<Vec<String>> = match batch
+                .column_by_name("tasks")
+                .and_then(|c| c.as_list_opt::<i32>())
+            {
+                Some(l) => (0..l.len())
+                    .map(|i| {
+                        let v = l.value(i);
+                        v.as_string_opt::<i32>()
+                            .map(|s| (0..s.len()).map(|k| s.value(k).to_string()).collect())
+                            .unwrap_or_default()
+                    })
+                    .collect(),
+                None => {
+                    return Err(DatasetError::invalid(
+                        &file,
+                        "no column \"tasks\" (list of strings)",
+                    ));
+                }
+            };
+            for r in 0..batch.num_rows() {
+                rows.push(EpisodeRow {
+                    index: index[r],
+                    tasks: tasks[r].clone(),
+                    length: length[r],
+                    from: from[r],
+                    to: to[r],
+                    data_chunk: chunk[r],
+                    data_file: data[r],
+                    material: material[r].clone(),
+                    groove_task: groove[r].clone(),
+                    seed: seed[r],
+                    source: source[r].clone(),
+                    success: success[r],
+                    file: file.clone(),
+                });
+            }
+        }
+    }
+    Ok(rows)
+}
+
+/// What a dataset holds, for `dataset info`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetSummary {
+    /// Frames per second.
+    pub fps: f64,
+    /// Episodes.
+    pub episodes: usize,
+    /// Frames.
+    pub frames: usize,
+    /// Task strings.
+    pub tasks: usize,
+    /// Per (task, material): episodes, of them judged, of them successful.
+    pub cells: BTreeMap<(String, String), CellCount>,
+    /// Bytes of every file in the dataset.
+    pub bytes: u64,
+}
+
+/// Episode counts of one cell.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CellCount {
+    /// Episodes.
+    pub episodes: usize,
+    /// Episodes the success test judged.
+    pub judged: usize,
+    /// Episodes that succeeded.
+    pub succeeded: usize,
+    /// Frames.
+    pub frames: usize,
+}
+
+/// Counts episodes, frames and successes per cell, from the metadata.
+pub fn summarise(root: &Path) -> Result<DatasetSummary> {
+    let info = read_info(root)?;
+    let rows = read_episodes(root)?;
+    let mut cells: BTreeMap<(String, String), CellCount> = BTreeMap::new();
+    for r in &rows {
+        let key = (
+            r.groove_task.clone().unwrap_or_else(|| "?".into()),
+            r.material.clone().unwrap_or_else(|| "?".into()),
+        );
+        let c = cells.entry(key).or_default();
+        c.episodes += 1;
+        c.frames += r.length.max(0) as usize;
+        if let Some(s) = r.success {
+            c.judged += 1;
+            c.succeeded += s as usize;
+        }
+    }
+    Ok(DatasetSummary {
+        fps: info["fps"].as_f64().unwrap_or(0.0),
+        episodes: rows.len(),
+        frames: rows.iter().map(|r| r.length.max(0) as usize).sum(),
+        tasks: info["total_tasks"].as_u64().unwrap_or(0) as usize,
+        cells,
+        bytes: dir_bytes(root),
+    })
+}
+
+fn dir_bytes(dir: &Path) -> u64 {
+    let Ok(entries) = fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .flatten()
+        .map(|e| {
+            let p = e.path();
+            if p.is_dir() {
+                dir_bytes(&p)
+            } else {
+                e.metadata().map_or(0, |m| m.len())
+            }
+        })
+        .sum()
+}

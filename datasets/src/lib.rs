@@ -1,0 +1,22 @@
+//! Demonstrations as datasets the trainers read.
+//!
+//! An episode is a sequence of frames taken at a fixed rate: the measured joints and gripper
+//! (`observation.state`), what the servo commanded at that instant (`action`), one image per
+//! camera, and the episode's task and material. [`lerobot`] writes them as a LeRobot v3.0
+//! dataset (the layout `LeRobotDataset` loads offline), reads that layout back and checks every
+//! invariant a reader relies on.
+//!
+//! Each episode is written to temporary files and renamed into place, and the dataset's
+//! metadata is rewritten after it, so a collection killed between episodes leaves every
+//! completed one readable.
+//!
+//! This crate knows nothing of the robot, the servo or the simulator: the caller hands it
+//! frames. It never writes outside the dataset directory it was given.
+
+pub mod error;
+pub mod frame;
+pub mod lerobot;
+pub mod stats;
+
+pub use error::{DatasetError, Result};
+pub use frame::{CameraImage, EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES};
