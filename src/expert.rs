@@ -59,7 +59,7 @@ pub struct ExpertArgs {
 }
 
 /// A spread for `--vary`: a number from 0 to 0.5.
-fn parse_spread(s: &str) -> Result<f64, String> {
+pub(crate) fn parse_spread(s: &str) -> Result<f64, String> {
     let v: f64 = s
         .parse()
         .map_err(|_| format!("`{s}` is not a number (a share from 0 to 0.5, e.g. 0.2)"))?;

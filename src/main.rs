@@ -12,6 +12,8 @@ mod bench;
 mod bench_policy;
 mod cameras;
 mod cli_numbers;
+mod collect;
+mod dataset;
 mod expert;
 mod faults;
 mod gripper_link;
@@ -55,6 +57,12 @@ enum Command {
     /// The scripted expert lays the DLO through the servo, in lock-step with the simulated UR5e
     /// and its DLO world (faster than real time); success per trial and per cell.
     Expert(expert::ExpertArgs),
+    /// Demonstrations written as a dataset the trainers read (LeRobot v3.0): the expert through
+    /// the servo in the simulated world, faster than real time.
+    Collect(collect::CollectArgs),
+    /// What a dataset holds, and whether a reader can rely on it.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCommand),
     /// Summary and analyses of recorded runs (`.rrd` files `run` wrote).
     Inspect(inspect::InspectArgs),
     /// The compute kernel sets and which of them this CPU runs (the default marked).
@@ -139,6 +147,8 @@ fn main() -> ExitCode {
         Command::SimRobot(args) => sim_robot::run(args),
         Command::Faults(args) => faults::run(args),
         Command::Expert(args) => expert::run(args),
+        Command::Collect(args) => collect::run(args),
+        Command::Dataset(cmd) => dataset::run(cmd),
         Command::Inspect(args) => inspect::run(args),
         Command::Kernels => list_kernel_sets(),
         Command::Bench {

@@ -641,3 +641,111 @@ fn sim_robot_puts_a_dlo_world_on_the_table_when_asked() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--material"));
 }
+
+#[test]
+fn collect_writes_a_dataset_that_info_and_check_read() {
+    let dir = std::env::temp_dir().join(format!("dlo_collect_cli_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    // A short episode (cut at 2 s, so kept only as failed) at a small size keeps the debug
+    // build quick; the machinery is the same as a full collection's.
+    let out = dlo_servo()
+        .args([
+            "collect",
+            "--task",
+            "SH",
+            "--material",
+            "thin_acrylic",
+            "--episodes",
+            "1",
+            "--fps",
+            "10",
+            "--image-size",
+            "64x48",
+            "--time-limit",
+            "2",
+            "--keep-failed",
+            "--out",
+        ])
+        .arg(&dir)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("1 episodes, 20 frames (10 fps)"),
+        "{stdout}"
+    );
+
+    let out = dlo_servo()
+        .args(["dataset", "check"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("40 images checked: every invariant holds"),
+        "{stdout}"
+    );
+
+    let out = dlo_servo()
+        .args(["dataset", "info"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("1 episodes, 20 frames at 10 fps"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("SH    thin_acrylic"), "{stdout}");
+    assert!(stdout.contains("0/1"), "{stdout}");
+
+    // The directory now holds a dataset: a second collection into it is refused by name.
+    let out = dlo_servo()
+        .args(["collect", "--task", "C", "--material", "cotton", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("already exists and is not empty"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn collect_refuses_what_it_cannot_do_before_running() {
+    let dir = std::env::temp_dir().join(format!("dlo_collect_refused_{}", std::process::id()));
+    for (args, says) in [
+        (
+            vec!["--fps", "7"],
+            "does not divide the controller's 500 Hz",
+        ),
+        (vec!["--image-size", "320"], "is not WIDTHxHEIGHT"),
+        (vec!["--source", "spacemouse"], "only the scripted expert"),
+        (
+            vec!["--format", "rmb"],
+            "RoboManipBaselines writer is not built yet",
+        ),
+    ] {
+        let out = dlo_servo()
+            .args(["collect", "--task", "C", "--material", "cotton", "--out"])
+            .arg(&dir)
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{args:?}");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
+        assert!(!dir.exists(), "{args:?}: nothing is written");
+    }
+}

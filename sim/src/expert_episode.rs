@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use dlo_config::{Config, Material, Task};
 use rt_core::chunk::{ACTION_DIM, Chunk};
 use rt_core::kinematics::Ur5eKinematics;
+use rt_core::servo::ServoOutput;
 use rt_core::telemetry::{ServoEvent, ServoState};
 use rt_core::{JOINTS, Joints};
 
@@ -105,6 +106,22 @@ impl EpisodeOutcome {
 
 /// Runs one episode with the servo of `config`.
 pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome, String> {
+    run_episode_observed(config, spec, 0, &mut |_, _| Ok(()))
+}
+
+/// What an observer of an episode is handed every `every` controller periods: the lock-step
+/// harness after the period (the controller's measured state and world) and the servo's
+/// command of that period. An error from it ends the episode with that error.
+pub type Observer<'a> = dyn FnMut(&Lockstep, &ServoOutput) -> Result<(), String> + 'a;
+
+/// As [`run_episode`], calling `observe` after the first period and every `every` periods
+/// after it (`every` 0: never). A dataset writer takes its frames so.
+pub fn run_episode_observed(
+    config: &Config,
+    spec: &EpisodeSpec,
+    every: u64,
+    observe: &mut Observer,
+) -> Result<EpisodeOutcome, String> {
     let tool = config.servo.workspace.tool_offset;
     let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
     let start =
@@ -179,7 +196,10 @@ pub fn run_episode(config: &Config, spec: &EpisodeSpec) -> Result<EpisodeOutcome
             let world = ls.controller.world.as_ref().expect("placed");
             expert.step(world);
         }
-        ls.tick();
+        let command = ls.tick();
+        if every > 0 && k % every == 0 {
+            observe(&ls, &command)?;
+        }
         if spec.record && k % STEPS_PER_CHUNK as u64 == 0 {
             let world = ls.controller.world.as_ref().expect("placed");
             dlo.push((ls.controller.t, world.rod().nodes().to_vec()));

@@ -1,0 +1,158 @@
+//! A dataset this crate wrote, read in Python by pyarrow, pandas and Pillow alone, as
+//! LeRobot's reader does (`tools/lerobot_dataset_check.py`): schema types, frame ranges,
+//! indices, timestamps, the pandas-indexed task table, the statistics against numpy, and known
+//! frames bit for bit.
+//!
+//! The test installs pinned pyarrow, pandas, numpy and Pillow into `target/pyenv-datasets` on
+//! first use (no network afterwards). It is skipped, saying so, only where `python3` is absent.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use dlo_config::{Material, Task};
+use dlo_datasets::lerobot::{LerobotSpec, LerobotWriter};
+use dlo_datasets::{CameraImage, EpisodeMeta, FrameData};
+
+const PACKAGES: [&str; 4] = [
+    "pyarrow==26.0.1",
+    "pandas==3.1.2",
+    "numpy==2.4.6",
+    "pillow==13.0.0",
+];
+
+fn venv() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let env = root.join("target/pyenv-datasets");
+    let python = env.join("bin/python");
+    if Command::new("python3").arg("--version").output().is_err() {
+        eprintln!("SKIPPED: python3 is not installed, so the dataset cannot be read in Python");
+        return None;
+    }
+    let ready = python.exists()
+        && Command::new(&python)
+            .args(["-c", "import pyarrow, pandas, numpy, PIL"])
+            .status()
+            .is_ok_and(|s| s.success());
+    if !ready {
+        let ok = Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&env)
+            .status()
+            .unwrap()
+            .success();
+        assert!(
+            ok,
+            "python3 -m venv failed (Debian: apt-get install python3-venv)"
+        );
+        let ok = Command::new(&python)
+            .args(["-m", "pip", "install", "-q"])
+            .args(PACKAGES)
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "pip install {PACKAGES:?} failed");
+    }
+    Some(python)
+}
+
+const W: usize = 24;
+const H: usize = 18;
+
+fn pixels(ep: usize, k: usize, cam: usize) -> Vec<u8> {
+    (0..W * H * 3)
+        .map(|i| ((i * 5 + k * 11 + cam * 97 + ep * 31) % 256) as u8)
+        .collect()
+}
+
+fn state(ep: usize, k: usize) -> [f64; 7] {
+    std::array::from_fn(|i| -1.5 + ep as f64 * 0.3 + 0.0137 * k as f64 + 0.21 * i as f64)
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+#[test]
+fn python_reads_the_dataset_as_lerobot_does() {
+    let Some(python) = venv() else { return };
+    let dir = std::env::temp_dir().join(format!("dlo_datasets_python_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let spec = LerobotSpec {
+        fps: 50,
+        cameras: vec!["front".into(), "hand".into()],
+        width: W,
+        height: H,
+        robot_type: "ur5e".into(),
+    };
+    let mut w = LerobotWriter::create(&dir, spec).unwrap();
+    let cells = [
+        (Task::C, Material::Cotton, 9),
+        (Task::SH, Material::ThickAcrylic, 6),
+        (Task::C, Material::Cotton, 4),
+    ];
+    let mut expected = Vec::new();
+    let mut from = 0;
+    for (ep, &(task, material, frames)) in cells.iter().enumerate() {
+        let mut e = w.episode(EpisodeMeta {
+            task,
+            material,
+            seed: ep as u64,
+            source: "test".into(),
+            success: Some(true),
+        });
+        for k in 0..frames {
+            let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(ep, k, c)).collect();
+            let views: Vec<CameraImage> = imgs
+                .iter()
+                .map(|rgb| CameraImage {
+                    width: W,
+                    height: H,
+                    rgb,
+                })
+                .collect();
+            e.push(&FrameData {
+                state: state(ep, k),
+                action: state(ep, k + 1),
+                images: &views,
+            })
+            .unwrap();
+        }
+        w.commit(e).unwrap();
+        let k = frames - 2;
+        expected.push(serde_json::json!({
+            "index": from + k,
+            "key": "observation.images.hand",
+            "rgb_hex": hex(&pixels(ep, k, 1)),
+            "state": state(ep, k).map(|x| x as f32),
+        }));
+        from += frames;
+    }
+    let expected_path = dir.join("expected.json");
+    std::fs::write(
+        &expected_path,
+        serde_json::json!({ "frames": expected }).to_string(),
+    )
+    .unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/lerobot_dataset_check.py");
+    let out = Command::new(&python)
+        .arg(&script)
+        .arg(&dir)
+        .arg(&expected_path)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "the Python reader failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let seen: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(seen["episodes"], 3);
+    assert_eq!(seen["frames"], 19);
+    assert_eq!(seen["tasks"], 2);
+    assert_eq!(
+        seen["materials"],
+        serde_json::json!(["cotton", "thick_acrylic"])
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,0 +1,300 @@
+//! `dlo-servo collect`: demonstrations written as a dataset the trainers read.
+//!
+//! In the simulated world each episode runs in lock-step with the simulated UR5e, faster than
+//! real time, through the same servo and limiter as a policy's chunks: a frame every `1/fps` s
+//! holds the measured joints and gripper, the servo's command of that period and both cameras'
+//! images (rendered at the sensors' 640×480 and brought to the dataset's size by the same
+//! OpenCV-compatible bilinear resize the worker's pipeline uses). An episode ends after release
+//! and settling; it is committed to the dataset (written, then renamed into place) only when it
+//! succeeded, or with `--keep-failed`, marked as failed.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::{Args, ValueEnum};
+use dlo_config::{Material, Task};
+use dlo_datasets::lerobot::{LerobotEpisode, LerobotSpec, LerobotWriter};
+use dlo_datasets::{CameraImage, EpisodeMeta, FrameData, STATE_DIM};
+use ml_worker::image::RgbImage;
+use rt_core::JOINTS;
+use rt_core::servo::OutputMode;
+use sim::expert_episode::{EpisodeSpec, run_episode_observed};
+use sim::lockstep::PERIOD;
+use sim::scene::SceneRenderer;
+
+/// Arguments of `dlo-servo collect`.
+#[derive(Debug, Args)]
+pub struct CollectArgs {
+    /// Task: C, SV or SH.
+    #[arg(long, required_unless_present = "all", conflicts_with = "all")]
+    task: Option<Task>,
+    /// The DLO on the board.
+    #[arg(long, required_unless_present = "all", conflicts_with = "all")]
+    material: Option<Material>,
+    /// Every cell: the three tasks × the four materials.
+    #[arg(long)]
+    all: bool,
+    /// Episodes to keep per cell.
+    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    episodes: u64,
+    /// The dataset's directory (created; refused if it exists and is not empty).
+    #[arg(long)]
+    out: PathBuf,
+    /// The dataset format.
+    #[arg(long, value_enum, default_value_t = Format::Lerobot)]
+    format: Format,
+    /// First seed of the starts' draw; a cell's attempts take the seeds after it in turn (the
+    /// same seed gives every material and every policy the same start).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Who acts: `expert` (the scripted expert, privileged state), `spacemouse` or
+    /// `policy:CHECKPOINT`.
+    #[arg(long, default_value = "expert")]
+    source: String,
+    /// Keep failed episodes too (marked `success = false`).
+    #[arg(long)]
+    keep_failed: bool,
+    /// Attempts per cell before giving up on `--episodes` successes (default: 3 × episodes).
+    #[arg(long)]
+    max_attempts: Option<u64>,
+    /// Frames per second (an integer dividing the controller's 500 Hz).
+    #[arg(long, default_value_t = 50, value_parser = parse_fps)]
+    fps: u32,
+    /// Image size WIDTHxHEIGHT (RoboManipBaselines trains at 320x240).
+    #[arg(long, default_value = "320x240", value_parser = parse_size)]
+    image_size: (usize, usize),
+    /// Simulated time after which an episode is given up, s.
+    #[arg(long, default_value_t = 60.0, value_parser = crate::cli_numbers::run_seconds)]
+    time_limit: f64,
+    /// Vary each episode's DLO parameters by up to this share, drawn from its seed.
+    #[arg(long, default_value_t = 0.0, value_parser = crate::expert::parse_spread)]
+    vary: f64,
+    /// Configuration file (default: the built-in sim profile).
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+/// Dataset formats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Format {
+    /// LeRobot v3.0 (parquet, PNG images).
+    Lerobot,
+    /// RoboManipBaselines (`.rmb`/`.hdf5` per episode).
+    Rmb,
+}
+
+fn parse_fps(s: &str) -> Result<u32, String> {
+    let v: u32 = s
+        .parse()
+        .map_err(|_| format!("`{s}` is not a whole number of frames per second"))?;
+    let hz = (1.0 / PERIOD).round() as u32;
+    if v == 0 || !hz.is_multiple_of(v) {
+        return Err(format!(
+            "{v} fps does not divide the controller's {hz} Hz (e.g. 10, 25, 50, 100)"
+        ));
+    }
+    Ok(v)
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let bad = || format!("`{s}` is not WIDTHxHEIGHT (e.g. 320x240)");
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    let (w, h): (usize, usize) = (w.parse().map_err(|_| bad())?, h.parse().map_err(|_| bad())?);
+    if !(8..=sim::scene::SENSOR_WIDTH).contains(&w) || !(8..=sim::scene::SENSOR_HEIGHT).contains(&h)
+    {
+        return Err(format!(
+            "{w}x{h}: from 8x8 up to the sensors' {}x{}",
+            sim::scene::SENSOR_WIDTH,
+            sim::scene::SENSOR_HEIGHT
+        ));
+    }
+    Ok((w, h))
+}
+
+/// `dlo-servo collect`.
+pub fn run(args: CollectArgs) -> ExitCode {
+    match collect(&args) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("collect: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
+    if args.source != "expert" {
+        return Err(format!(
+            "--source {}: only the scripted expert (`--source expert`) collects yet; \
+             SpaceMouse teleoperation and policy rollouts are not built",
+            args.source
+        ));
+    }
+    if args.format == Format::Rmb {
+        return Err(
+            "--format rmb: the RoboManipBaselines writer is not built yet; use --format lerobot"
+                .into(),
+        );
+    }
+    let config = crate::load_config(args.config.as_ref(), None)?;
+    let cells: Vec<(Task, Material)> = if args.all {
+        Task::ALL
+            .iter()
+            .flat_map(|&t| Material::ALL.iter().map(move |&m| (t, m)))
+            .collect()
+    } else {
+        vec![(
+            args.task.expect("clap requires it"),
+            args.material.expect("clap requires it"),
+        )]
+    };
+    let (width, height) = args.image_size;
+    let renderer = SceneRenderer::new(config.servo.workspace.tool_offset);
+    let spec = LerobotSpec {
+        fps: args.fps,
+        cameras: renderer.cameras().to_vec(),
+        width,
+        height,
+        robot_type: "ur5e".into(),
+    };
+    let mut writer = LerobotWriter::create(&args.out, spec).map_err(|e| e.to_string())?;
+    let every = (1.0 / (PERIOD * args.fps as f64)).round() as u64;
+    let max_attempts = args.max_attempts.unwrap_or(3 * args.episodes);
+    let began = Instant::now();
+    let (mut sim_total, mut shortfall) = (0.0, false);
+    for (task, material) in cells {
+        let (mut kept, mut attempts) = (0u64, 0u64);
+        while kept < args.episodes && attempts < max_attempts {
+            let seed = args.seed + attempts;
+            attempts += 1;
+            let meta = EpisodeMeta {
+                task,
+                material,
+                seed,
+                source: args.source.clone(),
+                success: None,
+            };
+            let t0 = Instant::now();
+            let (mut episode, outcome) =
+                take_episode(&config, &writer, &renderer, meta, args, every)?;
+            sim_total += outcome.sim_time;
+            let success = outcome.success();
+            episode.set_success(Some(success));
+            let verdict = outcome
+                .verdict
+                .as_ref()
+                .map_or_else(|| "not judged".to_string(), |v| v.to_string());
+            if !success && !args.keep_failed {
+                println!(
+                    "{} {:<13} seed {seed:<4} discarded ({verdict}; {} frames, {:.1} s wall)",
+                    task.name(),
+                    material.name(),
+                    episode.len(),
+                    t0.elapsed().as_secs_f64()
+                );
+                continue;
+            }
+            let c = writer.commit(episode).map_err(|e| e.to_string())?;
+            kept += 1;
+            println!(
+                "{} {:<13} seed {seed:<4} episode {:<4} {} frames, {:.1} MB, {verdict}, {:.1} s wall",
+                task.name(),
+                material.name(),
+                c.index,
+                c.frames,
+                c.bytes as f64 / 1e6,
+                t0.elapsed().as_secs_f64()
+            );
+        }
+        if kept < args.episodes {
+            shortfall = true;
+            eprintln!(
+                "{} {}: {kept} of {} episodes kept after {attempts} attempts (the expert failed \
+                 the rest; --keep-failed keeps them, --max-attempts allows more)",
+                task.name(),
+                material.name(),
+                args.episodes
+            );
+        }
+    }
+    let wall = began.elapsed().as_secs_f64();
+    println!(
+        "{}: {} episodes, {} frames ({} fps), {:.0} s simulated in {wall:.1} s ({:.1} frames/s written)",
+        args.out.display(),
+        writer.episodes(),
+        writer.frames(),
+        args.fps,
+        sim_total,
+        writer.frames() as f64 / wall.max(1e-9)
+    );
+    Ok(if shortfall {
+        ExitCode::from(3)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+/// Runs one episode, taking a frame every `every` controller periods.
+fn take_episode(
+    config: &dlo_config::Config,
+    writer: &LerobotWriter,
+    renderer: &SceneRenderer,
+    meta: EpisodeMeta,
+    args: &CollectArgs,
+    every: u64,
+) -> Result<(LerobotEpisode, sim::expert_episode::EpisodeOutcome), String> {
+    let spec = EpisodeSpec {
+        task: meta.task,
+        material: meta.material,
+        tuned_for: meta.material,
+        seed: meta.seed,
+        time_limit: args.time_limit,
+        lead_time: sim::expert_episode::LEAD_TIME,
+        record: false,
+        vary: args.vary,
+    };
+    let mut episode = writer.episode(meta);
+    let (width, height) = args.image_size;
+    let mut observe = |ls: &sim::lockstep::Lockstep, out: &rt_core::servo::ServoOutput| {
+        let c = &ls.controller;
+        let gripper = c.gripper.position / 255.0;
+        let mut state = [0.0; STATE_DIM];
+        state[..JOINTS].copy_from_slice(&c.q);
+        state[JOINTS] = gripper;
+        // The servo's command of this period; before it arms (and after a stop) the arm holds
+        // where it is.
+        let mut action = state;
+        if out.mode == OutputMode::Servo {
+            action[..JOINTS].copy_from_slice(&out.q);
+            if out.gripper.is_finite() {
+                action[JOINTS] = out.gripper;
+            }
+        }
+        let images: Vec<RgbImage> = (0..renderer.cameras().len())
+            .map(|i| {
+                let f = renderer.render(i, &c.q, gripper, c.world.as_ref());
+                RgbImage::new(f.width, f.height, f.rgb)
+                    .map(|img| img.resize_linear(width, height))
+                    .map_err(|e| e.to_string())
+            })
+            .collect::<Result<_, _>>()?;
+        let views: Vec<CameraImage> = images
+            .iter()
+            .map(|img| CameraImage {
+                width: img.width,
+                height: img.height,
+                rgb: &img.data,
+            })
+            .collect();
+        episode
+            .push(&FrameData {
+                state,
+                action,
+                images: &views,
+            })
+            .map_err(|e| e.to_string())
+    };
+    let outcome = run_episode_observed(config, &spec, every, &mut observe)?;
+    Ok((episode, outcome))
+}
