@@ -41,7 +41,8 @@ pub struct CollectArgs {
     /// The dataset's directory (created; refused if it exists and is not empty).
     #[arg(long)]
     out: PathBuf,
-    /// The dataset format.
+    /// The dataset format: LeRobot v3.0, or RoboManipBaselines' single-file `.hdf5` per episode
+    /// (in a build with the `rmb` feature).
     #[arg(long, value_enum, default_value_t = Format::Lerobot)]
     format: Format,
     /// First seed of the starts' draw; a cell's attempts take the seeds after it in turn (the
@@ -131,9 +132,11 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
             args.source
         ));
     }
+    #[cfg(not(feature = "rmb"))]
     if args.format == Format::Rmb {
         return Err(
-            "--format rmb: the RoboManipBaselines writer is not built yet; use --format lerobot"
+            "--format rmb: this build has no RoboManipBaselines writer; build with \
+             `--features rmb` (it links the system HDF5 library: Debian libhdf5-dev)"
                 .into(),
         );
     }
@@ -151,14 +154,7 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     };
     let (width, height) = args.image_size;
     let renderer = SceneRenderer::new(config.servo.workspace.tool_offset);
-    let spec = LerobotSpec {
-        fps: args.fps,
-        cameras: renderer.cameras().to_vec(),
-        width,
-        height,
-        robot_type: "ur5e".into(),
-    };
-    let mut writer = LerobotWriter::create(&args.out, spec).map_err(|e| e.to_string())?;
+    let mut writer = Sink::create(args, renderer.cameras().to_vec(), width, height)?;
     let every = (1.0 / (PERIOD * args.fps as f64)).round() as u64;
     let max_attempts = args.max_attempts.unwrap_or(3 * args.episodes);
     let began = Instant::now();
@@ -195,15 +191,13 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                 );
                 continue;
             }
-            let c = writer.commit(episode).map_err(|e| e.to_string())?;
+            let (index, frames, bytes) = writer.commit(episode)?;
             kept += 1;
             println!(
-                "{} {:<13} seed {seed:<4} episode {:<4} {} frames, {:.1} MB, {verdict}, {:.1} s wall",
+                "{} {:<13} seed {seed:<4} episode {index:<4} {frames} frames, {:.1} MB, {verdict}, {:.1} s wall",
                 task.name(),
                 material.name(),
-                c.index,
-                c.frames,
-                c.bytes as f64 / 1e6,
+                bytes as f64 / 1e6,
                 t0.elapsed().as_secs_f64()
             );
         }
@@ -235,15 +229,136 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     })
 }
 
+/// Where a collection's episodes go.
+enum Sink {
+    Lerobot(Box<LerobotWriter>),
+    #[cfg(feature = "rmb")]
+    Rmb(dlo_datasets::rmb::RmbWriter),
+}
+
+/// One episode being taken, in the sink's format.
+enum Episode {
+    Lerobot(LerobotEpisode),
+    #[cfg(feature = "rmb")]
+    Rmb(dlo_datasets::rmb::RmbEpisode),
+}
+
+impl Sink {
+    fn create(
+        args: &CollectArgs,
+        cameras: Vec<String>,
+        width: usize,
+        height: usize,
+    ) -> Result<Self, String> {
+        match args.format {
+            Format::Lerobot => {
+                let spec = LerobotSpec {
+                    fps: args.fps,
+                    cameras,
+                    width,
+                    height,
+                    robot_type: "ur5e".into(),
+                };
+                LerobotWriter::create(&args.out, spec)
+                    .map(|w| Sink::Lerobot(Box::new(w)))
+                    .map_err(|e| e.to_string())
+            }
+            #[cfg(feature = "rmb")]
+            Format::Rmb => {
+                let spec = dlo_datasets::rmb::RmbSpec {
+                    cameras,
+                    width,
+                    height,
+                    demo_name: "DloServoSimUR5eCable".into(),
+                    env: "DloServoSimUR5eCableEnv".into(),
+                };
+                dlo_datasets::rmb::RmbWriter::create(&args.out, spec)
+                    .map(Sink::Rmb)
+                    .map_err(|e| e.to_string())
+            }
+            #[cfg(not(feature = "rmb"))]
+            Format::Rmb => unreachable!("refused before"),
+        }
+    }
+
+    fn episode(&self, meta: EpisodeMeta) -> Result<Episode, String> {
+        match self {
+            Sink::Lerobot(w) => Ok(Episode::Lerobot(w.episode(meta))),
+            #[cfg(feature = "rmb")]
+            Sink::Rmb(w) => w.episode(meta).map(Episode::Rmb).map_err(|e| e.to_string()),
+        }
+    }
+
+    /// Commits `e`: its index, frames and bytes.
+    fn commit(&mut self, e: Episode) -> Result<(usize, usize, u64), String> {
+        match (self, e) {
+            (Sink::Lerobot(w), Episode::Lerobot(e)) => w
+                .commit(e)
+                .map(|c| (c.index, c.frames, c.bytes))
+                .map_err(|e| e.to_string()),
+            #[cfg(feature = "rmb")]
+            (Sink::Rmb(w), Episode::Rmb(e)) => w
+                .commit(e)
+                .map(|c| (c.index, c.frames, c.bytes))
+                .map_err(|e| e.to_string()),
+            #[cfg(feature = "rmb")]
+            _ => unreachable!("an episode goes to the sink that began it"),
+        }
+    }
+
+    fn episodes(&self) -> usize {
+        match self {
+            Sink::Lerobot(w) => w.episodes(),
+            #[cfg(feature = "rmb")]
+            Sink::Rmb(w) => w.episodes(),
+        }
+    }
+
+    fn frames(&self) -> usize {
+        match self {
+            Sink::Lerobot(w) => w.frames(),
+            #[cfg(feature = "rmb")]
+            Sink::Rmb(w) => w.frames(),
+        }
+    }
+}
+
+impl Episode {
+    fn len(&self) -> usize {
+        match self {
+            Episode::Lerobot(e) => e.len(),
+            #[cfg(feature = "rmb")]
+            Episode::Rmb(e) => e.len(),
+        }
+    }
+
+    fn set_success(&mut self, s: Option<bool>) {
+        match self {
+            Episode::Lerobot(e) => e.set_success(s),
+            #[cfg(feature = "rmb")]
+            Episode::Rmb(e) => e.set_success(s),
+        }
+    }
+}
+
+/// The TCP pose of `q` as RMB stores it: x, y, z, qw, qx, qy, qz.
+#[cfg(feature = "rmb")]
+fn tcp_pose(kin: &rt_core::kinematics::Ur5eKinematics, q: &[f64; JOINTS]) -> [f64; 7] {
+    let flange = kin.link_frames(q)[JOINTS - 1];
+    let p = kin.tcp(q);
+    let r = flange.rotation;
+    [p.x, p.y, p.z, r.w, r.i, r.j, r.k]
+}
+
 /// Runs one episode, taking a frame every `every` controller periods.
 fn take_episode(
     config: &dlo_config::Config,
-    writer: &LerobotWriter,
+    writer: &Sink,
     renderer: &SceneRenderer,
     meta: EpisodeMeta,
     args: &CollectArgs,
     every: u64,
-) -> Result<(LerobotEpisode, sim::expert_episode::EpisodeOutcome), String> {
+) -> Result<(Episode, sim::expert_episode::EpisodeOutcome), String> {
     let spec = EpisodeSpec {
         task: meta.task,
         material: meta.material,
@@ -254,8 +369,12 @@ fn take_episode(
         record: false,
         vary: args.vary,
     };
-    let mut episode = writer.episode(meta);
+    let mut episode = writer.episode(meta)?;
     let (width, height) = args.image_size;
+    #[cfg(feature = "rmb")]
+    let kin = rt_core::kinematics::Ur5eKinematics::new(config.servo.workspace.tool_offset);
+    #[cfg(feature = "rmb")]
+    let fps = args.fps as f64;
     let mut observe = |ls: &sim::lockstep::Lockstep, out: &rt_core::servo::ServoOutput| {
         let c = &ls.controller;
         let gripper = c.gripper.position / 255.0;
@@ -287,13 +406,26 @@ fn take_episode(
                 rgb: &img.data,
             })
             .collect();
-        episode
-            .push(&FrameData {
-                state,
-                action,
-                images: &views,
-            })
-            .map_err(|e| e.to_string())
+        let frame = FrameData {
+            state,
+            action,
+            images: &views,
+        };
+        match &mut episode {
+            Episode::Lerobot(e) => e.push(&frame).map_err(|e| e.to_string()),
+            #[cfg(feature = "rmb")]
+            Episode::Rmb(e) => {
+                let commanded: [f64; JOINTS] = std::array::from_fn(|i| action[i]);
+                e.push(&dlo_datasets::rmb::RmbFrame {
+                    frame,
+                    time: e.len() as f64 / fps,
+                    joint_velocity: c.qd,
+                    measured_eef: tcp_pose(&kin, &c.q),
+                    command_eef: tcp_pose(&kin, &commanded),
+                })
+                .map_err(|e| e.to_string())
+            }
+        }
     };
     let outcome = run_episode_observed(config, &spec, every, &mut observe)?;
     Ok((episode, outcome))

@@ -732,10 +732,6 @@ fn collect_refuses_what_it_cannot_do_before_running() {
         ),
         (vec!["--image-size", "320"], "is not WIDTHxHEIGHT"),
         (vec!["--source", "spacemouse"], "only the scripted expert"),
-        (
-            vec!["--format", "rmb"],
-            "RoboManipBaselines writer is not built yet",
-        ),
     ] {
         let out = dlo_servo()
             .args(["collect", "--task", "C", "--material", "cotton", "--out"])
@@ -747,5 +743,58 @@ fn collect_refuses_what_it_cannot_do_before_running() {
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(stderr.contains(says), "{args:?}: {stderr}");
         assert!(!dir.exists(), "{args:?}: nothing is written");
+    }
+}
+
+#[test]
+fn collect_writes_rmb_episodes_in_a_build_with_the_rmb_feature_and_refuses_them_in_one_without() {
+    let dir = std::env::temp_dir().join(format!("dlo_collect_rmb_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = dlo_servo()
+        .args([
+            "collect",
+            "--task",
+            "C",
+            "--material",
+            "cotton",
+            "--episodes",
+            "1",
+            "--fps",
+            "25",
+            "--image-size",
+            "32x24",
+            "--time-limit",
+            "1",
+            "--keep-failed",
+            "--format",
+            "rmb",
+            "--out",
+        ])
+        .arg(&dir)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if cfg!(feature = "rmb") {
+        assert!(out.status.success(), "{stdout}\n{stderr}");
+        assert!(
+            stdout.contains("1 episodes, 25 frames (25 fps)"),
+            "{stdout}"
+        );
+        let files: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(
+            files,
+            ["DloServoSimUR5eCable_000_C_cotton.hdf5"],
+            "{files:?}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    } else {
+        assert!(!out.status.success());
+        assert!(stderr.contains("build with `--features rmb`"), "{stderr}");
+        assert!(!dir.exists());
     }
 }

@@ -4,7 +4,7 @@
 //! (`observation.state`), what the servo commanded at that instant (`action`), one image per
 //! camera, and the episode's task and material. [`lerobot`] writes them as a LeRobot v3.0
 //! dataset (the layout `LeRobotDataset` loads offline), reads that layout back and checks every
-//! invariant a reader relies on.
+//! invariant a reader relies on; [`rmb`] (feature `rmb`) writes RoboManipBaselines episodes.
 //!
 //! Each episode is written to temporary files and renamed into place, and the dataset's
 //! metadata is rewritten after it, so a collection killed between episodes leaves every
@@ -16,6 +16,8 @@
 pub mod error;
 pub mod frame;
 pub mod lerobot;
+#[cfg(feature = "rmb")]
+pub mod rmb;
 pub mod stats;
 
 pub use error::{DatasetError, Result};

@@ -3,57 +3,19 @@
 //! indices, timestamps, the pandas-indexed task table, the statistics against numpy, and known
 //! frames bit for bit.
 //!
-//! The test installs pinned pyarrow, pandas, numpy and Pillow into `target/pyenv-datasets` on
-//! first use (no network afterwards). It is skipped, saying so, only where `python3` is absent.
+//! The test installs pinned Python packages into `target/pyenv-datasets` on first use (see
+//! `common`). It is skipped, saying so, only where `python3` is absent.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 use std::process::Command;
+
+use common::venv;
 
 use dlo_config::{Material, Task};
 use dlo_datasets::lerobot::{LerobotSpec, LerobotWriter};
 use dlo_datasets::{CameraImage, EpisodeMeta, FrameData};
-
-const PACKAGES: [&str; 4] = [
-    "pyarrow==26.0.1",
-    "pandas==3.1.2",
-    "numpy==2.4.6",
-    "pillow==13.0.0",
-];
-
-fn venv() -> Option<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let env = root.join("target/pyenv-datasets");
-    let python = env.join("bin/python");
-    if Command::new("python3").arg("--version").output().is_err() {
-        eprintln!("SKIPPED: python3 is not installed, so the dataset cannot be read in Python");
-        return None;
-    }
-    let ready = python.exists()
-        && Command::new(&python)
-            .args(["-c", "import pyarrow, pandas, numpy, PIL"])
-            .status()
-            .is_ok_and(|s| s.success());
-    if !ready {
-        let ok = Command::new("python3")
-            .args(["-m", "venv"])
-            .arg(&env)
-            .status()
-            .unwrap()
-            .success();
-        assert!(
-            ok,
-            "python3 -m venv failed (Debian: apt-get install python3-venv)"
-        );
-        let ok = Command::new(&python)
-            .args(["-m", "pip", "install", "-q"])
-            .args(PACKAGES)
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "pip install {PACKAGES:?} failed");
-    }
-    Some(python)
-}
 
 const W: usize = 24;
 const H: usize = 18;

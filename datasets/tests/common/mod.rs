@@ -1,0 +1,51 @@
+//! The Python environment the readers' checks run in: pinned pyarrow, pandas, numpy, Pillow and
+//! h5py in `target/pyenv-datasets`, installed on first use (no network afterwards).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// What the checks import.
+const PACKAGES: [&str; 5] = [
+    "pyarrow==26.0.1",
+    "pandas==3.1.2",
+    "numpy==2.4.6",
+    "pillow==13.0.0",
+    "h5py==3.16.0",
+];
+
+/// The Python with [`PACKAGES`], installed on first use; None (the test skipped, saying so)
+/// where `python3` is absent.
+pub fn venv() -> Option<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let env = root.join("target/pyenv-datasets");
+    let python = env.join("bin/python");
+    if Command::new("python3").arg("--version").output().is_err() {
+        eprintln!("SKIPPED: python3 is not installed, so the dataset cannot be read in Python");
+        return None;
+    }
+    let ready = python.exists()
+        && Command::new(&python)
+            .args(["-c", "import pyarrow, pandas, numpy, PIL, h5py"])
+            .status()
+            .is_ok_and(|s| s.success());
+    if !ready {
+        let ok = Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&env)
+            .status()
+            .unwrap()
+            .success();
+        assert!(
+            ok,
+            "python3 -m venv failed (Debian: apt-get install python3-venv)"
+        );
+        let ok = Command::new(&python)
+            .args(["-m", "pip", "install", "-q"])
+            .args(PACKAGES)
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "pip install {PACKAGES:?} failed");
+    }
+    Some(python)
+}

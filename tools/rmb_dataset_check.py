@@ -1,0 +1,103 @@
+"""Reads the RoboManipBaselines episodes `dlo-servo collect --format rmb` wrote with h5py, as
+RMB's trainer does, and checks what it relies on.
+
+Lists the episodes as RMB's `find_rmb_files` does (a sorted recursive glob of `*.hdf5`, without
+`*.rmb.hdf5`), then per file: the root attributes (`camera_names`, `env`, `task_desc`, `format`,
+…), every key's dtype and shape (float64, time on the first axis), the gripper in the Robotiq's
+0–255 register units, each camera's `(T, H, W, 3)` uint8 images, and RMB's default
+sub-sampling (`[::3]`). Used by `datasets/tests/rmb.rs`; by hand: `python rmb_dataset_check.py
+DIR [EXPECTED.json]`. Prints one JSON line; exits non-zero on the first broken expectation.
+"""
+
+import glob
+import json
+import os
+import sys
+
+import h5py
+import numpy as np
+
+root = sys.argv[1]
+expected = json.load(open(sys.argv[2])) if len(sys.argv) > 2 else None
+
+
+def fail(what):
+    print(f"FAIL: {what}", file=sys.stderr)
+    sys.exit(1)
+
+
+files = sorted(
+    f for f in glob.glob(os.path.join(root, "**", "*.hdf5"), recursive=True) if not f.endswith(".rmb.hdf5")
+)
+if not files:
+    fail(f"no .hdf5 episode under {root}")
+
+JOINT_KEYS = {
+    "measured_joint_pos": 7,
+    "measured_joint_vel": 7,
+    "measured_gripper_joint_pos": 1,
+    "measured_eef_pose": 7,
+    "command_joint_pos": 7,
+    "command_gripper_joint_pos": 1,
+    "command_eef_pose": 7,
+    "measured_joint_pos_rel": 7,
+    "command_joint_pos_rel": 7,
+    "measured_gripper_joint_pos_rel": 1,
+    "command_gripper_joint_pos_rel": 1,
+}
+seen = []
+for path in files:
+    with h5py.File(path, "r") as f:
+        a = f.attrs
+        for key in ("demo_name", "task_desc", "version", "env", "format", "material", "groove_task"):
+            if not isinstance(a[key], str):
+                fail(f"{path}: attribute {key} is {type(a[key])}, not a string")
+        if a["format"] != "RmbData-SingleHDF5":
+            fail(f"{path}: format {a['format']}")
+        cams = [str(c) for c in a["camera_names"]]
+        if not cams:
+            fail(f"{path}: no camera_names")
+        int(a["world_idx"])
+        t = f["time"][()]
+        T = len(t)
+        if t.dtype != np.float64 or t.shape != (T,) or not (np.diff(t) > 0).all():
+            fail(f"{path}: time must be float64 (T,) increasing")
+        for key, width in JOINT_KEYS.items():
+            d = f[key]
+            if d.dtype != np.float64 or d.shape != (T, width):
+                fail(f"{path}: {key} is {d.dtype} {d.shape}, RMB reads float64 ({T}, {width})")
+            if not np.isfinite(d[()]).all():
+                fail(f"{path}: {key} has a non-finite value")
+        for key in ("measured_joint_pos", "command_joint_pos"):
+            g = f[key][:, 6]
+            if g.min() < 0 or g.max() > 255:
+                fail(f"{path}: {key} gripper outside 0–255")
+            if not np.array_equal(g, f[key.replace("joint_pos", "gripper_joint_pos")][:, 0]):
+                fail(f"{path}: {key}[:, 6] differs from the gripper key")
+        rel = f["command_joint_pos_rel"][()]
+        if not np.allclose(rel[1:], np.diff(f["command_joint_pos"][()], axis=0)) or rel[0].any():
+            fail(f"{path}: command_joint_pos_rel is not the step difference")
+        shapes = {}
+        for cam in cams:
+            img = f[f"{cam}_rgb_image"]
+            if img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != T or img.shape[3] != 3:
+                fail(f"{path}: {cam}_rgb_image is {img.dtype} {img.shape}, RMB reads uint8 ({T}, H, W, 3)")
+            shapes[cam] = list(img.shape[1:3])
+            # RMB's default skip of 3, images and keys alike.
+            if img[::3].shape[0] != len(t[::3]):
+                fail(f"{path}: sub-sampled images and times differ in length")
+        seen.append({"file": os.path.basename(path), "frames": T, "cameras": cams, "image_hw": shapes,
+                     "material": a["material"], "success": int(a["success"]),
+                     "gripper_max": float(f["measured_joint_pos"][:, 6].max())})
+        if expected:
+            for e in expected["frames"]:
+                if e["file"] != os.path.basename(path):
+                    continue
+                img = f[e["key"]][e["frame"]]
+                want = np.frombuffer(bytes.fromhex(e["rgb_hex"]), dtype=np.uint8).reshape(img.shape)
+                if not np.array_equal(img, want):
+                    fail(f"{path}: {e['key']} frame {e['frame']} differs")
+                if not np.array_equal(f["measured_joint_pos"][e["frame"]], np.array(e["measured"])):
+                    fail(f"{path}: measured_joint_pos frame {e['frame']} {f['measured_joint_pos'][e['frame']]}")
+
+print(json.dumps({"episodes": seen}))
