@@ -798,3 +798,57 @@ fn collect_writes_rmb_episodes_in_a_build_with_the_rmb_feature_and_refuses_them_
         assert!(!dir.exists());
     }
 }
+
+#[test]
+fn a_collection_killed_mid_episode_leaves_every_completed_episode_readable() {
+    use std::io::{BufRead, BufReader};
+    let dir = std::env::temp_dir().join(format!("dlo_collect_killed_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut child = dlo_servo()
+        .args([
+            "collect",
+            "--task",
+            "C",
+            "--material",
+            "cotton",
+            "--episodes",
+            "20",
+            "--fps",
+            "10",
+            "--image-size",
+            "64x48",
+            "--time-limit",
+            "3",
+            "--keep-failed",
+            "--out",
+        ])
+        .arg(&dir)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Killed (SIGKILL: no clean-up of any kind) once the second episode is committed, while the
+    // third is being taken.
+    let stdout = child.stdout.take().unwrap();
+    let mut lines = BufReader::new(stdout).lines();
+    let mut committed = 0;
+    while committed < 2 {
+        let line = lines.next().expect("collect ended early").unwrap();
+        committed += usize::from(line.contains(" episode "));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    let out = dlo_servo()
+        .args(["dataset", "check"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("every invariant holds"), "{stdout}");
+    let info = std::fs::read_to_string(dir.join("meta/info.json")).unwrap();
+    let info: serde_json::Value = serde_json::from_str(&info).unwrap();
+    assert!(info["total_episodes"].as_u64().unwrap() >= 2, "{info}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -167,12 +167,10 @@ impl LerobotWriter {
             });
         }
         let task = episode.meta.task_string();
+        // A new task joins the table only once the episode's files are in place.
         let (task_index, new_task) = match self.tasks.iter().position(|t| *t == task) {
             Some(i) => (i, false),
-            None => {
-                self.tasks.push(task.clone());
-                (self.tasks.len() - 1, true)
-            }
+            None => (self.tasks.len(), true),
         };
         let index = self.episodes;
         let (chunk, file) = file_of(index);
@@ -184,12 +182,10 @@ impl LerobotWriter {
         if let Err(e) = write_parquet(&episodes_file(&self.root, chunk, file), &row) {
             // Without its metadata row the data file would be an orphan: take it back.
             let _ = fs::remove_file(&path);
-            if new_task {
-                self.tasks.pop();
-            }
             return Err(e);
         }
         if new_task {
+            self.tasks.push(task);
             write_parquet(&self.root.join(TASKS_PATH), &tasks_batch(&self.tasks))?;
         }
         self.episodes += 1;
