@@ -4,7 +4,9 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Subcommand;
-use dlo_datasets::lerobot;
+use dlo_datasets::{STATE_NAMES, lerobot};
+use viz::dataset::{DatasetEpisode, DatasetFrame, log_dataset_episode};
+use viz::sink::SinkTarget;
 
 /// `dlo-servo dataset` subcommands.
 #[derive(Debug, Subcommand)]
@@ -13,6 +15,24 @@ pub enum DatasetCommand {
     Info {
         /// The dataset's directory.
         dir: PathBuf,
+    },
+    /// One episode into Rerun, as LeRobot's viewer shows it: each camera's frames, the state and
+    /// the action element by element, the labels.
+    View {
+        /// The dataset's directory.
+        dir: PathBuf,
+        /// The episode's index.
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Write the recording to this `.rrd` file (default: `runs/dataset_episode_K.rrd`).
+        #[arg(long, conflicts_with_all = ["connect", "spawn"])]
+        out: Option<PathBuf>,
+        /// Stream to a running viewer at this address (e.g. `rerun+http://127.0.0.1:9876/proxy`).
+        #[arg(long, conflicts_with = "spawn")]
+        connect: Option<String>,
+        /// Start a viewer (`rerun` on the PATH) and stream to it.
+        #[arg(long)]
+        spawn: bool,
     },
     /// Checks every invariant LeRobot's reader relies on (schema, frame ranges, indices,
     /// timestamps, tasks, statistics, every image decoded); exit 1 if one is broken.
@@ -59,6 +79,42 @@ pub fn run(cmd: DatasetCommand) -> ExitCode {
                 ExitCode::from(1)
             }
         },
+        DatasetCommand::View {
+            dir,
+            episode,
+            out,
+            connect,
+            spawn,
+        } => {
+            let target = match (out, connect, spawn) {
+                (_, _, true) => SinkTarget::Spawn,
+                (_, Some(url), _) => SinkTarget::Connect(url),
+                (Some(path), _, _) => SinkTarget::Record(path),
+                _ => {
+                    SinkTarget::Record(PathBuf::from(format!("runs/dataset_episode_{episode}.rrd")))
+                }
+            };
+            match view(&dir, episode, &target) {
+                Ok(frames) => {
+                    let whereto = match &target {
+                        SinkTarget::Record(p) => {
+                            format!("{} (open with `rerun {}`)", p.display(), p.display())
+                        }
+                        SinkTarget::Connect(u) => u.clone(),
+                        SinkTarget::Spawn => "a spawned viewer".into(),
+                    };
+                    println!(
+                        "episode {episode} of {}: {frames} frames to {whereto}",
+                        dir.display()
+                    );
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("dataset view: {e}");
+                    ExitCode::from(1)
+                }
+            }
+        }
         DatasetCommand::Check { dir } => match lerobot::check(&dir) {
             Ok(r) => {
                 for p in &r.problems {
@@ -88,4 +144,45 @@ pub fn run(cmd: DatasetCommand) -> ExitCode {
             }
         },
     }
+}
+
+/// Logs episode `index` of the dataset at `dir` to `target`; returns its frames.
+fn view(dir: &std::path::Path, index: usize, target: &SinkTarget) -> Result<usize, String> {
+    let ep = lerobot::read_episode(dir, index).map_err(|e| e.to_string())?;
+    let r = &ep.row;
+    let description = format!(
+        "episode {} of {}: task {}, material {}, seed {}, source {}, success {}; {} frames",
+        r.index,
+        dir.display(),
+        r.groove_task.as_deref().unwrap_or("?"),
+        r.material.as_deref().unwrap_or("?"),
+        r.seed.map_or_else(|| "?".into(), |s| s.to_string()),
+        r.source.as_deref().unwrap_or("?"),
+        r.success
+            .map_or_else(|| "not judged".into(), |s| s.to_string()),
+        r.length
+    );
+    let cameras: Vec<String> = ep
+        .images
+        .iter()
+        .map(|(k, _)| k.trim_start_matches("observation.images.").to_string())
+        .collect();
+    let frames = (0..ep.timestamps.len())
+        .map(|k| DatasetFrame {
+            t: ep.timestamps[k] as f64,
+            state: ep.state[k].clone(),
+            action: ep.action[k].clone(),
+            png: ep.images.iter().map(|(_, f)| f[k].clone()).collect(),
+        })
+        .collect();
+    let episode = DatasetEpisode {
+        description,
+        names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
+        cameras,
+        frames,
+    };
+    let rec = viz::sink::open("dlo-servo-dataset", target).map_err(|e| e.to_string())?;
+    let n = log_dataset_episode(&rec, &episode).map_err(|e| e.to_string())?;
+    rec.flush_blocking().map_err(|e| e.to_string())?;
+    Ok(n)
 }

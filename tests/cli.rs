@@ -707,6 +707,28 @@ fn collect_writes_a_dataset_that_info_and_check_read() {
     assert!(stdout.contains("SH    thin_acrylic"), "{stdout}");
     assert!(stdout.contains("0/1"), "{stdout}");
 
+    // The episode into a recording; an episode the dataset does not have is refused by name.
+    let rrd = dir.with_extension("rrd");
+    let out = dlo_servo()
+        .args(["dataset", "view", "--episode", "0", "--out"])
+        .arg(&rrd)
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("20 frames to"), "{stdout}");
+    assert!(std::fs::metadata(&rrd).unwrap().len() > 0);
+    std::fs::remove_file(&rrd).unwrap();
+    let out = dlo_servo()
+        .args(["dataset", "view", "--episode", "5"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("no episode 5"), "{stderr}");
+
     // The directory now holds a dataset: a second collection into it is refused by name.
     let out = dlo_servo()
         .args(["collect", "--task", "C", "--material", "cotton", "--out"])

@@ -44,6 +44,7 @@
 //! | `world/events` | TextLog + AnyValues | over-tension, release, the verdict; `kind`, and `success`/`inside_fraction` for the verdict |
 
 pub mod analysis;
+pub mod dataset;
 pub mod logger;
 pub mod record;
 pub mod recorded;

@@ -22,7 +22,9 @@ pub mod write;
 use std::path::{Path, PathBuf};
 
 pub use check::{CheckReport, check};
-pub use read::{DatasetSummary, EpisodeRow, read_episodes, read_info, summarise};
+pub use read::{
+    DatasetSummary, EpisodeData, EpisodeRow, read_episode, read_episodes, read_info, summarise,
+};
 pub use schema::LerobotSpec;
 pub use write::{CommittedEpisode, LerobotEpisode, LerobotWriter};
 

@@ -262,3 +262,97 @@ fn dir_bytes(dir: &Path) -> u64 {
         })
         .sum()
 }
+
+/// One episode's frames as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeData {
+    /// Its metadata row.
+    pub row: EpisodeRow,
+    /// `timestamp` of each frame, s.
+    pub timestamps: Vec<f32>,
+    /// `observation.state` of each frame.
+    pub state: Vec<Vec<f32>>,
+    /// `action` of each frame.
+    pub action: Vec<Vec<f32>>,
+    /// Per camera (name, PNG file of each frame), in `info.json`'s order.
+    pub images: Vec<(String, Vec<Vec<u8>>)>,
+}
+
+/// Reads episode `index` (its metadata row, then its rows of its data file).
+pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
+    let info = read_info(root)?;
+    let rows = read_episodes(root)?;
+    let row = rows
+        .into_iter()
+        .find(|r| r.index == index as i64)
+        .ok_or_else(|| {
+            DatasetError::invalid(
+                root,
+                format!("no episode {index} (`dataset info` lists the episodes)"),
+            )
+        })?;
+    let cameras: Vec<String> = info["features"]
+        .as_object()
+        .map(|f| {
+            f.iter()
+                .filter(|(_, v)| v["dtype"] == "image")
+                .map(|(k, _)| k.clone())
+                .collect()
+        })
+        .unwrap_or_default();
+    let file = super::data_file(root, row.data_chunk as usize, row.data_file as usize);
+    let mut out = EpisodeData {
+        row,
+        timestamps: Vec::new(),
+        state: Vec::new(),
+        action: Vec::new(),
+        images: cameras.iter().map(|c| (c.clone(), Vec::new())).collect(),
+    };
+    for batch in read_parquet(&file)? {
+        let bad = |what: &str| DatasetError::invalid(&file, what.to_string());
+        let episode = batch
+            .column_by_name("episode_index")
+            .and_then(|c| c.as_primitive_opt::<Int64Type>())
+            .ok_or_else(|| bad("no int64 episode_index"))?;
+        let ts = batch
+            .column_by_name("timestamp")
+            .and_then(|c| c.as_primitive_opt::<arrow_array::types::Float32Type>())
+            .ok_or_else(|| bad("no float32 timestamp"))?;
+        let vectors = |name: &str| -> Result<Vec<Vec<f32>>> {
+            let l = batch
+                .column_by_name(name)
+                .and_then(|c| c.as_fixed_size_list_opt())
+                .ok_or_else(|| bad(&format!("no fixed-size list {name}")))?;
+            let v = l
+                .values()
+                .as_primitive_opt::<arrow_array::types::Float32Type>()
+                .ok_or_else(|| bad(&format!("{name} is not float32")))?;
+            let w = l.value_length() as usize;
+            Ok(v.values().chunks(w).map(<[f32]>::to_vec).collect())
+        };
+        let state = vectors(super::schema::STATE_KEY)?;
+        let action = vectors(super::schema::ACTION_KEY)?;
+        let mut pngs = Vec::new();
+        for (cam, _) in &out.images {
+            let st = batch
+                .column_by_name(cam)
+                .and_then(|c| c.as_struct_opt())
+                .and_then(|s| s.column_by_name("bytes"))
+                .and_then(|b| b.as_binary_opt::<i32>().cloned())
+                .ok_or_else(|| bad(&format!("no image struct {cam}")))?;
+            pngs.push(st);
+        }
+        for r in 0..batch.num_rows() {
+            if episode.value(r) != index as i64 {
+                continue;
+            }
+            out.timestamps.push(ts.value(r));
+            out.state.push(state[r].clone());
+            out.action.push(action[r].clone());
+            for (c, b) in pngs.iter().enumerate() {
+                out.images[c].1.push(b.value(r).to_vec());
+            }
+        }
+    }
+    Ok(out)
+}

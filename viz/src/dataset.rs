@@ -1,0 +1,73 @@
+//! A dataset's episode in a recording, as LeRobot's own viewer shows one: each camera's frames,
+//! the state and the action element by element, and the episode's labels. The records are plain
+//! data: the binary reads the dataset and hands them over, so this crate knows nothing of its
+//! format.
+//!
+//! | entity path | archetype | what |
+//! |---|---|---|
+//! | `dataset/camera/<name>` | EncodedImage | the stored PNG of each frame |
+//! | `dataset/state/<element>` | Scalars | the measured state |
+//! | `dataset/action/<element>` | Scalars | the commanded action |
+//! | `dataset/info` | TextLog (static) | the episode's labels |
+//!
+//! Timelines: `episode_time` (the frames' timestamps, s) and `frame`.
+
+use rerun::components::MediaType;
+use rerun::{EncodedImage, RecordingStream, Scalars, TextLog};
+
+use crate::sink::VizError;
+
+/// One frame of a dataset's episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetFrame {
+    /// Its timestamp, s.
+    pub t: f64,
+    /// The state, element by element.
+    pub state: Vec<f32>,
+    /// The action, element by element.
+    pub action: Vec<f32>,
+    /// Each camera's image as stored (PNG), in the episode's camera order.
+    pub png: Vec<Vec<u8>>,
+}
+
+/// A dataset's episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetEpisode {
+    /// Its labels, in words.
+    pub description: String,
+    /// The names of the state's and the action's elements.
+    pub names: Vec<String>,
+    /// The cameras' names.
+    pub cameras: Vec<String>,
+    /// Its frames.
+    pub frames: Vec<DatasetFrame>,
+}
+
+fn rerun_err(e: impl std::fmt::Display) -> VizError {
+    VizError::Rerun(e.to_string())
+}
+
+/// Logs `episode` to `rec`; returns the frames logged.
+pub fn log_dataset_episode(
+    rec: &RecordingStream,
+    episode: &DatasetEpisode,
+) -> Result<usize, VizError> {
+    rec.log_static("dataset/info", &TextLog::new(episode.description.clone()))
+        .map_err(rerun_err)?;
+    for (k, f) in episode.frames.iter().enumerate() {
+        rec.set_time_sequence("frame", k as i64);
+        rec.set_duration_secs("episode_time", f.t);
+        for (cam, png) in episode.cameras.iter().zip(&f.png) {
+            let img = EncodedImage::new(png.clone()).with_media_type(MediaType::png());
+            rec.log(format!("dataset/camera/{cam}"), &img)
+                .map_err(rerun_err)?;
+        }
+        for (what, values) in [("state", &f.state), ("action", &f.action)] {
+            for (name, v) in episode.names.iter().zip(values) {
+                rec.log(format!("dataset/{what}/{name}"), &Scalars::new([*v as f64]))
+                    .map_err(rerun_err)?;
+            }
+        }
+    }
+    Ok(episode.frames.len())
+}

@@ -1,0 +1,67 @@
+//! A dataset's episode logged to a recording and decoded back: every frame's stored PNG, bit for
+//! bit, at its frame, and every state element's value.
+
+use re_chunk::{Chunk, ComponentIdentifier, TimelineName};
+use viz::dataset::{DatasetEpisode, DatasetFrame, log_dataset_episode};
+use viz::sink::{SinkTarget, open};
+
+#[test]
+fn an_episode_reads_back_frame_by_frame() {
+    let path = std::env::temp_dir().join(format!("dlo_viz_dataset_{}.rrd", std::process::id()));
+    let frames: Vec<DatasetFrame> = (0..4)
+        .map(|k| DatasetFrame {
+            t: 0.02 * k as f64,
+            state: vec![k as f32, 10.0 + k as f32],
+            action: vec![0.5, 0.25],
+            png: vec![vec![0x89, b'P', b'N', b'G', k as u8], vec![k as u8; 3]],
+        })
+        .collect();
+    let episode = DatasetEpisode {
+        description: "test episode".into(),
+        names: vec!["elbow".into(), "gripper".into()],
+        cameras: vec!["front".into(), "hand".into()],
+        frames: frames.clone(),
+    };
+    let rec = open("dlo-servo-test", &SinkTarget::Record(path.clone())).unwrap();
+    assert_eq!(log_dataset_episode(&rec, &episode).unwrap(), 4);
+    rec.flush_blocking().unwrap();
+    drop(rec);
+
+    let file = std::fs::File::open(&path).unwrap();
+    let decoder = re_log_encoding::Decoder::<re_log_types::LogMsg>::decode_eager(
+        std::io::BufReader::new(file),
+    )
+    .unwrap();
+    let mut blobs: Vec<(i64, Vec<u8>)> = Vec::new();
+    let mut gripper: Vec<(i64, f64)> = Vec::new();
+    let frame = TimelineName::from_static_str("frame");
+    for msg in decoder {
+        let re_log_types::LogMsg::ArrowMsg(_, arrow) = msg.unwrap() else {
+            continue;
+        };
+        let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
+        let entity = chunk.entity_path().to_string();
+        if entity.ends_with("dataset/camera/front") {
+            let id = ComponentIdentifier::from_static_str("EncodedImage:blob");
+            let idx = chunk.iter_component_indices(frame, id);
+            for ((k, _), b) in idx.zip(chunk.iter_component::<rerun::components::Blob>(id)) {
+                blobs.push((k.as_i64(), b[0].0.to_vec()));
+            }
+        }
+        if entity.ends_with("dataset/state/gripper") {
+            let id = ComponentIdentifier::from_static_str("Scalars:scalars");
+            let idx = chunk.iter_component_indices(frame, id);
+            for ((k, _), v) in idx.zip(chunk.iter_slices::<f64>(id)) {
+                gripper.push((k.as_i64(), v[0]));
+            }
+        }
+    }
+    blobs.sort();
+    gripper.sort_by_key(|g| g.0);
+    assert_eq!(blobs.len(), 4);
+    for (k, f) in frames.iter().enumerate() {
+        assert_eq!(blobs[k], (k as i64, f.png[0].clone()));
+        assert_eq!(gripper[k], (k as i64, f.state[1] as f64));
+    }
+    std::fs::remove_file(&path).unwrap();
+}
