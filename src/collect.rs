@@ -19,7 +19,7 @@ use dlo_datasets::{CameraImage, EpisodeMeta, FrameData, STATE_DIM};
 use ml_worker::image::RgbImage;
 use rt_core::JOINTS;
 use rt_core::servo::OutputMode;
-use sim::expert_episode::{EpisodeSpec, run_episode_observed};
+use sim::expert_episode::{EpisodeOutcome, EpisodeSpec, run_episode_observed};
 use sim::lockstep::PERIOD;
 use sim::scene::SceneRenderer;
 
@@ -71,9 +71,17 @@ pub struct CollectArgs {
     /// Vary each episode's DLO parameters by up to this share, drawn from its seed.
     #[arg(long, default_value_t = 0.0, value_parser = crate::expert::parse_spread)]
     vary: f64,
+    /// Episodes taken at once, one thread each (default: one per CPU); the dataset does not
+    /// depend on it.
+    #[arg(long, default_value_t = default_jobs(), value_parser = clap::value_parser!(u16).range(1..=256))]
+    jobs: u16,
     /// Configuration file (default: the built-in sim profile).
     #[arg(long)]
     config: Option<PathBuf>,
+}
+
+fn default_jobs() -> u16 {
+    std::thread::available_parallelism().map_or(1, |n| n.get().min(256) as u16)
 }
 
 /// Dataset formats.
@@ -162,44 +170,73 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     for (task, material) in cells {
         let (mut kept, mut attempts) = (0u64, 0u64);
         while kept < args.episodes && attempts < max_attempts {
-            let seed = args.seed + attempts;
-            attempts += 1;
-            let meta = EpisodeMeta {
-                task,
-                material,
-                seed,
-                source: args.source.clone(),
-                success: None,
-            };
+            // A batch of attempts in parallel, one per job; committed in seed order, so the
+            // dataset is the same whatever the number of jobs.
+            let batch = (args.jobs as u64).min(max_attempts - attempts);
+            let seeds: Vec<u64> = (attempts..attempts + batch)
+                .map(|a| args.seed + a)
+                .collect();
+            attempts += batch;
             let t0 = Instant::now();
-            let (mut episode, outcome) =
-                take_episode(&config, &writer, &renderer, meta, args, every)?;
-            sim_total += outcome.sim_time;
-            let success = outcome.success();
-            episode.set_success(Some(success));
-            let verdict = outcome
-                .verdict
-                .as_ref()
-                .map_or_else(|| "not judged".to_string(), |v| v.to_string());
-            if !success && !args.keep_failed {
+            let results: Vec<Result<(Episode, EpisodeOutcome), String>> =
+                std::thread::scope(|scope| {
+                    let handles: Vec<_> = seeds
+                        .iter()
+                        .map(|&seed| {
+                            let meta = EpisodeMeta {
+                                task,
+                                material,
+                                seed,
+                                source: args.source.clone(),
+                                success: None,
+                            };
+                            let (config, writer, renderer) = (&config, &writer, &renderer);
+                            scope.spawn(move || {
+                                take_episode(config, writer, renderer, meta, args, every)
+                            })
+                        })
+                        .collect();
+                    handles
+                        .into_iter()
+                        .map(|h| {
+                            h.join()
+                                .unwrap_or_else(|_| Err("an episode panicked".into()))
+                        })
+                        .collect()
+                });
+            let wall = t0.elapsed().as_secs_f64();
+            for (seed, result) in seeds.into_iter().zip(results) {
+                let (mut episode, outcome) = result?;
+                sim_total += outcome.sim_time;
+                if kept >= args.episodes {
+                    // The batch ran past the episodes asked for: the rest is not needed.
+                    continue;
+                }
+                let success = outcome.success();
+                episode.set_success(Some(success));
+                let verdict = outcome
+                    .verdict
+                    .as_ref()
+                    .map_or_else(|| "not judged".to_string(), |v| v.to_string());
+                if !success && !args.keep_failed {
+                    println!(
+                        "{} {:<13} seed {seed:<4} discarded ({verdict}; {} frames)",
+                        task.name(),
+                        material.name(),
+                        episode.len(),
+                    );
+                    continue;
+                }
+                let (index, frames, bytes) = writer.commit(episode)?;
+                kept += 1;
                 println!(
-                    "{} {:<13} seed {seed:<4} discarded ({verdict}; {} frames, {:.1} s wall)",
+                    "{} {:<13} seed {seed:<4} episode {index:<4} {frames} frames, {:.1} MB, {verdict}",
                     task.name(),
                     material.name(),
-                    episode.len(),
-                    t0.elapsed().as_secs_f64()
+                    bytes as f64 / 1e6,
                 );
-                continue;
             }
-            let (index, frames, bytes) = writer.commit(episode)?;
-            kept += 1;
-            println!(
-                "{} {:<13} seed {seed:<4} episode {index:<4} {frames} frames, {:.1} MB, {verdict}, {:.1} s wall",
-                task.name(),
-                material.name(),
-                bytes as f64 / 1e6,
-                t0.elapsed().as_secs_f64()
-            );
+            tracing::debug!("a batch of {batch} episodes in {wall:.1} s");
         }
         if kept < args.episodes {
             shortfall = true;
@@ -358,7 +395,7 @@ fn take_episode(
     meta: EpisodeMeta,
     args: &CollectArgs,
     every: u64,
-) -> Result<(Episode, sim::expert_episode::EpisodeOutcome), String> {
+) -> Result<(Episode, EpisodeOutcome), String> {
     let spec = EpisodeSpec {
         task: meta.task,
         material: meta.material,

@@ -874,3 +874,52 @@ fn a_collection_killed_mid_episode_leaves_every_completed_episode_readable() {
     assert!(info["total_episodes"].as_u64().unwrap() >= 2, "{info}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_collection_is_the_same_whatever_the_number_of_jobs() {
+    let base = std::env::temp_dir().join(format!("dlo_collect_jobs_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    for jobs in ["1", "3"] {
+        let out = dlo_servo()
+            .args([
+                "collect",
+                "--task",
+                "SV",
+                "--material",
+                "cotton",
+                "--episodes",
+                "4",
+                "--fps",
+                "10",
+                "--image-size",
+                "32x24",
+                "--time-limit",
+                "1.5",
+                "--keep-failed",
+                "--jobs",
+                jobs,
+                "--out",
+            ])
+            .arg(base.join(jobs))
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    for file in [
+        "meta/info.json",
+        "meta/stats.json",
+        "data/chunk-000/file-000.parquet",
+        "data/chunk-000/file-003.parquet",
+        "meta/episodes/chunk-000/file-002.parquet",
+    ] {
+        let a = std::fs::read(base.join("1").join(file)).unwrap();
+        let b = std::fs::read(base.join("3").join(file)).unwrap();
+        assert!(a == b, "{file} differs between 1 and 3 jobs");
+    }
+    std::fs::remove_dir_all(&base).unwrap();
+}
