@@ -24,6 +24,7 @@ mod recording;
 mod run;
 mod signals;
 mod sim_robot;
+mod spacemouse;
 mod stack;
 mod supervisor;
 mod worker_setup;
@@ -60,6 +61,9 @@ enum Command {
     /// Demonstrations written as a dataset the trainers read (LeRobot v3.0): the expert through
     /// the servo in the simulated world, faster than real time.
     Collect(collect::CollectArgs),
+    /// A 3Dconnexion SpaceMouse's reports and the TCP twist they map to (checks the device and
+    /// the mapping before teleoperating; records or replays its event stream).
+    Spacemouse(spacemouse::SpaceMouseArgs),
     /// What a dataset holds, and whether a reader can rely on it.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
@@ -149,6 +153,7 @@ fn main() -> ExitCode {
         Command::Expert(args) => expert::run(args),
         Command::Collect(args) => collect::run(args),
         Command::Dataset(cmd) => dataset::run(cmd),
+        Command::Spacemouse(args) => spacemouse::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::Kernels => list_kernel_sets(),
         Command::Bench {

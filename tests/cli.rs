@@ -923,3 +923,41 @@ fn a_collection_is_the_same_whatever_the_number_of_jobs() {
     }
     std::fs::remove_dir_all(&base).unwrap();
 }
+
+#[test]
+fn spacemouse_replays_a_recorded_event_stream_through_the_decoder_and_the_mapping() {
+    // struct input_event records: (sec, usec, type, code, value).
+    let ev = |usec: i64, kind: u16, code: u16, value: i32| {
+        let mut b = Vec::with_capacity(24);
+        b.extend_from_slice(&2i64.to_le_bytes());
+        b.extend_from_slice(&usec.to_le_bytes());
+        b.extend_from_slice(&kind.to_le_bytes());
+        b.extend_from_slice(&code.to_le_bytes());
+        b.extend_from_slice(&value.to_le_bytes());
+        b
+    };
+    // Full deflection on the cap's first axis, button 0 held: one report.
+    let mut stream = ev(0, 2, 0, 350);
+    stream.extend(ev(0, 1, 0x100, 1));
+    stream.extend(ev(0, 0, 0, 0));
+    let path = std::env::temp_dir().join(format!("dlo_spacemouse_{}.bin", std::process::id()));
+    std::fs::write(&path, &stream).unwrap();
+    let out = dlo_servo()
+        .args(["spacemouse", "--replay"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("buttons 0b01"), "{stdout}");
+    // The default mapping: the device's x is the base's −y, at 0.1 m/s full scale.
+    assert!(stdout.contains("v [+0.000 -0.100 +0.000] m/s"), "{stdout}");
+    assert!(stdout.contains("end of the stream: 1 reports"), "{stdout}");
+    std::fs::remove_file(&path).unwrap();
+    let out = dlo_servo()
+        .args(["spacemouse", "--device", "/dev/input/no-such-device"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("input` group"));
+}
