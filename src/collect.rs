@@ -172,7 +172,12 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
         while kept < args.episodes && attempts < max_attempts {
             // A batch of attempts in parallel, one per job; committed in seed order, so the
             // dataset is the same whatever the number of jobs.
-            let batch = (args.jobs as u64).min(max_attempts - attempts);
+            // With --keep-failed every attempt is kept, so none beyond the episodes asked for is
+            // started; otherwise a batch may run past them (which succeed is not known before).
+            let mut batch = (args.jobs as u64).min(max_attempts - attempts);
+            if args.keep_failed {
+                batch = batch.min(args.episodes - kept);
+            }
             let seeds: Vec<u64> = (attempts..attempts + batch)
                 .map(|a| args.seed + a)
                 .collect();

@@ -8,8 +8,8 @@
 //! diffusion-policy loader requires them at its `image_size`, 320×240 by default, because it
 //! resizes only the videos of the `.rmb` layout.
 //!
-//! An episode is written to `NAME.hdf5.partial` while it is taken and renamed to `NAME.hdf5`
-//! when it is committed; one never committed (discarded, or the process killed) leaves no
+//! An episode is written to a `.hdf5.partial` file named by its seed while it is taken, and
+//! renamed to its place in the collection (`NAME.hdf5`) when it is committed; one never committed (discarded, or the process killed) leaves no
 //! `.hdf5` behind, and RMB's file listing ignores the partial file.
 
 use std::fs;
@@ -145,9 +145,16 @@ impl RmbWriter {
 
     /// Starts an episode: its partial file is created with its image datasets.
     pub fn episode(&self, meta: EpisodeMeta) -> Result<RmbEpisode> {
-        let mut partial = self.path_of(&meta).into_os_string();
-        partial.push(crate::lerobot::write::PARTIAL_SUFFIX);
-        let partial = PathBuf::from(partial);
+        // Named by the episode's seed, not its place: several may be taken at once, and which
+        // are committed (their place) is decided after.
+        let partial = self.root.join(format!(
+            "{}_{}_{}_seed{}.hdf5{}",
+            self.spec.demo_name,
+            meta.task.name(),
+            meta.material.name(),
+            meta.seed,
+            crate::lerobot::write::PARTIAL_SUFFIX
+        ));
         let file = hdf5::File::create(&partial).map_err(|e| h5(&partial, e))?;
         let (w, h) = (self.spec.width, self.spec.height);
         let mut images = Vec::new();
