@@ -73,3 +73,16 @@ impl DatasetError {
         }
     }
 }
+
+/// Creates `root` for a new dataset: refused if it exists and is not empty (a dataset is never
+/// written over another).
+pub(crate) fn create_empty_dir(root: &std::path::Path) -> Result<()> {
+    if let Ok(mut entries) = std::fs::read_dir(root)
+        && entries.next().is_some()
+    {
+        return Err(DatasetError::Exists {
+            path: root.to_path_buf(),
+        });
+    }
+    std::fs::create_dir_all(root).map_err(|e| DatasetError::io(root, e))
+}

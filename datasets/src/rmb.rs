@@ -105,14 +105,7 @@ fn h5(path: &Path, e: hdf5::Error) -> DatasetError {
 impl RmbWriter {
     /// A new collection at `root` (created; refused if it exists and is not empty).
     pub fn create(root: &Path, spec: RmbSpec) -> Result<Self> {
-        if let Ok(mut entries) = fs::read_dir(root)
-            && entries.next().is_some()
-        {
-            return Err(DatasetError::Exists {
-                path: root.to_path_buf(),
-            });
-        }
-        fs::create_dir_all(root).map_err(|e| DatasetError::io(root, e))?;
+        crate::error::create_empty_dir(root)?;
         Ok(Self {
             root: root.to_path_buf(),
             spec,

@@ -1,5 +1,7 @@
 //! A LeRobot v3.0 dataset written, read back and checked; bad frames and interrupted writes.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use arrow_array::cast::AsArray;
@@ -48,14 +50,7 @@ fn write_episode(w: &mut LerobotWriter, ep: usize, frames: usize, task: Task, ma
     });
     for k in 0..frames {
         let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(ep, k, c)).collect();
-        let views: Vec<CameraImage> = imgs
-            .iter()
-            .map(|rgb| CameraImage {
-                width: W,
-                height: H,
-                rgb,
-            })
-            .collect();
+        let views = common::views(&imgs, W, H);
         let s = state(ep, k);
         let mut a = s;
         a[6] = 1.0;

@@ -15,7 +15,7 @@ use common::venv;
 
 use dlo_config::{Material, Task};
 use dlo_datasets::lerobot::{LerobotSpec, LerobotWriter};
-use dlo_datasets::{CameraImage, EpisodeMeta, FrameData};
+use dlo_datasets::{EpisodeMeta, FrameData};
 
 const W: usize = 24;
 const H: usize = 18;
@@ -64,14 +64,7 @@ fn python_reads_the_dataset_as_lerobot_does() {
         });
         for k in 0..frames {
             let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(ep, k, c)).collect();
-            let views: Vec<CameraImage> = imgs
-                .iter()
-                .map(|rgb| CameraImage {
-                    width: W,
-                    height: H,
-                    rgb,
-                })
-                .collect();
+            let views = common::views(&imgs, W, H);
             e.push(&FrameData {
                 state: state(ep, k),
                 action: state(ep, k + 1),

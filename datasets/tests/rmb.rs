@@ -9,7 +9,7 @@ use std::process::Command;
 
 use dlo_config::{Material, Task};
 use dlo_datasets::rmb::{RmbFrame, RmbSpec, RmbWriter};
-use dlo_datasets::{CameraImage, EpisodeMeta, FrameData};
+use dlo_datasets::{EpisodeMeta, FrameData};
 
 const W: usize = 20;
 const H: usize = 14;
@@ -49,14 +49,7 @@ fn meta(task: Task, material: Material, seed: u64) -> EpisodeMeta {
 
 fn push(ep: &mut dlo_datasets::rmb::RmbEpisode, e: usize, k: usize) {
     let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(e, k, c)).collect();
-    let views: Vec<CameraImage> = imgs
-        .iter()
-        .map(|rgb| CameraImage {
-            width: W,
-            height: H,
-            rgb,
-        })
-        .collect();
+    let views = common::views(&imgs, W, H);
     // The gripper closes over the episode: 0.2 → 1 of its stroke.
     let g = 0.2 + 0.1 * k as f64;
     ep.push(&RmbFrame {

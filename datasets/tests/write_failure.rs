@@ -2,9 +2,11 @@
 //! same failed `write`) gives an error naming the file, leaves no partial file, and every
 //! episode committed before it stays readable. Its own test binary: the limit is per process.
 
+mod common;
+
 use dlo_config::{Material, Task};
 use dlo_datasets::lerobot::{LerobotSpec, LerobotWriter, check};
-use dlo_datasets::{CameraImage, EpisodeMeta, FrameData};
+use dlo_datasets::{EpisodeMeta, FrameData};
 
 const W: usize = 64;
 const H: usize = 48;
@@ -30,14 +32,7 @@ fn episode(w: &LerobotWriter, frames: usize) -> dlo_datasets::lerobot::LerobotEp
                     .collect()
             })
             .collect();
-        let views: Vec<CameraImage> = imgs
-            .iter()
-            .map(|rgb| CameraImage {
-                width: W,
-                height: H,
-                rgb,
-            })
-            .collect();
+        let views = common::views(&imgs, W, H);
         e.push(&FrameData {
             state: [0.1; 7],
             action: [0.2; 7],

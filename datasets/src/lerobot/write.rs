@@ -92,19 +92,13 @@ pub struct CommittedEpisode {
 impl LerobotWriter {
     /// A new, empty dataset at `root` (created; refused if it exists and is not empty).
     pub fn create(root: &Path, spec: LerobotSpec) -> Result<Self> {
-        if let Ok(mut entries) = fs::read_dir(root)
-            && entries.next().is_some()
-        {
-            return Err(DatasetError::Exists {
-                path: root.to_path_buf(),
-            });
-        }
         if spec.fps == 0 {
             return Err(DatasetError::invalid(
                 root,
                 "fps 0: a dataset needs a frame rate of at least 1",
             ));
         }
+        crate::error::create_empty_dir(root)?;
         fs::create_dir_all(root.join("meta")).map_err(|e| DatasetError::io(root, e))?;
         let w = Self {
             root: root.to_path_buf(),

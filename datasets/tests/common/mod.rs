@@ -1,8 +1,25 @@
-//! The Python environment the readers' checks run in: pinned pyarrow, pandas, numpy, Pillow and
-//! h5py in `target/pyenv-datasets`, installed on first use (no network afterwards).
+//! What the dataset tests share: camera views of test images, and the Python environment the
+//! readers' checks run in (pinned pyarrow, pandas, numpy, Pillow and h5py in
+//! `target/pyenv-datasets`, installed on first use, no network afterwards).
+
+// Each test binary takes what it needs of this module.
+#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+use dlo_datasets::CameraImage;
+
+/// `w`×`h` views of each of `imgs` (RGB bytes).
+pub fn views(imgs: &[Vec<u8>], w: usize, h: usize) -> Vec<CameraImage<'_>> {
+    imgs.iter()
+        .map(|rgb| CameraImage {
+            width: w,
+            height: h,
+            rgb,
+        })
+        .collect()
+}
 
 /// What the checks import.
 const PACKAGES: [&str; 5] = [
