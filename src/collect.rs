@@ -49,10 +49,14 @@ pub struct CollectArgs {
     /// same seed gives every material and every policy the same start).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Who acts: `expert` (the scripted expert, privileged state), `spacemouse` or
-    /// `policy:CHECKPOINT`.
+    /// Who acts: `expert` (the scripted expert, privileged state) or `spacemouse` (recorded
+    /// streams, `--spacemouse-replay`); `policy:CHECKPOINT` is not built yet.
     #[arg(long, default_value = "expert")]
     source: String,
+    /// With `--source spacemouse`: recorded SpaceMouse event streams (`dlo-servo spacemouse
+    /// --record`), one per attempt, replayed through the same decoder a device goes through.
+    #[arg(long, num_args = 1..)]
+    spacemouse_replay: Vec<PathBuf>,
     /// Keep failed episodes too (marked `success = false`).
     #[arg(long)]
     keep_failed: bool,
@@ -133,13 +137,32 @@ pub fn run(args: CollectArgs) -> ExitCode {
 }
 
 fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
-    if args.source != "expert" {
-        return Err(format!(
-            "--source {}: only the scripted expert (`--source expert`) collects yet; \
-             SpaceMouse teleoperation and policy rollouts are not built",
-            args.source
-        ));
-    }
+    let streams: Vec<Vec<u8>> = match args.source.as_str() {
+        "expert" => Vec::new(),
+        "spacemouse" => {
+            if args.spacemouse_replay.is_empty() {
+                return Err("--source spacemouse: give the recorded streams to replay \
+                     (--spacemouse-replay FILE…, recorded with `dlo-servo spacemouse --record`); \
+                     live teleoperation of the simulated arm is not built yet"
+                    .into());
+            }
+            if args.all {
+                return Err(
+                    "--source spacemouse: one cell at a time (--task and --material)".into(),
+                );
+            }
+            args.spacemouse_replay
+                .iter()
+                .map(|p| std::fs::read(p).map_err(|e| format!("cannot read {}: {e}", p.display())))
+                .collect::<Result<_, _>>()?
+        }
+        other => {
+            return Err(format!(
+                "--source {other}: the sources are `expert` and `spacemouse`; policy rollouts \
+                 (`policy:CHECKPOINT`) are not built yet"
+            ));
+        }
+    };
     #[cfg(not(feature = "rmb"))]
     if args.format == Format::Rmb {
         return Err(
@@ -164,7 +187,12 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     let renderer = SceneRenderer::new(config.servo.workspace.tool_offset);
     let mut writer = Sink::create(args, renderer.cameras().to_vec(), width, height)?;
     let every = (1.0 / (PERIOD * args.fps as f64)).round() as u64;
-    let max_attempts = args.max_attempts.unwrap_or(3 * args.episodes);
+    // A replayed stream is one attempt each.
+    let max_attempts = if streams.is_empty() {
+        args.max_attempts.unwrap_or(3 * args.episodes)
+    } else {
+        streams.len() as u64
+    };
     let began = Instant::now();
     let (mut sim_total, mut shortfall) = (0.0, false);
     for (task, material) in cells {
@@ -183,32 +211,32 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                 .collect();
             attempts += batch;
             let t0 = Instant::now();
-            let results: Vec<Result<(Episode, EpisodeOutcome), String>> =
-                std::thread::scope(|scope| {
-                    let handles: Vec<_> = seeds
-                        .iter()
-                        .map(|&seed| {
-                            let meta = EpisodeMeta {
-                                task,
-                                material,
-                                seed,
-                                source: args.source.clone(),
-                                success: None,
-                            };
-                            let (config, writer, renderer) = (&config, &writer, &renderer);
-                            scope.spawn(move || {
-                                take_episode(config, writer, renderer, meta, args, every)
-                            })
+            let results: Vec<Result<(Episode, Taken), String>> = std::thread::scope(|scope| {
+                let handles: Vec<_> = seeds
+                    .iter()
+                    .map(|&seed| {
+                        let meta = EpisodeMeta {
+                            task,
+                            material,
+                            seed,
+                            source: args.source.clone(),
+                            success: None,
+                        };
+                        let (config, writer, renderer) = (&config, &writer, &renderer);
+                        let stream = streams.get((seed - args.seed) as usize);
+                        scope.spawn(move || {
+                            take_episode(config, writer, renderer, meta, args, every, stream)
                         })
-                        .collect();
-                    handles
-                        .into_iter()
-                        .map(|h| {
-                            h.join()
-                                .unwrap_or_else(|_| Err("an episode panicked".into()))
-                        })
-                        .collect()
-                });
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join()
+                            .unwrap_or_else(|_| Err("an episode panicked".into()))
+                    })
+                    .collect()
+            });
             let wall = t0.elapsed().as_secs_f64();
             for (seed, result) in seeds.into_iter().zip(results) {
                 let (mut episode, outcome) = result?;
@@ -217,12 +245,8 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                     // The batch ran past the episodes asked for: the rest is not needed.
                     continue;
                 }
-                let success = outcome.success();
+                let (success, verdict) = (outcome.success, outcome.verdict);
                 episode.set_success(Some(success));
-                let verdict = outcome
-                    .verdict
-                    .as_ref()
-                    .map_or_else(|| "not judged".to_string(), |v| v.to_string());
                 if !success && !args.keep_failed {
                     println!(
                         "{} {:<13} seed {seed:<4} discarded ({verdict}; {} frames)",
@@ -392,7 +416,15 @@ fn tcp_pose(kin: &rt_core::kinematics::Ur5eKinematics, q: &[f64; JOINTS]) -> [f6
     [p.x, p.y, p.z, r.w, r.i, r.j, r.k]
 }
 
-/// Runs one episode, taking a frame every `every` controller periods.
+/// What an episode came to, whoever acted.
+struct Taken {
+    sim_time: f64,
+    success: bool,
+    verdict: String,
+}
+
+/// Runs one episode, taking a frame every `every` controller periods: the expert's, or the
+/// replay of `stream` (a recorded SpaceMouse event stream).
 fn take_episode(
     config: &dlo_config::Config,
     writer: &Sink,
@@ -400,7 +432,8 @@ fn take_episode(
     meta: EpisodeMeta,
     args: &CollectArgs,
     every: u64,
-) -> Result<(Episode, EpisodeOutcome), String> {
+    stream: Option<&Vec<u8>>,
+) -> Result<(Episode, Taken), String> {
     let spec = EpisodeSpec {
         task: meta.task,
         material: meta.material,
@@ -469,6 +502,45 @@ fn take_episode(
             }
         }
     };
-    let outcome = run_episode_observed(config, &spec, every, &mut observe)?;
-    Ok((episode, outcome))
+    let taken = match stream {
+        None => {
+            let out: EpisodeOutcome = run_episode_observed(config, &spec, every, &mut observe)?;
+            Taken {
+                sim_time: out.sim_time,
+                success: out.success(),
+                verdict: out
+                    .verdict
+                    .as_ref()
+                    .map_or_else(|| "not judged".to_string(), |v| v.to_string()),
+            }
+        }
+        Some(bytes) => {
+            let mut replay = crate::teleop::RecordedStream::from_bytes(bytes)?;
+            let out = crate::teleop::run_teleop_episode(
+                config,
+                spec.task,
+                spec.material,
+                spec.seed,
+                &mut replay,
+                &crate::spacemouse::TeleopMapping::default(),
+                args.time_limit,
+                every,
+                &mut observe,
+            )?;
+            let verdict = out.verdict().cloned();
+            Taken {
+                sim_time: out.sim_time,
+                success: verdict.as_ref().is_some_and(|v| v.success) && out.fault.is_none(),
+                verdict: match (&out.end, &verdict) {
+                    (_, Some(v)) => v.to_string(),
+                    (crate::teleop::TeleopEnd::DeviceLost { why, .. }, _) => {
+                        format!("not judged: {why}; the arm was stopped")
+                    }
+                    (crate::teleop::TeleopEnd::TimeLimit, _) => "not judged: time limit".into(),
+                    _ => "not judged (not released)".into(),
+                },
+            }
+        }
+    };
+    Ok((episode, taken))
 }

@@ -27,6 +27,7 @@ mod sim_robot;
 mod spacemouse;
 mod stack;
 mod supervisor;
+mod teleop;
 mod worker_setup;
 mod world_log;
 

@@ -12,7 +12,7 @@
 //! recording drives exactly the code a device does. [`TeleopMapping`] turns a state into a TCP
 //! twist (deadband, a smooth ramp, the speed limits, the device's axes onto the base frame).
 //! `dlo-servo spacemouse` shows both for a device or a recording; `collect --source spacemouse`
-//! is not wired to it yet.
+//! replays recordings through them (`crate::teleop`).
 
 /// Bytes of one `struct input_event` on a 64-bit Linux (`timeval`, type, code, value).
 pub const EVENT_BYTES: usize = 24;

@@ -753,7 +753,11 @@ fn collect_refuses_what_it_cannot_do_before_running() {
             "does not divide the controller's 500 Hz",
         ),
         (vec!["--image-size", "320"], "is not WIDTHxHEIGHT"),
-        (vec!["--source", "spacemouse"], "only the scripted expert"),
+        (
+            vec!["--source", "spacemouse"],
+            "give the recorded streams to replay",
+        ),
+        (vec!["--source", "policy:x.ckpt"], "policy rollouts"),
     ] {
         let out = dlo_servo()
             .args(["collect", "--task", "C", "--material", "cotton", "--out"])
@@ -926,17 +930,10 @@ fn a_collection_is_the_same_whatever_the_number_of_jobs() {
 
 #[test]
 fn spacemouse_replays_a_recorded_event_stream_through_the_decoder_and_the_mapping() {
-    // struct input_event records: (sec, usec, type, code, value).
-    let ev = |usec: i64, kind: u16, code: u16, value: i32| {
-        let mut b = Vec::with_capacity(24);
-        b.extend_from_slice(&2i64.to_le_bytes());
-        b.extend_from_slice(&usec.to_le_bytes());
-        b.extend_from_slice(&kind.to_le_bytes());
-        b.extend_from_slice(&code.to_le_bytes());
-        b.extend_from_slice(&value.to_le_bytes());
-        b
-    };
     // Full deflection on the cap's first axis, button 0 held: one report.
+    let ev = |usec: i64, kind: u16, code: u16, value: i32| {
+        input_event(2.0 + usec as f64 * 1e-6, kind, code, value)
+    };
     let mut stream = ev(0, 2, 0, 350);
     stream.extend(ev(0, 1, 0x100, 1));
     stream.extend(ev(0, 0, 0, 0));
@@ -960,4 +957,101 @@ fn spacemouse_replays_a_recorded_event_stream_through_the_decoder_and_the_mappin
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("input` group"));
+}
+
+/// One Linux `struct input_event` (64-bit): seconds, microseconds, type, code, value.
+fn input_event(t: f64, kind: u16, code: u16, value: i32) -> Vec<u8> {
+    let sec = t.floor();
+    let mut b = Vec::with_capacity(24);
+    b.extend_from_slice(&(sec as i64).to_le_bytes());
+    b.extend_from_slice(&(((t - sec) * 1e6).round() as i64).to_le_bytes());
+    b.extend_from_slice(&kind.to_le_bytes());
+    b.extend_from_slice(&code.to_le_bytes());
+    b.extend_from_slice(&value.to_le_bytes());
+    b
+}
+
+#[test]
+fn collect_replays_a_recorded_spacemouse_session_through_the_servo_into_a_dataset() {
+    // Reports every 20 ms: the cap lifted (device z) for 0.5 s, the gripper button pressed at
+    // 1.0 s (the fingers open, the DLO is released), the end button at 1.5 s.
+    let mut stream = Vec::new();
+    for k in 0..100 {
+        let t = 50.0 + 0.02 * k as f64;
+        let rel = 0.02 * k as f64;
+        let lift = if (0.2..0.7).contains(&rel) { -350 } else { 0 };
+        stream.extend(input_event(t, 2, 2, lift));
+        stream.extend(input_event(
+            t,
+            1,
+            0x100,
+            i32::from((1.0..1.1).contains(&rel)),
+        ));
+        stream.extend(input_event(t, 1, 0x101, i32::from(rel >= 1.5)));
+        stream.extend(input_event(t, 0, 0, 0));
+    }
+    let base = std::env::temp_dir().join(format!("dlo_collect_teleop_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let file = base.join("session.bin");
+    std::fs::write(&file, &stream).unwrap();
+    let dir = base.join("data");
+    let out = dlo_servo()
+        .args([
+            "collect",
+            "--task",
+            "C",
+            "--material",
+            "cotton",
+            "--source",
+            "spacemouse",
+            "--episodes",
+            "1",
+            "--fps",
+            "10",
+            "--image-size",
+            "32x24",
+            "--time-limit",
+            "8",
+            "--keep-failed",
+            "--spacemouse-replay",
+        ])
+        .arg(&file)
+        .arg("--out")
+        .arg(&dir)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("1 episodes"), "{stdout}");
+    let out = dlo_servo()
+        .args(["dataset", "check"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    // The episode is the operator's: its source, and the gripper opened by the button in its
+    // actions (closed on the DLO at the start).
+    let ep = dlo_datasets::lerobot::read_episode(&dir, 0).unwrap();
+    assert_eq!(ep.row.source.as_deref(), Some("spacemouse"));
+    let gripper: Vec<f32> = ep.action.iter().map(|a| a[6]).collect();
+    assert_eq!(gripper[0], 1.0, "{gripper:?}");
+    assert_eq!(*gripper.last().unwrap(), 0.0, "{gripper:?}");
+    // It starts to open with the button at 1.0 s (frame 10 at 10 fps), at the servo's gripper
+    // rate limit.
+    let opening = gripper.iter().position(|g| *g < 1.0).unwrap();
+    assert!(
+        (10..=12).contains(&opening),
+        "opening from frame {opening}: {gripper:?}"
+    );
+    std::fs::remove_dir_all(&base).unwrap();
 }

@@ -1,0 +1,427 @@
+//! A teleoperated episode in the simulated world: SpaceMouse reports (a recorded event stream,
+//! through the same decoder a device goes through) become the TCP's motion, planned as action
+//! chunks through the inverse kinematics and sent to the servo in lock-step with the simulated
+//! UR5e, exactly as the expert's and a policy's chunks are.
+//!
+//! Every 100 ms the newest report's twist moves the TCP target (tool down, kept inside the
+//! servo's workspace box with a 2 cm margin); the chunk holds the next 16 targets 32 ms apart at
+//! that twist. `BTN_0` toggles the gripper (it starts closed on the DLO), `BTN_1` ends the
+//! episode (the world then settles and judges). Rotations of the cap are not used: the tool
+//! stays pointing down.
+//!
+//! The device lost (a device read failing, or a recorded stream ending without `BTN_1`): the
+//! servo is asked for a controlled stop at once, which brakes within its limits, and the episode
+//! ends when the arm has been still for 0.2 s.
+
+use dlo_config::{Config, Material, Task};
+use rt_core::chunk::{ACTION_DIM, Chunk};
+use rt_core::kinematics::Ur5eKinematics;
+use rt_core::servo::ServoOutput;
+use rt_core::telemetry::ServoState;
+use rt_core::{JOINTS, Joints};
+use sim::dlo::success::Verdict;
+use sim::dlo::world::{EpisodeStart, STEP};
+use sim::expert_episode::{CHUNK_ACTIONS, STEPS_PER_ACTION, STEPS_PER_CHUNK};
+use sim::lockstep::Lockstep;
+
+use crate::spacemouse::{Decoder, SpaceMouseState, TeleopMapping};
+
+/// The end-of-episode button's bit.
+const END_BUTTON: u32 = 0b10;
+/// The gripper button's bit.
+const GRIPPER_BUTTON: u32 = 0b01;
+/// Margin kept inside the servo's workspace box, m.
+const WORKSPACE_MARGIN: f64 = 0.02;
+/// Joint speed under which the arm counts as still, rad/s.
+const STILL_SPEED: f64 = 1e-3;
+
+/// A recorded SpaceMouse event stream, replayed on the episode's clock (its first report at the
+/// episode's start).
+#[derive(Debug, Clone)]
+pub struct RecordedStream {
+    reports: Vec<SpaceMouseState>,
+    next: usize,
+    current: SpaceMouseState,
+}
+
+impl RecordedStream {
+    /// Decodes a recorded stream (what `dlo-servo spacemouse --record` wrote).
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self, String> {
+        let mut d = Decoder::new();
+        let mut reports = d.feed(bytes);
+        if reports.is_empty() {
+            return Err("the recorded stream holds no complete SpaceMouse report".into());
+        }
+        let t0 = reports[0].t;
+        for r in &mut reports {
+            r.t -= t0;
+        }
+        Ok(Self {
+            reports,
+            next: 0,
+            current: SpaceMouseState::default(),
+        })
+    }
+
+    /// The newest report at or before `t` (s from the start); Err once the stream is over (the
+    /// device gone).
+    fn at(&mut self, t: f64) -> Result<SpaceMouseState, String> {
+        while self.next < self.reports.len() && self.reports[self.next].t <= t {
+            self.current = self.reports[self.next];
+            self.next += 1;
+        }
+        if self.next == self.reports.len() && t > self.current.t + 0.1 {
+            return Err(format!(
+                "the SpaceMouse stream ended at {:.2} s without the end button",
+                self.current.t
+            ));
+        }
+        Ok(self.current)
+    }
+}
+
+/// How a teleoperated episode ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TeleopEnd {
+    /// The operator pressed the end button; the world judged the DLO (None: not released, or
+    /// not settled within the time limit).
+    Ended(Option<Verdict>),
+    /// The device went away; the arm was stopped.
+    DeviceLost {
+        /// Why.
+        why: String,
+        /// When, s.
+        at: f64,
+        /// When the arm was still again, s.
+        still_at: Option<f64>,
+    },
+    /// The time limit passed.
+    TimeLimit,
+}
+
+/// What a teleoperated episode did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TeleopOutcome {
+    /// How it ended.
+    pub end: TeleopEnd,
+    /// Simulated time, s.
+    pub sim_time: f64,
+    /// Why the servo faulted, if it did.
+    pub fault: Option<String>,
+    /// The largest joint speed after the device was lost, rad/s.
+    pub max_speed_after_loss: f64,
+    /// Chunks sent.
+    pub chunks: u64,
+}
+
+impl TeleopOutcome {
+    /// The success test passed.
+    pub fn verdict(&self) -> Option<&Verdict> {
+        match &self.end {
+            TeleopEnd::Ended(v) => v.as_ref(),
+            _ => None,
+        }
+    }
+}
+
+/// Runs one teleoperated episode of `task` with `material` from the start drawn from `seed`,
+/// calling `observe` every `every` periods as [`sim::expert_episode::run_episode_observed`]
+/// does.
+#[allow(clippy::too_many_arguments)]
+pub fn run_teleop_episode(
+    config: &Config,
+    task: Task,
+    material: Material,
+    seed: u64,
+    stream: &mut RecordedStream,
+    mapping: &TeleopMapping,
+    time_limit: f64,
+    every: u64,
+    observe: &mut sim::expert_episode::Observer,
+) -> Result<TeleopOutcome, String> {
+    let tool = config.servo.workspace.tool_offset;
+    let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+    let start = EpisodeStart::find(task, material, seed, tool, home).ok_or_else(|| {
+        format!("the start of {task} with {material} (seed {seed}) is out of reach")
+    })?;
+    let params = sim::dlo::DloParams::of(material);
+    let mut ls = Lockstep::new(config, start.q, Some((task, material, params, seed)))?;
+    ls.arm();
+    let kin = Ur5eKinematics::new(tool);
+    let (lo, hi) = (config.servo.workspace.min, config.servo.workspace.max);
+    let mut target = start.tcp;
+    let mut q_guess: Joints = start.q;
+    let mut closed = true;
+    let mut buttons = 0u32;
+    let mut ended_at: Option<f64> = None;
+    let mut lost: Option<(String, f64)> = None;
+    let mut still_since: Option<f64> = None;
+    let (mut seq, mut max_speed_after_loss) = (0u64, 0.0f64);
+    let limit = (time_limit / STEP) as u64;
+    let dt = STEPS_PER_ACTION as f64 * STEP;
+    for k in 0..limit {
+        let t = k as f64 * STEP;
+        if lost.is_none() && ended_at.is_none() && k % STEPS_PER_CHUNK as u64 == 0 {
+            match stream.at(t) {
+                Err(why) => {
+                    // Stop at once: braking within the limits is the servo's job.
+                    ls.stop();
+                    lost = Some((why, t));
+                }
+                Ok(report) => {
+                    let pressed = report.buttons & !buttons;
+                    buttons = report.buttons;
+                    if pressed & GRIPPER_BUTTON != 0 {
+                        closed = !closed;
+                    }
+                    if pressed & END_BUTTON != 0 {
+                        ended_at = Some(t);
+                    }
+                    if let Some(status) = ls.latest_status()
+                        && matches!(status.state, ServoState::Holding | ServoState::Tracking)
+                        && ended_at.is_none()
+                    {
+                        let (v, _) = mapping.twist(&report);
+                        let clamp = |p: [f64; 3]| -> [f64; 3] {
+                            std::array::from_fn(|i| {
+                                p[i].clamp(lo[i] + WORKSPACE_MARGIN, hi[i] - WORKSPACE_MARGIN)
+                            })
+                        };
+                        let mut rows = [[0.0; ACTION_DIM]; CHUNK_ACTIONS];
+                        let mut ok = true;
+                        let mut guess = q_guess;
+                        for (i, row) in rows.iter_mut().enumerate() {
+                            let s = (i + 1) as f64 * dt;
+                            let p = clamp(std::array::from_fn(|a| target[a] + v[a] * s));
+                            match sim::ik::tool_down(&kin, guess, p) {
+                                Some(q) => {
+                                    row[..JOINTS].copy_from_slice(&q);
+                                    row[JOINTS] = if closed { 1.0 } else { 0.0 };
+                                    guess = q;
+                                }
+                                None => {
+                                    ok = false;
+                                    break;
+                                }
+                            }
+                        }
+                        if ok {
+                            q_guess = std::array::from_fn(|i| rows[0][i]);
+                            target = clamp(std::array::from_fn(|a| {
+                                target[a] + v[a] * STEPS_PER_CHUNK as f64 * STEP
+                            }));
+                            seq += 1;
+                            let chunk = Chunk::from_actions(seq, status.t, dt, &rows)
+                                .map_err(|e| format!("the teleoperation chunk: {e}"))?;
+                            ls.send_chunk(chunk);
+                        }
+                    }
+                }
+            }
+        }
+        let command: ServoOutput = ls.tick();
+        if every > 0 && k % every == 0 {
+            observe(&ls, &command)?;
+        }
+        if ls.servo().state() == ServoState::Faulted {
+            let why = ls
+                .servo()
+                .fault()
+                .map_or_else(|| "unknown".to_string(), |f| f.to_string());
+            return Ok(TeleopOutcome {
+                end: TeleopEnd::TimeLimit,
+                sim_time: ls.controller.t,
+                fault: Some(why),
+                max_speed_after_loss,
+                chunks: seq,
+            });
+        }
+        let speed = ls.controller.qd.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        if let Some((why, at)) = &lost {
+            max_speed_after_loss = max_speed_after_loss.max(speed);
+            if speed < STILL_SPEED {
+                let since = *still_since.get_or_insert(t);
+                if t - since >= 0.2 {
+                    return Ok(TeleopOutcome {
+                        end: TeleopEnd::DeviceLost {
+                            why: why.clone(),
+                            at: *at,
+                            still_at: Some(since),
+                        },
+                        sim_time: ls.controller.t,
+                        fault: None,
+                        max_speed_after_loss,
+                        chunks: seq,
+                    });
+                }
+            } else {
+                still_since = None;
+            }
+        }
+        if ended_at.is_some() {
+            let world = ls.controller.world.as_ref().expect("placed");
+            // Judged after release and settling; an episode ended with the DLO still held is
+            // not judged.
+            if world.verdict().is_some() || world.held() {
+                return Ok(TeleopOutcome {
+                    end: TeleopEnd::Ended(world.verdict().cloned()),
+                    sim_time: ls.controller.t,
+                    fault: None,
+                    max_speed_after_loss,
+                    chunks: seq,
+                });
+            }
+        }
+    }
+    let end = match lost {
+        Some((why, at)) => TeleopEnd::DeviceLost {
+            why,
+            at,
+            still_at: None,
+        },
+        None => TeleopEnd::TimeLimit,
+    };
+    Ok(TeleopOutcome {
+        end,
+        sim_time: ls.controller.t,
+        fault: None,
+        max_speed_after_loss,
+        chunks: seq,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spacemouse::codes::*;
+
+    fn event(t: f64, kind: u16, code: u16, value: i32) -> Vec<u8> {
+        let mut b = Vec::with_capacity(24);
+        let sec = t.floor();
+        b.extend_from_slice(&(sec as i64).to_le_bytes());
+        b.extend_from_slice(&(((t - sec) * 1e6).round() as i64).to_le_bytes());
+        b.extend_from_slice(&kind.to_le_bytes());
+        b.extend_from_slice(&code.to_le_bytes());
+        b.extend_from_slice(&value.to_le_bytes());
+        b
+    }
+
+    /// Pushes the cap fully along the device's x (the base's −y) from 0.5 s to 1.5 s, then
+    /// lets go; reports every 20 ms until `until`.
+    fn push_stream(until: f64) -> Vec<u8> {
+        let mut s = Vec::new();
+        let mut t = 100.0;
+        while t < 100.0 + until {
+            let rel = t - 100.0;
+            let x = if (0.5..1.5).contains(&rel) { 350 } else { 0 };
+            s.extend(event(t, EV_REL, 0, x));
+            s.extend(event(t, EV_SYN, SYN_REPORT, 0));
+            t += 0.02;
+        }
+        s
+    }
+
+    fn config() -> Config {
+        crate::load_config(None, None).expect("the built-in profile")
+    }
+
+    #[test]
+    fn the_cap_moves_the_tcp_the_way_the_mapping_says_and_a_lost_device_stops_the_arm() {
+        let mut stream = RecordedStream::from_bytes(&push_stream(2.5)).unwrap();
+        let config = config();
+        let kin = Ur5eKinematics::new(config.servo.workspace.tool_offset);
+        let mut tcp: Vec<(f64, [f64; 3])> = Vec::new();
+        let mut observe = |ls: &Lockstep, _: &ServoOutput| {
+            let p = kin.tcp(&ls.controller.q);
+            tcp.push((ls.controller.t, [p.x, p.y, p.z]));
+            Ok(())
+        };
+        let out = run_teleop_episode(
+            &config,
+            Task::SH,
+            Material::Cotton,
+            2,
+            &mut stream,
+            &TeleopMapping::default(),
+            10.0,
+            10,
+            &mut observe,
+        )
+        .unwrap();
+        assert!(out.fault.is_none(), "{out:?}");
+        // The cap pushed for 1 s at full deflection: the TCP moved about 0.1 m along −y, and
+        // hardly along x or z.
+        let first = tcp.first().unwrap().1;
+        let at = |t: f64| tcp.iter().find(|(s, _)| *s >= t).unwrap().1;
+        let moved = at(2.2);
+        let dy = moved[1] - first[1];
+        assert!((-0.11..-0.08).contains(&dy), "moved {dy} m along y");
+        assert!((moved[0] - first[0]).abs() < 0.01 && (moved[2] - first[2]).abs() < 0.01);
+        // The stream ended without the end button: the device counts as lost, the servo braked
+        // the arm, and it came to rest.
+        match &out.end {
+            TeleopEnd::DeviceLost { at, still_at, .. } => {
+                assert!(*at > 2.4 && *at < 2.8, "lost at {at}");
+                assert!(still_at.is_some_and(|s| s - at < 1.0), "{still_at:?}");
+            }
+            other => panic!("{other:?}"),
+        }
+        let limits = config.servo.limits.velocity;
+        assert!(out.max_speed_after_loss <= limits.iter().cloned().fold(f64::MAX, f64::min));
+    }
+
+    #[test]
+    fn a_lost_device_mid_motion_brakes_the_arm_within_its_limits() {
+        // The stream ends while the cap is pushed: the arm is moving when the device goes.
+        let mut s = Vec::new();
+        let mut t = 0.0;
+        while t < 1.2 {
+            s.extend(event(t, EV_REL, 1, 350));
+            s.extend(event(t, EV_SYN, SYN_REPORT, 0));
+            t += 0.02;
+        }
+        let mut stream = RecordedStream::from_bytes(&s).unwrap();
+        let config = config();
+        let mut speeds = Vec::new();
+        let mut observe = |ls: &Lockstep, _: &ServoOutput| {
+            speeds.push((ls.controller.t, ls.controller.qd));
+            Ok(())
+        };
+        let out = run_teleop_episode(
+            &config,
+            Task::C,
+            Material::ThinAcrylic,
+            0,
+            &mut stream,
+            &TeleopMapping::default(),
+            10.0,
+            1,
+            &mut observe,
+        )
+        .unwrap();
+        assert!(out.fault.is_none(), "{out:?}");
+        let TeleopEnd::DeviceLost { at, still_at, .. } = out.end else {
+            panic!("{:?}", out.end)
+        };
+        let moving = speeds
+            .iter()
+            .filter(|(t, _)| *t < at)
+            .map(|(_, qd)| qd.iter().fold(0.0f64, |m, v| m.max(v.abs())))
+            .fold(0.0, f64::max);
+        assert!(
+            moving > 0.05,
+            "the arm was moving when the device went ({moving} rad/s)"
+        );
+        let still = still_at.expect("the arm came to rest");
+        assert!(still - at < 1.0, "still {:.2} s after the loss", still - at);
+        // Braking never exceeded the acceleration limits (a finite difference of the simulated
+        // joints' velocity, one period apart).
+        let acc = config.servo.limits.acceleration;
+        for w in speeds.windows(2).filter(|w| w[0].0 >= at) {
+            for j in 0..JOINTS {
+                let a = (w[1].1[j] - w[0].1[j]) / (w[1].0 - w[0].0);
+                assert!(a.abs() <= acc[j] * 1.05, "joint {j} at {a} rad/s²");
+            }
+        }
+    }
+}
