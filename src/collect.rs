@@ -16,12 +16,15 @@ use clap::{Args, ValueEnum};
 use dlo_config::{Material, Task};
 use dlo_datasets::lerobot::{LerobotEpisode, LerobotSpec, LerobotWriter};
 use dlo_datasets::{CameraImage, EpisodeMeta, FrameData, STATE_DIM};
+use ml_worker::estimator::MaterialEstimator;
 use ml_worker::image::RgbImage;
 use rt_core::JOINTS;
 use rt_core::servo::OutputMode;
 use sim::expert_episode::{EpisodeOutcome, EpisodeSpec, run_episode_observed};
 use sim::lockstep::PERIOD;
 use sim::scene::SceneRenderer;
+
+use crate::worker_setup::PolicySource;
 
 /// Arguments of `dlo-servo collect`.
 #[derive(Debug, Args)]
@@ -49,8 +52,9 @@ pub struct CollectArgs {
     /// same seed gives every material and every policy the same start).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Who acts: `expert` (the scripted expert, privileged state) or `spacemouse` (recorded
-    /// streams, `--spacemouse-replay`); `policy:CHECKPOINT` is not built yet.
+    /// Who acts: `expert` (the scripted expert, privileged state), `spacemouse` (recorded
+    /// streams, `--spacemouse-replay`) or `policy:CHECKPOINT` (the worker with that checkpoint,
+    /// as `--config`'s `[worker]` says; `policy:random`: its seeded random model).
     #[arg(long, default_value = "expert")]
     source: String,
     /// With `--source spacemouse`: recorded SpaceMouse event streams (`dlo-servo spacemouse
@@ -137,8 +141,19 @@ pub fn run(args: CollectArgs) -> ExitCode {
 }
 
 fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
-    let streams: Vec<Vec<u8>> = match args.source.as_str() {
-        "expert" => Vec::new(),
+    #[cfg(not(feature = "rmb"))]
+    if args.format == Format::Rmb {
+        return Err(
+            "--format rmb: this build has no RoboManipBaselines writer; build with \
+             `--features rmb` (it links the system HDF5 library: Debian libhdf5-dev)"
+                .into(),
+        );
+    }
+    let mut config = crate::load_config(args.config.as_ref(), None)?;
+    let mut streams: Vec<Vec<u8>> = Vec::new();
+    let mut policy = None;
+    match args.source.as_str() {
+        "expert" => {}
         "spacemouse" => {
             if args.spacemouse_replay.is_empty() {
                 return Err("--source spacemouse: give the recorded streams to replay \
@@ -151,27 +166,32 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                     "--source spacemouse: one cell at a time (--task and --material)".into(),
                 );
             }
-            args.spacemouse_replay
+            streams = args
+                .spacemouse_replay
                 .iter()
                 .map(|p| std::fs::read(p).map_err(|e| format!("cannot read {}: {e}", p.display())))
-                .collect::<Result<_, _>>()?
+                .collect::<Result<_, _>>()?;
         }
-        other => {
-            return Err(format!(
-                "--source {other}: the sources are `expert` and `spacemouse`; policy rollouts \
-                 (`policy:CHECKPOINT`) are not built yet"
-            ));
-        }
-    };
-    #[cfg(not(feature = "rmb"))]
-    if args.format == Format::Rmb {
-        return Err(
-            "--format rmb: this build has no RoboManipBaselines writer; build with \
-             `--features rmb` (it links the system HDF5 library: Debian libhdf5-dev)"
-                .into(),
-        );
+        other => match other.strip_prefix("policy:") {
+            Some(checkpoint) => {
+                // `policy:random`: the configuration's seeded random model (meaningless motions,
+                // for checking the machinery), as `run` uses without a checkpoint.
+                config.worker.checkpoint = if checkpoint == "random" {
+                    String::new()
+                } else {
+                    checkpoint.to_string()
+                };
+                let models = crate::worker_setup::load(&config)?;
+                policy = Some((models.policy, models.estimator));
+            }
+            None => {
+                return Err(format!(
+                    "--source {other}: the sources are `expert`, `spacemouse` and \
+                     `policy:CHECKPOINT` (or `policy:random`)"
+                ));
+            }
+        },
     }
-    let config = crate::load_config(args.config.as_ref(), None)?;
     let cells: Vec<(Task, Material)> = if args.all {
         Task::ALL
             .iter()
@@ -223,9 +243,13 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                             success: None,
                         };
                         let (config, writer, renderer) = (&config, &writer, &renderer);
-                        let stream = streams.get((seed - args.seed) as usize);
+                        let actor = match (&policy, streams.get((seed - args.seed) as usize)) {
+                            (Some(p), _) => Actor::Policy(p),
+                            (None, Some(s)) => Actor::Replay(s),
+                            (None, None) => Actor::Expert,
+                        };
                         scope.spawn(move || {
-                            take_episode(config, writer, renderer, meta, args, every, stream)
+                            take_episode(config, writer, renderer, meta, args, every, actor)
                         })
                     })
                     .collect();
@@ -423,8 +447,18 @@ struct Taken {
     verdict: String,
 }
 
-/// Runs one episode, taking a frame every `every` controller periods: the expert's, or the
-/// replay of `stream` (a recorded SpaceMouse event stream).
+/// Who acts in an episode.
+#[derive(Clone, Copy)]
+enum Actor<'a> {
+    /// The scripted expert.
+    Expert,
+    /// A recorded SpaceMouse event stream, replayed.
+    Replay(&'a Vec<u8>),
+    /// A policy (and the estimator it is conditioned by, if any).
+    Policy(&'a (PolicySource, Option<MaterialEstimator>)),
+}
+
+/// Runs one episode, taking a frame every `every` controller periods.
 fn take_episode(
     config: &dlo_config::Config,
     writer: &Sink,
@@ -432,7 +466,7 @@ fn take_episode(
     meta: EpisodeMeta,
     args: &CollectArgs,
     every: u64,
-    stream: Option<&Vec<u8>>,
+    actor: Actor,
 ) -> Result<(Episode, Taken), String> {
     let spec = EpisodeSpec {
         task: meta.task,
@@ -502,8 +536,30 @@ fn take_episode(
             }
         }
     };
-    let taken = match stream {
-        None => {
+    let taken = match actor {
+        Actor::Policy((policy, estimator)) => {
+            let out = crate::rollout::run_policy_episode(
+                config,
+                policy.clone(),
+                estimator.clone(),
+                spec.task,
+                spec.material,
+                spec.seed,
+                args.time_limit,
+                every,
+                &mut observe,
+            )?;
+            Taken {
+                sim_time: out.sim_time,
+                success: out.verdict.as_ref().is_some_and(|v| v.success) && out.fault.is_none(),
+                verdict: match (&out.verdict, &out.fault) {
+                    (_, Some(f)) => format!("servo fault: {f}"),
+                    (Some(v), None) => v.to_string(),
+                    (None, None) => "not judged (never released and settled)".into(),
+                },
+            }
+        }
+        Actor::Expert => {
             let out: EpisodeOutcome = run_episode_observed(config, &spec, every, &mut observe)?;
             Taken {
                 sim_time: out.sim_time,
@@ -514,7 +570,7 @@ fn take_episode(
                     .map_or_else(|| "not judged".to_string(), |v| v.to_string()),
             }
         }
-        Some(bytes) => {
+        Actor::Replay(bytes) => {
             let mut replay = crate::teleop::RecordedStream::from_bytes(bytes)?;
             let out = crate::teleop::run_teleop_episode(
                 config,

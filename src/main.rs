@@ -21,6 +21,7 @@ mod inspect;
 mod keep_up;
 mod priorities;
 mod recording;
+mod rollout;
 mod run;
 mod signals;
 mod sim_robot;

@@ -14,6 +14,7 @@ use rt_core::chunk::ChunkRules;
 use rt_core::contract::Limits;
 
 /// Where the policy comes from.
+#[derive(Clone)]
 pub enum PolicySource {
     /// A trained checkpoint, loaded.
     Checkpoint(Box<DiffusionPolicy>),
@@ -201,4 +202,24 @@ pub fn build(
         None => crate::cameras::simulated(config.servo.workspace.tool_offset, sim),
     };
     Worker::new(policy, models.estimator, camera, settings).map_err(|e| format!("worker: {e}"))
+}
+
+/// As [`build`], observing through `camera` (a lock-step harness's renderer).
+pub fn build_with_camera(
+    policy: PolicySource,
+    estimator: Option<MaterialEstimator>,
+    pose: [f64; 7],
+    config: &Config,
+    camera: Box<dyn CameraSource>,
+) -> Result<Worker<Box<dyn CameraSource>>, String> {
+    build(
+        Models {
+            policy,
+            estimator,
+            cameras: Some(camera),
+        },
+        pose,
+        config,
+        None,
+    )
 }

@@ -757,7 +757,11 @@ fn collect_refuses_what_it_cannot_do_before_running() {
             vec!["--source", "spacemouse"],
             "give the recorded streams to replay",
         ),
-        (vec!["--source", "policy:x.ckpt"], "policy rollouts"),
+        (
+            vec!["--source", "teacher"],
+            "the sources are `expert`, `spacemouse`",
+        ),
+        (vec!["--source", "policy:/no/such.ckpt"], "/no/such.ckpt"),
     ] {
         let out = dlo_servo()
             .args(["collect", "--task", "C", "--material", "cotton", "--out"])
@@ -1054,4 +1058,72 @@ fn collect_replays_a_recorded_spacemouse_session_through_the_servo_into_a_datase
         "opening from frame {opening}: {gripper:?}"
     );
     std::fs::remove_dir_all(&base).unwrap();
+}
+
+#[test]
+fn collect_records_a_policys_rollout_through_the_worker_and_the_servo() {
+    let config = tiny_sim_config("rollout", 0);
+    let dir = config.parent().unwrap().join("data");
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = dlo_servo()
+        .args([
+            "collect",
+            "--task",
+            "SV",
+            "--material",
+            "silicone",
+            "--source",
+            "policy:random",
+            "--episodes",
+            "1",
+            "--fps",
+            "10",
+            "--image-size",
+            "32x24",
+            "--time-limit",
+            "3",
+            "--keep-failed",
+            "--config",
+        ])
+        .arg(&config)
+        .arg("--out")
+        .arg(&dir)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ep = dlo_datasets::lerobot::read_episode(&dir, 0).unwrap();
+    assert_eq!(ep.row.source.as_deref(), Some("policy:random"));
+    assert_eq!(ep.action.len(), 30);
+    // The worker's chunks moved the arm: the commanded joints leave the start pose.
+    let first = &ep.action[0];
+    let moved = ep
+        .action
+        .iter()
+        .map(|a| {
+            (0..6)
+                .map(|i| (a[i] - first[i]).abs())
+                .fold(0.0f32, f32::max)
+        })
+        .fold(0.0f32, f32::max);
+    assert!(
+        moved > 1e-3,
+        "the commanded joints never left the start ({moved} rad)"
+    );
+    let out = dlo_servo()
+        .args(["dataset", "check"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    std::fs::remove_dir_all(config.parent().unwrap()).unwrap();
 }

@@ -114,6 +114,11 @@ impl Lockstep {
         self.worker.chunks.send(chunk).is_ok()
     }
 
+    /// The worker's side of the rings (a policy worker in lock-step pushes its chunks there).
+    pub fn worker_rings(&mut self) -> &mut WorkerRings {
+        &mut self.worker
+    }
+
     /// The servo's newest status, if it published one since the last call.
     pub fn latest_status(&mut self) -> Option<ServoStatus> {
         self.worker.latest_status()
