@@ -150,6 +150,17 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
         );
     }
     let mut config = crate::load_config(args.config.as_ref(), None)?;
+    if config.robot.kind != dlo_config::RobotKind::Sim {
+        return Err(format!(
+            "{}: a real UR5e (robot.kind = {:?}); collecting on a real robot, in real time \
+             with its cameras, is not built yet: collect runs the simulated world (the built-in \
+             sim profile, or a file with robot.kind = \"sim\")",
+            args.config
+                .as_ref()
+                .map_or("the configuration".into(), |p| p.display().to_string()),
+            config.robot.kind
+        ));
+    }
     let mut streams: Vec<Vec<u8>> = Vec::new();
     let mut policy = None;
     match args.source.as_str() {

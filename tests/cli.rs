@@ -746,6 +746,15 @@ fn collect_writes_a_dataset_that_info_and_check_read() {
 
 #[test]
 fn collect_refuses_what_it_cannot_do_before_running() {
+    // A real UR5e's profile with its address given.
+    let real_robot =
+        std::env::temp_dir().join(format!("dlo_collect_ur5e_{}.toml", std::process::id()));
+    let profile = std::fs::read_to_string("config/ur5e.toml").unwrap();
+    std::fs::write(
+        &real_robot,
+        profile.replacen("host = \"\"", "host = \"192.0.2.1\"", 1),
+    )
+    .unwrap();
     let dir = std::env::temp_dir().join(format!("dlo_collect_refused_{}", std::process::id()));
     for (args, says) in [
         (
@@ -762,6 +771,10 @@ fn collect_refuses_what_it_cannot_do_before_running() {
             "the sources are `expert`, `spacemouse`",
         ),
         (vec!["--source", "policy:/no/such.ckpt"], "/no/such.ckpt"),
+        (
+            vec!["--config", real_robot.to_str().unwrap()],
+            "collecting on a real robot",
+        ),
     ] {
         let out = dlo_servo()
             .args(["collect", "--task", "C", "--material", "cotton", "--out"])
@@ -774,6 +787,7 @@ fn collect_refuses_what_it_cannot_do_before_running() {
         assert!(stderr.contains(says), "{args:?}: {stderr}");
         assert!(!dir.exists(), "{args:?}: nothing is written");
     }
+    std::fs::remove_file(&real_robot).unwrap();
 }
 
 #[test]
