@@ -61,6 +61,10 @@ pub struct CollectArgs {
     /// --record`), one per attempt, replayed through the same decoder a device goes through.
     #[arg(long, num_args = 1..)]
     spacemouse_replay: Vec<PathBuf>,
+    /// With `--source spacemouse`: the device itself (`/dev/input/eventN`), one live episode in
+    /// real time.
+    #[arg(long, conflicts_with = "spacemouse_replay")]
+    spacemouse_device: Option<PathBuf>,
     /// Keep failed episodes too (marked `success = false`).
     #[arg(long)]
     keep_failed: bool,
@@ -166,16 +170,23 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     match args.source.as_str() {
         "expert" => {}
         "spacemouse" => {
-            if args.spacemouse_replay.is_empty() {
-                return Err("--source spacemouse: give the recorded streams to replay \
-                     (--spacemouse-replay FILE…, recorded with `dlo-servo spacemouse --record`); \
-                     live teleoperation of the simulated arm is not built yet"
-                    .into());
+            if args.spacemouse_replay.is_empty() == args.spacemouse_device.is_none() {
+                return Err(
+                    "--source spacemouse: give the device (--spacemouse-device PATH, \
+                     one live episode in real time) or recorded streams to replay \
+                     (--spacemouse-replay FILE…, recorded with `dlo-servo spacemouse --record`)"
+                        .into(),
+                );
             }
             if args.all {
                 return Err(
                     "--source spacemouse: one cell at a time (--task and --material)".into(),
                 );
+            }
+            if args.spacemouse_device.is_some() && (args.episodes != 1 || args.jobs != 1) {
+                return Err("--spacemouse-device: one live episode at a time \
+                     (--episodes 1 --jobs 1)"
+                    .into());
             }
             streams = args
                 .spacemouse_replay
@@ -218,8 +229,10 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     let renderer = SceneRenderer::new(config.servo.workspace.tool_offset);
     let mut writer = Sink::create(args, renderer.cameras().to_vec(), width, height)?;
     let every = (1.0 / (PERIOD * args.fps as f64)).round() as u64;
-    // A replayed stream is one attempt each.
-    let max_attempts = if streams.is_empty() {
+    // A replayed stream is one attempt each; a live device, one episode.
+    let max_attempts = if args.spacemouse_device.is_some() {
+        1
+    } else if streams.is_empty() {
         args.max_attempts.unwrap_or(3 * args.episodes)
     } else {
         streams.len() as u64
@@ -257,7 +270,10 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                         let actor = match (&policy, streams.get((seed - args.seed) as usize)) {
                             (Some(p), _) => Actor::Policy(p),
                             (None, Some(s)) => Actor::Replay(s),
-                            (None, None) => Actor::Expert,
+                            (None, None) => match &args.spacemouse_device {
+                                Some(d) => Actor::Device(d),
+                                None => Actor::Expert,
+                            },
                         };
                         scope.spawn(move || {
                             take_episode(config, writer, renderer, meta, args, every, actor)
@@ -465,6 +481,8 @@ enum Actor<'a> {
     Expert,
     /// A recorded SpaceMouse event stream, replayed.
     Replay(&'a Vec<u8>),
+    /// A live SpaceMouse at this event device.
+    Device(&'a PathBuf),
     /// A policy (and the estimator it is conditioned by, if any).
     Policy(&'a (PolicySource, Option<MaterialEstimator>)),
 }
@@ -581,14 +599,18 @@ fn take_episode(
                     .map_or_else(|| "not judged".to_string(), |v| v.to_string()),
             }
         }
-        Actor::Replay(bytes) => {
-            let mut replay = crate::teleop::RecordedStream::from_bytes(bytes)?;
+        Actor::Replay(_) | Actor::Device(_) => {
+            let mut source: Box<dyn crate::teleop::ReportSource> = match actor {
+                Actor::Replay(bytes) => Box::new(crate::teleop::RecordedStream::from_bytes(bytes)?),
+                Actor::Device(path) => Box::new(crate::teleop::LiveDevice::open(path)?),
+                _ => unreachable!("matched above"),
+            };
             let out = crate::teleop::run_teleop_episode(
                 config,
                 spec.task,
                 spec.material,
                 spec.seed,
-                &mut replay,
+                source.as_mut(),
                 &crate::spacemouse::TeleopMapping::default(),
                 args.time_limit,
                 every,

@@ -9,8 +9,10 @@
 //! episode (the world then settles and judges). Rotations of the cap are not used: the tool
 //! stays pointing down.
 //!
-//! The device lost (a device read failing, or a recorded stream ending without `BTN_1`): the
-//! servo is asked for a controlled stop at once, which brakes within its limits, and the episode
+//! A live device ([`LiveDevice`], read without blocking) keeps the episode to the wall clock; a
+//! recording ([`RecordedStream`]) runs as fast as it can. The device lost (a read failing, the
+//! device closing, or a recorded stream ending without `BTN_1`): the servo is asked for a
+//! controlled stop at once, which brakes within its limits, and the episode
 //! ends when the arm has been still for 0.2 s.
 
 use dlo_config::{Config, Material, Task};
@@ -34,6 +36,88 @@ const GRIPPER_BUTTON: u32 = 0b01;
 const WORKSPACE_MARGIN: f64 = 0.02;
 /// Joint speed under which the arm counts as still, rad/s.
 const STILL_SPEED: f64 = 1e-3;
+
+/// Where an episode's SpaceMouse reports come from.
+pub trait ReportSource {
+    /// The newest report at or before `t` (s from the episode's start); Err once the device is
+    /// gone (unplugged, or a recorded stream over).
+    fn at(&mut self, t: f64) -> Result<SpaceMouseState, String>;
+
+    /// Whether the episode must keep to the wall clock (a live device: the operator acts in
+    /// real time), rather than run as fast as it can.
+    fn paced(&self) -> bool;
+}
+
+/// A live SpaceMouse: its event device read without blocking, the newest report kept.
+#[derive(Debug)]
+pub struct LiveDevice {
+    file: std::fs::File,
+    decoder: Decoder,
+    current: SpaceMouseState,
+    path: std::path::PathBuf,
+}
+
+impl LiveDevice {
+    /// Opens the event device at `path` (waiting for a writer when it is a pipe), then reads it
+    /// without blocking.
+    pub fn open(path: &std::path::Path) -> Result<Self, String> {
+        use std::os::fd::AsRawFd;
+        let file = std::fs::File::open(path).map_err(|e| {
+            format!(
+                "cannot open the SpaceMouse {}: {e} (read access: the `input` group, or a udev rule)",
+                path.display()
+            )
+        })?;
+        // SAFETY: fcntl on a descriptor this function owns; only the file status flags change.
+        let ok = unsafe {
+            let fd = file.as_raw_fd();
+            let flags = libc::fcntl(fd, libc::F_GETFL);
+            flags >= 0 && libc::fcntl(fd, libc::F_SETFL, flags | libc::O_NONBLOCK) == 0
+        };
+        if !ok {
+            return Err(format!(
+                "{}: cannot make it non-blocking: {}",
+                path.display(),
+                std::io::Error::last_os_error()
+            ));
+        }
+        Ok(Self {
+            file,
+            decoder: Decoder::new(),
+            current: SpaceMouseState::default(),
+            path: path.to_path_buf(),
+        })
+    }
+}
+
+impl ReportSource for LiveDevice {
+    fn at(&mut self, _t: f64) -> Result<SpaceMouseState, String> {
+        use std::io::Read;
+        let mut buf = [0u8; 64 * crate::spacemouse::EVENT_BYTES];
+        loop {
+            match self.file.read(&mut buf) {
+                Ok(0) => return Err(format!("the SpaceMouse {} closed", self.path.display())),
+                Ok(n) => {
+                    if let Some(last) = self.decoder.feed(&buf[..n]).last() {
+                        self.current = *last;
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return Ok(self.current),
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => {
+                    return Err(format!(
+                        "the SpaceMouse {} went away: {e}",
+                        self.path.display()
+                    ));
+                }
+            }
+        }
+    }
+
+    fn paced(&self) -> bool {
+        true
+    }
+}
 
 /// A recorded SpaceMouse event stream, replayed on the episode's clock (its first report at the
 /// episode's start).
@@ -61,6 +145,12 @@ impl RecordedStream {
             next: 0,
             current: SpaceMouseState::default(),
         })
+    }
+}
+
+impl ReportSource for RecordedStream {
+    fn paced(&self) -> bool {
+        false
     }
 
     /// The newest report at or before `t` (s from the start); Err once the stream is over (the
@@ -133,7 +223,7 @@ pub fn run_teleop_episode(
     task: Task,
     material: Material,
     seed: u64,
-    stream: &mut RecordedStream,
+    stream: &mut dyn ReportSource,
     mapping: &TeleopMapping,
     time_limit: f64,
     every: u64,
@@ -159,8 +249,17 @@ pub fn run_teleop_episode(
     let (mut seq, mut max_speed_after_loss) = (0u64, 0.0f64);
     let limit = (time_limit / STEP) as u64;
     let dt = STEPS_PER_ACTION as f64 * STEP;
+    let began = std::time::Instant::now();
     for k in 0..limit {
         let t = k as f64 * STEP;
+        if stream.paced() && k % STEPS_PER_CHUNK as u64 == 0 {
+            // A live operator acts in real time: the simulated clock never runs ahead of the
+            // wall clock.
+            let ahead = t - began.elapsed().as_secs_f64();
+            if ahead > 0.0 {
+                std::thread::sleep(std::time::Duration::from_secs_f64(ahead));
+            }
+        }
         if lost.is_none() && ended_at.is_none() && k % STEPS_PER_CHUNK as u64 == 0 {
             match stream.at(t) {
                 Err(why) => {

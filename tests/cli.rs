@@ -764,7 +764,7 @@ fn collect_refuses_what_it_cannot_do_before_running() {
         (vec!["--image-size", "320"], "is not WIDTHxHEIGHT"),
         (
             vec!["--source", "spacemouse"],
-            "give the recorded streams to replay",
+            "give the device (--spacemouse-device PATH",
         ),
         (
             vec!["--source", "teacher"],
@@ -1140,4 +1140,81 @@ fn collect_records_a_policys_rollout_through_the_worker_and_the_servo() {
         String::from_utf8_lossy(&out.stdout)
     );
     std::fs::remove_dir_all(config.parent().unwrap()).unwrap();
+}
+
+#[test]
+fn a_live_spacemouse_drives_an_episode_in_real_time_and_unplugging_it_stops_the_arm() {
+    use std::io::Write;
+    // A named pipe stands in for the event device: the test writes reports into it in real
+    // time, then closes it (the device unplugged).
+    let base = std::env::temp_dir().join(format!("dlo_collect_live_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    std::fs::create_dir_all(&base).unwrap();
+    let fifo = base.join("event-mouse");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0, "mkfifo");
+    let dir = base.join("data");
+    let child = dlo_servo()
+        .args([
+            "collect",
+            "--task",
+            "C",
+            "--material",
+            "cotton",
+            "--source",
+            "spacemouse",
+            "--episodes",
+            "1",
+            "--jobs",
+            "1",
+            "--fps",
+            "10",
+            "--image-size",
+            "32x24",
+            "--time-limit",
+            "10",
+            "--keep-failed",
+            "--spacemouse-device",
+        ])
+        .arg(&fifo)
+        .arg("--out")
+        .arg(&dir)
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let began = std::time::Instant::now();
+    {
+        // Opening for writing waits for collect to open the device.
+        let mut device = std::fs::OpenOptions::new().write(true).open(&fifo).unwrap();
+        for k in 0..50 {
+            let t = 10.0 + 0.02 * k as f64;
+            // The cap pushed along the device's y (the base's +x) for the first 0.6 s.
+            let push = if k < 30 { 350 } else { 0 };
+            let mut report = input_event(t, 2, 1, push);
+            report.extend(input_event(t, 0, 0, 0));
+            device.write_all(&report).unwrap();
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+    } // closed: unplugged
+    let out = child.wait_with_output().unwrap();
+    let wall = began.elapsed().as_secs_f64();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("closed; the arm was stopped"), "{stdout}");
+    // Kept to the wall clock: the second of reports took at least that long to play.
+    assert!(wall >= 1.0, "{wall} s");
+    let ep = dlo_datasets::lerobot::read_episode(&dir, 0).unwrap();
+    let first = &ep.state[0];
+    let last = ep.state.last().unwrap();
+    let moved = (0..6)
+        .map(|i| (last[i] - first[i]).abs())
+        .fold(0.0f32, f32::max);
+    assert!(moved > 0.01, "the live pushes moved the arm ({moved} rad)");
+    std::fs::remove_dir_all(&base).unwrap();
 }
