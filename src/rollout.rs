@@ -16,7 +16,7 @@ use ml_worker::worker::CameraSource;
 use rt_core::servo::ServoOutput;
 use rt_core::telemetry::{ServoState, ServoStatus};
 use sim::dlo::success::Verdict;
-use sim::dlo::world::{EpisodeStart, STEP, World};
+use sim::dlo::world::{STEP, World};
 use sim::lockstep::Lockstep;
 
 use crate::worker_setup::{self, PolicySource};
@@ -70,12 +70,8 @@ pub fn run_policy_episode(
     observe: &mut sim::expert_episode::Observer,
 ) -> Result<RolloutOutcome, String> {
     let tool = config.servo.workspace.tool_offset;
-    let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
-    let start = EpisodeStart::find(task, material, seed, tool, home).ok_or_else(|| {
-        format!("the start of {task} with {material} (seed {seed}) is out of reach")
-    })?;
     let params = sim::dlo::DloParams::of(material);
-    let mut ls = Lockstep::new(config, start.q, Some((task, material, params, seed)))?;
+    let (mut ls, start) = Lockstep::at_episode_start(config, task, material, params, seed)?;
     let world = Arc::new(Mutex::new(ls.controller.world.clone()));
     let mut pose = [0.0; 7];
     pose[..6].copy_from_slice(&start.q);

@@ -169,22 +169,23 @@ impl TeleopMapping {
     }
 }
 
+/// One `struct input_event` as the kernel writes it (for recorded streams and tests).
+#[cfg(test)]
+pub(crate) fn encode_event(t: f64, kind: u16, code: u16, value: i32) -> [u8; EVENT_BYTES] {
+    let mut b = [0u8; EVENT_BYTES];
+    let sec = t.floor();
+    b[0..8].copy_from_slice(&(sec as i64).to_le_bytes());
+    b[8..16].copy_from_slice(&(((t - sec) * 1e6).round() as i64).to_le_bytes());
+    b[16..18].copy_from_slice(&kind.to_le_bytes());
+    b[18..20].copy_from_slice(&code.to_le_bytes());
+    b[20..24].copy_from_slice(&value.to_le_bytes());
+    b
+}
+
 #[cfg(test)]
 mod tests {
     use super::codes::*;
     use super::*;
-
-    /// One `struct input_event` as the kernel writes it (for recorded streams and tests).
-    fn encode_event(t: f64, kind: u16, code: u16, value: i32) -> [u8; EVENT_BYTES] {
-        let mut b = [0u8; EVENT_BYTES];
-        let sec = t.floor();
-        b[0..8].copy_from_slice(&(sec as i64).to_le_bytes());
-        b[8..16].copy_from_slice(&(((t - sec) * 1e6).round() as i64).to_le_bytes());
-        b[16..18].copy_from_slice(&kind.to_le_bytes());
-        b[18..20].copy_from_slice(&code.to_le_bytes());
-        b[20..24].copy_from_slice(&value.to_le_bytes());
-        b
-    }
 
     fn stream(events: &[(f64, u16, u16, i32)]) -> Vec<u8> {
         events

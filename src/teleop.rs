@@ -22,7 +22,7 @@ use rt_core::servo::ServoOutput;
 use rt_core::telemetry::ServoState;
 use rt_core::{JOINTS, Joints};
 use sim::dlo::success::Verdict;
-use sim::dlo::world::{EpisodeStart, STEP};
+use sim::dlo::world::STEP;
 use sim::expert_episode::{CHUNK_ACTIONS, STEPS_PER_ACTION, STEPS_PER_CHUNK};
 use sim::lockstep::Lockstep;
 
@@ -230,12 +230,8 @@ pub fn run_teleop_episode(
     observe: &mut sim::expert_episode::Observer,
 ) -> Result<TeleopOutcome, String> {
     let tool = config.servo.workspace.tool_offset;
-    let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
-    let start = EpisodeStart::find(task, material, seed, tool, home).ok_or_else(|| {
-        format!("the start of {task} with {material} (seed {seed}) is out of reach")
-    })?;
     let params = sim::dlo::DloParams::of(material);
-    let mut ls = Lockstep::new(config, start.q, Some((task, material, params, seed)))?;
+    let (mut ls, start) = Lockstep::at_episode_start(config, task, material, params, seed)?;
     ls.arm();
     let kin = Ur5eKinematics::new(tool);
     let (lo, hi) = (config.servo.workspace.min, config.servo.workspace.max);
@@ -394,15 +390,8 @@ mod tests {
     use super::*;
     use crate::spacemouse::codes::*;
 
-    fn event(t: f64, kind: u16, code: u16, value: i32) -> Vec<u8> {
-        let mut b = Vec::with_capacity(24);
-        let sec = t.floor();
-        b.extend_from_slice(&(sec as i64).to_le_bytes());
-        b.extend_from_slice(&(((t - sec) * 1e6).round() as i64).to_le_bytes());
-        b.extend_from_slice(&kind.to_le_bytes());
-        b.extend_from_slice(&code.to_le_bytes());
-        b.extend_from_slice(&value.to_le_bytes());
-        b
+    fn event(t: f64, kind: u16, code: u16, value: i32) -> [u8; 24] {
+        crate::spacemouse::encode_event(t, kind, code, value)
     }
 
     /// Pushes the cap fully along the device's x (the base's −y) from 0.5 s to 1.5 s, then

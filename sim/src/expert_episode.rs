@@ -13,7 +13,7 @@ use rt_core::telemetry::{ServoEvent, ServoState};
 use rt_core::{JOINTS, Joints};
 
 use crate::dlo::success::Verdict;
-use crate::dlo::world::{EpisodeStart, STEP};
+use crate::dlo::world::STEP;
 use crate::dlo::{Expert, ExpertSettings, WorldEvent};
 use crate::lockstep::Lockstep;
 
@@ -123,19 +123,9 @@ pub fn run_episode_observed(
     observe: &mut Observer,
 ) -> Result<EpisodeOutcome, String> {
     let tool = config.servo.workspace.tool_offset;
-    let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
-    let start =
-        EpisodeStart::find(spec.task, spec.material, spec.seed, tool, home).ok_or_else(|| {
-            format!(
-                "the start of {} with {} (seed {}) is out of the arm's reach",
-                spec.task.name(),
-                spec.material.name(),
-                spec.seed
-            )
-        })?;
     let params = crate::dlo::DloParams::of(spec.material).varied(spec.vary, spec.seed);
-    let world = (spec.task, spec.material, params, spec.seed);
-    let mut ls = Lockstep::new(config, start.q, Some(world))?;
+    let (mut ls, start) =
+        Lockstep::at_episode_start(config, spec.task, spec.material, params, spec.seed)?;
     ls.keep_telemetry(spec.record);
     let mut dlo = Vec::new();
     let kin = Ur5eKinematics::new(tool);

@@ -93,6 +93,30 @@ impl Lockstep {
         })
     }
 
+    /// The servo of `config` on a simulated UR5e put at the start of `task` with `material`
+    /// drawn from `seed` (the arm tool down at the drawn start, reached from the virtual
+    /// UR5e's home), the DLO of `params` placed and held; the start beside it.
+    pub fn at_episode_start(
+        config: &Config,
+        task: dlo_config::Task,
+        material: dlo_config::Material,
+        params: crate::dlo::DloParams,
+        seed: u64,
+    ) -> Result<(Self, crate::dlo::world::EpisodeStart), String> {
+        let tool = config.servo.workspace.tool_offset;
+        let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+        let start = crate::dlo::world::EpisodeStart::find(task, material, seed, tool, home)
+            .ok_or_else(|| {
+                format!(
+                    "the start of {} with {} (seed {seed}) is out of the arm's reach",
+                    task.name(),
+                    material.name()
+                )
+            })?;
+        let ls = Self::new(config, start.q, Some((task, material, params, seed)))?;
+        Ok((ls, start))
+    }
+
     /// Keeps every tick's telemetry (for recordings and datasets); off by default.
     pub fn keep_telemetry(&mut self, keep: bool) {
         self.keep_telemetry = keep;
