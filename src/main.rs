@@ -2,7 +2,8 @@
 //!
 //! Commands: `run` (the servo loop against the simulated UR5e by default), `sim-robot` (the
 //! simulated controller alone), `faults` (the fault-injection suite), `expert` (the scripted
-//! expert laying the DLO in the simulated world, in lock-step), `inspect` (analyses of
+//! expert laying the DLO in the simulated world, in lock-step), `collect` and `dataset`
+//! (demonstrations as datasets), `train policy|estimator` (the networks from them), `inspect` (analyses of
 //! recorded runs), `bench servo|policy` and `kernels` (which compute kernels this CPU runs).
 //! Exit codes: 0 success, 1 the run ended on a fault, 2 refused before any motion (bad
 //! configuration, unsupported robot), 3 the run ended without a fault but the policy never or
@@ -10,6 +11,7 @@
 
 mod bench;
 mod bench_policy;
+mod bench_train;
 mod cameras;
 mod cli_numbers;
 mod collect;
@@ -29,6 +31,7 @@ mod spacemouse;
 mod stack;
 mod supervisor;
 mod teleop;
+mod train;
 mod worker_setup;
 mod world_log;
 
@@ -69,6 +72,10 @@ enum Command {
     /// What a dataset holds, and whether a reader can rely on it.
     #[command(subcommand)]
     Dataset(dataset::DatasetCommand),
+    /// Train the diffusion policy or the material estimator from a dataset (candle autograd,
+    /// this machine's CPU), to checkpoints `run` loads.
+    #[command(subcommand)]
+    Train(train::TrainCommand),
     /// Summary and analyses of recorded runs (`.rrd` files `run` wrote).
     Inspect(inspect::InspectArgs),
     /// The compute kernel sets and which of them this CPU runs (the default marked).
@@ -87,6 +94,8 @@ enum BenchWhat {
     Servo(bench::ServoBenchArgs),
     /// The paper-size policy and estimator, beside the PyTorch reference on the same weights.
     Policy(bench_policy::PolicyBenchArgs),
+    /// One training step of the policy and the estimator, beside PyTorch on the same shapes.
+    Train(bench_train::TrainBenchArgs),
 }
 
 /// Loads the configuration: a file, or the built-in sim profile.
@@ -156,6 +165,7 @@ fn main() -> ExitCode {
         Command::Collect(args) => collect::run(args),
         Command::Dataset(cmd) => dataset::run(cmd),
         Command::Spacemouse(args) => spacemouse::run(args),
+        Command::Train(cmd) => train::run(cmd),
         Command::Inspect(args) => inspect::run(args),
         Command::Kernels => list_kernel_sets(),
         Command::Bench {
@@ -164,5 +174,8 @@ fn main() -> ExitCode {
         Command::Bench {
             what: BenchWhat::Policy(args),
         } => bench_policy::run(args),
+        Command::Bench {
+            what: BenchWhat::Train(args),
+        } => bench_train::run(args),
     }
 }

@@ -1218,3 +1218,160 @@ fn a_live_spacemouse_drives_an_episode_in_real_time_and_unplugging_it_stops_the_
     assert!(moved > 0.01, "the live pushes moved the arm ({moved} rad)");
     std::fs::remove_dir_all(&base).unwrap();
 }
+
+/// `dlo-servo ARGS…`, asserting success; its stdout.
+fn dlo_servo_ok(args: &[&std::ffi::OsStr]) -> String {
+    let out = dlo_servo()
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{args:?}\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
+#[test]
+fn a_policy_and_an_estimator_trained_from_collected_data_run_through_the_worker_and_the_servo() {
+    let config = tiny_sim_config("train", 0);
+    let root = config.parent().unwrap().to_path_buf();
+    let data = root.join("data");
+    let _ = std::fs::remove_dir_all(&data);
+    let os = |s: &str| std::ffi::OsString::from(s);
+    let p = |p: &std::path::Path| p.as_os_str().to_os_string();
+    // Two short expert episodes in the simulated world.
+    let args = [
+        os("collect"),
+        os("--task"),
+        os("C"),
+        os("--material"),
+        os("cotton"),
+        os("--episodes"),
+        os("2"),
+        os("--fps"),
+        os("10"),
+        os("--image-size"),
+        os("32x24"),
+        os("--time-limit"),
+        os("3"),
+        os("--keep-failed"),
+        os("--out"),
+        p(&data),
+    ];
+    dlo_servo_ok(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
+    // A tiny policy (failed episodes included: these short ones are cut before release).
+    let policy_out = root.join("policy");
+    let _ = std::fs::remove_dir_all(&policy_out);
+    let args = [
+        os("train"),
+        os("policy"),
+        os("--size"),
+        os("tiny"),
+        os("--epochs"),
+        os("2"),
+        os("--include-failed"),
+        os("--data"),
+        p(&data),
+        os("--out"),
+        p(&policy_out),
+    ];
+    let stdout = dlo_servo_ok(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
+    assert!(stdout.contains("checkpoint: "), "{stdout}");
+    let ckpt = policy_out.join("checkpoints/last/pretrained_model");
+    assert!(ckpt.join("config.json").exists());
+    assert!(
+        policy_out.join("train.rrd").exists(),
+        "the curves are recorded"
+    );
+    // A tiny estimator.
+    let est_out = root.join("estimator");
+    let _ = std::fs::remove_dir_all(&est_out);
+    let args = [
+        os("train"),
+        os("estimator"),
+        os("--size"),
+        os("tiny"),
+        os("--epochs"),
+        os("1"),
+        os("--rerun"),
+        os("none"),
+        os("--data"),
+        p(&data),
+        os("--out"),
+        p(&est_out),
+    ];
+    let stdout = dlo_servo_ok(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
+    assert!(stdout.contains("validation accuracy"), "{stdout}");
+    let est = est_out.join("checkpoints/last");
+    let args = [
+        os("train"),
+        os("eval-estimator"),
+        os("--checkpoint"),
+        p(&est),
+        os("--data"),
+        p(&data),
+    ];
+    let stdout = dlo_servo_ok(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
+    assert!(stdout.contains("per-sample accuracy"), "{stdout}");
+    assert!(stdout.contains("true\\pred"), "{stdout}");
+    // `run` drives the simulated arm with both: chunks accepted, no fault.
+    let cfg_text = std::fs::read_to_string(&config).unwrap().replacen(
+        "estimator = \"\"",
+        &format!("estimator = {:?}", est.display().to_string()),
+        1,
+    );
+    let run_cfg = root.join("trained.toml");
+    std::fs::write(&run_cfg, cfg_text).unwrap();
+    let args = [
+        os("run"),
+        os("--duration"),
+        os("4"),
+        os("--no-record"),
+        os("--checkpoint"),
+        p(&ckpt),
+        os("--config"),
+        p(&run_cfg),
+    ];
+    let out = dlo_servo()
+        .args(&args)
+        .env("RUST_LOG", "error")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    // Two epochs of the tiny size leave the policy's chunks jumpy: the worker's checks refuse
+    // those over the velocity limit, the servo holds, and the run says so (exit 3: the policy
+    // never kept up). What this checks is that both checkpoints load and infer in the loop
+    // without a fault.
+    assert!(
+        out.status.success() || out.status.code() == Some(3),
+        "{stdout}\n{stderr}"
+    );
+    assert_eq!(summary_field(&stdout, "faults"), Some("none"), "{stdout}");
+    let worker = summary_field(&stdout, "worker").expect("a worker line");
+    let inferences: u64 = worker
+        .split(", ")
+        .find_map(|p| p.strip_suffix(" inferences"))
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no inference count in {worker:?}"));
+    assert!(inferences > 10, "{stdout}");
+    assert!(worker.contains(" 0 errors"), "{stdout}");
+    if out.status.code() == Some(3) {
+        assert!(stdout.contains("refused by the checks"), "{stdout}");
+    }
+    // A bad setting is refused by name before anything is trained.
+    let bad = dlo_servo()
+        .args(["train", "policy", "--size", "huge", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(root.join("bad"))
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("size \"huge\" is not one of"));
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -47,6 +47,10 @@ pub struct EstimatorMeta {
     /// (its last hidden state) and `mean` (its mean over the window).
     #[serde(default = "EstimatorMeta::default_pooling")]
     pub pooling: String,
+    /// Channels per GroupNorm group in GroupNorm encoders (16, diffusion_policy's choice, when
+    /// absent; a reduced-width network trained here records its own).
+    #[serde(default = "EstimatorMeta::default_group_size")]
+    pub group_size: usize,
 }
 
 impl EstimatorMeta {
@@ -56,6 +60,10 @@ impl EstimatorMeta {
 
     fn default_pooling() -> String {
         "attention".into()
+    }
+
+    fn default_group_size() -> usize {
+        16
     }
 
     /// The resolved gripper scale (`auto` is refused when the estimator is loaded).
@@ -122,7 +130,10 @@ impl MaterialEstimator {
             other => return Err(bad(format!("image_norm {other:?} is not supported"))),
         };
         let pooling = Pooling::parse(&meta.pooling).map_err(bad)?;
-        let net = EstimatorNet::load_pooled(&store.pp(""), pooling)?;
+        if meta.group_size == 0 {
+            return Err(bad("group_size must be at least 1".into()));
+        }
+        let net = EstimatorNet::load_with(&store.pp(""), pooling, meta.group_size)?;
         if net.cameras() != meta.cameras.len() {
             return Err(bad(format!(
                 "{} cameras listed, the weights have {} encoders",

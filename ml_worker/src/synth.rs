@@ -245,6 +245,7 @@ impl SyntheticModel {
             joint_norm: "none".into(),
             gripper_units: dlo_config::GripperUnits::Fraction,
             pooling: "attention".into(),
+            group_size: 16,
         };
         MaterialEstimator::from_parts(meta, &store, "synthetic estimator")
     }

@@ -49,6 +49,7 @@ pub mod logger;
 pub mod record;
 pub mod recorded;
 pub mod sink;
+pub mod training;
 pub mod world;
 
 pub use logger::{LoggerStats, RolloutLogger};

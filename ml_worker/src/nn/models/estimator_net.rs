@@ -116,16 +116,23 @@ impl EstimatorNet {
         Self::load_pooled(s, Pooling::Attention)
     }
 
+    /// [`Self::load_with`] with GroupNorm groups of 16 channels (torchvision/diffusion_policy's
+    /// `C / 16` groups).
+    pub fn load_pooled(s: &Scope, pooling: Pooling) -> Result<Self> {
+        Self::load_with(s, pooling, 16)
+    }
+
     /// Loads the estimator under `s` with `pooling`; cameras are `image_encoders.0`, `.1`, …
     /// as present, each with `image_projections.<i>` when the estimator narrows its features.
-    pub fn load_pooled(s: &Scope, pooling: Pooling) -> Result<Self> {
+    /// Encoders without BatchNorm statistics use GroupNorm with `C / group_size` groups.
+    pub fn load_with(s: &Scope, pooling: Pooling, group_size: usize) -> Result<Self> {
         let mut encoders = Vec::new();
         while s.contains(&format!("image_encoders.{}.conv1.weight", encoders.len())) {
             let es = s.pp(format!("image_encoders.{}", encoders.len()));
             let norm = if es.contains("bn1.running_mean") {
                 NormKind::Batch
             } else {
-                NormKind::Group { group_size: 16 }
+                NormKind::Group { group_size }
             };
             encoders.push(ResNet18::load(&es, ResNetKeys::Named, norm)?);
         }

@@ -1,0 +1,25 @@
+//! What the unit tests share: seeded Gaussian tensors and an element-wise comparison.
+
+use candle_core::{Device, Tensor};
+
+/// A standard-normal tensor of `shape` from `seed`.
+pub fn randn(shape: &[usize], seed: u64) -> Tensor {
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n)
+        .map(|_| rand_distr::StandardNormal.sample(&mut rng))
+        .collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+/// Asserts `a` and `b` agree element-wise within `tol · (1 + |b|)` (0: exactly).
+pub fn close(a: &Tensor, b: &Tensor, tol: f32) {
+    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{x} vs {y}");
+    }
+}
