@@ -16,6 +16,7 @@ mod cameras;
 mod cli_numbers;
 mod collect;
 mod dataset;
+mod eval;
 mod expert;
 mod faults;
 mod gripper_link;
@@ -76,6 +77,10 @@ enum Command {
     /// this machine's CPU), to checkpoints `run` loads.
     #[command(subcommand)]
     Train(train::TrainCommand),
+    /// The paper's evaluation in the simulated world through the servo and the worker:
+    /// success per material, cell and policy, the estimator over the episode (`eval merge`
+    /// joins shards).
+    Eval(eval::EvalCli),
     /// Summary and analyses of recorded runs (`.rrd` files `run` wrote).
     Inspect(inspect::InspectArgs),
     /// The compute kernel sets and which of them this CPU runs (the default marked).
@@ -166,6 +171,7 @@ fn main() -> ExitCode {
         Command::Dataset(cmd) => dataset::run(cmd),
         Command::Spacemouse(args) => spacemouse::run(args),
         Command::Train(cmd) => train::run(cmd),
+        Command::Eval(cli) => eval::run(cli),
         Command::Inspect(args) => inspect::run(args),
         Command::Kernels => list_kernel_sets(),
         Command::Bench {

@@ -32,6 +32,81 @@ pub struct RolloutOutcome {
     pub chunks: u64,
     /// Why the servo faulted, if it did.
     pub fault: Option<String>,
+    /// The estimator's output at every observation, in order (empty without an estimator).
+    pub estimates: Vec<EstimateSample>,
+    /// The side estimators' outputs at every frame the worker captured, by name.
+    pub side_estimates: Vec<(String, Vec<EstimateSample>)>,
+}
+
+/// An estimator that watches an episode beside the worker and conditions nothing: every frame
+/// the worker captures is handed to it too, with the joints the worker observes, so several
+/// estimators are scored on the very same rollout.
+pub struct SideEstimator {
+    /// Its name in the results.
+    pub name: String,
+    /// The estimator (its window starts empty).
+    pub estimator: MaterialEstimator,
+}
+
+/// The side estimators while an episode runs: each with the indices of its cameras in the
+/// source's frames, and what it said so far.
+struct Watching {
+    estimators: Vec<(SideEstimator, Vec<usize>, Vec<EstimateSample>)>,
+}
+
+/// The worker's camera source, handing every capture to the side estimators as well.
+struct TeeCameras {
+    inner: Box<dyn CameraSource>,
+    watching: Arc<Mutex<Watching>>,
+}
+
+impl CameraSource for TeeCameras {
+    fn cameras(&self) -> &[String] {
+        self.inner.cameras()
+    }
+
+    fn capture(
+        &mut self,
+        status: &ServoStatus,
+    ) -> Result<Vec<ml_worker::image::RgbImage>, ml_worker::worker::CameraError> {
+        let frames = self.inner.capture(status)?;
+        let mut joints = status.measured_q.to_vec();
+        joints.push(status.gripper);
+        let mut w = self.watching.lock().unwrap_or_else(|e| e.into_inner());
+        for (side, cams, samples) in &mut w.estimators {
+            let fail = |e: ml_worker::error::ModelError| ml_worker::worker::CameraError {
+                camera: format!("(side estimator {})", side.name),
+                what: e.to_string(),
+            };
+            let images = cams
+                .iter()
+                .map(|&i| side.estimator.prepare(&frames[i]))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(fail)?;
+            let e = side.estimator.update(&images, &joints).map_err(fail)?;
+            let mut probabilities = [0.0f32; rt_core::contract::MATERIALS];
+            for (p, v) in probabilities.iter_mut().zip(&e.probabilities) {
+                *p = *v;
+            }
+            samples.push(EstimateSample {
+                t: status.robot_t,
+                probabilities,
+                pooled: e.pooled,
+            });
+        }
+        Ok(frames)
+    }
+}
+
+/// The estimator's output on one observation of an episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimateSample {
+    /// Simulated time of the observation, s.
+    pub t: f64,
+    /// Material probabilities (silicone, thick acrylic, thin acrylic, cotton).
+    pub probabilities: [f32; rt_core::contract::MATERIALS],
+    /// The estimator's pooled feature.
+    pub pooled: Vec<f32>,
 }
 
 /// The renderer the worker observes through: the world copied in before each observation.
@@ -55,6 +130,22 @@ fn lockstep_cameras(
     ))
 }
 
+/// Keeps the worker's newest estimate if it is new.
+fn note_estimate(
+    estimates: &mut Vec<EstimateSample>,
+    worker: &ml_worker::worker::Worker<Box<dyn CameraSource>>,
+) {
+    if let Some((t, probabilities)) = worker.last_estimate()
+        && estimates.last().is_none_or(|e| e.t < t)
+    {
+        estimates.push(EstimateSample {
+            t,
+            probabilities,
+            pooled: worker.pooled().to_vec(),
+        });
+    }
+}
+
 /// Runs `policy` (with `estimator`, as `config.worker` says) on `task` with `material` from the
 /// start drawn from `seed`, calling `observe` every `every` periods.
 #[allow(clippy::too_many_arguments)]
@@ -62,6 +153,34 @@ pub fn run_policy_episode(
     config: &Config,
     policy: PolicySource,
     estimator: Option<MaterialEstimator>,
+    task: Task,
+    material: Material,
+    seed: u64,
+    time_limit: f64,
+    every: u64,
+    observe: &mut sim::expert_episode::Observer,
+) -> Result<RolloutOutcome, String> {
+    run_policy_episode_watched(
+        config,
+        policy,
+        estimator,
+        vec![],
+        task,
+        material,
+        seed,
+        time_limit,
+        every,
+        observe,
+    )
+}
+
+/// As [`run_policy_episode`], with `side` estimators watching the worker's frames.
+#[allow(clippy::too_many_arguments)]
+pub fn run_policy_episode_watched(
+    config: &Config,
+    policy: PolicySource,
+    estimator: Option<MaterialEstimator>,
+    side: Vec<SideEstimator>,
     task: Task,
     material: Material,
     seed: u64,
@@ -78,11 +197,50 @@ pub fn run_policy_episode(
     pose[6] = ls.controller.gripper.position / 255.0;
     let mut config = config.clone();
     config.worker.task = task;
-    let camera = lockstep_cameras(tool, world.clone());
+    let mut camera = lockstep_cameras(tool, world.clone());
+    let watching = Arc::new(Mutex::new(Watching { estimators: vec![] }));
+    if !side.is_empty() {
+        let have = camera.cameras().to_vec();
+        let mut estimators = vec![];
+        for mut s in side {
+            s.estimator.reset();
+            let cams = s
+                .estimator
+                .meta()
+                .cameras
+                .iter()
+                .map(|c| {
+                    have.iter().position(|h| h == c).ok_or_else(|| {
+                        format!(
+                            "estimator {}: it observes camera {c}, the scene has {have:?}",
+                            s.name
+                        )
+                    })
+                })
+                .collect::<Result<Vec<usize>, String>>()?;
+            estimators.push((s, cams, vec![]));
+        }
+        watching
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .estimators = estimators;
+        camera = Box::new(TeeCameras {
+            inner: camera,
+            watching: watching.clone(),
+        });
+    }
+    let side_estimates = move || -> Vec<(String, Vec<EstimateSample>)> {
+        let mut w = watching.lock().unwrap_or_else(|e| e.into_inner());
+        w.estimators
+            .drain(..)
+            .map(|(s, _, samples)| (s.name, samples))
+            .collect()
+    };
     let mut worker = worker_setup::build_with_camera(policy, estimator, pose, &config, camera)?;
     ls.arm();
     let mut latest: Option<ServoStatus> = None;
     let mut chunks = 0u64;
+    let mut estimates: Vec<EstimateSample> = Vec::new();
     let limit = (time_limit / STEP) as u64;
     let refresh = |ls: &Lockstep| {
         *world.lock().unwrap_or_else(|e| e.into_inner()) = ls.controller.world.clone();
@@ -101,10 +259,12 @@ pub fn run_policy_episode(
                 }
                 ml_worker::pool::on_pool(|| worker.catch_up())
                     .map_err(|e| format!("the estimator: {e}"))?;
+                note_estimate(&mut estimates, &worker);
             } else if worker.observation_due(&status) {
                 refresh(&ls);
                 ml_worker::pool::on_pool(|| worker.observe(&status))
                     .map_err(|e| format!("the worker: {e}"))?;
+                note_estimate(&mut estimates, &worker);
             }
         }
         let command: ServoOutput = ls.tick();
@@ -121,6 +281,8 @@ pub fn run_policy_episode(
                 sim_time: ls.controller.t,
                 chunks,
                 fault: Some(why),
+                estimates,
+                side_estimates: side_estimates(),
             });
         }
         if let Some(v) = ls.controller.world.as_ref().and_then(|w| w.verdict()) {
@@ -129,6 +291,8 @@ pub fn run_policy_episode(
                 sim_time: ls.controller.t,
                 chunks,
                 fault: None,
+                estimates,
+                side_estimates: side_estimates(),
             });
         }
     }
@@ -137,5 +301,7 @@ pub fn run_policy_episode(
         sim_time: ls.controller.t,
         chunks,
         fault: None,
+        estimates,
+        side_estimates: side_estimates(),
     })
 }

@@ -193,6 +193,7 @@ pub fn build(
         forced_material: w.material.map(|m| m.index()),
         replan_horizon_s: w.replan_horizon_s,
         inpaint: w.inpaint,
+        execute_actions: (w.execution == dlo_config::Execution::Paper).then_some(w.execute_actions),
         seed: w.seed,
         rules: ChunkRules::from_config(&config.servo),
         limits: Limits::from_config(&config.servo),

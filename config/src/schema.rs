@@ -268,6 +268,44 @@ pub enum Precision {
     Bf16,
 }
 
+/// How the worker's chunks follow one another.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Default, Serialize, Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum Execution {
+    /// Real-time chunking: a new chunk is planned while the queued one runs, its committed
+    /// prefix inpainted, so the robot never waits for an inference.
+    #[default]
+    Async,
+    /// The paper's synchronous scheme: the first `worker.execute_actions` actions of a chunk
+    /// run to their end, then the next chunk is inferred from fresh observations (no
+    /// inpainting; on a real clock the arm holds while it infers).
+    Paper,
+}
+
+impl Execution {
+    /// The label as written in configs and on the command line.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Execution::Async => "async",
+            Execution::Paper => "paper",
+        }
+    }
+}
+
+impl std::str::FromStr for Execution {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "async" => Ok(Execution::Async),
+            "paper" => Ok(Execution::Paper),
+            _ => Err(format!("execution {s:?} is not one of async, paper")),
+        }
+    }
+}
+
 /// `[worker]`
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -290,6 +328,12 @@ pub struct WorkerConfig {
     pub replan_horizon_s: f64,
     /// Inpaint the committed prefix while denoising (real-time chunking).
     pub inpaint: bool,
+    /// How chunks follow one another: `async` (ours: replan on the queued horizon, inpaint the
+    /// committed prefix) or `paper` (the paper's synchronous scheme: execute the first
+    /// `execute_actions` of each chunk, then infer again from fresh observations).
+    pub execution: Execution,
+    /// Actions executed per chunk in `paper` execution (the paper: 8 of 16).
+    pub execute_actions: usize,
     /// Seed of the sampling noise and of the synthetic model.
     pub seed: u64,
     /// CPUs for the worker and candle's threads; must not include `rt.cpu`. Empty: every CPU
@@ -316,6 +360,8 @@ impl Default for WorkerConfig {
             material: None,
             replan_horizon_s: 0.3,
             inpaint: true,
+            execution: Execution::Async,
+            execute_actions: 8,
             seed: 0,
             cpus: vec![],
             threads: 0,

@@ -332,6 +332,14 @@ pub(crate) fn check(config: &Config) -> Vec<Violation> {
         2.0,
         dlo,
     );
+    c.range(
+        "worker.execute_actions".into(),
+        wk.execute_actions as f64,
+        "",
+        (1.0, true),
+        32.0,
+        "a chunk's capacity",
+    );
     if let Some(cpu) = config.rt.cpu
         && wk.cpus.contains(&cpu)
     {

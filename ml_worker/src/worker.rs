@@ -86,6 +86,10 @@ pub struct WorkerSettings {
     pub replan_horizon_s: f64,
     /// Inpaint the committed prefix while denoising (real-time chunking).
     pub inpaint: bool,
+    /// The paper's synchronous execution: run this many actions of each chunk (from the first
+    /// after the newest observation), then infer the next from fresh observations once the
+    /// queue has run out, without inpainting. None: real-time chunking, as above.
+    pub execute_actions: Option<usize>,
     /// Seed of the sampling noise.
     pub seed: u64,
     /// Chunk validation rules (the servo's).
@@ -195,6 +199,9 @@ pub struct Worker<C: CameraSource> {
     latency_s: f64,
     material: [f32; MATERIALS],
     pooled: Vec<f32>,
+    /// The estimator's newest probabilities and the robot time of their observation (also in
+    /// oracle mode, where they do not condition the policy).
+    estimated: Option<(f64, [f32; MATERIALS])>,
     estimate_s: f64,
     /// An observation whose estimator step was deferred by planning.
     deferred: Option<Captured>,
@@ -294,6 +301,7 @@ impl<C: CameraSource> Worker<C> {
             latency_s: 0.0,
             material,
             pooled: vec![],
+            estimated: None,
             estimate_s: 0.0,
             deferred: None,
             reports: None,
@@ -323,6 +331,13 @@ impl<C: CameraSource> Worker<C> {
     /// The estimator's last pooled feature (empty before the first estimate or in oracle mode).
     pub fn pooled(&self) -> &[f32] {
         &self.pooled
+    }
+
+    /// The estimator's newest probabilities with the robot time of the observation they came
+    /// from (None before the first estimate or without an estimator). Unlike
+    /// [`Worker::material`] this is the estimate also in oracle mode.
+    pub fn last_estimate(&self) -> Option<(f64, [f32; MATERIALS])> {
+        self.estimated
     }
 
     /// Running latency estimate from observation to a chunk ready to push, s.
@@ -357,6 +372,12 @@ impl<C: CameraSource> Worker<C> {
                 return false;
             }
             self.awaiting = None;
+        }
+        if self.settings.execute_actions.is_some() {
+            // Synchronous: the next chunk only once the queued actions are about to run out
+            // (within one period), as the paper's loop infers after executing its 8.
+            return status.state != ServoState::Tracking
+                || status.queue_horizon_s < self.settings.rules.period * 1.5;
         }
         status.state != ServoState::Tracking || status.queue_horizon_s < self.replan_threshold()
     }
@@ -500,6 +521,7 @@ impl<C: CameraSource> Worker<C> {
             let e = est.update(&images, joints)?;
             self.estimate_s = t0.elapsed().as_secs_f64();
             estimated = <[f32; MATERIALS]>::try_from(e.probabilities.as_slice()).ok();
+            self.estimated = estimated.map(|p| (t, p));
             if self.settings.forced_material.is_none() {
                 for (m, p) in self.material.iter_mut().zip(&e.probabilities) {
                     *m = *p;
@@ -581,7 +603,7 @@ impl<C: CameraSource> Worker<C> {
             })
             .collect();
         let first = spec.n_obs_steps - 1;
-        let inpaint = if self.settings.inpaint {
+        let inpaint = if self.settings.inpaint && self.settings.execute_actions.is_none() {
             self.committed_rows(status, newest.t, spec.action_dt, spec.horizon - first)
         } else {
             vec![]
@@ -598,7 +620,9 @@ impl<C: CameraSource> Worker<C> {
             false,
         )?;
         let a = spec.action_dim;
-        let rows = (spec.horizon - first).min(chunk::MAX_ACTIONS);
+        let rows = (spec.horizon - first)
+            .min(chunk::MAX_ACTIONS)
+            .min(self.settings.execute_actions.unwrap_or(usize::MAX));
         let mut flat = Vec::with_capacity(rows * a);
         for r in first..first + rows {
             flat.extend(spec.action_from_normalized(&p.sample[r * a..(r + 1) * a]));
@@ -681,6 +705,7 @@ impl<C: CameraSource> Worker<C> {
         let p = self.plan(status)?;
         self.catch_up()?;
         self.history.clear();
+        self.estimated = None;
         if let Some(e) = &mut self.estimator {
             e.reset();
         }

@@ -45,6 +45,7 @@ fn settings(forced: Option<usize>) -> WorkerSettings {
         forced_material: forced,
         replan_horizon_s: 0.3,
         inpaint: true,
+        execute_actions: None,
         seed: 7,
         rules: ChunkRules::from_config(&c.servo),
         limits: Limits::from_config(&c.servo),
@@ -197,6 +198,40 @@ fn the_committed_prefix_is_inpainted_at_the_new_chunks_due_times() {
     let free = p.chunk.actions()[p.inpainted];
     let want = prefix_at(s.t + (p.inpainted as f64 + 1.0) * dt);
     assert!((0..6).any(|j| (free[j] - want[j]).abs() > 1e-6));
+}
+
+#[test]
+fn paper_execution_runs_the_first_actions_of_each_chunk_and_replans_only_when_they_are_spent() {
+    let m = SyntheticModel::tiny(3);
+    let mut set = settings(Some(0));
+    set.execute_actions = Some(8);
+    let mut w = Worker::new(
+        m.policy(&pose7()).unwrap(),
+        Some(m.estimator().unwrap()),
+        scene_cameras([0.0, 0.0, 0.15]),
+        set,
+    )
+    .unwrap();
+    let dt = w.policy().spec().action_dt;
+    // A chunk of 8 actions, none of them inpainted, even with a committed prefix to hold.
+    let mut s = status(2.0, ServoState::Tracking);
+    s.queue_horizon_s = 0.0;
+    s.commit_until = 2.0 + 4.5 * dt;
+    s.prefix_t0 = 2.002;
+    s.prefix_dt = dt;
+    s.prefix_len = PREFIX_LEN;
+    for k in 0..PREFIX_LEN {
+        s.prefix[k] = pose7();
+    }
+    assert!(w.chunk_due(&s), "the queue ran out");
+    let p = w.plan(&s).unwrap();
+    assert_eq!(p.chunk.len, 8, "the paper's 8 of 16");
+    assert_eq!(p.inpainted, 0, "synchronous execution inpaints nothing");
+    // Queued motion left, however little of the horizon: no new chunk until it is spent.
+    s.queue_horizon_s = 0.05;
+    assert!(!w.chunk_due(&s), "0.05 s still queued");
+    s.queue_horizon_s = 0.002;
+    assert!(w.chunk_due(&s), "the last period of the queue");
 }
 
 #[test]

@@ -150,3 +150,131 @@ pub fn boundaries_png(path: &Path, r: &BoundaryReport) -> Result<(), VizError> {
     }
     c.write(path)
 }
+
+/// Bar colours of the series in [`rates_png`] (one per policy, in column order).
+const SERIES_COLOURS: [Rgb; 6] = [
+    (120, 160, 210),
+    (230, 170, 70),
+    (110, 180, 120),
+    (210, 80, 70),
+    (150, 110, 190),
+    (140, 140, 140),
+];
+/// Light grid lines at quarters of the rate axis.
+const GRID: Rgb = (225, 225, 225);
+
+/// One bar of [`rates_png`]: a rate in [0, 1] with its interval.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateBar {
+    /// The rate.
+    pub rate: f64,
+    /// Interval low end.
+    pub low: f64,
+    /// Interval high end.
+    pub high: f64,
+}
+
+/// Writes grouped success rates: one group per row of `groups` from left to right (materials,
+/// then the average), one bar per series in [`SERIES_COLOURS`] order with whiskers over its
+/// interval, the rate axis from 0 to 1 with grid lines at quarters; `references` (one per
+/// series, optional) draws a black tick across the last group's bars (a published average).
+pub fn rates_png(
+    path: &Path,
+    groups: &[Vec<Option<RateBar>>],
+    references: &[Option<f64>],
+) -> Result<(), VizError> {
+    let mut c = Canvas::new();
+    for q in 1..=4 {
+        let y = scale(q as f64 / 4.0, 0.0, 1.0, HEIGHT, true);
+        c.rect(MARGIN as i64, y, (WIDTH - MARGIN) as i64, y + 1, GRID);
+    }
+    let base = scale(0.0, 0.0, 1.0, HEIGHT, true);
+    c.rect(MARGIN as i64, base, (WIDTH - MARGIN) as i64, base + 1, AXIS);
+    let n = groups.len().max(1) as i64;
+    let slot = (WIDTH - 2 * MARGIN) as i64 / n;
+    for (g, bars) in groups.iter().enumerate() {
+        let series = bars.len().max(1) as i64;
+        let width = (slot * 3 / 4 / series).max(2);
+        let x_start = MARGIN as i64 + g as i64 * slot + slot / 8;
+        for (i, bar) in bars.iter().enumerate() {
+            let x0 = x_start + i as i64 * width;
+            let x1 = x0 + width - 1;
+            let xm = (x0 + x1) / 2;
+            if let Some(b) = bar {
+                let y = scale(b.rate.clamp(0.0, 1.0), 0.0, 1.0, HEIGHT, true);
+                // A zero rate still shows as a sliver, so that a bar exists.
+                c.rect(
+                    x0,
+                    y.min(base - 2),
+                    x1,
+                    base,
+                    SERIES_COLOURS[i % SERIES_COLOURS.len()],
+                );
+                let hi = scale(b.high.clamp(0.0, 1.0), 0.0, 1.0, HEIGHT, true);
+                let lo = scale(b.low.clamp(0.0, 1.0), 0.0, 1.0, HEIGHT, true);
+                c.rect(xm, hi, xm + 1, lo + 1, INK);
+                c.rect(xm - 3, hi, xm + 4, hi + 1, INK);
+                c.rect(xm - 3, lo, xm + 4, lo + 1, INK);
+            }
+            if g + 1 == groups.len()
+                && let Some(Some(r)) = references.get(i)
+            {
+                let y = scale(r.clamp(0.0, 1.0), 0.0, 1.0, HEIGHT, true);
+                c.rect(x0 - 1, y - 1, x1 + 2, y + 2, (0, 0, 0));
+            }
+        }
+    }
+    for i in 0..groups.first().map_or(0, Vec::len) {
+        let x = 8 + 16 * i as i64;
+        c.rect(x, 8, x + 12, 20, SERIES_COLOURS[i % SERIES_COLOURS.len()]);
+    }
+    c.write(path)
+}
+
+#[cfg(test)]
+mod rate_tests {
+    use super::*;
+
+    #[test]
+    fn rate_bars_reach_their_rate_and_the_reference_tick_is_black() {
+        let dir = std::env::temp_dir().join(format!("dlo-rates-png-{}", std::process::id()));
+        let path = dir.join("rates.png");
+        let bar = |r: f64| {
+            Some(RateBar {
+                rate: r,
+                low: r * 0.5,
+                high: (r * 1.5).min(1.0),
+            })
+        };
+        rates_png(
+            &path,
+            &[vec![bar(0.5), None], vec![bar(1.0), bar(0.25)]],
+            &[Some(0.75), None],
+        )
+        .unwrap();
+        let decoder =
+            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
+        let mut reader = decoder.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+        reader.next_frame(&mut buf).unwrap();
+        let at = |x: i64, y: i64| {
+            let i = 3 * (y as usize * WIDTH + x as usize);
+            (buf[i], buf[i + 1], buf[i + 2])
+        };
+        let slot = (WIDTH - 2 * MARGIN) as i64 / 2;
+        let width = slot * 3 / 4 / 2;
+        // Group 0, series 0 at 0.5: coloured just under the half line, background above its top
+        // whisker (0.75).
+        let x = MARGIN as i64 + slot / 8 + 2;
+        let half = scale(0.5, 0.0, 1.0, HEIGHT, true);
+        assert_eq!(at(x, half + 3), SERIES_COLOURS[0]);
+        assert_eq!(at(x, scale(0.8, 0.0, 1.0, HEIGHT, true)), BACKGROUND);
+        // Group 1, series 0: the reference tick at 0.75 across the full bar.
+        let x = MARGIN as i64 + slot + slot / 8 + 2;
+        assert_eq!(at(x, scale(0.75, 0.0, 1.0, HEIGHT, true)), (0, 0, 0));
+        // Group 1, series 1 at 0.25.
+        let x = MARGIN as i64 + slot + slot / 8 + width + 2;
+        assert_eq!(at(x, scale(0.2, 0.0, 1.0, HEIGHT, true)), SERIES_COLOURS[1]);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,741 @@
+//! The evaluation's tables from its trial records: success rates per material and policy (the
+//! paper's Table II) and per cell, each with a Wilson 95 % interval (10 trials are few); the
+//! estimator's accuracy per fifth of the episode; k-means of its pooled features per fifth with
+//! the best one-to-one assignment of clusters to materials; and the probability it gave the true
+//! material in successful against failed trials of each cell.
+
+use dlo_config::{Execution, Material, Task};
+use rt_core::contract::MATERIALS;
+use serde::Serialize;
+
+use super::plan::PolicyKind;
+use super::store::TrialRecord;
+
+/// The name of `--estimator` in the estimator table.
+pub const MAIN_ESTIMATOR: &str = "estimator";
+
+/// z of a two-sided 95 % interval.
+const Z95: f64 = 1.959_963_984_540_054;
+
+/// A success rate with its interval.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Rate {
+    /// Successful trials.
+    pub successes: u32,
+    /// Trials.
+    pub trials: u32,
+    /// successes / trials.
+    pub rate: f64,
+    /// Wilson 95 % interval, low end.
+    pub low: f64,
+    /// Wilson 95 % interval, high end.
+    pub high: f64,
+}
+
+impl Rate {
+    /// The rate of `successes` in `trials` (None without trials).
+    pub fn of(successes: u32, trials: u32) -> Option<Rate> {
+        (trials > 0).then(|| {
+            let (low, high) = wilson(successes, trials, Z95);
+            Rate {
+                successes,
+                trials,
+                rate: successes as f64 / trials as f64,
+                low,
+                high,
+            }
+        })
+    }
+
+    fn cell(r: &Option<Rate>) -> String {
+        match r {
+            Some(r) => format!(
+                "{:.1} % ({}/{}) [{:.0}–{:.0}]",
+                100.0 * r.rate,
+                r.successes,
+                r.trials,
+                100.0 * r.low,
+                100.0 * r.high
+            ),
+            None => "—".into(),
+        }
+    }
+}
+
+/// The Wilson score interval of `k` successes in `n` trials at `z`.
+pub fn wilson(k: u32, n: u32, z: f64) -> (f64, f64) {
+    let (k, n) = (k as f64, n as f64);
+    let p = k / n;
+    let z2 = z * z;
+    let denom = 1.0 + z2 / n;
+    let centre = (p + z2 / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / denom;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+/// Success per material (Table II) or per cell: one rate per policy, in the columns' order.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RateRow {
+    /// The task (per-cell rows), None in the per-material table.
+    pub task: Option<Task>,
+    /// The material, None in the average row.
+    pub material: Option<Material>,
+    /// Per policy.
+    pub rates: Vec<Option<Rate>>,
+}
+
+/// The estimator over the episodes of one policy.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EstimatorRow {
+    /// The policy whose rollouts it observed.
+    pub policy: PolicyKind,
+    /// Trials with an estimator trace.
+    pub episodes: u32,
+    /// Observations scored.
+    pub observations: u32,
+    /// Per-sample accuracy over every observation.
+    pub accuracy: Option<f64>,
+    /// Accuracy per fifth of the episode.
+    pub fifths: Vec<Option<f64>>,
+    /// Mean probability of the true material per fifth.
+    pub p_true: Vec<Option<f64>>,
+    /// Share of pooled samples whose k-means cluster (k = 4, best one-to-one assignment) is
+    /// their own material's, per fifth (None: fewer samples than materials).
+    pub clusters: Vec<Option<f64>>,
+    /// Distinct true materials among the clustered samples (with one, the share says only how
+    /// large the biggest cluster is).
+    pub materials_present: usize,
+}
+
+/// The probability the estimator gave the true material, successful against failed trials.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SuccessSplitRow {
+    /// The policy.
+    pub policy: PolicyKind,
+    /// The cell.
+    pub task: Task,
+    /// The cell's material.
+    pub material: Material,
+    /// Successful trials and their mean probability of the true material.
+    pub succeeded: (u32, Option<f64>),
+    /// Failed trials and theirs.
+    pub failed: (u32, Option<f64>),
+}
+
+/// One estimator scored on the Oracle's rollouts (the method's Table I).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EstimatorTableRow {
+    /// `estimator` (the one given with `--estimator`) or a `--table-estimator` name.
+    pub name: String,
+    /// Oracle trials it watched.
+    pub episodes: u32,
+    /// Observations scored.
+    pub observations: u32,
+    /// Per-sample accuracy.
+    pub accuracy: Option<f64>,
+    /// Accuracy per fifth of the episode.
+    pub fifths: Vec<Option<f64>>,
+    /// The method's figure for an estimator of that name, if it reports one.
+    pub paper: Option<f64>,
+}
+
+/// The method's Table I figure for an estimator named after its training set or variant:
+/// `expert` / `teleoperation` (demonstrations) 73.34 %, `task-only` (Task-only rollouts)
+/// 66.18 %, `specialist` (Specialist rollouts) 79.28 %, `small` (the smallest architecture,
+/// trained on Specialist rollouts) 96.26 %.
+pub fn paper_table1(name: &str) -> Option<f64> {
+    match name {
+        "expert" | "teleoperation" => Some(0.7334),
+        "task-only" => Some(0.6618),
+        "specialist" => Some(0.7928),
+        "small" | "smallest" => Some(0.9626),
+        _ => None,
+    }
+}
+
+/// Every table of one execution scheme.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ExecutionTables {
+    /// The scheme.
+    pub execution: Execution,
+    /// The columns.
+    pub policies: Vec<PolicyKind>,
+    /// Table II: per material, then the average over every cell (last row).
+    pub by_material: Vec<RateRow>,
+    /// Per cell.
+    pub by_cell: Vec<RateRow>,
+    /// The estimator, per policy that ran one.
+    pub estimator: Vec<EstimatorRow>,
+    /// Per cell and policy with an estimator.
+    pub success_split: Vec<SuccessSplitRow>,
+    /// Every estimator that watched the Oracle's rollouts (Table I).
+    pub estimator_table: Vec<EstimatorTableRow>,
+}
+
+/// All of an evaluation's tables.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Tables {
+    /// Trials the tables are computed from.
+    pub trials: usize,
+    /// Per execution scheme, in the order asked.
+    pub executions: Vec<ExecutionTables>,
+}
+
+fn rate_of<'a>(records: impl Iterator<Item = &'a TrialRecord>) -> Option<Rate> {
+    let (mut k, mut n) = (0u32, 0u32);
+    for r in records {
+        n += 1;
+        k += r.success as u32;
+    }
+    Rate::of(k, n)
+}
+
+/// Computes the tables over `records`, with the rows and columns asked for.
+pub fn compute(
+    records: &[TrialRecord],
+    executions: &[Execution],
+    policies: &[PolicyKind],
+    tasks: &[Task],
+    materials: &[Material],
+    cluster_seed: u64,
+) -> Tables {
+    let executions = executions
+        .iter()
+        .map(|&execution| {
+            let of = |p: PolicyKind| {
+                records
+                    .iter()
+                    .filter(move |r| r.key.execution == execution && r.key.policy == p)
+            };
+            let mut by_material: Vec<RateRow> = materials
+                .iter()
+                .map(|&m| RateRow {
+                    task: None,
+                    material: Some(m),
+                    rates: policies
+                        .iter()
+                        .map(|&p| rate_of(of(p).filter(|r| r.key.material == m)))
+                        .collect(),
+                })
+                .collect();
+            by_material.push(RateRow {
+                task: None,
+                material: None,
+                rates: policies.iter().map(|&p| rate_of(of(p))).collect(),
+            });
+            let by_cell = tasks
+                .iter()
+                .flat_map(|&t| materials.iter().map(move |&m| (t, m)))
+                .map(|(t, m)| RateRow {
+                    task: Some(t),
+                    material: Some(m),
+                    rates: policies
+                        .iter()
+                        .map(|&p| rate_of(of(p).filter(|r| r.key.task == t && r.key.material == m)))
+                        .collect(),
+                })
+                .collect();
+            let estimator = policies
+                .iter()
+                .filter_map(|&p| estimator_row(p, of(p).collect(), cluster_seed))
+                .collect();
+            let success_split = policies
+                .iter()
+                .flat_map(|&p| {
+                    tasks
+                        .iter()
+                        .flat_map(move |&t| materials.iter().map(move |&m| (p, t, m)))
+                })
+                .filter_map(|(p, t, m)| {
+                    let cell: Vec<&TrialRecord> = of(p)
+                        .filter(|r| r.key.task == t && r.key.material == m)
+                        .filter(|r| r.estimator.is_some())
+                        .collect();
+                    if cell.is_empty() {
+                        return None;
+                    }
+                    let split = |want: bool| {
+                        let ps: Vec<f64> = cell
+                            .iter()
+                            .filter(|r| r.success == want)
+                            .filter_map(|r| r.estimator.as_ref().and_then(|e| e.mean_p_true()))
+                            .collect();
+                        let n = cell.iter().filter(|r| r.success == want).count() as u32;
+                        let mean =
+                            (!ps.is_empty()).then(|| ps.iter().sum::<f64>() / ps.len() as f64);
+                        (n, mean)
+                    };
+                    Some(SuccessSplitRow {
+                        policy: p,
+                        task: t,
+                        material: m,
+                        succeeded: split(true),
+                        failed: split(false),
+                    })
+                })
+                .collect();
+            let oracle: Vec<&TrialRecord> = of(PolicyKind::Oracle).collect();
+            let mut names: Vec<String> = vec![];
+            if oracle.iter().any(|r| r.estimator.is_some()) {
+                names.push(MAIN_ESTIMATOR.into());
+            }
+            for r in &oracle {
+                for n in r.side_estimators.keys() {
+                    if !names.contains(n) {
+                        names.push(n.clone());
+                    }
+                }
+            }
+            let estimator_table = names
+                .into_iter()
+                .map(|name| {
+                    let traces: Vec<&super::store::EstimatorTrace> = oracle
+                        .iter()
+                        .filter_map(|r| {
+                            if name == MAIN_ESTIMATOR {
+                                r.estimator.as_ref()
+                            } else {
+                                r.side_estimators.get(&name)
+                            }
+                        })
+                        .collect();
+                    let mut fifths = [(0u32, 0u32); 5];
+                    for t in &traces {
+                        for (f, s) in fifths.iter_mut().zip(&t.fifths) {
+                            f.0 += s.n;
+                            f.1 += s.correct;
+                        }
+                    }
+                    let observations = fifths.iter().map(|f| f.0).sum::<u32>();
+                    let correct = fifths.iter().map(|f| f.1).sum::<u32>();
+                    EstimatorTableRow {
+                        paper: paper_table1(&name),
+                        name,
+                        episodes: traces.len() as u32,
+                        observations,
+                        accuracy: (observations > 0).then(|| correct as f64 / observations as f64),
+                        fifths: fifths
+                            .iter()
+                            .map(|f| (f.0 > 0).then(|| f.1 as f64 / f.0 as f64))
+                            .collect(),
+                    }
+                })
+                .collect();
+            ExecutionTables {
+                execution,
+                policies: policies.to_vec(),
+                by_material,
+                by_cell,
+                estimator,
+                success_split,
+                estimator_table,
+            }
+        })
+        .collect();
+    Tables {
+        trials: records.len(),
+        executions,
+    }
+}
+
+fn estimator_row(
+    policy: PolicyKind,
+    records: Vec<&TrialRecord>,
+    seed: u64,
+) -> Option<EstimatorRow> {
+    let traced: Vec<(&TrialRecord, &super::store::EstimatorTrace)> = records
+        .iter()
+        .filter_map(|r| r.estimator.as_ref().map(|e| (*r, e)))
+        .collect();
+    if traced.is_empty() {
+        return None;
+    }
+    let mut fifths = [(0u32, 0u32, 0.0f64); 5];
+    for (_, e) in &traced {
+        for (f, s) in fifths.iter_mut().zip(&e.fifths) {
+            f.0 += s.n;
+            f.1 += s.correct;
+            f.2 += s.p_true_sum;
+        }
+    }
+    let observations: u32 = fifths.iter().map(|f| f.0).sum();
+    let correct: u32 = fifths.iter().map(|f| f.1).sum();
+    let ratio = |a: f64, n: u32| (n > 0).then(|| a / n as f64);
+    let mut present = [false; MATERIALS];
+    let clusters = (0..5u8)
+        .map(|fifth| {
+            let mut points: Vec<Vec<f64>> = vec![];
+            let mut truth: Vec<usize> = vec![];
+            for (r, e) in &traced {
+                for s in e.pooled.iter().filter(|s| s.fifth == fifth) {
+                    points.push(s.values.iter().map(|&v| v as f64).collect());
+                    truth.push(r.key.material.index());
+                    present[r.key.material.index()] = true;
+                }
+            }
+            if points.len() < MATERIALS {
+                return None;
+            }
+            let labels = viz::analysis::clusters::kmeans(&points, MATERIALS, seed);
+            let (_, own) =
+                viz::analysis::clusters::best_assignment(&labels, &truth, MATERIALS, MATERIALS);
+            Some(own as f64 / points.len() as f64)
+        })
+        .collect();
+    Some(EstimatorRow {
+        policy,
+        episodes: traced.len() as u32,
+        observations,
+        accuracy: ratio(correct as f64, observations),
+        fifths: fifths.iter().map(|f| ratio(f.1 as f64, f.0)).collect(),
+        p_true: fifths.iter().map(|f| ratio(f.2, f.0)).collect(),
+        clusters,
+        materials_present: present.iter().filter(|p| **p).count(),
+    })
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map_or_else(|| "—".into(), |v| format!("{:.1} %", 100.0 * v))
+}
+
+/// The tables as markdown, with the paper's averages beside ours.
+pub fn markdown(t: &Tables) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "{} trials.\n", t.trials);
+    for e in &t.executions {
+        let heads: Vec<&str> = e.policies.iter().map(|p| p.name()).collect();
+        let _ = writeln!(
+            s,
+            "## Execution `{}`\n\n### Success per material (Table II)\n",
+            e.execution.name()
+        );
+        let _ = writeln!(s, "| material | {} |", heads.join(" | "));
+        let _ = writeln!(s, "|---|{}", "---|".repeat(heads.len()));
+        for row in &e.by_material {
+            let name = row.material.map_or("**average**", |m| m.name());
+            let cells: Vec<String> = row.rates.iter().map(Rate::cell).collect();
+            let _ = writeln!(s, "| {name} | {} |", cells.join(" | "));
+        }
+        let paper: Vec<String> = e.policies.iter().map(|p| pct(p.paper_average())).collect();
+        let _ = writeln!(s, "| *the paper's average* | {} |", paper.join(" | "));
+        let _ = writeln!(
+            s,
+            "\nRates with their Wilson 95 % interval in brackets (percent); as a picture in \
+             `table2_{}.png` (groups: the materials, then the average; bars: the policies in \
+             column order; black ticks: the paper's averages).\n\n### Success per cell\n",
+            e.execution.name()
+        );
+        let _ = writeln!(s, "| task | material | {} |", heads.join(" | "));
+        let _ = writeln!(s, "|---|---|{}", "---|".repeat(heads.len()));
+        for row in &e.by_cell {
+            let cells: Vec<String> = row.rates.iter().map(Rate::cell).collect();
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} |",
+                row.task.map_or("", |t| t.name()),
+                row.material.map_or("", |m| m.name()),
+                cells.join(" | ")
+            );
+        }
+        if !e.estimator_table.is_empty() {
+            let _ = writeln!(
+                s,
+                "\n### Estimators on the Oracle's rollouts (Table I)\n\n| estimator | episodes | observations | accuracy | by fifth | the paper |\n|---|---|---|---|---|---|"
+            );
+            for r in &e.estimator_table {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} | {} | {} |",
+                    r.name,
+                    r.episodes,
+                    r.observations,
+                    pct(r.accuracy),
+                    r.fifths
+                        .iter()
+                        .map(|x| pct(*x))
+                        .collect::<Vec<_>>()
+                        .join(" · "),
+                    r.paper
+                        .map_or_else(|| "—".into(), |p| format!("{:.2} %", 100.0 * p))
+                );
+            }
+        }
+        if !e.estimator.is_empty() {
+            let _ = writeln!(
+                s,
+                "\n### The estimator over the episode\n\n| policy | episodes | observations | accuracy | by fifth | p(true) by fifth | k-means own-material share by fifth |\n|---|---|---|---|---|---|---|"
+            );
+            for r in &e.estimator {
+                let list =
+                    |v: &[Option<f64>]| v.iter().map(|x| pct(*x)).collect::<Vec<_>>().join(" · ");
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} | {} | {} | {}{} |",
+                    r.policy.name(),
+                    r.episodes,
+                    r.observations,
+                    pct(r.accuracy),
+                    list(&r.fifths),
+                    list(&r.p_true),
+                    list(&r.clusters),
+                    if r.materials_present < MATERIALS {
+                        format!(
+                            " ({} of {MATERIALS} materials present)",
+                            r.materials_present
+                        )
+                    } else {
+                        String::new()
+                    }
+                );
+            }
+            let _ = writeln!(
+                s,
+                "\n### p(true material), successful against failed trials\n\n| policy | task | material | succeeded: trials, mean p | failed: trials, mean p |\n|---|---|---|---|---|"
+            );
+            for r in &e.success_split {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {}, {} | {}, {} |",
+                    r.policy.name(),
+                    r.task.name(),
+                    r.material.name(),
+                    r.succeeded.0,
+                    pct(r.succeeded.1),
+                    r.failed.0,
+                    pct(r.failed.1)
+                );
+            }
+        }
+        s.push('\n');
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::plan::TrialKey;
+    use crate::eval::store::{EstimatorTrace, FifthScore, PooledSample};
+
+    #[test]
+    fn wilson_matches_the_textbook_values() {
+        // 5 of 10: [0.2366, 0.7634]; 0 of 10: [0, 0.2775]; 10 of 10: [0.7225, 1].
+        let (lo, hi) = wilson(5, 10, Z95);
+        assert!(
+            (lo - 0.2366).abs() < 1e-4 && (hi - 0.7634).abs() < 1e-4,
+            "{lo} {hi}"
+        );
+        let (lo, hi) = wilson(0, 10, Z95);
+        assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-4, "{lo} {hi}");
+        let (lo, hi) = wilson(10, 10, Z95);
+        assert!(
+            (lo - 0.7225).abs() < 1e-4 && (hi - 1.0).abs() < 1e-12,
+            "{lo} {hi}"
+        );
+        assert_eq!(Rate::of(0, 0), None);
+    }
+
+    fn rec(
+        policy: PolicyKind,
+        task: Task,
+        material: Material,
+        trial: u32,
+        success: bool,
+    ) -> TrialRecord {
+        TrialRecord {
+            key: TrialKey {
+                execution: Execution::Paper,
+                policy,
+                task,
+                material,
+                trial,
+            },
+            seed: trial as u64,
+            success,
+            strict: success,
+            judged: true,
+            outcome: String::new(),
+            fault: None,
+            sim_time: 1.0,
+            wall_s: 1.0,
+            chunks: 1,
+            estimator: None,
+            side_estimators: Default::default(),
+        }
+    }
+
+    #[test]
+    fn rates_are_counted_per_material_per_cell_and_on_average() {
+        let mut records = vec![];
+        // Oracle: cotton C 2/2, cotton SV 1/2, silicone C 0/2. Specialist: cotton C 1/2.
+        for (t, m, wins) in [
+            (Task::C, Material::Cotton, [true, true]),
+            (Task::SV, Material::Cotton, [true, false]),
+            (Task::C, Material::Silicone, [false, false]),
+        ] {
+            for (i, w) in wins.into_iter().enumerate() {
+                records.push(rec(PolicyKind::Oracle, t, m, i as u32, w));
+            }
+        }
+        records.push(rec(
+            PolicyKind::Specialist,
+            Task::C,
+            Material::Cotton,
+            0,
+            true,
+        ));
+        records.push(rec(
+            PolicyKind::Specialist,
+            Task::C,
+            Material::Cotton,
+            1,
+            false,
+        ));
+        let policies = [PolicyKind::Specialist, PolicyKind::Oracle];
+        let t = compute(
+            &records,
+            &[Execution::Paper],
+            &policies,
+            &[Task::C, Task::SV],
+            &[Material::Silicone, Material::Cotton],
+            0,
+        );
+        let e = &t.executions[0];
+        let rate = |row: &RateRow, p: usize| row.rates[p].map(|r| (r.successes, r.trials));
+        // Per material over both tasks.
+        assert_eq!(rate(&e.by_material[0], 1), Some((0, 2)), "silicone, oracle");
+        assert_eq!(rate(&e.by_material[1], 1), Some((3, 4)), "cotton, oracle");
+        assert_eq!(
+            rate(&e.by_material[0], 0),
+            None,
+            "no specialist trial on silicone"
+        );
+        assert_eq!(rate(&e.by_material[2], 1), Some((3, 6)), "oracle average");
+        assert_eq!(
+            rate(&e.by_material[2], 0),
+            Some((1, 2)),
+            "specialist average"
+        );
+        // Per cell: C silicone, C cotton, SV silicone, SV cotton.
+        assert_eq!(rate(&e.by_cell[1], 1), Some((2, 2)));
+        assert_eq!(rate(&e.by_cell[3], 1), Some((1, 2)));
+        assert_eq!(rate(&e.by_cell[2], 1), None);
+        let md = markdown(&t);
+        assert!(md.contains("| cotton | 50.0 % (1/2)"), "{md}");
+        assert!(
+            md.contains("| *the paper's average* | 41.7 % | 60.0 % |"),
+            "{md}"
+        );
+    }
+
+    #[test]
+    fn the_estimator_is_scored_per_fifth_and_split_by_success() {
+        let trace = |correct: [u32; 5], p: f64, at: f32| EstimatorTrace {
+            fifths: correct
+                .iter()
+                .map(|&c| FifthScore {
+                    n: 4,
+                    correct: c,
+                    p_true_sum: 4.0 * p,
+                })
+                .collect(),
+            pooled: (0..5u8)
+                .flat_map(|f| {
+                    (0..2).map(move |k| PooledSample {
+                        fifth: f,
+                        values: vec![at, k as f32 * 0.01],
+                    })
+                })
+                .collect(),
+        };
+        let mut records = vec![];
+        // Four materials far apart in feature space: k-means finds them in every fifth.
+        for (i, m) in Material::ALL.into_iter().enumerate() {
+            let mut r = rec(PolicyKind::Estimated, Task::C, m, 0, i % 2 == 0);
+            r.estimator = Some(trace(
+                [0, 1, 2, 3, 4],
+                if i % 2 == 0 { 0.9 } else { 0.3 },
+                10.0 * i as f32,
+            ));
+            records.push(r);
+        }
+        let t = compute(
+            &records,
+            &[Execution::Paper],
+            &[PolicyKind::Estimated],
+            &[Task::C],
+            &Material::ALL,
+            1,
+        );
+        let e = &t.executions[0];
+        let row = &e.estimator[0];
+        assert_eq!(row.observations, 80);
+        assert_eq!(
+            row.fifths,
+            vec![Some(0.0), Some(0.25), Some(0.5), Some(0.75), Some(1.0)]
+        );
+        assert!((row.accuracy.unwrap() - 0.5).abs() < 1e-12);
+        assert_eq!(row.clusters, vec![Some(1.0); 5]);
+        assert_eq!(row.materials_present, 4);
+        let split = &e.success_split[0];
+        assert_eq!(split.material, Material::Silicone);
+        assert_eq!(split.succeeded.0, 1);
+        assert!((split.succeeded.1.unwrap() - 0.9).abs() < 1e-12);
+        assert_eq!(split.failed, (0, None));
+        let split = &e.success_split[1];
+        assert_eq!(split.failed.0, 1);
+        assert!((split.failed.1.unwrap() - 0.3).abs() < 1e-12);
+        assert!(e.estimator_table.is_empty(), "no Oracle trial");
+    }
+
+    #[test]
+    fn the_estimator_table_scores_every_estimator_on_the_oracles_rollouts_only() {
+        let trace = |correct: u32| EstimatorTrace {
+            fifths: (0..5)
+                .map(|_| FifthScore {
+                    n: 2,
+                    correct,
+                    p_true_sum: 0.0,
+                })
+                .collect(),
+            pooled: vec![],
+        };
+        let mut records = vec![];
+        for trial in 0..2 {
+            let mut r = rec(PolicyKind::Oracle, Task::C, Material::Cotton, trial, true);
+            r.estimator = Some(trace(1));
+            r.side_estimators.insert("specialist".into(), trace(2));
+            records.push(r);
+        }
+        // An Estimated trial's estimator is not in Table I.
+        let mut r = rec(PolicyKind::Estimated, Task::C, Material::Cotton, 0, true);
+        r.estimator = Some(trace(0));
+        records.push(r);
+        let t = compute(
+            &records,
+            &[Execution::Paper],
+            &[PolicyKind::Oracle, PolicyKind::Estimated],
+            &[Task::C],
+            &[Material::Cotton],
+            0,
+        );
+        let table = &t.executions[0].estimator_table;
+        assert_eq!(table.len(), 2);
+        assert_eq!(
+            (
+                table[0].name.as_str(),
+                table[0].episodes,
+                table[0].observations
+            ),
+            ("estimator", 2, 20)
+        );
+        assert_eq!(table[0].accuracy, Some(0.5));
+        assert_eq!(table[0].paper, None);
+        assert_eq!(table[1].name, "specialist");
+        assert_eq!(table[1].accuracy, Some(1.0));
+        assert_eq!(table[1].paper, Some(0.7928));
+        let md = markdown(&t);
+        assert!(md.contains("| specialist | 2 | 20 | 100.0 % |"), "{md}");
+    }
+}
