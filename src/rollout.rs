@@ -30,6 +30,8 @@ pub struct RolloutOutcome {
     pub sim_time: f64,
     /// Chunks the worker pushed.
     pub chunks: u64,
+    /// Chunks the worker's checks refused (never pushed).
+    pub chunks_refused: u64,
     /// Why the servo faulted, if it did.
     pub fault: Option<String>,
     /// The estimator's output at every observation, in order (empty without an estimator).
@@ -240,6 +242,7 @@ pub fn run_policy_episode_watched(
     ls.arm();
     let mut latest: Option<ServoStatus> = None;
     let mut chunks = 0u64;
+    let (mut refused, mut retry_at) = (0u64, f64::NEG_INFINITY);
     let mut estimates: Vec<EstimateSample> = Vec::new();
     let limit = (time_limit / STEP) as u64;
     let refresh = |ls: &Lockstep| {
@@ -250,12 +253,19 @@ pub fn run_policy_episode_watched(
             latest = Some(s);
         }
         if let Some(status) = latest {
-            if worker.chunk_due(&status) {
+            if status.t >= retry_at && worker.chunk_due(&status) {
                 refresh(&ls);
                 let planned = ml_worker::pool::on_pool(|| worker.plan(&status))
                     .map_err(|e| format!("the policy: {e}"))?;
                 if worker.push(planned, &status, ls.worker_rings()) {
                     chunks += 1;
+                } else {
+                    // A refused chunk (the worker's checks) is tried again one observation
+                    // later, as an inference's own time would space the tries on the real
+                    // clock; in lock-step, where inference takes no simulated time, the
+                    // worker would otherwise replan every period.
+                    refused += 1;
+                    retry_at = status.t + worker.policy().spec().action_dt;
                 }
                 ml_worker::pool::on_pool(|| worker.catch_up())
                     .map_err(|e| format!("the estimator: {e}"))?;
@@ -280,6 +290,7 @@ pub fn run_policy_episode_watched(
                 verdict: None,
                 sim_time: ls.controller.t,
                 chunks,
+                chunks_refused: refused,
                 fault: Some(why),
                 estimates,
                 side_estimates: side_estimates(),
@@ -290,6 +301,7 @@ pub fn run_policy_episode_watched(
                 verdict: Some(v.clone()),
                 sim_time: ls.controller.t,
                 chunks,
+                chunks_refused: refused,
                 fault: None,
                 estimates,
                 side_estimates: side_estimates(),
@@ -300,6 +312,7 @@ pub fn run_policy_episode_watched(
         verdict: None,
         sim_time: ls.controller.t,
         chunks,
+        chunks_refused: refused,
         fault: None,
         estimates,
         side_estimates: side_estimates(),

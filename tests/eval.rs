@@ -220,6 +220,20 @@ fn an_evaluation_of_every_policy_kind_writes_every_table_resumes_and_merges_its_
     )
     .unwrap();
     assert_eq!(first["policy"], "expert");
+    // A policy tries at most one chunk per observation (0.1 s at 10 fps), also when the
+    // worker's checks refuse its chunks: lock-step does not let it replan every period.
+    for line in std::fs::read_to_string(out.join("trials.jsonl"))
+        .unwrap()
+        .lines()
+    {
+        let r: serde_json::Value = serde_json::from_str(line).unwrap();
+        if r["policy"] == "expert" {
+            continue;
+        }
+        let tries = r["chunks"].as_u64().unwrap() + r["chunks_refused"].as_u64().unwrap();
+        let limit = (r["sim_time"].as_f64().unwrap() / 0.1).ceil() as u64 + 2;
+        assert!(tries <= limit, "{tries} tries in {} s: {r}", r["sim_time"]);
+    }
     assert_eq!(first["seed"], 0);
     assert!(first["estimator"].is_null());
 

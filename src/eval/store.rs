@@ -104,6 +104,10 @@ pub struct TrialRecord {
     pub wall_s: f64,
     /// Chunks sent to the servo.
     pub chunks: u64,
+    /// Chunks refused: the worker's checks for a policy (limits, jumps from the trajectory),
+    /// the servo for the expert.
+    #[serde(default)]
+    pub chunks_refused: u64,
     /// The estimator's view of the episode (policies that ran one).
     pub estimator: Option<EstimatorTrace>,
     /// The estimators scored beside the Oracle (the estimator table), by name.
@@ -284,6 +288,7 @@ mod tests {
             sim_time: 20.0,
             wall_s: 0.5,
             chunks: 3,
+            chunks_refused: 0,
             estimator: Some(EstimatorTrace {
                 fifths: vec![
                     FifthScore {

@@ -560,6 +560,7 @@ mod tests {
             sim_time: 1.0,
             wall_s: 1.0,
             chunks: 1,
+            chunks_refused: 0,
             estimator: None,
             side_estimators: Default::default(),
         }

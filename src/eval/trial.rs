@@ -225,7 +225,7 @@ impl Runner {
                       outcome: String,
                       fault: Option<String>,
                       sim_time: f64,
-                      chunks: u64,
+                      chunks: (u64, u64),
                       estimator: Option<EstimatorTrace>| TrialRecord {
             key: *key,
             seed,
@@ -236,7 +236,8 @@ impl Runner {
             fault,
             sim_time,
             wall_s: began.elapsed().as_secs_f64(),
-            chunks,
+            chunks: chunks.0,
+            chunks_refused: chunks.1,
             estimator,
             side_estimators: BTreeMap::new(),
         };
@@ -260,7 +261,7 @@ impl Runner {
                 outcome_text(v, out.fault.as_deref()),
                 out.fault.clone(),
                 out.sim_time,
-                out.chunks_sent,
+                (out.chunks_sent, out.chunks_refused),
                 None,
             ));
         }
@@ -334,14 +335,22 @@ impl Runner {
             .iter()
             .map(|(name, samples)| (name.clone(), trace_of(samples, key.material)))
             .collect();
+        let mut outcome = outcome_text(v, out.fault.as_deref());
+        if out.chunks_refused > 0 {
+            outcome.push_str(&format!(
+                "; {} of {} chunks refused by the worker's checks",
+                out.chunks_refused,
+                out.chunks + out.chunks_refused
+            ));
+        }
         let mut r = record(
             v.is_some_and(|v| v.success) && out.fault.is_none(),
             v.is_some_and(|v| v.strict) && out.fault.is_none(),
             v.is_some(),
-            outcome_text(v, out.fault.as_deref()),
+            outcome,
             out.fault.clone(),
             out.sim_time,
-            out.chunks,
+            (out.chunks, out.chunks_refused),
             trace,
         );
         r.side_estimators = side;
