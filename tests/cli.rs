@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{dlo_servo, summary_field, tiny_sim_config};
+use common::{dlo_servo, dlo_servo_ok, summary_field, tiny_sim_config};
 
 #[test]
 fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
@@ -1217,22 +1217,6 @@ fn a_live_spacemouse_drives_an_episode_in_real_time_and_unplugging_it_stops_the_
         .fold(0.0f32, f32::max);
     assert!(moved > 0.01, "the live pushes moved the arm ({moved} rad)");
     std::fs::remove_dir_all(&base).unwrap();
-}
-
-/// `dlo-servo ARGS…`, asserting success; its stdout.
-fn dlo_servo_ok(args: &[&std::ffi::OsStr]) -> String {
-    let out = dlo_servo()
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "{args:?}\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
 }
 
 #[test]

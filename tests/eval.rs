@@ -8,22 +8,7 @@ mod common;
 use std::ffi::OsString;
 use std::path::Path;
 
-use common::{dlo_servo, tiny_sim_config};
-
-fn run_ok(args: &[OsString]) -> String {
-    let out = dlo_servo()
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "{args:?}\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
-}
+use common::{dlo_servo, dlo_servo_ok as run_ok, tiny_sim_config};
 
 fn run_err(args: &[OsString]) -> String {
     let out = dlo_servo().args(args).output().unwrap();
@@ -46,8 +31,7 @@ fn lines(p: &Path) -> usize {
         .count()
 }
 
-fn train(root: &Path, data: &Path, out: &Path, extra: &[&str]) {
-    let _ = root;
+fn train(data: &Path, out: &Path, extra: &[&str]) {
     let mut args = vec![
         os("train"),
         os("policy"),
@@ -94,10 +78,9 @@ fn an_evaluation_of_every_policy_kind_writes_every_table_resumes_and_merges_its_
     let oracle = root.join("oracle");
     let task_only = root.join("task-only");
     let specialists = root.join("specialists");
-    train(&root, &data, &oracle, &[]);
-    train(&root, &data, &task_only, &["--conditioning", "task"]);
+    train(&data, &oracle, &[]);
+    train(&data, &task_only, &["--conditioning", "task"]);
     train(
-        &root,
         &data,
         &specialists.join("C_cotton"),
         &[

@@ -8,6 +8,22 @@ pub fn dlo_servo() -> Command {
     Command::new(env!("CARGO_BIN_EXE_dlo-servo"))
 }
 
+/// `dlo-servo ARGS…` (warnings and errors logged), asserting success; its stdout.
+pub fn dlo_servo_ok<S: AsRef<std::ffi::OsStr> + std::fmt::Debug>(args: &[S]) -> String {
+    let out = dlo_servo()
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{args:?}\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
 /// The sim profile with the reduced synthetic model (the paper-size one needs a release build to
 /// keep up on 2 cores; `cargo test` builds with opt-level 2 and runs tests beside it), in a
 /// directory of its own (returned with the file). `port_offset` keeps tests that run side by
