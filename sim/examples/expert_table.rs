@@ -1,6 +1,12 @@
 //! Runs the scripted expert kinematically (the TCP exactly where it is commanded) on every cell
 //! and prints success per cell and the cross-material table; a tuning aid, not the servo loop.
 //! `cargo run -p sim --release --example expert_table -- [seeds] [task]`
+//!
+//! Overrides from the environment: the DLO's parameters as factors (`EI`, `MU` for both friction
+//! coefficients, `RHO`) or values (`DIA` m, `DAMP` ratio, `EA` N); the expert's settings (`LEAD`,
+//! `TAUT`, `TURN`, `NUDGE`, `HGAIN`, `SPEED`, `FOLLOW`, `TILT` degrees, `KP`, `KI`) and its
+//! look-ahead (`LOOKN` candidates each side, `LOOKH` horizon s, `LOOKEVERY` s, `LOOKSP` m);
+//! `MAT` one row, `DIAG` the diagonal only, `VERBOSE`, `NODES`, `TRACE=FILE`, `PLAN`, `DELAY`.
 
 use dlo_config::{Material, Task};
 use sim::dlo::world::EpisodeStart;
@@ -14,9 +20,34 @@ fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: 
     if let Some(k) = std::env::var("EI").ok().and_then(|v| v.parse::<f64>().ok()) {
         params.bending_stiffness *= k;
     }
+    if let Some(k) = std::env::var("MU").ok().and_then(|v| v.parse::<f64>().ok()) {
+        params.friction_static *= k;
+        params.friction_kinetic *= k;
+    }
+    if let Some(k) = std::env::var("DIA")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+    {
+        params.diameter = k;
+    }
+    if let Some(k) = std::env::var("DAMP")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+    {
+        params.damping_ratio = k;
+    }
+    if let Some(k) = std::env::var("EA").ok().and_then(|v| v.parse::<f64>().ok()) {
+        params.stretch_stiffness = k;
+    }
+    if let Some(k) = std::env::var("RHO")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+    {
+        params.linear_density *= k;
+    }
     let mut world = World::with_params(task, material, params, seed, s.tcp, s.tool_z);
     let mut settings = ExpertSettings::for_material(tuned);
-    // Tuning overrides from the environment (LEAD, TAUT, TURN, NUDGE, HGAIN, SPEED, FOLLOW).
+    // Tuning overrides from the environment (the module's documentation lists them).
     let var = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<f64>().ok());
     settings.lead = var("LEAD").unwrap_or(settings.lead);
     settings.tautness = var("TAUT").unwrap_or(settings.tautness);
@@ -28,6 +59,11 @@ fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: 
     settings.tilt = var("TILT").map_or(settings.tilt, f64::to_radians);
     settings.steer_gain = var("KP").unwrap_or(settings.steer_gain);
     settings.steer_integral = var("KI").unwrap_or(settings.steer_integral);
+    settings.look_ahead.each_side =
+        var("LOOKN").map_or(settings.look_ahead.each_side, |v| v as usize);
+    settings.look_ahead.horizon = var("LOOKH").unwrap_or(settings.look_ahead.horizon);
+    settings.look_ahead.every = var("LOOKEVERY").unwrap_or(settings.look_ahead.every);
+    settings.look_ahead.spacing = var("LOOKSP").unwrap_or(settings.look_ahead.spacing);
     let mut expert = Expert::new(settings, &world, s.tcp);
     let mut last_phase = String::new();
     let delay = std::env::var("DELAY")
@@ -45,6 +81,7 @@ fn episode(task: Task, material: Material, tuned: Material, seed: u64, verbose: 
             plan = p;
             plan_at = k;
         }
+        expert.look_ahead(&world);
         let mut c = expert.step(&world);
         if chunked {
             // Where the plan made at `plan_at` puts the TCP now (linear between its actions).

@@ -144,6 +144,9 @@ pub fn run_episode_observed(
     let mut fault = None;
     let mut max_tcp_lag: f64 = 0.0;
     for k in 0..limit {
+        // It looks ahead on a copy of the world when its interval has passed, before it plans
+        // (the chunk then carries what it chose).
+        expert.look_ahead(ls.controller.world.as_ref().expect("placed"));
         if k % STEPS_PER_CHUNK as u64 == 0
             && let Some(status) = ls.latest_status()
             && matches!(status.state, ServoState::Holding | ServoState::Tracking)

@@ -118,8 +118,11 @@ fn elastica_tip(ei: f64, w: f64, l: f64) -> (f64, f64) {
 
 #[test]
 fn a_large_deflection_matches_the_elastica() {
-    // The silicone tube, 0.3 m free: w·L³/EI ≈ 18, the tip droops by most of its length.
+    // A Shore 50A silicone tube (the world's is softer), 0.3 m free: w·L³/EI ≈ 18, the tip
+    // droops by most of its length.
     let mut p = DloParams::of(Material::Silicone);
+    p.bending_stiffness = 5.1e-4;
+    p.stretch_stiffness = 92.0;
     let segments = 60;
     let free = 0.3;
     p.length = free * segments as f64 / (segments as f64 - 0.5);

@@ -546,27 +546,30 @@ impl PathBuilder {
     }
 }
 
-/// The crank groove of task C: 7 cm straight, a left 90° corner, 8 cm, a right 90° corner,
-/// 7 cm; corners of 4 cm radius (34.6 cm in all). Starts at the board frame's origin heading +x.
+/// The crank groove of task C: 3.2 cm straight, a left 90° corner, 3 cm, a right 90° corner,
+/// 3.2 cm; corners of 8 cm radius (34.5 cm in all). Starts at the board frame's origin heading
+/// +x. The radius is what the two stiff DLOs can be laid around by a gripper holding one end
+/// (docs/dlo_world.md: at 4 cm no motion the expert found seated them).
 pub fn crank_centreline() -> Vec<[f64; 2]> {
     use std::f64::consts::FRAC_PI_2;
     PathBuilder::new([0.0, 0.0], 0.0, 0.002)
-        .straight(0.07)
-        .arc(0.04, FRAC_PI_2)
-        .straight(0.08)
-        .arc(0.04, -FRAC_PI_2)
-        .straight(0.07)
+        .straight(0.032)
+        .arc(0.08, FRAC_PI_2)
+        .straight(0.03)
+        .arc(0.08, -FRAC_PI_2)
+        .straight(0.032)
         .build()
 }
 
-/// The S groove of tasks SV and SH: 3 cm straight, a left half circle and a right half circle of
-/// 5 cm radius, 3 cm straight (37.4 cm in all). Starts at the board frame's origin heading +x.
+/// The S groove of tasks SV and SH: 3 cm straight, a left and a right quarter circle of 8 cm
+/// radius, 3 cm straight (31.1 cm in all): an S-bend whose ends are offset by 16 cm sideways.
+/// Starts at the board frame's origin heading +x.
 pub fn s_centreline() -> Vec<[f64; 2]> {
-    use std::f64::consts::PI;
+    use std::f64::consts::FRAC_PI_2;
     PathBuilder::new([0.0, 0.0], 0.0, 0.002)
         .straight(0.03)
-        .arc(0.05, PI)
-        .arc(0.05, -PI)
+        .arc(0.08, FRAC_PI_2)
+        .arc(0.08, -FRAC_PI_2)
         .straight(0.03)
         .build()
 }

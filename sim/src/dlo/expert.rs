@@ -63,6 +63,37 @@ pub struct ExpertSettings {
     pub release_span: f64,
     /// How long the gripper holds still before it opens, s.
     pub dwell: f64,
+    /// The sideways corrections tried ahead of time, on a copy of the world.
+    pub look_ahead: LookAhead,
+    /// The material whose physics the look-ahead predicts with (the one these settings are
+    /// for: on another material its predictions are wrong, as a person's expectations are).
+    pub model: Material,
+}
+
+/// How the expert tries sideways corrections ahead of time: every `every` s it runs a copy of
+/// the world `horizon` s ahead for each offset `bias + k·spacing`, |k| ≤ `each_side`, with the
+/// DLO's physics of its [`ExpertSettings::model`], and keeps the offset whose laid part lies
+/// closest to the groove. `each_side` 0 turns it off.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LookAhead {
+    /// Time between decisions, s.
+    pub every: f64,
+    /// How far ahead each candidate is run, s.
+    pub horizon: f64,
+    /// Step between candidate offsets, m.
+    pub spacing: f64,
+    /// Candidates on each side of the current offset.
+    pub each_side: usize,
+}
+
+impl LookAhead {
+    /// No look-ahead.
+    pub const OFF: Self = Self {
+        every: 0.3,
+        horizon: 0.5,
+        spacing: 0.003,
+        each_side: 0,
+    };
 }
 
 impl ExpertSettings {
@@ -83,6 +114,11 @@ impl ExpertSettings {
             max_ahead: 0.03,
             release_span: 0.03,
             dwell: 0.3,
+            look_ahead: LookAhead {
+                each_side: 1,
+                ..LookAhead::OFF
+            },
+            model: material,
         };
         match material {
             Material::Cotton => Self {
@@ -101,6 +137,7 @@ impl ExpertSettings {
                 lead: 0.05,
                 tautness: 0.98,
                 lay_speed: 0.03,
+                release_span: 0.06,
                 ..base
             },
             Material::Silicone => Self {
@@ -168,6 +205,9 @@ const STEER_END: f64 = 0.01;
 const OPEN_WAIT: f64 = 0.3;
 /// How high the gripper lifts after release, m.
 const RETRACT_HEIGHT: f64 = 0.05;
+/// Stretch beyond which a look-ahead candidate counts as pulling the DLO (well below the
+/// world's over-tension, 2 %).
+const PULL_LIMIT: f64 = 0.015;
 /// A node counts as down when it is this close above the height of a DLO lying on the board's
 /// top, m (in the groove it is lower still).
 const DOWN_MARGIN: f64 = 0.003;
@@ -195,6 +235,11 @@ pub struct Expert {
     stalled: f64,
     /// The accumulated sideways correction of the gripper (to the groove's left), m.
     steer: f64,
+    /// The sideways offset the look-ahead chose (to the groove's left), m.
+    bias: f64,
+    /// Steps taken, and the step of the last look-ahead.
+    steps: u64,
+    looked: Option<u64>,
 }
 
 impl Expert {
@@ -213,6 +258,9 @@ impl Expert {
                 lateral: 0.0,
             },
             steer: 0.0,
+            bias: 0.0,
+            steps: 0,
+            looked: None,
             last_z: [0.0, 0.0, -1.0],
             ahead: 0.0,
             lateral: 0.0,
@@ -358,6 +406,7 @@ impl Expert {
 
     /// The command for the next step of `world`, advancing the expert by one step.
     pub fn step(&mut self, world: &World) -> ExpertCommand {
+        self.steps += 1;
         let s = self.settings;
         let max_move = s.tcp_speed * STEP;
         let (target, closed) = match self.phase {
@@ -422,6 +471,7 @@ impl Expert {
                 } else {
                     self.steer
                 };
+                let side = side + self.bias;
                 let (mut pose, z) = self.laying_pose(world, next, td);
                 self.last_z = z;
                 let (_, t) = world.board().centreline.at(next);
@@ -474,6 +524,83 @@ impl Expert {
 }
 
 impl Expert {
+    /// How far off the groove what lies down on the board lies: over the nodes down on the
+    /// board from the fixed end on (up to the groove's length), the squared distance from the
+    /// centreline past `tol`, weighted 100, plus every squared distance.
+    pub fn laying_error(world: &World, tol: f64) -> f64 {
+        let rod = world.rod();
+        let board = world.board();
+        let r = rod.params().radius();
+        let end = board.centreline.length();
+        let l = rod.segment_length();
+        let mut cost = 0.0;
+        for (i, p) in rod.nodes().iter().enumerate() {
+            let b = board.to_board(*p);
+            if b[2] >= r + DOWN_MARGIN || i as f64 * l > end {
+                break;
+            }
+            let d = board.centreline.closest_exhaustive([b[0], b[1]]).distance;
+            cost += (d - tol).max(0.0).powi(2) * 100.0 + d * d;
+        }
+        cost
+    }
+
+    /// While laying, and when its settings' interval has passed: runs a copy of `world` ahead
+    /// (the TCP where commanded, the DLO with the physics of the settings' model material) for
+    /// each candidate sideways offset and keeps the one that lays the DLO closest to the groove.
+    /// The driver calls it once per world step, before [`Expert::step`]; the expert's plans
+    /// ([`Expert::plan`]) keep the offset it chose.
+    pub fn look_ahead(&mut self, world: &World) {
+        let la = self.settings.look_ahead;
+        if la.each_side == 0 || !matches!(self.phase, ExpertPhase::Lay(_)) {
+            return;
+        }
+        let every = (la.every / STEP).round().max(1.0) as u64;
+        if self.looked.is_some_and(|at| self.steps < at + every) {
+            return;
+        }
+        self.looked = Some(self.steps);
+        let model = if world.material() == self.settings.model {
+            world.clone()
+        } else {
+            world.predicted_with(super::DloParams::of(self.settings.model))
+        };
+        let tol = world.board().profile.half_width - 0.001;
+        let horizon = (la.horizon / STEP).round() as usize;
+        let n = la.each_side as i64;
+        let mut best = (f64::INFINITY, self.bias);
+        for k in -n..=n {
+            let bias = (self.bias + k as f64 * la.spacing).clamp(-MAX_STEER, MAX_STEER);
+            // Ties go to the smaller change.
+            let cost = self.predicted_error(&model, bias, horizon, tol) + 1e-6 * k.abs() as f64;
+            if cost < best.0 {
+                best = (cost, bias);
+            }
+        }
+        self.bias = best.1;
+    }
+
+    /// The laying error (tolerance `tol`) after running `model`, a copy of the world, `horizon`
+    /// steps ahead with the sideways offset `bias`; 1 more if the DLO is pulled on the way.
+    fn predicted_error(&self, model: &World, bias: f64, horizon: usize, tol: f64) -> f64 {
+        let mut w = model.clone();
+        let mut e = self.clone();
+        e.bias = bias;
+        // The copy's gripper starts where the real one is (the servo lags its commands by up
+        // to a few centimetres): started at the command, the copy's first step would jerk the
+        // held end there.
+        e.last = model
+            .board()
+            .to_board(*model.rod().nodes().last().expect("nodes"));
+        let mut pulled = false;
+        for _ in 0..horizon {
+            let c = e.step(&w);
+            w.step(c.tcp, c.tool_z, c.closed);
+            pulled |= w.rod().report().max_elongation > PULL_LIMIT;
+        }
+        Self::laying_error(&w, tol) + if pulled { 1.0 } else { 0.0 }
+    }
+
     /// What the expert would command `count` times every `every` steps from now on, `lead`
     /// steps early (a servo's lag made up for), with the world as it is (the expert itself does
     /// not advance): the targets of an action chunk.
@@ -516,6 +643,7 @@ fn norm(v: Vec3) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dlo::DloParams;
     use crate::dlo::world::EpisodeStart;
     use dlo_config::Task;
 
@@ -527,6 +655,7 @@ mod tests {
         let mut expert = Expert::new(ExpertSettings::for_material(material), &world, s.tcp);
         let mut commands = Vec::new();
         for _ in 0..(seconds / STEP) as usize {
+            expert.look_ahead(&world);
             let c = expert.step(&world);
             world.step(c.tcp, c.tool_z, c.closed);
             commands.push(c);
@@ -573,10 +702,116 @@ mod tests {
             .expect("reachable");
         let world = World::new(Task::C, Material::ThinAcrylic, 2, s.tcp, s.tool_z);
         // The C start lies out straight: down on the board nearly to the gripper, in the
-        // groove along its first straight (7 cm) at most.
+        // groove along its first straight (3.2 cm) and a little into the corner at most.
         let td = Expert::touchdown(&world);
         assert!(td.along_dlo > 0.3, "{td:?}");
         let laid = Expert::laid_in_groove(&world);
         assert!(laid > 0.02 && laid <= 0.08, "{laid}");
+    }
+
+    /// An expert with `model`'s settings two seconds into laying `material` on C
+    /// (kinematically, looking ahead two candidates each side), and its world.
+    fn laying(material: Material, model: Material) -> (World, Expert) {
+        let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+        let s =
+            EpisodeStart::find(Task::C, material, 3, [0.0, 0.0, 0.15], home).expect("reachable");
+        let mut world = World::new(Task::C, material, 3, s.tcp, s.tool_z);
+        let mut settings = ExpertSettings::for_material(model);
+        settings.look_ahead.each_side = 2;
+        let mut expert = Expert::new(settings, &world, s.tcp);
+        let mut laid = 0;
+        while laid < 1000 {
+            expert.look_ahead(&world);
+            let c = expert.step(&world);
+            world.step(c.tcp, c.tool_z, c.closed);
+            if matches!(expert.phase(), ExpertPhase::Lay(_)) {
+                laid += 1;
+            }
+        }
+        (world, expert)
+    }
+
+    /// What the look-ahead predicts for offset `bias`.
+    fn predicted(world: &World, expert: &Expert, bias: f64) -> f64 {
+        let model = if world.material() == expert.settings.model {
+            world.clone()
+        } else {
+            world.predicted_with(DloParams::of(expert.settings.model))
+        };
+        let horizon = (expert.settings.look_ahead.horizon / STEP).round() as usize;
+        expert.predicted_error(
+            &model,
+            bias,
+            horizon,
+            world.board().profile.half_width - 0.001,
+        )
+    }
+
+    #[test]
+    fn the_look_ahead_keeps_the_offset_its_prediction_lays_closest_and_waits_its_interval() {
+        let mut moved = 0;
+        for (material, model) in [
+            (Material::Silicone, Material::Silicone),
+            (Material::Silicone, Material::Cotton),
+        ] {
+            let (world, mut expert) = laying(material, model);
+            // Due now: the interval has passed since the last decision.
+            expert.looked = Some(expert.steps - 1000);
+            let before = expert.clone();
+            expert.look_ahead(&world);
+            let la = expert.settings.look_ahead;
+            let candidates: Vec<f64> = (-(la.each_side as i64)..=la.each_side as i64)
+                .map(|k| (before.bias + k as f64 * la.spacing).clamp(-MAX_STEER, MAX_STEER))
+                .collect();
+            let costs: Vec<f64> = candidates
+                .iter()
+                .map(|b| predicted(&world, &before, *b))
+                .collect();
+            let best = costs.iter().cloned().fold(f64::INFINITY, f64::min);
+            let chosen = candidates
+                .iter()
+                .position(|b| *b == expert.bias)
+                .expect("one of the candidates");
+            assert!(
+                costs[chosen] <= best + 1e-5,
+                "{material:?} by {model:?}: chose {chosen} of {costs:?}"
+            );
+            moved += usize::from(expert.bias != before.bias);
+            // Not due again until the interval has passed.
+            let mut again = expert.clone();
+            again.bias += 1.0;
+            again.look_ahead(&world);
+            assert_eq!(again.bias, expert.bias + 1.0);
+        }
+        // These two cases are chosen so that one of them changes its offset.
+        assert!(moved > 0, "no offset changed");
+    }
+
+    #[test]
+    fn a_model_of_another_material_predicts_with_its_physics_from_the_same_state() {
+        let (world, _) = laying(Material::Silicone, Material::Silicone);
+        let thin = DloParams::of(Material::ThinAcrylic);
+        let model = world.predicted_with(thin);
+        let (a, b) = (world.rod(), model.rod());
+        assert_eq!(b.params().bending_stiffness, thin.bending_stiffness);
+        assert_eq!(b.params().length, a.params().length);
+        assert_eq!(a.nodes(), b.nodes());
+        assert_eq!(a.velocities(), b.velocities());
+        assert!((0..a.nodes().len()).all(|i| a.is_pinned(i) == b.is_pinned(i)));
+        // Stepped the same way, the lighter, limper cord goes elsewhere.
+        let (mut w1, mut w2) = (world.clone(), model);
+        let held = *a.nodes().last().expect("nodes");
+        for _ in 0..250 {
+            w1.step(held, [0.0, 0.0, -1.0], true);
+            w2.step(held, [0.0, 0.0, -1.0], true);
+        }
+        let apart = w1
+            .rod()
+            .nodes()
+            .iter()
+            .zip(w2.rod().nodes())
+            .map(|(p, q)| norm(sub(*p, *q)))
+            .fold(0.0, f64::max);
+        assert!(apart > 1e-3, "{apart}");
     }
 }

@@ -139,11 +139,16 @@ mod tests {
             .iter()
             .map(|m| DloParams::of(*m).bending_length())
             .collect();
-        // Silicone, thick acrylic, thin acrylic, cotton: strictly decreasing bending length,
-        // 11, 8, 5 and 2.4 cm to the millimetre.
-        for (got, want) in lb.iter().zip([0.114, 0.080, 0.050, 0.024]) {
+        // Silicone, thick acrylic, thin acrylic, cotton: bending lengths of 7.6, 8, 5 and 2.4 cm
+        // to the millimetre, and strictly decreasing bending stiffness.
+        for (got, want) in lb.iter().zip([0.076, 0.080, 0.050, 0.024]) {
             assert!((got - want).abs() < 1.5e-3, "{lb:?}");
         }
+        let ei: Vec<f64> = Material::ALL
+            .iter()
+            .map(|m| DloParams::of(*m).bending_stiffness)
+            .collect();
+        assert!(ei.windows(2).all(|w| w[0] > w[1]), "{ei:?}");
         for m in Material::ALL {
             let p = DloParams::of(m);
             assert_eq!(p.length, 0.50);

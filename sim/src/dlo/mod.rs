@@ -12,7 +12,7 @@ pub mod success;
 pub mod world;
 
 pub use board::{Board, Profile, crank_centreline, s_centreline};
-pub use expert::{Expert, ExpertCommand, ExpertPhase, ExpertSettings};
+pub use expert::{Expert, ExpertCommand, ExpertPhase, ExpertSettings, LookAhead};
 pub use material::DloParams;
 pub use rod::{FreeSpace, Locale, Obstacle, Rod, RodSettings, StepReport, Vec3};
 pub use world::{InitialState, World, WorldEvent};

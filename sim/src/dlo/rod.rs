@@ -275,6 +275,19 @@ impl Rod {
         }
     }
 
+    /// This rod as it is now (shape, velocities, pins) with the physics of `params` (its
+    /// length kept: the nodes stay where they are).
+    pub fn with_params(&self, params: DloParams) -> Rod {
+        let params = DloParams {
+            length: self.params.length,
+            ..params
+        };
+        let mut rod = Rod::from_nodes(params, self.settings, self.x.clone());
+        rod.v.clone_from(&self.v);
+        rod.pins.clone_from(&self.pins);
+        rod
+    }
+
     /// The DLO's parameters.
     pub fn params(&self) -> &DloParams {
         &self.params

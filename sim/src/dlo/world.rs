@@ -104,7 +104,7 @@ impl InitialState {
 pub fn nominal_board_origin(task: Task) -> Vec3 {
     match task {
         Task::C | Task::SH => [-0.60, -0.35, 0.02],
-        Task::SV => [-0.35, -0.30, 0.02],
+        Task::SV => [-0.45, -0.45, 0.02],
     }
 }
 
@@ -385,6 +385,14 @@ impl World {
             let verdict = judge(&self.board, self.rod.nodes(), self.rod.params().radius());
             self.events.push(WorldEvent::Judged { t: self.t, verdict });
         }
+    }
+
+    /// This world as it is now with the DLO's physics replaced by `params` (same shape, motion
+    /// and grasp): what a model of another material predicts from here.
+    pub fn predicted_with(&self, params: DloParams) -> World {
+        let mut w = self.clone();
+        w.rod = self.rod.with_params(params);
+        w
     }
 
     /// The task.
