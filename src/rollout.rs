@@ -206,20 +206,9 @@ pub fn run_policy_episode_watched(
         let mut estimators = vec![];
         for mut s in side {
             s.estimator.reset();
-            let cams = s
-                .estimator
-                .meta()
-                .cameras
-                .iter()
-                .map(|c| {
-                    have.iter().position(|h| h == c).ok_or_else(|| {
-                        format!(
-                            "estimator {}: it observes camera {c}, the scene has {have:?}",
-                            s.name
-                        )
-                    })
-                })
-                .collect::<Result<Vec<usize>, String>>()?;
+            let who = format!("estimator {}", s.name);
+            let cams = ml_worker::worker::map_cameras(&s.estimator.meta().cameras, &have, &who)
+                .map_err(|e| e.to_string())?;
             estimators.push((s, cams, vec![]));
         }
         watching

@@ -212,7 +212,9 @@ pub struct Worker<C: CameraSource> {
     stats: Arc<WorkerStats>,
 }
 
-fn map_cameras(wanted: &[String], have: &[String], who: &str) -> Result<Vec<usize>> {
+/// The index in `have` (a camera source's names) of each camera in `wanted` (what `who`, a
+/// network, observes), or an error naming the first one the source lacks and the fix.
+pub fn map_cameras(wanted: &[String], have: &[String], who: &str) -> Result<Vec<usize>> {
     wanted
         .iter()
         .map(|w| {
