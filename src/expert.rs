@@ -11,7 +11,6 @@ use clap::Args;
 use dlo_config::{Material, Task};
 use sim::expert_episode::{EpisodeOutcome, EpisodeRecord, EpisodeSpec, run_episode};
 
-use crate::recording::Recording;
 use crate::world_log;
 
 /// Arguments of `dlo-servo expert`.
@@ -236,12 +235,6 @@ fn write_recording(
     spec: &EpisodeSpec,
     r: &EpisodeRecord,
 ) -> Result<(), String> {
-    std::fs::create_dir_all(dir).map_err(|e| {
-        format!(
-            "cannot create the recording directory {}: {e}",
-            dir.display()
-        )
-    })?;
     let path = dir.join(format!(
         "{}_{}_settings-{}_seed-{}.rrd",
         spec.task.name(),
@@ -249,23 +242,7 @@ fn write_recording(
         spec.tuned_for.name(),
         spec.seed
     ));
-    let mut config = config.clone();
-    config.worker.task = spec.task;
-    let mut rec = Recording::to_file(&path, &config, Some(spec.material))?;
-    rec.world_setup(&world_log::setup(&r.world));
-    for t in &r.telemetry {
-        rec.tick(t);
-    }
-    for e in &r.events {
-        rec.event(e);
-    }
-    for (t, nodes) in &r.dlo {
-        rec.dlo(&world_log::dlo_sample(&r.world, *t, nodes));
-    }
-    for e in r.world.events() {
-        rec.world_note(&world_log::note_at(e, r.world_t0));
-    }
-    let summary = rec.finish();
+    let summary = world_log::write_episode(&path, config, spec.task, spec.material, r)?;
     tracing::info!("recording {summary}");
     Ok(())
 }

@@ -17,12 +17,13 @@ use rt_core::servo::ServoOutput;
 use rt_core::telemetry::{ServoState, ServoStatus};
 use sim::dlo::success::Verdict;
 use sim::dlo::world::{STEP, World};
+use sim::expert_episode::EpisodeRecord;
 use sim::lockstep::Lockstep;
 
 use crate::worker_setup::{self, PolicySource};
 
 /// What a policy's episode came to.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct RolloutOutcome {
     /// The world's verdict (None: never released and settled within the limit).
     pub verdict: Option<Verdict>,
@@ -38,6 +39,8 @@ pub struct RolloutOutcome {
     pub estimates: Vec<EstimateSample>,
     /// The side estimators' outputs at every frame the worker captured, by name.
     pub side_estimates: Vec<(String, Vec<EstimateSample>)>,
+    /// What a recording of the episode needs, when asked for.
+    pub record: Option<Box<EpisodeRecord>>,
 }
 
 /// An estimator that watches an episode beside the worker and conditions nothing: every frame
@@ -172,11 +175,13 @@ pub fn run_policy_episode(
         seed,
         time_limit,
         every,
+        false,
         observe,
     )
 }
 
-/// As [`run_policy_episode`], with `side` estimators watching the worker's frames.
+/// As [`run_policy_episode`], with `side` estimators watching the worker's frames, and what a
+/// recording needs kept when `record` is set.
 #[allow(clippy::too_many_arguments)]
 pub fn run_policy_episode_watched(
     config: &Config,
@@ -188,11 +193,14 @@ pub fn run_policy_episode_watched(
     seed: u64,
     time_limit: f64,
     every: u64,
+    record: bool,
     observe: &mut sim::expert_episode::Observer,
 ) -> Result<RolloutOutcome, String> {
     let tool = config.servo.workspace.tool_offset;
     let params = sim::dlo::DloParams::of(material);
     let (mut ls, start) = Lockstep::at_episode_start(config, task, material, params, seed)?;
+    ls.keep_telemetry(record);
+    let mut dlo = Vec::new();
     let world = Arc::new(Mutex::new(ls.controller.world.clone()));
     let mut pose = [0.0; 7];
     pose[..6].copy_from_slice(&start.q);
@@ -237,6 +245,32 @@ pub fn run_policy_episode_watched(
     let refresh = |ls: &Lockstep| {
         *world.lock().unwrap_or_else(|e| e.into_inner()) = ls.controller.world.clone();
     };
+    let finish = |ls: &Lockstep,
+                  (chunks, refused): (u64, u64),
+                  verdict: Option<Verdict>,
+                  fault: Option<String>,
+                  estimates: Vec<EstimateSample>,
+                  dlo: Vec<(f64, Vec<sim::dlo::Vec3>)>| {
+        let world = ls.controller.world.as_ref().expect("placed");
+        RolloutOutcome {
+            verdict,
+            sim_time: ls.controller.t,
+            chunks,
+            chunks_refused: refused,
+            fault,
+            estimates,
+            side_estimates: side_estimates(),
+            record: record.then(|| {
+                Box::new(EpisodeRecord {
+                    telemetry: ls.telemetry().to_vec(),
+                    events: ls.events().to_vec(),
+                    dlo,
+                    world_t0: ls.controller.t - world.time(),
+                    world: world.clone(),
+                })
+            }),
+        }
+    };
     for k in 0..limit {
         if let Some(s) = ls.latest_status() {
             latest = Some(s);
@@ -270,40 +304,35 @@ pub fn run_policy_episode_watched(
         if every > 0 && k % every == 0 {
             observe(&ls, &command)?;
         }
+        if record && k % sim::expert_episode::STEPS_PER_CHUNK as u64 == 0 {
+            let world = ls.controller.world.as_ref().expect("placed");
+            dlo.push((ls.controller.t, world.rod().nodes().to_vec()));
+        }
         if ls.servo().state() == ServoState::Faulted {
             let why = ls
                 .servo()
                 .fault()
                 .map_or_else(|| "unknown".to_string(), |f| f.to_string());
-            return Ok(RolloutOutcome {
-                verdict: None,
-                sim_time: ls.controller.t,
-                chunks,
-                chunks_refused: refused,
-                fault: Some(why),
+            return Ok(finish(
+                &ls,
+                (chunks, refused),
+                None,
+                Some(why),
                 estimates,
-                side_estimates: side_estimates(),
-            });
+                dlo,
+            ));
         }
         if let Some(v) = ls.controller.world.as_ref().and_then(|w| w.verdict()) {
-            return Ok(RolloutOutcome {
-                verdict: Some(v.clone()),
-                sim_time: ls.controller.t,
-                chunks,
-                chunks_refused: refused,
-                fault: None,
+            let v = v.clone();
+            return Ok(finish(
+                &ls,
+                (chunks, refused),
+                Some(v),
+                None,
                 estimates,
-                side_estimates: side_estimates(),
-            });
+                dlo,
+            ));
         }
     }
-    Ok(RolloutOutcome {
-        verdict: None,
-        sim_time: ls.controller.t,
-        chunks,
-        chunks_refused: refused,
-        fault: None,
-        estimates,
-        side_estimates: side_estimates(),
-    })
+    Ok(finish(&ls, (chunks, refused), None, None, estimates, dlo))
 }

@@ -2,7 +2,9 @@
 //! 10 Hz, and each thing the world noticed (over-tension, release, the verdict) as it happens. The
 //! world is read under the simulator's lock for the time it takes to copy 56 nodes.
 
+use dlo_config::{Config, Material, Task};
 use sim::dlo::{World, WorldEvent};
+use sim::expert_episode::EpisodeRecord;
 use viz::{DloSample, MeshRecord, WorldNote, WorldSetup};
 
 use crate::recording::Recording;
@@ -132,4 +134,41 @@ impl WorldLog {
         }
         self.events_logged = world.events().len();
     }
+}
+
+/// Writes one lock-step episode (`task` with `material`, run with `config`) as a Rerun recording
+/// at `path`: the servo's telemetry and events, the board, the DLO at 10 Hz and what the world
+/// noticed; `inspect` reads it. Returns the recording's summary line.
+pub fn write_episode(
+    path: &std::path::Path,
+    config: &Config,
+    task: Task,
+    material: Material,
+    r: &EpisodeRecord,
+) -> Result<String, String> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| {
+            format!(
+                "cannot create the recording directory {}: {e}",
+                dir.display()
+            )
+        })?;
+    }
+    let mut config = config.clone();
+    config.worker.task = task;
+    let mut rec = Recording::to_file(path, &config, Some(material))?;
+    rec.world_setup(&setup(&r.world));
+    for t in &r.telemetry {
+        rec.tick(t);
+    }
+    for e in &r.events {
+        rec.event(e);
+    }
+    for (t, nodes) in &r.dlo {
+        rec.dlo(&dlo_sample(&r.world, *t, nodes));
+    }
+    for e in r.world.events() {
+        rec.world_note(&note_at(e, r.world_t0));
+    }
+    Ok(rec.finish())
 }

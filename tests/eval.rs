@@ -280,6 +280,47 @@ fn an_evaluation_of_every_policy_kind_writes_every_table_resumes_and_merges_its_
     ]);
     assert!(e.contains("are not shards of one evaluation"), "{e}");
 
+    // `--record`: one recording per trial, expert and policy alike, that `inspect` reads: every
+    // tick of the trial (2 s at 500 Hz), the policy's chunks accepted or refused by the servo.
+    let rec = root.join("rec");
+    let _ = std::fs::remove_dir_all(&rec);
+    run_ok(&[
+        os("eval"),
+        os("--policies"),
+        os("expert,oracle"),
+        os("--oracle"),
+        path(&oracle),
+        os("--tasks"),
+        os("C"),
+        os("--materials"),
+        os("cotton"),
+        os("--trials"),
+        os("1"),
+        os("--execution"),
+        os("paper"),
+        os("--time-limit"),
+        os("2"),
+        os("--config"),
+        path(&config),
+        os("--record"),
+        path(&rec),
+        os("--out"),
+        path(&root.join("recorded")),
+    ]);
+    for policy in ["expert", "oracle"] {
+        let rrd = rec.join(format!("paper_{policy}_C_cotton_trial-0.rrd"));
+        assert!(rrd.exists(), "{}", rrd.display());
+        let report = common::inspect_json(&["--no-pca-out"], &rrd);
+        let run = &report["runs"][0];
+        let ticks = run["ticks"].as_u64().unwrap();
+        assert!((990..=1010).contains(&ticks), "{policy}: {run:#}");
+        assert_eq!(
+            run["faults"].as_array().unwrap().len(),
+            0,
+            "{policy}: {run:#}"
+        );
+    }
+
     // A checkpoint of the wrong kind, and a missing one, are named with the fix.
     let e = run_err(&[
         os("eval"),

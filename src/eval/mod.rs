@@ -105,6 +105,11 @@ pub struct EvalArgs {
     /// Print the tables as JSON instead of markdown.
     #[arg(long)]
     json: bool,
+    /// Write each trial as a Rerun recording `DIR/EXECUTION_POLICY_TASK_MATERIAL_trial-K.rrd`
+    /// (the servo's telemetry and events, the board, the DLO at 10 Hz, its release and
+    /// verdict), which `inspect` reads.
+    #[arg(long)]
+    record: Option<PathBuf>,
     /// Configuration file (default: the built-in sim profile).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -253,6 +258,7 @@ fn evaluate(args: &EvalArgs) -> Result<(), String> {
         &materials,
         args.time_limit,
         args.seed,
+        args.record.clone(),
     )?;
     let shard = args.shard.unwrap_or(Shard::ALL);
     let manifest = manifest_of(args, &policies, args.shard);

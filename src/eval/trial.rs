@@ -44,6 +44,8 @@ pub struct Runner {
     table: Vec<(String, MaterialEstimator)>,
     time_limit: f64,
     seed: u64,
+    /// Where each trial's recording goes, if anywhere.
+    record: Option<PathBuf>,
 }
 
 /// A policy checkpoint: the directory itself (a LeRobot `pretrained_model/` or an RMB
@@ -124,6 +126,7 @@ impl Runner {
         materials: &[Material],
         time_limit: f64,
         seed: u64,
+        record: Option<PathBuf>,
     ) -> Result<Runner, String> {
         let need = |p: PolicyKind| policies.contains(&p);
         let required = |v: &Option<PathBuf>, flag: &str, who: &str| -> Result<PathBuf, String> {
@@ -212,7 +215,31 @@ impl Runner {
             estimator,
             time_limit,
             seed,
+            record,
         })
+    }
+
+    /// Writes trial `key`'s recording, when recordings were asked for.
+    fn write_record(
+        &self,
+        key: &TrialKey,
+        r: Option<&sim::expert_episode::EpisodeRecord>,
+    ) -> Result<(), String> {
+        let (Some(dir), Some(r)) = (&self.record, r) else {
+            return Ok(());
+        };
+        let path = dir.join(format!(
+            "{}_{}_{}_{}_trial-{}.rrd",
+            key.execution.name(),
+            key.policy.name(),
+            key.task.name(),
+            key.material.name(),
+            key.trial
+        ));
+        let summary =
+            crate::world_log::write_episode(&path, &self.config, key.task, key.material, r)?;
+        tracing::info!("recording {summary}");
+        Ok(())
     }
 
     /// Runs one trial.
@@ -249,10 +276,11 @@ impl Runner {
                 seed,
                 time_limit: self.time_limit,
                 lead_time: LEAD_TIME,
-                record: false,
+                record: self.record.is_some(),
                 vary: 0.0,
             };
             let out = sim::expert_episode::run_episode(&self.config, &spec)?;
+            self.write_record(key, out.record.as_deref())?;
             let v = out.verdict.as_ref();
             return Ok(record(
                 out.success(),
@@ -326,8 +354,10 @@ impl Runner {
             seed,
             self.time_limit,
             0,
+            self.record.is_some(),
             &mut |_, _| Ok(()),
         )?;
+        self.write_record(key, out.record.as_deref())?;
         let v = out.verdict.as_ref();
         let trace = (!out.estimates.is_empty()).then(|| trace_of(&out.estimates, key.material));
         let side: BTreeMap<String, EstimatorTrace> = out
