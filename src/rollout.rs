@@ -251,7 +251,6 @@ pub fn run_policy_episode_watched(
                   fault: Option<String>,
                   estimates: Vec<EstimateSample>,
                   dlo: Vec<(f64, Vec<sim::dlo::Vec3>)>| {
-        let world = ls.controller.world.as_ref().expect("placed");
         RolloutOutcome {
             verdict,
             sim_time: ls.controller.t,
@@ -260,15 +259,7 @@ pub fn run_policy_episode_watched(
             fault,
             estimates,
             side_estimates: side_estimates(),
-            record: record.then(|| {
-                Box::new(EpisodeRecord {
-                    telemetry: ls.telemetry().to_vec(),
-                    events: ls.events().to_vec(),
-                    dlo,
-                    world_t0: ls.controller.t - world.time(),
-                    world: world.clone(),
-                })
-            }),
+            record: record.then(|| Box::new(EpisodeRecord::of(ls, dlo))),
         }
     };
     for k in 0..limit {

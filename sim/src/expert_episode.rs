@@ -67,6 +67,20 @@ pub struct EpisodeRecord {
     pub world_t0: f64,
 }
 
+impl EpisodeRecord {
+    /// The record of the episode `ls` has run, with the DLO's shapes sampled on the way.
+    pub fn of(ls: &Lockstep, dlo: Vec<(f64, Vec<crate::dlo::Vec3>)>) -> Self {
+        let world = ls.controller.world.as_ref().expect("a placed world");
+        EpisodeRecord {
+            telemetry: ls.telemetry().to_vec(),
+            events: ls.events().to_vec(),
+            dlo,
+            world_t0: ls.controller.t - world.time(),
+            world: world.clone(),
+        }
+    }
+}
+
 /// How an episode ended.
 #[derive(Debug, Clone)]
 pub struct EpisodeOutcome {
@@ -241,14 +255,6 @@ pub fn run_episode_observed(
         unreachable,
         phase: expert.phase(),
         max_tcp_lag,
-        record: spec.record.then(|| {
-            Box::new(EpisodeRecord {
-                telemetry: ls.telemetry().to_vec(),
-                events: ls.events().to_vec(),
-                dlo,
-                world_t0: ls.controller.t - world.time(),
-                world: world.clone(),
-            })
-        }),
+        record: spec.record.then(|| Box::new(EpisodeRecord::of(&ls, dlo))),
     })
 }
