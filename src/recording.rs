@@ -5,8 +5,6 @@
 use std::path::PathBuf;
 
 use ml_worker::worker::WorkerReport;
-use ringbuf::HeapCons;
-use ringbuf::traits::Consumer;
 use rt_core::telemetry::{ServoEvent, TickTelemetry};
 use viz::record::Frame;
 use viz::{ChunkRecord, ObservationRecord, RolloutLogger, SinkTarget, WorkerRecord};
@@ -31,7 +29,6 @@ pub struct RecordArgs {
 /// An open recording.
 pub struct Recording {
     logger: RolloutLogger,
-    reports: Option<HeapCons<WorkerReport>>,
     target: SinkTarget,
     errors: u64,
 }
@@ -61,7 +58,6 @@ impl Recording {
         let logger = RolloutLogger::new(rec, &info).map_err(|e| e.to_string())?;
         Ok(Some(Self {
             logger,
-            reports: None,
             target,
             errors: 0,
         }))
@@ -80,7 +76,6 @@ impl Recording {
         let logger = RolloutLogger::new(rec, &info).map_err(|e| e.to_string())?;
         Ok(Self {
             logger,
-            reports: None,
             target,
             errors: 0,
         })
@@ -93,11 +88,6 @@ impl Recording {
             SinkTarget::Connect(url) => format!("streamed to {url}"),
             SinkTarget::Spawn => "streamed to a spawned viewer".into(),
         }
-    }
-
-    /// The worker's reports are read from `ring`.
-    pub fn take_reports(&mut self, ring: HeapCons<WorkerReport>) {
-        self.reports = Some(ring);
     }
 
     fn check(&mut self, r: Result<(), viz::VizError>) {
@@ -149,22 +139,15 @@ impl Recording {
         self.logger.set_ring_fill(telemetry, events);
     }
 
-    /// Logs every waiting worker report.
-    pub fn drain_worker(&mut self) {
-        let Some(mut ring) = self.reports.take() else {
-            return;
-        };
-        while let Some(r) = ring.try_pop() {
-            let rec = convert(r);
-            let res = self.logger.worker(&rec);
-            self.check(res);
-        }
-        self.reports = Some(ring);
+    /// Logs one of the worker's reports.
+    pub fn worker_report(&mut self, r: WorkerReport) {
+        let rec = convert(r);
+        let res = self.logger.worker(&rec);
+        self.check(res);
     }
 
     /// Flushes and closes; returns a summary line.
-    pub fn finish(mut self) -> String {
-        self.drain_worker();
+    pub fn finish(self) -> String {
         let where_ = self.describe();
         let errors = self.errors;
         match self.logger.finish() {

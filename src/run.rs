@@ -12,6 +12,8 @@ use std::process::ExitCode;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
+use ml_worker::worker::WorkerReport;
+use ringbuf::HeapCons;
 use ringbuf::traits::Split;
 use rt_core::rt_thread::{self, RunOutcome};
 use rt_core::servo::Servo;
@@ -22,7 +24,7 @@ use crate::gripper_link::GripperLink;
 use crate::keep_up::{self, KeepUp, KeepUpCounts};
 use crate::recording::{RecordArgs, Recording};
 use crate::stack::{ChunkSource, Robot, ServoSetup, ServoStack, SourceEnd};
-use crate::supervisor::{LogSummary, Progress, Supervisor};
+use crate::supervisor::{LogSummary, Progress, StopReason, Supervisor};
 use crate::{signals, worker_setup};
 use ml_worker::nn::kernel_set::KernelSet;
 use ml_worker::worker;
@@ -101,7 +103,7 @@ pub fn run(args: RunArgs) -> ExitCode {
 }
 
 /// A start-up refusal: the run ends before the servo arms (exit 2).
-struct Refused(String);
+pub struct Refused(pub String);
 
 impl From<String> for Refused {
     fn from(e: String) -> Self {
@@ -120,15 +122,14 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
         tracing::debug!("task {}", task.describe());
     }
     // The models are loaded and checked before anything connects to the robot.
-    let placement = worker_setup::placement(&config);
     let models = if args.scripted {
         None
     } else {
-        worker_setup::prepare_compute(&placement);
+        worker_setup::prepare_compute(&worker_setup::placement(&config));
         Some(worker_setup::load(&config)?)
     };
     // The recording is opened before anything moves, so a bad path is refused up front.
-    let mut recording = Recording::open(
+    let recording = Recording::open(
         &args.recording,
         &config,
         args.ground_truth.or(config.worker.material),
@@ -146,7 +147,54 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
             seed: config.worker.seed,
             tool_offset: config.servo.workspace.tool_offset,
         });
-    if let Some(w) = &world {
+    let session = Session {
+        models,
+        world,
+        recording,
+        duration: args.duration.map(Duration::from_secs_f64),
+        until_judged: false,
+        injections: args.inject.clone(),
+        progress: if args.quiet {
+            Progress::Quiet
+        } else if args.json_status {
+            Progress::Json
+        } else {
+            Progress::Line
+        },
+        keep_estimates: false,
+    };
+    run_session(&config, session, report)
+}
+
+/// One session of the whole loop: what drives the servo, on which table, until when.
+pub struct Session {
+    /// The worker's models (None: the scripted wave).
+    pub models: Option<worker_setup::Models>,
+    /// The DLO world the simulated UR5e holds (ignored for a real robot).
+    pub world: Option<WorldSpec>,
+    /// Where the run is recorded, if anywhere.
+    pub recording: Option<Recording>,
+    /// Stop after this long (None: until a signal, a fault or the source ending).
+    pub duration: Option<Duration>,
+    /// Stop once the simulated world has judged the laid DLO.
+    pub until_judged: bool,
+    /// Faults injected into the simulated UR5e, (seconds after arming, fault).
+    pub injections: Vec<(f64, sim::SimFault)>,
+    /// How progress is shown.
+    pub progress: Progress,
+    /// Keep the estimator's output at every observation (`Supervisor::reports`).
+    pub keep_estimates: bool,
+}
+
+/// Brings the loop up in the order the module doc gives (every refusal before arming is a
+/// [`Refused`]), runs it until the session's stop condition, stops it under control, and hands
+/// how it ended to `finish`, whose value is returned.
+pub fn run_session<R>(
+    config: &dlo_config::Config,
+    session: Session,
+    finish: impl FnOnce(&Ended, &mut Supervisor, Option<&GripperLink>, &Robot) -> R,
+) -> Result<R, Refused> {
+    if let Some(w) = &session.world {
         tracing::info!(
             "simulated world: {} on the {} board (seed {}); the arm starts holding its end",
             w.material.name(),
@@ -154,7 +202,7 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
             w.seed
         );
     }
-    let robot = Robot::start_with_world(&config, world)?;
+    let robot = Robot::start_with_world(config, session.world)?;
     let backend = robot.connect_rtde()?;
     // The gripper: the simulated controller always serves one; a real one without the Robotiq
     // URCap's socket runs on, said loudly (the worker then observes the commanded gripper).
@@ -170,7 +218,7 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
     };
     // The servo starts from where the gripper is: arming must not open fingers that hold the
     // DLO.
-    let mut setup = ServoSetup::from_config(&config);
+    let mut setup = ServoSetup::from_config(config);
     if let Some(p) = gripper
         .as_ref()
         .and_then(|g| g.first_position(Duration::from_millis(500)))
@@ -180,55 +228,48 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
     let mut stack = ServoStack::start(backend, setup)?;
     // The worker is built around the pose the servo holds before it arms.
     let first_status = stack.first_status(Duration::from_secs(3))?;
-    let first_inference_ms = match models {
+    let want_reports = session.recording.is_some() || session.keep_estimates;
+    let (first_inference_ms, reports) = match session.models {
         None => {
             tracing::warn!("policy: scripted wave (--scripted)");
-            stack.start_source(|rings, stop| Ok(ChunkSource::scripted(rings, &config, stop)))?;
-            f64::NAN
+            stack.start_source(|rings, stop| Ok(ChunkSource::scripted(rings, config, stop)))?;
+            (f64::NAN, None)
         }
         Some(models) => start_worker(
             &mut stack,
             &first_status,
             models,
-            &config,
+            config,
             gripper.as_ref(),
-            recording.as_mut(),
+            want_reports,
             robot.sim().map(sim::SimController::handle),
         )?,
     };
-    stack.arm();
-
-    let mut injections = args.inject.clone();
+    let logger = stack
+        .take_logger()
+        .expect("the logger's rings are taken once");
+    let mut p2 = Supervisor::new(logger, session.recording, robot.sim())
+        .map_err(|e| format!("cannot start the tokio runtime: {e}"))?;
+    if let Some(rx) = reports {
+        p2.take_reports(rx, session.keep_estimates);
+    }
+    if session.until_judged {
+        p2.stop_when_judged();
+    }
+    if let Some(g) = &gripper {
+        p2.drive_gripper(g);
+    }
+    let mut injections = session.injections;
     if !injections.is_empty() && !robot.is_simulated() {
         tracing::warn!("--inject acts on the simulated UR5e only; ignored for a real robot");
         injections.clear();
     }
-    let logger = stack
-        .take_logger()
-        .expect("the logger's rings are taken once");
-    let mut p2 = match Supervisor::new(logger, recording.take(), robot.sim()) {
-        Ok(p) => p,
-        Err(e) => {
-            // Dropping the armed stack brakes the servo to a hold before it stops.
-            tracing::error!("cannot start the tokio runtime: {e}");
-            return Ok(ExitCode::from(1));
-        }
-    };
-    if let Some(g) = &gripper {
-        p2.drive_gripper(g);
-    }
-    let progress = if args.quiet {
-        Progress::Quiet
-    } else if args.json_status {
-        Progress::Json
-    } else {
-        Progress::Line
-    };
+    stack.arm();
     let why = p2.run_until_stop(
         stack.source().expect("started above"),
-        args.duration.map(Duration::from_secs_f64),
+        session.duration,
         injections,
-        progress,
+        session.progress,
     );
     tracing::info!("stopping: {why:?}");
     // Controlled stop: no more chunks, then the servo brakes to a hold within its limits.
@@ -242,25 +283,27 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
     p2.drain_rest();
     p2.record_world_rest();
     let ended = Ended {
-        outcome: &outcome,
-        source: &source,
+        outcome,
+        source,
         first_inference_ms,
         max_chunk_age_ms: config.servo.max_chunk_age_s * 1e3,
+        why,
     };
-    Ok(report(&ended, &mut p2, gripper.as_ref(), &robot))
+    Ok(finish(&ended, &mut p2, gripper.as_ref(), &robot))
 }
 
 /// Builds the worker around `first_status`, the pose the servo holds before it arms, warms it
-/// up (one inference, so its latency is known) and starts it. Returns that latency, ms.
+/// up (one inference, so its latency is known) and starts it. Returns that latency, ms, and
+/// the ring of its reports when `reports` asks for them.
 fn start_worker(
     stack: &mut ServoStack<RtdeBackend>,
     first_status: &ServoStatus,
     models: worker_setup::Models,
     config: &dlo_config::Config,
     gripper: Option<&GripperLink>,
-    recording: Option<&mut Recording>,
+    reports: bool,
     sim: Option<sim::SimHandle>,
-) -> Result<f64, String> {
+) -> Result<(f64, Option<HeapCons<WorkerReport>>), String> {
     tracing::info!("{}", KernelSet::active().describe());
     let mut pose = [0.0; 7];
     pose[..6].copy_from_slice(&first_status.measured_q);
@@ -286,25 +329,31 @@ fn start_worker(
     if let Some(g) = gripper {
         w.observe_gripper_from(g.measured());
     }
-    if let Some(r) = recording {
-        let (tx, rx) = ringbuf::HeapRb::<ml_worker::worker::WorkerReport>::new(64).split();
+    let rx = reports.then(|| {
+        let (tx, rx) = ringbuf::HeapRb::<WorkerReport>::new(64).split();
         w.report_to(tx);
-        r.take_reports(rx);
-    }
+        rx
+    });
     let stats = w.stats();
     stack.start_source(|rings, stop| {
         let thread = worker::spawn(w, rings, placement, stop)?;
         Ok(ChunkSource::Worker { thread, stats })
     })?;
-    Ok(latency * 1e3)
+    Ok((latency * 1e3, rx))
 }
 
-/// What a finished run hands to its report.
-struct Ended<'a> {
-    outcome: &'a RunOutcome<RtdeBackend>,
-    source: &'a SourceEnd,
-    first_inference_ms: f64,
-    max_chunk_age_ms: f64,
+/// What a finished session hands to its report.
+pub struct Ended {
+    /// The servo's and the RT thread's outcome.
+    pub outcome: RunOutcome<RtdeBackend>,
+    /// How the chunk source ended.
+    pub source: SourceEnd,
+    /// The worker's warm-up inference, ms (NaN for the scripted wave).
+    pub first_inference_ms: f64,
+    /// `servo.max_chunk_age_s`, ms.
+    pub max_chunk_age_ms: f64,
+    /// Why the loop stopped.
+    pub why: StopReason,
 }
 
 /// Prints the run's summary and returns its exit code (a fault, a failed worker or a worker
@@ -315,7 +364,7 @@ fn report(
     gripper: Option<&GripperLink>,
     robot: &Robot,
 ) -> ExitCode {
-    let outcome = ended.outcome;
+    let outcome = &ended.outcome;
     let sum = &p2.sum;
     print_summary(
         &outcome.servo,
@@ -326,7 +375,7 @@ fn report(
     );
     let mut worker_failed = false;
     let mut pace = KeepUp::Kept;
-    match ended.source {
+    match &ended.source {
         SourceEnd::Worker {
             outcome: Err(panic),
             ..

@@ -7,6 +7,8 @@
 
 use std::time::{Duration, Instant};
 
+use ml_worker::worker::WorkerReport;
+use ringbuf::HeapCons;
 use ringbuf::traits::{Consumer, Observer};
 use rt_core::rings::LoggerRings;
 use rt_core::telemetry::{ServoEvent, ServoState};
@@ -16,6 +18,7 @@ use tokio::time::MissedTickBehavior;
 
 use crate::gripper_link::GripperLink;
 use crate::recording::Recording;
+use crate::rollout::EstimateSample;
 use crate::signals;
 
 /// How often the rings are drained.
@@ -40,6 +43,12 @@ pub struct LogSummary {
     pub state: ServoState,
     /// Gripper command in the newest streamed sample.
     pub last_gripper: f64,
+    /// Robot time of the first armed sample (any state but disarmed) and of the newest, s.
+    pub armed_span: Option<(f64, f64)>,
+    /// Samples from the first armed one on.
+    pub armed_samples: u64,
+    /// Samples in which the servo was following a chunk.
+    pub tracking_samples: u64,
     /// Tick periods on the robot clock since the last progress line, µs.
     period: Option<hdrhistogram::Histogram<u64>>,
     last_t: Option<f64>,
@@ -79,6 +88,8 @@ pub enum StopReason {
     Signal,
     /// `--duration` elapsed.
     Duration,
+    /// The simulated DLO world judged the laid DLO (a supervisor told to stop then).
+    Judged,
 }
 
 /// The P2 side of one run.
@@ -92,6 +103,10 @@ pub struct Supervisor<'a> {
     sim: Option<&'a SimController>,
     gripper: Option<&'a GripperLink>,
     world: crate::world_log::WorldLog,
+    /// The worker's reports, read on every drain.
+    pub reports: ReportTap,
+    /// Stop once the simulated world has judged the DLO.
+    until_judged: bool,
 }
 
 impl<'a> Supervisor<'a> {
@@ -111,7 +126,22 @@ impl<'a> Supervisor<'a> {
             sim,
             gripper: None,
             world: crate::world_log::WorldLog::default(),
+            reports: ReportTap::default(),
+            until_judged: false,
         })
+    }
+
+    /// Reads the worker's reports from `ring` on every drain: into the recording, if any, and
+    /// the estimator's outputs into [`ReportTap::estimates`] when `keep_estimates` is set.
+    pub fn take_reports(&mut self, ring: HeapCons<WorkerReport>, keep_estimates: bool) {
+        self.reports.ring = Some(ring);
+        self.reports.keep_estimates = keep_estimates;
+    }
+
+    /// Ends [`Self::run_until_stop`] once the simulated world has judged the laid DLO (after
+    /// the release and settling), as an evaluation's trial ends.
+    pub fn stop_when_judged(&mut self) {
+        self.until_judged = true;
     }
 
     /// Hands the servo's gripper command to `gripper` on every drain.
@@ -164,8 +194,12 @@ impl<'a> Supervisor<'a> {
                     biased;
                     _ = drain_every.tick() => {
                         drain(&mut self.logger, &mut self.sum, self.recording.as_mut(), self.gripper);
+                        self.reports.drain(self.recording.as_mut());
                         if !self.sum.faults.is_empty() {
                             return StopReason::Fault;
+                        }
+                        if self.until_judged && judged(self.sim) {
+                            return StopReason::Judged;
                         }
                         if source.finished() {
                             return StopReason::SourceEnded;
@@ -206,6 +240,7 @@ impl<'a> Supervisor<'a> {
                 tokio::select! {
                     _ = drain_every.tick() => {
                         drain(&mut self.logger, &mut self.sum, self.recording.as_mut(), self.gripper);
+                        self.reports.drain(self.recording.as_mut());
                     }
                     _ = &mut give_up => break,
                 }
@@ -226,7 +261,51 @@ impl<'a> Supervisor<'a> {
             self.recording.as_mut(),
             self.gripper,
         );
+        self.reports.drain(self.recording.as_mut());
     }
+}
+
+/// The worker's report ring as the supervisor reads it.
+#[derive(Default)]
+pub struct ReportTap {
+    ring: Option<HeapCons<WorkerReport>>,
+    keep_estimates: bool,
+    /// The estimator's output at every observation the worker reported, in order (kept when
+    /// asked for).
+    pub estimates: Vec<EstimateSample>,
+}
+
+impl ReportTap {
+    /// Hands every waiting report to `rec` and keeps the estimator's outputs, if asked.
+    fn drain(&mut self, mut rec: Option<&mut Recording>) {
+        let Some(ring) = self.ring.as_mut() else {
+            return;
+        };
+        while let Some(r) = ring.try_pop() {
+            if self.keep_estimates
+                && let WorkerReport::Observation {
+                    t,
+                    material: Some(p),
+                    pooled,
+                    ..
+                } = &r
+            {
+                self.estimates.push(EstimateSample {
+                    t: *t,
+                    probabilities: *p,
+                    pooled: pooled.clone(),
+                });
+            }
+            if let Some(rec) = rec.as_deref_mut() {
+                rec.worker_report(r);
+            }
+        }
+    }
+}
+
+/// Whether the simulated world has judged its DLO.
+fn judged(sim: Option<&SimController>) -> bool {
+    sim.is_some_and(|s| s.with_state(|st| st.world.as_ref().is_some_and(|w| w.verdict().is_some())))
 }
 
 /// Records what is new in the simulator's DLO world (a copy taken under its lock, recorded
@@ -302,7 +381,6 @@ fn drain(
             logger.telemetry.occupied_len(),
             logger.events.occupied_len(),
         );
-        r.drain_worker();
     }
     while let Some(t) = logger.telemetry.try_pop() {
         if let Some(r) = rec.as_deref_mut() {
@@ -317,6 +395,15 @@ fn drain(
             let _ = h.record(((t.t - last).max(0.0) * 1e6) as u64);
         }
         sum.last_t = Some(t.t);
+        if let Some(span) = sum.armed_span.as_mut() {
+            span.1 = t.t;
+        } else if t.state != ServoState::Disarmed {
+            sum.armed_span = Some((t.t, t.t));
+        }
+        if sum.armed_span.is_some() {
+            sum.armed_samples += 1;
+        }
+        sum.tracking_samples += (t.state == ServoState::Tracking) as u64;
         if t.streaming {
             if let Some(g) = gripper {
                 g.set_command(t.gripper);

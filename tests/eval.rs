@@ -1,7 +1,7 @@
 //! `dlo-servo eval` end to end at CI size: tiny policies of every kind trained from a short
 //! collected episode, one trial per policy and execution scheme on one cell, every table
 //! written; a resume that runs nothing again; shards merged into the whole; checkpoints of the
-//! wrong kind and missing ones refused by name.
+//! wrong kind and missing ones refused by name; the same policies on the real clock.
 
 mod common;
 
@@ -355,5 +355,94 @@ fn an_evaluation_of_every_policy_kind_writes_every_table_resumes_and_merges_its_
         path(&root.join("bad")),
     ]);
     assert!(e.contains("needs --estimator"), "{e}");
+
+    // The real clock: the same policies through `run`'s loop (the simulated UR5e over RTDE on
+    // its own 500 Hz clock, the worker on its thread), one trial at a time.
+    let real_config = tiny_sim_config("eval-real", 1780);
+    let real = root.join("real");
+    let _ = std::fs::remove_dir_all(&real);
+    let real_args = |extra: &[&str]| -> Vec<OsString> {
+        let mut a = vec![
+            os("eval"),
+            os("--clock"),
+            os("real"),
+            os("--policies"),
+            os("oracle,estimated"),
+            os("--execution"),
+            os("paper,async"),
+            os("--tasks"),
+            os("C"),
+            os("--materials"),
+            os("cotton"),
+            os("--trials"),
+            os("1"),
+            os("--time-limit"),
+            os("2"),
+            os("--oracle"),
+            path(&oracle),
+            os("--estimator"),
+            path(&estimator),
+            os("--config"),
+            path(&real_config),
+            os("--out"),
+            path(&real),
+        ];
+        a.extend(extra.iter().map(|s| os(s)));
+        a
+    };
+    let stdout = run_ok(&real_args(&[]));
+    assert_eq!(lines(&real), 4, "{stdout}");
+    assert!(stdout.contains("real clock"), "{stdout}");
+    assert!(stdout.contains("### Pace on the real clock"), "{stdout}");
+    for line in std::fs::read_to_string(real.join("trials.jsonl"))
+        .unwrap()
+        .lines()
+    {
+        let r: serde_json::Value = serde_json::from_str(line).unwrap();
+        // Robot time passes as wall time does: the trial lasted its 2 s (plus the bring-up),
+        // never faster than the robot's clock as a lock-step trial runs.
+        let (robot, wall) = (
+            r["sim_time"].as_f64().unwrap(),
+            r["wall_s"].as_f64().unwrap(),
+        );
+        assert!((1.8..=2.3).contains(&robot), "{r}");
+        assert!(wall >= robot, "{r}");
+        // A one-epoch policy's chunks are noise, mostly refused by the worker's checks: the
+        // servo holds, and the pace says so; chunks it took come with their latency.
+        let pace = &r["pace"];
+        let idle = pace["idle_share"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&idle), "{r}");
+        if r["chunks"].as_u64().unwrap() == 0 {
+            assert_eq!(idle, 1.0, "{r}");
+        } else {
+            assert!(pace["latency_p50_ms"].as_f64().unwrap() > 0.0, "{r}");
+        }
+        assert!(
+            r["chunks"].as_u64().unwrap() + r["chunks_refused"].as_u64().unwrap() > 0,
+            "{r}"
+        );
+        // The estimator ran beside the Oracle and conditioned the Estimated policy.
+        assert!(
+            r["estimator"]["fifths"][0]["n"].as_u64().unwrap() > 0,
+            "{r}"
+        );
+    }
+    let e = run_err(&real_args(&["--jobs", "2"]));
+    assert!(e.contains("one at a time") && e.contains("--shard"), "{e}");
+    let e = run_err(&[
+        os("eval"),
+        os("--clock"),
+        os("real"),
+        os("--policies"),
+        os("expert"),
+        os("--out"),
+        path(&root.join("bad")),
+    ]);
+    assert!(e.contains("lock-step only"), "{e}");
+    // The same directory on the other clock is another evaluation.
+    let mut lockstep_args = real_args(&[]);
+    lockstep_args[2] = os("lockstep");
+    let e = run_err(&lockstep_args);
+    assert!(e.contains("clock real there, lockstep asked"), "{e}");
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -19,7 +19,7 @@ use std::time::Instant;
 use dlo_config::{Execution, Material, Task};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use plan::{PolicyKind, Shard, TrialKey};
+use plan::{Clock, PolicyKind, Shard, TrialKey};
 use store::{Manifest, TrialRecord};
 
 /// `dlo-servo eval [OPTIONS]` or `dlo-servo eval merge`.
@@ -67,9 +67,11 @@ pub struct EvalArgs {
     #[arg(long, value_delimiter = ',', default_value = "paper,async", value_parser = parse_execution)]
     execution: Vec<Execution>,
     /// The clock: `lockstep` (the simulated controller waits for the worker: the policy's
-    /// behaviour without its inference latency).
-    #[arg(long, default_value = "lockstep")]
-    clock: String,
+    /// behaviour without its inference latency) or `real` (the loop as `run` drives a robot,
+    /// the simulated UR5e over RTDE on its own clock: inference latency included, one trial at
+    /// a time, each taking its simulated time).
+    #[arg(long, value_enum, default_value = "lockstep")]
+    clock: Clock,
     /// The Specialist checkpoints: a directory with one per cell, named `TASK_MATERIAL`
     /// (`C_silicone`, `SV_thin_acrylic`…), each a checkpoint or a `train policy` output.
     #[arg(long)]
@@ -224,18 +226,32 @@ fn manifest_of(args: &EvalArgs, policies: &[PolicyKind], shard: Option<Shard>) -
         time_limit: args.time_limit,
         checkpoints,
         shard,
+        clock: args.clock.name().into(),
     }
 }
 
-fn evaluate(args: &EvalArgs) -> Result<(), String> {
-    if args.clock != "lockstep" {
+/// What the real clock cannot do, named with the way that can.
+fn check_real_clock(args: &EvalArgs) -> Result<(), String> {
+    if args.clock != Clock::Real {
+        return Ok(());
+    }
+    if args.policies.contains(&PolicyKind::Expert) {
+        return Err("--clock real runs the learned policies through the worker; the expert reads the simulator's state between periods and runs in lock-step only (evaluate it with --clock lockstep)".into());
+    }
+    if !args.table_estimator.is_empty() {
+        return Err("--table-estimator scores estimators on the frames of lock-step rollouts; give it with --clock lockstep".into());
+    }
+    if args.jobs > 1 {
         return Err(format!(
-            "--clock {:?}: the evaluation runs in lock-step (`lockstep`); a real-clock \
-             evaluation is not built yet (`dlo-servo run --task T --material M` runs one \
-             episode on the real clock, with the policy's inference latency)",
-            args.clock
+            "--jobs {} with --clock real: trials on the real clock run one at a time (two would share the CPUs the worker's latency is measured on, and the simulated UR5e's ports); split them across machines with --shard i/n",
+            args.jobs
         ));
     }
+    Ok(())
+}
+
+fn evaluate(args: &EvalArgs) -> Result<(), String> {
+    check_real_clock(args)?;
     let mut config = crate::load_config(args.config.as_ref(), None)?;
     if config.robot.kind != dlo_config::RobotKind::Sim {
         return Err("eval runs the simulated world: give a configuration with robot.kind = \"sim\" (or none, for the built-in sim profile)".into());
@@ -259,6 +275,7 @@ fn evaluate(args: &EvalArgs) -> Result<(), String> {
         args.time_limit,
         args.seed,
         args.record.clone(),
+        args.clock,
     )?;
     let shard = args.shard.unwrap_or(Shard::ALL);
     let manifest = manifest_of(args, &policies, args.shard);
@@ -382,13 +399,14 @@ fn report(dir: &Path, records: &[TrialRecord], m: &Manifest, json: bool) -> Resu
         .collect::<Result<_, _>>()?;
     let t = tables::compute(records, &executions, &policies, &tasks, &materials, m.seed);
     let md = format!(
-        "# Evaluation\n\n{} trials of {} asked ({} per cell and policy, seed {}, time limit {} s{}).\n\n{}",
+        "# Evaluation\n\n{} trials of {} asked ({} per cell and policy, seed {}, time limit {} s, {} clock{}).\n\n{}",
         records.len(),
         executions.len() * policies.len() * tasks.len() * materials.len() * m.trials as usize
             / m.shard.map_or(1, |s| s.count as usize),
         m.trials,
         m.seed,
         m.time_limit,
+        m.clock,
         m.shard.map_or(String::new(), |s| format!(", shard {s}")),
         tables::markdown(&t)
     );

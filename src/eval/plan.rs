@@ -50,6 +50,29 @@ impl PolicyKind {
     }
 }
 
+/// Which clock a trial runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Clock {
+    /// The simulated controller waits for the worker: the policy's behaviour without its
+    /// inference latency, as fast as the CPU runs it.
+    Lockstep,
+    /// The whole loop as `run` drives a robot: the simulated UR5e on its own 500 Hz clock over
+    /// RTDE on loopback, the servo thread and the worker thread on the wall clock, so the
+    /// policy's inference latency is part of the episode (a trial takes its simulated time).
+    Real,
+}
+
+impl Clock {
+    /// The label on the command line and in the manifest.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Clock::Lockstep => "lockstep",
+            Clock::Real => "real",
+        }
+    }
+}
+
 /// One trial.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TrialKey {

@@ -33,6 +33,28 @@ pub struct Manifest {
     pub checkpoints: BTreeMap<String, String>,
     /// The shard this directory holds (None: all of it, or a merge).
     pub shard: Option<Shard>,
+    /// The clock the trials ran on (`lockstep` or `real`; directories written before the real
+    /// clock existed are lock-step).
+    #[serde(default = "lockstep")]
+    pub clock: String,
+}
+
+fn lockstep() -> String {
+    "lockstep".into()
+}
+
+/// How the loop kept pace in a real-clock trial.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Pace {
+    /// Times the servo's chunk queue ran dry and it braked to a hold.
+    pub starvations: u64,
+    /// Share of the armed ticks in which the servo followed no chunk (holding or braking).
+    pub idle_share: f64,
+    /// The median latency (observation to push) of the chunks the worker pushed, ms (None:
+    /// it pushed none).
+    pub latency_p50_ms: Option<f64>,
+    /// Their largest latency, ms.
+    pub latency_max_ms: Option<f64>,
 }
 
 /// The current [`Manifest::version`].
@@ -113,6 +135,9 @@ pub struct TrialRecord {
     /// The estimators scored beside the Oracle (the estimator table), by name.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub side_estimators: BTreeMap<String, EstimatorTrace>,
+    /// How the loop kept pace (real-clock trials).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pace: Option<Pace>,
 }
 
 /// Opens an evaluation's directory: creates it with `manifest`, or checks that the one there
@@ -159,7 +184,8 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, String> {
 
 /// The first setting two manifests disagree on, ignoring the shard.
 pub fn difference(a: &Manifest, b: &Manifest) -> Option<String> {
-    let pairs: [(&str, String, String); 8] = [
+    let pairs: [(&str, String, String); 9] = [
+        ("clock", a.clock.clone(), b.clock.clone()),
         ("execution", a.executions.join(","), b.executions.join(",")),
         ("policies", a.policies.join(","), b.policies.join(",")),
         ("tasks", a.tasks.join(","), b.tasks.join(",")),
@@ -267,6 +293,7 @@ mod tests {
             time_limit: 30.0,
             checkpoints: BTreeMap::new(),
             shard: None,
+            clock: "lockstep".into(),
         }
     }
 
@@ -304,6 +331,12 @@ mod tests {
                 }],
             }),
             side_estimators: BTreeMap::new(),
+            pace: (trial == 1).then_some(Pace {
+                starvations: 2,
+                idle_share: 0.25,
+                latency_p50_ms: Some(120.0),
+                latency_max_ms: None,
+            }),
         }
     }
 
@@ -330,6 +363,17 @@ mod tests {
         other.trials = 5;
         let e = open(&dir, &other).unwrap_err();
         assert!(e.contains("trials 2 there, 5 asked"), "{e}");
+        let mut other = manifest();
+        other.clock = "real".into();
+        let e = open(&dir, &other).unwrap_err();
+        assert!(e.contains("clock lockstep there, real asked"), "{e}");
+        // A manifest written before the clock was recorded is a lock-step one.
+        let old = serde_json::to_string(&manifest())
+            .unwrap()
+            .replace(",\"clock\":\"lockstep\"", "");
+        assert!(!old.contains("clock"), "{old}");
+        let parsed: Manifest = serde_json::from_str(&old).unwrap();
+        assert_eq!(parsed, manifest());
         // A damaged line in the middle is named, not skipped.
         let text = std::fs::read_to_string(dir.join("trials.jsonl")).unwrap();
         std::fs::write(dir.join("trials.jsonl"), text.replacen("{", "{oops", 2)).unwrap();

@@ -170,6 +170,48 @@ pub struct ExecutionTables {
     pub success_split: Vec<SuccessSplitRow>,
     /// Every estimator that watched the Oracle's rollouts (Table I).
     pub estimator_table: Vec<EstimatorTableRow>,
+    /// How the loop kept pace, per policy with real-clock trials.
+    pub pace: Vec<PaceRow>,
+}
+
+/// How one policy's real-clock trials kept pace.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PaceRow {
+    /// The policy.
+    pub policy: PolicyKind,
+    /// Trials on the real clock.
+    pub trials: u32,
+    /// Times the servo's queue ran dry, per trial.
+    pub starvations_per_trial: f64,
+    /// Share of the followed ticks the servo spent braking or holding, mean over the trials.
+    pub idle_share: f64,
+    /// Median over the trials of each trial's median chunk latency, ms (None: no trial pushed
+    /// a chunk).
+    pub latency_p50_ms: Option<f64>,
+    /// The largest chunk latency of any trial, ms.
+    pub latency_max_ms: Option<f64>,
+}
+
+/// The pace row of `records` (None when none ran on the real clock).
+fn pace_row(policy: PolicyKind, records: Vec<&TrialRecord>) -> Option<PaceRow> {
+    let paces: Vec<&super::store::Pace> = records.iter().filter_map(|r| r.pace.as_ref()).collect();
+    if paces.is_empty() {
+        return None;
+    }
+    let n = paces.len() as f64;
+    let mut p50: Vec<f64> = paces.iter().filter_map(|p| p.latency_p50_ms).collect();
+    p50.sort_by(f64::total_cmp);
+    Some(PaceRow {
+        policy,
+        trials: paces.len() as u32,
+        starvations_per_trial: paces.iter().map(|p| p.starvations as f64).sum::<f64>() / n,
+        idle_share: paces.iter().map(|p| p.idle_share).sum::<f64>() / n,
+        latency_p50_ms: p50.get(p50.len() / 2).copied(),
+        latency_max_ms: paces
+            .iter()
+            .filter_map(|p| p.latency_max_ms)
+            .reduce(f64::max),
+    })
 }
 
 /// All of an evaluation's tables.
@@ -321,6 +363,10 @@ pub fn compute(
                     }
                 })
                 .collect();
+            let pace = policies
+                .iter()
+                .filter_map(|&p| pace_row(p, of(p).collect()))
+                .collect();
             ExecutionTables {
                 execution,
                 policies: policies.to_vec(),
@@ -329,6 +375,7 @@ pub fn compute(
                 estimator,
                 success_split,
                 estimator_table,
+                pace,
             }
         })
         .collect();
@@ -394,6 +441,10 @@ fn estimator_row(
     })
 }
 
+fn ms(v: Option<f64>) -> String {
+    v.map_or_else(|| "—".into(), |v| format!("{v:.0} ms"))
+}
+
 fn pct(v: Option<f64>) -> String {
     v.map_or_else(|| "—".into(), |v| format!("{:.1} %", 100.0 * v))
 }
@@ -437,6 +488,24 @@ pub fn markdown(t: &Tables) -> String {
                 row.material.map_or("", |m| m.name()),
                 cells.join(" | ")
             );
+        }
+        if !e.pace.is_empty() {
+            let _ = writeln!(
+                s,
+                "\n### Pace on the real clock\n\n| policy | trials | queue ran dry, per trial | time braking or holding | chunk latency p50 | max |\n|---|---|---|---|---|---|"
+            );
+            for r in &e.pace {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {:.1} | {:.1} % | {} | {} |",
+                    r.policy.name(),
+                    r.trials,
+                    r.starvations_per_trial,
+                    100.0 * r.idle_share,
+                    ms(r.latency_p50_ms),
+                    ms(r.latency_max_ms)
+                );
+            }
         }
         if !e.estimator_table.is_empty() {
             let _ = writeln!(
@@ -563,7 +632,75 @@ mod tests {
             chunks_refused: 0,
             estimator: None,
             side_estimators: Default::default(),
+            pace: None,
         }
+    }
+
+    #[test]
+    fn pace_is_summarised_per_policy_from_its_real_clock_trials_only() {
+        let pace = |starvations, idle_share, p50, max| crate::eval::store::Pace {
+            starvations,
+            idle_share,
+            latency_p50_ms: p50,
+            latency_max_ms: max,
+        };
+        let mut records = vec![];
+        for (i, p) in [
+            Some(pace(0, 0.0, Some(100.0), Some(150.0))),
+            Some(pace(3, 0.3, Some(300.0), Some(900.0))),
+            Some(pace(1, 0.1, Some(200.0), Some(250.0))),
+            Some(pace(0, 1.0, None, None)),
+            None,
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let mut r = rec(
+                PolicyKind::Oracle,
+                Task::C,
+                Material::Cotton,
+                i as u32,
+                true,
+            );
+            r.pace = p;
+            records.push(r);
+        }
+        records.push(rec(
+            PolicyKind::TaskOnly,
+            Task::C,
+            Material::Cotton,
+            0,
+            true,
+        ));
+        let t = compute(
+            &records,
+            &[Execution::Paper],
+            &[PolicyKind::TaskOnly, PolicyKind::Oracle],
+            &[Task::C],
+            &[Material::Cotton],
+            0,
+        );
+        let rows = &t.executions[0].pace;
+        assert_eq!(
+            rows.len(),
+            1,
+            "no row for a policy without real-clock trials"
+        );
+        let r = &rows[0];
+        // The trial that pushed no chunk counts in the pace, not in the latencies.
+        assert_eq!((r.policy, r.trials), (PolicyKind::Oracle, 4));
+        assert!((r.starvations_per_trial - 1.0).abs() < 1e-12);
+        assert!((r.idle_share - 1.4 / 4.0).abs() < 1e-12);
+        assert_eq!(
+            (r.latency_p50_ms, r.latency_max_ms),
+            (Some(200.0), Some(900.0))
+        );
+        let md = markdown(&t);
+        assert!(md.contains("### Pace on the real clock"), "{md}");
+        assert!(
+            md.contains("| oracle | 4 | 1.0 | 35.0 % | 200 ms | 900 ms |"),
+            "{md}"
+        );
     }
 
     #[test]

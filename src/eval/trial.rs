@@ -11,8 +11,8 @@ use dlo_config::{Config, Execution, Material, StatePart, Task};
 use ml_worker::estimator::MaterialEstimator;
 use sim::expert_episode::{EpisodeSpec, LEAD_TIME};
 
-use super::plan::{PolicyKind, TrialKey};
-use super::store::{EstimatorTrace, FifthScore, PooledSample, TrialRecord};
+use super::plan::{Clock, PolicyKind, TrialKey};
+use super::store::{EstimatorTrace, FifthScore, Pace, PooledSample, TrialRecord};
 use crate::rollout::EstimateSample;
 use crate::worker_setup::PolicySource;
 
@@ -46,6 +46,8 @@ pub struct Runner {
     seed: u64,
     /// Where each trial's recording goes, if anywhere.
     record: Option<PathBuf>,
+    /// The clock the trials run on.
+    clock: Clock,
 }
 
 /// A policy checkpoint: the directory itself (a LeRobot `pretrained_model/` or an RMB
@@ -127,6 +129,7 @@ impl Runner {
         time_limit: f64,
         seed: u64,
         record: Option<PathBuf>,
+        clock: Clock,
     ) -> Result<Runner, String> {
         let need = |p: PolicyKind| policies.contains(&p);
         let required = |v: &Option<PathBuf>, flag: &str, who: &str| -> Result<PathBuf, String> {
@@ -216,6 +219,21 @@ impl Runner {
             time_limit,
             seed,
             record,
+            clock,
+        })
+    }
+
+    /// Where trial `key`'s recording goes, when recordings were asked for.
+    fn record_path(&self, key: &TrialKey) -> Option<PathBuf> {
+        self.record.as_ref().map(|dir| {
+            dir.join(format!(
+                "{}_{}_{}_{}_trial-{}.rrd",
+                key.execution.name(),
+                key.policy.name(),
+                key.task.name(),
+                key.material.name(),
+                key.trial
+            ))
         })
     }
 
@@ -225,17 +243,9 @@ impl Runner {
         key: &TrialKey,
         r: Option<&sim::expert_episode::EpisodeRecord>,
     ) -> Result<(), String> {
-        let (Some(dir), Some(r)) = (&self.record, r) else {
+        let (Some(path), Some(r)) = (self.record_path(key), r) else {
             return Ok(());
         };
-        let path = dir.join(format!(
-            "{}_{}_{}_{}_trial-{}.rrd",
-            key.execution.name(),
-            key.policy.name(),
-            key.task.name(),
-            key.material.name(),
-            key.trial
-        ));
         let summary =
             crate::world_log::write_episode(&path, &self.config, key.task, key.material, r)?;
         tracing::info!("recording {summary}");
@@ -267,6 +277,7 @@ impl Runner {
             chunks_refused: chunks.1,
             estimator,
             side_estimators: BTreeMap::new(),
+            pace: None,
         };
         if key.policy == PolicyKind::Expert {
             let spec = EpisodeSpec {
@@ -333,6 +344,29 @@ impl Runner {
         if key.execution == Execution::Paper {
             config.worker.inpaint = false;
         }
+        config.worker.task = key.task;
+        if self.clock == Clock::Real {
+            let out = self.real_clock_episode(key, &config, policy, estimator, seed)?;
+            let v = out.verdict.as_ref();
+            let mut r = record(
+                v.is_some_and(|v| v.success) && out.fault.is_none(),
+                v.is_some_and(|v| v.strict) && out.fault.is_none(),
+                v.is_some(),
+                outcome_text(v, out.fault.as_deref()),
+                out.fault.clone(),
+                out.robot_time,
+                (out.chunks, out.chunks_refused),
+                (!out.estimates.is_empty()).then(|| trace_of(&out.estimates, key.material)),
+            );
+            if out.pace.starvations > 0 {
+                r.outcome.push_str(&format!(
+                    "; the servo's queue ran dry {} times",
+                    out.pace.starvations
+                ));
+            }
+            r.pace = Some(out.pace);
+            return Ok(r);
+        }
         let side = if key.policy == PolicyKind::Oracle {
             self.table
                 .iter()
@@ -385,6 +419,127 @@ impl Runner {
         );
         r.side_estimators = side;
         Ok(r)
+    }
+}
+
+/// What a real-clock trial came to.
+struct RealOutcome {
+    verdict: Option<sim::dlo::success::Verdict>,
+    /// Robot time from arming to the stop (the telemetry's clock), s.
+    robot_time: f64,
+    chunks: u64,
+    chunks_refused: u64,
+    fault: Option<String>,
+    estimates: Vec<EstimateSample>,
+    pace: Pace,
+}
+
+impl Runner {
+    /// One episode of the whole loop on the real clock (`run`'s bring-up: the simulated UR5e
+    /// holding the trial's DLO, RTDE on loopback, the servo and the worker on their threads),
+    /// until the world judges the DLO, the time limit, or a fault.
+    fn real_clock_episode(
+        &self,
+        key: &TrialKey,
+        config: &Config,
+        policy: &PolicySource,
+        estimator: Option<MaterialEstimator>,
+        seed: u64,
+    ) -> Result<RealOutcome, String> {
+        let recording = match self.record_path(key) {
+            Some(path) => crate::recording::Recording::open(
+                &crate::recording::RecordArgs {
+                    record: Some(path),
+                    connect: None,
+                    spawn: false,
+                    no_record: false,
+                },
+                config,
+                Some(key.material),
+            )?,
+            None => None,
+        };
+        let keep_estimates = estimator.is_some();
+        let session = crate::run::Session {
+            models: Some(crate::worker_setup::Models {
+                policy: policy.clone(),
+                estimator,
+                cameras: None,
+            }),
+            world: Some(sim::WorldSpec {
+                task: key.task,
+                material: key.material,
+                seed,
+                tool_offset: config.servo.workspace.tool_offset,
+            }),
+            recording,
+            duration: Some(std::time::Duration::from_secs_f64(self.time_limit)),
+            until_judged: true,
+            injections: vec![],
+            progress: crate::supervisor::Progress::Quiet,
+            keep_estimates,
+        };
+        crate::run::run_session(config, session, |ended, p2, _gripper, robot| {
+            if ended.why == crate::supervisor::StopReason::Signal {
+                // An interrupted trial is not a result: it is left for the resume to run.
+                return Err("interrupted by a signal".to_string());
+            }
+            let counters = ended.outcome.servo.counters();
+            let verdict = robot.sim().and_then(|s| {
+                s.with_state(|st| st.world.as_ref().and_then(|w| w.verdict().cloned()))
+            });
+            let mut faults = p2.sum.faults.clone();
+            faults.extend(
+                ended
+                    .outcome
+                    .error
+                    .iter()
+                    .map(|e| format!("robot link: {e}")),
+            );
+            let (mut refused, mut latency) = (0, (None, None));
+            match &ended.source {
+                crate::stack::SourceEnd::Worker { outcome, stats } => {
+                    refused = stats
+                        .chunks_invalid
+                        .load(std::sync::atomic::Ordering::Relaxed);
+                    match outcome {
+                        Ok(w) => {
+                            let ms = |v: u64| v as f64 / 1e3;
+                            if !w.latency_us.is_empty() {
+                                latency = (
+                                    Some(ms(w.latency_us.value_at_quantile(0.5))),
+                                    Some(ms(w.latency_us.max())),
+                                );
+                            }
+                            if let Some(e) = &w.error {
+                                faults.push(format!("worker: {e}"));
+                            }
+                        }
+                        Err(panic) => faults.push(format!("worker panicked: {panic}")),
+                    }
+                }
+                _ => faults.push("the chunk source was not the worker".into()),
+            }
+            let armed = p2.sum.armed_samples.max(1);
+            if let Some(r) = p2.recording.take() {
+                tracing::info!("recording {}", r.finish());
+            }
+            Ok(RealOutcome {
+                verdict,
+                robot_time: p2.sum.armed_span.map_or(0.0, |(a, b)| b - a),
+                chunks: counters.chunks_accepted,
+                chunks_refused: refused,
+                fault: (!faults.is_empty()).then(|| faults.join("; ")),
+                estimates: std::mem::take(&mut p2.reports.estimates),
+                pace: Pace {
+                    starvations: counters.starvations,
+                    idle_share: 1.0 - p2.sum.tracking_samples as f64 / armed as f64,
+                    latency_p50_ms: latency.0,
+                    latency_max_ms: latency.1,
+                },
+            })
+        })
+        .map_err(|crate::run::Refused(e)| e)?
     }
 }
 
