@@ -175,7 +175,8 @@ fn a_recording_reads_back_as_logged() {
     assert_eq!(s.ground_truth.as_deref(), Some("thin_acrylic"));
     assert_eq!(s.speed_scale_min, 0.5);
     assert!((s.slowed_s - 750.0 * 0.002).abs() < 1e-9, "{}", s.slowed_s);
-    std::fs::remove_dir_all(path.parent().unwrap()).ok();
+    // Only this test's file: the directory is shared with the tests running beside it.
+    std::fs::remove_file(&path).ok();
 }
 
 #[test]
@@ -371,6 +372,65 @@ fn estimator_accuracy_and_confusion_follow_the_planted_estimates() {
             .all(|c| *c == 0)
     );
     assert!(estimator::score(&[unlabelled], 2.0).is_none());
+}
+
+#[test]
+fn the_estimator_is_split_by_each_episodes_verdict_per_fifth_of_the_episode() {
+    use viz::analysis::outcome::{self, EpisodeOutcome};
+    use viz::recorded::RecordedWorldEvent;
+    let verdict = |success: bool| RecordedWorldEvent {
+        t: 30.0,
+        kind: "judged".into(),
+        text: String::new(),
+        success: Some(success),
+        inside_fraction: Some(if success { 1.0 } else { 0.5 }),
+    };
+    // Three episodes of thick acrylic (1), ten observations each: laid and always right; failed
+    // and right only in its last two fifths; never judged and never right. A fourth without a
+    // ground truth is not scored.
+    let episode = |right_from: usize, judged: Option<bool>, truth: Option<usize>| {
+        let (mut run, _) = planted_run(0.0);
+        run.info.ground_truth = truth;
+        run.observations = (0..10)
+            .map(|i| observation(i as f64 * 0.1, if i >= right_from { 1 } else { 3 }, vec![]))
+            .collect();
+        run.world_events = judged.map(verdict).into_iter().collect();
+        run
+    };
+    let runs = vec![
+        episode(10, None, Some(1)),
+        episode(6, Some(false), Some(1)),
+        episode(0, Some(true), Some(1)),
+        episode(0, Some(true), None),
+    ];
+    assert_eq!(EpisodeOutcome::of(&runs[2]), EpisodeOutcome::Success);
+    let groups = outcome::by_outcome(&runs);
+    let outcomes: Vec<EpisodeOutcome> = groups.iter().map(|g| g.outcome).collect();
+    assert_eq!(
+        outcomes,
+        vec![
+            EpisodeOutcome::Success,
+            EpisodeOutcome::Failure,
+            EpisodeOutcome::NotJudged
+        ]
+    );
+    assert_eq!((groups[0].episodes, groups[0].observations), (1, 10));
+    assert_eq!(groups[0].accuracy, 1.0);
+    assert_eq!(
+        groups[1].accuracy_by_fifth,
+        vec![Some(0.0), Some(0.0), Some(0.0), Some(1.0), Some(1.0)]
+    );
+    assert!((groups[1].accuracy - 0.4).abs() < 1e-12);
+    // p(true) is 0.7 when right, 0.1 when wrong.
+    assert!((groups[1].p_true_by_fifth[0].unwrap() - 0.1).abs() < 1e-12);
+    assert!((groups[1].p_true_by_fifth[4].unwrap() - 0.7).abs() < 1e-12);
+    assert_eq!(groups[2].accuracy, 0.0);
+    let text = viz::analysis::render(&viz::analysis::analyse(&runs, &Settings::default()));
+    assert!(text.contains("estimator by episode outcome"), "{text}");
+    assert!(
+        text.contains("failure    1 episodes, 10 observations, 40.0%"),
+        "{text}"
+    );
 }
 
 /// A deterministic pseudo-random value in [−1, 1) (so the test needs no RNG of its own).

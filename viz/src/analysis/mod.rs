@@ -1,11 +1,13 @@
 //! The method's analyses of recorded runs (`dlo-servo inspect`): a summary per run, the chunk
 //! boundary smoothness grouped by condition change, the estimator's accuracy against the ground
-//! truth, k-means separability of its pooled features per fifth of the episode, and a PCA
-//! projection of those features (logged to a Rerun recording of its own).
+//! truth, the same split by how each episode ended (laid, failed, not judged), k-means
+//! separability of its pooled features per fifth of the episode, and a PCA projection of those
+//! features (logged to a Rerun recording of its own).
 
 pub mod boundaries;
 pub mod clusters;
 pub mod estimator;
+pub mod outcome;
 pub mod pca;
 pub mod plots;
 pub mod summary;
@@ -56,6 +58,8 @@ pub struct Report {
     pub boundaries: boundaries::BoundaryReport,
     /// Estimator scores (runs with a ground truth).
     pub estimator: Option<estimator::EstimatorReport>,
+    /// The estimator per episode outcome (runs with a ground truth), success first.
+    pub by_outcome: Vec<outcome::OutcomeGroup>,
     /// k-means per fifth (runs with a ground truth).
     pub clusters: Option<clusters::ClusterReport>,
     /// PCA of the pooled features (every run).
@@ -137,6 +141,7 @@ pub fn analyse(runs: &[RecordedRun], s: &Settings) -> Report {
         runs: runs.iter().map(summary::summarize).collect(),
         boundaries: boundaries::report(bounds, s.still_below),
         estimator: estimator::score(runs, s.window_s),
+        by_outcome: outcome::by_outcome(runs),
         clusters: clusters::analyse(runs, s.seed),
         pca: projection.as_ref().map(|v| PcaSummary {
             samples: v.projection.points.len(),
@@ -327,6 +332,30 @@ pub fn render(r: &Report) -> String {
             let _ = writeln!(
                 o,
                 "\nestimator accuracy: no run has a ground-truth material (run with --material or --ground-truth)"
+            );
+        }
+    }
+    if !r.by_outcome.is_empty() {
+        let _ = writeln!(
+            o,
+            "\nestimator by episode outcome (accuracy · mean p(true material), per fifth of the episode)"
+        );
+        let share = |v: &Option<f64>| v.map_or("—".to_string(), |v| format!("{:.0}%", 100.0 * v));
+        for g in &r.by_outcome {
+            let fifths: Vec<String> = g
+                .accuracy_by_fifth
+                .iter()
+                .zip(&g.p_true_by_fifth)
+                .map(|(a, p)| format!("{} · {}", share(a), share(p)))
+                .collect();
+            let _ = writeln!(
+                o,
+                "  {:<10} {} episodes, {} observations, {:.1}%; fifths {}",
+                g.outcome.name(),
+                g.episodes,
+                g.observations,
+                100.0 * g.accuracy,
+                fifths.join(" | ")
             );
         }
     }
