@@ -560,11 +560,7 @@ impl Expert {
             return;
         }
         self.looked = Some(self.steps);
-        let model = if world.material() == self.settings.model {
-            world.clone()
-        } else {
-            world.predicted_with(super::DloParams::of(self.settings.model))
-        };
+        let model = self.model_world(world);
         let tol = world.board().profile.half_width - 0.001;
         let horizon = (la.horizon / STEP).round() as usize;
         let n = la.each_side as i64;
@@ -578,6 +574,16 @@ impl Expert {
             }
         }
         self.bias = best.1;
+    }
+
+    /// The world the look-ahead predicts in: a copy of `world` whose DLO has the physics of the
+    /// material the settings are for (the world itself when that is the one held).
+    fn model_world(&self, world: &World) -> World {
+        if world.material() == self.settings.model {
+            world.clone()
+        } else {
+            world.predicted_with(super::DloParams::of(self.settings.model))
+        }
     }
 
     /// The laying error (tolerance `tol`) after running `model`, a copy of the world, `horizon`
@@ -733,11 +739,7 @@ mod tests {
 
     /// What the look-ahead predicts for offset `bias`.
     fn predicted(world: &World, expert: &Expert, bias: f64) -> f64 {
-        let model = if world.material() == expert.settings.model {
-            world.clone()
-        } else {
-            world.predicted_with(DloParams::of(expert.settings.model))
-        };
+        let model = expert.model_world(world);
         let horizon = (expert.settings.look_ahead.horizon / STEP).round() as usize;
         expert.predicted_error(
             &model,
