@@ -136,8 +136,10 @@ impl EstimatorTrainConfig {
             classifier: 64,
             batch_size: 16,
             epochs: 8,
-            lr: 1e-3,
-            warmup_steps: 50,
+            // 1e-3 with 50 warm-up steps stayed at the uniform prediction (loss ln 4) for four
+            // epochs on the expert's twelve cells; 3e-4 after 200 left it within the first.
+            lr: 3e-4,
+            warmup_steps: 200,
             checkpoint_every: 2,
             ..Self::paper()
         }
