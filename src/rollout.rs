@@ -8,17 +8,19 @@
 //! The episode ends when the world has judged the DLO (after the policy opened the gripper and
 //! the DLO settled), or at the time limit; a servo fault ends it too.
 
+use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 
 use dlo_config::{Config, Material, Task};
 use ml_worker::estimator::MaterialEstimator;
 use ml_worker::worker::CameraSource;
 use rt_core::servo::ServoOutput;
-use rt_core::telemetry::{ServoState, ServoStatus};
+use rt_core::telemetry::{ServoEvent, ServoState, ServoStatus};
 use sim::dlo::success::Verdict;
 use sim::dlo::world::{STEP, World};
 use sim::expert_episode::EpisodeRecord;
 use sim::lockstep::Lockstep;
+use viz::analysis::boundaries::{self, Boundary};
 
 use crate::worker_setup::{self, PolicySource};
 
@@ -41,6 +43,43 @@ pub struct RolloutOutcome {
     pub side_estimates: Vec<(String, Vec<EstimateSample>)>,
     /// What a recording of the episode needs, when asked for.
     pub record: Option<Box<EpisodeRecord>>,
+    /// Every chunk boundary: the commanded TCP velocity's change across it and how the
+    /// condition moved (`viz::analysis::boundaries`).
+    pub boundaries: Vec<Boundary>,
+}
+
+/// The chunk boundaries of the episode in `ls`, from its kept telemetry (the commanded joints
+/// on the trajectory clock, each tracked chunk's condition) and its accepted-chunk events.
+fn boundaries_in(ls: &Lockstep, action_dt: f64, tool_offset: [f64; 3]) -> Vec<Boundary> {
+    let telemetry = ls.telemetry();
+    let t_traj: Vec<f64> = telemetry.iter().map(|t| t.t_traj).collect();
+    let commanded: Vec<[f64; 6]> = telemetry.iter().map(|t| t.cmd_q).collect();
+    let mut conditions: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+    for t in telemetry.iter().filter(|t| t.state == ServoState::Tracking) {
+        conditions
+            .entry(t.chunk_seq)
+            .or_insert_with(|| t.condition.material.iter().map(|&p| p as f64).collect());
+    }
+    let accepted = ls.events().iter().filter_map(|e| match e {
+        ServoEvent::ChunkAccepted { seq, splice_t, .. } => Some((*seq, *splice_t)),
+        _ => None,
+    });
+    boundaries::boundaries_of(
+        boundaries::CommandTrack {
+            t_traj: &t_traj,
+            commanded: &commanded,
+        },
+        accepted,
+        |seq| {
+            conditions.get(&seq).map(|m| boundaries::ChunkCondition {
+                dt_s: action_dt,
+                material: m,
+            })
+        },
+        rt_core::contract::MATERIALS,
+        tool_offset,
+        viz::analysis::Settings::default().still_below,
+    )
 }
 
 /// An estimator that watches an episode beside the worker and conditions nothing: every frame
@@ -199,7 +238,8 @@ pub fn run_policy_episode_watched(
     let tool = config.servo.workspace.tool_offset;
     let params = sim::dlo::DloParams::of(material);
     let (mut ls, start) = Lockstep::at_episode_start(config, task, material, params, seed)?;
-    ls.keep_telemetry(record);
+    // Kept for the boundary analysis at the end (and for a recording).
+    ls.keep_telemetry(true);
     let mut dlo = Vec::new();
     let world = Arc::new(Mutex::new(ls.controller.world.clone()));
     let mut pose = [0.0; 7];
@@ -236,6 +276,7 @@ pub fn run_policy_episode_watched(
             .collect()
     };
     let mut worker = worker_setup::build_with_camera(policy, estimator, pose, &config, camera)?;
+    let action_dt = worker.policy().spec().action_dt;
     ls.arm();
     let mut latest: Option<ServoStatus> = None;
     let mut chunks = 0u64;
@@ -260,6 +301,7 @@ pub fn run_policy_episode_watched(
             estimates,
             side_estimates: side_estimates(),
             record: record.then(|| Box::new(EpisodeRecord::of(ls, dlo))),
+            boundaries: boundaries_in(ls, action_dt, tool),
         }
     };
     for k in 0..limit {
@@ -326,4 +368,84 @@ pub fn run_policy_episode_watched(
         }
     }
     Ok(finish(&ls, (chunks, refused), None, None, estimates, dlo))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rt_core::chunk::Chunk;
+    use rt_core::contract::ACTION_DIM;
+
+    /// Four chunks along one steady joint motion, their conditions one-hot silicone, silicone,
+    /// silicone nudged by 0.1, cotton: three boundaries, classed still, within, switched, with
+    /// next to no velocity change (the motion runs on through each splice).
+    #[test]
+    fn an_episodes_boundaries_come_from_its_telemetry_and_accepted_chunks() {
+        let config = crate::load_config(None, None).expect("the built-in profile");
+        let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+        let mut ls = Lockstep::new(&config, home, None).unwrap();
+        ls.keep_telemetry(true);
+        ls.arm();
+        let (dt, v) = (0.1, 0.05);
+        let conditions = [
+            [1.0, 0.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0, 0.0],
+            [0.9, 0.0, 0.0, 0.1],
+            [0.0, 0.0, 0.0, 1.0],
+        ];
+        let mut sent = 0;
+        let mut t0 = None;
+        for k in 0..2000u64 {
+            if k % 200 == 100
+                && sent < conditions.len()
+                && let Some(status) = ls.latest_status()
+            {
+                let start = *t0.get_or_insert(status.t);
+                let rows: Vec<[f64; ACTION_DIM]> = (0..16)
+                    .map(|i| {
+                        let t = status.t + (i as f64 + 1.0) * dt;
+                        let mut row = [0.0; ACTION_DIM];
+                        row[..6].copy_from_slice(&home);
+                        row[0] += v * (t - start);
+                        row[6] = 1.0;
+                        row
+                    })
+                    .collect();
+                let mut chunk = Chunk::from_actions(sent as u64 + 1, status.t, dt, &rows).unwrap();
+                chunk.condition.material = conditions[sent].map(|p| p as f32);
+                assert!(ls.send_chunk(chunk));
+                sent += 1;
+            }
+            ls.tick();
+        }
+        assert_eq!(
+            ls.servo().counters().chunks_accepted,
+            4,
+            "{:?}",
+            ls.events()
+        );
+        let b = boundaries_in(&ls, dt, config.servo.workspace.tool_offset);
+        let changes: Vec<_> = b.iter().map(|b| b.change).collect();
+        assert_eq!(
+            changes,
+            vec![
+                boundaries::ConditionChange::Still,
+                boundaries::ConditionChange::Within,
+                boundaries::ConditionChange::Switched
+            ],
+            "{b:?}"
+        );
+        assert_eq!(
+            b.iter()
+                .map(|b| (b.seq_before, b.seq_after))
+                .collect::<Vec<_>>(),
+            vec![(1, 2), (2, 3), (3, 4)]
+        );
+        // The TCP moves a few millimetres per action step; across the splices it keeps its
+        // velocity to a small fraction of that.
+        for x in &b {
+            assert!(x.jump_mm_per_step < 0.3, "{x:?}");
+        }
+        assert!((b[1].condition_shift - 0.1).abs() < 1e-6, "{:?}", b[1]);
+    }
 }

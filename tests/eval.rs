@@ -219,6 +219,22 @@ fn an_evaluation_of_every_policy_kind_writes_every_table_resumes_and_merges_its_
     }
     assert_eq!(first["seed"], 0);
     assert!(first["estimator"].is_null());
+    // Policy trials carry their chunk boundaries where the servo took two or more chunks.
+    for line in std::fs::read_to_string(out.join("trials.jsonl"))
+        .unwrap()
+        .lines()
+    {
+        let r: serde_json::Value = serde_json::from_str(line).unwrap();
+        let accepted = r["chunks"].as_u64().unwrap();
+        let n = r["boundaries"].as_array().map_or(0, |b| b.len()) as u64;
+        assert!(
+            n < accepted.max(1),
+            "{n} boundaries of {accepted} chunks: {r}"
+        );
+        for b in r["boundaries"].as_array().into_iter().flatten() {
+            assert!(b["jump_mm_per_step"].as_f64().unwrap() >= 0.0, "{b}");
+        }
+    }
 
     // Resumed with the same settings: nothing runs again.
     let again = run_ok(&eval_args(&out, &[]));

@@ -138,6 +138,10 @@ pub struct TrialRecord {
     /// How the loop kept pace (real-clock trials).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pace: Option<Pace>,
+    /// Every chunk boundary of the episode: the commanded TCP velocity's change across it and
+    /// how the condition moved (lock-step policy trials).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub boundaries: Vec<viz::analysis::boundaries::Boundary>,
 }
 
 /// Opens an evaluation's directory: creates it with `manifest`, or checks that the one there
@@ -337,6 +341,14 @@ mod tests {
                 latency_p50_ms: Some(120.0),
                 latency_max_ms: None,
             }),
+            boundaries: vec![viz::analysis::boundaries::Boundary {
+                t: 1.5,
+                seq_before: 1,
+                seq_after: 2,
+                jump_mm_per_step: 0.25,
+                condition_shift: 0.0,
+                change: viz::analysis::boundaries::ConditionChange::Still,
+            }],
         }
     }
 

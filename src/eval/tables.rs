@@ -7,6 +7,7 @@
 use dlo_config::{Execution, Material, Task};
 use rt_core::contract::MATERIALS;
 use serde::Serialize;
+use viz::analysis::boundaries::{ConditionChange, GroupStats};
 
 use super::plan::PolicyKind;
 use super::store::TrialRecord;
@@ -172,6 +173,52 @@ pub struct ExecutionTables {
     pub estimator_table: Vec<EstimatorTableRow>,
     /// How the loop kept pace, per policy with real-clock trials.
     pub pace: Vec<PaceRow>,
+    /// The boundary velocity response, per policy whose trials recorded boundaries.
+    pub boundaries: Vec<BoundaryRow>,
+}
+
+/// The change of commanded TCP velocity across a policy's chunk boundaries, by how the
+/// condition moved there (mm per action step).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BoundaryRow {
+    /// The policy.
+    pub policy: PolicyKind,
+    /// Trials with boundaries.
+    pub trials: u32,
+    /// The condition did not move.
+    pub still: GroupStats,
+    /// It moved; the most probable material stayed.
+    pub within: GroupStats,
+    /// The most probable material changed.
+    pub switched: GroupStats,
+}
+
+/// The boundary row of `records` (None when none recorded a boundary).
+fn boundary_row(policy: PolicyKind, records: Vec<&TrialRecord>) -> Option<BoundaryRow> {
+    let with: Vec<&&TrialRecord> = records
+        .iter()
+        .filter(|r| !r.boundaries.is_empty())
+        .collect();
+    if with.is_empty() {
+        return None;
+    }
+    let group = |c: ConditionChange| {
+        GroupStats::of(
+            &with
+                .iter()
+                .flat_map(|r| &r.boundaries)
+                .filter(|b| b.change == c)
+                .map(|b| b.jump_mm_per_step)
+                .collect::<Vec<_>>(),
+        )
+    };
+    Some(BoundaryRow {
+        policy,
+        trials: with.len() as u32,
+        still: group(ConditionChange::Still),
+        within: group(ConditionChange::Within),
+        switched: group(ConditionChange::Switched),
+    })
 }
 
 /// How one policy's real-clock trials kept pace.
@@ -367,6 +414,10 @@ pub fn compute(
                 .iter()
                 .filter_map(|&p| pace_row(p, of(p).collect()))
                 .collect();
+            let boundaries = policies
+                .iter()
+                .filter_map(|&p| boundary_row(p, of(p).collect()))
+                .collect();
             ExecutionTables {
                 execution,
                 policies: policies.to_vec(),
@@ -376,6 +427,7 @@ pub fn compute(
                 success_split,
                 estimator_table,
                 pace,
+                boundaries,
             }
         })
         .collect();
@@ -487,6 +539,34 @@ pub fn markdown(t: &Tables) -> String {
                 row.task.map_or("", |t| t.name()),
                 row.material.map_or("", |m| m.name()),
                 cells.join(" | ")
+            );
+        }
+        if !e.boundaries.is_empty() {
+            let _ = writeln!(
+                s,
+                "\n### Chunk boundaries: commanded TCP velocity change by condition change\n\n| policy | trials | condition still | moved, same material | most probable material changed |\n|---|---|---|---|---|"
+            );
+            let g = |g: &GroupStats| {
+                if g.n == 0 {
+                    "— (n = 0)".to_string()
+                } else {
+                    format!("{:.3} ± {:.3} (n = {})", g.mean, g.standard_error, g.n)
+                }
+            };
+            for r in &e.boundaries {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} | {} | {} |",
+                    r.policy.name(),
+                    r.trials,
+                    g(&r.still),
+                    g(&r.within),
+                    g(&r.switched)
+                );
+            }
+            let _ = writeln!(
+                s,
+                "\nmm per action step, mean ± standard error over every boundary of the policy's trials; a condition is still when no material probability moved by more than 0.01."
             );
         }
         if !e.pace.is_empty() {
@@ -633,7 +713,56 @@ mod tests {
             estimator: None,
             side_estimators: Default::default(),
             pace: None,
+            boundaries: vec![],
         }
+    }
+
+    #[test]
+    fn boundaries_are_grouped_by_condition_change_over_a_policys_trials() {
+        use viz::analysis::boundaries::Boundary;
+        let b = |jump: f64, change: ConditionChange| Boundary {
+            t: 0.0,
+            seq_before: 1,
+            seq_after: 2,
+            jump_mm_per_step: jump,
+            condition_shift: 0.0,
+            change,
+        };
+        let mut one = rec(PolicyKind::Estimated, Task::C, Material::Cotton, 0, true);
+        one.boundaries = vec![
+            b(1.0, ConditionChange::Still),
+            b(3.0, ConditionChange::Still),
+            b(10.0, ConditionChange::Switched),
+        ];
+        let mut two = rec(PolicyKind::Estimated, Task::SV, Material::Cotton, 0, false);
+        two.boundaries = vec![
+            b(2.0, ConditionChange::Still),
+            b(4.0, ConditionChange::Within),
+        ];
+        let none = rec(PolicyKind::Oracle, Task::C, Material::Cotton, 0, true);
+        let t = compute(
+            &[one, two, none],
+            &[Execution::Paper],
+            &[PolicyKind::Oracle, PolicyKind::Estimated],
+            &[Task::C, Task::SV],
+            &[Material::Cotton],
+            0,
+        );
+        let rows = &t.executions[0].boundaries;
+        assert_eq!(rows.len(), 1, "no row for a policy without boundaries");
+        let r = &rows[0];
+        assert_eq!((r.policy, r.trials), (PolicyKind::Estimated, 2));
+        // Still: 1, 3, 2 → mean 2, s.e. 1/√3.
+        assert_eq!(r.still.n, 3);
+        assert!((r.still.mean - 2.0).abs() < 1e-12);
+        assert!((r.still.standard_error - (1.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert_eq!((r.within.n, r.within.mean), (1, 4.0));
+        assert_eq!((r.switched.n, r.switched.mean), (1, 10.0));
+        let md = markdown(&t);
+        assert!(
+            md.contains("| estimated | 2 | 2.000 ± 0.577 (n = 3) | 4.000 ± 0.000 (n = 1) | 10.000 ± 0.000 (n = 1) |"),
+            "{md}"
+        );
     }
 
     #[test]

@@ -278,6 +278,7 @@ impl Runner {
             estimator,
             side_estimators: BTreeMap::new(),
             pace: None,
+            boundaries: vec![],
         };
         if key.policy == PolicyKind::Expert {
             let spec = EpisodeSpec {
@@ -418,6 +419,7 @@ impl Runner {
             trace,
         );
         r.side_estimators = side;
+        r.boundaries = out.boundaries;
         Ok(r)
     }
 }

@@ -16,7 +16,7 @@ use crate::logger::event_kind;
 use crate::recorded::{RecordedChunk, RecordedRun, RecordedTicks};
 
 /// How the condition vector moved across a boundary.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ConditionChange {
     /// No material probability moved by more than the threshold.
@@ -28,7 +28,7 @@ pub enum ConditionChange {
 }
 
 /// One chunk boundary.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct Boundary {
     /// When the new chunk took over, s.
     pub t: f64,
@@ -92,18 +92,39 @@ pub struct BoundaryReport {
     pub boundaries: Vec<Boundary>,
 }
 
-/// Commanded joints at trajectory time `t` (the clock `splice_t` and the action spacing are
-/// on), linearly interpolated between ticks (None outside).
-fn commanded_at(ticks: &RecordedTicks, t: f64) -> Option<[f64; 6]> {
-    let tt = &ticks.t_traj;
-    let i = tt.partition_point(|x| *x < t);
-    if i == 0 || i >= tt.len() {
-        return (i < tt.len() && tt[i] == t).then(|| ticks.commanded[i]);
+/// The commanded joints over an episode, by trajectory time (the clock `splice_t` and the
+/// action spacing are on): what the boundary analysis samples.
+#[derive(Debug, Clone, Copy)]
+pub struct CommandTrack<'a> {
+    /// Trajectory time of each tick, s, increasing.
+    pub t_traj: &'a [f64],
+    /// Commanded joints of each tick, rad.
+    pub commanded: &'a [[f64; 6]],
+}
+
+impl CommandTrack<'_> {
+    /// Commanded joints at trajectory time `t`, linearly interpolated between ticks (None
+    /// outside).
+    fn at(&self, t: f64) -> Option<[f64; 6]> {
+        let tt = self.t_traj;
+        let i = tt.partition_point(|x| *x < t);
+        if i == 0 || i >= tt.len() {
+            return (i < tt.len() && tt[i] == t).then(|| self.commanded[i]);
+        }
+        let (t0, t1) = (tt[i - 1], tt[i]);
+        let w = if t1 > t0 { (t - t0) / (t1 - t0) } else { 1.0 };
+        let (a, b) = (self.commanded[i - 1], self.commanded[i]);
+        Some(std::array::from_fn(|j| a[j] + w * (b[j] - a[j])))
     }
-    let (t0, t1) = (tt[i - 1], tt[i]);
-    let w = if t1 > t0 { (t - t0) / (t1 - t0) } else { 1.0 };
-    let (a, b) = (ticks.commanded[i - 1], ticks.commanded[i]);
-    Some(std::array::from_fn(|j| a[j] + w * (b[j] - a[j])))
+}
+
+/// What the analysis needs of one chunk: its action spacing and its condition's material part.
+#[derive(Debug, Clone, Copy)]
+pub struct ChunkCondition<'a> {
+    /// Action spacing, s.
+    pub dt_s: f64,
+    /// Material probabilities of its condition.
+    pub material: &'a [f64],
 }
 
 fn argmax(v: &[f64]) -> usize {
@@ -113,37 +134,41 @@ fn argmax(v: &[f64]) -> usize {
         .map_or(0, |(i, _)| i)
 }
 
-/// The boundaries of `run`: every accepted chunk that replaced another one whose condition is
-/// recorded, with a full action step of ticks on either side.
-pub fn boundaries(run: &RecordedRun, still_below: f64) -> Vec<Boundary> {
-    let kin = Ur5eKinematics::new(run.info.tool_offset);
-    let m = run.info.materials.len().max(1);
-    let chunk = |seq: u64| -> Option<&RecordedChunk> { run.chunks.iter().find(|c| c.seq == seq) };
+/// The boundaries of one episode: `accepted` is every accepted chunk as (sequence number,
+/// splice time) in order; each that replaced another one whose condition `chunk` knows, with a
+/// full action step of `track` on either side, is one boundary. `materials` is the width of
+/// the conditions' material part; a TCP `tool_offset` from the flange.
+pub fn boundaries_of<'a>(
+    track: CommandTrack<'_>,
+    accepted: impl IntoIterator<Item = (u64, f64)>,
+    chunk: impl Fn(u64) -> Option<ChunkCondition<'a>>,
+    materials: usize,
+    tool_offset: [f64; 3],
+    still_below: f64,
+) -> Vec<Boundary> {
+    let kin = Ur5eKinematics::new(tool_offset);
+    let m = materials.max(1);
     let mut out = vec![];
     let mut previous: Option<u64> = None;
-    for e in run.events.iter().filter(|e| e.kind == event_kind::ACCEPTED) {
-        let (Some(seq), Some(t_b)) = (e.seq, e.splice_t) else {
+    for (seq, t_b) in accepted {
+        let Some(before) = previous.replace(seq) else {
             continue;
         };
-        let before = previous.replace(seq);
-        let Some(before) = before else { continue };
         let (Some(old), Some(new)) = (chunk(before), chunk(seq)) else {
             continue;
         };
         let dt = new.dt_s;
-        if !(dt.is_finite() && dt > 0.0) || old.condition.len() < m || new.condition.len() < m {
+        if !(dt.is_finite() && dt > 0.0) || old.material.len() < m || new.material.len() < m {
             continue;
         }
-        let (Some(q0), Some(q1), Some(q2)) = (
-            commanded_at(&run.ticks, t_b - dt),
-            commanded_at(&run.ticks, t_b),
-            commanded_at(&run.ticks, t_b + dt),
-        ) else {
+        let (Some(q0), Some(q1), Some(q2)) =
+            (track.at(t_b - dt), track.at(t_b), track.at(t_b + dt))
+        else {
             continue;
         };
         let (p0, p1, p2) = (kin.tcp(&q0), kin.tcp(&q1), kin.tcp(&q2));
         let jump = ((p2 - p1) - (p1 - p0)).norm() * 1e3;
-        let (a, b) = (&old.condition[..m], &new.condition[..m]);
+        let (a, b) = (&old.material[..m], &new.material[..m]);
         let shift = a
             .iter()
             .zip(b)
@@ -166,6 +191,40 @@ pub fn boundaries(run: &RecordedRun, still_below: f64) -> Vec<Boundary> {
         });
     }
     out
+}
+
+/// The boundaries of a recorded `run`: every accepted chunk that replaced another one whose
+/// condition is recorded, with a full action step of ticks on either side.
+pub fn boundaries(run: &RecordedRun, still_below: f64) -> Vec<Boundary> {
+    let chunk = |seq: u64| -> Option<ChunkCondition<'_>> {
+        run.chunks
+            .iter()
+            .find(|c: &&RecordedChunk| c.seq == seq)
+            .map(|c| ChunkCondition {
+                dt_s: c.dt_s,
+                material: &c.condition,
+            })
+    };
+    let accepted = run
+        .events
+        .iter()
+        .filter(|e| e.kind == event_kind::ACCEPTED)
+        .filter_map(|e| Some((e.seq?, e.splice_t?)));
+    boundaries_of(
+        track_of(&run.ticks),
+        accepted,
+        chunk,
+        run.info.materials.len(),
+        run.info.tool_offset,
+        still_below,
+    )
+}
+
+fn track_of(ticks: &RecordedTicks) -> CommandTrack<'_> {
+    CommandTrack {
+        t_traj: &ticks.t_traj,
+        commanded: &ticks.commanded,
+    }
 }
 
 /// Groups `boundaries` by their condition change.
