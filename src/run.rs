@@ -356,6 +356,61 @@ pub struct Ended {
     pub why: StopReason,
 }
 
+/// What the ML worker left at the end of a session: read once here for `run`'s summary and
+/// `eval`'s real-clock trials, so that both count the same things.
+pub struct WorkerEnd<'a> {
+    /// What its thread returned (Err: it panicked, with the message).
+    pub outcome: Result<&'a worker::WorkerOutcome, &'a str>,
+    /// Its counters.
+    pub stats: &'a worker::WorkerStats,
+    /// The worker's and the servo's counts, for the keep-up verdict.
+    pub counts: KeepUpCounts,
+}
+
+impl WorkerEnd<'_> {
+    /// Why the worker stopped early (a panic or the error that ended it), if it did.
+    pub fn failure(&self) -> Option<String> {
+        match self.outcome {
+            Err(panic) => Some(format!("worker panicked: {panic}")),
+            Ok(o) => o.error.as_ref().map(|e| format!("worker: {e}")),
+        }
+    }
+
+    /// Chunk latency from observation to push, p50 and max, ms (None before any chunk).
+    pub fn latency_p50_max_ms(&self) -> Option<(f64, f64)> {
+        let h = &self.outcome.ok()?.latency_us;
+        let ms = |v: u64| v as f64 / 1e3;
+        (!h.is_empty()).then(|| (ms(h.value_at_quantile(0.5)), ms(h.max())))
+    }
+}
+
+impl Ended {
+    /// The worker's end, when the chunk source was the ML worker.
+    pub fn worker_end(&self) -> Option<WorkerEnd<'_>> {
+        let SourceEnd::Worker { outcome, stats } = &self.source else {
+            return None;
+        };
+        let servo = self.outcome.servo.counters();
+        let stale = stats.chunks_stale.load(Ordering::Relaxed);
+        Some(WorkerEnd {
+            outcome: outcome.as_ref().map_err(String::as_str),
+            stats,
+            counts: KeepUpCounts {
+                inferences: stats.inferences.load(Ordering::Relaxed),
+                accepted: servo.chunks_accepted,
+                stale,
+                refused: stats
+                    .chunks_invalid
+                    .load(Ordering::Relaxed)
+                    .saturating_sub(stale),
+                starvations: servo.starvations,
+                first_inference_ms: self.first_inference_ms,
+                max_chunk_age_ms: self.max_chunk_age_ms,
+            },
+        })
+    }
+}
+
 /// Prints the run's summary and returns its exit code (a fault, a failed worker or a worker
 /// that could not keep up is not a clean run).
 fn report(
@@ -375,50 +430,30 @@ fn report(
     );
     let mut worker_failed = false;
     let mut pace = KeepUp::Kept;
-    match &ended.source {
-        SourceEnd::Worker {
-            outcome: Err(panic),
-            ..
-        } => {
-            println!("  worker stopped   its thread panicked: {panic}");
-            worker_failed = true;
-        }
-        SourceEnd::Worker {
-            outcome: Ok(w),
-            stats: ws,
-        } => {
-            let ms = |q: f64| w.latency_us.value_at_quantile(q) as f64 / 1e3;
-            println!(
-                "  worker           {} observations, {} inferences, {} invalid chunks, {} errors; chunk latency p50 {:.0} ms, p99 {:.0} ms, max {:.0} ms",
-                ws.observations.load(Ordering::Relaxed),
-                ws.inferences.load(Ordering::Relaxed),
-                ws.chunks_invalid.load(Ordering::Relaxed),
-                ws.errors.load(Ordering::Relaxed),
-                ms(0.5),
-                ms(0.99),
-                w.latency_us.max() as f64 / 1e3
-            );
-            if let Some(e) = &w.error {
-                println!("  worker stopped   {e}");
-                worker_failed = true;
+    if let Some(w) = ended.worker_end() {
+        match w.outcome {
+            Err(panic) => println!("  worker stopped   its thread panicked: {panic}"),
+            Ok(o) => {
+                let ms = |q: f64| o.latency_us.value_at_quantile(q) as f64 / 1e3;
+                println!(
+                    "  worker           {} observations, {} inferences, {} invalid chunks, {} errors; chunk latency p50 {:.0} ms, p99 {:.0} ms, max {:.0} ms",
+                    w.stats.observations.load(Ordering::Relaxed),
+                    w.counts.inferences,
+                    w.counts.refused + w.counts.stale,
+                    w.stats.errors.load(Ordering::Relaxed),
+                    ms(0.5),
+                    ms(0.99),
+                    o.latency_us.max() as f64 / 1e3
+                );
+                if let Some(e) = &o.error {
+                    println!("  worker stopped   {e}");
+                }
+                println!("  compute          {}", KernelSet::active().describe());
+                println!("  policy           {}", w.counts.report());
+                pace = w.counts.verdict();
             }
-            println!("  compute          {}", KernelSet::active().describe());
-            let counts = KeepUpCounts {
-                inferences: ws.inferences.load(Ordering::Relaxed),
-                accepted: outcome.servo.counters().chunks_accepted,
-                stale: ws.chunks_stale.load(Ordering::Relaxed),
-                refused: ws
-                    .chunks_invalid
-                    .load(Ordering::Relaxed)
-                    .saturating_sub(ws.chunks_stale.load(Ordering::Relaxed)),
-                starvations: outcome.servo.counters().starvations,
-                first_inference_ms: ended.first_inference_ms,
-                max_chunk_age_ms: ended.max_chunk_age_ms,
-            };
-            println!("  policy           {}", counts.report());
-            pace = counts.verdict();
         }
-        SourceEnd::Scripted { .. } | SourceEnd::Custom(_) => {}
+        worker_failed = w.failure().is_some();
     }
     if let Some(r) = p2.recording.take() {
         println!("  recording        {}", r.finish());

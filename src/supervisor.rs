@@ -94,7 +94,8 @@ pub enum StopReason {
 
 /// The P2 side of one run.
 pub struct Supervisor<'a> {
-    runtime: tokio::runtime::Runtime,
+    /// Shared so that a loop on it can borrow the rest of the supervisor mutably.
+    runtime: std::sync::Arc<tokio::runtime::Runtime>,
     logger: LoggerRings,
     /// What the logger saw.
     pub sum: LogSummary,
@@ -117,9 +118,11 @@ impl<'a> Supervisor<'a> {
         sim: Option<&'a SimController>,
     ) -> std::io::Result<Self> {
         Ok(Self {
-            runtime: tokio::runtime::Builder::new_current_thread()
-                .enable_time()
-                .build()?,
+            runtime: std::sync::Arc::new(
+                tokio::runtime::Builder::new_current_thread()
+                    .enable_time()
+                    .build()?,
+            ),
             logger,
             sum: LogSummary::default(),
             recording,
@@ -160,7 +163,7 @@ impl<'a> Supervisor<'a> {
     ) -> StopReason {
         injections.sort_by(|a, b| b.0.total_cmp(&a.0));
         let started = Instant::now();
-        let runtime = &self.runtime;
+        let runtime = std::sync::Arc::clone(&self.runtime);
         runtime.block_on(async {
             let mut drain_every = tokio::time::interval(DRAIN_PERIOD);
             drain_every.set_missed_tick_behavior(MissedTickBehavior::Delay);
@@ -193,8 +196,7 @@ impl<'a> Supervisor<'a> {
                 tokio::select! {
                     biased;
                     _ = drain_every.tick() => {
-                        drain(&mut self.logger, &mut self.sum, self.recording.as_mut(), self.gripper);
-                        self.reports.drain(self.recording.as_mut());
+                        self.drain_rest();
                         if !self.sum.faults.is_empty() {
                             return StopReason::Fault;
                         }
@@ -231,7 +233,7 @@ impl<'a> Supervisor<'a> {
     /// After a requested stop: drains while the servo brakes, until it holds, faults, or
     /// [`BRAKE_TIMEOUT`] passes.
     pub fn wait_for_hold(&mut self) {
-        let runtime = &self.runtime;
+        let runtime = std::sync::Arc::clone(&self.runtime);
         runtime.block_on(async {
             let mut drain_every = tokio::time::interval(DRAIN_PERIOD);
             let give_up = tokio::time::sleep(BRAKE_TIMEOUT);
@@ -239,8 +241,7 @@ impl<'a> Supervisor<'a> {
             while self.sum.faults.is_empty() && self.sum.state != ServoState::Holding {
                 tokio::select! {
                     _ = drain_every.tick() => {
-                        drain(&mut self.logger, &mut self.sum, self.recording.as_mut(), self.gripper);
-                        self.reports.drain(self.recording.as_mut());
+                        self.drain_rest();
                     }
                     _ = &mut give_up => break,
                 }
@@ -253,7 +254,8 @@ impl<'a> Supervisor<'a> {
         record_world(self.sim, self.recording.as_mut(), &mut self.world);
     }
 
-    /// A last drain, once the servo thread has ended.
+    /// Hands the waiting telemetry and worker reports to the summary and the recording (also
+    /// the last drain, once the servo thread has ended).
     pub fn drain_rest(&mut self) {
         drain(
             &mut self.logger,

@@ -256,25 +256,24 @@ impl Runner {
     pub fn run(&self, key: &TrialKey) -> Result<TrialRecord, String> {
         let seed = key.seed(self.seed);
         let began = Instant::now();
-        let record = |success: bool,
-                      strict: bool,
-                      judged: bool,
-                      outcome: String,
+        // Every trial is scored the same way: a success or a strict success only without a
+        // servo fault, judged when the world gave a verdict.
+        let record = |verdict: Option<&sim::dlo::success::Verdict>,
                       fault: Option<String>,
                       sim_time: f64,
-                      chunks: (u64, u64),
+                      (chunks, chunks_refused): (u64, u64),
                       estimator: Option<EstimatorTrace>| TrialRecord {
             key: *key,
             seed,
-            success,
-            strict,
-            judged,
-            outcome,
+            success: verdict.is_some_and(|v| v.success) && fault.is_none(),
+            strict: verdict.is_some_and(|v| v.strict) && fault.is_none(),
+            judged: verdict.is_some(),
+            outcome: outcome_text(verdict, fault.as_deref()),
             fault,
             sim_time,
             wall_s: began.elapsed().as_secs_f64(),
-            chunks: chunks.0,
-            chunks_refused: chunks.1,
+            chunks,
+            chunks_refused,
             estimator,
             side_estimators: BTreeMap::new(),
             pace: None,
@@ -293,12 +292,8 @@ impl Runner {
             };
             let out = sim::expert_episode::run_episode(&self.config, &spec)?;
             self.write_record(key, out.record.as_deref())?;
-            let v = out.verdict.as_ref();
             return Ok(record(
-                out.success(),
-                v.is_some_and(|v| v.strict) && out.fault.is_none(),
-                v.is_some(),
-                outcome_text(v, out.fault.as_deref()),
+                out.verdict.as_ref(),
                 out.fault.clone(),
                 out.sim_time,
                 (out.chunks_sent, out.chunks_refused),
@@ -348,12 +343,8 @@ impl Runner {
         config.worker.task = key.task;
         if self.clock == Clock::Real {
             let out = self.real_clock_episode(key, &config, policy, estimator, seed)?;
-            let v = out.verdict.as_ref();
             let mut r = record(
-                v.is_some_and(|v| v.success) && out.fault.is_none(),
-                v.is_some_and(|v| v.strict) && out.fault.is_none(),
-                v.is_some(),
-                outcome_text(v, out.fault.as_deref()),
+                out.verdict.as_ref(),
                 out.fault.clone(),
                 out.robot_time,
                 (out.chunks, out.chunks_refused),
@@ -393,31 +384,26 @@ impl Runner {
             &mut |_, _| Ok(()),
         )?;
         self.write_record(key, out.record.as_deref())?;
-        let v = out.verdict.as_ref();
         let trace = (!out.estimates.is_empty()).then(|| trace_of(&out.estimates, key.material));
         let side: BTreeMap<String, EstimatorTrace> = out
             .side_estimates
             .iter()
             .map(|(name, samples)| (name.clone(), trace_of(samples, key.material)))
             .collect();
-        let mut outcome = outcome_text(v, out.fault.as_deref());
-        if out.chunks_refused > 0 {
-            outcome.push_str(&format!(
-                "; {} of {} chunks refused by the worker's checks",
-                out.chunks_refused,
-                out.chunks + out.chunks_refused
-            ));
-        }
         let mut r = record(
-            v.is_some_and(|v| v.success) && out.fault.is_none(),
-            v.is_some_and(|v| v.strict) && out.fault.is_none(),
-            v.is_some(),
-            outcome,
+            out.verdict.as_ref(),
             out.fault.clone(),
             out.sim_time,
             (out.chunks, out.chunks_refused),
             trace,
         );
+        if out.chunks_refused > 0 {
+            r.outcome.push_str(&format!(
+                "; {} of {} chunks refused by the worker's checks",
+                out.chunks_refused,
+                out.chunks + out.chunks_refused
+            ));
+        }
         r.side_estimators = side;
         r.boundaries = out.boundaries;
         Ok(r)
@@ -498,29 +484,15 @@ impl Runner {
                     .iter()
                     .map(|e| format!("robot link: {e}")),
             );
-            let (mut refused, mut latency) = (0, (None, None));
-            match &ended.source {
-                crate::stack::SourceEnd::Worker { outcome, stats } => {
-                    refused = stats
-                        .chunks_invalid
-                        .load(std::sync::atomic::Ordering::Relaxed);
-                    match outcome {
-                        Ok(w) => {
-                            let ms = |v: u64| v as f64 / 1e3;
-                            if !w.latency_us.is_empty() {
-                                latency = (
-                                    Some(ms(w.latency_us.value_at_quantile(0.5))),
-                                    Some(ms(w.latency_us.max())),
-                                );
-                            }
-                            if let Some(e) = &w.error {
-                                faults.push(format!("worker: {e}"));
-                            }
-                        }
-                        Err(panic) => faults.push(format!("worker panicked: {panic}")),
-                    }
+            // Refused here counts every chunk the worker did not send, too old ones included.
+            let (mut refused, mut latency) = (0, None);
+            match ended.worker_end() {
+                Some(w) => {
+                    refused = w.counts.refused + w.counts.stale;
+                    latency = w.latency_p50_max_ms();
+                    faults.extend(w.failure());
                 }
-                _ => faults.push("the chunk source was not the worker".into()),
+                None => faults.push("the chunk source was not the worker".into()),
             }
             let armed = p2.sum.armed_samples.max(1);
             if let Some(r) = p2.recording.take() {
@@ -536,8 +508,8 @@ impl Runner {
                 pace: Pace {
                     starvations: counters.starvations,
                     idle_share: 1.0 - p2.sum.tracking_samples as f64 / armed as f64,
-                    latency_p50_ms: latency.0,
-                    latency_max_ms: latency.1,
+                    latency_p50_ms: latency.map(|l| l.0),
+                    latency_max_ms: latency.map(|l| l.1),
                 },
             })
         })
