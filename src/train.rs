@@ -163,6 +163,11 @@ fn overlay<T: serde::Serialize + serde::de::DeserializeOwned>(
         .parse()
         .map_err(|e| format!("{}: not valid TOML: {e}", path.display()))?;
     let mut base = toml::Table::try_from(&preset).map_err(|e| e.to_string())?;
+    // Epochs set by hand replace a preset's step budget (the `sim` policy's), unless the file
+    // sets a budget of its own.
+    if over.contains_key("epochs") && !over.contains_key("max_steps") {
+        base.remove("max_steps");
+    }
     for (k, v) in over {
         base.insert(k, v);
     }
@@ -365,6 +370,8 @@ fn apply_common(
 ) {
     if let Some(v) = c.epochs {
         *epochs = v;
+        // As in a settings file: `--epochs` alone replaces the preset's step budget.
+        *max_steps = None;
     }
     if c.max_steps.is_some() {
         *max_steps = c.max_steps;
@@ -469,9 +476,19 @@ mod tests {
         let p = file("epochs = 3\ndown_dims = [16, 32, 64]\nonly_material = \"cotton\"\n");
         let cfg = overlay(PolicyTrainConfig::sim(), Some(&p)).unwrap();
         assert_eq!(cfg.epochs, 3);
+        assert_eq!(cfg.max_steps, None, "epochs by hand replace the step budget");
         assert_eq!(cfg.down_dims, vec![16, 32, 64]);
         assert_eq!(cfg.only_material, Some(Material::Cotton));
         assert_eq!(cfg.batch_size, PolicyTrainConfig::sim().batch_size);
+        let kept = overlay(PolicyTrainConfig::sim(), Some(&file("batch_size = 8\n"))).unwrap();
+        assert_eq!(kept.max_steps, PolicyTrainConfig::sim().max_steps);
+        let both = file("epochs = 3\nmax_steps = 10\n");
+        assert_eq!(
+            overlay(PolicyTrainConfig::sim(), Some(&both))
+                .unwrap()
+                .max_steps,
+            Some(10)
+        );
         let bad = file("epoch = 3\n");
         let e = overlay(PolicyTrainConfig::sim(), Some(&bad)).unwrap_err();
         assert!(e.contains("epoch"), "{e}");
