@@ -476,7 +476,10 @@ mod tests {
         let p = file("epochs = 3\ndown_dims = [16, 32, 64]\nonly_material = \"cotton\"\n");
         let cfg = overlay(PolicyTrainConfig::sim(), Some(&p)).unwrap();
         assert_eq!(cfg.epochs, 3);
-        assert_eq!(cfg.max_steps, None, "epochs by hand replace the step budget");
+        assert_eq!(
+            cfg.max_steps, None,
+            "epochs by hand replace the step budget"
+        );
         assert_eq!(cfg.down_dims, vec![16, 32, 64]);
         assert_eq!(cfg.only_material, Some(Material::Cotton));
         assert_eq!(cfg.batch_size, PolicyTrainConfig::sim().batch_size);
