@@ -10,6 +10,7 @@ use clap::{Args, Subcommand};
 use dlo_config::{Material, Task};
 use dlo_train::estimator::{self, EstimatorRun, EstimatorTrainConfig};
 use dlo_train::policy::{self, Conditioning, PolicyRun, PolicyTrainConfig};
+use dlo_train::policy_eval;
 use dlo_train::progress::{EpochReport, Progress, StepReport};
 use indicatif::{ProgressBar, ProgressStyle};
 use viz::SinkTarget;
@@ -24,6 +25,29 @@ pub enum TrainCommand {
     Estimator(EstimatorArgs),
     /// A trained estimator's per-sample accuracy and confusion matrix on a dataset's episodes.
     EvalEstimator(EvalEstimatorArgs),
+    /// A policy checkpoint's open-loop action error on a dataset's episodes (per cell, beside
+    /// the error of holding the observed state), through the runtime's inference.
+    EvalPolicy(EvalPolicyArgs),
+}
+
+/// `train eval-policy`.
+#[derive(Debug, Args)]
+pub struct EvalPolicyArgs {
+    /// The checkpoint: a `pretrained_model/` directory or `OUT/checkpoints/NNNN` (`…/last`).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// The dataset whose demonstrations the actions are compared with (held-out episodes).
+    #[arg(long)]
+    data: PathBuf,
+    /// The policy is run at every this many frames of each episode.
+    #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    stride: u32,
+    /// Seed of the DDIM noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print the report as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
 }
 
 /// `train eval-estimator`.
@@ -140,6 +164,7 @@ pub fn run(cmd: TrainCommand) -> ExitCode {
         TrainCommand::Policy(a) => train_policy(a),
         TrainCommand::Estimator(a) => train_estimator(a),
         TrainCommand::EvalEstimator(a) => eval_estimator(a),
+        TrainCommand::EvalPolicy(a) => eval_policy(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -403,6 +428,70 @@ fn eval_estimator(a: EvalEstimatorArgs) -> Result<(), String> {
         viz::training::confusion_text(&Material::NAMES, &e.confusion)
     );
     Ok(())
+}
+
+fn eval_policy(a: EvalPolicyArgs) -> Result<(), String> {
+    let e = policy_eval::evaluate_checkpoint(&a.checkpoint, &a.data, a.stride as usize, a.seed)
+        .map_err(|e| e.to_string())?;
+    if a.json {
+        println!("{}", policy_eval_json(&e));
+        return Ok(());
+    }
+    println!(
+        "{}: open-loop action error on {} ({} windows, {} actions; joints rad, gripper fraction)",
+        e.checkpoint.display(),
+        a.data.display(),
+        e.total.windows,
+        e.total.rows
+    );
+    let header = [
+        "base", "shoulder", "elbow", "wrist 1", "wrist 2", "wrist 3", "gripper",
+    ];
+    println!(
+        "{:<24} {:>7} {}",
+        "cell",
+        "",
+        header.map(|h| format!("{h:>8}")).join(" ")
+    );
+    let row = |name: &str, what: &str, v: [f64; policy_eval::ACTION_COLUMNS]| {
+        println!(
+            "{name:<24} {what:>7} {}",
+            v.map(|x| format!("{x:>8.3}")).join(" ")
+        );
+    };
+    for (m, t, c) in &e.cells {
+        let name = format!("{} {}", m.name(), t.name());
+        row(&name, "policy", c.policy_rms());
+        row("", "hold", c.hold_rms());
+    }
+    row("all", "policy", e.total.policy_rms());
+    row("", "hold", e.total.hold_rms());
+    row("", "max", e.total.policy_max());
+    Ok(())
+}
+
+/// The evaluation as JSON: per cell and in all, the RMS errors of the policy and of holding.
+fn policy_eval_json(e: &policy_eval::PolicyEvaluation) -> serde_json::Value {
+    let one = |c: &policy_eval::ActionError| {
+        serde_json::json!({
+            "windows": c.windows,
+            "actions": c.rows,
+            "policy_rms": c.policy_rms(),
+            "hold_rms": c.hold_rms(),
+            "policy_max": c.policy_max(),
+        })
+    };
+    serde_json::json!({
+        "checkpoint": e.checkpoint.display().to_string(),
+        "columns": ["base", "shoulder", "elbow", "wrist_1", "wrist_2", "wrist_3", "gripper"],
+        "cells": e.cells.iter().map(|(m, t, c)| {
+            let mut v = one(c);
+            v["material"] = m.name().into();
+            v["task"] = t.name().into();
+            v
+        }).collect::<Vec<_>>(),
+        "all": one(&e.total),
+    })
 }
 
 fn train_estimator(a: EstimatorArgs) -> Result<(), String> {

@@ -1302,6 +1302,26 @@ fn a_policy_and_an_estimator_trained_from_collected_data_run_through_the_worker_
     let stdout = dlo_servo_ok(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
     assert!(stdout.contains("per-sample accuracy"), "{stdout}");
     assert!(stdout.contains("true\\pred"), "{stdout}");
+    // The policy's open-loop error on the same episodes: one row per cell and the totals.
+    let args = [
+        os("train"),
+        os("eval-policy"),
+        os("--checkpoint"),
+        p(&policy_out.join("checkpoints/last")),
+        os("--data"),
+        p(&data),
+        os("--json"),
+    ];
+    let stdout = dlo_servo_ok(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
+    let report: serde_json::Value = serde_json::from_str(&stdout).expect("JSON");
+    assert_eq!(
+        report["cells"].as_array().map(Vec::len),
+        Some(1),
+        "{stdout}"
+    );
+    assert_eq!(report["cells"][0]["material"], "cotton", "{stdout}");
+    assert_eq!(report["all"]["hold_rms"].as_array().map(Vec::len), Some(7));
+    assert!(report["all"]["windows"].as_u64().unwrap() > 0, "{stdout}");
     // `run` drives the simulated arm with both: chunks accepted, no fault.
     let cfg_text = std::fs::read_to_string(&config).unwrap().replacen(
         "estimator = \"\"",

@@ -19,6 +19,7 @@ pub mod graph;
 pub mod optim;
 pub mod params;
 pub mod policy;
+pub mod policy_eval;
 pub mod progress;
 pub mod run_state;
 #[cfg(test)]

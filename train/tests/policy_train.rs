@@ -182,6 +182,51 @@ fn a_short_run_learns_and_the_runtime_loads_and_agrees_with_it() {
         let d = max_diff(&values(&eps_train), &values(&eps_runtime));
         assert!(d < 1e-4, "noise prediction at t={t} differs by {d}");
     }
+
+    // The open-loop evaluation runs the checkpoint (found from the run's `last`) at every 4th
+    // frame and scores the executed rows; the hold baseline is the dataset's own arithmetic.
+    let e =
+        dlo_train::policy_eval::evaluate_checkpoint(&dir.join("out/checkpoints/last"), &data, 4, 7)
+            .unwrap();
+    assert_eq!(
+        e.checkpoint.canonicalize().unwrap(),
+        summary.pretrained_model.canonicalize().unwrap()
+    );
+    assert_eq!(e.cells.len(), cells().len());
+    let all = Dataset::load(
+        &data,
+        &Selection {
+            include_failed: true,
+            ..Selection::default()
+        },
+        (32, 24),
+    )
+    .unwrap();
+    let (mut windows, mut rows, mut hold_sq) = (0, 0, [0.0f64; 7]);
+    for ep in &all.episodes {
+        for t in (0..ep.len()).step_by(4) {
+            windows += 1;
+            for i in 0..8.min(ep.len() - t) {
+                rows += 1;
+                for j in 0..7 {
+                    hold_sq[j] += ((ep.state[t][j] - ep.action[t + i][j]) as f64).powi(2);
+                }
+            }
+        }
+    }
+    assert_eq!((e.total.windows, e.total.rows), (windows, rows));
+    for j in 0..7 {
+        let want = (hold_sq[j] / rows as f64).sqrt();
+        assert!(
+            (e.total.hold_rms()[j] - want).abs() < 1e-9,
+            "hold column {j}"
+        );
+        assert!(e.total.policy_rms()[j].is_finite());
+    }
+    // Seeded noise: the same figures again.
+    let again = dlo_train::policy_eval::evaluate_checkpoint(&summary.pretrained_model, &data, 4, 7)
+        .unwrap();
+    assert_eq!(again.total, e.total);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
