@@ -280,7 +280,7 @@ pub fn run_session<R>(
     }
     p2.wait_for_hold();
     let outcome = stack.finish();
-    p2.drain_rest();
+    p2.drain_pending();
     p2.record_world_rest();
     let ended = Ended {
         outcome,

@@ -196,7 +196,7 @@ impl<'a> Supervisor<'a> {
                 tokio::select! {
                     biased;
                     _ = drain_every.tick() => {
-                        self.drain_rest();
+                        self.drain_pending();
                         if !self.sum.faults.is_empty() {
                             return StopReason::Fault;
                         }
@@ -241,7 +241,7 @@ impl<'a> Supervisor<'a> {
             while self.sum.faults.is_empty() && self.sum.state != ServoState::Holding {
                 tokio::select! {
                     _ = drain_every.tick() => {
-                        self.drain_rest();
+                        self.drain_pending();
                     }
                     _ = &mut give_up => break,
                 }
@@ -256,7 +256,7 @@ impl<'a> Supervisor<'a> {
 
     /// Hands the waiting telemetry and worker reports to the summary and the recording (also
     /// the last drain, once the servo thread has ended).
-    pub fn drain_rest(&mut self) {
+    pub fn drain_pending(&mut self) {
         drain(
             &mut self.logger,
             &mut self.sum,

@@ -175,29 +175,47 @@ pub fn run(cmd: TrainCommand) -> ExitCode {
     }
 }
 
+/// A preset with a settings file laid over it.
+struct Overlaid<T> {
+    /// The settings.
+    config: T,
+    /// Whether the file set a step budget (`max_steps`) of its own, which `--epochs` then
+    /// leaves alone.
+    file_sets_max_steps: bool,
+}
+
 /// Lays the TOML file's fields over `preset` (unknown fields are refused by name).
 fn overlay<T: serde::Serialize + serde::de::DeserializeOwned>(
     preset: T,
     file: Option<&Path>,
-) -> Result<T, String> {
+) -> Result<Overlaid<T>, String> {
     let Some(path) = file else {
-        return Ok(preset);
+        return Ok(Overlaid {
+            config: preset,
+            file_sets_max_steps: false,
+        });
     };
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let over: toml::Table = text
         .parse()
         .map_err(|e| format!("{}: not valid TOML: {e}", path.display()))?;
     let mut base = toml::Table::try_from(&preset).map_err(|e| e.to_string())?;
+    let file_sets_max_steps = over.contains_key("max_steps");
     // Epochs set by hand replace a preset's step budget (the `sim` policy's), unless the file
     // sets a budget of its own.
-    if over.contains_key("epochs") && !over.contains_key("max_steps") {
+    if over.contains_key("epochs") && !file_sets_max_steps {
         base.remove("max_steps");
     }
     for (k, v) in over {
         base.insert(k, v);
     }
-    base.try_into()
-        .map_err(|e| format!("{}: {e}", path.display()))
+    let config = base
+        .try_into()
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok(Overlaid {
+        config,
+        file_sets_max_steps,
+    })
 }
 
 /// The progress bar and the Rerun curves.
@@ -329,7 +347,10 @@ impl Progress for Reporter {
 
 fn train_policy(a: PolicyArgs) -> Result<(), String> {
     let c = &a.common;
-    let mut cfg = overlay(
+    let Overlaid {
+        config: mut cfg,
+        file_sets_max_steps,
+    } = overlay(
         PolicyTrainConfig::preset(&c.size).map_err(|e| e.to_string())?,
         c.config.as_deref(),
     )?;
@@ -343,6 +364,7 @@ fn train_policy(a: PolicyArgs) -> Result<(), String> {
     cfg.include_failed |= a.include_failed;
     apply_common(
         c,
+        file_sets_max_steps,
         &mut cfg.epochs,
         &mut cfg.max_steps,
         &mut cfg.batch_size,
@@ -385,8 +407,11 @@ fn train_policy(a: PolicyArgs) -> Result<(), String> {
     Ok(())
 }
 
+/// Lays the command line over the settings; `--epochs` replaces the preset's step budget, not
+/// one the settings file set (`file_sets_max_steps`).
 fn apply_common(
     c: &CommonArgs,
+    file_sets_max_steps: bool,
     epochs: &mut usize,
     max_steps: &mut Option<usize>,
     batch: &mut usize,
@@ -396,7 +421,9 @@ fn apply_common(
     if let Some(v) = c.epochs {
         *epochs = v;
         // As in a settings file: `--epochs` alone replaces the preset's step budget.
-        *max_steps = None;
+        if !file_sets_max_steps {
+            *max_steps = None;
+        }
     }
     if c.max_steps.is_some() {
         *max_steps = c.max_steps;
@@ -496,7 +523,10 @@ fn policy_eval_json(e: &policy_eval::PolicyEvaluation) -> serde_json::Value {
 
 fn train_estimator(a: EstimatorArgs) -> Result<(), String> {
     let c = &a.common;
-    let mut cfg = overlay(
+    let Overlaid {
+        config: mut cfg,
+        file_sets_max_steps,
+    } = overlay(
         EstimatorTrainConfig::preset(&c.size).map_err(|e| e.to_string())?,
         c.config.as_deref(),
     )?;
@@ -508,6 +538,7 @@ fn train_estimator(a: EstimatorArgs) -> Result<(), String> {
     }
     apply_common(
         c,
+        file_sets_max_steps,
         &mut cfg.epochs,
         &mut cfg.max_steps,
         &mut cfg.batch_size,
@@ -563,7 +594,7 @@ mod tests {
     #[test]
     fn a_settings_file_overrides_the_preset_and_unknown_keys_are_named() {
         let p = file("epochs = 3\ndown_dims = [16, 32, 64]\nonly_material = \"cotton\"\n");
-        let cfg = overlay(PolicyTrainConfig::sim(), Some(&p)).unwrap();
+        let cfg = overlay(PolicyTrainConfig::sim(), Some(&p)).unwrap().config;
         assert_eq!(cfg.epochs, 3);
         assert_eq!(
             cfg.max_steps, None,
@@ -573,18 +604,56 @@ mod tests {
         assert_eq!(cfg.only_material, Some(Material::Cotton));
         assert_eq!(cfg.batch_size, PolicyTrainConfig::sim().batch_size);
         let kept = overlay(PolicyTrainConfig::sim(), Some(&file("batch_size = 8\n"))).unwrap();
-        assert_eq!(kept.max_steps, PolicyTrainConfig::sim().max_steps);
-        let both = file("epochs = 3\nmax_steps = 10\n");
-        assert_eq!(
-            overlay(PolicyTrainConfig::sim(), Some(&both))
-                .unwrap()
-                .max_steps,
-            Some(10)
-        );
+        assert_eq!(kept.config.max_steps, PolicyTrainConfig::sim().max_steps);
+        assert!(!kept.file_sets_max_steps);
+        let both = overlay(
+            PolicyTrainConfig::sim(),
+            Some(&file("epochs = 3\nmax_steps = 10\n")),
+        )
+        .unwrap();
+        assert_eq!(both.config.max_steps, Some(10));
+        assert!(both.file_sets_max_steps);
         let bad = file("epoch = 3\n");
-        let e = overlay(PolicyTrainConfig::sim(), Some(&bad)).unwrap_err();
+        let e = overlay(PolicyTrainConfig::sim(), Some(&bad))
+            .err()
+            .expect("refused");
         assert!(e.contains("epoch"), "{e}");
-        let cfg = overlay(EstimatorTrainConfig::sim(), None).unwrap();
+        let cfg = overlay(EstimatorTrainConfig::sim(), None).unwrap().config;
         assert_eq!(cfg, EstimatorTrainConfig::sim());
+    }
+
+    #[test]
+    fn epochs_on_the_command_line_replace_the_presets_budget_not_the_files() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            common: CommonArgs,
+        }
+        let cli = |extra: &[&str]| {
+            let mut args = vec!["x", "--data", "d", "--out", "o"];
+            args.extend_from_slice(extra);
+            <Cli as clap::Parser>::parse_from(args).common
+        };
+        let apply = |c: &CommonArgs, from_file: bool| {
+            let (mut epochs, mut max_steps) = (30, Some(3600));
+            let (mut batch, mut lr, mut seed) = (32, 1e-4, 42);
+            apply_common(
+                c,
+                from_file,
+                &mut epochs,
+                &mut max_steps,
+                &mut batch,
+                &mut lr,
+                &mut seed,
+            );
+            (epochs, max_steps)
+        };
+        assert_eq!(apply(&cli(&["--epochs", "4"]), false), (4, None));
+        assert_eq!(apply(&cli(&["--epochs", "4"]), true), (4, Some(3600)));
+        assert_eq!(
+            apply(&cli(&["--epochs", "4", "--max-steps", "9"]), false),
+            (4, Some(9))
+        );
+        assert_eq!(apply(&cli(&[]), false), (30, Some(3600)));
     }
 }
