@@ -61,6 +61,9 @@ pub fn load(config: &Config) -> Result<Models, String> {
         for line in policy.spec().describe_inputs() {
             tracing::info!("policy {line}");
         }
+        for line in policy.spec().input_warnings() {
+            tracing::warn!("policy {line}");
+        }
         PolicySource::Checkpoint(Box::new(policy))
     };
     // What the checkpoint conditions on decides what the run must supply.

@@ -66,6 +66,22 @@ impl Normalizer {
         }
     }
 
+    /// The columns whose min–max range is below `below` (LeRobot's `MIN_MAX` only), with their
+    /// range: a measured value off the training data's by more than that range reaches the
+    /// network scaled by 2/range.
+    pub fn narrow_columns(&self, below: f64) -> Vec<(usize, f64)> {
+        match self {
+            Self::MinMax { min, max } => min
+                .iter()
+                .zip(max)
+                .map(|(lo, hi)| hi - lo)
+                .enumerate()
+                .filter(|(_, d)| *d < below)
+                .collect(),
+            _ => vec![],
+        }
+    }
+
     /// Normalises `x` (f64 math, f32 result).
     pub fn normalize(&self, x: &[f64]) -> Vec<f32> {
         x.iter()
@@ -144,5 +160,34 @@ impl ImageNorm {
                 (value as f32 / 255.0 - mean[channel]) / (std[channel] + eps)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn min_max_columns_that_hardly_varied_are_named_with_their_range() {
+        // A joint held at −π/2: six f32 steps between its smallest and largest recorded value.
+        let held = -std::f64::consts::FRAC_PI_2;
+        let n = Normalizer::MinMax {
+            min: vec![0.0, held - 4e-7, 2.0],
+            max: vec![1.0, held + 3e-7, 2.0],
+        };
+        let narrow = n.narrow_columns(1e-4);
+        assert_eq!(
+            narrow.iter().map(|(i, _)| *i).collect::<Vec<_>>(),
+            vec![1, 2]
+        );
+        assert!((narrow[0].1 - 7e-7).abs() < 1e-9);
+        assert_eq!(narrow[1].1, 0.0);
+        // Why it matters: 1 mrad off the narrow column is a huge input.
+        assert!(n.normalize(&[0.5, held + 1e-3, 2.0])[1] > 1000.0);
+        assert!(
+            Normalizer::limits(vec![0.0], vec![0.0])
+                .narrow_columns(1e-4)
+                .is_empty()
+        );
     }
 }

@@ -267,6 +267,27 @@ impl PolicySpec {
         lines
     }
 
+    /// Warnings about inputs the checkpoint's statistics make fragile: a min–max column that
+    /// hardly varied in the training data (under 1e-4, diffusion_policy's `range_eps`), so a
+    /// measured value slightly off it reaches the network hugely scaled.
+    pub fn input_warnings(&self) -> Vec<String> {
+        self.obs
+            .iter()
+            .filter_map(|e| match e {
+                ObsEntry::LowDim { key, norm, .. } => Some((key, norm.narrow_columns(1e-4))),
+                ObsEntry::Camera { .. } => None,
+            })
+            .flat_map(|(key, narrow)| {
+                narrow.into_iter().map(move |(i, d)| {
+                    format!(
+                        "input `{key}` column {i} spans only {d:.1e} in the training statistics: a measured value {d:.1e} off them reaches the network scaled by {:.1e}; retrain with `dlo-servo train` (it widens such columns) or collect data in which it varies",
+                        2.0 / d.max(1e-8)
+                    )
+                })
+            })
+            .collect()
+    }
+
     /// One action row of the network's normalised sample in the runtime's units (joints in
     /// rad, the gripper as a fraction of the stroke).
     pub fn action_from_normalized(&self, row: &[f32]) -> Vec<f64> {

@@ -379,7 +379,7 @@ impl PolicyStats {
             })
             .collect();
         Self {
-            state: minmax(&|e| &e.state),
+            state: widen_constant_columns(minmax(&|e| &e.state)),
             action: minmax(&|e| &e.action),
             images,
         }
@@ -406,6 +406,24 @@ impl PolicyStats {
                 .collect(),
         )
     }
+}
+
+/// State columns narrower than this are widened (diffusion_policy's `range_eps`).
+pub const STATE_RANGE_EPS: f64 = 1e-4;
+
+/// diffusion_policy's rule for a state column that (almost) never changes in the data (a wrist
+/// joint the expert holds still): its limits become its midpoint ± 1, so the network sees the
+/// deviation from it in radians. Kept as they are, limits a few f32 steps apart would divide a
+/// measured deviation of 1 mrad by ~1e-6 (LeRobot's MIN_MAX), a huge input the network never saw.
+/// The action keeps its exact limits: a constant action column then stays constant.
+fn widen_constant_columns((mut lo, mut hi): (Vec<f64>, Vec<f64>)) -> (Vec<f64>, Vec<f64>) {
+    for (l, h) in lo.iter_mut().zip(hi.iter_mut()) {
+        if *h - *l < STATE_RANGE_EPS {
+            let mid = 0.5 * (*l + *h);
+            (*l, *h) = (mid - 1.0, mid + 1.0);
+        }
+    }
+    (lo, hi)
 }
 
 /// `x_t = √ᾱ_t x₀ + √(1 − ᾱ_t) ε` per batch element.
@@ -863,4 +881,42 @@ pub fn write_checkpoint(
     )?;
     let _ = std::fs::remove_dir_all(&final_dir);
     std::fs::rename(&tmp, &final_dir).map_err(|e| TrainError::file(&final_dir, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_state_column_that_never_moves_is_normalised_by_its_deviation_in_radians() {
+        // Wrist 2 held at −π/2 (two neighbouring f32 values), the base moving; the action alike.
+        let q = -std::f32::consts::FRAC_PI_2;
+        let ep = Episode {
+            index: 0,
+            material: Material::Cotton,
+            task: Task::C,
+            success: Some(true),
+            state: (0..10)
+                .map(|i| {
+                    let w = if i % 2 == 0 { q } else { q.next_up() };
+                    [0.1 * i as f32, 0.0, 0.0, 0.0, w, 0.0, 1.0]
+                })
+                .collect(),
+            action: (0..10).map(|_| [0.0, 0.0, 0.0, 0.0, q, 0.0, 1.0]).collect(),
+            images: vec![],
+        };
+        let stats = PolicyStats::of(&[ep]);
+        let (state, action, _) = stats.normalizers();
+        let base = state.normalize(&[0.9, 0.0, 0.0, 0.0, q as f64 + 1e-3, 0.0, 1.0]);
+        assert!(
+            (base[0] - 1.0).abs() < 1e-6,
+            "a moving column keeps its limits"
+        );
+        // 1 mrad off the held wrist reads as about 0.001, not 1e-3 / 1e-7.
+        assert!((base[4] - 1e-3).abs() < 1e-4, "{}", base[4]);
+        assert!((stats.state.1[4] - stats.state.0[4] - 2.0).abs() < 1e-9);
+        // The action's constant column is left exact: it denormalises to the held value.
+        assert_eq!(stats.action.0[4], stats.action.1[4]);
+        assert_eq!(action.denormalize(&[0.0; 7])[4], q as f64);
+    }
 }
