@@ -12,19 +12,19 @@ use candle_core::Tensor;
 use dlo_config::Material;
 use ml_worker::nn::models::estimator_net::Pooling;
 use ml_worker::normalize::ImageNorm;
-use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Window, estimator_batch, estimator_windows};
 use crate::data::{Dataset, Episode, Selection};
+use crate::epochs::{EpochPlan, run_epochs};
 use crate::error::{Result, TrainError};
 use crate::graph::estimator_net::{EstimatorNet, EstimatorShape};
-use crate::optim::{AdamW, AdamWConfig, Ema, cosine_with_warmup};
+use crate::optim::{AdamW, AdamWConfig, Ema};
 use crate::params::Params;
-use crate::progress::{EpochReport, Progress, StepReport};
+use crate::progress::{EpochReport, Progress};
 use crate::run_state::{
-    Loaded, TrainingState, epoch_rng, last_checkpoint, load_split, point_last, resume_if_asked,
-    save_tensors, write_json, write_training_state,
+    Loaded, TrainingState, last_checkpoint, load_split, point_last, resume_if_asked, save_tensors,
+    write_json, write_training_state,
 };
 
 /// Everything an estimator training run is set by (saved as `train_config.json`).
@@ -398,81 +398,66 @@ pub fn train(run: &EstimatorRun, progress: &mut dyn Progress) -> Result<Estimato
     let mut last_dir = None;
     let run_start = Instant::now();
     let steps_at_start = opt.steps();
-    let end_epoch = run.stop_after_epochs.unwrap_or(cfg.epochs).min(cfg.epochs);
-    for epoch in first_epoch..end_epoch {
-        if opt.steps() >= total_steps {
-            break;
-        }
-        let mut rng = epoch_rng(cfg.seed, epoch);
-        let mut order = windows.clone();
-        order.shuffle(&mut rng);
-        let (mut sum, mut n) = (0.0, 0usize);
-        for chunk in order.chunks(cfg.batch_size) {
-            if opt.steps() >= total_steps {
-                break;
-            }
-            let t = Instant::now();
+    let plan = EpochPlan {
+        seed: cfg.seed,
+        batch_size: cfg.batch_size,
+        first: first_epoch,
+        end: run.stop_after_epochs.unwrap_or(cfg.epochs).min(cfg.epochs),
+        total_steps,
+        lr: cfg.lr,
+        warmup_steps: cfg.warmup_steps,
+        use_ema: false,
+    };
+    run_epochs(
+        &plan,
+        &windows,
+        &vars,
+        &mut opt,
+        &mut ema,
+        progress,
+        |chunk, rng| {
             let b = estimator_batch(
                 &train_eps,
                 chunk,
                 cfg.window,
                 (ch, cw),
                 &IMAGE_NORM,
-                Some(&mut rng),
+                Some(&mut *rng),
             )?;
             let frames = net.frame_features(&b.images, &b.joints)?;
-            let out = net.classify(&frames, Some(&mut rng))?;
-            let loss = EstimatorNet::loss(&out.logits, &b.labels)?;
-            let value = loss.to_scalar::<f32>()?;
-            if !value.is_finite() {
-                return Err(TrainError::Diverged {
-                    step: opt.steps(),
-                    value,
-                });
-            }
-            let grads = loss.backward()?;
-            let lr = cfg.lr * cosine_with_warmup(opt.steps(), cfg.warmup_steps, total_steps);
-            opt.step(&grads, lr)?;
-            sum += value as f64;
-            n += 1;
-            progress.step(&StepReport {
-                epoch,
-                step: opt.steps(),
-                total_steps,
-                loss: value,
-                lr,
-                samples: chunk.len(),
-                seconds: t.elapsed().as_secs_f64(),
-            });
-        }
-        let v = evaluate(&net, cfg, &val_eps, &val_windows)?;
-        let done = epoch + 1 == end_epoch || opt.steps() >= total_steps;
-        let checkpoint = if (epoch + 1) % cfg.checkpoint_every == 0 || done {
-            let dir = checkpoints.join(format!("{:04}", epoch + 1));
-            let weights = params.snapshot()?;
-            write_checkpoint(&dir, cfg, &data, &weights)?;
-            let state = TrainingState {
-                epoch,
-                step: opt.steps(),
-                ema_updates: ema.updates(),
+            let out = net.classify(&frames, Some(rng))?;
+            EstimatorNet::loss(&out.logits, &b.labels)
+        },
+        |end, trained, progress| {
+            let v = evaluate(&net, cfg, &val_eps, &val_windows)?;
+            let checkpoint = if (end.epoch + 1) % cfg.checkpoint_every == 0 || end.last {
+                let dir = checkpoints.join(format!("{:04}", end.epoch + 1));
+                let weights = params.snapshot()?;
+                write_checkpoint(&dir, cfg, &data, &weights)?;
+                let state = TrainingState {
+                    epoch: end.epoch,
+                    step: trained.opt.steps(),
+                    ema_updates: trained.ema.updates(),
+                };
+                write_training_state(&dir, &state, trained.opt, trained.ema, &weights)?;
+                point_last(&checkpoints, &dir)?;
+                last_dir = Some(dir.clone());
+                Some(dir)
+            } else {
+                None
             };
-            write_training_state(&dir, &state, &opt, &ema, &weights)?;
-            point_last(&checkpoints, &dir)?;
-            last_dir = Some(dir.clone());
-            Some(dir)
-        } else {
-            None
-        };
-        progress.epoch(&EpochReport {
-            epoch,
-            train_loss: sum / n.max(1) as f64,
-            val_loss: v.loss,
-            val_accuracy: Some(v.accuracy),
-            confusion: Some(v.confusion.clone()),
-            checkpoint,
-        });
-        validation = Some(v);
-    }
+            progress.epoch(&EpochReport {
+                epoch: end.epoch,
+                train_loss: end.train_loss,
+                val_loss: v.loss,
+                val_accuracy: Some(v.accuracy),
+                confusion: Some(v.confusion.clone()),
+                checkpoint,
+            });
+            validation = Some(v);
+            Ok(())
+        },
+    )?;
     let checkpoint = match last_dir {
         Some(d) => d,
         None => last_checkpoint(&checkpoints)?

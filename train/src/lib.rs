@@ -13,6 +13,7 @@
 
 pub mod batch;
 pub mod data;
+pub mod epochs;
 pub mod error;
 pub mod estimator;
 pub mod graph;

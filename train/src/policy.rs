@@ -17,21 +17,21 @@ use dlo_config::{Material, Task};
 use ml_worker::nn::models::unet1d::UNetSpec;
 use ml_worker::normalize::{ImageNorm, Normalizer};
 use ml_worker::schedulers::NoiseSchedule;
-use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_distr::Distribution;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{PolicyBatch, PolicyBatching, Window, policy_windows};
 use crate::data::{Dataset, Episode, Selection};
+use crate::epochs::{EpochPlan, run_epochs};
 use crate::error::{Result, TrainError};
 use crate::graph::policy_net::{PolicyNet, PolicyObs, PolicyShape};
-use crate::optim::{AdamW, AdamWConfig, Ema, cosine_with_warmup};
+use crate::optim::{AdamW, AdamWConfig, Ema};
 use crate::params::Params;
-use crate::progress::{EpochReport, Progress, StepReport};
+use crate::progress::{EpochReport, Progress};
 use crate::run_state::{
-    Loaded, TrainingState, epoch_rng, last_checkpoint, load_split, point_last, resume_if_asked,
-    save_tensors, vec_tensor, write_json, write_training_state,
+    Loaded, TrainingState, last_checkpoint, load_split, point_last, resume_if_asked, save_tensors,
+    vec_tensor, write_json, write_training_state,
 };
 
 /// What the policy is conditioned on besides the observations.
@@ -609,88 +609,68 @@ pub fn train(run: &PolicyRun, progress: &mut dyn Progress) -> Result<PolicyRunSu
     let mut last_dir = None;
     let run_start = Instant::now();
     let steps_at_start = opt.steps();
-    let end_epoch = run.stop_after_epochs.unwrap_or(cfg.epochs).min(cfg.epochs);
-    for epoch in first_epoch..end_epoch {
-        if opt.steps() >= total_steps {
-            break;
-        }
-        let mut rng = epoch_rng(cfg.seed, epoch);
-        let mut order = windows.clone();
-        order.shuffle(&mut rng);
-        let mut sum = 0.0;
-        let mut n = 0usize;
-        for chunk in order.chunks(cfg.batch_size) {
-            if opt.steps() >= total_steps {
-                break;
-            }
-            let t = Instant::now();
-            let batch = batching.batch(&train_eps, chunk, Some(&mut rng))?;
+    let plan = EpochPlan {
+        seed: cfg.seed,
+        batch_size: cfg.batch_size,
+        first: first_epoch,
+        end: run.stop_after_epochs.unwrap_or(cfg.epochs).min(cfg.epochs),
+        total_steps,
+        lr: cfg.lr,
+        warmup_steps: cfg.warmup_steps,
+        use_ema: cfg.use_ema,
+    };
+    run_epochs(
+        &plan,
+        &windows,
+        &vars,
+        &mut opt,
+        &mut ema,
+        progress,
+        |chunk, rng| {
+            let batch = batching.batch(&train_eps, chunk, Some(&mut *rng))?;
             let (timesteps, noise) =
-                draw_noise(&mut rng, chunk.len(), cfg.horizon, cfg.num_train_timesteps)?;
-            let loss = denoising_loss(&net, &schedule, &batch, &timesteps, &noise)?;
-            let value = loss.to_scalar::<f32>()?;
-            if !value.is_finite() {
-                return Err(TrainError::Diverged {
-                    step: opt.steps(),
-                    value,
-                });
+                draw_noise(rng, chunk.len(), cfg.horizon, cfg.num_train_timesteps)?;
+            denoising_loss(&net, &schedule, &batch, &timesteps, &noise)
+        },
+        |end, trained, progress| {
+            if first_loss.is_nan() {
+                first_loss = end.train_loss;
             }
-            let grads = loss.backward()?;
-            let lr = cfg.lr * cosine_with_warmup(opt.steps(), cfg.warmup_steps, total_steps);
-            opt.step(&grads, lr)?;
+            last_loss = end.train_loss;
+            // Validation with the weights that are saved (the EMA's, where kept).
+            let current = params.snapshot()?;
             if cfg.use_ema {
-                ema.update(&vars)?;
+                params.assign(&trained.ema.weights())?;
             }
-            sum += value as f64;
-            n += 1;
-            progress.step(&StepReport {
-                epoch,
-                step: opt.steps(),
-                total_steps,
-                loss: value,
-                lr,
-                samples: chunk.len(),
-                seconds: t.elapsed().as_secs_f64(),
-            });
-        }
-        let train_loss = sum / n.max(1) as f64;
-        if first_loss.is_nan() {
-            first_loss = train_loss;
-        }
-        last_loss = train_loss;
-        // Validation with the weights that are saved (the EMA's, where kept).
-        let current = params.snapshot()?;
-        if cfg.use_ema {
-            params.assign(&ema.weights())?;
-        }
-        val_loss = validation_loss(&net, &schedule, &batching, &val_eps, &val_windows, cfg)?;
-        let done = epoch + 1 == end_epoch || opt.steps() >= total_steps;
-        let checkpoint = if (epoch + 1) % cfg.checkpoint_every == 0 || done {
-            let dir = checkpoints.join(format!("{:04}", epoch + 1));
-            let state = TrainingState {
-                epoch,
-                step: opt.steps(),
-                ema_updates: ema.updates(),
+            val_loss = validation_loss(&net, &schedule, &batching, &val_eps, &val_windows, cfg)?;
+            let checkpoint = if (end.epoch + 1) % cfg.checkpoint_every == 0 || end.last {
+                let dir = checkpoints.join(format!("{:04}", end.epoch + 1));
+                let state = TrainingState {
+                    epoch: end.epoch,
+                    step: trained.opt.steps(),
+                    ema_updates: trained.ema.updates(),
+                };
+                let saved = params.snapshot()?;
+                write_checkpoint(&dir, cfg, &data, &stats, &net, &saved)?;
+                write_training_state(&dir, &state, trained.opt, trained.ema, &current)?;
+                point_last(&checkpoints, &dir)?;
+                last_dir = Some(dir.join("pretrained_model"));
+                Some(dir.join("pretrained_model"))
+            } else {
+                None
             };
-            let saved = params.snapshot()?;
-            write_checkpoint(&dir, cfg, &data, &stats, &net, &saved)?;
-            write_training_state(&dir, &state, &opt, &ema, &current)?;
-            point_last(&checkpoints, &dir)?;
-            last_dir = Some(dir.join("pretrained_model"));
-            Some(dir.join("pretrained_model"))
-        } else {
-            None
-        };
-        params.assign(&current.into_iter().collect())?;
-        progress.epoch(&EpochReport {
-            epoch,
-            train_loss,
-            val_loss,
-            val_accuracy: None,
-            confusion: None,
-            checkpoint,
-        });
-    }
+            params.assign(&current.into_iter().collect())?;
+            progress.epoch(&EpochReport {
+                epoch: end.epoch,
+                train_loss: end.train_loss,
+                val_loss,
+                val_accuracy: None,
+                confusion: None,
+                checkpoint,
+            });
+            Ok(())
+        },
+    )?;
     let steps_run = opt.steps() - steps_at_start;
     let pretrained_model = match last_dir {
         Some(d) => d,
