@@ -15,6 +15,7 @@ mod bench_train;
 mod cameras;
 mod cli_numbers;
 mod collect;
+mod command_log;
 mod dataset;
 mod eval;
 mod expert;

@@ -8,20 +8,20 @@
 //! The episode ends when the world has judged the DLO (after the policy opened the gripper and
 //! the DLO settled), or at the time limit; a servo fault ends it too.
 
-use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 
 use dlo_config::{Config, Material, Task};
 use ml_worker::estimator::MaterialEstimator;
 use ml_worker::worker::CameraSource;
 use rt_core::servo::ServoOutput;
-use rt_core::telemetry::{ServoEvent, ServoState, ServoStatus};
+use rt_core::telemetry::{ServoState, ServoStatus};
 use sim::dlo::success::Verdict;
 use sim::dlo::world::{STEP, World};
 use sim::expert_episode::EpisodeRecord;
 use sim::lockstep::Lockstep;
-use viz::analysis::boundaries::{self, Boundary};
+use viz::analysis::boundaries::Boundary;
 
+use crate::command_log::CommandLog;
 use crate::worker_setup::{self, PolicySource};
 
 /// What a policy's episode came to.
@@ -48,38 +48,9 @@ pub struct RolloutOutcome {
     pub boundaries: Vec<Boundary>,
 }
 
-/// The chunk boundaries of the episode in `ls`, from its kept telemetry (the commanded joints
-/// on the trajectory clock, each tracked chunk's condition) and its accepted-chunk events.
+/// The chunk boundaries of the episode in `ls`, from its kept telemetry and events.
 fn boundaries_in(ls: &Lockstep, action_dt: f64, tool_offset: [f64; 3]) -> Vec<Boundary> {
-    let telemetry = ls.telemetry();
-    let t_traj: Vec<f64> = telemetry.iter().map(|t| t.t_traj).collect();
-    let commanded: Vec<[f64; 6]> = telemetry.iter().map(|t| t.cmd_q).collect();
-    let mut conditions: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-    for t in telemetry.iter().filter(|t| t.state == ServoState::Tracking) {
-        conditions
-            .entry(t.chunk_seq)
-            .or_insert_with(|| t.condition.material.iter().map(|&p| p as f64).collect());
-    }
-    let accepted = ls.events().iter().filter_map(|e| match e {
-        ServoEvent::ChunkAccepted { seq, splice_t, .. } => Some((*seq, *splice_t)),
-        _ => None,
-    });
-    boundaries::boundaries_of(
-        boundaries::CommandTrack {
-            t_traj: &t_traj,
-            commanded: &commanded,
-        },
-        accepted,
-        |seq| {
-            conditions.get(&seq).map(|m| boundaries::ChunkCondition {
-                dt_s: action_dt,
-                material: m,
-            })
-        },
-        rt_core::contract::MATERIALS,
-        tool_offset,
-        viz::analysis::Settings::default().still_below,
-    )
+    CommandLog::of(ls.telemetry(), ls.events()).boundaries(action_dt, tool_offset)
 }
 
 /// An estimator that watches an episode beside the worker and conditions nothing: every frame
@@ -429,9 +400,9 @@ mod tests {
         assert_eq!(
             changes,
             vec![
-                boundaries::ConditionChange::Still,
-                boundaries::ConditionChange::Within,
-                boundaries::ConditionChange::Switched
+                viz::analysis::boundaries::ConditionChange::Still,
+                viz::analysis::boundaries::ConditionChange::Within,
+                viz::analysis::boundaries::ConditionChange::Switched
             ],
             "{b:?}"
         );
@@ -447,5 +418,27 @@ mod tests {
             assert!(x.jump_mm_per_step < 0.3, "{x:?}");
         }
         assert!((b[1].condition_shift - 0.1).abs() < 1e-6, "{:?}", b[1]);
+
+        // A real-clock trial's supervisor keeps the same log from the logger's rings as they
+        // drain: the same telemetry and events through them give the same boundaries.
+        let mut rings = rt_core::rings::Rings::new(rt_core::rings::RingSizes {
+            chunks: 1,
+            telemetry: ls.telemetry().len() + 1,
+            events: ls.events().len() + 1,
+        });
+        for t in ls.telemetry() {
+            rings.servo.publish_telemetry(*t);
+        }
+        for e in ls.events() {
+            rings.servo.publish_event(*e);
+        }
+        let mut sum = crate::supervisor::LogSummary::default();
+        sum.command_log = Some(CommandLog::default());
+        crate::supervisor::drain(&mut rings.logger, &mut sum, None, None);
+        let drained = sum.command_log.expect("kept");
+        assert_eq!(
+            drained.boundaries(dt, config.servo.workspace.tool_offset),
+            b
+        );
     }
 }

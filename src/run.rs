@@ -162,6 +162,7 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
             Progress::Line
         },
         keep_estimates: false,
+        keep_command_log: false,
     };
     run_session(&config, session, report)
 }
@@ -184,6 +185,8 @@ pub struct Session {
     pub progress: Progress,
     /// Keep the estimator's output at every observation (`Supervisor::reports`).
     pub keep_estimates: bool,
+    /// Keep the commanded track for the chunk-boundary analysis (`LogSummary::command_log`).
+    pub keep_command_log: bool,
 }
 
 /// Brings the loop up in the order the module doc gives (every refusal before arming is a
@@ -255,6 +258,9 @@ pub fn run_session<R>(
     }
     if session.until_judged {
         p2.stop_when_judged();
+    }
+    if session.keep_command_log {
+        p2.sum.command_log = Some(crate::command_log::CommandLog::default());
     }
     if let Some(g) = &gripper {
         p2.drive_gripper(g);

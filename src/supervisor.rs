@@ -16,6 +16,7 @@ use sim::{SimController, SimFault};
 use std::sync::atomic::Ordering;
 use tokio::time::MissedTickBehavior;
 
+use crate::command_log::CommandLog;
 use crate::gripper_link::GripperLink;
 use crate::recording::Recording;
 use crate::rollout::EstimateSample;
@@ -49,6 +50,9 @@ pub struct LogSummary {
     pub armed_samples: u64,
     /// Samples in which the servo was following a chunk.
     pub tracking_samples: u64,
+    /// The commanded track for the chunk-boundary analysis: kept when it is `Some` as the run
+    /// starts (a real-clock evaluation trial's).
+    pub command_log: Option<CommandLog>,
     /// Tick periods on the robot clock since the last progress line, µs.
     period: Option<hdrhistogram::Histogram<u64>>,
     last_t: Option<f64>,
@@ -368,7 +372,7 @@ fn print_progress(
 }
 
 /// Moves everything waiting in the rings into the summary and the recording.
-fn drain(
+pub(crate) fn drain(
     logger: &mut LoggerRings,
     sum: &mut LogSummary,
     mut rec: Option<&mut Recording>,
@@ -387,6 +391,9 @@ fn drain(
     while let Some(t) = logger.telemetry.try_pop() {
         if let Some(r) = rec.as_deref_mut() {
             r.tick(&t);
+        }
+        if let Some(log) = sum.command_log.as_mut() {
+            log.tick(&t);
         }
         sum.samples += 1;
         sum.state = t.state;
@@ -418,6 +425,9 @@ fn drain(
     while let Some(e) = logger.events.try_pop() {
         if let Some(r) = rec.as_deref_mut() {
             r.event(&e);
+        }
+        if let Some(log) = sum.command_log.as_mut() {
+            log.event(&e);
         }
         match e {
             ServoEvent::StateChanged { t, from, to } => {

@@ -22,6 +22,16 @@ pub enum PolicySource {
     Synthetic(SyntheticModel),
 }
 
+impl PolicySource {
+    /// Time between the policy's actions, s.
+    pub fn action_dt(&self) -> f64 {
+        match self {
+            Self::Checkpoint(p) => p.spec().action_dt,
+            Self::Synthetic(s) => s.action_dt,
+        }
+    }
+}
+
 /// The worker's models, checked before the robot is touched.
 pub struct Models {
     /// The policy.

@@ -442,6 +442,15 @@ fn an_evaluation_of_every_policy_kind_writes_every_table_resumes_and_merges_its_
             r["estimator"]["fifths"][0]["n"].as_u64().unwrap() > 0,
             "{r}"
         );
+        // Boundaries as in lock-step: at most one per accepted chunk after the first (these
+        // noisy chunks are all refused; the supervisor's log itself is tested on a lock-step
+        // episode's telemetry drained through the logger's rings).
+        let accepted = r["chunks"].as_u64().unwrap();
+        let n = r["boundaries"].as_array().map_or(0, |b| b.len());
+        assert!(
+            (n as u64) < accepted.max(1),
+            "{n} boundaries of {accepted} chunks: {r}"
+        );
     }
     let e = run_err(&real_args(&["--jobs", "2"]));
     assert!(e.contains("one at a time") && e.contains("--shard"), "{e}");

@@ -357,6 +357,7 @@ impl Runner {
                 ));
             }
             r.pace = Some(out.pace);
+            r.boundaries = out.boundaries;
             return Ok(r);
         }
         let side = if key.policy == PolicyKind::Oracle {
@@ -420,6 +421,7 @@ struct RealOutcome {
     fault: Option<String>,
     estimates: Vec<EstimateSample>,
     pace: Pace,
+    boundaries: Vec<viz::analysis::boundaries::Boundary>,
 }
 
 impl Runner {
@@ -448,6 +450,7 @@ impl Runner {
             None => None,
         };
         let keep_estimates = estimator.is_some();
+        let action_dt = policy.action_dt();
         let session = crate::run::Session {
             models: Some(crate::worker_setup::Models {
                 policy: policy.clone(),
@@ -466,6 +469,7 @@ impl Runner {
             injections: vec![],
             progress: crate::supervisor::Progress::Quiet,
             keep_estimates,
+            keep_command_log: true,
         };
         crate::run::run_session(config, session, |ended, p2, _gripper, robot| {
             if ended.why == crate::supervisor::StopReason::Signal {
@@ -505,6 +509,12 @@ impl Runner {
                 chunks_refused: refused,
                 fault: (!faults.is_empty()).then(|| faults.join("; ")),
                 estimates: std::mem::take(&mut p2.reports.estimates),
+                boundaries: p2
+                    .sum
+                    .command_log
+                    .take()
+                    .map(|log| log.boundaries(action_dt, config.servo.workspace.tool_offset))
+                    .unwrap_or_default(),
                 pace: Pace {
                     starvations: counters.starvations,
                     idle_share: 1.0 - p2.sum.tracking_samples as f64 / armed as f64,

@@ -412,15 +412,22 @@ impl PolicyStats {
 pub const STATE_RANGE_EPS: f64 = 1e-4;
 
 /// diffusion_policy's rule for a state column that (almost) never changes in the data (a wrist
-/// joint the expert holds still): its limits become its midpoint ± 1, so the network sees the
-/// deviation from it in radians. Kept as they are, limits a few f32 steps apart would divide a
-/// measured deviation of 1 mrad by ~1e-6 (LeRobot's MIN_MAX), a huge input the network never saw.
-/// The action keeps its exact limits: a constant action column then stays constant.
+/// joint the expert holds still): a joint's limits become its midpoint ± 1 rad, so the network
+/// sees the deviation from it in radians; the gripper's (a fraction of the stroke, as `collect`
+/// writes it) become its whole stroke, 0–1, which also keeps the runtime's reading of its units
+/// right. Kept as they are, limits a few f32 steps
+/// apart would divide a measured deviation of 1 mrad by ~1e-6 (LeRobot's MIN_MAX), a huge input
+/// the network never saw. The action keeps its exact limits: a constant action column then
+/// stays constant.
 fn widen_constant_columns((mut lo, mut hi): (Vec<f64>, Vec<f64>)) -> (Vec<f64>, Vec<f64>) {
-    for (l, h) in lo.iter_mut().zip(hi.iter_mut()) {
+    for (i, (l, h)) in lo.iter_mut().zip(hi.iter_mut()).enumerate() {
         if *h - *l < STATE_RANGE_EPS {
-            let mid = 0.5 * (*l + *h);
-            (*l, *h) = (mid - 1.0, mid + 1.0);
+            (*l, *h) = if i == ml_worker::policy::ACTION_GRIPPER && (0.0..=1.0).contains(l) {
+                (0.0, 1.0)
+            } else {
+                let mid = 0.5 * (*l + *h);
+                (mid - 1.0, mid + 1.0)
+            };
         }
     }
     (lo, hi)
@@ -895,6 +902,8 @@ mod tests {
         // 1 mrad off the held wrist reads as about 0.001, not 1e-3 / 1e-7.
         assert!((base[4] - 1e-3).abs() < 1e-4, "{}", base[4]);
         assert!((stats.state.1[4] - stats.state.0[4] - 2.0).abs() < 1e-9);
+        // The gripper, closed throughout, spans its stroke.
+        assert_eq!((stats.state.0[6], stats.state.1[6]), (0.0, 1.0));
         // The action's constant column is left exact: it denormalises to the held value.
         assert_eq!(stats.action.0[4], stats.action.1[4]);
         assert_eq!(action.denormalize(&[0.0; 7])[4], q as f64);
