@@ -8,6 +8,7 @@
 //! The episode ends when the world has judged the DLO (after the policy opened the gripper and
 //! the DLO settled), or at the time limit; a servo fault ends it too.
 
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 
 use dlo_config::{Config, Material, Task};
@@ -73,6 +74,7 @@ struct Watching {
 struct TeeCameras {
     inner: Box<dyn CameraSource>,
     watching: Arc<Mutex<Watching>>,
+    fingers: Fingers,
 }
 
 impl CameraSource for TeeCameras {
@@ -86,7 +88,7 @@ impl CameraSource for TeeCameras {
     ) -> Result<Vec<ml_worker::image::RgbImage>, ml_worker::worker::CameraError> {
         let frames = self.inner.capture(status)?;
         let mut joints = status.measured_q.to_vec();
-        joints.push(status.gripper);
+        joints.push(self.fingers.fraction());
         let mut w = self.watching.lock().unwrap_or_else(|e| e.into_inner());
         for (side, cams, samples) in &mut w.estimators {
             let fail = |e: ml_worker::error::ModelError| ml_worker::worker::CameraError {
@@ -124,10 +126,36 @@ pub struct EstimateSample {
     pub pooled: Vec<f32>,
 }
 
-/// The renderer the worker observes through: the world copied in before each observation.
+/// The simulated fingers' position as a fraction of the stroke, copied in before each
+/// observation: what `collect` records as the state's gripper and draws in the frames, and what
+/// a gripper link measures on the real clock. The servo's command leads it while the fingers
+/// move, so observing the command would show the policy a gripper its demonstrations never had.
+#[derive(Clone)]
+struct Fingers(Arc<AtomicU32>);
+
+impl Fingers {
+    fn of(ls: &Lockstep) -> Self {
+        let f = Self(Arc::new(AtomicU32::new(0)));
+        f.copy_from(ls);
+        f
+    }
+
+    fn copy_from(&self, ls: &Lockstep) {
+        let fraction = (ls.controller.gripper.position / 255.0) as f32;
+        self.0.store(fraction.to_bits(), Ordering::Relaxed);
+    }
+
+    fn fraction(&self) -> f64 {
+        f32::from_bits(self.0.load(Ordering::Relaxed)) as f64
+    }
+}
+
+/// The renderer the worker observes through: the world and the fingers copied in before each
+/// observation.
 fn lockstep_cameras(
     tool_offset: [f64; 3],
     world: Arc<Mutex<Option<World>>>,
+    fingers: Fingers,
 ) -> Box<dyn CameraSource> {
     let scene = sim::scene::SceneRenderer::new(tool_offset);
     let names = scene.cameras().to_vec();
@@ -135,7 +163,7 @@ fn lockstep_cameras(
         names,
         move |i, status: &ServoStatus| {
             let w = world.lock().unwrap_or_else(|e| e.into_inner());
-            let f = scene.render(i, &status.measured_q, status.gripper, w.as_ref());
+            let f = scene.render(i, &status.measured_q, fingers.fraction(), w.as_ref());
             ml_worker::image::RgbImage {
                 width: f.width,
                 height: f.height,
@@ -218,7 +246,8 @@ pub fn run_policy_episode_watched(
     pose[6] = ls.controller.gripper.position / 255.0;
     let mut config = config.clone();
     config.worker.task = task;
-    let mut camera = lockstep_cameras(tool, world.clone());
+    let fingers = Fingers::of(&ls);
+    let mut camera = lockstep_cameras(tool, world.clone(), fingers.clone());
     let watching = Arc::new(Mutex::new(Watching { estimators: vec![] }));
     if !side.is_empty() {
         let have = camera.cameras().to_vec();
@@ -237,6 +266,7 @@ pub fn run_policy_episode_watched(
         camera = Box::new(TeeCameras {
             inner: camera,
             watching: watching.clone(),
+            fingers: fingers.clone(),
         });
     }
     let side_estimates = move || -> Vec<(String, Vec<EstimateSample>)> {
@@ -247,6 +277,7 @@ pub fn run_policy_episode_watched(
             .collect()
     };
     let mut worker = worker_setup::build_with_camera(policy, estimator, pose, &config, camera)?;
+    worker.observe_gripper_from(fingers.0.clone());
     let action_dt = worker.policy().spec().action_dt;
     ls.arm();
     let mut latest: Option<ServoStatus> = None;
@@ -256,6 +287,7 @@ pub fn run_policy_episode_watched(
     let limit = (time_limit / STEP) as u64;
     let refresh = |ls: &Lockstep| {
         *world.lock().unwrap_or_else(|e| e.into_inner()) = ls.controller.world.clone();
+        fingers.copy_from(ls);
     };
     let finish = |ls: &Lockstep,
                   (chunks, refused): (u64, u64),

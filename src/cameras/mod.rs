@@ -35,14 +35,20 @@ pub fn simulated(
     let scene = sim::scene::SceneRenderer::new(tool_offset);
     let names = scene.cameras().to_vec();
     let mut world = None;
+    let mut fingers = None;
     Box::new(ml_worker::rendered::RenderedCameras::new(
         names,
         move |i, status: &rt_core::telemetry::ServoStatus| {
-            // One copy of the world per capture (the first camera's), taken under the lock.
+            // One copy of the world and of the fingers' position per capture (the first
+            // camera's), taken under the lock: the fingers drawn where they are, not where the
+            // servo commands them (the frames `collect` records show them so).
             if i == 0 {
-                world = sim.as_ref().and_then(|h| h.with_state(|s| s.world.clone()));
+                (world, fingers) = sim.as_ref().map_or((None, None), |h| {
+                    h.with_state(|s| (s.world.clone(), Some(s.gripper.position / 255.0)))
+                });
             }
-            let f = scene.render(i, &status.measured_q, status.gripper, world.as_ref());
+            let gripper = fingers.unwrap_or(status.gripper);
+            let f = scene.render(i, &status.measured_q, gripper, world.as_ref());
             ml_worker::image::RgbImage {
                 width: f.width,
                 height: f.height,
