@@ -33,6 +33,54 @@ pub struct EpochPlan {
     pub warmup_steps: usize,
     /// Whether the EMA is updated after every step.
     pub use_ema: bool,
+    /// Batches in one epoch.
+    pub steps_per_epoch: usize,
+}
+
+/// What a trainer's settings say of its epochs, before the windows are counted.
+#[derive(Debug, Clone, Copy)]
+pub struct EpochSettings {
+    /// Seed of the epochs' generators.
+    pub seed: u64,
+    /// Windows per batch.
+    pub batch_size: usize,
+    /// Epochs the run is planned for (the cosine schedule spans them unless `max_steps` ends
+    /// it first).
+    pub epochs: usize,
+    /// A step budget that ends the run (and its schedule) before the epochs do.
+    pub max_steps: Option<usize>,
+    /// Stop after this many epochs without shortening the schedule (a run done in slices).
+    pub stop_after_epochs: Option<usize>,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Linear warm-up steps.
+    pub warmup_steps: usize,
+    /// Whether the EMA is updated after every step.
+    pub use_ema: bool,
+}
+
+impl EpochPlan {
+    /// The plan for `n_windows` training windows, starting at epoch `first` (0, or where a
+    /// resumed run left off): every epoch takes all windows in batches, and the run's steps are
+    /// the epochs' or the budget's, whichever is fewer.
+    pub fn new(s: &EpochSettings, n_windows: usize, first: usize) -> Self {
+        let steps_per_epoch = n_windows.div_ceil(s.batch_size.max(1));
+        let total_steps = s
+            .max_steps
+            .unwrap_or(usize::MAX)
+            .min(steps_per_epoch * s.epochs);
+        Self {
+            seed: s.seed,
+            batch_size: s.batch_size,
+            first,
+            end: s.stop_after_epochs.unwrap_or(s.epochs).min(s.epochs),
+            total_steps,
+            lr: s.lr,
+            warmup_steps: s.warmup_steps,
+            use_ema: s.use_ema,
+            steps_per_epoch,
+        }
+    }
 }
 
 /// What a finished epoch hands back.
@@ -114,4 +162,65 @@ pub fn run_epochs(
         end_of_epoch(end, Trained { opt, ema }, progress)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn settings() -> EpochSettings {
+        EpochSettings {
+            seed: 1,
+            batch_size: 32,
+            epochs: 10,
+            max_steps: None,
+            stop_after_epochs: None,
+            lr: 1e-4,
+            warmup_steps: 5,
+            use_ema: true,
+        }
+    }
+
+    #[test]
+    fn the_last_partial_batch_is_a_step_and_the_epochs_set_the_budget() {
+        let plan = EpochPlan::new(&settings(), 65, 0);
+        assert_eq!(plan.steps_per_epoch, 3);
+        assert_eq!(plan.total_steps, 30);
+        assert_eq!((plan.first, plan.end), (0, 10));
+    }
+
+    #[test]
+    fn a_step_budget_ends_the_schedule_and_a_stop_only_the_epochs() {
+        let budget = EpochPlan::new(
+            &EpochSettings {
+                max_steps: Some(7),
+                ..settings()
+            },
+            64,
+            0,
+        );
+        assert_eq!(budget.total_steps, 7);
+        let sliced = EpochPlan::new(
+            &EpochSettings {
+                stop_after_epochs: Some(4),
+                ..settings()
+            },
+            64,
+            2,
+        );
+        assert_eq!(
+            sliced.total_steps, 20,
+            "the schedule still spans all 10 epochs"
+        );
+        assert_eq!((sliced.first, sliced.end), (2, 4));
+        let beyond = EpochPlan::new(
+            &EpochSettings {
+                stop_after_epochs: Some(40),
+                ..settings()
+            },
+            64,
+            0,
+        );
+        assert_eq!(beyond.end, 10);
+    }
 }

@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{PolicyBatch, PolicyBatching, Window, policy_windows};
 use crate::data::{Dataset, Episode, Selection};
-use crate::epochs::{EpochPlan, run_epochs};
+use crate::epochs::{EpochPlan, EpochSettings, run_epochs};
 use crate::error::{Result, TrainError};
 use crate::graph::policy_net::{PolicyNet, PolicyObs, PolicyShape};
 use crate::optim::{AdamW, AdamWConfig, Ema};
@@ -589,11 +589,6 @@ pub fn train(run: &PolicyRun, progress: &mut dyn Progress) -> Result<PolicyRunSu
             what: "no training window: the episodes are shorter than the horizon allows".into(),
         });
     }
-    let steps_per_epoch = windows.len().div_ceil(cfg.batch_size);
-    let total_steps = cfg
-        .max_steps
-        .unwrap_or(usize::MAX)
-        .min(steps_per_epoch * cfg.epochs);
     let checkpoints = run.out.join("checkpoints");
     let first_epoch = resume_if_asked(
         run.resume,
@@ -603,12 +598,26 @@ pub fn train(run: &PolicyRun, progress: &mut dyn Progress) -> Result<PolicyRunSu
         &mut ema,
         progress,
     )?;
+    let plan = EpochPlan::new(
+        &EpochSettings {
+            seed: cfg.seed,
+            batch_size: cfg.batch_size,
+            epochs: cfg.epochs,
+            max_steps: cfg.max_steps,
+            stop_after_epochs: run.stop_after_epochs,
+            lr: cfg.lr,
+            warmup_steps: cfg.warmup_steps,
+            use_ema: cfg.use_ema,
+        },
+        windows.len(),
+        first_epoch,
+    );
     progress.message(&format!(
         "{} parameters; {} windows, {} steps per epoch, {} steps in all",
         params.count(),
         windows.len(),
-        steps_per_epoch,
-        total_steps
+        plan.steps_per_epoch,
+        plan.total_steps
     ));
     let mut first_loss = f64::NAN;
     let mut last_loss = f64::NAN;
@@ -616,16 +625,6 @@ pub fn train(run: &PolicyRun, progress: &mut dyn Progress) -> Result<PolicyRunSu
     let mut last_dir = None;
     let run_start = Instant::now();
     let steps_at_start = opt.steps();
-    let plan = EpochPlan {
-        seed: cfg.seed,
-        batch_size: cfg.batch_size,
-        first: first_epoch,
-        end: run.stop_after_epochs.unwrap_or(cfg.epochs).min(cfg.epochs),
-        total_steps,
-        lr: cfg.lr,
-        warmup_steps: cfg.warmup_steps,
-        use_ema: cfg.use_ema,
-    };
     run_epochs(
         &plan,
         &windows,
