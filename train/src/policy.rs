@@ -188,9 +188,9 @@ impl PolicyTrainConfig {
 
     /// Sized for a 2-core CPU: 96×72 frames cropped to 64×88, ResNet18 at a quarter width
     /// (16–128 channels), U-Net 64-128-256, batch 32, lr 1e-4 (RoboManipBaselines' rate for its
-    /// batch of 64), 3600 optimiser steps (about 80 min on a 2-core Zen 3: five epochs of the
-    /// twelve cells × 8 expert episodes; 30 epochs cap a smaller dataset). Everything else is
-    /// the paper's.
+    /// batch of 64), 6400 optimiser steps (under 2 h on a 2-core Zen 3 with the release build,
+    /// about 1.05 s per step: nine epochs of the twelve cells × 8 expert episodes; 30 epochs
+    /// cap a smaller dataset). Everything else is the paper's.
     pub fn sim() -> Self {
         Self {
             size: "sim".into(),
@@ -200,7 +200,7 @@ impl PolicyTrainConfig {
             down_dims: vec![64, 128, 256],
             batch_size: 32,
             epochs: 30,
-            max_steps: Some(3600),
+            max_steps: Some(6400),
             lr: 1e-4,
             warmup_steps: 200,
             checkpoint_every: 5,
