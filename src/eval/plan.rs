@@ -89,9 +89,21 @@ pub struct TrialKey {
 }
 
 impl TrialKey {
-    /// The seed of the start's draw (and of the policy's sampling noise).
+    /// The seed of the start's draw: the trial's number only, so every policy, scheme and cell
+    /// starts from the same draw.
     pub fn seed(&self, base: u64) -> u64 {
         base + self.trial as u64
+    }
+
+    /// The seed of the policy's sampling noise: the start's seed offset by the cell, the same
+    /// for every policy and execution scheme (matched), different between cells. With one seed
+    /// for every cell, trial k of all twelve cells drew the same DDIM noise, so one unlucky draw
+    /// failed a whole row of cells alike (measured: with seed 2000 every C and SH trial of one
+    /// checkpoint released the DLO in its first chunk, with 2001–2003 none did).
+    pub fn noise_seed(&self, base: u64) -> u64 {
+        let cell = (self.task.index() * Material::ALL.len() + self.material.index()) as u64;
+        self.seed(base)
+            .wrapping_add((cell + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
     }
 
     /// A stable name, unique within an evaluation (the resume key).
@@ -236,6 +248,31 @@ mod tests {
             .find(|k| k.policy == PolicyKind::Specialist && k.trial == 2);
         assert_eq!(a.unwrap().seed(100), b.unwrap().seed(100));
         assert_eq!(a.unwrap().seed(100), 102);
+    }
+
+    #[test]
+    fn sampling_noise_is_matched_across_policies_and_schemes_and_differs_between_cells() {
+        let keys = plan(
+            &[Execution::Paper, Execution::Async],
+            &PolicyKind::PAPER,
+            &Task::ALL,
+            &Material::ALL,
+            2,
+        );
+        let noise_of = |k: &TrialKey| k.noise_seed(2000);
+        for k in &keys {
+            for other in &keys {
+                let same_cell =
+                    (k.task, k.material, k.trial) == (other.task, other.material, other.trial);
+                assert_eq!(
+                    noise_of(k) == noise_of(other),
+                    same_cell,
+                    "{} against {}",
+                    k.id(),
+                    other.id()
+                );
+            }
+        }
     }
 
     #[test]

@@ -335,7 +335,7 @@ impl Runner {
         };
         let mut config = self.config.clone();
         config.worker.material = forced;
-        config.worker.seed = seed;
+        config.worker.seed = key.noise_seed(self.seed);
         config.worker.execution = key.execution;
         if key.execution == Execution::Paper {
             config.worker.inpaint = false;
