@@ -38,7 +38,7 @@ pub struct TrainBenchArgs {
     #[arg(long)]
     torch_python: Option<PathBuf>,
     /// Threads for PyTorch (torch.set_num_threads); candle uses what RAYON_NUM_THREADS says, by
-    /// default every core.
+    /// default one per physical core.
     #[arg(long, default_value_t = 2)]
     threads: usize,
     /// Which network: `policy`, `estimator` or `both`.
@@ -202,6 +202,7 @@ fn row(name: &str, p: &Phases) {
 
 /// Runs `bench train`.
 pub fn run(args: TrainBenchArgs) -> ExitCode {
+    crate::train::pin_thread_count();
     crate::train::keep_freed_memory();
     match bench(&args) {
         Ok(()) => ExitCode::SUCCESS,

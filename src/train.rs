@@ -157,8 +157,22 @@ pub fn keep_freed_memory() {
     }
 }
 
+/// Fixes candle's thread count for the process at the count candle would choose itself. Without
+/// `RAYON_NUM_THREADS`, candle 0.11 counts the physical cores again (reading `/proc/cpuinfo`) at
+/// every matrix product, hundreds of times per training step: 5–10 % of a `sim` policy step on
+/// the 2-core EPYC. Call it before any thread starts.
+pub fn pin_thread_count() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let threads = candle_core::utils::get_num_threads();
+        // SAFETY: setting the environment races only with other threads reading it, and the
+        // callers run this before starting any thread.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
+    }
+}
+
 /// Runs a `train` command.
 pub fn run(cmd: TrainCommand) -> ExitCode {
+    pin_thread_count();
     keep_freed_memory();
     let result = match cmd {
         TrainCommand::Policy(a) => train_policy(a),

@@ -1,14 +1,17 @@
-//! Two operations written out as loops with their backward passes, because composing them from
+//! Operations written out as loops with their backward passes, because composing them from
 //! candle's element-wise operations costs a full-size tensor (allocation and pass) per step,
 //! which on the ResNet's large maps made training an order of magnitude slower than PyTorch:
 //!
 //! - [`im2col`]: a 2-D convolution's input unfolded to columns `(C·k², B·Ho·Wo)` (its backward
 //!   is the fold, `col2im`, which sums each column entry back into the pixel it came from);
 //! - [`group_norm`]: GroupNorm with its affine parameters, forward and backward in one pass
-//!   each over a group.
+//!   each over a group;
+//! - [`add_relu`]: a residual block's `relu(a + b)`;
+//! - [`max_pool_3x3_s2`]: the ResNet stem's `MaxPool2d(3, 2, 1)` (composed from nine strided
+//!   views, its backward built a zero-filled copy of the padded input per view).
 //!
-//! Both are checked against the composed versions (values and gradients) in the tests below, and
-//! the whole networks against PyTorch in `tests/gradient_parity.rs`.
+//! Each is checked against a composed or looped reference (values and gradients) in the tests
+//! here and in `layers.rs`, and the whole networks against PyTorch in `tests/gradient_parity.rs`.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Device, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -130,32 +133,33 @@ impl CustomOp1 for Im2Col {
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
         let u = self.0;
-        let g = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         let (n, plane) = (u.cols(), u.h * u.w);
         // Channel-major `(C, B, H, W)`, so each channel's sums stay on one thread.
         let mut out = vec![0f32; u.c * u.b * plane];
-        out.par_chunks_mut(u.b * plane)
-            .enumerate()
-            .for_each(|(c, dst)| {
-                for tap in 0..u.k * u.k {
-                    let (di, dj) = (tap / u.k, tap % u.k);
-                    let row = &g[(c * u.k * u.k + tap) * n..(c * u.k * u.k + tap + 1) * n];
-                    for b in 0..u.b {
-                        for oy in 0..u.ho {
-                            let Some(y) = u.source(oy, di, u.h) else {
-                                continue;
-                            };
-                            let src = &row[(b * u.ho + oy) * u.wo..(b * u.ho + oy + 1) * u.wo];
-                            let line = &mut dst[b * plane + y * u.w..b * plane + (y + 1) * u.w];
-                            for (ox, v) in src.iter().enumerate() {
-                                if let Some(xx) = u.source(ox, dj, u.w) {
-                                    line[xx] += v;
+        with_values(grad, |g| {
+            out.par_chunks_mut(u.b * plane)
+                .enumerate()
+                .for_each(|(c, dst)| {
+                    for tap in 0..u.k * u.k {
+                        let (di, dj) = (tap / u.k, tap % u.k);
+                        let row = &g[(c * u.k * u.k + tap) * n..(c * u.k * u.k + tap + 1) * n];
+                        for b in 0..u.b {
+                            for oy in 0..u.ho {
+                                let Some(y) = u.source(oy, di, u.h) else {
+                                    continue;
+                                };
+                                let src = &row[(b * u.ho + oy) * u.wo..(b * u.ho + oy + 1) * u.wo];
+                                let line = &mut dst[b * plane + y * u.w..b * plane + (y + 1) * u.w];
+                                for (ox, v) in src.iter().enumerate() {
+                                    if let Some(xx) = u.source(ox, dj, u.w) {
+                                        line[xx] += v;
+                                    }
                                 }
                             }
                         }
                     }
-                }
-            });
+                })
+        })?;
         let t = Tensor::from_vec(out, (u.c, u.b, u.h, u.w), &Device::Cpu)?;
         Ok(Some(t.transpose(0, 1)?.contiguous()?))
     }
@@ -375,11 +379,96 @@ pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     Ok(a.contiguous()?.apply_op2(&b.contiguous()?, AddRelu)?)
 }
 
+/// `MaxPool2d(3, stride 2, padding 1)` over `(B, C, H, W)` planes, with PyTorch's semantics:
+/// padding counts as −∞, and the backward sends each output's gradient to the first maximum of
+/// its window in row-major order (a NaN counts as the maximum, so it propagates).
+#[derive(Debug, Clone, Copy)]
+struct MaxPool3x3S2 {
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl MaxPool3x3S2 {
+    /// The index within the plane of the first maximum of output `(i, j)`'s window.
+    fn argmax(&self, plane: &[f32], i: usize, j: usize) -> usize {
+        let rows = (2 * i).saturating_sub(1)..(2 * i + 2).min(self.h);
+        let cols = (2 * j).saturating_sub(1)..(2 * j + 2).min(self.w);
+        let mut best = rows.start * self.w + cols.start;
+        for r in rows {
+            for q in cols.clone() {
+                let (v, m) = (plane[r * self.w + q], plane[best]);
+                if v > m || (v.is_nan() && !m.is_nan()) {
+                    best = r * self.w + q;
+                }
+            }
+        }
+        best
+    }
+}
+
+impl CustomOp1 for MaxPool3x3S2 {
+    fn name(&self) -> &'static str {
+        "max-pool-3x3-s2"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, "max-pool")?;
+        let (b, c, _, _) = l.shape().dims4()?;
+        let (plane, out_plane) = (self.h * self.w, self.ho * self.wo);
+        let mut out = vec![0f32; b * c * out_plane];
+        out.par_chunks_mut(out_plane)
+            .zip(x.par_chunks(plane))
+            .for_each(|(dst, src)| {
+                for (k, v) in dst.iter_mut().enumerate() {
+                    *v = src[self.argmax(src, k / self.wo, k % self.wo)];
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((b, c, self.ho, self.wo))))
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let (plane, out_plane) = (self.h * self.w, self.ho * self.wo);
+        let mut dx = vec![0f32; arg.elem_count()];
+        with_values(arg, |x| {
+            with_values(grad, |g| {
+                dx.par_chunks_mut(plane)
+                    .zip(x.par_chunks(plane).zip(g.par_chunks(out_plane)))
+                    .for_each(|(dst, (src, g))| {
+                        for (k, &gk) in g.iter().enumerate() {
+                            dst[self.argmax(src, k / self.wo, k % self.wo)] += gk;
+                        }
+                    })
+            })
+        })??;
+        Ok(Some(Tensor::from_vec(dx, arg.dims(), &Device::Cpu)?))
+    }
+}
+
+/// `nn.MaxPool2d(3, stride 2, padding 1)` of `x (B, C, H, W)` (ResNet's stem), with PyTorch's
+/// forward and backward. candle's own max-pool has a backward only when kernel = stride.
+pub fn max_pool_3x3_s2(x: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let op = MaxPool3x3S2 {
+        h,
+        w,
+        ho: (h - 1) / 2 + 1,
+        wo: (w - 1) / 2 + 1,
+    };
+    Ok(x.contiguous()?.apply_op1(op)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::test_util::{close, randn};
-    use candle_core::Var;
+    use candle_core::{DType, Var};
 
     #[test]
     fn group_norm_matches_the_composed_version_with_gradients() {
@@ -518,5 +607,87 @@ mod tests {
             );
             assert!((l - r).abs() < 1e-3 * (1.0 + l.abs()), "{l} vs {r}");
         }
+    }
+
+    #[test]
+    fn max_pool_equals_the_padded_3x3_pool_for_odd_and_even_sizes() {
+        // Negative inputs too: the padding is −∞, not zero.
+        for (h, w) in [(7, 9), (8, 6), (5, 5), (2, 3), (1, 1)] {
+            let x = randn(&[1, 2, h, w], (h * w) as u64);
+            let got = max_pool_3x3_s2(&x).unwrap();
+            // Reference: pad with −∞ and take every 3×3 window at stride 2.
+            let v = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+            let mut want = vec![0f32; 2 * ho * wo];
+            for c in 0..2 {
+                for i in 0..ho {
+                    for j in 0..wo {
+                        let mut m = f32::NEG_INFINITY;
+                        for di in 0..3 {
+                            for dj in 0..3 {
+                                let (r, q) = ((2 * i + di) as isize - 1, (2 * j + dj) as isize - 1);
+                                if r >= 0 && q >= 0 && (r as usize) < h && (q as usize) < w {
+                                    m = m.max(v[c * h * w + r as usize * w + q as usize]);
+                                }
+                            }
+                        }
+                        want[c * ho * wo + i * wo + j] = m;
+                    }
+                }
+            }
+            let want = Tensor::from_vec(want, (1, 2, ho, wo), &Device::Cpu).unwrap();
+            close(&got, &want, 0.0);
+        }
+    }
+
+    #[test]
+    fn max_pool_sends_each_gradient_to_its_maximum_once() {
+        // Distinct values: each output's gradient reaches exactly its window's maximum.
+        let v: Vec<f32> = (0..35).map(|i| ((i * 17) % 35) as f32).collect();
+        let x = Var::from_tensor(&Tensor::from_vec(v.clone(), (1, 1, 5, 7), &Device::Cpu).unwrap())
+            .unwrap();
+        let y = max_pool_3x3_s2(x.as_tensor()).unwrap();
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let g = g
+            .get(x.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // The total equals the number of outputs (one unit each), on window maxima only.
+        assert_eq!(g.iter().sum::<f32>(), (3 * 4) as f32);
+        let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (i, &gi) in g.iter().enumerate() {
+            if gi > 0.0 {
+                assert!(y.contains(&v[i]));
+            }
+        }
+    }
+
+    #[test]
+    fn max_pool_sends_a_tied_windows_gradient_to_its_first_maximum() {
+        // PyTorch's rule: the first maximum in row-major order takes the whole gradient.
+        let x = Var::from_tensor(&Tensor::ones((1, 1, 3, 3), DType::F32, &Device::Cpu).unwrap())
+            .unwrap();
+        let y = max_pool_3x3_s2(x.as_tensor()).unwrap();
+        assert_eq!(y.dims(), &[1, 1, 2, 2]);
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let g = g.get(x.as_tensor()).unwrap().flatten_all().unwrap();
+        // Windows (rows, cols): (0..2, 0..2), (0..2, 1..3), (1..3, 0..2), (1..3, 1..3).
+        let want = [1f32, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0];
+        assert_eq!(g.to_vec1::<f32>().unwrap(), want);
+    }
+
+    #[test]
+    fn max_pool_propagates_a_nan() {
+        let mut v = vec![0.5f32; 25];
+        v[12] = f32::NAN;
+        let x = Tensor::from_vec(v, (1, 1, 5, 5), &Device::Cpu).unwrap();
+        let y = max_pool_3x3_s2(&x).unwrap().flatten_all().unwrap();
+        let y = y.to_vec1::<f32>().unwrap();
+        // Pixel (2, 2) lies in output (1, 1)'s window (rows and columns 1..=3) and no other.
+        assert!(y[4].is_nan(), "{y:?}");
+        assert_eq!(y.iter().filter(|v| v.is_nan()).count(), 1);
     }
 }

@@ -278,40 +278,6 @@ pub fn mish(x: &Tensor) -> Result<Tensor> {
     Ok((x * softplus.tanh()?)?)
 }
 
-/// `nn.MaxPool2d(3, stride 2, padding 1)` of a non-negative input (ResNet's, after a ReLU).
-///
-/// candle's max-pool has a backward only when kernel = stride, and that backward scales the
-/// gradient by the fraction of maxima in a window (¼ for a single maximum) instead of dividing
-/// by their count, so it is not used. The input is zero-padded to even sizes and viewed as
-/// `(…, H/2, 2, W/2, 2)`; a window's rows `2i, 2i+1, 2i+2` are phase 0 and 1 of row pair `i`
-/// and phase 0 of pair `i + 1`, so the pool is the element-wise maximum of nine strided views,
-/// whose backward sends each output's gradient to its maximum (split between exact ties).
-/// Zero padding equals PyTorch's −∞ padding because the input is non-negative and every window
-/// holds at least one real element.
-pub fn max_pool_3x3_s2(x: &Tensor) -> Result<Tensor> {
-    let (b, c, h, w) = x.dims4()?;
-    let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
-    // One leading zero row/column, and enough trailing ones for an even size of 2·(out + 1).
-    let padded = x
-        .pad_with_zeros(2, 1, 2 * (ho + 1) - h - 1)?
-        .pad_with_zeros(3, 1, 2 * (wo + 1) - w - 1)?;
-    let pairs = padded.reshape((b, c, ho + 1, 2, wo + 1, 2))?;
-    // Window offset d (0, 1, 2) → (pair offset, phase).
-    const TAPS: [(usize, usize); 3] = [(0, 0), (0, 1), (1, 0)];
-    let mut out: Option<Tensor> = None;
-    for (ro, rp) in TAPS {
-        let rows = pairs.narrow(2, ro, ho)?.narrow(3, rp, 1)?;
-        for (co, cp) in TAPS {
-            let view = rows.narrow(4, co, wo)?.narrow(5, cp, 1)?;
-            out = Some(match out {
-                None => view,
-                Some(o) => o.maximum(&view)?,
-            });
-        }
-    }
-    Ok(out.expect("nine views").reshape((b, c, ho, wo))?)
-}
-
 /// Inverted dropout with a mask from the trainer's seeded generator (candle's own dropout draws
 /// from an unseedable generator): kept values are scaled by `1/(1 − p)`.
 pub fn dropout(x: &Tensor, p: f64, rng: Option<&mut rand::rngs::StdRng>) -> Result<Tensor> {
@@ -410,63 +376,6 @@ mod tests {
             .unwrap();
         assert_eq!(got.dims(), &[2, 5, 12]);
         close(&got, &want, 1e-5);
-    }
-
-    #[test]
-    fn max_pool_equals_the_padded_3x3_pool_for_odd_and_even_sizes() {
-        for (h, w) in [(7, 9), (8, 6), (5, 5)] {
-            let x = randn(&[1, 2, h, w], (h * w) as u64).relu().unwrap();
-            let got = max_pool_3x3_s2(&x).unwrap();
-            // Reference: pad with −∞ and take every 3×3 window at stride 2.
-            let xv = x.to_vec3::<f32>().ok();
-            let _ = xv;
-            let v = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
-            let mut want = vec![0f32; 2 * ho * wo];
-            for c in 0..2 {
-                for i in 0..ho {
-                    for j in 0..wo {
-                        let mut m = f32::NEG_INFINITY;
-                        for di in 0..3 {
-                            for dj in 0..3 {
-                                let (r, q) = ((2 * i + di) as isize - 1, (2 * j + dj) as isize - 1);
-                                if r >= 0 && q >= 0 && (r as usize) < h && (q as usize) < w {
-                                    m = m.max(v[c * h * w + r as usize * w + q as usize]);
-                                }
-                            }
-                        }
-                        want[c * ho * wo + i * wo + j] = m;
-                    }
-                }
-            }
-            let want = Tensor::from_vec(want, (1, 2, ho, wo), &Device::Cpu).unwrap();
-            close(&got, &want, 0.0);
-        }
-    }
-
-    #[test]
-    fn max_pool_sends_each_gradient_to_its_maximum_once() {
-        // Distinct values: each output's gradient reaches exactly its window's maximum.
-        let v: Vec<f32> = (0..35).map(|i| ((i * 17) % 35) as f32).collect();
-        let x = Var::from_tensor(&Tensor::from_vec(v.clone(), (1, 1, 5, 7), &Device::Cpu).unwrap())
-            .unwrap();
-        let y = max_pool_3x3_s2(x.as_tensor()).unwrap();
-        let g = y.sum_all().unwrap().backward().unwrap();
-        let g = g
-            .get(x.as_tensor())
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        // The total equals the number of outputs (one unit each), on window maxima only.
-        assert_eq!(g.iter().sum::<f32>(), (3 * 4) as f32);
-        let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        for (i, &gi) in g.iter().enumerate() {
-            if gi > 0.0 {
-                assert!(y.contains(&v[i]));
-            }
-        }
     }
 
     #[test]

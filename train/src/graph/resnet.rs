@@ -7,7 +7,8 @@
 use candle_core::Tensor;
 
 use crate::error::Result;
-use crate::graph::layers::{Conv2d, GroupNorm, max_pool_3x3_s2};
+use crate::graph::fused::max_pool_3x3_s2;
+use crate::graph::layers::{Conv2d, GroupNorm};
 use crate::params::Scope;
 
 pub use ml_worker::nn::models::resnet::ResNetKeys;
