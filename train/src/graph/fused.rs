@@ -2,8 +2,9 @@
 //! candle's element-wise operations costs a full-size tensor (allocation and pass) per step,
 //! which on the ResNet's large maps made training an order of magnitude slower than PyTorch:
 //!
-//! - [`im2col`]: a 2-D convolution's input unfolded to columns `(C·k², B·Ho·Wo)` (its backward
-//!   is the fold, `col2im`, which sums each column entry back into the pixel it came from);
+//! - [`conv2d`]: a 2-D convolution as its input unfolded to columns `(C·k², B·Ho·Wo)` (im2col)
+//!   and one matrix product, whose backward folds the columns' gradient back into the pixels
+//!   they came from (col2im) and skips it for an input that needs none;
 //! - [`group_norm`]: GroupNorm with its affine parameters, forward and backward in one pass
 //!   each over a group;
 //! - [`add_relu`]: a residual block's `relu(a + b)`;
@@ -92,16 +93,11 @@ impl Unfold {
     }
 }
 
-struct Im2Col(Unfold);
-
-impl CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "im2col"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = f32_slice(s, l, "im2col")?;
-        let u = self.0;
+impl Unfold {
+    /// The columns `(C·k², B·Ho·Wo)` of `x (B, C, H, W)` (row `(c·k + di)·k + dj`, column
+    /// `(b·Ho + oy)·Wo + ox`), zero outside the image.
+    fn columns(&self, x: &[f32]) -> Vec<f32> {
+        let u = self;
         let (n, plane) = (u.cols(), u.h * u.w);
         let mut out = vec![0f32; u.c * u.k * u.k * n];
         out.par_chunks_mut(n).enumerate().for_each(|(row, dst)| {
@@ -123,53 +119,150 @@ impl CustomOp1 for Im2Col {
                 }
             }
         });
-        Ok((CpuStorage::F32(out), Shape::from((u.c * u.k * u.k, n))))
+        out
     }
 
-    fn bwd(
-        &self,
-        _arg: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> candle_core::Result<Option<Tensor>> {
-        let u = self.0;
+    /// The fold, the unfolding's adjoint: each column entry of `g (C·k², B·Ho·Wo)` summed back
+    /// into the pixel it came from, `(B, C, H, W)`.
+    fn fold(&self, g: &[f32]) -> Vec<f32> {
+        let u = self;
         let (n, plane) = (u.cols(), u.h * u.w);
-        // Channel-major `(C, B, H, W)`, so each channel's sums stay on one thread.
-        let mut out = vec![0f32; u.c * u.b * plane];
-        with_values(grad, |g| {
-            out.par_chunks_mut(u.b * plane)
-                .enumerate()
-                .for_each(|(c, dst)| {
-                    for tap in 0..u.k * u.k {
-                        let (di, dj) = (tap / u.k, tap % u.k);
-                        let row = &g[(c * u.k * u.k + tap) * n..(c * u.k * u.k + tap + 1) * n];
-                        for b in 0..u.b {
-                            for oy in 0..u.ho {
-                                let Some(y) = u.source(oy, di, u.h) else {
-                                    continue;
-                                };
-                                let src = &row[(b * u.ho + oy) * u.wo..(b * u.ho + oy + 1) * u.wo];
-                                let line = &mut dst[b * plane + y * u.w..b * plane + (y + 1) * u.w];
-                                for (ox, v) in src.iter().enumerate() {
-                                    if let Some(xx) = u.source(ox, dj, u.w) {
-                                        line[xx] += v;
-                                    }
+        // Channel-major `(C, B, H, W)` first, so each channel's sums stay on one thread.
+        let mut by_channel = vec![0f32; u.c * u.b * plane];
+        by_channel
+            .par_chunks_mut(u.b * plane)
+            .enumerate()
+            .for_each(|(c, dst)| {
+                for tap in 0..u.k * u.k {
+                    let (di, dj) = (tap / u.k, tap % u.k);
+                    let row = &g[(c * u.k * u.k + tap) * n..(c * u.k * u.k + tap + 1) * n];
+                    for b in 0..u.b {
+                        for oy in 0..u.ho {
+                            let Some(y) = u.source(oy, di, u.h) else {
+                                continue;
+                            };
+                            let src = &row[(b * u.ho + oy) * u.wo..(b * u.ho + oy + 1) * u.wo];
+                            let line = &mut dst[b * plane + y * u.w..b * plane + (y + 1) * u.w];
+                            for (ox, v) in src.iter().enumerate() {
+                                if let Some(xx) = u.source(ox, dj, u.w) {
+                                    line[xx] += v;
                                 }
                             }
                         }
                     }
-                })
-        })?;
-        let t = Tensor::from_vec(out, (u.c, u.b, u.h, u.w), &Device::Cpu)?;
-        Ok(Some(t.transpose(0, 1)?.contiguous()?))
+                }
+            });
+        swap_leading_axes(&by_channel, u.c, u.b, plane)
     }
 }
 
-/// The columns `(C·k², B·Ho·Wo)` of a `k × k` convolution of `x (B, C, H, W)` at `stride` and
-/// `padding` (row `(c·k + di)·k + dj`, column `(b·Ho + oy)·Wo + ox`), zero outside the image.
-pub fn im2col(x: &Tensor, k: usize, stride: usize, padding: usize) -> Result<Tensor> {
-    let u = Unfold::new(x.dims(), k, stride, padding);
-    Ok(x.contiguous()?.apply_op1(Im2Col(u))?)
+/// `(A, B, S)` → `(B, A, S)`: the two leading axes of a contiguous array swapped.
+fn swap_leading_axes(v: &[f32], a: usize, b: usize, s: usize) -> Vec<f32> {
+    let mut out = vec![0f32; v.len()];
+    out.par_chunks_mut(s).enumerate().for_each(|(row, dst)| {
+        let (j, i) = (row / a, row % a);
+        dst.copy_from_slice(&v[(i * b + j) * s..(i * b + j + 1) * s]);
+    });
+    out
+}
+
+/// A 2-D convolution without bias as one operation: the input unfolded to columns and one
+/// matrix product with the kernel `(O, C·k²)`, the backward computing the kernel's gradient
+/// from the columns (unfolded again) and the input's, where the input needs one, as the fold of
+/// `kernelᵀ · grad`. Composed of candle's unfolding, product and transpose instead, every one of
+/// those intermediates gets a zero-filled gradient buffer that the backward adds into (the
+/// columns are k² times the input's size), and the product's backward computes the columns'
+/// gradient even for the network's input image, which needs none.
+#[derive(Debug, Clone, Copy)]
+struct Conv2dOp {
+    u: Unfold,
+    out_channels: usize,
+}
+
+impl Conv2dOp {
+    /// Rows of the columns: `C·k²`.
+    fn taps(&self) -> usize {
+        self.u.c * self.u.k * self.u.k
+    }
+
+    /// Output pixels per plane: `Ho·Wo`.
+    fn out_plane(&self) -> usize {
+        self.u.ho * self.u.wo
+    }
+}
+
+impl candle_core::CustomOp2 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "conv2d-unfolded"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "conv2d")?;
+        let w = f32_slice(s2, l2, "conv2d")?;
+        let (u, o) = (self.u, self.out_channels);
+        let cols = Tensor::from_vec(u.columns(x), (self.taps(), u.cols()), &Device::Cpu)?;
+        let w = Tensor::from_slice(w, (o, self.taps()), &Device::Cpu)?;
+        // `(O, B·Ho·Wo)` → `(B, O, Ho, Wo)`.
+        let y = w.matmul(&cols)?;
+        let out = with_values(&y, |y| swap_leading_axes(y, o, u.b, self.out_plane()))?;
+        Ok((CpuStorage::F32(out), Shape::from((u.b, o, u.ho, u.wo))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let (u, o) = (self.u, self.out_channels);
+        // `(B, O, Ho, Wo)` → `(O, B·Ho·Wo)`, the product's layout.
+        let g = with_values(grad, |g| swap_leading_axes(g, u.b, o, self.out_plane()))?;
+        let g = Tensor::from_vec(g, (o, u.cols()), &Device::Cpu)?;
+        let dw = if w.track_op() {
+            let cols = with_values(x, |x| u.columns(x))?;
+            let cols = Tensor::from_vec(cols, (self.taps(), u.cols()), &Device::Cpu)?;
+            Some(g.matmul(&cols.t()?)?.reshape(w.dims())?)
+        } else {
+            None
+        };
+        let dx = if x.track_op() {
+            let wt = w.detach().reshape((o, self.taps()))?.t()?;
+            let dcols = wt.matmul(&g)?;
+            let dx = with_values(&dcols, |d| u.fold(d))?;
+            Some(Tensor::from_vec(dx, x.dims(), &Device::Cpu)?)
+        } else {
+            None
+        };
+        Ok((dx, dw))
+    }
+}
+
+/// The `k × k` convolution of `x (B, C, H, W)` with `w (O, C, k, k)` at `stride` and `padding`
+/// (no bias, no dilation, no groups), `(B, O, Ho, Wo)`, as im2col and one matrix product with a
+/// backward of its own ([`Conv2dOp`]).
+pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    let (_, c, h, wd) = x.dims4()?;
+    let (o, wc, k, k2) = w.dims4()?;
+    if wc != c || k2 != k || h + 2 * padding < k || wd + 2 * padding < k {
+        return Err(candle_core::Error::Msg(format!(
+            "conv2d: kernel {:?} does not fit input {:?} at padding {padding}",
+            w.dims(),
+            x.dims()
+        ))
+        .into());
+    }
+    let op = Conv2dOp {
+        u: Unfold::new(x.dims(), k, stride, padding),
+        out_channels: o,
+    };
+    Ok(x.contiguous()?.apply_op2(&w.contiguous()?, op)?)
 }
 
 struct GroupNormOp {
@@ -557,18 +650,19 @@ mod tests {
     }
 
     #[test]
-    fn im2col_and_its_fold_match_the_composed_unfolding() {
+    fn the_columns_and_their_fold_match_the_padded_unfolding() {
         for (h, w, k, s, p) in [
             (7, 9, 3, 1, 1),
             (7, 9, 3, 2, 1),
             (11, 8, 7, 2, 3),
             (6, 5, 1, 2, 0),
         ] {
-            let x = Var::from_tensor(&randn(&[2, 3, h, w], 5)).unwrap();
-            let cols = im2col(x.as_tensor(), k, s, p).unwrap();
-            // The composed reference: gather each tap with padding and strided views.
+            let x = randn(&[2, 3, h, w], 5);
+            let xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let u = Unfold::new(x.dims(), k, s, p);
+            let cols = u.columns(&xv);
+            // The reference: gather each tap from the zero-padded input.
             let xp = x
-                .as_tensor()
                 .pad_with_zeros(2, p, p)
                 .unwrap()
                 .pad_with_zeros(3, p, p)
@@ -593,20 +687,43 @@ mod tests {
                     }
                 }
             }
-            let want = Tensor::from_vec(want, (3 * k * k, 2 * ho * wo), &Device::Cpu).unwrap();
-            close(&cols, &want, 0.0);
-            // The fold is the adjoint: <im2col(x), g> = <x, col2im(g)>.
-            let g = randn(cols.dims(), 6);
-            let lhs = (cols * &g).unwrap().sum_all().unwrap();
-            let grads = lhs.backward().unwrap();
-            let gx = grads.get(x.as_tensor()).unwrap();
-            let rhs = (x.as_tensor() * gx).unwrap().sum_all().unwrap();
-            let (l, r) = (
-                lhs.to_scalar::<f32>().unwrap(),
-                rhs.to_scalar::<f32>().unwrap(),
+            assert_eq!(cols, want);
+            // The fold is the adjoint: <columns(x), g> = <x, fold(g)>.
+            let g = randn(&[cols.len()], 6).to_vec1::<f32>().unwrap();
+            let folded = u.fold(&g);
+            assert_eq!(folded.len(), xv.len());
+            let lhs: f64 = cols.iter().zip(&g).map(|(a, b)| (a * b) as f64).sum();
+            let rhs: f64 = xv.iter().zip(&folded).map(|(a, b)| (a * b) as f64).sum();
+            assert!(
+                (lhs - rhs).abs() < 1e-3 * (1.0 + lhs.abs()),
+                "{lhs} vs {rhs}"
             );
-            assert!((l - r).abs() < 1e-3 * (1.0 + l.abs()), "{l} vs {r}");
         }
+    }
+
+    #[test]
+    fn the_convolution_leaves_an_untracked_input_without_gradient() {
+        // The network's input image needs no gradient; the kernel's is the same either way.
+        let w = Var::from_tensor(&randn(&[4, 3, 3, 3], 2)).unwrap();
+        let x = randn(&[2, 3, 6, 7], 3);
+        let xv = Var::from_tensor(&x).unwrap();
+        let up = randn(&[2, 4, 3, 4], 4);
+        let loss = |x: &Tensor| {
+            (conv2d(x, w.as_tensor(), 2, 1).unwrap() * &up)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap()
+        };
+        let (plain, tracked) = (loss(&x), loss(xv.as_tensor()));
+        assert!(plain.get(&x).is_none());
+        assert!(tracked.get(xv.as_tensor()).is_some());
+        close(
+            plain.get(w.as_tensor()).unwrap(),
+            tracked.get(w.as_tensor()).unwrap(),
+            0.0,
+        );
     }
 
     #[test]

@@ -190,18 +190,11 @@ pub fn conv2d_candle(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> R
 }
 
 /// A 2-D convolution as one matrix product of the kernel `(O, C·k²)` with the input's columns
-/// `(C·k², B·Ho·Wo)` ([`crate::graph::fused::im2col`], whose backward is the fold). candle's
-/// own `conv2d` backward is a naive transposed convolution, much slower, and mis-shapes the
-/// input gradient of some strided convolutions ([`conv2d_candle`]).
+/// `(C·k², B·Ho·Wo)`, forward and backward in one operation ([`crate::graph::fused::conv2d`]).
+/// candle's own `conv2d` backward is a naive transposed convolution, much slower, and mis-shapes
+/// the input gradient of some strided convolutions ([`conv2d_candle`]).
 pub fn conv2d_unfolded(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
-    let (b, _, _, _) = x.dims4()?;
-    let (o, c, k, _) = w.dims4()?;
-    let cols = crate::graph::fused::im2col(x, k, stride, padding)?;
-    let (_, _, h, wd) = x.dims4()?;
-    let ho = (h + 2 * padding - k) / stride + 1;
-    let wo = (wd + 2 * padding - k) / stride + 1;
-    let y = w.reshape((o, c * k * k))?.matmul(&cols)?;
-    Ok(y.reshape((o, b, ho, wo))?.transpose(0, 1)?.contiguous()?)
+    crate::graph::fused::conv2d(x, w, stride, padding)
 }
 
 /// `nn.ConvTranspose1d(c, c, 4, stride 2, padding 1)`, the U-Net's upsampling, which doubles
