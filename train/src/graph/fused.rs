@@ -14,7 +14,7 @@
 //! Each is checked against a composed or looped reference (values and gradients) in the tests
 //! here and in `layers.rs`, and the whole networks against PyTorch in `tests/gradient_parity.rs`.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Device, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, DType, Device, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::error::Result;
@@ -88,6 +88,29 @@ impl Unfold {
         (i >= 0 && (i as usize) < n).then_some(i as usize)
     }
 
+    /// The output positions `lo..hi` (of `outs` along an axis of input length `n`) whose tap
+    /// `d` falls inside the input, so the inner loops need no per-element test.
+    fn inside_outputs(&self, d: usize, n: usize, outs: usize) -> std::ops::Range<usize> {
+        let (s, p) = (self.stride, self.padding);
+        let lo = p.saturating_sub(d).div_ceil(s);
+        // o·s + d − p ≤ n − 1  ⇔  o ≤ (n − 1 + p − d) / s.
+        let hi = if n + p > d {
+            ((n - 1 + p - d) / s + 1).min(outs)
+        } else {
+            0
+        };
+        lo..hi.max(lo)
+    }
+
+    /// The taps `lo..hi` of output position `o` (along an axis of input length `n`) that fall
+    /// inside the input: one contiguous run of the input row.
+    fn inside_taps(&self, o: usize, n: usize) -> std::ops::Range<usize> {
+        let start = o * self.stride;
+        let lo = self.padding.saturating_sub(start).min(self.k);
+        let hi = (n + self.padding).saturating_sub(start).min(self.k);
+        lo..hi.max(lo)
+    }
+
     fn cols(&self) -> usize {
         self.b * self.ho * self.wo
     }
@@ -111,14 +134,73 @@ impl Unfold {
                         continue;
                     };
                     let line = &src[y * u.w..(y + 1) * u.w];
-                    for (ox, v) in d.iter_mut().enumerate() {
-                        if let Some(xx) = u.source(ox, dj, u.w) {
-                            *v = line[xx];
-                        }
+                    let inside = u.inside_outputs(dj, u.w, u.wo);
+                    if inside.is_empty() {
+                        continue;
+                    }
+                    // First input column of the run: ox·s + dj − p at ox = inside.start.
+                    let first = inside.start * u.stride + dj - u.padding;
+                    if u.stride == 1 {
+                        d[inside.clone()].copy_from_slice(&line[first..first + inside.len()]);
+                        continue;
+                    }
+                    for (v, &a) in d[inside]
+                        .iter_mut()
+                        .zip(line[first..].iter().step_by(u.stride))
+                    {
+                        *v = a;
                     }
                 }
             }
         });
+        out
+    }
+
+    /// The same columns pixel-major, `(B·Ho·Wo, C·k²)`: row `(b·Ho + oy)·Wo + ox`, column
+    /// `(c·k + di)·k + dj`. The forward product reads them as its left operand, which the
+    /// matrix-product kernels pack far faster in this layout (measured: the stem's forward
+    /// product 12.5 → 6.4 ms).
+    fn pixel_columns(&self, x: &[f32]) -> Vec<f32> {
+        let u = self;
+        let (taps, plane) = (u.c * u.k * u.k, u.h * u.w);
+        // Per output column: the taps inside the image and where their run starts in the row.
+        let runs: Vec<(std::ops::Range<usize>, usize)> = (0..u.wo)
+            .map(|ox| {
+                let t = u.inside_taps(ox, u.w);
+                let first = if t.is_empty() {
+                    0
+                } else {
+                    ox * u.stride + t.start - u.padding
+                };
+                (t, first)
+            })
+            .collect();
+        let mut out = vec![0f32; u.cols() * taps];
+        out.par_chunks_mut(u.wo * taps)
+            .enumerate()
+            .for_each(|(line, dst)| {
+                let (b, oy) = (line / u.ho, line % u.ho);
+                for c in 0..u.c {
+                    let src = &x[(b * u.c + c) * plane..(b * u.c + c + 1) * plane];
+                    for di in 0..u.k {
+                        let Some(y) = u.source(oy, di, u.h) else {
+                            continue;
+                        };
+                        let src = &src[y * u.w..(y + 1) * u.w];
+                        let at = (c * u.k + di) * u.k;
+                        for (ox, (t, first)) in runs.iter().enumerate() {
+                            if t.is_empty() {
+                                continue;
+                            }
+                            let to = ox * taps + at;
+                            copy_run(
+                                &mut dst[to + t.start..to + t.end],
+                                &src[*first..first + t.len()],
+                            );
+                        }
+                    }
+                }
+            });
         out
     }
 
@@ -143,10 +225,15 @@ impl Unfold {
                             };
                             let src = &row[(b * u.ho + oy) * u.wo..(b * u.ho + oy + 1) * u.wo];
                             let line = &mut dst[b * plane + y * u.w..b * plane + (y + 1) * u.w];
-                            for (ox, v) in src.iter().enumerate() {
-                                if let Some(xx) = u.source(ox, dj, u.w) {
-                                    line[xx] += v;
-                                }
+                            let inside = u.inside_outputs(dj, u.w, u.wo);
+                            if inside.is_empty() {
+                                continue;
+                            }
+                            let first = inside.start * u.stride + dj - u.padding;
+                            for (a, v) in
+                                line[first..].iter_mut().step_by(u.stride).zip(&src[inside])
+                            {
+                                *a += v;
                             }
                         }
                     }
@@ -154,6 +241,51 @@ impl Unfold {
             });
         swap_leading_axes(&by_channel, u.c, u.b, plane)
     }
+}
+
+/// `dst` ← `src` for the short runs of one kernel row: the common kernel widths as fixed-size
+/// moves, which the compiler inlines, where `copy_from_slice` of an unknown length is a call to
+/// `memcpy` per run (the 3 × 3 unfolding spent two thirds of its time in those calls).
+fn copy_run(dst: &mut [f32], src: &[f32]) {
+    fn fixed<const N: usize>(dst: &mut [f32], src: &[f32]) {
+        let (d, s): (&mut [f32; N], &[f32; N]) = (dst.try_into().unwrap(), src.try_into().unwrap());
+        *d = *s;
+    }
+    match dst.len() {
+        1 => dst[0] = src[0],
+        2 => fixed::<2>(dst, src),
+        3 => fixed::<3>(dst, src),
+        5 => fixed::<5>(dst, src),
+        7 => fixed::<7>(dst, src),
+        _ => dst.copy_from_slice(src),
+    }
+}
+
+/// `(N, R, C)` → `(N, C, R)`: each contiguous `R × C` matrix of `src` transposed into `dst`.
+fn transpose_each_into(src: &[f32], dst: &mut [f32], r: usize, c: usize) {
+    debug_assert_eq!(src.len(), dst.len());
+    dst.par_chunks_mut(r * c)
+        .zip(src.par_chunks(r * c))
+        .for_each(|(dst, src)| {
+            // Tiles keep both the reads and the writes within a few cache lines.
+            const T: usize = 16;
+            for r0 in (0..r).step_by(T) {
+                for c0 in (0..c).step_by(T) {
+                    for ci in c0..(c0 + T).min(c) {
+                        for ri in r0..(r0 + T).min(r) {
+                            dst[ci * r + ri] = src[ri * c + ci];
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// `(N, R, C)` → `(N, C, R)`, into a new array.
+fn transpose_each(v: &[f32], r: usize, c: usize) -> Vec<f32> {
+    let mut out = vec![0f32; v.len()];
+    transpose_each_into(v, &mut out, r, c);
+    out
 }
 
 /// `(A, B, S)` → `(B, A, S)`: the two leading axes of a contiguous array swapped.
@@ -177,7 +309,15 @@ fn swap_leading_axes(v: &[f32], a: usize, b: usize, s: usize) -> Vec<f32> {
 struct Conv2dOp {
     u: Unfold,
     out_channels: usize,
+    /// [`COLUMN_CHUNK`], smaller in tests.
+    column_chunk: usize,
 }
+
+/// About how many floats of columns one chunk of images unfolds at a time (16 MiB). The
+/// columns of a whole batch are k² times its input (the stem's: 53 MB for 64 frames), and a
+/// fresh allocation that size is mapped anew by the kernel at every call: page faults took
+/// half of the stem's forward time. A chunk stays in the allocator's reused memory.
+const COLUMN_CHUNK: usize = 1 << 22;
 
 impl Conv2dOp {
     /// Rows of the columns: `C·k²`.
@@ -188,6 +328,65 @@ impl Conv2dOp {
     /// Output pixels per plane: `Ho·Wo`.
     fn out_plane(&self) -> usize {
         self.u.ho * self.u.wo
+    }
+
+    /// Input values per image: `C·H·W`.
+    fn in_image(&self) -> usize {
+        self.u.c * self.u.h * self.u.w
+    }
+
+    /// The batch in chunks of whole images whose columns fit `column_chunk`.
+    fn chunks(&self) -> impl Iterator<Item = std::ops::Range<usize>> {
+        let per_image = self.taps() * self.out_plane();
+        let n = (self.column_chunk / per_image).clamp(1, self.u.b.max(1));
+        let b = self.u.b;
+        (0..b).step_by(n).map(move |b0| b0..(b0 + n).min(b))
+    }
+
+    /// The unfolding of `images` of the batch.
+    fn part(&self, images: usize) -> Unfold {
+        Unfold {
+            b: images,
+            ..self.u
+        }
+    }
+
+    /// The kernel's gradient `(O, C, k, k)`: `kernelᵀ = Σ columns · gradᵀ` over the chunks, both
+    /// operands in the layouts the product kernels pack fastest (the stem's kernel gradient
+    /// took 22 ms as `grad · columnsᵀ`, 7 ms so).
+    fn kernel_grad(&self, x: &[f32], grad: &[f32], dims: &[usize]) -> candle_core::Result<Tensor> {
+        let (o, p, taps) = (self.out_channels, self.out_plane(), self.taps());
+        let mut sum: Option<Tensor> = None;
+        for r in self.chunks() {
+            let part = self.part(r.len());
+            let cols = part.columns(&x[r.start * self.in_image()..r.end * self.in_image()]);
+            let cols = Tensor::from_vec(cols, (taps, part.cols()), &Device::Cpu)?;
+            let gt = transpose_each(&grad[r.start * o * p..r.end * o * p], o, p);
+            let gt = Tensor::from_vec(gt, (part.cols(), o), &Device::Cpu)?;
+            let term = cols.matmul(&gt)?;
+            sum = Some(match sum {
+                Some(s) => (s + term)?,
+                None => term,
+            });
+        }
+        let sum = sum.unwrap_or(Tensor::zeros((taps, o), DType::F32, &Device::Cpu)?);
+        sum.t()?.contiguous()?.reshape(dims)
+    }
+
+    /// The input's gradient `(B, C, H, W)`: per chunk, the fold of `kernelᵀ · grad`.
+    fn input_grad(&self, w: &Tensor, grad: &[f32]) -> candle_core::Result<Vec<f32>> {
+        let (o, p) = (self.out_channels, self.out_plane());
+        let wt = w.detach().reshape((o, self.taps()))?.t()?.contiguous()?;
+        let mut dx = vec![0f32; self.u.b * self.in_image()];
+        for r in self.chunks() {
+            let part = self.part(r.len());
+            // `(n, O, Ho, Wo)` → `(O, n·Ho·Wo)`, the product's layout.
+            let g = swap_leading_axes(&grad[r.start * o * p..r.end * o * p], r.len(), o, p);
+            let g = Tensor::from_vec(g, (o, part.cols()), &Device::Cpu)?;
+            let folded = with_values(&wt.matmul(&g)?, |d| part.fold(d))?;
+            dx[r.start * self.in_image()..r.end * self.in_image()].copy_from_slice(&folded);
+        }
+        Ok(dx)
     }
 }
 
@@ -205,12 +404,21 @@ impl candle_core::CustomOp2 for Conv2dOp {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1, "conv2d")?;
         let w = f32_slice(s2, l2, "conv2d")?;
-        let (u, o) = (self.u, self.out_channels);
-        let cols = Tensor::from_vec(u.columns(x), (self.taps(), u.cols()), &Device::Cpu)?;
-        let w = Tensor::from_slice(w, (o, self.taps()), &Device::Cpu)?;
-        // `(O, B·Ho·Wo)` → `(B, O, Ho, Wo)`.
-        let y = w.matmul(&cols)?;
-        let out = with_values(&y, |y| swap_leading_axes(y, o, u.b, self.out_plane()))?;
+        let (u, o, p) = (self.u, self.out_channels, self.out_plane());
+        let wt = Tensor::from_slice(w, (o, self.taps()), &Device::Cpu)?.t()?;
+        let mut out = vec![0f32; u.b * o * p];
+        for r in self.chunks() {
+            let part = self.part(r.len());
+            // Pixel-major columns times `kernelᵀ`: `(n·Ho·Wo, O)`, each image's `(Ho·Wo, O)`
+            // then transposed into the output's `(O, Ho, Wo)`.
+            let xs = &x[r.start * self.in_image()..r.end * self.in_image()];
+            let cols = part.pixel_columns(xs);
+            let cols = Tensor::from_vec(cols, (part.cols(), self.taps()), &Device::Cpu)?;
+            let y = cols.matmul(&wt)?;
+            with_values(&y, |y| {
+                transpose_each_into(y, &mut out[r.start * o * p..r.end * o * p], p, o)
+            })?;
+        }
         Ok((CpuStorage::F32(out), Shape::from((u.b, o, u.ho, u.wo))))
     }
 
@@ -221,21 +429,17 @@ impl candle_core::CustomOp2 for Conv2dOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let (u, o) = (self.u, self.out_channels);
-        // `(B, O, Ho, Wo)` → `(O, B·Ho·Wo)`, the product's layout.
-        let g = with_values(grad, |g| swap_leading_axes(g, u.b, o, self.out_plane()))?;
-        let g = Tensor::from_vec(g, (o, u.cols()), &Device::Cpu)?;
+        let grad = grad.contiguous()?;
         let dw = if w.track_op() {
-            let cols = with_values(x, |x| u.columns(x))?;
-            let cols = Tensor::from_vec(cols, (self.taps(), u.cols()), &Device::Cpu)?;
-            Some(g.matmul(&cols.t()?)?.reshape(w.dims())?)
+            let k = with_values(x, |x| {
+                with_values(&grad, |g| self.kernel_grad(x, g, w.dims()))
+            })???;
+            Some(k)
         } else {
             None
         };
         let dx = if x.track_op() {
-            let wt = w.detach().reshape((o, self.taps()))?.t()?;
-            let dcols = wt.matmul(&g)?;
-            let dx = with_values(&dcols, |d| u.fold(d))?;
+            let dx = with_values(&grad, |g| self.input_grad(w, g))??;
             Some(Tensor::from_vec(dx, x.dims(), &Device::Cpu)?)
         } else {
             None
@@ -248,6 +452,17 @@ impl candle_core::CustomOp2 for Conv2dOp {
 /// (no bias, no dilation, no groups), `(B, O, Ho, Wo)`, as im2col and one matrix product with a
 /// backward of its own ([`Conv2dOp`]).
 pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    conv2d_in_chunks(x, w, stride, padding, COLUMN_CHUNK)
+}
+
+/// [`conv2d`] with columns of at most `column_chunk` floats per chunk of images.
+fn conv2d_in_chunks(
+    x: &Tensor,
+    w: &Tensor,
+    stride: usize,
+    padding: usize,
+    column_chunk: usize,
+) -> Result<Tensor> {
     let (_, c, h, wd) = x.dims4()?;
     let (o, wc, k, k2) = w.dims4()?;
     if wc != c || k2 != k || h + 2 * padding < k || wd + 2 * padding < k {
@@ -261,6 +476,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<T
     let op = Conv2dOp {
         u: Unfold::new(x.dims(), k, stride, padding),
         out_channels: o,
+        column_chunk,
     };
     Ok(x.contiguous()?.apply_op2(&w.contiguous()?, op)?)
 }
@@ -561,7 +777,7 @@ pub fn max_pool_3x3_s2(x: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
     use crate::test_util::{close, randn};
-    use candle_core::{DType, Var};
+    use candle_core::Var;
 
     #[test]
     fn group_norm_matches_the_composed_version_with_gradients() {
@@ -656,6 +872,10 @@ mod tests {
             (7, 9, 3, 2, 1),
             (11, 8, 7, 2, 3),
             (6, 5, 1, 2, 0),
+            (3, 4, 7, 2, 3),
+            (5, 5, 3, 3, 2),
+            (2, 9, 3, 1, 2),
+            (4, 4, 5, 1, 4),
         ] {
             let x = randn(&[2, 3, h, w], 5);
             let xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -688,6 +908,14 @@ mod tests {
                 }
             }
             assert_eq!(cols, want);
+            // Pixel-major: the same entries transposed.
+            let n = 2 * ho * wo;
+            let by_pixel = u.pixel_columns(&xv);
+            for (row, line) in want.chunks(n).enumerate() {
+                for (col, &v) in line.iter().enumerate() {
+                    assert_eq!(by_pixel[col * 3 * k * k + row], v, "tap {row}, pixel {col}");
+                }
+            }
             // The fold is the adjoint: <columns(x), g> = <x, fold(g)>.
             let g = randn(&[cols.len()], 6).to_vec1::<f32>().unwrap();
             let folded = u.fold(&g);
@@ -699,6 +927,41 @@ mod tests {
                 "{lhs} vs {rhs}"
             );
         }
+    }
+
+    #[test]
+    fn the_convolution_in_chunks_equals_it_in_one_piece() {
+        // 7 images of 3 × 9 × 8, 3 × 3 taps at stride 2: 27 × 20 = 540 floats of columns per
+        // image, so chunks of 1 100 floats hold 2 images and the last chunk 1.
+        let w = Var::from_tensor(&randn(&[5, 3, 3, 3], 11)).unwrap();
+        let x = Var::from_tensor(&randn(&[7, 3, 9, 8], 12)).unwrap();
+        let up = randn(&[7, 5, 5, 4], 13);
+        let run = |chunk: usize| {
+            let y = conv2d_in_chunks(x.as_tensor(), w.as_tensor(), 2, 1, chunk).unwrap();
+            let g = (&y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            (y, g)
+        };
+        let ((y1, g1), (y2, g2)) = (run(1 << 22), run(1100));
+        close(&y1, &y2, 1e-6);
+        for v in [&w, &x] {
+            close(
+                g1.get(v.as_tensor()).unwrap(),
+                g2.get(v.as_tensor()).unwrap(),
+                1e-5,
+            );
+        }
+        // One image per chunk, however small the budget.
+        let (y3, _) = run(1);
+        close(&y1, &y3, 1e-6);
+    }
+
+    #[test]
+    fn each_matrix_is_transposed_across_tile_edges() {
+        // 3 matrices of 19 × 35: neither side a multiple of the tile.
+        let x = randn(&[3, 19, 35], 8);
+        let got = transpose_each(&x.flatten_all().unwrap().to_vec1::<f32>().unwrap(), 19, 35);
+        let want = x.transpose(1, 2).unwrap().flatten_all().unwrap();
+        assert_eq!(got, want.to_vec1::<f32>().unwrap());
     }
 
     #[test]
