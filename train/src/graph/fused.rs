@@ -314,9 +314,10 @@ struct Conv2dOp {
 }
 
 /// About how many floats of columns one chunk of images unfolds at a time (16 MiB). The
-/// columns of a whole batch are k² times its input (the stem's: 53 MB for 64 frames), and a
-/// fresh allocation that size is mapped anew by the kernel at every call: page faults took
-/// half of the stem's forward time. A chunk stays in the allocator's reused memory.
+/// columns of a whole batch are k² times its input (the stem's: 53 MB for 64 frames), above the
+/// 32 MiB up to which the trainer has the allocator keep freed memory (`mallopt` in the
+/// command), so such a buffer was mapped anew by the kernel at every call and its page faults
+/// took half of the stem's forward time. A chunk stays in the allocator's reused memory.
 const COLUMN_CHUNK: usize = 1 << 22;
 
 impl Conv2dOp {
