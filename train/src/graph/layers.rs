@@ -190,11 +190,11 @@ pub fn conv2d_candle(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> R
 }
 
 /// A 2-D convolution as one matrix product of the kernel `(O, C·k²)` with the input's columns
-/// `(C·k², B·Ho·Wo)`, forward and backward in one operation ([`crate::graph::fused::conv2d`]).
+/// `(C·k², B·Ho·Wo)`, forward and backward in one operation ([`crate::graph::conv2d::conv2d`]).
 /// candle's own `conv2d` backward is a naive transposed convolution, much slower, and mis-shapes
 /// the input gradient of some strided convolutions ([`conv2d_candle`]).
 pub fn conv2d_unfolded(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
-    crate::graph::fused::conv2d(x, w, stride, padding)
+    crate::graph::conv2d::conv2d(x, w, stride, padding)
 }
 
 /// `nn.ConvTranspose1d(c, c, 4, stride 2, padding 1)`, the U-Net's upsampling, which doubles

@@ -3,9 +3,11 @@
 //! (the U-Net's transposed convolution, ResNet's overlapping max-pool) the layer is written as an
 //! equivalent composition of operations that have one ([`layers`]).
 
+pub mod conv2d;
 pub mod estimator_net;
 pub mod fused;
 pub mod layers;
 pub mod policy_net;
 pub mod resnet;
+mod strided_product;
 pub mod unet;

@@ -1,0 +1,145 @@
+//! Matrix products over strided views of plain slices, on the `gemm` crate's kernels (the ones
+//! candle's own `matmul` calls), for the fused operations that need what `matmul` does not
+//! offer: transposed views without a copy and accumulation into the destination.
+
+/// A strided matrix view's strides: `(row stride, column stride)`.
+pub(crate) type Strides = (usize, usize);
+
+/// `dst (m × n) = [dst +] lhs (m × k) · rhs (k × n)`, each operand a view with its own strides
+/// starting at its slice's first element; on rayon's pool when it has more than one thread.
+/// Panics if a view reaches outside its slice.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn product(
+    dst: &mut [f32],
+    ds: Strides,
+    accumulate: bool,
+    lhs: &[f32],
+    ls: Strides,
+    rhs: &[f32],
+    rs: Strides,
+    (m, n, k): (usize, usize, usize),
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let reach = |(r, c): Strides, rows: usize, cols: usize| (rows - 1) * r + (cols - 1) * c;
+    assert!(
+        reach(ds, m, n) < dst.len(),
+        "product: dst view out of range"
+    );
+    if k == 0 {
+        if !accumulate {
+            for i in 0..m {
+                for j in 0..n {
+                    dst[i * ds.0 + j * ds.1] = 0.0;
+                }
+            }
+        }
+        return;
+    }
+    assert!(
+        reach(ls, m, k) < lhs.len(),
+        "product: lhs view out of range"
+    );
+    assert!(
+        reach(rs, k, n) < rhs.len(),
+        "product: rhs view out of range"
+    );
+    let threads = rayon::current_num_threads();
+    // SAFETY: every element the product reads or writes lies inside its slice (asserted above
+    // for the farthest element of each view, all strides being non-negative); `dst` is a unique
+    // borrow, so it aliases neither operand.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            ds.1 as isize,
+            ds.0 as isize,
+            accumulate,
+            lhs.as_ptr(),
+            ls.1 as isize,
+            ls.0 as isize,
+            rhs.as_ptr(),
+            rs.1 as isize,
+            rs.0 as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            },
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The product by the definition, for views given by strides.
+    #[allow(clippy::too_many_arguments)]
+    fn naive(
+        dst: &mut [f32],
+        ds: Strides,
+        accumulate: bool,
+        lhs: &[f32],
+        ls: Strides,
+        rhs: &[f32],
+        rs: Strides,
+        (m, n, k): (usize, usize, usize),
+    ) {
+        for i in 0..m {
+            for j in 0..n {
+                let s: f32 = (0..k)
+                    .map(|c| lhs[i * ls.0 + c * ls.1] * rhs[c * rs.0 + j * rs.1])
+                    .sum();
+                let d = &mut dst[i * ds.0 + j * ds.1];
+                *d = if accumulate { *d + s } else { s };
+            }
+        }
+    }
+
+    #[test]
+    fn transposed_and_offset_views_with_and_without_accumulation() {
+        let data: Vec<f32> = (0..400).map(|i| ((i * 37) % 23) as f32 - 11.0).collect();
+        let (m, n, k) = (5, 7, 6);
+        for (ls, rs, ds) in [
+            ((k, 1), (n, 1), (n, 1)),
+            ((1, m), (1, k), (1, m)),
+            ((2 * k, 2), (n + 3, 1), (3 * n, 2)),
+        ] {
+            for accumulate in [false, true] {
+                let mut got = data[..200].to_vec();
+                let mut want = got.clone();
+                let (lhs, rhs) = (&data[3..], &data[150..]);
+                product(&mut got, ds, accumulate, lhs, ls, rhs, rs, (m, n, k));
+                naive(&mut want, ds, accumulate, lhs, ls, rhs, rs, (m, n, k));
+                for (a, b) in got.iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{a} vs {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "out of range")]
+    fn a_view_past_its_slice_is_refused() {
+        let mut dst = vec![0f32; 4];
+        product(
+            &mut dst,
+            (2, 1),
+            false,
+            &[1.0; 3],
+            (2, 1),
+            &[1.0; 4],
+            (2, 1),
+            (2, 2, 2),
+        );
+    }
+}
