@@ -189,8 +189,8 @@ pub fn conv2d_candle(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> R
     Ok(x.conv2d(w, padding, stride, 1, 1)?)
 }
 
-/// A 2-D convolution as one matrix product of the kernel `(O, C·k²)` with the input's columns
-/// `(C·k², B·Ho·Wo)`, forward and backward in one operation ([`crate::graph::conv2d::conv2d`]).
+/// A 2-D convolution as the input's columns `(B·Ho·Wo, k·k·C)` times the kernel, per chunk of
+/// images, forward and backward in one operation ([`crate::graph::conv2d::conv2d`]).
 /// candle's own `conv2d` backward is a naive transposed convolution, much slower, and mis-shapes
 /// the input gradient of some strided convolutions ([`conv2d_candle`]).
 pub fn conv2d_unfolded(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
