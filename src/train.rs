@@ -157,16 +157,31 @@ pub fn keep_freed_memory() {
     }
 }
 
-/// Fixes candle's thread count for the process at the count candle would choose itself. Without
-/// `RAYON_NUM_THREADS`, candle 0.11 counts the physical cores again (reading `/proc/cpuinfo`) at
-/// every matrix product, hundreds of times per training step: 5–10 % of a `sim` policy step on
-/// the 2-core EPYC. Call it before any thread starts.
+/// Fixes candle's thread counts for the process. Two settings, each left alone where the user
+/// has set it:
+///
+/// - `RAYON_NUM_THREADS` at the count candle would choose itself (the physical cores): without
+///   it, candle 0.11 counts the physical cores again (reading `/proc/cpuinfo`) at every matrix
+///   product, hundreds of times per training step: 5–10 % of a `sim` policy step on the 2-core
+///   EPYC.
+/// - `CANDLE_NUM_THREADS=1`: candle's element-wise operations then run on the calling thread
+///   instead of candle's own pool of spinning workers. That pool and rayon's (the matrix
+///   products and the fused operations) are two sets of busy-waiting threads on the same cores;
+///   on the 2-core EPYC the step was 4–8 % faster on an idle machine with the pool off, and
+///   twice as fast with any other process running (policy step 2.09 → 0.97 s), where the
+///   caller waits spinning for a pool worker the scheduler has not run.
+///
+/// Call it before any thread starts.
 pub fn pin_thread_count() {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let threads = candle_core::utils::get_num_threads();
-        // SAFETY: setting the environment races only with other threads reading it, and the
-        // callers run this before starting any thread.
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
+    for (name, value) in [
+        ("RAYON_NUM_THREADS", candle_core::utils::get_num_threads()),
+        ("CANDLE_NUM_THREADS", 1),
+    ] {
+        if std::env::var_os(name).is_none() {
+            // SAFETY: setting the environment races only with other threads reading it, and
+            // the callers run this before starting any thread.
+            unsafe { std::env::set_var(name, value.to_string()) };
+        }
     }
 }
 
