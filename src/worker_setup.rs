@@ -210,6 +210,7 @@ pub fn build(
         seed: w.seed,
         rules: ChunkRules::from_config(&config.servo),
         limits: Limits::from_config(&config.servo),
+        fixed_latency_s: None,
     };
     let camera: Box<dyn CameraSource> = match models.cameras {
         Some(c) => c,
@@ -218,7 +219,8 @@ pub fn build(
     Worker::new(policy, models.estimator, camera, settings).map_err(|e| format!("worker: {e}"))
 }
 
-/// As [`build`], observing through `camera` (a lock-step harness's renderer).
+/// As [`build`], observing through `camera` (a lock-step harness's renderer), and planning
+/// with no inference latency, as the harness runs no simulated time while the networks do.
 pub fn build_with_camera(
     policy: PolicySource,
     estimator: Option<MaterialEstimator>,
@@ -226,7 +228,7 @@ pub fn build_with_camera(
     config: &Config,
     camera: Box<dyn CameraSource>,
 ) -> Result<Worker<Box<dyn CameraSource>>, String> {
-    build(
+    let mut worker = build(
         Models {
             policy,
             estimator,
@@ -235,5 +237,7 @@ pub fn build_with_camera(
         pose,
         config,
         None,
-    )
+    )?;
+    worker.plan_with_fixed_latency(0.0);
+    Ok(worker)
 }

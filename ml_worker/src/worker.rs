@@ -96,6 +96,12 @@ pub struct WorkerSettings {
     pub rules: ChunkRules,
     /// Limits (the servo's), for validation before pushing.
     pub limits: Limits,
+    /// Plan with this inference latency, s, instead of the measured one: `Some(0.0)` in a
+    /// lock-step harness, where inference takes no simulated time. The measured (wall-clock)
+    /// latency decides when a chunk is due and how much of the committed prefix is inpainted;
+    /// in lock-step it would make a trial depend on the machine's speed and load, so that the
+    /// same seed gave different rollouts.
+    pub fixed_latency_s: Option<f64>,
 }
 
 /// Counters, readable while the worker runs.
@@ -290,6 +296,7 @@ impl<C: CameraSource> Worker<C> {
             });
         }
         Ok(Self {
+            latency_s: settings.fixed_latency_s.unwrap_or(0.0),
             rng: StdRng::seed_from_u64(settings.seed),
             policy,
             estimator,
@@ -300,7 +307,6 @@ impl<C: CameraSource> Worker<C> {
             history: VecDeque::new(),
             seq: 0,
             awaiting: None,
-            latency_s: 0.0,
             material,
             pooled: vec![],
             estimated: None,
@@ -345,6 +351,13 @@ impl<C: CameraSource> Worker<C> {
     /// Running latency estimate from observation to a chunk ready to push, s.
     pub fn latency_s(&self) -> f64 {
         self.latency_s
+    }
+
+    /// Plans from now on with a fixed inference latency instead of the measured one (see
+    /// [`WorkerSettings::fixed_latency_s`]).
+    pub fn plan_with_fixed_latency(&mut self, latency_s: f64) {
+        self.settings.fixed_latency_s = Some(latency_s);
+        self.latency_s = latency_s;
     }
 
     /// The threshold on the queued horizon below which a new chunk is started, s: the
@@ -647,7 +660,10 @@ impl<C: CameraSource> Worker<C> {
             denoise_s: p.denoise_s,
             total_s: elapsed,
         };
-        self.latency_s = elapsed.max(0.8 * self.latency_s + 0.2 * elapsed);
+        self.latency_s = match self.settings.fixed_latency_s {
+            Some(fixed) => fixed,
+            None => elapsed.max(0.8 * self.latency_s + 0.2 * elapsed),
+        };
         self.stats.inferences.fetch_add(1, Ordering::Relaxed);
         Ok(Planned {
             chunk: c,

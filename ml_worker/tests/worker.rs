@@ -49,6 +49,7 @@ fn settings(forced: Option<usize>) -> WorkerSettings {
         seed: 7,
         rules: ChunkRules::from_config(&c.servo),
         limits: Limits::from_config(&c.servo),
+        fixed_latency_s: None,
     }
 }
 
@@ -198,6 +199,39 @@ fn the_committed_prefix_is_inpainted_at_the_new_chunks_due_times() {
     let free = p.chunk.actions()[p.inpainted];
     let want = prefix_at(s.t + (p.inpainted as f64 + 1.0) * dt);
     assert!((0..6).any(|j| (free[j] - want[j]).abs() > 1e-6));
+}
+
+#[test]
+fn a_lock_step_worker_plans_with_its_fixed_latency_whatever_inference_took() {
+    let mut w = tiny_worker(Some(0));
+    w.plan_with_fixed_latency(0.0);
+    let dt = w.policy().spec().action_dt;
+    let _ = w.plan(&status(1.0, ServoState::Holding)).unwrap();
+    // Inference took wall-clock time, none of it counts: the replanning threshold is the
+    // configured one and only what the servo has committed is held.
+    assert_eq!(w.latency_s(), 0.0);
+    let c = config();
+    let want_threshold = 0.3f64.max(ChunkRules::from_config(&c.servo).commit_horizon);
+    assert_eq!(w.replan_threshold(), want_threshold);
+    let mut s = status(2.0, ServoState::Tracking);
+    s.queue_horizon_s = 0.2;
+    s.commit_until = 2.0 + 4.5 * dt;
+    s.prefix_t0 = 2.0;
+    s.prefix_dt = dt;
+    s.prefix_len = PREFIX_LEN;
+    for k in 0..PREFIX_LEN {
+        s.prefix[k][..6].copy_from_slice(&POSE);
+        s.prefix[k][0] += 0.001 * k as f64;
+        s.prefix[k][6] = 0.5;
+    }
+    let p = w.plan(&s).unwrap();
+    // Due at 2 + (i + 1)·dt up to the commit point 2 + 4.5·dt: rows 0–3.
+    assert_eq!(p.inpainted, 4);
+    assert_eq!(w.latency_s(), 0.0);
+    // The measuring worker's estimate is the time its inferences took.
+    let mut measured = tiny_worker(Some(0));
+    let _ = measured.plan(&status(1.0, ServoState::Holding)).unwrap();
+    assert!(measured.latency_s() > 0.0);
 }
 
 #[test]
