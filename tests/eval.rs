@@ -236,6 +236,28 @@ fn an_evaluation_of_every_policy_kind_writes_every_table_resumes_and_merges_its_
         }
     }
 
+    // The same evaluation again, into another directory: the same trials, record for record
+    // (the wall time aside). In lock-step the worker plans with no inference latency, so
+    // neither the machine's speed nor its load changes a rollout.
+    let repeat = root.join("eval-repeat");
+    let _ = std::fs::remove_dir_all(&repeat);
+    run_ok(&eval_args(&repeat, &[]));
+    let records = |dir: &Path| -> Vec<String> {
+        let mut all: Vec<String> = std::fs::read_to_string(dir.join("trials.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let mut r: serde_json::Value = serde_json::from_str(l).unwrap();
+                r.as_object_mut().unwrap().remove("wall_s");
+                r.to_string()
+            })
+            .collect();
+        // Trials run in parallel finish in any order.
+        all.sort();
+        all
+    };
+    assert_eq!(records(&out), records(&repeat));
+
     // Resumed with the same settings: nothing runs again.
     let again = run_ok(&eval_args(&out, &[]));
     assert!(again.contains("10 done before, 0 to run"), "{again}");
