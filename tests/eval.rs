@@ -316,7 +316,10 @@ fn an_evaluation_of_every_policy_kind_writes_every_table_resumes_and_merges_its_
         os("--out"),
         path(&root.join("m2")),
     ]);
-    assert!(e.contains("are not shards of one evaluation"), "{e}");
+    assert!(
+        e.contains("neither a shard of one evaluation nor other policies"),
+        "{e}"
+    );
 
     // `--record`: one recording per trial, expert and policy alike, that `inspect` reads: every
     // tick of the trial (2 s at 500 Hz), the policy's chunks accepted or refused by the servo.

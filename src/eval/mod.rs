@@ -4,7 +4,8 @@
 //! grasped start to release and settling and is judged by the world's success test. The tables
 //! (`tables`) are written as markdown and JSON into the evaluation's directory, which also
 //! holds every finished trial (`store`), so an interrupted evaluation resumes where it stopped
-//! and shards run on several machines join with `eval merge`.
+//! and shards run on several machines, or policies evaluated at different times on the same
+//! starts, join with `eval merge`.
 
 pub mod plan;
 pub mod store;
@@ -34,7 +35,9 @@ pub struct EvalCli {
 
 #[derive(Debug, clap::Subcommand)]
 enum EvalCommand {
-    /// Joins the directories of an evaluation's shards into one and writes its tables.
+    /// Joins the directories of an evaluation's shards, or of evaluations of other policies on
+    /// the same starts (same clock, executions, cells, trials, seed and time limit), into one
+    /// and writes its tables.
     Merge(MergeArgs),
 }
 
@@ -120,7 +123,7 @@ pub struct EvalArgs {
 /// `eval merge`.
 #[derive(Debug, clap::Args)]
 struct MergeArgs {
-    /// The shards' directories.
+    /// The directories to join.
     #[arg(required = true)]
     shards: Vec<PathBuf>,
     /// The merged evaluation's directory (created; must not hold another evaluation).
@@ -444,23 +447,23 @@ fn report(dir: &Path, records: &[TrialRecord], m: &Manifest, json: bool) -> Resu
 }
 
 fn merge(args: &MergeArgs) -> Result<(), String> {
-    let first = store::read_manifest(&args.shards[0])?;
+    let mut merged = store::read_manifest(&args.shards[0])?;
+    merged.shard = None;
     let mut by_id: BTreeMap<String, TrialRecord> = BTreeMap::new();
     for dir in &args.shards {
         let m = store::read_manifest(dir)?;
-        if let Some(what) = store::difference(&first, &m) {
-            return Err(format!(
-                "{} and {} are not shards of one evaluation ({what})",
-                args.shards[0].display(),
-                dir.display()
-            ));
-        }
+        merged = store::joined(&merged, &m).map_err(|what| {
+            format!(
+                "{} does not join {}: neither a shard of one evaluation nor other policies on \
+                 the same starts ({what})",
+                dir.display(),
+                args.shards[0].display()
+            )
+        })?;
         for r in store::read_trials(dir)? {
             by_id.entry(r.key.id()).or_insert(r);
         }
     }
-    let mut merged = first.clone();
-    merged.shard = None;
     let out_manifest = args.out.join("manifest.json");
     if out_manifest.exists() {
         return Err(format!(

@@ -6,9 +6,10 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use clap::ValueEnum;
 use serde::{Deserialize, Serialize};
 
-use super::plan::{Shard, TrialKey};
+use super::plan::{PolicyKind, Shard, TrialKey};
 
 /// What an evaluation was asked to run; a resume must ask the same.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -213,6 +214,45 @@ pub fn difference(a: &Manifest, b: &Manifest) -> Option<String> {
         .map(|(what, x, y)| format!("{what} {x} there, {y} asked"))
 }
 
+/// Two evaluations' manifests as one: shards of one evaluation, or evaluations of other policies
+/// on the same starts (the same clock, executions, cells, trials, seed and time limit), so
+/// policies evaluated at different times join into one table. A weight both name must be the
+/// same path, else the same policy would stand for two networks.
+pub fn joined(a: &Manifest, b: &Manifest) -> Result<Manifest, String> {
+    let mut policies_aside = b.clone();
+    policies_aside.policies = a.policies.clone();
+    policies_aside.checkpoints = a.checkpoints.clone();
+    if let Some(what) = difference(a, &policies_aside) {
+        return Err(what);
+    }
+    let mut out = a.clone();
+    out.shard = None;
+    for (name, path) in &b.checkpoints {
+        match a.checkpoints.get(name) {
+            Some(there) if there != path => {
+                return Err(format!("{name} {there} there, {path} asked"));
+            }
+            Some(_) => {}
+            None => {
+                out.checkpoints.insert(name.clone(), path.clone());
+            }
+        }
+    }
+    let mut kinds: Vec<PolicyKind> = a
+        .policies
+        .iter()
+        .chain(&b.policies)
+        .map(|p| {
+            PolicyKind::from_str(p, false)
+                .map_err(|_| format!("policy {p:?} is not one this build knows"))
+        })
+        .collect::<Result<_, _>>()?;
+    kinds.sort();
+    kinds.dedup();
+    out.policies = kinds.iter().map(|k| k.name().to_string()).collect();
+    Ok(out)
+}
+
 /// The trials recorded in `dir`. A last line cut short (the process killed while writing it)
 /// is dropped and the file repaired; a damaged line before it is an error naming the line.
 pub fn read_trials(dir: &Path) -> Result<Vec<TrialRecord>, String> {
@@ -282,7 +322,6 @@ fn trials_path(dir: &Path) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::plan::PolicyKind;
     use dlo_config::{Execution, Material, Task};
 
     fn manifest() -> Manifest {
@@ -392,6 +431,43 @@ mod tests {
         let e = read_trials(&dir).unwrap_err();
         assert!(e.contains("line 1") || e.contains("line 2"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn evaluations_of_other_policies_on_the_same_starts_join_and_others_do_not() {
+        let mut oracle = manifest();
+        oracle.policies = vec!["oracle".into(), "estimated".into()];
+        oracle
+            .checkpoints
+            .insert("oracle".into(), "w/oracle".into());
+        oracle
+            .checkpoints
+            .insert("estimator".into(), "w/est".into());
+        let mut task_only = manifest();
+        task_only.policies = vec!["task-only".into()];
+        task_only
+            .checkpoints
+            .insert("task-only".into(), "w/task".into());
+        task_only.shard = Some(Shard { index: 1, count: 2 });
+        let j = joined(&task_only, &oracle).unwrap();
+        assert_eq!(j.policies, ["task-only", "oracle", "estimated"]);
+        assert_eq!(j.checkpoints.len(), 3);
+        assert_eq!(j.shard, None);
+        // The same policy with other weights would be two networks under one name.
+        let mut other = oracle.clone();
+        other
+            .checkpoints
+            .insert("oracle".into(), "w/oracle-2".into());
+        let e = joined(&oracle, &other).unwrap_err();
+        assert!(e.contains("oracle w/oracle there, w/oracle-2 asked"), "{e}");
+        // Other starts are not the same trials.
+        let mut seed = task_only.clone();
+        seed.seed = 7;
+        let e = joined(&oracle, &seed).unwrap_err();
+        assert!(e.contains("seed 0 there, 7 asked"), "{e}");
+        let mut policy = task_only.clone();
+        policy.policies = vec!["nobody".into()];
+        assert!(joined(&oracle, &policy).unwrap_err().contains("\"nobody\""));
     }
 
     #[test]
