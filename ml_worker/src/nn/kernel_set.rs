@@ -200,48 +200,22 @@ pub fn portable_madd(a: f32, b: f32, c: f32) -> f32 {
 pub(crate) fn library_product(
     dst: &mut [f32],
     lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
+    lhs_strides: (usize, usize),
     rhs: &[f32],
     (m, n, k): (usize, usize, usize),
     threads: usize,
 ) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    let lhs_reach = (m - 1) * lhs_rs + k.saturating_sub(1) * lhs_cs;
-    assert!(
-        dst.len() >= m * n && rhs.len() >= k * n && (k == 0 || lhs_reach < lhs.len()),
-        "library product: operand sizes"
+    super::strided_product::product(
+        dst,
+        (n, 1),
+        false,
+        lhs,
+        lhs_strides,
+        rhs,
+        (n, 1),
+        (m, n, k),
+        threads,
     );
-    // SAFETY: every index the product touches lies inside its slice (asserted above): dst
-    // (i, j) at i·n + j, lhs (i, c) at i·lhs_rs + c·lhs_cs, rhs (c, j) at c·n + j.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            1,
-            n as isize,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            if threads > 1 {
-                gemm::Parallelism::Rayon(threads)
-            } else {
-                gemm::Parallelism::None
-            },
-        )
-    }
 }
 
 /// Whether the CPU runs AVX-512F with FMA.

@@ -9,5 +9,6 @@ pub mod kernel_set;
 pub(crate) mod kernels;
 pub mod layers;
 pub mod models;
+pub mod strided_product;
 #[cfg(test)]
 mod test_values;

@@ -19,8 +19,8 @@ use candle_core::{CpuStorage, Device, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::fused::{f32_slice, with_values};
-use super::strided_product::product;
 use crate::error::Result;
+use ml_worker::nn::strided_product::product;
 
 /// About how many floats of columns one chunk of images unfolds at a time (16 MiB). The
 /// columns of a whole batch are k² times its input (the stem's: 53 MB for 64 frames), above the
@@ -164,7 +164,7 @@ impl Geometry {
 }
 
 /// `(N, R, C)` → `(N, C, R)`: each contiguous `R × C` matrix of `src` transposed into `dst`.
-pub(crate) fn transpose_each_into(src: &[f32], dst: &mut [f32], r: usize, c: usize) {
+fn transpose_each_into(src: &[f32], dst: &mut [f32], r: usize, c: usize) {
     debug_assert_eq!(src.len(), dst.len());
     dst.par_chunks_mut(r * c)
         .zip(src.par_chunks(r * c))
@@ -184,7 +184,7 @@ pub(crate) fn transpose_each_into(src: &[f32], dst: &mut [f32], r: usize, c: usi
 }
 
 /// `(N, R, C)` → `(N, C, R)`, into a new array.
-pub(crate) fn transpose_each(v: &[f32], r: usize, c: usize) -> Vec<f32> {
+fn transpose_each(v: &[f32], r: usize, c: usize) -> Vec<f32> {
     let mut out = vec![0f32; v.len()];
     transpose_each_into(v, &mut out, r, c);
     out
@@ -223,6 +223,7 @@ impl Conv2dOp {
         let (o, p, taps) = (g.o, g.out_plane(), g.taps());
         let wt = self.kernel_to_taps(w);
         let mut out = vec![0f32; g.b * o * p];
+        let threads = rayon::current_num_threads();
         for r in self.chunks() {
             let n = r.len();
             let cols = g.columns(&g.pad(&x[r.start * g.in_image()..], n), n);
@@ -238,6 +239,7 @@ impl Conv2dOp {
                 &wt,
                 (1, taps),
                 (n * p, o, taps),
+                threads,
             );
             transpose_each_into(&y, &mut out[r.start * o * p..r.end * o * p], p, o);
         }
@@ -258,6 +260,7 @@ impl Conv2dOp {
         let wt = self.kernel_to_taps(w);
         let mut dwt = kernel.then(|| vec![0f32; o * taps]);
         let mut dx = input.then(|| vec![0f32; g.b * g.in_image()]);
+        let threads = rayon::current_num_threads();
         for (i, r) in self.chunks().enumerate() {
             let n = r.len();
             // `(n, O, Ho, Wo)` → `(n·Ho·Wo, O)`, the products' layout.
@@ -275,6 +278,7 @@ impl Conv2dOp {
                     &gt,
                     (o, 1),
                     (taps, o, n * p),
+                    threads,
                 );
             }
             if let Some(dx) = dx.as_mut() {
@@ -289,6 +293,7 @@ impl Conv2dOp {
                     &wt,
                     (taps, 1),
                     (n * p, taps, o),
+                    threads,
                 );
                 let folded = g.crop(&g.fold(&dcols, n), n);
                 dx[r.start * g.in_image()..r.end * g.in_image()].copy_from_slice(&folded);

@@ -11,5 +11,4 @@ pub mod fused;
 pub mod layers;
 pub mod policy_net;
 pub mod resnet;
-mod strided_product;
 pub mod unet;

@@ -1,15 +1,16 @@
 //! Matrix products over strided views of plain slices, on the `gemm` crate's kernels (the ones
-//! candle's own `matmul` calls), for the fused operations that need what `matmul` does not
-//! offer: transposed views without a copy and accumulation into the destination.
+//! candle's own `matmul` calls): the library kernel set's products here, and the trainer's fused
+//! operations, which need what `matmul` does not offer (transposed views without a copy,
+//! accumulation into the destination).
 
 /// A strided matrix view's strides: `(row stride, column stride)`.
-pub(crate) type Strides = (usize, usize);
+pub type Strides = (usize, usize);
 
 /// `dst (m × n) = [dst +] lhs (m × k) · rhs (k × n)`, each operand a view with its own strides
-/// starting at its slice's first element; on rayon's pool when it has more than one thread.
-/// Panics if a view reaches outside its slice.
+/// starting at its slice's first element; on rayon's pool with `threads` > 1. Panics if a view
+/// reaches outside its slice.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn product(
+pub fn product(
     dst: &mut [f32],
     ds: Strides,
     accumulate: bool,
@@ -18,6 +19,7 @@ pub(crate) fn product(
     rhs: &[f32],
     rs: Strides,
     (m, n, k): (usize, usize, usize),
+    threads: usize,
 ) {
     if m == 0 || n == 0 {
         return;
@@ -45,7 +47,6 @@ pub(crate) fn product(
         reach(rs, k, n) < rhs.len(),
         "product: rhs view out of range"
     );
-    let threads = rayon::current_num_threads();
     // SAFETY: every element the product reads or writes lies inside its slice (asserted above
     // for the farthest element of each view, all strides being non-negative); `dst` is a unique
     // borrow, so it aliases neither operand.
@@ -118,7 +119,7 @@ mod tests {
                 let mut got = data[..200].to_vec();
                 let mut want = got.clone();
                 let (lhs, rhs) = (&data[3..], &data[150..]);
-                product(&mut got, ds, accumulate, lhs, ls, rhs, rs, (m, n, k));
+                product(&mut got, ds, accumulate, lhs, ls, rhs, rs, (m, n, k), 1);
                 naive(&mut want, ds, accumulate, lhs, ls, rhs, rs, (m, n, k));
                 for (a, b) in got.iter().zip(&want) {
                     assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{a} vs {b}");
@@ -140,6 +141,7 @@ mod tests {
             &[1.0; 4],
             (2, 1),
             (2, 2, 2),
+            1,
         );
     }
 }
