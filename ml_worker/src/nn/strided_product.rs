@@ -24,7 +24,6 @@ pub fn product(
     if m == 0 || n == 0 {
         return;
     }
-    let reach = |(r, c): Strides, rows: usize, cols: usize| (rows - 1) * r + (cols - 1) * c;
     assert!(
         reach(ds, m, n) < dst.len(),
         "product: dst view out of range"
@@ -39,6 +38,79 @@ pub fn product(
         }
         return;
     }
+    // SAFETY: `dst` is a unique borrow of initialised floats and the view lies inside it.
+    unsafe {
+        product_raw(
+            dst.as_mut_ptr(),
+            ds,
+            accumulate,
+            lhs,
+            ls,
+            rhs,
+            rs,
+            (m, n, k),
+            threads,
+        )
+    }
+}
+
+/// `lhs (m × k) · rhs (k × n)` as a new row-major `m × n` vector, written by the product
+/// without being zero-filled first (for large outputs the fill is a pass over memory of its
+/// own).
+pub fn new_product(
+    lhs: &[f32],
+    ls: Strides,
+    rhs: &[f32],
+    rs: Strides,
+    (m, n, k): (usize, usize, usize),
+    threads: usize,
+) -> Vec<f32> {
+    if m == 0 || n == 0 || k == 0 {
+        return vec![0.0; m * n];
+    }
+    let mut out: Vec<f32> = Vec::with_capacity(m * n);
+    // SAFETY: the view `(n, 1)` over `m · n` floats is the whole capacity; a product that does
+    // not accumulate writes every element of its destination view and reads none, so every
+    // element is initialised when the length is set.
+    unsafe {
+        product_raw(
+            out.as_mut_ptr(),
+            (n, 1),
+            false,
+            lhs,
+            ls,
+            rhs,
+            rs,
+            (m, n, k),
+            threads,
+        );
+        out.set_len(m * n);
+    }
+    out
+}
+
+/// The farthest element of an `rows × cols` view with strides `(r, c)`.
+fn reach((r, c): Strides, rows: usize, cols: usize) -> usize {
+    (rows - 1) * r + (cols - 1) * c
+}
+
+/// The product into the view at `dst`, `m, n, k ≥ 1`.
+///
+/// # Safety
+/// The destination view (`m × n`, strides `ds`) must lie inside one allocation that nothing
+/// else accesses during the call, and its elements must be initialised when `accumulate`.
+#[allow(clippy::too_many_arguments)]
+unsafe fn product_raw(
+    dst: *mut f32,
+    ds: Strides,
+    accumulate: bool,
+    lhs: &[f32],
+    ls: Strides,
+    rhs: &[f32],
+    rs: Strides,
+    (m, n, k): (usize, usize, usize),
+    threads: usize,
+) {
     assert!(
         reach(ls, m, k) < lhs.len(),
         "product: lhs view out of range"
@@ -47,15 +119,15 @@ pub fn product(
         reach(rs, k, n) < rhs.len(),
         "product: rhs view out of range"
     );
-    // SAFETY: every element the product reads or writes lies inside its slice (asserted above
-    // for the farthest element of each view, all strides being non-negative); `dst` is a unique
-    // borrow, so it aliases neither operand.
+    // SAFETY: every operand element the product reads lies inside its slice (asserted above
+    // for the farthest element of each view, all strides being non-negative); the destination
+    // is the caller's to guarantee, and as a unique allocation it aliases neither operand.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             ds.1 as isize,
             ds.0 as isize,
             accumulate,
@@ -121,6 +193,31 @@ mod tests {
                 let (lhs, rhs) = (&data[3..], &data[150..]);
                 product(&mut got, ds, accumulate, lhs, ls, rhs, rs, (m, n, k), 1);
                 naive(&mut want, ds, accumulate, lhs, ls, rhs, rs, (m, n, k));
+                for (a, b) in got.iter().zip(&want) {
+                    assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{a} vs {b}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_new_product_is_the_product_into_zeros() {
+        let data: Vec<f32> = (0..400).map(|i| ((i * 37) % 23) as f32 - 11.0).collect();
+        for (m, n, k) in [(5, 7, 6), (1, 1, 1), (3, 4, 0), (0, 4, 2)] {
+            for (ls, rs) in [((k, 1), (n, 1)), ((1, m), (1, k))] {
+                let got = new_product(&data[3..], ls, &data[150..], rs, (m, n, k), 2);
+                let mut want = vec![0f32; m * n];
+                naive(
+                    &mut want,
+                    (n, 1),
+                    false,
+                    &data[3..],
+                    ls,
+                    &data[150..],
+                    rs,
+                    (m, n, k),
+                );
+                assert_eq!(got.len(), m * n);
                 for (a, b) in got.iter().zip(&want) {
                     assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{a} vs {b}");
                 }

@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::fused::{f32_slice, with_values};
 use crate::error::Result;
-use ml_worker::nn::strided_product::product;
+use ml_worker::nn::strided_product::{new_product, product};
 
 /// About how many floats of columns one chunk of images unfolds at a time (16 MiB). The
 /// columns of a whole batch are k² times its input (the stem's: 53 MB for 64 frames), above the
@@ -122,18 +122,28 @@ impl Geometry {
     /// `(b·Ho + oy)·Wo + ox`, column `(di·k + dj)·C + c`.
     fn columns(&self, xp: &[f32], n: usize) -> Vec<f32> {
         let (wo, wp, taps, run) = (self.wo(), self.wp(), self.taps(), self.k * self.c);
-        let mut out = vec![0f32; n * self.out_plane() * taps];
-        out.par_chunks_mut(wo * taps)
+        let len = n * self.out_plane() * taps;
+        // Written in place of a zero-filled buffer: every element is written once below, and
+        // zero-filling first (on the calling thread, before the parallel copy) was a fifth of
+        // the policy's training step.
+        let mut out = Vec::with_capacity(len);
+        out.spare_capacity_mut()[..len]
+            .par_chunks_mut(wo * taps)
             .enumerate()
             .for_each(|(line, dst)| {
                 let (b, oy) = (line / self.ho(), line % self.ho());
                 for (ox, row) in dst.chunks_mut(taps).enumerate() {
                     for (di, part) in row.chunks_mut(run).enumerate() {
                         let y = b * self.hp() + oy * self.stride + di;
-                        part.copy_from_slice(&xp[(y * wp + ox * self.stride) * self.c..][..run]);
+                        part.write_copy_of_slice(
+                            &xp[(y * wp + ox * self.stride) * self.c..][..run],
+                        );
                     }
                 }
             });
+        // SAFETY: the `n·Ho` lines of `Wo·k·k·C` floats cover `0..len`, and each pixel's row
+        // is its `k` runs of `k·C` floats, each written above.
+        unsafe { out.set_len(len) };
         out
     }
 
@@ -229,18 +239,7 @@ impl Conv2dOp {
             let cols = g.columns(&g.pad(&x[r.start * g.in_image()..], n), n);
             // `(n·Ho·Wo, O) = columns · kernelᵀ`, each image's `(Ho·Wo, O)` then transposed
             // into the output's `(O, Ho, Wo)`.
-            let mut y = vec![0f32; n * p * o];
-            product(
-                &mut y,
-                (o, 1),
-                false,
-                &cols,
-                (taps, 1),
-                &wt,
-                (1, taps),
-                (n * p, o, taps),
-                threads,
-            );
+            let y = new_product(&cols, (taps, 1), &wt, (1, taps), (n * p, o, taps), threads);
             transpose_each_into(&y, &mut out[r.start * o * p..r.end * o * p], p, o);
         }
         out
@@ -283,18 +282,7 @@ impl Conv2dOp {
             }
             if let Some(dx) = dx.as_mut() {
                 // The columns' gradient `(n·Ho·Wo, k·k·C) = gradᵀ · kernel`, folded back.
-                let mut dcols = vec![0f32; n * p * taps];
-                product(
-                    &mut dcols,
-                    (taps, 1),
-                    false,
-                    &gt,
-                    (o, 1),
-                    &wt,
-                    (taps, 1),
-                    (n * p, taps, o),
-                    threads,
-                );
+                let dcols = new_product(&gt, (o, 1), &wt, (taps, 1), (n * p, taps, o), threads);
                 let folded = g.crop(&g.fold(&dcols, n), n);
                 dx[r.start * g.in_image()..r.end * g.in_image()].copy_from_slice(&folded);
             }

@@ -5,6 +5,8 @@
 //! - [`group_norm`]: GroupNorm with its affine parameters, forward and backward in one pass
 //!   each over a group;
 //! - [`add_relu`]: a residual block's `relu(a + b)`;
+//! - [`mish`]: the U-Net's activation `x · tanh(softplus(x))` (nine element-wise tensors
+//!   composed, each on one thread, and more in its backward);
 //! - [`max_pool_3x3_s2`]: the ResNet stem's `MaxPool2d(3, 2, 1)` (composed from nine strided
 //!   views, its backward built a zero-filled copy of the padded input per view).
 //!
@@ -260,6 +262,76 @@ pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     Ok(a.contiguous()?.apply_op2(&b.contiguous()?, AddRelu)?)
 }
 
+/// Values per task of the element-wise operations.
+const ELEMENTWISE_CHUNK: usize = 1 << 14;
+
+/// Mish and its derivative at `x`: `mish(x) = x · t` with `t = tanh(softplus(x))`, and
+/// `mish'(x) = t + x · (1 − t²) · σ(x)`, softplus' derivative being the logistic σ. Softplus
+/// is `max(x, 0) + ln(1 + e^−|x|)` and σ is taken from the side where the exponential does
+/// not overflow, so neither overflows for large |x|.
+fn mish_and_slope(x: f32) -> (f32, f32) {
+    let e = (-x.abs()).exp();
+    let t = (x.max(0.0) + e.ln_1p()).tanh();
+    let sigmoid = if x >= 0.0 {
+        1.0 / (1.0 + e)
+    } else {
+        e / (1.0 + e)
+    };
+    (x * t, t + x * (1.0 - t * t) * sigmoid)
+}
+
+struct Mish;
+
+impl CustomOp1 for Mish {
+    fn name(&self) -> &'static str {
+        "mish"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, "mish")?;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(ELEMENTWISE_CHUNK)
+            .zip(x.par_chunks(ELEMENTWISE_CHUNK))
+            .for_each(|(o, x)| {
+                for (o, &x) in o.iter_mut().zip(x) {
+                    *o = mish_and_slope(x).0;
+                }
+            });
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let dx: Vec<f32> = with_values(arg, |x| {
+            with_values(grad, |g| {
+                let mut dx = vec![0f32; x.len()];
+                dx.par_chunks_mut(ELEMENTWISE_CHUNK)
+                    .zip(
+                        x.par_chunks(ELEMENTWISE_CHUNK)
+                            .zip(g.par_chunks(ELEMENTWISE_CHUNK)),
+                    )
+                    .for_each(|(d, (x, g))| {
+                        for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
+                            *d = g * mish_and_slope(x).1;
+                        }
+                    });
+                dx
+            })
+        })??;
+        Ok(Some(Tensor::from_vec(dx, arg.dims(), &Device::Cpu)?))
+    }
+}
+
+/// `mish(x) = x · tanh(softplus(x))` element by element, forward and backward in one pass
+/// each, finite for large |x|.
+pub fn mish(x: &Tensor) -> Result<Tensor> {
+    Ok(x.contiguous()?.apply_op1(Mish)?)
+}
+
 /// `MaxPool2d(3, stride 2, padding 1)` over `(B, C, H, W)` planes, with PyTorch's semantics:
 /// padding counts as −∞, and the backward sends each output's gradient to the first maximum of
 /// its window in row-major order (a NaN counts as the maximum, so it propagates).
@@ -406,6 +478,57 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn mish_matches_the_composed_version_with_gradients_and_stays_finite() {
+        let x = Var::from_tensor(&randn(&[3, 40, 17], 11).affine(4.0, 0.0).unwrap()).unwrap();
+        let up = randn(&[3, 40, 17], 12);
+        let fused = mish(x.as_tensor()).unwrap();
+        // The composed definition, autograd through candle's own operations.
+        let t = x.as_tensor();
+        let softplus = (t.relu().unwrap()
+            + (t.abs().unwrap().neg().unwrap().exp().unwrap() + 1.0)
+                .unwrap()
+                .log()
+                .unwrap())
+        .unwrap();
+        let composed = (t * softplus.tanh().unwrap()).unwrap();
+        close(&fused, &composed, 1e-5);
+        let g1 = (fused * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g2 = (composed * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        close(
+            g1.get(x.as_tensor()).unwrap(),
+            g2.get(x.as_tensor()).unwrap(),
+            1e-5,
+        );
+        // Far out on both sides: the identity and zero, with their slopes, and no overflow.
+        let far = Var::from_tensor(
+            &Tensor::new(&[-100f32, -5.0, 0.0, 5.0, 100.0], &Device::Cpu).unwrap(),
+        )
+        .unwrap();
+        let y = mish(far.as_tensor()).unwrap();
+        let v = y.to_vec1::<f32>().unwrap();
+        assert!(
+            (v[4] - 100.0).abs() < 1e-4 && v[0].abs() < 1e-4 && v[2] == 0.0,
+            "{v:?}"
+        );
+        let g = y.sum_all().unwrap().backward().unwrap();
+        let g = g.get(far.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        assert!(g.iter().all(|e| e.is_finite()), "{g:?}");
+        assert!((g[4] - 1.0).abs() < 1e-4 && g[0].abs() < 1e-4, "{g:?}");
+        // mish'(0) = tanh(ln 2) = 0.6.
+        assert!((g[2] - 0.6).abs() < 1e-6, "{g:?}");
     }
 
     #[test]

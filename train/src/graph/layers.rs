@@ -264,13 +264,6 @@ impl GroupNorm {
     }
 }
 
-/// `mish(x) = x · tanh(softplus(x))`, with softplus computed as `relu(x) + ln(1 + e^−|x|)` so
-/// that neither it nor its gradient overflows for large |x|.
-pub fn mish(x: &Tensor) -> Result<Tensor> {
-    let softplus = (x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
-    Ok((x * softplus.tanh()?)?)
-}
-
 /// Inverted dropout with a mask from the trainer's seeded generator (candle's own dropout draws
 /// from an unseedable generator): kept values are scaled by `1/(1 − p)`.
 pub fn dropout(x: &Tensor, p: f64, rng: Option<&mut rand::rngs::StdRng>) -> Result<Tensor> {
@@ -369,22 +362,6 @@ mod tests {
             .unwrap();
         assert_eq!(got.dims(), &[2, 5, 12]);
         close(&got, &want, 1e-5);
-    }
-
-    #[test]
-    fn mish_gradient_is_finite_for_large_inputs() {
-        let x = Var::from_tensor(
-            &Tensor::new(&[-100f32, -5.0, 0.0, 5.0, 100.0], &Device::Cpu).unwrap(),
-        )
-        .unwrap();
-        let y = mish(x.as_tensor()).unwrap();
-        let v = y.to_vec1::<f32>().unwrap();
-        assert!((v[4] - 100.0).abs() < 1e-4 && v[0].abs() < 1e-4);
-        let g = y.sum_all().unwrap().backward().unwrap();
-        let g = g.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
-        assert!(g.iter().all(|e| e.is_finite()), "{g:?}");
-        assert!((g[4] - 1.0).abs() < 1e-4);
-        let _ = DType::F32;
     }
 
     #[test]

@@ -5,7 +5,8 @@
 use candle_core::{DType, Tensor};
 
 use crate::error::Result;
-use crate::graph::layers::{Conv1d, GroupNorm, Linear, Upsample1d, mish};
+use crate::graph::fused::mish;
+use crate::graph::layers::{Conv1d, GroupNorm, Linear, Upsample1d};
 use crate::params::Scope;
 use ml_worker::nn::models::unet1d::{UNetSpec, sinusoidal_embedding};
 
