@@ -4,6 +4,8 @@
 //! the best one-to-one assignment of clusters to materials; and the probability it gave the true
 //! material in successful against failed trials of each cell.
 
+use std::collections::BTreeMap;
+
 use dlo_config::{Execution, Material, Task};
 use rt_core::contract::MATERIALS;
 use serde::Serialize;
@@ -154,6 +156,75 @@ pub fn paper_table1(name: &str) -> Option<f64> {
     }
 }
 
+/// Two policies, or one policy under two execution schemes, on the same starts: every trial of
+/// one matched with the other's trial of the same cell and trial number (the same start state
+/// and seeds), and how often only one of the two succeeded.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PairedRow {
+    /// The first side (a policy, or `policy scheme`).
+    pub a: String,
+    /// The second side.
+    pub b: String,
+    /// Matched pairs.
+    pub pairs: u32,
+    /// Both succeeded.
+    pub both: u32,
+    /// Only `a` succeeded.
+    pub only_a: u32,
+    /// Only `b` succeeded.
+    pub only_b: u32,
+    /// The exact two-sided McNemar test of `only_a` against `only_b`: the probability of a split
+    /// at least this uneven if either side were as likely to be the one that succeeds.
+    pub p_value: f64,
+}
+
+/// The exact two-sided McNemar p-value of `b` against `c` discordant pairs: twice the binomial
+/// (n = b + c, ½) tail at min(b, c), at most 1.
+pub fn mcnemar_exact(b: u32, c: u32) -> f64 {
+    let n = b + c;
+    let k = b.min(c);
+    // Σ_{i ≤ k} C(n, i) / 2ⁿ with each term's logarithm carried from the last, so that neither
+    // 2⁻ⁿ nor the coefficients leave the range of a float for any n.
+    let ln_scale = -(n as f64) * std::f64::consts::LN_2;
+    let mut ln_coefficient = 0.0;
+    let mut tail = ln_scale.exp();
+    for i in 0..k {
+        ln_coefficient += ((n - i) as f64 / (i + 1) as f64).ln();
+        tail += (ln_coefficient + ln_scale).exp();
+    }
+    (2.0 * tail).min(1.0)
+}
+
+/// `a`'s and `b`'s records matched by cell and trial (None when no trial matches).
+fn paired(a: &str, b: &str, ra: &[&TrialRecord], rb: &[&TrialRecord]) -> Option<PairedRow> {
+    let start = |r: &TrialRecord| (r.key.task.index(), r.key.material.index(), r.key.trial);
+    let other: BTreeMap<(usize, usize, u32), bool> =
+        rb.iter().map(|r| (start(r), r.success)).collect();
+    let mut row = PairedRow {
+        a: a.into(),
+        b: b.into(),
+        pairs: 0,
+        both: 0,
+        only_a: 0,
+        only_b: 0,
+        p_value: 1.0,
+    };
+    for r in ra {
+        let Some(&sb) = other.get(&start(r)) else {
+            continue;
+        };
+        row.pairs += 1;
+        match (r.success, sb) {
+            (true, true) => row.both += 1,
+            (true, false) => row.only_a += 1,
+            (false, true) => row.only_b += 1,
+            (false, false) => {}
+        }
+    }
+    row.p_value = mcnemar_exact(row.only_a, row.only_b);
+    (row.pairs > 0).then_some(row)
+}
+
 /// Every table of one execution scheme.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ExecutionTables {
@@ -175,6 +246,8 @@ pub struct ExecutionTables {
     pub pace: Vec<PaceRow>,
     /// The boundary velocity response, per policy whose trials recorded boundaries.
     pub boundaries: Vec<BoundaryRow>,
+    /// Every two policies on the same starts.
+    pub paired: Vec<PairedRow>,
 }
 
 /// The change of commanded TCP velocity across a policy's chunk boundaries, by how the
@@ -268,6 +341,8 @@ pub struct Tables {
     pub trials: usize,
     /// Per execution scheme, in the order asked.
     pub executions: Vec<ExecutionTables>,
+    /// Each policy under every two schemes, on the same starts.
+    pub schemes_paired: Vec<PairedRow>,
 }
 
 fn rate_of<'a>(records: impl Iterator<Item = &'a TrialRecord>) -> Option<Rate> {
@@ -288,6 +363,7 @@ pub fn compute(
     materials: &[Material],
     cluster_seed: u64,
 ) -> Tables {
+    let executions_asked = executions;
     let executions = executions
         .iter()
         .map(|&execution| {
@@ -418,6 +494,13 @@ pub fn compute(
                 .iter()
                 .filter_map(|&p| boundary_row(p, of(p).collect()))
                 .collect();
+            let mut paired_rows = vec![];
+            for (i, &a) in policies.iter().enumerate() {
+                for &b in &policies[i + 1..] {
+                    let (ra, rb): (Vec<_>, Vec<_>) = (of(a).collect(), of(b).collect());
+                    paired_rows.extend(paired(a.name(), b.name(), &ra, &rb));
+                }
+            }
             ExecutionTables {
                 execution,
                 policies: policies.to_vec(),
@@ -428,12 +511,33 @@ pub fn compute(
                 estimator_table,
                 pace,
                 boundaries,
+                paired: paired_rows,
             }
         })
         .collect();
+    let mut schemes_paired = vec![];
+    for &p in policies {
+        for (i, &ea) in executions_asked.iter().enumerate() {
+            for &eb in &executions_asked[i + 1..] {
+                let side = |e: Execution| -> Vec<&TrialRecord> {
+                    records
+                        .iter()
+                        .filter(|r| r.key.execution == e && r.key.policy == p)
+                        .collect()
+                };
+                schemes_paired.extend(paired(
+                    &format!("{} {}", p.name(), ea.name()),
+                    &format!("{} {}", p.name(), eb.name()),
+                    &side(ea),
+                    &side(eb),
+                ));
+            }
+        }
+    }
     Tables {
         trials: records.len(),
         executions,
+        schemes_paired,
     }
 }
 
@@ -569,6 +673,10 @@ pub fn markdown(t: &Tables) -> String {
                 "\nmm per action step, mean ± standard error over every boundary of the policy's trials; a condition is still when no material probability moved by more than 0.01."
             );
         }
+        if !e.paired.is_empty() {
+            let _ = writeln!(s, "\n### Policies on the same starts\n");
+            paired_table(&mut s, &e.paired);
+        }
         if !e.pace.is_empty() {
             let _ = writeln!(
                 s,
@@ -658,7 +766,39 @@ pub fn markdown(t: &Tables) -> String {
         }
         s.push('\n');
     }
+    if !t.schemes_paired.is_empty() {
+        let _ = writeln!(s, "## Execution schemes on the same starts\n");
+        paired_table(&mut s, &t.schemes_paired);
+        s.push('\n');
+    }
     s
+}
+
+/// Paired rows as a markdown table with what its columns mean.
+fn paired_table(s: &mut String, rows: &[PairedRow]) {
+    use std::fmt::Write;
+    let _ = writeln!(
+        s,
+        "| A | B | pairs | both | only A | only B | neither | p (exact McNemar) |\n|---|---|---|---|---|---|---|---|"
+    );
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {:.3} |",
+            r.a,
+            r.b,
+            r.pairs,
+            r.both,
+            r.only_a,
+            r.only_b,
+            r.pairs - r.both - r.only_a - r.only_b,
+            r.p_value
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nEach trial of A matched with B's trial of the same cell and number (the same start); p: the chance of a split between \"only A\" and \"only B\" at least this uneven were each side as likely to be the one that succeeds."
+    );
 }
 
 #[cfg(test)]
@@ -892,6 +1032,112 @@ mod tests {
         assert!(md.contains("| cotton | 50.0 % (1/2)"), "{md}");
         assert!(
             md.contains("| *the paper's average* | 41.7 % | 60.0 % |"),
+            "{md}"
+        );
+    }
+
+    #[test]
+    fn mcnemar_matches_the_binomial_tail() {
+        // 10 against 2: (C(12,0) + C(12,1) + C(12,2)) / 2^12 = 79 / 4096, doubled.
+        assert!((mcnemar_exact(10, 2) - 2.0 * 79.0 / 4096.0).abs() < 1e-12);
+        assert!((mcnemar_exact(2, 10) - mcnemar_exact(10, 2)).abs() < 1e-15);
+        // 5 against 0: 2 / 32.
+        assert!((mcnemar_exact(5, 0) - 0.0625).abs() < 1e-12);
+        // An even split, or none, says nothing.
+        assert_eq!(mcnemar_exact(3, 3), 1.0);
+        assert_eq!(mcnemar_exact(0, 0), 1.0);
+        // Far out: finite, tiny, and symmetric (no overflow of the binomial coefficients).
+        let p = mcnemar_exact(400, 100);
+        assert!(p > 0.0 && p < 1e-30, "{p}");
+        // Past 2⁻¹⁰⁷⁴ (a float's smallest): an even split of 3000 is still p = 1, and 1400
+        // against 1600 is far from 0 (normal approximation: z = 3.65, p ≈ 2.6e-4).
+        assert_eq!(mcnemar_exact(1500, 1500), 1.0);
+        let p = mcnemar_exact(1400, 1600);
+        assert!(p > 1e-4 && p < 6e-4, "{p}");
+    }
+
+    #[test]
+    fn policies_and_schemes_are_paired_on_the_same_starts() {
+        let mut records = vec![];
+        // Oracle against Task-only on C cotton, trials 0-4: both, only oracle (×2), only
+        // task-only, neither. Trial 5 has no task-only partner and is left out.
+        for (trial, o, t) in [
+            (0, true, true),
+            (1, true, false),
+            (2, true, false),
+            (3, false, true),
+            (4, false, false),
+        ] {
+            records.push(rec(PolicyKind::Oracle, Task::C, Material::Cotton, trial, o));
+            records.push(rec(
+                PolicyKind::TaskOnly,
+                Task::C,
+                Material::Cotton,
+                trial,
+                t,
+            ));
+        }
+        records.push(rec(PolicyKind::Oracle, Task::C, Material::Cotton, 5, true));
+        // The same trial numbers in another cell are other starts: paired within their cell.
+        records.push(rec(
+            PolicyKind::Oracle,
+            Task::SV,
+            Material::Cotton,
+            0,
+            false,
+        ));
+        records.push(rec(
+            PolicyKind::TaskOnly,
+            Task::SV,
+            Material::Cotton,
+            0,
+            true,
+        ));
+        // The Oracle under async: trial 0 and 1 of C cotton, both succeeding.
+        for trial in [0, 1] {
+            let mut r = rec(PolicyKind::Oracle, Task::C, Material::Cotton, trial, true);
+            r.key.execution = Execution::Async;
+            records.push(r);
+        }
+        let t = compute(
+            &records,
+            &[Execution::Paper, Execution::Async],
+            &[PolicyKind::TaskOnly, PolicyKind::Oracle],
+            &[Task::C, Task::SV],
+            &[Material::Cotton],
+            0,
+        );
+        let row = &t.executions[0].paired[0];
+        assert_eq!((row.a.as_str(), row.b.as_str()), ("task-only", "oracle"));
+        assert_eq!(
+            (row.pairs, row.both, row.only_a, row.only_b),
+            (6, 1, 2, 2),
+            "{row:?}"
+        );
+        assert_eq!(row.p_value, 1.0);
+        assert!(
+            t.executions[1].paired.is_empty(),
+            "no task-only trial under async"
+        );
+        let schemes = &t.schemes_paired;
+        assert_eq!(schemes.len(), 1, "{schemes:?}");
+        assert_eq!(schemes[0].a, "oracle paper");
+        assert_eq!(
+            (
+                schemes[0].pairs,
+                schemes[0].both,
+                schemes[0].only_a,
+                schemes[0].only_b
+            ),
+            (2, 2, 0, 0)
+        );
+        let md = markdown(&t);
+        assert!(
+            md.contains("| task-only | oracle | 6 | 1 | 2 | 2 | 1 | 1.000 |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("## Execution schemes on the same starts"),
             "{md}"
         );
     }
