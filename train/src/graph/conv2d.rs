@@ -29,7 +29,8 @@ use ml_worker::nn::strided_product::{new_product, product};
 /// took half of the stem's forward time. A chunk stays in the allocator's reused memory.
 const COLUMN_CHUNK: usize = 1 << 22;
 
-/// The shapes of a convolution of `(B, C, H, W)` by `(O, C, k, k)`.
+/// The shapes of a convolution of `(B, C, H, W)` by `(O, C, kh, kw)`, padded by `ph` rows and
+/// `pw` columns on each side (a 1-D convolution is one row: `H = kh = 1`, `ph = 0`).
 #[derive(Debug, Clone, Copy)]
 struct Geometry {
     b: usize,
@@ -37,31 +38,33 @@ struct Geometry {
     h: usize,
     w: usize,
     o: usize,
-    k: usize,
+    kh: usize,
+    kw: usize,
     stride: usize,
-    padding: usize,
+    ph: usize,
+    pw: usize,
 }
 
 impl Geometry {
     fn hp(&self) -> usize {
-        self.h + 2 * self.padding
+        self.h + 2 * self.ph
     }
 
     fn wp(&self) -> usize {
-        self.w + 2 * self.padding
+        self.w + 2 * self.pw
     }
 
     fn ho(&self) -> usize {
-        (self.hp() - self.k) / self.stride + 1
+        (self.hp() - self.kh) / self.stride + 1
     }
 
     fn wo(&self) -> usize {
-        (self.wp() - self.k) / self.stride + 1
+        (self.wp() - self.kw) / self.stride + 1
     }
 
-    /// Columns per output pixel: `k·k·C`.
+    /// Columns per output pixel: `kh·kw·C`.
     fn taps(&self) -> usize {
-        self.k * self.k * self.c
+        self.kh * self.kw * self.c
     }
 
     /// Output pixels per image: `Ho·Wo`.
@@ -81,20 +84,20 @@ impl Geometry {
 
     /// `n` images of `(C, H, W)` → `(n, Hp, Wp, C)` with zero borders.
     fn pad(&self, x: &[f32], n: usize) -> Vec<f32> {
-        let (wp, p, c) = (self.wp(), self.padding, self.c);
+        let (wp, ph, pw, c) = (self.wp(), self.ph, self.pw, self.c);
         let mut out = vec![0f32; n * self.padded_image()];
         out.par_chunks_mut(wp * c)
             .enumerate()
             .for_each(|(row, dst)| {
                 let (b, yp) = (row / self.hp(), row % self.hp());
-                if yp < p || yp >= p + self.h {
+                if yp < ph || yp >= ph + self.h {
                     return;
                 }
-                let y = yp - p;
+                let y = yp - ph;
                 for ch in 0..c {
                     let src = &x[((b * c + ch) * self.h + y) * self.w..][..self.w];
                     for (xx, &v) in src.iter().enumerate() {
-                        dst[(xx + p) * c + ch] = v;
+                        dst[(xx + pw) * c + ch] = v;
                     }
                 }
             });
@@ -103,14 +106,14 @@ impl Geometry {
 
     /// The adjoint of [`Self::pad`]: `(n, Hp, Wp, C)` without its borders as `(n, C, H, W)`.
     fn crop(&self, xp: &[f32], n: usize) -> Vec<f32> {
-        let (hp, wp, p, c) = (self.hp(), self.wp(), self.padding, self.c);
+        let (hp, wp, c) = (self.hp(), self.wp(), self.c);
         let mut out = vec![0f32; n * self.in_image()];
         out.par_chunks_mut(self.w)
             .enumerate()
             .for_each(|(row, dst)| {
                 let (bc, y) = (row / self.h, row % self.h);
                 let (b, ch) = (bc / c, bc % c);
-                let src = &xp[((b * hp + y + p) * wp + p) * c + ch..];
+                let src = &xp[((b * hp + y + self.ph) * wp + self.pw) * c + ch..];
                 for (xx, v) in dst.iter_mut().enumerate() {
                     *v = src[xx * c];
                 }
@@ -118,10 +121,10 @@ impl Geometry {
         out
     }
 
-    /// The columns `(n·Ho·Wo, k·k·C)` of `n` padded images `(n, Hp, Wp, C)`: row
-    /// `(b·Ho + oy)·Wo + ox`, column `(di·k + dj)·C + c`.
+    /// The columns `(n·Ho·Wo, kh·kw·C)` of `n` padded images `(n, Hp, Wp, C)`: row
+    /// `(b·Ho + oy)·Wo + ox`, column `(di·kw + dj)·C + c`.
     fn columns(&self, xp: &[f32], n: usize) -> Vec<f32> {
-        let (wo, wp, taps, run) = (self.wo(), self.wp(), self.taps(), self.k * self.c);
+        let (wo, wp, taps, run) = (self.wo(), self.wp(), self.taps(), self.kw * self.c);
         let len = n * self.out_plane() * taps;
         // Written in place of a zero-filled buffer: every element is written once below, and
         // zero-filling first (on the calling thread, before the parallel copy) was a fifth of
@@ -141,16 +144,16 @@ impl Geometry {
                     }
                 }
             });
-        // SAFETY: the `n·Ho` lines of `Wo·k·k·C` floats cover `0..len`, and each pixel's row
-        // is its `k` runs of `k·C` floats, each written above.
+        // SAFETY: the `n·Ho` lines of `Wo·kh·kw·C` floats cover `0..len`, and each pixel's
+        // row is its `kh` runs of `kw·C` floats, each written above.
         unsafe { out.set_len(len) };
         out
     }
 
     /// The fold, the unfolding's adjoint: each entry of the columns' gradient
-    /// `(n·Ho·Wo, k·k·C)` summed into the padded pixel it came from, `(n, Hp, Wp, C)`.
+    /// `(n·Ho·Wo, kh·kw·C)` summed into the padded pixel it came from, `(n, Hp, Wp, C)`.
     fn fold(&self, d: &[f32], n: usize) -> Vec<f32> {
-        let (wo, wp, taps, run) = (self.wo(), self.wp(), self.taps(), self.k * self.c);
+        let (wo, wp, taps, run) = (self.wo(), self.wp(), self.taps(), self.kw * self.c);
         let mut out = vec![0f32; n * self.padded_image()];
         // One image per task: the windows of an image's pixels overlap, those of two images
         // do not.
@@ -217,14 +220,14 @@ impl Conv2dOp {
         (0..b).step_by(n).map(move |b0| b0..(b0 + n).min(b))
     }
 
-    /// The kernel `(O, C, k, k)` with its taps in the columns' order, `(O, k, k, C)`.
+    /// The kernel `(O, C, kh, kw)` with its taps in the columns' order, `(O, kh, kw, C)`.
     fn kernel_to_taps(&self, w: &[f32]) -> Vec<f32> {
-        transpose_each(w, self.g.c, self.g.k * self.g.k)
+        transpose_each(w, self.g.c, self.g.kh * self.g.kw)
     }
 
     /// The inverse of [`Self::kernel_to_taps`].
     fn kernel_from_taps(&self, w: &[f32]) -> Vec<f32> {
-        transpose_each(w, self.g.k * self.g.k, self.g.c)
+        transpose_each(w, self.g.kh * self.g.kw, self.g.c)
     }
 
     /// `(B, O, Ho, Wo)` from `x (B, C, H, W)` and `w (O, C, k, k)`.
@@ -364,13 +367,54 @@ fn conv2d_in_chunks(
             h,
             w: wd,
             o,
-            k,
+            kh: k,
+            kw: k,
             stride,
-            padding,
+            ph: padding,
+            pw: padding,
         },
         column_chunk,
     };
     Ok(x.contiguous()?.apply_op2(&w.contiguous()?, op)?)
+}
+
+/// The 1-D convolution of `x (B, C, L)` with `w (O, C, k)` at `stride` and `padding` (no bias),
+/// `(B, O, Lo)`: the same operation as [`conv2d`] on one row. Composed of candle's operations
+/// (pad, `k` shifted views stacked, the product, transposes) the U-Net's convolutions were more
+/// than half of the policy's training step without cameras, most of it the backward's
+/// zero-filled gradient of every view and copy, on one thread.
+pub fn conv1d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    let (b, c, l) = x.dims3()?;
+    let (o, wc, k) = w.dims3()?;
+    if wc != c || k == 0 || stride == 0 || l + 2 * padding < k {
+        return Err(candle_core::Error::Msg(format!(
+            "conv1d: kernel {:?} at stride {stride} does not fit input {:?} at padding {padding}",
+            w.dims(),
+            x.dims()
+        ))
+        .into());
+    }
+    let op = Conv2dOp {
+        g: Geometry {
+            b,
+            c,
+            h: 1,
+            w: l,
+            o,
+            kh: 1,
+            kw: k,
+            stride,
+            ph: 0,
+            pw: padding,
+        },
+        column_chunk: COLUMN_CHUNK,
+    };
+    let y = x
+        .contiguous()?
+        .reshape((b, c, 1, l))?
+        .apply_op2(&w.contiguous()?.reshape((o, c, 1, k))?, op)?;
+    let lo = y.dim(3)?;
+    Ok(y.reshape((b, o, lo))?)
 }
 
 #[cfg(test)]
@@ -386,9 +430,11 @@ mod tests {
             h,
             w,
             o: 1,
-            k,
+            kh: k,
+            kw: k,
             stride: s,
-            padding: p,
+            ph: p,
+            pw: p,
         }
     }
 
@@ -508,6 +554,55 @@ mod tests {
             tracked.get(w.as_tensor()).unwrap(),
             0.0,
         );
+    }
+
+    #[test]
+    fn the_1d_convolution_matches_the_composed_one_with_gradients() {
+        // The U-Net's shapes in small: kernel 5 padding 2, the downsampling 3 at stride 2 with
+        // padding 1, a 1×1 residual, and a padding beyond the input (the deepest level).
+        for (c, o, l, k, s, p) in [
+            (3, 4, 8, 5, 1, 2),
+            (4, 4, 8, 3, 2, 1),
+            (5, 2, 7, 1, 1, 0),
+            (2, 3, 2, 5, 1, 2),
+            (3, 2, 9, 4, 1, 0),
+        ] {
+            let w = Var::from_tensor(&randn(&[o, c, k], 21)).unwrap();
+            let x = Var::from_tensor(&randn(&[3, c, l], 22)).unwrap();
+            let fused = conv1d(x.as_tensor(), w.as_tensor(), s, p).unwrap();
+            let composed =
+                crate::graph::layers::conv1d_unfolded(x.as_tensor(), w.as_tensor(), p, s).unwrap();
+            assert_eq!(
+                fused.dims(),
+                composed.dims(),
+                "c{c} o{o} l{l} k{k} s{s} p{p}"
+            );
+            close(&fused, &composed, 1e-5);
+            let up = randn(fused.dims(), 23);
+            let g1 = (&fused * &up)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g2 = (&composed * &up)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            for v in [&w, &x] {
+                close(
+                    g1.get(v.as_tensor()).unwrap(),
+                    g2.get(v.as_tensor()).unwrap(),
+                    1e-5,
+                );
+            }
+        }
+        let e = conv1d(&randn(&[1, 3, 2], 1), &randn(&[2, 3, 7], 2), 1, 1)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("conv1d") && e.contains("does not fit"), "{e}");
     }
 
     #[test]

@@ -120,16 +120,18 @@ impl Conv1d {
 
     /// Applies it to `(B, in, L)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = conv1d_unfolded(x, &self.w, self.padding, self.stride)?;
+        let y = crate::graph::conv2d::conv1d(x, &self.w, self.stride, self.padding)?;
         Ok(y.broadcast_add(&self.b.reshape((1, (), 1))?)?)
     }
 }
 
-/// A 1-D convolution as the product of the kernel `(O, C, k)` with the input's unfolded
-/// columns `(B, C·k, L')`. candle's own `conv1d` backward goes through `conv_transpose1d`,
-/// whose output length underflows (a panic in checked builds) when the padding exceeds the
-/// input length minus one, as at the U-Net's deepest level; narrow, stack and matmul have exact
-/// backward passes. A stride is the stride-1 result sampled every `stride` positions.
+/// A 1-D convolution composed of candle's operations: the product of the kernel `(O, C, k)`
+/// with the input's unfolded columns `(B, C·k, L')`. candle's own `conv1d` backward goes
+/// through `conv_transpose1d`, whose output length underflows (a panic in checked builds) when
+/// the padding exceeds the input length minus one, as at the U-Net's deepest level; narrow,
+/// stack and matmul have exact backward passes. A stride is the stride-1 result sampled every
+/// `stride` positions. Kept as the reference the fused [`crate::graph::conv2d::conv1d`] the
+/// layers use is tested against.
 pub fn conv1d_unfolded(x: &Tensor, w: &Tensor, padding: usize, stride: usize) -> Result<Tensor> {
     let (b, c, l) = x.dims3()?;
     let (o, _, k) = w.dims3()?;
@@ -232,7 +234,7 @@ impl Upsample1d {
             .transpose(0, 1)?
             .contiguous()?
             .index_select(&taps, 2)?;
-        let y = conv1d_unfolded(&spread, &kernel, 0, 1)?;
+        let y = crate::graph::conv2d::conv1d(&spread, &kernel, 1, 0)?;
         Ok(y.broadcast_add(&self.b.reshape((1, (), 1))?)?)
     }
 }
