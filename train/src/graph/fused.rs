@@ -266,16 +266,20 @@ pub fn add_relu(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 const ELEMENTWISE_CHUNK: usize = 1 << 14;
 
 /// Mish and its derivative at `x`: `mish(x) = x · t` with `t = tanh(softplus(x))`, and
-/// `mish'(x) = t + x · (1 − t²) · σ(x)`, softplus' derivative being the logistic σ. Softplus
-/// is `max(x, 0) + ln(1 + e^−|x|)` and σ is taken from the side where the exponential does
-/// not overflow, so neither overflows for large |x|.
+/// `mish'(x) = t + x · (1 − t²) · σ(x)`, softplus' derivative being the logistic σ.
+///
+/// With `n = eˣ`, `tanh(ln(1 + n)) = n(n + 2) / (n(n + 2) + 2)`: one exponential instead of
+/// an exponential, a logarithm and a tanh (those three were most of the operation's time).
+/// Written with `e = e^−|x| ≤ 1` on either side (for `x ≥ 0`, numerator and denominator
+/// multiplied by `e²`), so that nothing overflows for large |x|.
 fn mish_and_slope(x: f32) -> (f32, f32) {
     let e = (-x.abs()).exp();
-    let t = (x.max(0.0) + e.ln_1p()).tanh();
-    let sigmoid = if x >= 0.0 {
-        1.0 / (1.0 + e)
+    let (t, sigmoid) = if x >= 0.0 {
+        let num = 1.0 + 2.0 * e;
+        (num / (num + 2.0 * e * e), 1.0 / (1.0 + e))
     } else {
-        e / (1.0 + e)
+        let num = e * (e + 2.0);
+        (num / (num + 2.0), e / (1.0 + e))
     };
     (x * t, t + x * (1.0 - t * t) * sigmoid)
 }
@@ -529,6 +533,21 @@ mod tests {
         assert!((g[4] - 1.0).abs() < 1e-4 && g[0].abs() < 1e-4, "{g:?}");
         // mish'(0) = tanh(ln 2) = 0.6.
         assert!((g[2] - 0.6).abs() < 1e-6, "{g:?}");
+        // Against the definition in f64 over a grid, value and slope (by central difference).
+        let reference = |x: f64| x * x.exp().ln_1p().tanh();
+        for i in -300..=300 {
+            let x = i as f64 * 0.1 + 0.013;
+            let (m, d) = mish_and_slope(x as f32);
+            let want_d = (reference(x + 1e-6) - reference(x - 1e-6)) / 2e-6;
+            assert!(
+                (m as f64 - reference(x)).abs() <= 1e-6 * (1.0 + x.abs()),
+                "mish({x}) = {m}"
+            );
+            assert!(
+                (d as f64 - want_d).abs() <= 1e-5,
+                "mish'({x}) = {d}, want {want_d}"
+            );
+        }
     }
 
     #[test]
