@@ -219,10 +219,11 @@ pub fn difference(a: &Manifest, b: &Manifest) -> Option<String> {
 /// policies evaluated at different times join into one table. A weight both name must be the
 /// same path, else the same policy would stand for two networks.
 pub fn joined(a: &Manifest, b: &Manifest) -> Result<Manifest, String> {
-    let mut policies_aside = b.clone();
-    policies_aside.policies = a.policies.clone();
-    policies_aside.checkpoints = a.checkpoints.clone();
-    if let Some(what) = difference(a, &policies_aside) {
+    // Every setting but the policies and their weights (checked below) must agree.
+    let mut b_settings = b.clone();
+    b_settings.policies = a.policies.clone();
+    b_settings.checkpoints = a.checkpoints.clone();
+    if let Some(what) = difference(a, &b_settings) {
         return Err(what);
     }
     let mut out = a.clone();

@@ -23,3 +23,9 @@ pub fn close(a: &Tensor, b: &Tensor, tol: f32) {
         assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{x} vs {y}");
     }
 }
+
+/// The gradients of `Σ y · up` (an upstream gradient `up` sent back through `y`), as the tests
+/// compare a fused operation's backward with its composed reference.
+pub fn grads_under(y: &Tensor, up: &Tensor) -> candle_core::backprop::GradStore {
+    (y * up).unwrap().sum_all().unwrap().backward().unwrap()
+}

@@ -353,12 +353,7 @@ fn conv2d_in_chunks(
     let (b, c, h, wd) = x.dims4()?;
     let (o, wc, k, k2) = w.dims4()?;
     if wc != c || k2 != k || k == 0 || stride == 0 || h + 2 * padding < k || wd + 2 * padding < k {
-        return Err(candle_core::Error::Msg(format!(
-            "conv2d: kernel {:?} at stride {stride} does not fit input {:?} at padding {padding}",
-            w.dims(),
-            x.dims()
-        ))
-        .into());
+        return Err(does_not_fit("conv2d", x, w, stride, padding));
     }
     let op = Conv2dOp {
         g: Geometry {
@@ -378,6 +373,22 @@ fn conv2d_in_chunks(
     Ok(x.contiguous()?.apply_op2(&w.contiguous()?, op)?)
 }
 
+/// The error of a kernel `w` that does not fit the input `x` at `stride` and `padding`.
+fn does_not_fit(
+    op: &str,
+    x: &Tensor,
+    w: &Tensor,
+    stride: usize,
+    padding: usize,
+) -> crate::error::TrainError {
+    candle_core::Error::Msg(format!(
+        "{op}: kernel {:?} at stride {stride} does not fit input {:?} at padding {padding}",
+        w.dims(),
+        x.dims()
+    ))
+    .into()
+}
+
 /// The 1-D convolution of `x (B, C, L)` with `w (O, C, k)` at `stride` and `padding` (no bias),
 /// `(B, O, Lo)`: the same operation as [`conv2d`] on one row. Composed of candle's operations
 /// (pad, `k` shifted views stacked, the product, transposes) the U-Net's convolutions were more
@@ -387,12 +398,7 @@ pub fn conv1d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<T
     let (b, c, l) = x.dims3()?;
     let (o, wc, k) = w.dims3()?;
     if wc != c || k == 0 || stride == 0 || l + 2 * padding < k {
-        return Err(candle_core::Error::Msg(format!(
-            "conv1d: kernel {:?} at stride {stride} does not fit input {:?} at padding {padding}",
-            w.dims(),
-            x.dims()
-        ))
-        .into());
+        return Err(does_not_fit("conv1d", x, w, stride, padding));
     }
     let op = Conv2dOp {
         g: Geometry {
@@ -420,7 +426,7 @@ pub fn conv1d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<T
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_util::{close, randn};
+    use crate::test_util::{close, grads_under, randn};
     use candle_core::Var;
 
     fn geometry(b: usize, c: usize, h: usize, w: usize, k: usize, s: usize, p: usize) -> Geometry {
@@ -514,7 +520,7 @@ mod tests {
         let up = randn(&[7, 5, 5, 4], 13);
         let run = |chunk: usize| {
             let y = conv2d_in_chunks(x.as_tensor(), w.as_tensor(), 2, 1, chunk).unwrap();
-            let g = (&y * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            let g = grads_under(&y, &up);
             (y, g)
         };
         let ((y1, g1), (y2, g2)) = (run(1 << 22), run(1100));
@@ -538,14 +544,7 @@ mod tests {
         let x = randn(&[2, 3, 6, 7], 3);
         let xv = Var::from_tensor(&x).unwrap();
         let up = randn(&[2, 4, 3, 4], 4);
-        let loss = |x: &Tensor| {
-            (conv2d(x, w.as_tensor(), 2, 1).unwrap() * &up)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap()
-        };
+        let loss = |x: &Tensor| grads_under(&conv2d(x, w.as_tensor(), 2, 1).unwrap(), &up);
         let (plain, tracked) = (loss(&x), loss(xv.as_tensor()));
         assert!(plain.get(&x).is_none());
         assert!(tracked.get(xv.as_tensor()).is_some());
@@ -579,18 +578,8 @@ mod tests {
             );
             close(&fused, &composed, 1e-5);
             let up = randn(fused.dims(), 23);
-            let g1 = (&fused * &up)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let g2 = (&composed * &up)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
+            let g1 = grads_under(&fused, &up);
+            let g2 = grads_under(&composed, &up);
             for v in [&w, &x] {
                 close(
                     g1.get(v.as_tensor()).unwrap(),

@@ -424,7 +424,7 @@ pub fn max_pool_3x3_s2(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_util::{close, randn};
+    use crate::test_util::{close, grads_under, randn};
     use candle_core::{DType, Var};
 
     #[test]
@@ -462,18 +462,8 @@ mod tests {
                 composed = composed.relu().unwrap();
             }
             close(&fused, &composed, 1e-5);
-            let g1 = (fused * &up)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let g2 = (composed * &up)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
+            let g1 = grads_under(&fused, &up);
+            let g2 = grads_under(&composed, &up);
             for v in [&x, &w, &b] {
                 close(
                     g1.get(v.as_tensor()).unwrap(),
@@ -499,18 +489,8 @@ mod tests {
         .unwrap();
         let composed = (t * softplus.tanh().unwrap()).unwrap();
         close(&fused, &composed, 1e-5);
-        let g1 = (fused * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let g2 = (composed * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g1 = grads_under(&fused, &up);
+        let g2 = grads_under(&composed, &up);
         close(
             g1.get(x.as_tensor()).unwrap(),
             g2.get(x.as_tensor()).unwrap(),
@@ -558,18 +538,8 @@ mod tests {
         let fused = add_relu(a.as_tensor(), b.as_tensor()).unwrap();
         let composed = (a.as_tensor() + b.as_tensor()).unwrap().relu().unwrap();
         close(&fused, &composed, 0.0);
-        let g1 = (fused * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let g2 = (composed * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g1 = grads_under(&fused, &up);
+        let g2 = grads_under(&composed, &up);
         for v in [&a, &b] {
             close(
                 g1.get(v.as_tensor()).unwrap(),
