@@ -204,7 +204,7 @@ fn row(name: &str, p: &Phases) {
 pub fn run(args: TrainBenchArgs) -> ExitCode {
     crate::train::pin_thread_count();
     crate::train::keep_freed_memory();
-    match bench(&args) {
+    match dlo_train::on_compute_threads(|| bench(&args)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");

@@ -189,12 +189,12 @@ pub fn pin_thread_count() {
 pub fn run(cmd: TrainCommand) -> ExitCode {
     pin_thread_count();
     keep_freed_memory();
-    let result = match cmd {
+    let result = dlo_train::on_compute_threads(|| match cmd {
         TrainCommand::Policy(a) => train_policy(a),
         TrainCommand::Estimator(a) => train_estimator(a),
         TrainCommand::EvalEstimator(a) => eval_estimator(a),
         TrainCommand::EvalPolicy(a) => eval_policy(a),
-    };
+    });
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

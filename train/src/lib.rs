@@ -27,3 +27,34 @@ pub mod run_state;
 mod test_util;
 
 pub use error::{Result, TrainError};
+
+/// Runs `f` on a worker thread of a new rayon pool of `RAYON_NUM_THREADS` threads (one per
+/// physical core unless the user said otherwise), so that the thread running the step's serial
+/// work is one of the pool's instead of a further thread beside it.
+///
+/// Called from an ordinary thread, every parallel operation parks the caller while the pool's
+/// workers run it, and between operations those workers spin and yield while the caller runs
+/// the serial part (candle's element-wise operations, the graph's bookkeeping): on a machine
+/// with as many cores as workers, one thread more than cores, competing for them.
+pub fn on_compute_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    match rayon::ThreadPoolBuilder::new().build() {
+        Ok(pool) => pool.install(f),
+        Err(_) => f(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_closure_runs_on_a_pool_worker_with_the_pools_threads() {
+        let (index, threads) = super::on_compute_threads(|| {
+            (rayon::current_thread_index(), rayon::current_num_threads())
+        });
+        assert!(index.is_some(), "not on a worker thread");
+        let expected = std::env::var("RAYON_NUM_THREADS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        assert_eq!(threads, expected);
+    }
+}
