@@ -105,20 +105,29 @@ impl Geometry {
     }
 
     /// The adjoint of [`Self::pad`]: `(n, Hp, Wp, C)` without its borders as `(n, C, H, W)`.
+    #[cfg(test)]
     fn crop(&self, xp: &[f32], n: usize) -> Vec<f32> {
+        let len = n * self.in_image();
+        let mut out = Vec::with_capacity(len);
+        self.crop_into(xp, &mut out.spare_capacity_mut()[..len]);
+        // SAFETY: `crop_into` writes every value of its destination.
+        unsafe { out.set_len(len) };
+        out
+    }
+
+    /// [`Self::crop`] into `dst` (`n·C·H·W` values, every one written).
+    fn crop_into(&self, xp: &[f32], dst: &mut [std::mem::MaybeUninit<f32>]) {
         let (hp, wp, c) = (self.hp(), self.wp(), self.c);
-        let mut out = vec![0f32; n * self.in_image()];
-        out.par_chunks_mut(self.w)
+        dst.par_chunks_mut(self.w)
             .enumerate()
             .for_each(|(row, dst)| {
                 let (bc, y) = (row / self.h, row % self.h);
                 let (b, ch) = (bc / c, bc % c);
                 let src = &xp[((b * hp + y + self.ph) * wp + self.pw) * c + ch..];
                 for (xx, v) in dst.iter_mut().enumerate() {
-                    *v = src[xx * c];
+                    v.write(src[xx * c]);
                 }
             });
-        out
     }
 
     /// The columns `(n·Ho·Wo, kh·kw·C)` of `n` padded images `(n, Hp, Wp, C)`: row
@@ -261,7 +270,7 @@ impl Conv2dOp {
         let (o, p, taps) = (g.o, g.out_plane(), g.taps());
         let wt = self.kernel_to_taps(w);
         let mut dwt = kernel.then(|| vec![0f32; o * taps]);
-        let mut dx = input.then(|| vec![0f32; g.b * g.in_image()]);
+        let mut dx = input.then(|| Vec::with_capacity(g.b * g.in_image()));
         let threads = rayon::current_num_threads();
         for (i, r) in self.chunks().enumerate() {
             let n = r.len();
@@ -286,8 +295,10 @@ impl Conv2dOp {
             if let Some(dx) = dx.as_mut() {
                 // The columns' gradient `(n·Ho·Wo, k·k·C) = gradᵀ · kernel`, folded back.
                 let dcols = new_product(&gt, (o, 1), &wt, (taps, 1), (n * p, taps, o), threads);
-                let folded = g.crop(&g.fold(&dcols, n), n);
-                dx[r.start * g.in_image()..r.end * g.in_image()].copy_from_slice(&folded);
+                let len = n * g.in_image();
+                g.crop_into(&g.fold(&dcols, n), &mut dx.spare_capacity_mut()[..len]);
+                // SAFETY: `crop_into` wrote the chunk's `n` images after those before it.
+                unsafe { dx.set_len(dx.len() + len) };
             }
         }
         (dwt.map(|d| self.kernel_from_taps(&d)), dx)

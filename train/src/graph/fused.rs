@@ -43,16 +43,59 @@ pub(crate) fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_
 }
 
 /// The gradient `grad` of a ReLU's output `res`, taken back through it: zero where the output
-/// was clipped.
+/// was clipped. In parallel: on one thread, it was a tenth of the residual blocks' backward.
 fn through_relu(grad: &Tensor, res: &Tensor) -> candle_core::Result<Vec<f32>> {
     with_values(grad, |g| {
         with_values(res, |y| {
-            g.iter()
-                .zip(y)
+            let mut out = Vec::new();
+            g.par_iter()
+                .zip(y.par_iter())
+                .with_min_len(ELEMENTWISE_CHUNK)
                 .map(|(&g, &y)| if y > 0.0 { g } else { 0.0 })
-                .collect()
+                .collect_into_vec(&mut out);
+            out
         })
     })?
+}
+
+/// Values summed in `f32` lanes before each partial sum is added in `f64`.
+const SUM_BLOCK: usize = 512;
+/// Independent `f32` accumulators: two AVX registers, so the compiler vectorises the sums.
+const SUM_LANES: usize = 16;
+
+/// `Σ term(aᵢ, bᵢ)` over two slices of one length: in [`SUM_LANES`] `f32` lanes within blocks of
+/// [`SUM_BLOCK`], the blocks' sums added in `f64`. A plain `f64` accumulation converts and adds
+/// one value at a time and was most of GroupNorm's time; the blocks keep the rounding error of
+/// the normalised groups here (up to some 30 000 values) near `f64`'s.
+fn lane_sum(a: &[f32], b: &[f32], term: impl Fn(f32, f32) -> f32) -> f64 {
+    debug_assert_eq!(a.len(), b.len());
+    let mut total = 0f64;
+    for (a, b) in a.chunks(SUM_BLOCK).zip(b.chunks(SUM_BLOCK)) {
+        let mut acc = [0f32; SUM_LANES];
+        let (a_lanes, b_lanes) = (a.chunks_exact(SUM_LANES), b.chunks_exact(SUM_LANES));
+        let (a_rest, b_rest) = (a_lanes.remainder(), b_lanes.remainder());
+        for (a, b) in a_lanes.zip(b_lanes) {
+            for k in 0..SUM_LANES {
+                acc[k] += term(a[k], b[k]);
+            }
+        }
+        total += acc.iter().map(|&v| v as f64).sum::<f64>();
+        total += a_rest
+            .iter()
+            .zip(b_rest)
+            .map(|(&a, &b)| term(a, b) as f64)
+            .sum::<f64>();
+    }
+    total
+}
+
+/// The mean and 1/σ of one group's values (two passes: the squared deviations from the mean,
+/// not the difference of two large sums).
+fn mean_and_rstd(v: &[f32], eps: f64) -> (f32, f32) {
+    let n = v.len() as f64;
+    let mean = (lane_sum(v, v, |a, _| a) / n) as f32;
+    let var = lane_sum(v, v, |a, _| (a - mean) * (a - mean)) / n;
+    (mean, (1.0 / (var + eps).sqrt()) as f32)
 }
 
 struct GroupNormOp {
@@ -62,19 +105,74 @@ struct GroupNormOp {
     relu: bool,
 }
 
+/// One (sample, group)'s values in GroupNorm's backward, channel after channel.
+struct GroupSlices<'a> {
+    /// The input.
+    x: &'a [f32],
+    /// The output's gradient.
+    grad: &'a [f32],
+    /// The output, where a ReLU follows (its gradient is zero where the output was clipped).
+    relu_out: Option<&'a [f32]>,
+    /// The group's channels' scales.
+    weight: &'a [f32],
+}
+
 impl GroupNormOp {
     /// Per (sample, group): mean and 1/σ of `x (B, C, S)`.
     fn stats(&self, x: &[f32], b: usize, c: usize, s: usize) -> Vec<(f32, f32)> {
         let n = c / self.groups * s;
         (0..b * self.groups)
             .into_par_iter()
-            .map(|bg| {
-                let v = &x[bg * n..(bg + 1) * n];
-                let mean = v.iter().map(|&a| a as f64).sum::<f64>() / n as f64;
-                let var = v.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / n as f64;
-                (mean as f32, (1.0 / (var + self.eps).sqrt()) as f32)
-            })
+            .map(|bg| mean_and_rstd(&x[bg * n..(bg + 1) * n], self.eps))
             .collect()
+    }
+
+    /// One (sample, group)'s backward, everything in one task while the group's values are in
+    /// cache: its statistics, each channel's Σ dy and Σ dy·x̂ (returned, for the affine
+    /// parameters' gradients), then `dx = rstd · (w·dy − mean(w·dy) − x̂ · mean(w·dy·x̂))` into
+    /// every value of `dx`. `dy` is scratch of the group's size.
+    fn group_backward(
+        &self,
+        g: GroupSlices<'_>,
+        dy: &mut [f32],
+        dx: &mut [std::mem::MaybeUninit<f32>],
+    ) -> Vec<(f32, f32)> {
+        let s = g.x.len() / g.weight.len();
+        match g.relu_out {
+            Some(y) => {
+                for ((d, &gv), &y) in dy.iter_mut().zip(g.grad).zip(y) {
+                    *d = if y > 0.0 { gv } else { 0.0 };
+                }
+            }
+            None => dy.copy_from_slice(g.grad),
+        }
+        let (mean, rstd) = mean_and_rstd(g.x, self.eps);
+        let sums: Vec<(f32, f32)> = (0..g.weight.len())
+            .map(|j| {
+                let (dyj, xj) = (&dy[j * s..(j + 1) * s], &g.x[j * s..(j + 1) * s]);
+                let sg = lane_sum(dyj, dyj, |d, _| d);
+                let sgx = lane_sum(dyj, xj, |d, x| d * (x - mean)) * rstd as f64;
+                (sg as f32, sgx as f32)
+            })
+            .collect();
+        let n = g.x.len() as f32;
+        let (mut a, mut b) = (0f32, 0f32);
+        for (&w, &(sg, sgx)) in g.weight.iter().zip(&sums) {
+            a += w * sg;
+            b += w * sgx;
+        }
+        let (a, b) = (a / n, b / n);
+        for (j, &w) in g.weight.iter().enumerate() {
+            let dst = &mut dx[j * s..(j + 1) * s];
+            for ((d, &dyv), &x) in dst
+                .iter_mut()
+                .zip(&dy[j * s..(j + 1) * s])
+                .zip(&g.x[j * s..(j + 1) * s])
+            {
+                d.write(rstd * (w * dyv - a - (x - mean) * rstd * b));
+            }
+        }
+        sums
     }
 }
 
@@ -127,56 +225,42 @@ impl CustomOp3 for GroupNormOp {
         let (b, c) = (dims[0], dims[1]);
         let s: usize = dims[2..].iter().product();
         let wv = w.to_vec1::<f32>()?;
-        // Through the ReLU first: the gradient where the output was clipped is zero.
-        let g: Vec<f32> = if self.relu {
-            through_relu(grad, res)?
-        } else {
-            with_values(grad, |g| g.to_vec())?
-        };
         let cg = c / self.groups;
-        let n = (cg * s) as f32;
+        let per_group = cg * s;
         let (dx, sums) = with_values(x, |xv| {
-            let stats = self.stats(xv, b, c, s);
-            // Per (sample, channel): Σ dy and Σ dy·x̂.
-            let sums: Vec<(f32, f32)> = (0..b * c)
-                .into_par_iter()
-                .map(|bc| {
-                    let (mean, rstd) = stats[(bc / c) * self.groups + (bc % c) / cg];
-                    let (mut sg, mut sgx) = (0f64, 0f64);
-                    for (&gv, &xv) in g[bc * s..(bc + 1) * s]
-                        .iter()
-                        .zip(&xv[bc * s..(bc + 1) * s])
-                    {
-                        sg += gv as f64;
-                        sgx += (gv * (xv - mean) * rstd) as f64;
-                    }
-                    (sg as f32, sgx as f32)
+            with_values(grad, |gv| {
+                with_values(res, |res| {
+                    // The ReLU's output, when there is one: the gradient is zero where it clipped.
+                    let yv = self.relu.then_some(res);
+                    let mut dx = Vec::with_capacity(xv.len());
+                    let sums: Vec<Vec<(f32, f32)>> = dx.spare_capacity_mut()[..xv.len()]
+                        .par_chunks_mut(per_group)
+                        .enumerate()
+                        .map_init(
+                            || vec![0f32; per_group],
+                            |dy, (bg, dst)| {
+                                let at = bg * per_group..(bg + 1) * per_group;
+                                let gi = bg % self.groups;
+                                self.group_backward(
+                                    GroupSlices {
+                                        x: &xv[at.clone()],
+                                        grad: &gv[at.clone()],
+                                        relu_out: yv.map(|y| &y[at]),
+                                        weight: &wv[gi * cg..(gi + 1) * cg],
+                                    },
+                                    dy,
+                                    dst,
+                                )
+                            },
+                        )
+                        .collect();
+                    // SAFETY: the (sample, group) chunks of `cg·s` values cover `0..len`, and
+                    // `group_backward` writes every value of its chunk.
+                    unsafe { dx.set_len(xv.len()) };
+                    (dx, sums.concat())
                 })
-                .collect();
-            // dx = rstd · (w·dy − mean_g(w·dy) − x̂ · mean_g(w·dy·x̂)).
-            let mut dx = vec![0f32; xv.len()];
-            dx.par_chunks_mut(cg * s).enumerate().for_each(|(bg, dst)| {
-                let (bi, gi) = (bg / self.groups, bg % self.groups);
-                let (mean, rstd) = stats[bg];
-                let (mut a, mut bsum) = (0f32, 0f32);
-                for j in 0..cg {
-                    let ch = gi * cg + j;
-                    let (sg, sgx) = sums[bi * c + ch];
-                    a += wv[ch] * sg;
-                    bsum += wv[ch] * sgx;
-                }
-                let (a, bsum) = (a / n, bsum / n);
-                for j in 0..cg {
-                    let ch = gi * cg + j;
-                    let base = (bi * c + ch) * s;
-                    for t in 0..s {
-                        let xh = (xv[base + t] - mean) * rstd;
-                        dst[j * s + t] = rstd * (wv[ch] * g[base + t] - a - xh * bsum);
-                    }
-                }
-            });
-            (dx, sums)
-        })?;
+            })
+        })???;
         let mut dw = vec![0f32; c];
         let mut db = vec![0f32; c];
         for bi in 0..b {
@@ -347,21 +431,49 @@ struct MaxPool3x3S2 {
     wo: usize,
 }
 
+/// The larger of two values, a NaN winning (PyTorch's pooling propagates NaNs).
+fn nan_max(a: f32, b: f32) -> f32 {
+    if a > b || a.is_nan() { a } else { b }
+}
+
 impl MaxPool3x3S2 {
-    /// The index within the plane of the first maximum of output `(i, j)`'s window.
-    fn argmax(&self, plane: &[f32], i: usize, j: usize) -> usize {
-        let rows = (2 * i).saturating_sub(1)..(2 * i + 2).min(self.h);
-        let cols = (2 * j).saturating_sub(1)..(2 * j + 2).min(self.w);
-        let mut best = rows.start * self.w + cols.start;
-        for r in rows {
-            for q in cols.clone() {
-                let (v, m) = (plane[r * self.w + q], plane[best]);
-                if v > m || (v.is_nan() && !m.is_nan()) {
-                    best = r * self.w + q;
+    /// The input rows of output row `i`'s windows (and likewise the columns of column `j`'s):
+    /// `2i − 1 ..= 2i + 1`, clipped to the plane (the padding is −∞).
+    fn window(i: usize, len: usize) -> std::ops::Range<usize> {
+        (2 * i).saturating_sub(1)..(2 * i + 2).min(len)
+    }
+
+    /// One plane's outputs: per output row, the element-wise maximum of its two or three input
+    /// rows (a vectorised pass), then the maximum of each window's columns in that. Taken one
+    /// window of nine at a time, with the first maximum's index, forward and backward were
+    /// each as long as the stem's GroupNorm.
+    fn pool_plane(&self, src: &[f32], dst: &mut [f32], rows: &mut [f32]) {
+        for (i, out) in dst.chunks_mut(self.wo).enumerate() {
+            let mut input_rows = Self::window(i, self.h).map(|r| &src[r * self.w..][..self.w]);
+            rows.copy_from_slice(input_rows.next().expect("a window has a row"));
+            for row in input_rows {
+                for (m, &v) in rows.iter_mut().zip(row) {
+                    *m = nan_max(*m, v);
                 }
             }
+            for (j, o) in out.iter_mut().enumerate() {
+                *o = Self::window(j, self.w)
+                    .map(|q| rows[q])
+                    .reduce(nan_max)
+                    .expect("a window has a column");
+            }
         }
-        best
+    }
+
+    /// The index within the plane of the first value of output `(i, j)`'s window, in row-major
+    /// order, that equals its maximum `m` (or is a NaN, where the maximum is one): where
+    /// PyTorch sends the output's gradient.
+    fn first_maximum(&self, plane: &[f32], i: usize, j: usize, m: f32) -> usize {
+        let cols = Self::window(j, self.w);
+        Self::window(i, self.h)
+            .flat_map(|r| cols.clone().map(move |q| r * self.w + q))
+            .find(|&at| plane[at] == m || (m.is_nan() && plane[at].is_nan()))
+            .expect("the maximum is one of its window's values")
     }
 }
 
@@ -377,33 +489,35 @@ impl CustomOp1 for MaxPool3x3S2 {
         let mut out = vec![0f32; b * c * out_plane];
         out.par_chunks_mut(out_plane)
             .zip(x.par_chunks(plane))
-            .for_each(|(dst, src)| {
-                for (k, v) in dst.iter_mut().enumerate() {
-                    *v = src[self.argmax(src, k / self.wo, k % self.wo)];
-                }
-            });
+            .for_each_init(
+                || vec![0f32; self.w],
+                |rows, (dst, src)| self.pool_plane(src, dst, rows),
+            );
         Ok((CpuStorage::F32(out), Shape::from((b, c, self.ho, self.wo))))
     }
 
     fn bwd(
         &self,
         arg: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
         let (plane, out_plane) = (self.h * self.w, self.ho * self.wo);
         let mut dx = vec![0f32; arg.elem_count()];
         with_values(arg, |x| {
-            with_values(grad, |g| {
-                dx.par_chunks_mut(plane)
-                    .zip(x.par_chunks(plane).zip(g.par_chunks(out_plane)))
-                    .for_each(|(dst, (src, g))| {
-                        for (k, &gk) in g.iter().enumerate() {
-                            dst[self.argmax(src, k / self.wo, k % self.wo)] += gk;
-                        }
-                    })
+            with_values(res, |y| {
+                with_values(grad, |g| {
+                    dx.par_chunks_mut(plane)
+                        .zip(x.par_chunks(plane))
+                        .zip(y.par_chunks(out_plane).zip(g.par_chunks(out_plane)))
+                        .for_each(|((dst, src), (y, g))| {
+                            for (k, (&m, &gk)) in y.iter().zip(g).enumerate() {
+                                dst[self.first_maximum(src, k / self.wo, k % self.wo, m)] += gk;
+                            }
+                        })
+                })
             })
-        })??;
+        })???;
         Ok(Some(Tensor::from_vec(dx, arg.dims(), &Device::Cpu)?))
     }
 }
@@ -434,6 +548,8 @@ mod tests {
             (vec![2, 8, 5, 3], 2, true),
             (vec![3, 6, 7], 1, false),
             (vec![1, 4, 2, 2], 4, true),
+            // Groups longer than a summation block, with a remainder of lanes and of blocks.
+            (vec![2, 8, 37, 29], 2, true),
         ] {
             let c = shape[1];
             let x = Var::from_tensor(&randn(&shape, 1)).unwrap();
@@ -617,6 +733,63 @@ mod tests {
         // Windows (rows, cols): (0..2, 0..2), (0..2, 1..3), (1..3, 0..2), (1..3, 1..3).
         let want = [1f32, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0];
         assert_eq!(g.to_vec1::<f32>().unwrap(), want);
+    }
+
+    /// The window's first maximum in row-major order, a NaN counting as the maximum: PyTorch's
+    /// rule, one window at a time.
+    fn first_argmax(plane: &[f32], (h, w): (usize, usize), i: usize, j: usize) -> usize {
+        let mut best = None::<usize>;
+        for r in (2 * i).saturating_sub(1)..(2 * i + 2).min(h) {
+            for q in (2 * j).saturating_sub(1)..(2 * j + 2).min(w) {
+                let v = plane[r * w + q];
+                let better = match best {
+                    None => true,
+                    Some(b) => v > plane[b] || (v.is_nan() && !plane[b].is_nan()),
+                };
+                if better {
+                    best = Some(r * w + q);
+                }
+            }
+        }
+        best.unwrap()
+    }
+
+    #[test]
+    fn max_pool_routes_gradients_as_the_window_by_window_rule_does_with_ties_and_nans() {
+        // Few distinct values, so that most windows tie; a NaN in one plane.
+        let (b, c, h, w) = (2, 3, 9, 8);
+        let mut v: Vec<f32> = (0..b * c * h * w)
+            .map(|i| ((i * 7919) % 5) as f32 - 2.0)
+            .collect();
+        v[17] = f32::NAN;
+        let x = Var::from_tensor(&Tensor::from_vec(v.clone(), (b, c, h, w), &Device::Cpu).unwrap())
+            .unwrap();
+        let y = max_pool_3x3_s2(x.as_tensor()).unwrap();
+        let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+        let up = randn(&[b, c, ho, wo], 5);
+        let g = grads_under(&y, &up);
+        let got = g
+            .get(x.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let yv = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let upv = up.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let mut want = vec![0f32; v.len()];
+        for p in 0..b * c {
+            let plane = &v[p * h * w..(p + 1) * h * w];
+            for i in 0..ho {
+                for j in 0..wo {
+                    let at = first_argmax(plane, (h, w), i, j);
+                    let m = yv[p * ho * wo + i * wo + j];
+                    assert!(m == plane[at] || (m.is_nan() && plane[at].is_nan()));
+                    want[p * h * w + at] += upv[p * ho * wo + i * wo + j];
+                }
+            }
+        }
+        assert_eq!(got, want);
     }
 
     #[test]
