@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::fused::{f32_slice, with_values};
 use crate::error::Result;
-use ml_worker::nn::strided_product::{new_product, product};
+use ml_worker::nn::strided_product::new_product;
 
 /// About how many floats of columns one chunk of images unfolds at a time (16 MiB). The
 /// columns of a whole batch are k² times its input (the stem's: 53 MB for 64 frames), above the
@@ -212,6 +212,48 @@ fn transpose_each(v: &[f32], r: usize, c: usize) -> Vec<f32> {
     out
 }
 
+/// `dw (O × taps) [+]= gradᵀ · columns` for the columns `(rows × taps)` and the output's
+/// gradient `(rows × O)`, the rows (the chunk's pixels) split into one part per thread, each
+/// part's product on its thread into a partial of its own, the partials then summed.
+///
+/// The `gemm` crate parallelises over the destination's blocks only, and this destination is
+/// small (taps × O: 576 × 64 for a 3×3 layer of 64 channels) against the tens of thousands of
+/// pixels summed over, so the kernel's gradient took three times as long as the forward
+/// product of the same size.
+fn kernel_gradient(
+    dw: &mut [f32],
+    accumulate: bool,
+    cols: &[f32],
+    grad: &[f32],
+    (taps, o, rows): (usize, usize, usize),
+    threads: usize,
+) {
+    let parts = threads.clamp(1, rows.max(1));
+    let partials: Vec<Vec<f32>> = (0..parts)
+        .into_par_iter()
+        .map(|i| {
+            let (r0, r1) = (i * rows / parts, (i + 1) * rows / parts);
+            new_product(
+                &grad[r0 * o..],
+                (1, o),
+                &cols[r0 * taps..],
+                (taps, 1),
+                (o, taps, r1 - r0),
+                1,
+            )
+        })
+        .collect();
+    for (j, partial) in partials.iter().enumerate() {
+        if j == 0 && !accumulate {
+            dw.copy_from_slice(partial);
+        } else {
+            for (d, &v) in dw.iter_mut().zip(partial) {
+                *d += v;
+            }
+        }
+    }
+}
+
 /// A 2-D convolution without bias (see the module's documentation).
 #[derive(Debug, Clone, Copy)]
 struct Conv2dOp {
@@ -280,17 +322,7 @@ impl Conv2dOp {
                 // `kernelᵀ (k·k·C × O) += columnsᵀ · gradᵀ`, written straight into the
                 // `(O, k·k·C)` layout; summed over the chunks.
                 let cols = g.columns(&g.pad(&x[r.start * g.in_image()..], n), n);
-                product(
-                    dwt,
-                    (1, taps),
-                    i > 0,
-                    &cols,
-                    (1, taps),
-                    &gt,
-                    (o, 1),
-                    (taps, o, n * p),
-                    threads,
-                );
+                kernel_gradient(dwt, i > 0, &cols, &gt, (taps, o, n * p), threads);
             }
             if let Some(dx) = dx.as_mut() {
                 // The columns' gradient `(n·Ho·Wo, k·k·C) = gradᵀ · kernel`, folded back.
