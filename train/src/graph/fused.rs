@@ -470,10 +470,18 @@ impl MaxPool3x3S2 {
     /// PyTorch sends the output's gradient.
     fn first_maximum(&self, plane: &[f32], i: usize, j: usize, m: f32) -> usize {
         let cols = Self::window(j, self.w);
-        Self::window(i, self.h)
-            .flat_map(|r| cols.clone().map(move |q| r * self.w + q))
-            .find(|&at| plane[at] == m || (m.is_nan() && plane[at].is_nan()))
-            .expect("the maximum is one of its window's values")
+        for r in Self::window(i, self.h) {
+            let row = &plane[r * self.w..][cols.clone()];
+            let found = if m.is_nan() {
+                row.iter().position(|v| v.is_nan())
+            } else {
+                row.iter().position(|&v| v == m)
+            };
+            if let Some(q) = found {
+                return r * self.w + cols.start + q;
+            }
+        }
+        unreachable!("the maximum is one of its window's values")
     }
 }
 
