@@ -255,11 +255,18 @@ fn kernel_gradient(
 }
 
 /// A 2-D convolution without bias (see the module's documentation).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug)]
 struct Conv2dOp {
     g: Geometry,
     /// [`COLUMN_CHUNK`], smaller in tests.
     column_chunk: usize,
+    /// The forward's padded channels-last input, chunk by chunk, kept for the kernel's
+    /// gradient: padding it again in the backward was half of the padding's time (7 % of the
+    /// estimator's step), for the memory of one more copy of each convolution's input. Left
+    /// empty where the kernel needs no gradient.
+    padded: std::sync::OnceLock<Vec<Vec<f32>>>,
+    /// Whether the kernel is tracked (will want a gradient), so the padded input is kept.
+    keep_padded: bool,
 }
 
 impl Conv2dOp {
@@ -281,20 +288,31 @@ impl Conv2dOp {
         transpose_each(w, self.g.kh * self.g.kw, self.g.c)
     }
 
-    /// `(B, O, Ho, Wo)` from `x (B, C, H, W)` and `w (O, C, k, k)`.
+    /// `(B, O, Ho, Wo)` from `x (B, C, H, W)` and `w (O, C, k, k)`; the padded input kept for
+    /// the backward where the kernel is tracked.
     fn forward(&self, x: &[f32], w: &[f32]) -> Vec<f32> {
+        let keep_padded = self.keep_padded;
         let g = self.g;
         let (o, p, taps) = (g.o, g.out_plane(), g.taps());
         let wt = self.kernel_to_taps(w);
         let mut out = vec![0f32; g.b * o * p];
         let threads = rayon::current_num_threads();
+        let mut kept = Vec::new();
         for r in self.chunks() {
             let n = r.len();
-            let cols = g.columns(&g.pad(&x[r.start * g.in_image()..], n), n);
+            let xp = g.pad(&x[r.start * g.in_image()..], n);
+            let cols = g.columns(&xp, n);
             // `(n·Ho·Wo, O) = columns · kernelᵀ`, each image's `(Ho·Wo, O)` then transposed
             // into the output's `(O, Ho, Wo)`.
             let y = new_product(&cols, (taps, 1), &wt, (1, taps), (n * p, o, taps), threads);
             transpose_each_into(&y, &mut out[r.start * o * p..r.end * o * p], p, o);
+            if keep_padded {
+                kept.push(xp);
+            }
+        }
+        if keep_padded {
+            // Set once: candle runs an operation's forward once.
+            let _ = self.padded.set(kept);
         }
         out
     }
@@ -321,7 +339,10 @@ impl Conv2dOp {
             if let Some(dwt) = dwt.as_mut() {
                 // `kernelᵀ (k·k·C × O) += columnsᵀ · gradᵀ`, written straight into the
                 // `(O, k·k·C)` layout; summed over the chunks.
-                let cols = g.columns(&g.pad(&x[r.start * g.in_image()..], n), n);
+                let cols = match self.padded.get() {
+                    Some(kept) => g.columns(&kept[i], n),
+                    None => g.columns(&g.pad(&x[r.start * g.in_image()..], n), n),
+                };
                 kernel_gradient(dwt, i > 0, &cols, &gt, (taps, o, n * p), threads);
             }
             if let Some(dx) = dx.as_mut() {
@@ -412,6 +433,8 @@ fn conv2d_in_chunks(
             pw: padding,
         },
         column_chunk,
+        padded: Default::default(),
+        keep_padded: w.track_op(),
     };
     Ok(x.contiguous()?.apply_op2(&w.contiguous()?, op)?)
 }
@@ -457,6 +480,8 @@ pub fn conv1d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<T
             pw: padding,
         },
         column_chunk: COLUMN_CHUNK,
+        padded: Default::default(),
+        keep_padded: w.track_op(),
     };
     let y = x
         .contiguous()?
