@@ -246,6 +246,8 @@ pub struct ExecutionTables {
     pub pace: Vec<PaceRow>,
     /// The boundary velocity response, per policy whose trials recorded boundaries.
     pub boundaries: Vec<BoundaryRow>,
+    /// Refused chunks and success, per policy that sent chunks.
+    pub refusals: Vec<RefusalRow>,
     /// Every two policies on the same starts.
     pub paired: Vec<PairedRow>,
 }
@@ -331,6 +333,42 @@ fn pace_row(policy: PolicyKind, records: Vec<&TrialRecord>) -> Option<PaceRow> {
             .iter()
             .filter_map(|p| p.latency_max_ms)
             .reduce(f64::max),
+    })
+}
+
+/// A policy's refused chunks, and its success with and without one: a chunk the worker's
+/// checks refuse (a jump from the trajectory, a limit) leaves the servo on what it had, and
+/// under the synchronous scheme that is the end of the executed half-chunk.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RefusalRow {
+    /// The policy.
+    pub policy: PolicyKind,
+    /// Trials.
+    pub trials: u32,
+    /// Chunks sent, over every trial.
+    pub chunks: u64,
+    /// Chunks refused, over every trial.
+    pub refused: u64,
+    /// Success of the trials that had at least one chunk refused.
+    pub with_refusal: Option<Rate>,
+    /// Success of the trials that had none.
+    pub without_refusal: Option<Rate>,
+}
+
+/// The refusal row of `records` (None when they sent no chunk: nothing to refuse).
+fn refusal_row(policy: PolicyKind, records: Vec<&TrialRecord>) -> Option<RefusalRow> {
+    let chunks: u64 = records.iter().map(|r| r.chunks).sum();
+    let refused: u64 = records.iter().map(|r| r.chunks_refused).sum();
+    if chunks + refused == 0 {
+        return None;
+    }
+    Some(RefusalRow {
+        policy,
+        trials: records.len() as u32,
+        chunks,
+        refused,
+        with_refusal: rate_of(records.iter().copied().filter(|r| r.chunks_refused > 0)),
+        without_refusal: rate_of(records.iter().copied().filter(|r| r.chunks_refused == 0)),
     })
 }
 
@@ -494,6 +532,10 @@ pub fn compute(
                 .iter()
                 .filter_map(|&p| boundary_row(p, of(p).collect()))
                 .collect();
+            let refusals = policies
+                .iter()
+                .filter_map(|&p| refusal_row(p, of(p).collect()))
+                .collect();
             let mut paired_rows = vec![];
             for (i, &a) in policies.iter().enumerate() {
                 for &b in &policies[i + 1..] {
@@ -511,6 +553,7 @@ pub fn compute(
                 estimator_table,
                 pace,
                 boundaries,
+                refusals,
                 paired: paired_rows,
             }
         })
@@ -671,6 +714,29 @@ pub fn markdown(t: &Tables) -> String {
             let _ = writeln!(
                 s,
                 "\nmm per action step, mean ± standard error over every boundary of the policy's trials; a condition is still when no material probability moved by more than 0.01."
+            );
+        }
+        if !e.refusals.is_empty() {
+            let _ = writeln!(
+                s,
+                "\n### Refused chunks and success\n\n| policy | trials | chunks refused | success, a chunk refused | success, none refused |\n|---|---|---|---|---|"
+            );
+            for r in &e.refusals {
+                let _ = writeln!(
+                    s,
+                    "| {} | {} | {} of {} ({:.1} %) | {} | {} |",
+                    r.policy.name(),
+                    r.trials,
+                    r.refused,
+                    r.chunks + r.refused,
+                    100.0 * r.refused as f64 / (r.chunks + r.refused) as f64,
+                    Rate::cell(&r.with_refusal),
+                    Rate::cell(&r.without_refusal)
+                );
+            }
+            let _ = writeln!(
+                s,
+                "\nA refused chunk failed the worker's checks (a start too far from the trajectory, a limit) and never reached the servo; the trials are split by whether any of theirs was."
             );
         }
         if !e.paired.is_empty() {
@@ -901,6 +967,69 @@ mod tests {
         let md = markdown(&t);
         assert!(
             md.contains("| estimated | 2 | 2.000 ± 0.577 (n = 3) | 4.000 ± 0.000 (n = 1) | 10.000 ± 0.000 (n = 1) |"),
+            "{md}"
+        );
+    }
+
+    #[test]
+    fn trials_are_split_by_whether_a_chunk_of_theirs_was_refused() {
+        // Oracle: refusals in trials 0 (2 refused, failed) and 1 (1, succeeded); none in 2
+        // and 3 (both succeeded). Task-only: no refusal at all. The expert sent no chunk.
+        let mut records = vec![];
+        for (trial, refused, success) in [(0, 2, false), (1, 1, true), (2, 0, true), (3, 0, true)] {
+            let mut r = rec(
+                PolicyKind::Oracle,
+                Task::C,
+                Material::Cotton,
+                trial,
+                success,
+            );
+            r.chunks = 10;
+            r.chunks_refused = refused;
+            records.push(r);
+        }
+        records.push(rec(
+            PolicyKind::TaskOnly,
+            Task::C,
+            Material::Cotton,
+            0,
+            false,
+        ));
+        let mut silent = rec(PolicyKind::Expert, Task::C, Material::Cotton, 0, true);
+        silent.chunks = 0;
+        records.push(silent);
+        let t = compute(
+            &records,
+            &[Execution::Paper],
+            &[PolicyKind::Expert, PolicyKind::TaskOnly, PolicyKind::Oracle],
+            &[Task::C],
+            &[Material::Cotton],
+            0,
+        );
+        let rows = &t.executions[0].refusals;
+        assert_eq!(
+            rows.len(),
+            2,
+            "no row for a policy that sent no chunk: {rows:?}"
+        );
+        let oracle = rows
+            .iter()
+            .find(|r| r.policy == PolicyKind::Oracle)
+            .unwrap();
+        assert_eq!((oracle.trials, oracle.chunks, oracle.refused), (4, 40, 3));
+        assert_eq!(oracle.with_refusal, Rate::of(1, 2));
+        assert_eq!(oracle.without_refusal, Rate::of(2, 2));
+        let task_only = rows
+            .iter()
+            .find(|r| r.policy == PolicyKind::TaskOnly)
+            .unwrap();
+        assert_eq!(task_only.with_refusal, None);
+        assert_eq!(task_only.without_refusal, Rate::of(0, 1));
+        let md = markdown(&t);
+        assert!(
+            md.contains(
+                "| oracle | 4 | 3 of 43 (7.0 %) | 50.0 % (1/2) [9–91] | 100.0 % (2/2) [34–100] |"
+            ),
             "{md}"
         );
     }
