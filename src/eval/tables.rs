@@ -337,8 +337,8 @@ fn pace_row(policy: PolicyKind, records: Vec<&TrialRecord>) -> Option<PaceRow> {
 }
 
 /// A policy's refused chunks, and its success with and without one: a chunk the worker's
-/// checks refuse (a jump from the trajectory, a limit) leaves the servo on what it had, and
-/// under the synchronous scheme that is the end of the executed half-chunk.
+/// checks refuse (a jump from the trajectory, a limit) leaves the servo on what it had queued,
+/// which under the synchronous scheme is about to run out (the servo brakes to a hold).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RefusalRow {
     /// The policy.
