@@ -1,4 +1,5 @@
-//! What the unit tests share: seeded Gaussian tensors and an element-wise comparison.
+//! What the unit tests share: seeded Gaussian tensors, a tensor's values, and an element-wise
+//! comparison.
 
 use candle_core::{Device, Tensor};
 
@@ -14,10 +15,14 @@ pub fn randn(shape: &[usize], seed: u64) -> Tensor {
     Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
 }
 
+/// Every value of `t`, in row-major order.
+pub fn values(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
 /// Asserts `a` and `b` agree element-wise within `tol · (1 + |b|)` (0: exactly).
 pub fn close(a: &Tensor, b: &Tensor, tol: f32) {
-    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let (a, b) = (values(a), values(b));
     assert_eq!(a.len(), b.len());
     for (x, y) in a.iter().zip(&b) {
         assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{x} vs {y}");

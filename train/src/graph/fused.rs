@@ -546,7 +546,7 @@ pub fn max_pool_3x3_s2(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_util::{close, grads_under, randn};
+    use crate::test_util::{close, grads_under, randn, values};
     use candle_core::{DType, Var};
 
     #[test]
@@ -680,7 +680,7 @@ mod tests {
             let x = randn(&[1, 2, h, w], (h * w) as u64);
             let got = max_pool_3x3_s2(&x).unwrap();
             // Reference: pad with −∞ and take every 3×3 window at stride 2.
-            let v = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let v = values(&x);
             let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
             let mut want = vec![0f32; 2 * ho * wo];
             for c in 0..2 {
@@ -712,16 +712,10 @@ mod tests {
             .unwrap();
         let y = max_pool_3x3_s2(x.as_tensor()).unwrap();
         let g = y.sum_all().unwrap().backward().unwrap();
-        let g = g
-            .get(x.as_tensor())
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        let g = values(g.get(x.as_tensor()).unwrap());
         // The total equals the number of outputs (one unit each), on window maxima only.
         assert_eq!(g.iter().sum::<f32>(), (3 * 4) as f32);
-        let y = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let y = values(&y);
         for (i, &gi) in g.iter().enumerate() {
             if gi > 0.0 {
                 assert!(y.contains(&v[i]));
@@ -776,15 +770,9 @@ mod tests {
         let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
         let up = randn(&[b, c, ho, wo], 5);
         let g = grads_under(&y, &up);
-        let got = g
-            .get(x.as_tensor())
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let yv = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let upv = up.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let got = values(g.get(x.as_tensor()).unwrap());
+        let yv = values(&y);
+        let upv = values(&up);
         let mut want = vec![0f32; v.len()];
         for p in 0..b * c {
             let plane = &v[p * h * w..(p + 1) * h * w];
