@@ -18,7 +18,7 @@
 use candle_core::{CpuStorage, Device, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::fused::{f32_slice, with_values};
+use super::fused::{f32_slice, with_values, zeros};
 use crate::error::Result;
 use ml_worker::nn::strided_product::new_product;
 
@@ -85,7 +85,7 @@ impl Geometry {
     /// `n` images of `(C, H, W)` → `(n, Hp, Wp, C)` with zero borders.
     fn pad(&self, x: &[f32], n: usize) -> Vec<f32> {
         let (wp, ph, pw, c) = (self.wp(), self.ph, self.pw, self.c);
-        let mut out = vec![0f32; n * self.padded_image()];
+        let mut out = zeros(n * self.padded_image());
         out.par_chunks_mut(wp * c)
             .enumerate()
             .for_each(|(row, dst)| {
@@ -163,7 +163,7 @@ impl Geometry {
     /// `(n·Ho·Wo, kh·kw·C)` summed into the padded pixel it came from, `(n, Hp, Wp, C)`.
     fn fold(&self, d: &[f32], n: usize) -> Vec<f32> {
         let (wo, wp, taps, run) = (self.wo(), self.wp(), self.taps(), self.kw * self.c);
-        let mut out = vec![0f32; n * self.padded_image()];
+        let mut out = zeros(n * self.padded_image());
         // One image per task: the windows of an image's pixels overlap, those of two images
         // do not.
         out.par_chunks_mut(self.padded_image())
@@ -207,7 +207,7 @@ fn transpose_each_into(src: &[f32], dst: &mut [f32], r: usize, c: usize) {
 
 /// `(N, R, C)` → `(N, C, R)`, into a new array.
 fn transpose_each(v: &[f32], r: usize, c: usize) -> Vec<f32> {
-    let mut out = vec![0f32; v.len()];
+    let mut out = zeros(v.len());
     transpose_each_into(v, &mut out, r, c);
     out
 }
@@ -295,7 +295,7 @@ impl Conv2dOp {
         let g = self.g;
         let (o, p, taps) = (g.o, g.out_plane(), g.taps());
         let wt = self.kernel_to_taps(w);
-        let mut out = vec![0f32; g.b * o * p];
+        let mut out = zeros(g.b * o * p);
         let threads = rayon::current_num_threads();
         let mut kept = Vec::new();
         for r in self.chunks() {

@@ -31,6 +31,15 @@ pub(crate) fn f32_slice<'a>(
     }
 }
 
+/// `len` zeros, written in parallel: `vec![0; len]` of a large buffer that the allocator
+/// reuses is a `memset` on the calling thread while the pool's other threads wait, a serial pass
+/// over every activation-sized output (the stem's are 141 MB per estimator step).
+pub(crate) fn zeros(len: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(len);
+    v.par_extend(rayon::iter::repeat_n(0f32, len));
+    v
+}
+
 /// Runs `f` on `t`'s f32 values without copying them (a contiguous copy is made first only
 /// where `t` is a strided view).
 pub(crate) fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> candle_core::Result<R> {
@@ -200,7 +209,7 @@ impl CustomOp3 for GroupNormOp {
         let s: usize = dims[2..].iter().product();
         let stats = self.stats(x, b, c, s);
         let cg = c / self.groups;
-        let mut out = vec![0f32; x.len()];
+        let mut out = zeros(x.len());
         out.par_chunks_mut(s).enumerate().for_each(|(bc, dst)| {
             let (bi, ch) = (bc / c, bc % c);
             let (mean, rstd) = stats[bi * self.groups + ch / cg];
@@ -317,7 +326,7 @@ impl candle_core::CustomOp2 for AddRelu {
                 l2.shape()
             );
         }
-        let mut out = vec![0f32; a.len()];
+        let mut out = zeros(a.len());
         out.par_chunks_mut(1 << 14)
             .zip(a.par_chunks(1 << 14).zip(b.par_chunks(1 << 14)))
             .for_each(|(o, (a, b))| {
@@ -377,7 +386,7 @@ impl CustomOp1 for Mish {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice(s, l, "mish")?;
-        let mut out = vec![0f32; x.len()];
+        let mut out = zeros(x.len());
         out.par_chunks_mut(ELEMENTWISE_CHUNK)
             .zip(x.par_chunks(ELEMENTWISE_CHUNK))
             .for_each(|(o, x)| {
@@ -396,7 +405,7 @@ impl CustomOp1 for Mish {
     ) -> candle_core::Result<Option<Tensor>> {
         let dx: Vec<f32> = with_values(arg, |x| {
             with_values(grad, |g| {
-                let mut dx = vec![0f32; x.len()];
+                let mut dx = zeros(x.len());
                 dx.par_chunks_mut(ELEMENTWISE_CHUNK)
                     .zip(
                         x.par_chunks(ELEMENTWISE_CHUNK)
@@ -494,7 +503,7 @@ impl CustomOp1 for MaxPool3x3S2 {
         let x = f32_slice(s, l, "max-pool")?;
         let (b, c, _, _) = l.shape().dims4()?;
         let (plane, out_plane) = (self.h * self.w, self.ho * self.wo);
-        let mut out = vec![0f32; b * c * out_plane];
+        let mut out = zeros(b * c * out_plane);
         out.par_chunks_mut(out_plane)
             .zip(x.par_chunks(plane))
             .for_each_init(
@@ -511,7 +520,7 @@ impl CustomOp1 for MaxPool3x3S2 {
         grad: &Tensor,
     ) -> candle_core::Result<Option<Tensor>> {
         let (plane, out_plane) = (self.h * self.w, self.ho * self.wo);
-        let mut dx = vec![0f32; arg.elem_count()];
+        let mut dx = zeros(arg.elem_count());
         with_values(arg, |x| {
             with_values(res, |y| {
                 with_values(grad, |g| {
