@@ -326,14 +326,12 @@ impl candle_core::CustomOp2 for AddRelu {
                 l2.shape()
             );
         }
-        let mut out = zeros(a.len());
-        out.par_chunks_mut(1 << 14)
-            .zip(a.par_chunks(1 << 14).zip(b.par_chunks(1 << 14)))
-            .for_each(|(o, (a, b))| {
-                for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-                    *o = (a + b).max(0.0);
-                }
-            });
+        let mut out = Vec::new();
+        a.par_iter()
+            .zip(b.par_iter())
+            .with_min_len(ELEMENTWISE_CHUNK)
+            .map(|(&a, &b)| (a + b).max(0.0))
+            .collect_into_vec(&mut out);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -386,14 +384,11 @@ impl CustomOp1 for Mish {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice(s, l, "mish")?;
-        let mut out = zeros(x.len());
-        out.par_chunks_mut(ELEMENTWISE_CHUNK)
-            .zip(x.par_chunks(ELEMENTWISE_CHUNK))
-            .for_each(|(o, x)| {
-                for (o, &x) in o.iter_mut().zip(x) {
-                    *o = mish_and_slope(x).0;
-                }
-            });
+        let mut out = Vec::new();
+        x.par_iter()
+            .with_min_len(ELEMENTWISE_CHUNK)
+            .map(|&x| mish_and_slope(x).0)
+            .collect_into_vec(&mut out);
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
@@ -405,17 +400,12 @@ impl CustomOp1 for Mish {
     ) -> candle_core::Result<Option<Tensor>> {
         let dx: Vec<f32> = with_values(arg, |x| {
             with_values(grad, |g| {
-                let mut dx = zeros(x.len());
-                dx.par_chunks_mut(ELEMENTWISE_CHUNK)
-                    .zip(
-                        x.par_chunks(ELEMENTWISE_CHUNK)
-                            .zip(g.par_chunks(ELEMENTWISE_CHUNK)),
-                    )
-                    .for_each(|(d, (x, g))| {
-                        for ((d, &x), &g) in d.iter_mut().zip(x).zip(g) {
-                            *d = g * mish_and_slope(x).1;
-                        }
-                    });
+                let mut dx = Vec::new();
+                x.par_iter()
+                    .zip(g.par_iter())
+                    .with_min_len(ELEMENTWISE_CHUNK)
+                    .map(|(&x, &g)| g * mish_and_slope(x).1)
+                    .collect_into_vec(&mut dx);
                 dx
             })
         })??;
