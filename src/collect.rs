@@ -8,7 +8,7 @@
 //! and settling; it is committed to the dataset (written, then renamed into place) only when it
 //! succeeded, or with `--keep-failed`, marked as failed.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
@@ -53,8 +53,10 @@ pub struct CollectArgs {
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Who acts: `expert` (the scripted expert, privileged state), `spacemouse` (recorded
-    /// streams, `--spacemouse-replay`) or `policy:CHECKPOINT` (the worker with that checkpoint,
-    /// as `--config`'s `[worker]` says; `policy:random`: its seeded random model).
+    /// streams, `--spacemouse-replay`), `policy:CHECKPOINT` (the worker with that checkpoint,
+    /// as `--config`'s `[worker]` says; `policy:random`: its seeded random model) or
+    /// `specialists:DIR` (each cell's own unconditioned policy, `DIR/TASK_MATERIAL` as `eval
+    /// --specialist` reads it: the Specialist-rollout set of the method's Table I).
     #[arg(long, default_value = "expert")]
     source: String,
     /// With `--source spacemouse`: recorded SpaceMouse event streams (`dlo-servo spacemouse
@@ -165,8 +167,21 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
             config.robot.kind
         ));
     }
+    let cells: Vec<(Task, Material)> = if args.all {
+        Task::ALL
+            .iter()
+            .flat_map(|&t| Material::ALL.iter().map(move |&m| (t, m)))
+            .collect()
+    } else {
+        vec![(
+            args.task.expect("clap requires it"),
+            args.material.expect("clap requires it"),
+        )]
+    };
     let mut streams: Vec<Vec<u8>> = Vec::new();
     let mut policy = None;
+    // `specialists:DIR`: each cell's own unconditioned policy, `DIR/TASK_MATERIAL`.
+    let mut specialists = std::collections::BTreeMap::new();
     match args.source.as_str() {
         "expert" => {}
         "spacemouse" => {
@@ -194,6 +209,31 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                 .map(|p| std::fs::read(p).map_err(|e| format!("cannot read {}: {e}", p.display())))
                 .collect::<Result<_, _>>()?;
         }
+        other if other.starts_with("specialists:") => {
+            let dir = Path::new(&other["specialists:".len()..]);
+            for &(task, material) in &cells {
+                let cell = dir.join(format!("{}_{}", task.name(), material.name()));
+                if !cell.exists() {
+                    return Err(format!(
+                        "--source {other}: no {} for the cell {} {} (train it with `train policy \
+                         --conditioning none --only-task {} --only-material {} --out {}`)",
+                        cell.display(),
+                        task.name(),
+                        material.name(),
+                        task.name(),
+                        material.name(),
+                        cell.display()
+                    ));
+                }
+                let p = crate::eval::trial::load_policy(
+                    &config,
+                    &cell,
+                    crate::eval::plan::PolicyKind::Specialist,
+                    "--source specialists:DIR",
+                )?;
+                specialists.insert((task.index(), material.index()), (p, None));
+            }
+        }
         other => match other.strip_prefix("policy:") {
             Some(checkpoint) => {
                 // `policy:random`: the configuration's seeded random model (meaningless motions,
@@ -208,23 +248,12 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
             }
             None => {
                 return Err(format!(
-                    "--source {other}: the sources are `expert`, `spacemouse` and \
-                     `policy:CHECKPOINT` (or `policy:random`)"
+                    "--source {other}: the sources are `expert`, `spacemouse`, \
+                     `policy:CHECKPOINT` (or `policy:random`) and `specialists:DIR`"
                 ));
             }
         },
     }
-    let cells: Vec<(Task, Material)> = if args.all {
-        Task::ALL
-            .iter()
-            .flat_map(|&t| Material::ALL.iter().map(move |&m| (t, m)))
-            .collect()
-    } else {
-        vec![(
-            args.task.expect("clap requires it"),
-            args.material.expect("clap requires it"),
-        )]
-    };
     let (width, height) = args.image_size;
     let renderer = SceneRenderer::new(config.servo.workspace.tool_offset);
     let mut writer = Sink::create(args, renderer.cameras().to_vec(), width, height)?;
@@ -267,7 +296,10 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                             success: None,
                         };
                         let (config, writer, renderer) = (&config, &writer, &renderer);
-                        let actor = match (&policy, streams.get((seed - args.seed) as usize)) {
+                        let acting = policy
+                            .as_ref()
+                            .or_else(|| specialists.get(&(task.index(), material.index())));
+                        let actor = match (acting, streams.get((seed - args.seed) as usize)) {
                             (Some(p), _) => Actor::Policy(p),
                             (None, Some(s)) => Actor::Replay(s),
                             (None, None) => match &args.spacemouse_device {

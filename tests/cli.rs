@@ -1377,5 +1377,69 @@ fn a_policy_and_an_estimator_trained_from_collected_data_run_through_the_worker_
         .unwrap();
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("size \"huge\" is not one of"));
+    // A Specialist (one cell, no condition), and its rollouts collected as a dataset from the
+    // directory `eval --specialist` reads (`DIR/TASK_MATERIAL`).
+    let specialists = root.join("specialists");
+    let args = [
+        os("train"),
+        os("policy"),
+        os("--size"),
+        os("tiny"),
+        os("--epochs"),
+        os("1"),
+        os("--include-failed"),
+        os("--conditioning"),
+        os("none"),
+        os("--only-task"),
+        os("C"),
+        os("--only-material"),
+        os("cotton"),
+        os("--rerun"),
+        os("none"),
+        os("--data"),
+        p(&data),
+        os("--out"),
+        p(&specialists.join("C_cotton")),
+    ];
+    dlo_servo_ok(&args.iter().map(|a| a.as_os_str()).collect::<Vec<_>>());
+    let rollouts = root.join("specialist_rollouts");
+    let source = format!("specialists:{}", specialists.display());
+    let collect = |task: &str, out: &std::path::Path| {
+        dlo_servo()
+            .args([
+                "collect",
+                "--task",
+                task,
+                "--material",
+                "cotton",
+                "--episodes",
+                "1",
+            ])
+            .args(["--fps", "10", "--image-size", "32x24", "--time-limit", "2"])
+            .args(["--keep-failed", "--source", &source, "--config"])
+            .arg(&config)
+            .arg("--out")
+            .arg(out)
+            .env("RUST_LOG", "error")
+            .output()
+            .unwrap()
+    };
+    let out = collect("C", &rollouts);
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let info = dlo_servo_ok(&[os("dataset"), os("info"), p(&rollouts)]);
+    assert!(info.contains("1 episode"), "{info}");
+    // A cell without its Specialist is refused by name, with the command that trains it.
+    let out = collect("SV", &root.join("no_specialist"));
+    assert_eq!(out.status.code(), Some(1), "collect's error exit");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("SV_cotton") && err.contains("--only-task SV"),
+        "{err}"
+    );
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -10,7 +10,7 @@
 pub mod plan;
 pub mod store;
 pub mod tables;
-mod trial;
+pub(crate) mod trial;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};

@@ -72,7 +72,7 @@ fn estimator_dir(p: &Path) -> PathBuf {
 }
 
 /// Loads the checkpoint at `path` for `kind`, refusing one conditioned otherwise.
-fn load_policy(
+pub(crate) fn load_policy(
     config: &Config,
     path: &Path,
     kind: PolicyKind,
