@@ -14,7 +14,7 @@ use std::time::Instant;
 
 use clap::{Args, ValueEnum};
 use dlo_config::{Material, Task};
-use dlo_datasets::lerobot::{LerobotEpisode, LerobotSpec, LerobotWriter};
+use dlo_datasets::lerobot::{ImageStorage, LerobotEpisode, LerobotSpec, LerobotWriter};
 use dlo_datasets::{CameraImage, EpisodeMeta, FrameData, STATE_DIM};
 use ml_worker::estimator::MaterialEstimator;
 use ml_worker::image::RgbImage;
@@ -44,8 +44,10 @@ pub struct CollectArgs {
     /// The dataset's directory (created; refused if it exists and is not empty).
     #[arg(long)]
     out: PathBuf,
-    /// The dataset format: LeRobot v3.0, or RoboManipBaselines' single-file `.hdf5` per episode
-    /// (in a build with the `rmb` feature).
+    /// The dataset format: LeRobot v3.0 with PNG images (`lerobot`) or H.264 videos
+    /// (`lerobot-video`), or RoboManipBaselines' single-file `.hdf5` per episode (`rmb`) or its
+    /// `.rmb` directories with H.264 videos (`rmb-compact`), both in a build with the `rmb`
+    /// feature. The video formats need the `ffmpeg` program.
     #[arg(long, value_enum, default_value_t = Format::Lerobot)]
     format: Format,
     /// First seed of the starts' draw; a cell's attempts take the seeds after it in turn (the
@@ -103,8 +105,14 @@ fn default_jobs() -> u16 {
 pub enum Format {
     /// LeRobot v3.0 (parquet, PNG images).
     Lerobot,
-    /// RoboManipBaselines (`.rmb`/`.hdf5` per episode).
+    /// LeRobot v3.0 with the cameras as H.264 videos (LeRobot's default storage; needs the
+    /// `ffmpeg` program).
+    LerobotVideo,
+    /// RoboManipBaselines' single-file layout (one `.hdf5` per episode, the images inside).
     Rmb,
+    /// RoboManipBaselines' default layout (one `.rmb` directory per episode: `main.rmb.hdf5`
+    /// and an H.264 video per camera, written through the `ffmpeg` program).
+    RmbCompact,
 }
 
 fn parse_fps(s: &str) -> Result<u32, String> {
@@ -148,12 +156,15 @@ pub fn run(args: CollectArgs) -> ExitCode {
 
 fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     #[cfg(not(feature = "rmb"))]
-    if args.format == Format::Rmb {
-        return Err(
-            "--format rmb: this build has no RoboManipBaselines writer; build with \
-             `--features rmb` (it links the system HDF5 library: Debian libhdf5-dev)"
-                .into(),
-        );
+    if matches!(args.format, Format::Rmb | Format::RmbCompact) {
+        return Err(format!(
+            "--format {}: this build has no RoboManipBaselines writer; build with \
+             `--features rmb` (it links the system HDF5 library: Debian libhdf5-dev)",
+            args.format
+                .to_possible_value()
+                .expect("no skipped variant")
+                .get_name()
+        ));
     }
     let mut config = crate::load_config(args.config.as_ref(), None)?;
     if config.robot.kind != dlo_config::RobotKind::Sim {
@@ -212,25 +223,8 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
         other if other.starts_with("specialists:") => {
             let dir = Path::new(&other["specialists:".len()..]);
             for &(task, material) in &cells {
-                let cell = dir.join(format!("{}_{}", task.name(), material.name()));
-                if !cell.exists() {
-                    return Err(format!(
-                        "--source {other}: no {} for the cell {} {} (train it with `train policy \
-                         --conditioning none --only-task {} --only-material {} --out {}`)",
-                        cell.display(),
-                        task.name(),
-                        material.name(),
-                        task.name(),
-                        material.name(),
-                        cell.display()
-                    ));
-                }
-                let p = crate::eval::trial::load_policy(
-                    &config,
-                    &cell,
-                    crate::eval::plan::PolicyKind::Specialist,
-                    "--source specialists:DIR",
-                )?;
+                let what = format!("--source {other}");
+                let p = crate::eval::trial::load_specialist(&config, dir, task, material, &what)?;
                 specialists.insert((task.index(), material.index()), (p, None));
             }
         }
@@ -255,6 +249,17 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
         },
     }
     let (width, height) = args.image_size;
+    if matches!(args.format, Format::RmbCompact | Format::LerobotVideo) {
+        dlo_datasets::video::check_encoder(width, height).map_err(|e| {
+            format!(
+                "--format {}: {e}",
+                args.format
+                    .to_possible_value()
+                    .expect("no skipped variant")
+                    .get_name()
+            )
+        })?;
+    }
     let renderer = SceneRenderer::new(config.servo.workspace.tool_offset);
     let mut writer = Sink::create(args, renderer.cameras().to_vec(), width, height)?;
     let every = (1.0 / (PERIOD * args.fps as f64)).round() as u64;
@@ -400,39 +405,53 @@ impl Sink {
         height: usize,
     ) -> Result<Self, String> {
         match args.format {
-            Format::Lerobot => {
+            Format::Lerobot | Format::LerobotVideo => {
                 let spec = LerobotSpec {
                     fps: args.fps,
                     cameras,
                     width,
                     height,
                     robot_type: "ur5e".into(),
+                    images: if args.format == Format::Lerobot {
+                        ImageStorage::Png
+                    } else {
+                        ImageStorage::Video
+                    },
                 };
                 LerobotWriter::create(&args.out, spec)
                     .map(|w| Sink::Lerobot(Box::new(w)))
                     .map_err(|e| e.to_string())
             }
             #[cfg(feature = "rmb")]
-            Format::Rmb => {
+            Format::Rmb | Format::RmbCompact => {
                 let spec = dlo_datasets::rmb::RmbSpec {
                     cameras,
                     width,
                     height,
                     demo_name: "DloServoSimUR5eCable".into(),
                     env: "DloServoSimUR5eCableEnv".into(),
+                    layout: if args.format == Format::Rmb {
+                        dlo_datasets::rmb::RmbLayout::SingleHdf5
+                    } else {
+                        dlo_datasets::rmb::RmbLayout::Compact
+                    },
+                    fps: args.fps,
                 };
                 dlo_datasets::rmb::RmbWriter::create(&args.out, spec)
                     .map(Sink::Rmb)
                     .map_err(|e| e.to_string())
             }
             #[cfg(not(feature = "rmb"))]
-            Format::Rmb => unreachable!("refused before"),
+            Format::Rmb | Format::RmbCompact => unreachable!("refused before"),
         }
     }
 
     fn episode(&self, meta: EpisodeMeta) -> Result<Episode, String> {
         match self {
-            Sink::Lerobot(w) => Ok(Episode::Lerobot(w.episode(meta))),
+            Sink::Lerobot(w) => w
+                .episode(meta)
+                .map(Episode::Lerobot)
+                .map_err(|e| e.to_string()),
             #[cfg(feature = "rmb")]
             Sink::Rmb(w) => w.episode(meta).map(Episode::Rmb).map_err(|e| e.to_string()),
         }

@@ -168,13 +168,21 @@ fn view(dir: &std::path::Path, index: usize, target: &SinkTarget) -> Result<usiz
         .map(|(k, _)| k.trim_start_matches("observation.images.").to_string())
         .collect();
     let frames = (0..ep.timestamps.len())
-        .map(|k| DatasetFrame {
-            t: ep.timestamps[k] as f64,
-            state: ep.state[k].clone(),
-            action: ep.action[k].clone(),
-            png: ep.images.iter().map(|(_, f)| f[k].clone()).collect(),
+        .map(|k| {
+            Ok(DatasetFrame {
+                t: ep.timestamps[k] as f64,
+                state: ep.state[k].clone(),
+                action: ep.action[k].clone(),
+                // Video frames are logged as PNG too: Rerun then shows both storages alike.
+                png: ep
+                    .images
+                    .iter()
+                    .map(|(_, f)| f.png(k))
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| e.to_string())?,
+            })
         })
-        .collect();
+        .collect::<Result<Vec<_>, String>>()?;
     let episode = DatasetEpisode {
         description,
         names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),

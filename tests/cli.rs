@@ -644,7 +644,14 @@ fn sim_robot_puts_a_dlo_world_on_the_table_when_asked() {
 
 #[test]
 fn collect_writes_a_dataset_that_info_and_check_read() {
-    let dir = std::env::temp_dir().join(format!("dlo_collect_cli_{}", std::process::id()));
+    // PNG images, and LeRobot's video storage (H.264 through ffmpeg): the same checks pass.
+    for format in ["lerobot", "lerobot-video"] {
+        collect_info_check_view(format);
+    }
+}
+
+fn collect_info_check_view(format: &str) {
+    let dir = std::env::temp_dir().join(format!("dlo_collect_cli_{format}_{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     // A short episode (cut at 2 s, so kept only as failed) at a small size keeps the debug
     // build quick; the machinery is the same as a full collection's.
@@ -664,6 +671,8 @@ fn collect_writes_a_dataset_that_info_and_check_read() {
             "--time-limit",
             "2",
             "--keep-failed",
+            "--format",
+            format,
             "--out",
         ])
         .arg(&dir)
@@ -690,8 +699,16 @@ fn collect_writes_a_dataset_that_info_and_check_read() {
     assert!(out.status.success(), "{stdout}");
     assert!(
         stdout.contains("40 images checked: every invariant holds"),
-        "{stdout}"
+        "{format}: {stdout}"
     );
+    if format == "lerobot-video" {
+        let video = dir.join("videos/observation.images.front/chunk-000/file-000.mp4");
+        let info = dlo_datasets::video::probe(&video).unwrap();
+        assert_eq!(
+            (info.width, info.height, info.timestamps.len()),
+            (64, 48, 20)
+        );
+    }
 
     let out = dlo_servo()
         .args(["dataset", "info"])
@@ -775,6 +792,14 @@ fn collect_refuses_what_it_cannot_do_before_running() {
             vec!["--config", real_robot.to_str().unwrap()],
             "collecting on a real robot",
         ),
+        (
+            vec!["--format", "rmb-compact", "--image-size", "33x24"],
+            if cfg!(feature = "rmb") {
+                "33×24 image cannot be H.264 4:2:0 video"
+            } else {
+                "build with `--features rmb`"
+            },
+        ),
     ] {
         let out = dlo_servo()
             .args(["collect", "--task", "C", "--material", "cotton", "--out"])
@@ -792,54 +817,78 @@ fn collect_refuses_what_it_cannot_do_before_running() {
 
 #[test]
 fn collect_writes_rmb_episodes_in_a_build_with_the_rmb_feature_and_refuses_them_in_one_without() {
-    let dir = std::env::temp_dir().join(format!("dlo_collect_rmb_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    let out = dlo_servo()
-        .args([
-            "collect",
-            "--task",
-            "C",
-            "--material",
-            "cotton",
-            "--episodes",
-            "1",
-            "--fps",
-            "25",
-            "--image-size",
-            "32x24",
-            "--time-limit",
-            "1",
-            "--keep-failed",
-            "--format",
-            "rmb",
-            "--out",
-        ])
-        .arg(&dir)
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    if cfg!(feature = "rmb") {
-        assert!(out.status.success(), "{stdout}\n{stderr}");
-        assert!(
-            stdout.contains("1 episodes, 25 frames (25 fps)"),
-            "{stdout}"
-        );
-        let files: Vec<_> = std::fs::read_dir(&dir)
-            .unwrap()
-            .map(|e| e.unwrap().file_name())
-            .collect();
-        assert_eq!(
-            files,
-            ["DloServoSimUR5eCable_000_C_cotton.hdf5"],
-            "{files:?}"
-        );
-        std::fs::remove_dir_all(&dir).unwrap();
-    } else {
-        assert!(!out.status.success());
-        assert!(stderr.contains("build with `--features rmb`"), "{stderr}");
-        assert!(!dir.exists());
+    for format in ["rmb", "rmb-compact"] {
+        let dir = std::env::temp_dir().join(format!("dlo_collect_{format}_{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let out = dlo_servo()
+            .args([
+                "collect",
+                "--task",
+                "C",
+                "--material",
+                "cotton",
+                "--episodes",
+                "1",
+                "--fps",
+                "25",
+                "--image-size",
+                "32x24",
+                "--time-limit",
+                "1",
+                "--keep-failed",
+                "--format",
+                format,
+                "--out",
+            ])
+            .arg(&dir)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        if cfg!(feature = "rmb") {
+            assert!(out.status.success(), "{format}: {stdout}\n{stderr}");
+            assert!(
+                stdout.contains("1 episodes, 25 frames (25 fps)"),
+                "{stdout}"
+            );
+            let names = |d: &std::path::Path| -> Vec<String> {
+                let mut v: Vec<String> = std::fs::read_dir(d)
+                    .unwrap()
+                    .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                    .collect();
+                v.sort();
+                v
+            };
+            if format == "rmb" {
+                assert_eq!(names(&dir), ["DloServoSimUR5eCable_000_C_cotton.hdf5"]);
+            } else {
+                // RMB's directory layout: the main file and one video per camera, each video
+                // with one frame per frame of the episode, at the collection's rate.
+                let episode = dir.join("DloServoSimUR5eCable_000_C_cotton.rmb");
+                assert_eq!(names(&dir), ["DloServoSimUR5eCable_000_C_cotton.rmb"]);
+                assert_eq!(
+                    names(&episode),
+                    [
+                        "front_rgb_image.rmb.mp4",
+                        "hand_rgb_image.rmb.mp4",
+                        "main.rmb.hdf5"
+                    ]
+                );
+                for cam in ["front", "hand"] {
+                    let video = episode.join(format!("{cam}_rgb_image.rmb.mp4"));
+                    let info = dlo_datasets::video::probe(&video).unwrap();
+                    assert_eq!((info.width, info.height), (32, 24), "{cam}");
+                    assert_eq!(info.timestamps.len(), 25, "{cam}");
+                    assert!((info.fps - 25.0).abs() < 1e-9, "{cam}: {}", info.fps);
+                }
+            }
+            std::fs::remove_dir_all(&dir).unwrap();
+        } else {
+            assert!(!out.status.success());
+            assert!(stderr.contains("build with `--features rmb`"), "{stderr}");
+            assert!(!dir.exists());
+        }
     }
 }
 

@@ -385,7 +385,10 @@ fn an_evaluation_of_every_policy_kind_writes_every_table_resumes_and_merges_its_
         os("--out"),
         path(&root.join("bad")),
     ]);
-    assert!(e.contains("no ") && e.contains("SV_silicone"), "{e}");
+    assert!(
+        e.contains("no ") && e.contains("SV_silicone") && e.contains("--only-task SV"),
+        "{e}"
+    );
     let e = run_err(&[
         os("eval"),
         os("--policies"),

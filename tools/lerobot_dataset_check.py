@@ -1,9 +1,15 @@
 """Reads a LeRobot v3.0 dataset that `dlo-servo collect` wrote with pyarrow, pandas and Pillow
-alone (no LeRobot, no network), as LeRobot's own reader does, and checks what a trainer relies on.
+(and PyAV for video storage) alone (no LeRobot, no network), as LeRobot's own reader does, and
+checks what a trainer relies on.
+
+Video features are decoded as LeRobot's pyav backend does: every frame of the episode's file,
+each dataset frame matched to the video frame presented at `from_timestamp + timestamp`, which
+must lie within LeRobot's tolerance of 1e-4 s.
 
 Used by `datasets/tests/lerobot_python.rs`; run by hand: `python lerobot_dataset_check.py DIR
-[EXPECTED.json]`. EXPECTED (written by the test) names frames whose exact pixels and state are
-known. Prints one JSON line of what it read; exits non-zero on the first broken expectation.
+[EXPECTED.json]`. EXPECTED (written by the test) names frames whose pixels (exact, or within a
+stated tolerance for video) and state are known. Prints one JSON line of what it read; exits
+non-zero on the first broken expectation.
 """
 
 import glob
@@ -12,6 +18,7 @@ import json
 import os
 import sys
 
+import av
 import numpy as np
 import pandas as pd
 import pyarrow as pa
@@ -58,6 +65,10 @@ if data.num_rows != info["total_frames"]:
     fail(f"{data.num_rows} rows, info says {info['total_frames']}")
 schema = data.schema
 for key, f in features.items():
+    if f["dtype"] == "video":
+        if key in schema.names:
+            fail(f"{key}: a video feature is not a data column")
+        continue
     t = schema.field(key).type
     if f["dtype"] == "image":
         if not (pa.types.is_struct(t) and t.get_field_index("bytes") >= 0 and t.get_field_index("path") >= 0):
@@ -104,6 +115,37 @@ for key, f in features.items():
             fail(f"{key} row {k}: shape {img.shape}, info says {f['shape']}")
         decoded += 1
 
+# Videos: each episode's frames at their timestamps, as LeRobot's decoder finds them.
+TOLERANCE_S = 1e-4
+video_frames = {}  # (key, episode) -> (length, H, W, 3) uint8
+for key, f in features.items():
+    if f["dtype"] != "video":
+        continue
+    if not info.get("video_path"):
+        fail("a video feature without info.video_path")
+    for _, e in episodes.iterrows():
+        path = os.path.join(root, info["video_path"].format(
+            video_key=key, chunk_index=int(e[f"videos/{key}/chunk_index"]),
+            file_index=int(e[f"videos/{key}/file_index"])))
+        with av.open(path) as c:
+            stream = c.streams.video[0]
+            in_file = [(float(fr.pts * stream.time_base), fr.to_ndarray(format="rgb24"))
+                       for fr in c.decode(stream)]
+        lo, hi = int(e.dataset_from_index), int(e.dataset_to_index)
+        start = float(e[f"videos/{key}/from_timestamp"])
+        got = []
+        for ts in timestamp[lo:hi]:
+            want = start + float(ts)
+            t, img = min(in_file, key=lambda d: abs(d[0] - want))
+            if abs(t - want) > TOLERANCE_S:
+                fail(f"{path}: no frame within {TOLERANCE_S} s of {want:.4f} (nearest {t:.4f})")
+            if list(img.shape) != f["shape"]:
+                fail(f"{path}: frame shape {img.shape}, info says {f['shape']}")
+            got.append(img)
+        if abs(float(e[f"videos/{key}/to_timestamp"]) - (start + (hi - lo) / fps)) > TOLERANCE_S:
+            fail(f"{path}: to_timestamp is not from_timestamp + length / fps")
+        video_frames[(key, int(e.episode_index))] = np.stack(got)
+
 # Statistics: min/max/mean/std of the stored values, as numpy computes them.
 stats = json.load(open(os.path.join(root, "meta/stats.json")))
 for key, values in (("observation.state", state), ("action", action)):
@@ -116,14 +158,19 @@ for key, values in (("observation.state", state), ("action", action)):
     if s["count"] != [data.num_rows]:
         fail(f"stats {key}.count {s['count']}")
 
-# Known frames, bit for bit.
+# Known frames: bit for bit as PNG, within the codec's error (mean absolute, 0–255) as video.
 if expected:
     for e in expected["frames"]:
         row = e["index"]
-        img = np.asarray(Image.open(io.BytesIO(data.column(e["key"])[row].as_py()["bytes"])).convert("RGB"))
+        if features[e["key"]]["dtype"] == "video":
+            ep = int(episode_index[row])
+            img = video_frames[(e["key"], ep)][int(frame_index[row])]
+        else:
+            img = np.asarray(Image.open(io.BytesIO(data.column(e["key"])[row].as_py()["bytes"])).convert("RGB"))
         want = np.frombuffer(bytes.fromhex(e["rgb_hex"]), dtype=np.uint8).reshape(img.shape)
-        if not np.array_equal(img, want):
-            fail(f"{e['key']} row {row}: pixels differ")
+        err = np.abs(img.astype(np.float64) - want).mean()
+        if err > e.get("tolerance", 0.0):
+            fail(f"{e['key']} row {row}: pixels differ (mean error {err:.2f})")
         if not np.array_equal(state[row], np.array(e["state"], dtype=np.float32)):
             fail(f"state row {row}: {state[row]} vs {e['state']}")
 
@@ -131,7 +178,7 @@ print(json.dumps({
     "episodes": len(episodes),
     "frames": data.num_rows,
     "tasks": len(tasks),
-    "images_decoded": decoded,
+    "images_decoded": decoded + sum(len(v) for v in video_frames.values()),
     "materials": sorted(set(episodes.material)),
     "columns": schema.names,
 }))

@@ -1,12 +1,15 @@
-"""Reads the RoboManipBaselines episodes `dlo-servo collect --format rmb` wrote with h5py, as
-RMB's trainer does, and checks what it relies on.
+"""Reads the RoboManipBaselines episodes `dlo-servo collect --format rmb|rmb-compact` wrote with
+h5py (and PyAV for the videos), as RMB's trainer does, and checks what it relies on.
 
-Lists the episodes as RMB's `find_rmb_files` does (a sorted recursive glob of `*.hdf5`, without
-`*.rmb.hdf5`), then per file: the root attributes (`camera_names`, `env`, `task_desc`, `format`,
-…), every key's dtype and shape (float64, time on the first axis), the gripper in the Robotiq's
-0–255 register units, each camera's `(T, H, W, 3)` uint8 images, and RMB's default
-sub-sampling (`[::3]`). Used by `datasets/tests/rmb.rs`; by hand: `python rmb_dataset_check.py
-DIR [EXPECTED.json]`. Prints one JSON line; exits non-zero on the first broken expectation.
+Lists the episodes as RMB's `find_rmb_files` does (a sorted recursive glob of `*.rmb`
+directories and `*.hdf5` files, without `*.rmb.hdf5`), then per episode: the root attributes
+(`camera_names`, `env`, `task_desc`, `format`, …), every key's dtype and shape (float64, time on
+the first axis), the gripper in the Robotiq's 0–255 register units, each camera's images —
+`(T, H, W, 3)` uint8 inside a single-file episode, or `<camera>_rgb_image.rmb.mp4` beside a
+`.rmb` directory's `main.rmb.hdf5`, decoded by frame index as RMB's reader does (torchcodec
+there, PyAV's libav here), with exactly T frames — and RMB's default sub-sampling (`[::3]`).
+Used by `datasets/tests/rmb.rs`; by hand: `python rmb_dataset_check.py DIR [EXPECTED.json]`.
+Prints one JSON line; exits non-zero on the first broken expectation.
 """
 
 import glob
@@ -14,6 +17,7 @@ import json
 import os
 import sys
 
+import av
 import h5py
 import numpy as np
 
@@ -27,10 +31,17 @@ def fail(what):
 
 
 files = sorted(
-    f for f in glob.glob(os.path.join(root, "**", "*.hdf5"), recursive=True) if not f.endswith(".rmb.hdf5")
+    [f for f in glob.glob(os.path.join(root, "**", "*.rmb"), recursive=True) if os.path.isdir(f)]
+    + [f for f in glob.glob(os.path.join(root, "**", "*.hdf5"), recursive=True) if not f.endswith(".rmb.hdf5")]
 )
 if not files:
-    fail(f"no .hdf5 episode under {root}")
+    fail(f"no .rmb or .hdf5 episode under {root}")
+
+
+def video_frames(path):
+    """Every frame of the video at `path` as (T, H, W, 3) uint8, in frame-index order."""
+    with av.open(path) as c:
+        return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
 
 JOINT_KEYS = {
     "measured_joint_pos": 7,
@@ -47,12 +58,13 @@ JOINT_KEYS = {
 }
 seen = []
 for path in files:
-    with h5py.File(path, "r") as f:
+    compact = os.path.isdir(path)
+    with h5py.File(os.path.join(path, "main.rmb.hdf5") if compact else path, "r") as f:
         a = f.attrs
         for key in ("demo_name", "task_desc", "version", "env", "format", "material", "groove_task"):
             if not isinstance(a[key], str):
                 fail(f"{path}: attribute {key} is {type(a[key])}, not a string")
-        if a["format"] != "RmbData-SingleHDF5":
+        if a["format"] != ("RmbData-Compact" if compact else "RmbData-SingleHDF5"):
             fail(f"{path}: format {a['format']}")
         cams = [str(c) for c in a["camera_names"]]
         if not cams:
@@ -78,8 +90,18 @@ for path in files:
         if not np.allclose(rel[1:], np.diff(f["command_joint_pos"][()], axis=0)) or rel[0].any():
             fail(f"{path}: command_joint_pos_rel is not the step difference")
         shapes = {}
+        images = {}
         for cam in cams:
-            img = f[f"{cam}_rgb_image"]
+            if compact:
+                if f"{cam}_rgb_image" in f:
+                    fail(f"{path}: images inside main.rmb.hdf5; the .rmb layout keeps them in videos")
+                video = os.path.join(path, f"{cam}_rgb_image.rmb.mp4")
+                if not os.path.isfile(video):
+                    fail(f"{path}: no {os.path.basename(video)}")
+                img = video_frames(video)
+            else:
+                img = f[f"{cam}_rgb_image"]
+            images[cam] = img
             if img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != T or img.shape[3] != 3:
                 fail(f"{path}: {cam}_rgb_image is {img.dtype} {img.shape}, RMB reads uint8 ({T}, H, W, 3)")
             shapes[cam] = list(img.shape[1:3])
@@ -93,10 +115,12 @@ for path in files:
             for e in expected["frames"]:
                 if e["file"] != os.path.basename(path):
                     continue
-                img = f[e["key"]][e["frame"]]
+                img = images[e["key"].removesuffix("_rgb_image")][e["frame"]]
                 want = np.frombuffer(bytes.fromhex(e["rgb_hex"]), dtype=np.uint8).reshape(img.shape)
-                if not np.array_equal(img, want):
-                    fail(f"{path}: {e['key']} frame {e['frame']} differs")
+                # Bit-exact inside HDF5; within the codec's error (mean absolute, 0–255) in a video.
+                err = np.abs(img.astype(np.float64) - want).mean()
+                if err > e.get("tolerance", 0.0):
+                    fail(f"{path}: {e['key']} frame {e['frame']} differs (mean error {err:.2f})")
                 if not np.array_equal(f["measured_joint_pos"][e["frame"]], np.array(e["measured"])):
                     fail(f"{path}: measured_joint_pos frame {e['frame']} {f['measured_joint_pos'][e['frame']]}")
 

@@ -4,7 +4,8 @@
 //! (`observation.state`), what the servo commanded at that instant (`action`), one image per
 //! camera, and the episode's task and material. [`lerobot`] writes them as a LeRobot v3.0
 //! dataset (the layout `LeRobotDataset` loads offline), reads that layout back and checks every
-//! invariant a reader relies on; [`rmb`] (feature `rmb`) writes RoboManipBaselines episodes.
+//! invariant a reader relies on; [`rmb`] (feature `rmb`) writes RoboManipBaselines episodes;
+//! [`video`] writes and reads the camera streams of the layouts that keep them as H.264 files.
 //!
 //! Each episode is written to temporary files and renamed into place, and the dataset's
 //! metadata is rewritten after it, so a collection killed between episodes leaves every
@@ -19,6 +20,7 @@ pub mod lerobot;
 #[cfg(feature = "rmb")]
 pub mod rmb;
 pub mod stats;
+pub mod video;
 
 pub use error::{DatasetError, Result};
 pub use frame::{CameraImage, EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES};

@@ -1,16 +1,25 @@
-//! RoboManipBaselines episodes: one `.hdf5` file per episode in RMB's single-file layout
-//! (`RmbData-SingleHDF5`), with the keys, shapes, dtypes and root attributes its trainer reads.
+//! RoboManipBaselines episodes in either of RMB's two layouts, with the keys, shapes, dtypes and
+//! root attributes its trainer reads:
+//!
+//! - [`RmbLayout::SingleHdf5`] (`RmbData-SingleHDF5`): one `.hdf5` file per episode, the images
+//!   inside it (`<camera>_rgb_image`, `(T, H, W, 3)` uint8, chunked one frame per chunk and
+//!   deflated; h5py reads that transparently). RMB's diffusion-policy loader requires them at
+//!   its `image_size`, 320×240 by default, because it resizes only the videos of the other
+//!   layout.
+//! - [`RmbLayout::Compact`] (`RmbData-Compact`, RMB's default): one `.rmb` directory per
+//!   episode, `main.rmb.hdf5` with everything but the images, and one H.264 video per camera
+//!   (`<camera>_rgb_image.rmb.mp4`, written as RMB's `videoio` writes it, see [`crate::video`]).
+//!   RMB reads the videos by frame index and resizes them to its `image_size`, so any even size
+//!   serves.
 //!
 //! Every key is a float64 array with time on its first axis, as RMB's own data manager writes
 //! them; the gripper is in the Robotiq register units RMB's UR5e environments use (0 open …
-//! 255 closed), never 0–1. The images are inside the file (`<camera>_rgb_image`, `(T, H, W, 3)`
-//! uint8), chunked one frame per chunk and deflated (h5py reads that transparently); RMB's
-//! diffusion-policy loader requires them at its `image_size`, 320×240 by default, because it
-//! resizes only the videos of the `.rmb` layout.
+//! 255 closed), never 0–1.
 //!
-//! An episode is written to a `.hdf5.partial` file named by its seed while it is taken, and
-//! renamed to its place in the collection (`NAME.hdf5`) when it is committed; one never committed (discarded, or the process killed) leaves no
-//! `.hdf5` behind, and RMB's file listing ignores the partial file.
+//! An episode is written to a `.partial` file or directory named by its seed while it is taken,
+//! and renamed to its place in the collection (`NAME.hdf5`, `NAME.rmb`) when it is committed;
+//! one never committed (discarded, or the process killed) leaves no `.hdf5` or `.rmb` behind,
+//! and RMB's file listing ignores the partial one.
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -21,13 +30,50 @@ use ndarray::{Array1, Array2, ArrayView3};
 
 use crate::error::{DatasetError, Result};
 use crate::frame::{EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES};
+use crate::video::{Profile, VideoWriter};
 
 /// The Robotiq position register's full scale: RMB stores the gripper as 0 (open) … 255.
 pub const GRIPPER_FULL_SCALE: f64 = 255.0;
 /// The RMB release whose layout this follows (its `__version__`).
 pub const RMB_VERSION: &str = "3.0.0";
-/// The layout's name, as RMB writes it into `format`.
+/// The single-file layout's name, as RMB writes it into `format`.
 pub const FORMAT: &str = "RmbData-SingleHDF5";
+/// The directory layout's name, as RMB writes it into `format`.
+pub const FORMAT_COMPACT: &str = "RmbData-Compact";
+/// The HDF5 file inside a `.rmb` directory.
+pub const COMPACT_MAIN: &str = "main.rmb.hdf5";
+
+/// Which of RMB's two episode layouts a collection is written in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RmbLayout {
+    /// One `.hdf5` file per episode, the images inside.
+    SingleHdf5,
+    /// One `.rmb` directory per episode: `main.rmb.hdf5` and an H.264 video per camera.
+    Compact,
+}
+
+impl RmbLayout {
+    /// The layout's name, as RMB writes it into the `format` attribute.
+    pub fn format_name(self) -> &'static str {
+        match self {
+            RmbLayout::SingleHdf5 => FORMAT,
+            RmbLayout::Compact => FORMAT_COMPACT,
+        }
+    }
+
+    /// The extension of an episode in this layout (RMB tells the layouts apart by it).
+    pub fn extension(self) -> &'static str {
+        match self {
+            RmbLayout::SingleHdf5 => "hdf5",
+            RmbLayout::Compact => "rmb",
+        }
+    }
+}
+
+/// The video of `camera` inside a `.rmb` directory, named as RMB's data manager names it.
+pub fn compact_video_name(camera: &str) -> String {
+    format!("{}_rgb_image.rmb.mp4", camera.to_lowercase())
+}
 
 /// How a collection's episodes are named and what they hold.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -42,6 +88,10 @@ pub struct RmbSpec {
     pub demo_name: String,
     /// `env`.
     pub env: String,
+    /// The episodes' layout.
+    pub layout: RmbLayout,
+    /// Frames per second (the videos' rate in the compact layout).
+    pub fps: u32,
 }
 
 /// What one frame adds for RMB beyond the common [`FrameData`].
@@ -68,13 +118,37 @@ pub struct RmbWriter {
     frames: usize,
 }
 
-/// One episode being taken: its partial file is open, its images already in it.
+/// Where an episode's images go as they arrive.
+#[derive(Debug)]
+enum Images {
+    /// Datasets of the episode's HDF5 file (single-file layout).
+    Inside(Vec<hdf5::Dataset>),
+    /// One encoder per camera (compact layout).
+    Videos(Vec<VideoWriter>),
+}
+
+impl Images {
+    fn cameras(&self) -> usize {
+        match self {
+            Images::Inside(d) => d.len(),
+            Images::Videos(v) => v.len(),
+        }
+    }
+}
+
+/// One episode being taken: its partial file (or directory) is open, its images already in it.
 #[derive(Debug)]
 pub struct RmbEpisode {
     meta: EpisodeMeta,
+    /// The partial file (single-file layout) or directory (compact).
     partial: PathBuf,
+    /// Until the commit (or the drop): whether the partial file or directory is this
+    /// episode's to remove.
+    uncommitted: bool,
+    /// The single-file layout's open file (the compact layout writes its main file at the
+    /// commit).
     file: Option<hdf5::File>,
-    images: Vec<hdf5::Dataset>,
+    images: Images,
     width: usize,
     height: usize,
     time: Vec<f64>,
@@ -92,10 +166,18 @@ pub struct CommittedRmb {
     pub index: usize,
     /// Its frames.
     pub frames: usize,
-    /// The file.
+    /// The file (single-file layout) or directory (compact).
     pub path: PathBuf,
-    /// The file's size.
+    /// Its size on disk, every file of a directory counted.
     pub bytes: u64,
+}
+
+/// Bytes of the file at `path`, or of every file under the directory at `path`.
+fn size_on_disk(path: &Path) -> u64 {
+    match fs::read_dir(path) {
+        Ok(entries) => entries.flatten().map(|e| size_on_disk(&e.path())).sum(),
+        Err(_) => fs::metadata(path).map(|m| m.len()).unwrap_or(0),
+    }
 }
 
 fn h5(path: &Path, e: hdf5::Error) -> DatasetError {
@@ -128,44 +210,80 @@ impl RmbWriter {
     /// that a sorted listing (RMB's) follows it.
     fn path_of(&self, meta: &EpisodeMeta) -> PathBuf {
         self.root.join(format!(
-            "{}_{:03}_{}_{}.hdf5",
+            "{}_{:03}_{}_{}.{}",
             self.spec.demo_name,
             self.episodes,
             meta.task.name(),
             meta.material.name(),
+            self.spec.layout.extension(),
         ))
     }
 
-    /// Starts an episode: its partial file is created with its image datasets.
+    /// Starts an episode: its partial file is created with its image datasets (single-file
+    /// layout), or its partial directory with its main file and one video encoder per camera
+    /// (compact).
     pub fn episode(&self, meta: EpisodeMeta) -> Result<RmbEpisode> {
         // Named by the episode's seed, not its place: several may be taken at once, and which
         // are committed (their place) is decided after.
+        let layout = self.spec.layout;
         let partial = self.root.join(format!(
-            "{}_{}_{}_seed{}.hdf5{}",
+            "{}_{}_{}_seed{}.{}{}",
             self.spec.demo_name,
             meta.task.name(),
             meta.material.name(),
             meta.seed,
+            layout.extension(),
             crate::lerobot::write::PARTIAL_SUFFIX
         ));
-        let file = hdf5::File::create(&partial).map_err(|e| h5(&partial, e))?;
         let (w, h) = (self.spec.width, self.spec.height);
-        let mut images = Vec::new();
-        for cam in &self.spec.cameras {
-            let mut b = file.new_dataset::<u8>().chunk((1, h, w, 3));
-            if hdf5::filters::deflate_available() {
-                b = b.deflate(1);
+        let (file, images) = match layout {
+            RmbLayout::SingleHdf5 => {
+                let file = hdf5::File::create(&partial).map_err(|e| h5(&partial, e))?;
+                let mut images = Vec::new();
+                for cam in &self.spec.cameras {
+                    let mut b = file.new_dataset::<u8>().chunk((1, h, w, 3));
+                    if hdf5::filters::deflate_available() {
+                        b = b.deflate(1);
+                    }
+                    let b = b.shape((0.., h, w, 3));
+                    images.push(
+                        b.create(format!("{}_rgb_image", cam.to_lowercase()).as_str())
+                            .map_err(|e| h5(&partial, e))?,
+                    );
+                }
+                (Some(file), Images::Inside(images))
             }
-            let b = b.shape((0.., h, w, 3));
-            images.push(
-                b.create(format!("{}_rgb_image", cam.to_lowercase()).as_str())
-                    .map_err(|e| h5(&partial, e))?,
-            );
-        }
+            RmbLayout::Compact => {
+                // A leftover of a killed run with this seed is the same episode's, never
+                // committed: it is replaced.
+                let _ = fs::remove_dir_all(&partial);
+                fs::create_dir(&partial).map_err(|e| DatasetError::io(&partial, e))?;
+                // The main file is written whole at the commit: nothing of it is open while the
+                // episode is taken (a process spawned meanwhile could inherit it, see
+                // `video`).
+                let started = (|| {
+                    let videos = self
+                        .spec
+                        .cameras
+                        .iter()
+                        .map(|cam| {
+                            let path = partial.join(compact_video_name(cam));
+                            VideoWriter::create(&path, w, h, self.spec.fps, Profile::Rmb)
+                        })
+                        .collect::<Result<Vec<_>>>()?;
+                    Ok::<_, DatasetError>((None, Images::Videos(videos)))
+                })();
+                if started.is_err() {
+                    let _ = fs::remove_dir_all(&partial);
+                }
+                started?
+            }
+        };
         Ok(RmbEpisode {
             meta,
             partial,
-            file: Some(file),
+            uncommitted: true,
+            file,
             images,
             width: w,
             height: h,
@@ -187,23 +305,44 @@ impl RmbWriter {
                 what: "the episode has no frame; an empty episode is not written".into(),
             });
         }
-        let file = ep.file.take().expect("an open episode has its file");
+        // From here the commit removes the partial episode if it fails.
+        ep.uncommitted = false;
         let p = ep.partial.clone();
+        let images = std::mem::replace(&mut ep.images, Images::Inside(Vec::new()));
+        let file = ep.file.take();
         let result = (|| {
-            write_arrays(&file, &ep, &p)?;
-            write_attributes(&file, &ep.meta, &self.spec, &p)?;
-            file.flush().map_err(|e| h5(&p, e))?;
+            if let Images::Videos(videos) = images {
+                for v in videos {
+                    let path = v.path().to_path_buf();
+                    let frames = v.finish()?;
+                    if frames != n {
+                        return Err(DatasetError::invalid(
+                            path,
+                            format!("{frames} video frames for an episode of {n}"),
+                        ));
+                    }
+                }
+            }
+            let (main, file) = match file {
+                Some(f) => (p.clone(), f),
+                None => {
+                    let main = p.join(COMPACT_MAIN);
+                    let f = hdf5::File::create(&main).map_err(|e| h5(&main, e))?;
+                    (main, f)
+                }
+            };
+            write_arrays(&file, &ep, &main)?;
+            write_attributes(&file, &ep.meta, &self.spec, &main)?;
+            file.flush().map_err(|e| h5(&main, e))?;
             Ok::<_, DatasetError>(())
         })();
-        drop(ep.images.drain(..));
-        drop(file);
         if let Err(e) = result {
-            let _ = fs::remove_file(&p);
+            remove_partial(&p);
             return Err(e);
         }
         let path = self.path_of(&ep.meta);
         fs::rename(&p, &path).map_err(|e| DatasetError::io(&path, e))?;
-        let bytes = fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+        let bytes = size_on_disk(&path);
         let index = self.episodes;
         self.episodes += 1;
         self.frames += n;
@@ -261,11 +400,11 @@ impl RmbEpisode {
         {
             return Err(e);
         }
-        if fr.images.len() != self.images.len() {
+        if fr.images.len() != self.images.cameras() {
             return Err(bad(format!(
                 "{} images for {} cameras",
                 fr.images.len(),
-                self.images.len()
+                self.images.cameras()
             )));
         }
         for (c, img) in fr.images.iter().enumerate() {
@@ -279,12 +418,23 @@ impl RmbEpisode {
                 )));
             }
         }
-        for (ds, img) in self.images.iter().zip(fr.images) {
-            let view = ArrayView3::from_shape((self.height, self.width, 3), img.rgb)
-                .expect("the size was checked");
-            ds.resize((k + 1, self.height, self.width, 3))
-                .and_then(|_| ds.write_slice(view, (k, .., .., ..)))
-                .map_err(|e| h5(&self.partial, e))?;
+        match &mut self.images {
+            Images::Inside(datasets) => {
+                for (ds, img) in datasets.iter().zip(fr.images) {
+                    let view = ArrayView3::from_shape((self.height, self.width, 3), img.rgb)
+                        .expect("the size was checked");
+                    ds.resize((k + 1, self.height, self.width, 3))
+                        .and_then(|_| ds.write_slice(view, (k, .., .., ..)))
+                        .map_err(|e| h5(&self.partial, e))?;
+                }
+            }
+            Images::Videos(videos) => {
+                // A camera's stream that fails leaves the episode unusable: the caller
+                // discards it (its partial directory goes with it).
+                for (v, img) in videos.iter_mut().zip(fr.images) {
+                    v.push(img.rgb)?;
+                }
+            }
         }
         let registers = |mut v: [f64; STATE_DIM]| {
             v[STATE_DIM - 1] *= GRIPPER_FULL_SCALE;
@@ -303,11 +453,21 @@ impl RmbEpisode {
 impl Drop for RmbEpisode {
     /// An episode dropped without being committed leaves nothing behind.
     fn drop(&mut self) {
-        if let Some(file) = self.file.take() {
-            self.images.clear();
-            drop(file);
-            let _ = fs::remove_file(&self.partial);
+        if self.uncommitted {
+            // The encoders are stopped and the file closed before they are removed.
+            self.images = Images::Inside(Vec::new());
+            drop(self.file.take());
+            remove_partial(&self.partial);
         }
+    }
+}
+
+/// Removes an uncommitted episode: its partial file, or its partial directory.
+fn remove_partial(p: &Path) {
+    if p.is_dir() {
+        let _ = fs::remove_dir_all(p);
+    } else {
+        let _ = fs::remove_file(p);
     }
 }
 
@@ -427,7 +587,7 @@ fn write_attributes(file: &hdf5::File, meta: &EpisodeMeta, spec: &RmbSpec, p: &P
     texts("camera_names", &cams)?;
     texts("rgb_tactile_names", &[])?;
     texts("pointcloud_camera_names", &[])?;
-    text("format", FORMAT)?;
+    text("format", spec.layout.format_name())?;
     // This project's labels.
     text("material", meta.material.name())?;
     text("groove_task", meta.task.name())?;

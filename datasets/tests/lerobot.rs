@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use arrow_array::cast::AsArray;
 use arrow_array::types::Float32Type;
 use dlo_config::{Material, Task};
-use dlo_datasets::lerobot::{self, LerobotSpec, LerobotWriter, check, read::read_parquet};
+use dlo_datasets::lerobot::{
+    self, ImageStorage, LerobotSpec, LerobotWriter, check, read::read_parquet,
+};
 use dlo_datasets::{CameraImage, DatasetError, EpisodeMeta, FrameData};
 
 const W: usize = 16;
@@ -20,6 +22,7 @@ fn spec() -> LerobotSpec {
         width: W,
         height: H,
         robot_type: "ur5e".into(),
+        images: ImageStorage::Png,
     }
 }
 
@@ -41,13 +44,15 @@ fn state(ep: usize, k: usize) -> [f64; 7] {
 }
 
 fn write_episode(w: &mut LerobotWriter, ep: usize, frames: usize, task: Task, material: Material) {
-    let mut e = w.episode(EpisodeMeta {
-        task,
-        material,
-        seed: ep as u64,
-        source: "test".into(),
-        success: None,
-    });
+    let mut e = w
+        .episode(EpisodeMeta {
+            task,
+            material,
+            seed: ep as u64,
+            source: "test".into(),
+            success: None,
+        })
+        .unwrap();
     for k in 0..frames {
         let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(ep, k, c)).collect();
         let views = common::views(&imgs, W, H);
@@ -187,7 +192,7 @@ fn bad_frames_and_an_existing_directory_are_refused_with_the_reason() {
         source: "test".into(),
         success: None,
     };
-    let mut e = w.episode(meta.clone());
+    let mut e = w.episode(meta.clone()).unwrap();
     let mut s = [0.0; 7];
     s[2] = f64::NAN;
     let err = e

@@ -1,5 +1,6 @@
-//! RoboManipBaselines episodes written, read back by the HDF5 library and by h5py as RMB's
-//! trainer reads them (`tools/rmb_dataset_check.py`); a discarded episode leaves nothing.
+//! RoboManipBaselines episodes written in both of RMB's layouts, read back by the HDF5 library
+//! (and our video reader) and by h5py and PyAV as RMB's trainer reads them
+//! (`tools/rmb_dataset_check.py`); a discarded episode leaves nothing.
 #![cfg(feature = "rmb")]
 
 mod common;
@@ -8,17 +9,24 @@ use std::path::Path;
 use std::process::Command;
 
 use dlo_config::{Material, Task};
-use dlo_datasets::rmb::{RmbFrame, RmbSpec, RmbWriter};
+use dlo_datasets::rmb::{RmbFrame, RmbLayout, RmbSpec, RmbWriter};
 use dlo_datasets::{EpisodeMeta, FrameData};
 
 const W: usize = 20;
 const H: usize = 14;
 
+/// Smooth ramps (a video codec keeps them), different per episode, frame and camera.
 fn pixels(ep: usize, k: usize, cam: usize) -> Vec<u8> {
     (0..W * H * 3)
-        .map(|i| ((i * 3 + k * 17 + cam * 89 + ep * 41) % 256) as u8)
+        .map(|i| {
+            let (y, x, c) = (i / (W * 3), (i / 3) % W, i % 3);
+            (20 + 3 * x + 3 * y + 8 * k + 15 * cam + 8 * ep + 15 * c) as u8
+        })
         .collect()
 }
+
+/// The codec's error the video layout is held to: mean absolute difference per byte (0–255).
+const VIDEO_TOLERANCE: f64 = 3.0;
 
 fn joints(ep: usize, k: usize, gripper: f64) -> [f64; 7] {
     let mut q: [f64; 7] =
@@ -27,13 +35,15 @@ fn joints(ep: usize, k: usize, gripper: f64) -> [f64; 7] {
     q
 }
 
-fn spec() -> RmbSpec {
+fn spec(layout: RmbLayout) -> RmbSpec {
     RmbSpec {
         cameras: vec!["front".into(), "hand".into()],
         width: W,
         height: H,
         demo_name: "DloServoSimUR5eCable".into(),
         env: "DloServoSimUR5eCableEnv".into(),
+        layout,
+        fps: 10,
     }
 }
 
@@ -70,11 +80,31 @@ fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
+fn mean_error(a: &[u8], b: &[u8]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| (x as f64 - y as f64).abs())
+        .sum::<f64>()
+        / a.len() as f64
+}
+
+/// Both layouts in one test, one after the other: the HDF5 library opens its files without
+/// close-on-exec, so a process another test spawned meanwhile (Python) could inherit an open
+/// episode and hold its lock.
 #[test]
-fn rmb_episodes_read_back_as_rmbs_trainer_reads_them() {
-    let dir = std::env::temp_dir().join(format!("dlo_rmb_{}", std::process::id()));
+fn episodes_of_both_layouts_read_back_as_rmbs_trainer_reads_them() {
+    episodes_read_back_as_rmbs_trainer_reads_them(RmbLayout::SingleHdf5);
+    episodes_read_back_as_rmbs_trainer_reads_them(RmbLayout::Compact);
+}
+
+fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
+    let dir = std::env::temp_dir().join(format!("dlo_rmb_{}_{layout:?}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let mut w = RmbWriter::create(&dir, spec()).unwrap();
+    let mut w = RmbWriter::create(&dir, spec(layout)).unwrap();
+    let tolerance = match layout {
+        RmbLayout::SingleHdf5 => 0.0,
+        RmbLayout::Compact => VIDEO_TOLERANCE,
+    };
     let mut expected = Vec::new();
     for (e, (task, material, n)) in [
         (Task::SV, Material::Silicone, 9),
@@ -114,6 +144,7 @@ fn rmb_episodes_read_back_as_rmbs_trainer_reads_them() {
             "key": "hand_rgb_image",
             "frame": 3,
             "rgb_hex": hex(&pixels(e, 3, 1)),
+            "tolerance": tolerance,
             "measured": m,
         }));
     }
@@ -126,15 +157,36 @@ fn rmb_episodes_read_back_as_rmbs_trainer_reads_them() {
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     assert_eq!(names.len(), 2, "{names:?}");
-    assert!(names.iter().all(|n| n.ends_with(".hdf5")), "{names:?}");
+    let ext = format!(".{}", layout.extension());
+    assert!(names.iter().all(|n| n.ends_with(&ext)), "{names:?}");
 
     // The HDF5 library reads the gripper back in register units.
-    let first = dir.join("DloServoSimUR5eCable_000_SV_silicone.hdf5");
-    let f = hdf5::File::open(&first).unwrap();
+    let first = dir.join(format!("DloServoSimUR5eCable_000_SV_silicone{ext}"));
+    let main = match layout {
+        RmbLayout::SingleHdf5 => first.clone(),
+        RmbLayout::Compact => first.join(dlo_datasets::rmb::COMPACT_MAIN),
+    };
+    let f = hdf5::File::open(&main).unwrap();
     let q: ndarray::Array2<f64> = f.dataset("measured_joint_pos").unwrap().read_2d().unwrap();
     assert_eq!(q.shape(), &[9, 7]);
     assert!((q[[8, 6]] - 255.0).abs() < 1e-9);
     assert!((q[[0, 6]] - 0.2 * 255.0).abs() < 1e-9);
+    if layout == RmbLayout::Compact {
+        // Each camera's video: one frame per frame of the episode, each within the codec's
+        // error of what was recorded and nearer it than any other frame.
+        for cam in 0..2 {
+            let name = dlo_datasets::rmb::compact_video_name(["front", "hand"][cam]);
+            let (info, frames) = dlo_datasets::video::read_rgb(&first.join(name)).unwrap();
+            assert_eq!((info.width, info.height, frames.len()), (W, H, 9));
+            for (k, got) in frames.iter().enumerate() {
+                let e = mean_error(got, &pixels(0, k, cam));
+                assert!(e <= VIDEO_TOLERANCE, "camera {cam} frame {k}: {e:.2}");
+                for j in (0..9).filter(|&j| j != k) {
+                    assert!(mean_error(got, &pixels(0, j, cam)) > e, "{cam} {k} ~ {j}");
+                }
+            }
+        }
+    }
 
     let Some(python) = common::venv() else { return };
     let ex = dir.join("expected.json.txt");

@@ -5,20 +5,22 @@
 mod common;
 
 use dlo_config::{Material, Task};
-use dlo_datasets::lerobot::{LerobotSpec, LerobotWriter, check};
+use dlo_datasets::lerobot::{ImageStorage, LerobotSpec, LerobotWriter, check};
 use dlo_datasets::{EpisodeMeta, FrameData};
 
 const W: usize = 64;
 const H: usize = 48;
 
 fn episode(w: &LerobotWriter, frames: usize) -> dlo_datasets::lerobot::LerobotEpisode {
-    let mut e = w.episode(EpisodeMeta {
-        task: Task::C,
-        material: Material::Cotton,
-        seed: 0,
-        source: "test".into(),
-        success: Some(true),
-    });
+    let mut e = w
+        .episode(EpisodeMeta {
+            task: Task::C,
+            material: Material::Cotton,
+            seed: 0,
+            source: "test".into(),
+            success: Some(true),
+        })
+        .unwrap();
     // Noise-like pixels, so that PNG cannot shrink them: each frame is about 2 × 9 kB.
     let mut x: u32 = 12345;
     for _ in 0..frames {
@@ -53,6 +55,7 @@ fn a_failed_write_names_the_file_and_keeps_the_committed_episodes() {
         width: W,
         height: H,
         robot_type: "ur5e".into(),
+        images: ImageStorage::Png,
     };
     let mut w = LerobotWriter::create(&dir, spec).unwrap();
     w.commit(episode(&w, 5)).unwrap();

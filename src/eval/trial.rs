@@ -116,6 +116,29 @@ pub(crate) fn load_policy(
     Ok(models.policy)
 }
 
+/// Loads the Specialist of the cell `task` × `material` from `dir/TASK_MATERIAL` (a checkpoint or
+/// a `train policy` output), the layout `eval --specialist` and `collect --source specialists:`
+/// read; a missing cell is refused naming the `train policy` command that makes it. `what` names
+/// the option that gave `dir`, as the user wrote it.
+pub(crate) fn load_specialist(
+    config: &Config,
+    dir: &Path,
+    task: Task,
+    material: Material,
+    what: &str,
+) -> Result<PolicySource, String> {
+    let (t, m) = (task.name(), material.name());
+    let cell = dir.join(format!("{t}_{m}"));
+    if !cell.exists() {
+        return Err(format!(
+            "{what}: no {} for the cell {t} {m} (train it with `train policy --conditioning none --only-task {t} --only-material {m} --out {}`)",
+            cell.display(),
+            cell.display()
+        ));
+    }
+    load_policy(config, &cell, PolicyKind::Specialist, what)
+}
+
 impl Runner {
     /// Loads what `policies` need over the cells of `tasks` × `materials`; every missing or
     /// mismatched checkpoint is named with the option that gives it.
@@ -145,20 +168,8 @@ impl Runner {
             )?;
             for &t in tasks {
                 for &m in materials {
-                    let cell = dir.join(format!("{}_{}", t.name(), m.name()));
-                    if !cell.exists() {
-                        return Err(format!(
-                            "--specialist {}: no {} for the cell {} {} (train it with `train policy --conditioning none --only-task {} --only-material {} --out {}`)",
-                            dir.display(),
-                            cell.display(),
-                            t.name(),
-                            m.name(),
-                            t.name(),
-                            m.name(),
-                            cell.display()
-                        ));
-                    }
-                    let p = load_policy(config, &cell, PolicyKind::Specialist, "--specialist")?;
+                    let what = format!("--specialist {}", dir.display());
+                    let p = load_specialist(config, &dir, t, m, &what)?;
                     specialists.insert((t.index(), m.index()), p);
                 }
             }

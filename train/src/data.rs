@@ -6,7 +6,9 @@
 use std::path::{Path, PathBuf};
 
 use dlo_config::{Material, Task};
-use dlo_datasets::lerobot::read::{EpisodeData, read_episode, read_episodes, read_info};
+use dlo_datasets::lerobot::read::{
+    CameraFrames, EpisodeData, read_episode, read_episodes, read_info,
+};
 use ml_worker::image::RgbImage;
 use rayon::prelude::*;
 
@@ -147,17 +149,35 @@ fn convert(root: &Path, data: EpisodeData, image_size: (usize, usize)) -> Result
     let mut images = Vec::with_capacity(data.images.len());
     for (camera, frames) in &data.images {
         let what = format!("episode {} {camera}", r.index);
-        let decoded = frames
-            .iter()
-            .map(|png| {
-                let img = decode_png(root, &what, png)?;
-                Ok(if (img.width, img.height) == image_size {
-                    img
-                } else {
-                    img.resize_linear(image_size.0, image_size.1)
+        let to_size = |img: RgbImage| {
+            if (img.width, img.height) == image_size {
+                img
+            } else {
+                img.resize_linear(image_size.0, image_size.1)
+            }
+        };
+        let decoded = match frames {
+            CameraFrames::Png(pngs) => pngs
+                .iter()
+                .map(|png| Ok(to_size(decode_png(root, &what, png)?)))
+                .collect::<Result<Vec<_>>>()?,
+            // Video storage: the reader has decoded the frames already.
+            CameraFrames::Rgb {
+                width,
+                height,
+                frames,
+            } => frames
+                .iter()
+                .map(|rgb| {
+                    RgbImage::new(*width, *height, rgb.clone())
+                        .map(to_size)
+                        .map_err(|e| TrainError::Dataset {
+                            path: root.to_path_buf(),
+                            what: format!("{what}: {e}"),
+                        })
                 })
-            })
-            .collect::<Result<Vec<_>>>()?;
+                .collect::<Result<Vec<_>>>()?,
+        };
         images.push(decoded);
     }
     for v in state.iter().chain(&action) {
@@ -195,7 +215,7 @@ impl Dataset {
             .as_object()
             .map(|f| {
                 f.iter()
-                    .filter(|(_, v)| v["dtype"] == "image")
+                    .filter(|(_, v)| v["dtype"] == "image" || v["dtype"] == "video")
                     .filter_map(|(k, _)| k.strip_prefix("observation.images.").map(String::from))
                     .collect()
             })

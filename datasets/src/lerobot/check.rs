@@ -70,6 +70,25 @@ pub fn check(root: &Path) -> Result<CheckReport> {
         }
         r.episodes += 1;
     }
+    let videos: Vec<&Feature> = features.iter().filter(|f| f.dtype == "video").collect();
+    if !videos.is_empty() {
+        let mut placed = BTreeSet::new();
+        for ep in &episodes {
+            for f in &videos {
+                if let Some(path) = check_video(root, ep, f, fps, &mut r) {
+                    placed.insert(path);
+                }
+            }
+        }
+        for f in video_files(&root.join("videos")) {
+            if !placed.contains(&f) {
+                r.problems.push(format!(
+                    "{}: no episode refers to this video: an interrupted write; remove it",
+                    f.display()
+                ));
+            }
+        }
+    }
     for f in parquet_files(&root.join("data"))? {
         if !referenced.contains(&f) {
             r.problems.push(format!(
@@ -501,6 +520,99 @@ fn check_stats(root: &Path, info: &Value, features: &[Feature], r: &mut CheckRep
             ));
         }
     }
+}
+
+/// Checks episode `ep`'s video of feature `f`: its row names the file, the file holds a stream
+/// of the feature's size, and exactly the episode's frames lie in its time range, each at
+/// `from_timestamp + k / fps` within LeRobot's tolerance (every frame is decoded to list them).
+/// Returns the file, when the row names one.
+fn check_video(
+    root: &Path,
+    ep: &EpisodeRow,
+    f: &Feature,
+    fps: u32,
+    r: &mut CheckReport,
+) -> Option<PathBuf> {
+    let Some(v) = ep.videos.iter().find(|v| v.key == f.key) else {
+        r.problems.push(format!(
+            "meta/episodes row {}: no videos/{}/… columns for the video feature",
+            ep.index, f.key
+        ));
+        return None;
+    };
+    let path = v.path(root);
+    let at = |what: String| format!("{} (episode {}): {what}", path.display(), ep.index);
+    let info = match crate::video::probe(&path) {
+        Ok(i) => i,
+        Err(e) => {
+            r.problems.push(format!("episode {}: {e}", ep.index));
+            return Some(path);
+        }
+    };
+    if [info.height, info.width, 3] != f.shape[..] {
+        r.problems.push(at(format!(
+            "a {}×{} stream for the feature's {:?}",
+            info.width, info.height, f.shape
+        )));
+    }
+    let tol = super::read::VIDEO_TOLERANCE_S;
+    let inside: Vec<f64> = info
+        .timestamps
+        .iter()
+        .copied()
+        .filter(|&t| t >= v.from_timestamp - tol && t < v.to_timestamp - tol)
+        .collect();
+    if inside.len() as i64 != ep.length {
+        r.problems.push(at(format!(
+            "{} frames between {:.4} and {:.4} s, the episode has {}",
+            inside.len(),
+            v.from_timestamp,
+            v.to_timestamp,
+            ep.length
+        )));
+    }
+    if let Some((k, t)) = inside
+        .iter()
+        .enumerate()
+        .find(|&(k, &t)| (t - (v.from_timestamp + k as f64 / fps.max(1) as f64)).abs() > tol)
+    {
+        r.problems.push(at(format!(
+            "frame {k} is at {t:.6} s, not at from_timestamp + {k} / fps (LeRobot's reader \
+             allows {tol} s)"
+        )));
+    }
+    r.images += inside.len();
+    Some(path)
+}
+
+/// The video files under `dir` (`<key>/chunk-*/file-*.mp4`), sorted.
+fn video_files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for key in fs::read_dir(dir).into_iter().flatten().flatten() {
+        out.extend(
+            files_two_levels(&key.path(), "mp4")
+                .into_iter()
+                .filter(|p| p.is_file()),
+        );
+    }
+    out.sort();
+    out
+}
+
+/// The files with extension `ext` two levels under `dir` (`chunk-*/file-*.EXT`).
+fn files_two_levels(dir: &Path, ext: &str) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for chunk in fs::read_dir(dir).into_iter().flatten().flatten() {
+        if !chunk.path().is_dir() {
+            continue;
+        }
+        for f in fs::read_dir(chunk.path()).into_iter().flatten().flatten() {
+            if f.path().extension().is_some_and(|x| x == ext) {
+                out.push(f.path());
+            }
+        }
+    }
+    out
 }
 
 fn partial_files(dir: &Path) -> Vec<PathBuf> {

@@ -6,13 +6,15 @@
 //! meta/tasks.parquet                              task strings (pandas index) → task_index
 //! meta/episodes/chunk-000/file-000.parquet        one row per episode: frame range, files, labels
 //! data/chunk-000/file-000.parquet                 one row per frame
+//! videos/observation.images.front/chunk-000/file-000.mp4   (video storage) one per camera
 //! ```
 //!
 //! This writer puts one episode in each data file and each episode-metadata file (file index =
 //! episode index modulo 1000, chunk index = episode index / 1000): an episode is then one
 //! rename away from complete, and LeRobot's reader follows the metadata, not a packing. Images
 //! are PNG inside the data files (`dtype: "image"`, Hugging Face's `{bytes, path}` struct), so
-//! they come back bit for bit.
+//! they come back bit for bit, or ([`ImageStorage::Video`]) H.264 files, one per camera and
+//! episode, each episode's frames from time 0 at exactly `k / fps` (see [`crate::video`]).
 
 pub mod check;
 pub mod read;
@@ -23,9 +25,10 @@ use std::path::{Path, PathBuf};
 
 pub use check::{CheckReport, check};
 pub use read::{
-    DatasetSummary, EpisodeData, EpisodeRow, read_episode, read_episodes, read_info, summarise,
+    CameraFrames, DatasetSummary, EpisodeData, EpisodeRow, VideoRef, read_episode, read_episodes,
+    read_info, summarise,
 };
-pub use schema::LerobotSpec;
+pub use schema::{ImageStorage, LerobotSpec};
 pub use write::{CommittedEpisode, LerobotEpisode, LerobotWriter};
 
 /// The version string LeRobot requires (an older major version is refused by its loader).
@@ -43,6 +46,14 @@ pub const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.
 /// The episode-metadata files' path template.
 pub const EPISODES_PATH: &str =
     "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+
+/// The video files' path template (video storage).
+pub const VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
+
+/// The video of feature `key` at chunk `chunk`, file `file` under `root`.
+pub fn video_file(root: &Path, key: &str, chunk: usize, file: usize) -> PathBuf {
+    root.join(format!("videos/{key}/chunk-{chunk:03}/file-{file:03}.mp4"))
+}
 
 /// Chunk and file index of episode `episode` (one episode per file).
 pub fn file_of(episode: usize) -> (usize, usize) {

@@ -91,8 +91,32 @@ pub struct EpisodeRow {
     pub source: Option<String>,
     /// `success` (None: not judged, or not recorded).
     pub success: Option<bool>,
+    /// Where each video feature's frames of the episode are (video storage; empty with PNG).
+    pub videos: Vec<VideoRef>,
     /// The file the row came from.
     pub file: PathBuf,
+}
+
+/// Where one video feature's frames of an episode are: `videos/<key>/…` of its row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VideoRef {
+    /// The feature (`observation.images.<camera>`).
+    pub key: String,
+    /// `videos/<key>/chunk_index`.
+    pub chunk: i64,
+    /// `videos/<key>/file_index`.
+    pub file: i64,
+    /// `videos/<key>/from_timestamp`: the episode's first frame's time in the file, s.
+    pub from_timestamp: f64,
+    /// `videos/<key>/to_timestamp`: the end of its last frame, s.
+    pub to_timestamp: f64,
+}
+
+impl VideoRef {
+    /// The video file under `root`.
+    pub fn path(&self, root: &Path) -> PathBuf {
+        super::video_file(root, &self.key, self.chunk as usize, self.file as usize)
+    }
 }
 
 /// Every row of `meta/episodes`, in file order.
@@ -147,6 +171,38 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRow>> {
                     .collect(),
                 None => vec![None; batch.num_rows()],
             };
+            // Every video feature the rows name, by its `videos/<key>/chunk_index` column.
+            let float = |name: &str| -> Result<Vec<f64>> {
+                let a = batch
+                    .column_by_name(name)
+                    .and_then(|c| c.as_primitive_opt::<arrow_array::types::Float64Type>())
+                    .ok_or_else(|| {
+                        DatasetError::invalid(&file, format!("no float64 column {name:?}"))
+                    })?;
+                Ok(a.values().to_vec())
+            };
+            let mut videos: Vec<Vec<VideoRef>> = vec![Vec::new(); batch.num_rows()];
+            for field in batch.schema().fields() {
+                let Some(key) = field
+                    .name()
+                    .strip_prefix("videos/")
+                    .and_then(|k| k.strip_suffix("/chunk_index"))
+                else {
+                    continue;
+                };
+                let col = |what: &str| format!("videos/{key}/{what}");
+                let (c, f) = (int(&col("chunk_index"))?, int(&col("file_index"))?);
+                let (t0, t1) = (float(&col("from_timestamp"))?, float(&col("to_timestamp"))?);
+                for (r, v) in videos.iter_mut().enumerate() {
+                    v.push(VideoRef {
+                        key: key.to_string(),
+                        chunk: c[r],
+                        file: f[r],
+                        from_timestamp: t0[r],
+                        to_timestamp: t1[r],
+                    });
+                }
+            }
             let tasks: Vec<Vec<String>> = match batch
                 .column_by_name("tasks")
                 .and_then(|c| c.as_list_opt::<i32>())
@@ -180,6 +236,7 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRow>> {
                     seed: seed[r],
                     source: source[r].clone(),
                     success: success[r],
+                    videos: std::mem::take(&mut videos[r]),
                     file: file.clone(),
                 });
             }
@@ -274,8 +331,52 @@ pub struct EpisodeData {
     pub state: Vec<Vec<f32>>,
     /// `action` of each frame.
     pub action: Vec<Vec<f32>>,
-    /// Per camera (name, PNG file of each frame), in `info.json`'s order.
-    pub images: Vec<(String, Vec<Vec<u8>>)>,
+    /// Per camera (its feature's name, its frames), in `info.json`'s order.
+    pub images: Vec<(String, CameraFrames)>,
+}
+
+/// One camera's frames of an episode, as the dataset keeps them.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CameraFrames {
+    /// The PNG file of each frame (image storage), as stored.
+    Png(Vec<Vec<u8>>),
+    /// Each frame decoded from the video (video storage): `height · width · 3` bytes of RGB.
+    Rgb {
+        /// Width, pixels.
+        width: usize,
+        /// Height, pixels.
+        height: usize,
+        /// The frames.
+        frames: Vec<Vec<u8>>,
+    },
+}
+
+impl CameraFrames {
+    /// Frames held.
+    pub fn len(&self) -> usize {
+        match self {
+            CameraFrames::Png(p) => p.len(),
+            CameraFrames::Rgb { frames, .. } => frames.len(),
+        }
+    }
+
+    /// No frame.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Frame `k` as a PNG file: as stored, or encoded from the decoded video frame.
+    pub fn png(&self, k: usize) -> Result<Vec<u8>> {
+        match self {
+            CameraFrames::Png(p) => Ok(p[k].clone()),
+            CameraFrames::Rgb {
+                width,
+                height,
+                frames,
+            } => super::write::encode_png(&frames[k], *width, *height)
+                .map_err(|e| DatasetError::Frame { frame: k, what: e }),
+        }
+    }
 }
 
 /// Reads episode `index` (its metadata row, then its rows of its data file).
@@ -291,23 +392,29 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
                 format!("no episode {index} (`dataset info` lists the episodes)"),
             )
         })?;
-    let cameras: Vec<String> = info["features"]
+    let features: Vec<(String, bool)> = info["features"]
         .as_object()
         .map(|f| {
             f.iter()
-                .filter(|(_, v)| v["dtype"] == "image")
-                .map(|(k, _)| k.clone())
+                .filter(|(_, v)| v["dtype"] == "image" || v["dtype"] == "video")
+                .map(|(k, v)| (k.clone(), v["dtype"] == "video"))
                 .collect()
         })
         .unwrap_or_default();
+    let cameras: Vec<String> = features
+        .iter()
+        .filter(|(_, video)| !video)
+        .map(|(k, _)| k.clone())
+        .collect();
     let file = super::data_file(root, row.data_chunk as usize, row.data_file as usize);
     let mut out = EpisodeData {
         row,
         timestamps: Vec::new(),
         state: Vec::new(),
         action: Vec::new(),
-        images: cameras.iter().map(|c| (c.clone(), Vec::new())).collect(),
+        images: Vec::new(),
     };
+    let mut pngs_of: Vec<Vec<Vec<u8>>> = vec![Vec::new(); cameras.len()];
     for batch in read_parquet(&file)? {
         let bad = |what: &str| DatasetError::invalid(&file, what.to_string());
         let episode = batch
@@ -333,7 +440,7 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
         let state = vectors(super::schema::STATE_KEY)?;
         let action = vectors(super::schema::ACTION_KEY)?;
         let mut pngs = Vec::new();
-        for (cam, _) in &out.images {
+        for cam in &cameras {
             let st = batch
                 .column_by_name(cam)
                 .and_then(|c| c.as_struct_opt())
@@ -350,9 +457,71 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
             out.state.push(state[r].clone());
             out.action.push(action[r].clone());
             for (c, b) in pngs.iter().enumerate() {
-                out.images[c].1.push(b.value(r).to_vec());
+                pngs_of[c].push(b.value(r).to_vec());
             }
         }
     }
+    let mut pngs_of = pngs_of.into_iter();
+    let fps = info["fps"].as_f64().unwrap_or(0.0);
+    for (key, video) in features {
+        let frames = if video {
+            video_frames(root, &out.row, &key, &out.timestamps, fps)?
+        } else {
+            CameraFrames::Png(pngs_of.next().expect("one per image feature"))
+        };
+        out.images.push((key, frames));
+    }
     Ok(out)
+}
+
+/// LeRobot's tolerance between a frame's timestamp and its video frame's, s.
+pub const VIDEO_TOLERANCE_S: f64 = 1e-4;
+
+/// The frames of feature `key` at the episode's `timestamps`, decoded from its video as
+/// LeRobot's reader finds them: the frame presented at `from_timestamp + timestamp`, within
+/// [`VIDEO_TOLERANCE_S`].
+fn video_frames(
+    root: &Path,
+    row: &EpisodeRow,
+    key: &str,
+    timestamps: &[f32],
+    fps: f64,
+) -> Result<CameraFrames> {
+    let v = row.videos.iter().find(|v| v.key == key).ok_or_else(|| {
+        DatasetError::invalid(
+            &row.file,
+            format!(
+                "episode {}: no videos/{key}/… columns for the video feature {key}",
+                row.index
+            ),
+        )
+    })?;
+    let path = v.path(root);
+    let (info, decoded) = crate::video::read_rgb(&path)?;
+    let mut frames = Vec::with_capacity(timestamps.len());
+    for (k, &ts) in timestamps.iter().enumerate() {
+        let want = v.from_timestamp + ts as f64;
+        let j = (want * fps).round() as usize;
+        let at = info.timestamps.get(j).copied();
+        match (at, decoded.get(j)) {
+            (Some(t), Some(f)) if (t - want).abs() <= VIDEO_TOLERANCE_S => frames.push(f.clone()),
+            _ => {
+                return Err(DatasetError::invalid(
+                    &path,
+                    format!(
+                        "episode {} frame {k}: no video frame at {want:.4} s (frame {j}{}; {} \
+                         frames in the file)",
+                        row.index,
+                        at.map_or(String::new(), |t| format!(" is at {t:.4} s")),
+                        decoded.len()
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(CameraFrames::Rgb {
+        width: info.width,
+        height: info.height,
+        frames,
+    })
 }

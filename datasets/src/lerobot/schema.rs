@@ -3,7 +3,7 @@
 use dlo_config::{Material, Task};
 use serde_json::{Value, json};
 
-use super::{CHUNKS_SIZE, CODEBASE_VERSION, DATA_PATH, image_key};
+use super::{CHUNKS_SIZE, CODEBASE_VERSION, DATA_PATH, VIDEO_PATH, image_key};
 use crate::frame::STATE_NAMES;
 
 /// The measured state's column.
@@ -24,6 +24,17 @@ pub const DEFAULT_COLUMNS: [(&str, &str); 5] = [
     ("task_index", "int64"),
 ];
 
+/// Where a dataset's camera frames are kept.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ImageStorage {
+    /// PNG inside the data files (`dtype: "image"`): bit for bit.
+    #[default]
+    Png,
+    /// One H.264 file per camera and episode under `videos/` (`dtype: "video"`, LeRobot's
+    /// default storage): a fraction of the size, within the codec's error.
+    Video,
+}
+
 /// How a dataset's frames are taken.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LerobotSpec {
@@ -37,6 +48,8 @@ pub struct LerobotSpec {
     pub height: usize,
     /// `robot_type`.
     pub robot_type: String,
+    /// Where the camera frames are kept.
+    pub images: ImageStorage,
 }
 
 impl LerobotSpec {
@@ -48,14 +61,27 @@ impl LerobotSpec {
         f.insert(STATE_KEY.into(), vector(STATE_NAMES.to_vec()));
         f.insert(ACTION_KEY.into(), vector(STATE_NAMES.to_vec()));
         for cam in &self.cameras {
-            f.insert(
-                image_key(cam),
-                json!({
-                    "dtype": "image",
-                    "shape": [self.height, self.width, 3],
-                    "names": ["height", "width", "channels"],
-                }),
-            );
+            let mut image = json!({
+                "dtype": "image",
+                "shape": [self.height, self.width, 3],
+                "names": ["height", "width", "channels"],
+            });
+            if self.images == ImageStorage::Video {
+                // The stream's parameters, as LeRobot's writer records them (informational for
+                // its RGB reader).
+                image["dtype"] = json!("video");
+                image["info"] = json!({
+                    "video.height": self.height,
+                    "video.width": self.width,
+                    "video.codec": "h264",
+                    "video.pix_fmt": "yuv420p",
+                    "video.is_depth_map": false,
+                    "video.fps": self.fps,
+                    "video.channels": 3,
+                    "has_audio": false,
+                });
+            }
+            f.insert(image_key(cam), image);
         }
         f.insert(MATERIAL_KEY.into(), vector(Material::NAMES.to_vec()));
         f.insert(
@@ -85,7 +111,10 @@ impl LerobotSpec {
             "video_files_size_in_mb": 200,
             "splits": {"train": format!("0:{episodes}")},
             "data_path": DATA_PATH,
-            "video_path": null,
+            "video_path": match self.images {
+                ImageStorage::Png => Value::Null,
+                ImageStorage::Video => json!(VIDEO_PATH),
+            },
             "features": self.features(),
         })
     }
@@ -103,8 +132,10 @@ mod tests {
             width: 320,
             height: 240,
             robot_type: "ur5e".into(),
+            images: ImageStorage::Png,
         };
         let info = spec.info(3, 120, 2);
+        assert_eq!(info["video_path"], Value::Null);
         assert_eq!(info["codebase_version"], "v3.0");
         assert_eq!(info["splits"]["train"], "0:3");
         let f = &info["features"];
@@ -113,6 +144,16 @@ mod tests {
         assert_eq!(f["observation.state"]["names"][6], "gripper");
         assert_eq!(f["material"]["shape"], json!([4]));
         assert_eq!(f["index"]["dtype"], "int64");
+        let video = LerobotSpec {
+            images: ImageStorage::Video,
+            ..spec.clone()
+        }
+        .info(3, 120, 2);
+        assert_eq!(video["video_path"], VIDEO_PATH);
+        let hand = &video["features"]["observation.images.hand"];
+        assert_eq!(hand["dtype"], "video");
+        assert_eq!(hand["shape"], json!([240, 320, 3]));
+        assert_eq!(hand["info"]["video.fps"], 50);
         // LeRobot refuses a feature name with a slash.
         for (k, v) in f.as_object().unwrap() {
             assert!(!k.contains('/'), "{k}");

@@ -7,8 +7,8 @@ use std::sync::Arc;
 
 use arrow_array::builder::{ListBuilder, StringBuilder};
 use arrow_array::{
-    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch,
-    StringArray, StructArray,
+    ArrayRef, BinaryArray, BooleanArray, FixedSizeListArray, Float32Array, Float64Array,
+    Int64Array, RecordBatch, StringArray, StructArray,
 };
 use arrow_schema::{DataType, Field, Fields, Schema};
 use dlo_config::{Material, Task};
@@ -17,11 +17,14 @@ use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde_json::Value;
 
-use super::schema::{ACTION_KEY, LerobotSpec, MATERIAL_KEY, STATE_KEY, TASK_KEY};
-use super::{INFO_PATH, STATS_PATH, TASKS_PATH, data_file, episodes_file, file_of, image_key};
+use super::schema::{ACTION_KEY, ImageStorage, LerobotSpec, MATERIAL_KEY, STATE_KEY, TASK_KEY};
+use super::{
+    INFO_PATH, STATS_PATH, TASKS_PATH, data_file, episodes_file, file_of, image_key, video_file,
+};
 use crate::error::{DatasetError, Result};
 use crate::frame::{EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES};
 use crate::stats::{ImageStats, VectorStats};
+use crate::video::{Profile, VideoWriter};
 
 /// The suffix of a file being written; renamed away when it is complete.
 pub const PARTIAL_SUFFIX: &str = ".partial";
@@ -62,6 +65,15 @@ impl DatasetStats {
     }
 }
 
+/// An episode's camera frames as they are taken.
+#[derive(Debug)]
+enum Frames {
+    /// PNG files, per camera, per frame (kept until the commit writes the data file).
+    Png(Vec<Vec<Vec<u8>>>),
+    /// One encoder per camera, writing its partial video as the frames arrive.
+    Video(Vec<VideoWriter>),
+}
+
 /// One episode being taken, before it is committed to the dataset.
 #[derive(Debug)]
 pub struct LerobotEpisode {
@@ -71,8 +83,9 @@ pub struct LerobotEpisode {
     cameras: usize,
     state: Vec<f32>,
     action: Vec<f32>,
-    /// PNG files, per camera, per frame.
-    png: Vec<Vec<Vec<u8>>>,
+    frames: Frames,
+    /// The partial videos being written (video storage), removed unless committed.
+    partial_videos: Vec<PathBuf>,
     state_stats: VectorStats,
     action_stats: VectorStats,
     image_stats: Vec<ImageStats>,
@@ -132,27 +145,70 @@ impl LerobotWriter {
         self.frames
     }
 
-    /// Starts an episode (nothing is written until [`LerobotWriter::commit`]).
-    pub fn episode(&self, meta: EpisodeMeta) -> LerobotEpisode {
-        LerobotEpisode {
+    /// Starts an episode. With PNG storage nothing is written until [`LerobotWriter::commit`];
+    /// with video storage each camera's encoder starts on a partial file under
+    /// `videos/<key>/`, named by the episode's cell and seed (several may be taken at once),
+    /// which the commit renames into place and a drop removes.
+    pub fn episode(&self, meta: EpisodeMeta) -> Result<LerobotEpisode> {
+        let cams = self.spec.cameras.len();
+        let (frames, partial_videos) = match self.spec.images {
+            ImageStorage::Png => (Frames::Png(vec![Vec::new(); cams]), Vec::new()),
+            ImageStorage::Video => {
+                let mut writers = Vec::with_capacity(cams);
+                let mut paths = Vec::with_capacity(cams);
+                for cam in &self.spec.cameras {
+                    let dir = self.root.join("videos").join(image_key(cam));
+                    fs::create_dir_all(&dir).map_err(|e| DatasetError::io(&dir, e))?;
+                    let path = dir.join(format!(
+                        "{}_{}_seed{}.mp4{PARTIAL_SUFFIX}",
+                        meta.task.name(),
+                        meta.material.name(),
+                        meta.seed
+                    ));
+                    let w = VideoWriter::create(
+                        &path,
+                        self.spec.width,
+                        self.spec.height,
+                        self.spec.fps,
+                        Profile::Lerobot,
+                    );
+                    match w {
+                        Ok(w) => {
+                            writers.push(w);
+                            paths.push(path);
+                        }
+                        Err(e) => {
+                            drop(writers);
+                            for p in &paths {
+                                let _ = fs::remove_file(p);
+                            }
+                            return Err(e);
+                        }
+                    }
+                }
+                (Frames::Video(writers), paths)
+            }
+        };
+        Ok(LerobotEpisode {
             meta,
             width: self.spec.width,
             height: self.spec.height,
-            cameras: self.spec.cameras.len(),
+            cameras: cams,
             state: Vec::new(),
             action: Vec::new(),
-            png: vec![Vec::new(); self.spec.cameras.len()],
+            frames,
+            partial_videos,
             state_stats: VectorStats::new(STATE_DIM),
             action_stats: VectorStats::new(STATE_DIM),
-            image_stats: vec![ImageStats::default(); self.spec.cameras.len()],
-        }
+            image_stats: vec![ImageStats::default(); cams],
+        })
     }
 
     /// Writes `episode` into the dataset: its data file and its metadata row, each written
     /// beside its place and renamed into it, then the task table, the statistics and
     /// `info.json`. On an error nothing of the episode is left but what an interrupted rename
     /// leaves (see [`crate::lerobot::check`]), and every earlier episode stays readable.
-    pub fn commit(&mut self, episode: LerobotEpisode) -> Result<CommittedEpisode> {
+    pub fn commit(&mut self, mut episode: LerobotEpisode) -> Result<CommittedEpisode> {
         let n = episode.len();
         if n == 0 {
             return Err(DatasetError::Frame {
@@ -169,13 +225,53 @@ impl LerobotWriter {
         let index = self.episodes;
         let (chunk, file) = file_of(index);
         let from = self.frames;
-        let data = episode.data_batch(&self.spec, index, from, task_index)?;
+        // The videos first (finished, then renamed into place), then the data file, then the
+        // row that refers to both: a failure takes back what was placed before it.
+        let videos = self.place_videos(&mut episode, chunk, file)?;
+        let take_back = |also: Option<&Path>| {
+            for v in &videos {
+                let _ = fs::remove_file(v);
+            }
+            if let Some(p) = also {
+                let _ = fs::remove_file(p);
+            }
+        };
+        let mut bytes: u64 = videos
+            .iter()
+            .map(|v| fs::metadata(v).map_or(0, |m| m.len()))
+            .sum();
+        let data = match episode.data_batch(&self.spec, index, from, task_index) {
+            Ok(d) => d,
+            Err(e) => {
+                take_back(None);
+                return Err(e);
+            }
+        };
         let path = data_file(&self.root, chunk, file);
-        let bytes = write_parquet(&path, &data)?;
-        let row = episode_row(&episode.meta, &task, index, from, n);
+        match write_parquet(&path, &data) {
+            Ok(b) => bytes += b,
+            Err(e) => {
+                take_back(None);
+                return Err(e);
+            }
+        }
+        let video_keys: Vec<String> = match self.spec.images {
+            ImageStorage::Png => Vec::new(),
+            ImageStorage::Video => self.spec.cameras.iter().map(|c| image_key(c)).collect(),
+        };
+        let row = episode_row(
+            &episode.meta,
+            &task,
+            index,
+            from,
+            n,
+            &video_keys,
+            self.spec.fps,
+        );
         if let Err(e) = write_parquet(&episodes_file(&self.root, chunk, file), &row) {
-            // Without its metadata row the data file would be an orphan: take it back.
-            let _ = fs::remove_file(&path);
+            // Without its metadata row the data file and the videos would be orphans: take
+            // them back.
+            take_back(Some(&path));
             return Err(e);
         }
         if new_task {
@@ -192,6 +288,52 @@ impl LerobotWriter {
             frames: n,
             bytes,
         })
+    }
+
+    /// Finishes the episode's encoders (video storage) and renames each partial video to its
+    /// place; returns the placed files (none with PNG storage). On an error nothing of the
+    /// episode's videos is left.
+    fn place_videos(
+        &self,
+        episode: &mut LerobotEpisode,
+        chunk: usize,
+        file: usize,
+    ) -> Result<Vec<PathBuf>> {
+        if !matches!(episode.frames, Frames::Video(_)) {
+            return Ok(Vec::new());
+        }
+        let Frames::Video(writers) = std::mem::replace(&mut episode.frames, Frames::Png(vec![]))
+        else {
+            unreachable!("matched above");
+        };
+        let partials = std::mem::take(&mut episode.partial_videos);
+        let n = episode.len();
+        let mut placed = Vec::new();
+        let result = (|| {
+            for ((w, cam), from) in writers.into_iter().zip(&self.spec.cameras).zip(&partials) {
+                let frames = w.finish()?;
+                if frames != n {
+                    return Err(DatasetError::invalid(
+                        from,
+                        format!("{frames} video frames for an episode of {n}"),
+                    ));
+                }
+                let to = video_file(&self.root, &image_key(cam), chunk, file);
+                if let Some(dir) = to.parent() {
+                    fs::create_dir_all(dir).map_err(|e| DatasetError::io(dir, e))?;
+                }
+                fs::rename(from, &to).map_err(|e| DatasetError::io(&to, e))?;
+                placed.push(to);
+            }
+            Ok(())
+        })();
+        if let Err(e) = result {
+            for p in partials.iter().chain(&placed) {
+                let _ = fs::remove_file(p);
+            }
+            return Err(e);
+        }
+        Ok(placed)
     }
 
     fn add_stats(&mut self, e: &LerobotEpisode, index: usize, from: usize, task_index: usize) {
@@ -287,7 +429,6 @@ impl LerobotEpisode {
                 self.cameras
             )));
         }
-        let mut encoded = Vec::with_capacity(self.cameras);
         for (c, img) in frame.images.iter().enumerate() {
             if img.width != self.width
                 || img.height != self.height
@@ -302,10 +443,26 @@ impl LerobotEpisode {
                     self.height
                 )));
             }
-            encoded.push(encode_png(img.rgb, self.width, self.height).map_err(&bad)?);
         }
-        for (c, (png, img)) in encoded.into_iter().zip(frame.images).enumerate() {
-            self.png[c].push(png);
+        match &mut self.frames {
+            Frames::Png(png) => {
+                // Every image encoded before any is kept: a failure adds nothing.
+                let mut encoded = Vec::with_capacity(self.cameras);
+                for img in frame.images {
+                    encoded.push(encode_png(img.rgb, self.width, self.height).map_err(&bad)?);
+                }
+                for (c, p) in encoded.into_iter().enumerate() {
+                    png[c].push(p);
+                }
+            }
+            Frames::Video(writers) => {
+                // A stream that fails leaves the episode unusable: the caller discards it.
+                for (w, img) in writers.iter_mut().zip(frame.images) {
+                    w.push(img.rgb)?;
+                }
+            }
+        }
+        for (c, img) in frame.images.iter().enumerate() {
             self.image_stats[c].push(img.rgb);
         }
         self.state.extend(frame.state.iter().map(|&x| x as f32));
@@ -334,8 +491,11 @@ impl LerobotEpisode {
         };
         add(STATE_KEY, vector_column(&self.state, STATE_DIM)?);
         add(ACTION_KEY, vector_column(&self.action, STATE_DIM)?);
-        for (cam, png) in spec.cameras.iter().zip(&self.png) {
-            add(&image_key(cam), image_column(png)?);
+        // Video features are not columns: their frames are in the videos.
+        if let Frames::Png(png) = &self.frames {
+            for (cam, png) in spec.cameras.iter().zip(png) {
+                add(&image_key(cam), image_column(png)?);
+            }
         }
         let repeat = |v: Vec<f64>| -> Vec<f32> {
             (0..n).flat_map(|_| v.iter().map(|&x| x as f32)).collect()
@@ -362,6 +522,19 @@ impl LerobotEpisode {
         add("task_index", ints(&|_| task_index));
         RecordBatch::try_new(Arc::new(Schema::new(fields)), columns)
             .map_err(|e| DatasetError::parquet("data batch", e))
+    }
+}
+
+impl Drop for LerobotEpisode {
+    /// An episode dropped without being committed leaves no partial video behind (its
+    /// encoders are stopped first).
+    fn drop(&mut self) {
+        if !self.partial_videos.is_empty() {
+            self.frames = Frames::Png(Vec::new());
+            for p in &self.partial_videos {
+                let _ = fs::remove_file(p);
+            }
+        }
     }
 }
 
@@ -395,7 +568,12 @@ fn image_column(png: &[Vec<u8>]) -> Result<ArrayRef> {
         .map_err(|e| DatasetError::parquet("image column", e))
 }
 
-fn encode_png(rgb: &[u8], width: usize, height: usize) -> std::result::Result<Vec<u8>, String> {
+/// `rgb` (`height · width · 3` bytes) as a PNG file, as the image storage keeps frames.
+pub(crate) fn encode_png(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+) -> std::result::Result<Vec<u8>, String> {
     let mut out = Vec::new();
     let mut enc = png::Encoder::new(&mut out, width as u32, height as u32);
     enc.set_color(png::ColorType::Rgb);
@@ -410,15 +588,25 @@ fn encode_png(rgb: &[u8], width: usize, height: usize) -> std::result::Result<Ve
 }
 
 /// The episode's row of `meta/episodes`: what LeRobot's reader needs (frame range, files,
-/// tasks), then this project's labels (material, task, seed, source, success).
-fn episode_row(meta: &EpisodeMeta, task: &str, index: usize, from: usize, n: usize) -> RecordBatch {
+/// tasks, and for each of `video_keys` its file and time range in it), then this project's
+/// labels (material, task, seed, source, success).
+fn episode_row(
+    meta: &EpisodeMeta,
+    task: &str,
+    index: usize,
+    from: usize,
+    n: usize,
+    video_keys: &[String],
+    fps: u32,
+) -> RecordBatch {
     let (chunk, file) = file_of(index);
     let mut tasks = ListBuilder::new(StringBuilder::new());
     tasks.values().append_value(task);
     tasks.append(true);
     let int = |v: usize| Arc::new(Int64Array::from(vec![v as i64])) as ArrayRef;
     let text = |v: &str| Arc::new(StringArray::from(vec![v])) as ArrayRef;
-    let columns: Vec<(&str, ArrayRef)> = vec![
+    let float = |v: f64| Arc::new(Float64Array::from(vec![v])) as ArrayRef;
+    let mut columns: Vec<(String, ArrayRef)> = vec![
         ("episode_index", int(index)),
         ("tasks", Arc::new(tasks.finish())),
         ("length", int(n)),
@@ -433,10 +621,23 @@ fn episode_row(meta: &EpisodeMeta, task: &str, index: usize, from: usize, n: usi
         ("seed", Arc::new(Int64Array::from(vec![meta.seed as i64]))),
         ("source", text(&meta.source)),
         ("success", Arc::new(BooleanArray::from(vec![meta.success]))),
-    ];
+    ]
+    .into_iter()
+    .map(|(name, c)| (name.to_string(), c))
+    .collect();
+    // One episode per video file: its frames run from 0 to length / fps.
+    for key in video_keys {
+        columns.push((format!("videos/{key}/chunk_index"), int(chunk)));
+        columns.push((format!("videos/{key}/file_index"), int(file)));
+        columns.push((format!("videos/{key}/from_timestamp"), float(0.0)));
+        columns.push((
+            format!("videos/{key}/to_timestamp"),
+            float(n as f64 / fps as f64),
+        ));
+    }
     let fields: Vec<Field> = columns
         .iter()
-        .map(|(name, c)| Field::new(*name, c.data_type().clone(), true))
+        .map(|(name, c)| Field::new(name, c.data_type().clone(), true))
         .collect();
     RecordBatch::try_new(
         Arc::new(Schema::new(fields)),

@@ -1,5 +1,5 @@
 //! What the dataset tests share: camera views of test images, and the Python environment the
-//! readers' checks run in (pinned pyarrow, pandas, numpy, Pillow and h5py in
+//! readers' checks run in (pinned pyarrow, pandas, numpy, Pillow, h5py and PyAV in
 //! `target/pyenv-datasets`, installed on first use, no network afterwards).
 
 // Each test binary takes what it needs of this module.
@@ -22,12 +22,14 @@ pub fn views(imgs: &[Vec<u8>], w: usize, h: usize) -> Vec<CameraImage<'_>> {
 }
 
 /// What the checks import.
-const PACKAGES: [&str; 5] = [
+const PACKAGES: [&str; 6] = [
     "pyarrow==26.0.1",
     "pandas==3.1.2",
     "numpy==2.4.6",
     "pillow==13.0.0",
     "h5py==3.16.0",
+    // libav (FFmpeg's libraries, in the wheel) to decode the videos as LeRobot's pyav backend does.
+    "av==16.0.1",
 ];
 
 /// The Python with [`PACKAGES`], installed on first use; None (the test skipped, saying so)
@@ -42,7 +44,7 @@ pub fn venv() -> Option<PathBuf> {
     }
     let ready = python.exists()
         && Command::new(&python)
-            .args(["-c", "import pyarrow, pandas, numpy, PIL, h5py"])
+            .args(["-c", "import pyarrow, pandas, numpy, PIL, h5py, av"])
             .status()
             .is_ok_and(|s| s.success());
     if !ready {

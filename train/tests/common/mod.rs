@@ -8,7 +8,7 @@
 use std::path::Path;
 
 use dlo_config::{Material, Task};
-use dlo_datasets::lerobot::{LerobotSpec, LerobotWriter};
+use dlo_datasets::lerobot::{ImageStorage, LerobotSpec, LerobotWriter};
 use dlo_datasets::{CameraImage, EpisodeMeta, FrameData};
 
 /// Frame size of the test datasets.
@@ -51,6 +51,17 @@ fn frame(material: Material, camera: usize, k: usize, len: usize) -> Vec<u8> {
 
 /// Writes a dataset at `root` with one episode of `len` frames per `(material, task)`.
 pub fn write_dataset(root: &Path, cells: &[(Material, Task)], len: usize, fps: u32) {
+    write_dataset_stored(root, cells, len, fps, ImageStorage::Png);
+}
+
+/// [`write_dataset`] with the camera frames kept as `images` says.
+pub fn write_dataset_stored(
+    root: &Path,
+    cells: &[(Material, Task)],
+    len: usize,
+    fps: u32,
+    images: ImageStorage,
+) {
     let mut writer = LerobotWriter::create(
         root,
         LerobotSpec {
@@ -59,17 +70,20 @@ pub fn write_dataset(root: &Path, cells: &[(Material, Task)], len: usize, fps: u
             width: W,
             height: H,
             robot_type: "ur5e".into(),
+            images,
         },
     )
     .unwrap();
     for (n, &(material, task)) in cells.iter().enumerate() {
-        let mut ep = writer.episode(EpisodeMeta {
-            task,
-            material,
-            seed: n as u64,
-            source: "test".into(),
-            success: Some(true),
-        });
+        let mut ep = writer
+            .episode(EpisodeMeta {
+                task,
+                material,
+                seed: n as u64,
+                source: "test".into(),
+                success: Some(true),
+            })
+            .unwrap();
         for k in 0..len {
             let s = k as f64 / len as f64;
             let speed = 0.5 + 0.4 * material.index() as f64;
