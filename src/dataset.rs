@@ -11,7 +11,8 @@ use viz::sink::SinkTarget;
 /// `dlo-servo dataset` subcommands.
 #[derive(Debug, Subcommand)]
 pub enum DatasetCommand {
-    /// Episodes, frames, per-cell counts and success of a LeRobot v3.0 dataset.
+    /// Episodes, frames, per-cell counts and success of a LeRobot v3.0 dataset (or of a
+    /// directory of RoboManipBaselines episodes, in a build with the `rmb` feature).
     Info {
         /// The dataset's directory.
         dir: PathBuf,
@@ -35,7 +36,9 @@ pub enum DatasetCommand {
         spawn: bool,
     },
     /// Checks every invariant LeRobot's reader relies on (schema, frame ranges, indices,
-    /// timestamps, tasks, statistics, every image decoded); exit 1 if one is broken.
+    /// timestamps, tasks, statistics, every image decoded), or RMB's loader on a directory of
+    /// RoboManipBaselines episodes (attributes, keys, dtypes and shapes, the gripper's units,
+    /// the images or every video's frames); exit 1 if one is broken.
     Check {
         /// The dataset's directory.
         dir: PathBuf,
@@ -45,10 +48,10 @@ pub enum DatasetCommand {
 /// `dlo-servo dataset …`.
 pub fn run(cmd: DatasetCommand) -> ExitCode {
     match cmd {
-        DatasetCommand::Info { dir } => match lerobot::summarise(&dir) {
-            Ok(s) => {
+        DatasetCommand::Info { dir } => match summarise(&dir) {
+            Ok((kind, s)) => {
                 println!(
-                    "{}: LeRobot v3.0, {} episodes, {} frames at {} fps ({:.0} s), {} tasks, {:.1} MB",
+                    "{}: {kind}, {} episodes, {} frames at {} fps ({:.0} s), {} tasks, {:.1} MB",
                     dir.display(),
                     s.episodes,
                     s.frames,
@@ -115,7 +118,7 @@ pub fn run(cmd: DatasetCommand) -> ExitCode {
                 }
             }
         }
-        DatasetCommand::Check { dir } => match lerobot::check(&dir) {
+        DatasetCommand::Check { dir } => match check(&dir) {
             Ok(r) => {
                 for p in &r.problems {
                     println!("PROBLEM {p}");
@@ -144,6 +147,54 @@ pub fn run(cmd: DatasetCommand) -> ExitCode {
             }
         },
     }
+}
+
+/// Whether `dir` holds RoboManipBaselines episodes rather than a LeRobot dataset; refused by
+/// name in a build without the RMB reader.
+fn is_rmb(dir: &std::path::Path) -> Result<bool, String> {
+    let lerobot = dir.join(lerobot::INFO_PATH).exists();
+    let rmb_like = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|e| {
+            let n = e.file_name().to_string_lossy().into_owned();
+            n.ends_with(".hdf5") || n.ends_with(".rmb")
+        });
+    if lerobot || !rmb_like {
+        return Ok(false);
+    }
+    if cfg!(feature = "rmb") {
+        Ok(true)
+    } else {
+        Err(format!(
+            "{}: RoboManipBaselines episodes; this build has no RMB reader: build with \
+             `--features rmb`",
+            dir.display()
+        ))
+    }
+}
+
+/// What the dataset at `dir` holds, and which kind it is.
+fn summarise(dir: &std::path::Path) -> Result<(&'static str, lerobot::DatasetSummary), String> {
+    if is_rmb(dir)? {
+        #[cfg(feature = "rmb")]
+        return dlo_datasets::rmb_check::summarise(dir)
+            .map(|s| ("RoboManipBaselines episodes", s))
+            .map_err(|e| e.to_string());
+    }
+    lerobot::summarise(dir)
+        .map(|s| ("LeRobot v3.0", s))
+        .map_err(|e| e.to_string())
+}
+
+/// Every invariant the dataset's readers rely on, checked.
+fn check(dir: &std::path::Path) -> Result<lerobot::CheckReport, String> {
+    if is_rmb(dir)? {
+        #[cfg(feature = "rmb")]
+        return dlo_datasets::rmb_check::check(dir).map_err(|e| e.to_string());
+    }
+    lerobot::check(dir).map_err(|e| e.to_string())
 }
 
 /// Logs episode `index` of the dataset at `dir` to `target`; returns its frames.

@@ -883,6 +883,25 @@ fn collect_writes_rmb_episodes_in_a_build_with_the_rmb_feature_and_refuses_them_
                     assert!((info.fps - 25.0).abs() < 1e-9, "{cam}: {}", info.fps);
                 }
             }
+            // `dataset info` and `dataset check` read RMB's layouts too.
+            let info = dlo_servo_ok(&[
+                std::ffi::OsStr::new("dataset"),
+                "info".as_ref(),
+                dir.as_os_str(),
+            ]);
+            assert!(
+                info.contains("RoboManipBaselines episodes, 1 episodes, 25 frames at 25 fps"),
+                "{format}: {info}"
+            );
+            let check = dlo_servo_ok(&[
+                std::ffi::OsStr::new("dataset"),
+                "check".as_ref(),
+                dir.as_os_str(),
+            ]);
+            assert!(
+                check.contains("50 images checked: every invariant holds"),
+                "{format}: {check}"
+            );
             std::fs::remove_dir_all(&dir).unwrap();
         } else {
             assert!(!out.status.success());

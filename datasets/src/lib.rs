@@ -4,7 +4,8 @@
 //! (`observation.state`), what the servo commanded at that instant (`action`), one image per
 //! camera, and the episode's task and material. [`lerobot`] writes them as a LeRobot v3.0
 //! dataset (the layout `LeRobotDataset` loads offline), reads that layout back and checks every
-//! invariant a reader relies on; [`rmb`] (feature `rmb`) writes RoboManipBaselines episodes;
+//! invariant a reader relies on; [`rmb`] (feature `rmb`) writes RoboManipBaselines episodes and
+//! [`rmb_check`] reads them back and checks them;
 //! [`video`] writes and reads the camera streams of the layouts that keep them as H.264 files.
 //!
 //! Each episode is written to temporary files and renamed into place, and the dataset's
@@ -19,6 +20,8 @@ pub mod frame;
 pub mod lerobot;
 #[cfg(feature = "rmb")]
 pub mod rmb;
+#[cfg(feature = "rmb")]
+pub mod rmb_check;
 pub mod stats;
 pub mod video;
 

@@ -76,6 +76,60 @@ fn push(ep: &mut dlo_datasets::rmb::RmbEpisode, e: usize, k: usize) {
     .unwrap();
 }
 
+/// Breaks a copy of the collection at `dir` in the ways a reader would trip over, and checks
+/// that the check names each.
+fn assert_broken_episodes_are_named(dir: &Path, layout: RmbLayout) {
+    let broken = dir.with_extension("broken");
+    let _ = std::fs::remove_dir_all(&broken);
+    copy_dir(dir, &broken);
+    let second = broken.join(format!(
+        "DloServoSimUR5eCable_001_C_cotton.{}",
+        layout.extension()
+    ));
+    match layout {
+        // The gripper in 0–1 instead of RMB's register units.
+        RmbLayout::SingleHdf5 => {
+            let f = hdf5::File::open_rw(&second).unwrap();
+            let d = f.dataset("measured_joint_pos").unwrap();
+            let mut v: Vec<f64> = d.read_raw().unwrap();
+            for row in v.chunks_mut(7) {
+                row[6] *= 1.0 / 255.0;
+            }
+            d.write_raw(&v).unwrap();
+        }
+        // A camera's video lost.
+        RmbLayout::Compact => {
+            std::fs::remove_file(second.join("hand_rgb_image.rmb.mp4")).unwrap();
+        }
+    }
+    std::fs::create_dir(broken.join("x_C_cotton_seed9.rmb.partial")).unwrap();
+    let all = dlo_datasets::rmb_check::check(&broken)
+        .unwrap()
+        .problems
+        .join("\n");
+    match layout {
+        RmbLayout::SingleHdf5 => assert!(all.contains("a 0–1 fraction"), "{all}"),
+        RmbLayout::Compact => assert!(all.contains("hand_rgb_image.rmb.mp4"), "{all}"),
+    }
+    assert!(
+        all.contains("seed9.rmb.partial: left by an interrupted"),
+        "{all}"
+    );
+    std::fs::remove_dir_all(&broken).unwrap();
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().flatten() {
+        let target = to.join(e.file_name());
+        if e.path().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), target).unwrap();
+        }
+    }
+}
+
 fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
@@ -187,6 +241,22 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
             }
         }
     }
+
+    // Our own check and summary read both layouts; then what each breaks is named.
+    let report = dlo_datasets::rmb_check::check(&dir).unwrap();
+    assert!(report.ok(), "{layout:?}: {:#?}", report.problems);
+    assert_eq!((report.episodes, report.frames, report.images), (2, 14, 28));
+    let summary = dlo_datasets::rmb_check::summarise(&dir).unwrap();
+    assert_eq!(
+        (summary.episodes, summary.frames, summary.fps),
+        (2, 14, 50.0)
+    );
+    let sv = &summary.cells[&("SV".to_string(), "silicone".to_string())];
+    assert_eq!(
+        (sv.episodes, sv.frames, sv.judged, sv.succeeded),
+        (1, 9, 1, 1)
+    );
+    assert_broken_episodes_are_named(&dir, layout);
 
     let Some(python) = common::venv() else { return };
     let ex = dir.join("expected.json.txt");

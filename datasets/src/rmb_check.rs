@@ -1,0 +1,359 @@
+//! A directory of RoboManipBaselines episodes read back: what it holds (`dataset info`) and
+//! every invariant RMB's loader relies on (`dataset check`), in both of RMB's layouts.
+//!
+//! The episodes are listed as RMB's `find_rmb_files` lists them (a sorted recursive walk for
+//! `*.rmb` directories and `*.hdf5` files, `*.rmb.hdf5` excluded); each is opened with the HDF5
+//! library h5py wraps, and each `.rmb` directory's videos are probed frame by frame.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use hdf5::types::{FloatSize, IntSize, TypeDescriptor, VarLenUnicode};
+
+use crate::error::{DatasetError, Result};
+use crate::lerobot::check::CheckReport;
+use crate::lerobot::read::DatasetSummary;
+use crate::lerobot::write::PARTIAL_SUFFIX;
+use crate::rmb::{COMPACT_MAIN, FORMAT, FORMAT_COMPACT, GRIPPER_FULL_SCALE, compact_video_name};
+
+/// The per-frame keys RMB's loader reads, with their widths (float64, `(T, width)`).
+pub const FRAME_KEYS: [(&str, usize); 11] = [
+    ("measured_joint_pos", 7),
+    ("measured_joint_vel", 7),
+    ("measured_gripper_joint_pos", 1),
+    ("measured_eef_pose", 7),
+    ("command_joint_pos", 7),
+    ("command_gripper_joint_pos", 1),
+    ("command_eef_pose", 7),
+    ("measured_joint_pos_rel", 7),
+    ("command_joint_pos_rel", 7),
+    ("measured_gripper_joint_pos_rel", 1),
+    ("command_gripper_joint_pos_rel", 1),
+];
+
+/// The episodes under `root` in RMB's order: `*.rmb` directories and `*.hdf5` files (not
+/// `*.rmb.hdf5`), sorted by path.
+pub fn episodes(root: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    walk(root, &mut out);
+    out.sort();
+    out
+}
+
+fn walk(dir: &Path, out: &mut Vec<PathBuf>) {
+    for e in fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        let name = p.to_string_lossy();
+        if p.is_dir() {
+            if name.ends_with(".rmb") {
+                out.push(p);
+            } else {
+                walk(&p, out);
+            }
+        } else if name.ends_with(".hdf5") && !name.ends_with(".rmb.hdf5") {
+            out.push(p);
+        }
+    }
+}
+
+/// Whether `root` holds RMB episodes (and no LeRobot `meta/info.json`).
+pub fn is_rmb_dir(root: &Path) -> bool {
+    !root.join(crate::lerobot::INFO_PATH).exists() && !episodes(root).is_empty()
+}
+
+/// One episode's main file and its labels.
+struct Opened {
+    file: hdf5::File,
+    compact: bool,
+}
+
+fn open(path: &Path) -> Result<Opened> {
+    let compact = path.is_dir();
+    let main = if compact {
+        path.join(COMPACT_MAIN)
+    } else {
+        path.to_path_buf()
+    };
+    let file =
+        hdf5::File::open(&main).map_err(|e| DatasetError::invalid(&main, format!("HDF5: {e}")))?;
+    Ok(Opened { file, compact })
+}
+
+fn text(f: &hdf5::File, name: &str) -> std::result::Result<String, String> {
+    let a = f.attr(name).map_err(|_| format!("no attribute {name:?}"))?;
+    a.read_scalar::<VarLenUnicode>()
+        .map(|s| s.as_str().to_string())
+        .map_err(|_| format!("attribute {name:?} is not a string"))
+}
+
+fn int(f: &hdf5::File, name: &str) -> Option<i64> {
+    f.attr(name).ok()?.read_scalar::<i64>().ok()
+}
+
+fn texts(f: &hdf5::File, name: &str) -> std::result::Result<Vec<String>, String> {
+    let a = f.attr(name).map_err(|_| format!("no attribute {name:?}"))?;
+    a.read_1d::<VarLenUnicode>()
+        .map(|v| v.iter().map(|s| s.as_str().to_string()).collect())
+        .map_err(|_| format!("attribute {name:?} is not a list of strings"))
+}
+
+/// Frames per second of `time` (the median step), None under two frames.
+fn fps_of(time: &[f64]) -> Option<f64> {
+    let mut d: Vec<f64> = time.windows(2).map(|w| w[1] - w[0]).collect();
+    if d.is_empty() {
+        return None;
+    }
+    d.sort_by(f64::total_cmp);
+    let m = d[d.len() / 2];
+    // Rounded to a millionth: the steps are sums of float periods.
+    (m > 0.0).then(|| (1e6 / m).round() / 1e6)
+}
+
+/// What the RMB episodes under `root` hold: episodes, frames, the rate, per-cell counts and
+/// success (from this project's `groove_task`, `material` and `success` attributes).
+pub fn summarise(root: &Path) -> Result<DatasetSummary> {
+    let paths = episodes(root);
+    if paths.is_empty() {
+        return Err(DatasetError::invalid(
+            root,
+            "no RoboManipBaselines episode (*.hdf5 or *.rmb) here",
+        ));
+    }
+    let mut s = DatasetSummary {
+        fps: 0.0,
+        episodes: 0,
+        frames: 0,
+        tasks: 0,
+        cells: BTreeMap::new(),
+        bytes: paths.iter().map(|p| size_on_disk(p)).sum(),
+    };
+    let mut tasks = BTreeSet::new();
+    for p in &paths {
+        let Opened { file, .. } = open(p)?;
+        let time: Vec<f64> = file
+            .dataset("time")
+            .and_then(|d| d.read_raw::<f64>())
+            .map_err(|e| DatasetError::invalid(p, format!("time: {e}")))?;
+        if s.fps == 0.0 {
+            s.fps = fps_of(&time).unwrap_or(0.0);
+        }
+        let cell = (
+            text(&file, "groove_task").unwrap_or_else(|_| "?".into()),
+            text(&file, "material").unwrap_or_else(|_| "?".into()),
+        );
+        if let Ok(t) = text(&file, "task_desc") {
+            tasks.insert(t);
+        }
+        let c = s.cells.entry(cell).or_default();
+        c.episodes += 1;
+        c.frames += time.len();
+        match int(&file, "success") {
+            Some(1) => {
+                c.judged += 1;
+                c.succeeded += 1;
+            }
+            Some(0) => c.judged += 1,
+            _ => {}
+        }
+        s.episodes += 1;
+        s.frames += time.len();
+    }
+    s.tasks = tasks.len();
+    Ok(s)
+}
+
+fn size_on_disk(p: &Path) -> u64 {
+    match fs::read_dir(p) {
+        Ok(entries) => entries.flatten().map(|e| size_on_disk(&e.path())).sum(),
+        Err(_) => fs::metadata(p).map_or(0, |m| m.len()),
+    }
+}
+
+/// Checks every RMB episode under `root`; every broken invariant is a line of the report.
+pub fn check(root: &Path) -> Result<CheckReport> {
+    let paths = episodes(root);
+    let mut r = CheckReport::default();
+    if paths.is_empty() {
+        r.problems.push(format!(
+            "{}: no RoboManipBaselines episode (*.hdf5 or *.rmb)",
+            root.display()
+        ));
+    }
+    for p in &paths {
+        check_episode(p, &mut r);
+        r.episodes += 1;
+    }
+    for p in leftovers(root) {
+        r.problems.push(format!(
+            "{}: left by an interrupted collection; remove it",
+            p.display()
+        ));
+    }
+    Ok(r)
+}
+
+fn leftovers(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.to_string_lossy().ends_with(PARTIAL_SUFFIX) {
+            out.push(p);
+        } else if p.is_dir() && !p.to_string_lossy().ends_with(".rmb") {
+            out.extend(leftovers(&p));
+        }
+    }
+    out.sort();
+    out
+}
+
+fn check_episode(path: &Path, r: &mut CheckReport) {
+    let at = |what: String| format!("{}: {what}", path.display());
+    let Opened { file, compact } = match open(path) {
+        Ok(o) => o,
+        Err(e) => {
+            r.problems.push(e.to_string());
+            return;
+        }
+    };
+    for name in [
+        "demo_name",
+        "task_desc",
+        "version",
+        "env",
+        "format",
+        "material",
+        "groove_task",
+    ] {
+        if let Err(e) = text(&file, name) {
+            r.problems.push(at(e));
+        }
+    }
+    let want = if compact { FORMAT_COMPACT } else { FORMAT };
+    if let Ok(f) = text(&file, "format")
+        && f != want
+    {
+        r.problems.push(at(format!(
+            "format {f:?} in a {} episode (RMB's loader expects {want:?})",
+            if compact { ".rmb" } else { ".hdf5" }
+        )));
+    }
+    if int(&file, "world_idx").is_none() {
+        r.problems
+            .push(at("no integer attribute \"world_idx\"".into()));
+    }
+    let cameras = match texts(&file, "camera_names") {
+        Ok(c) if !c.is_empty() => c,
+        Ok(_) => {
+            r.problems.push(at("camera_names is empty".into()));
+            Vec::new()
+        }
+        Err(e) => {
+            r.problems.push(at(e));
+            Vec::new()
+        }
+    };
+    let is_f64 = |d: &hdf5::Dataset| {
+        matches!(
+            d.dtype().and_then(|t| t.to_descriptor()),
+            Ok(TypeDescriptor::Float(FloatSize::U8))
+        )
+    };
+    let time = match file.dataset("time") {
+        Ok(d) if is_f64(&d) && d.ndim() == 1 => d.read_raw::<f64>().unwrap_or_default(),
+        _ => {
+            r.problems
+                .push(at("no float64 (T,) dataset \"time\"".into()));
+            return;
+        }
+    };
+    let t = time.len();
+    if t == 0 || time.windows(2).any(|w| w[1] <= w[0]) {
+        r.problems.push(at(format!(
+            "time ({t} frames) must be non-empty and increasing"
+        )));
+    }
+    for (key, width) in FRAME_KEYS {
+        let Ok(d) = file.dataset(key) else {
+            r.problems.push(at(format!("no dataset {key:?}")));
+            continue;
+        };
+        if !is_f64(&d) || d.shape() != [t, width] {
+            r.problems.push(at(format!(
+                "{key} is {:?} {:?}; RMB reads float64 ({t}, {width})",
+                d.dtype().and_then(|t| t.to_descriptor()).ok(),
+                d.shape()
+            )));
+            continue;
+        }
+        let v = d.read_raw::<f64>().unwrap_or_default();
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            r.problems.push(at(format!(
+                "{key} frame {} holds a non-finite value",
+                i / width
+            )));
+        }
+        if key == "measured_joint_pos" || key == "command_joint_pos" {
+            let gripper: Vec<f64> = v.chunks(width).map(|row| row[6]).collect();
+            if gripper
+                .iter()
+                .any(|&g| !(0.0..=GRIPPER_FULL_SCALE).contains(&g))
+            {
+                r.problems.push(at(format!(
+                    "{key}: a gripper value outside 0–255 (RMB's Robotiq register units, never \
+                     0–1)"
+                )));
+            }
+            // A gripper that moved but never passed 1 was written as a 0–1 fraction.
+            let max = gripper.iter().copied().fold(0.0, f64::max);
+            if max > 0.0 && max <= 1.0 {
+                r.problems.push(at(format!(
+                    "{key}: the gripper never exceeds {max}: a 0–1 fraction where RMB expects \
+                     the Robotiq register units, 0–255"
+                )));
+            }
+        }
+    }
+    for cam in &cameras {
+        let key = format!("{cam}_rgb_image");
+        if compact {
+            if file.dataset(&key).is_ok() {
+                r.problems.push(at(format!(
+                    "{key} inside {COMPACT_MAIN}: the .rmb layout keeps the images in videos"
+                )));
+            }
+            let video = path.join(compact_video_name(cam));
+            match crate::video::probe(&video) {
+                Ok(info) if info.timestamps.len() == t => r.images += t,
+                Ok(info) => r.problems.push(format!(
+                    "{}: {} frames for an episode of {t}",
+                    video.display(),
+                    info.timestamps.len()
+                )),
+                Err(e) => r.problems.push(e.to_string()),
+            }
+        } else {
+            let ok = file.dataset(&key).ok().filter(|d| {
+                let s = d.shape();
+                s.len() == 4
+                    && s[0] == t
+                    && s[3] == 3
+                    && matches!(
+                        d.dtype().and_then(|t| t.to_descriptor()),
+                        Ok(TypeDescriptor::Unsigned(IntSize::U1))
+                    )
+            });
+            match ok {
+                // Read whole: a chunk that does not decompress fails here, not in training.
+                Some(d) => match d.read_raw::<u8>() {
+                    Ok(_) => r.images += t,
+                    Err(e) => r.problems.push(at(format!("{key}: {e}"))),
+                },
+                None => r.problems.push(at(format!(
+                    "{key}: RMB reads uint8 ({t}, H, W, 3) images here"
+                ))),
+            }
+        }
+    }
+    r.frames += t;
+}
