@@ -18,7 +18,8 @@ pub enum DatasetCommand {
         dir: PathBuf,
     },
     /// One episode into Rerun, as LeRobot's viewer shows it: each camera's frames, the state and
-    /// the action element by element, the labels.
+    /// the action element by element, the labels (a LeRobot dataset, or RMB episodes in an
+    /// `rmb` build, the gripper shown 0–1).
     View {
         /// The dataset's directory.
         dir: PathBuf,
@@ -197,9 +198,18 @@ fn check(dir: &std::path::Path) -> Result<lerobot::CheckReport, String> {
     lerobot::check(dir).map_err(|e| e.to_string())
 }
 
+/// Episode `index` of the dataset at `dir`, of either kind.
+fn read_episode(dir: &std::path::Path, index: usize) -> Result<lerobot::EpisodeData, String> {
+    if is_rmb(dir)? {
+        #[cfg(feature = "rmb")]
+        return dlo_datasets::rmb_check::read_episode(dir, index).map_err(|e| e.to_string());
+    }
+    lerobot::read_episode(dir, index).map_err(|e| e.to_string())
+}
+
 /// Logs episode `index` of the dataset at `dir` to `target`; returns its frames.
 fn view(dir: &std::path::Path, index: usize, target: &SinkTarget) -> Result<usize, String> {
-    let ep = lerobot::read_episode(dir, index).map_err(|e| e.to_string())?;
+    let ep = read_episode(dir, index)?;
     let r = &ep.row;
     let description = format!(
         "episode {} of {}: task {}, material {}, seed {}, source {}, success {}; {} frames",

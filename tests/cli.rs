@@ -902,6 +902,17 @@ fn collect_writes_rmb_episodes_in_a_build_with_the_rmb_feature_and_refuses_them_
                 check.contains("50 images checked: every invariant holds"),
                 "{format}: {check}"
             );
+            let rrd = dir.with_extension("rrd");
+            let view = dlo_servo_ok(&[
+                std::ffi::OsStr::new("dataset"),
+                "view".as_ref(),
+                "--out".as_ref(),
+                rrd.as_os_str(),
+                dir.as_os_str(),
+            ]);
+            assert!(view.contains("25 frames to"), "{format}: {view}");
+            assert!(std::fs::metadata(&rrd).unwrap().len() > 0);
+            std::fs::remove_file(&rrd).unwrap();
             std::fs::remove_dir_all(&dir).unwrap();
         } else {
             assert!(!out.status.success());

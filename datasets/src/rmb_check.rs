@@ -1,5 +1,6 @@
-//! A directory of RoboManipBaselines episodes read back: what it holds (`dataset info`) and
-//! every invariant RMB's loader relies on (`dataset check`), in both of RMB's layouts.
+//! A directory of RoboManipBaselines episodes read back: what it holds (`dataset info`), one
+//! episode's frames (`dataset view`), and every invariant RMB's loader relies on (`dataset
+//! check`), in both of RMB's layouts.
 //!
 //! The episodes are listed as RMB's `find_rmb_files` lists them (a sorted recursive walk for
 //! `*.rmb` directories and `*.hdf5` files, `*.rmb.hdf5` excluded); each is opened with the HDF5
@@ -13,7 +14,7 @@ use hdf5::types::{FloatSize, IntSize, TypeDescriptor, VarLenUnicode};
 
 use crate::error::{DatasetError, Result};
 use crate::lerobot::check::CheckReport;
-use crate::lerobot::read::DatasetSummary;
+use crate::lerobot::read::{CameraFrames, DatasetSummary, EpisodeData, EpisodeRow};
 use crate::lerobot::write::PARTIAL_SUFFIX;
 use crate::rmb::{COMPACT_MAIN, FORMAT, FORMAT_COMPACT, GRIPPER_FULL_SCALE, compact_video_name};
 
@@ -161,6 +162,111 @@ pub fn summarise(root: &Path) -> Result<DatasetSummary> {
     }
     s.tasks = tasks.len();
     Ok(s)
+}
+
+/// Episode `index` (in RMB's listing order) as the LeRobot reader returns one: times, the
+/// measured joints and gripper as the state and the commanded ones as the action (the gripper
+/// brought back from RMB's 0–255 to 0–1, as `observation.state` holds it), each camera's frames
+/// decoded to RGB, and the labels from the attributes.
+pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
+    let paths = episodes(root);
+    let path = paths.get(index).ok_or_else(|| {
+        DatasetError::invalid(
+            root,
+            format!(
+                "no episode {index}: {} RMB episodes here (`dataset info` lists them)",
+                paths.len()
+            ),
+        )
+    })?;
+    let Opened { file, compact } = open(path)?;
+    let bad = |what: String| DatasetError::invalid(path, what);
+    let floats = |key: &str, width: usize| -> Result<Vec<Vec<f32>>> {
+        let v: Vec<f64> = file
+            .dataset(key)
+            .and_then(|d| d.read_raw::<f64>())
+            .map_err(|e| bad(format!("{key}: {e}")))?;
+        Ok(v.chunks(width)
+            .map(|row| {
+                let mut r: Vec<f32> = row.iter().map(|&x| x as f32).collect();
+                if width == 7 {
+                    r[6] /= GRIPPER_FULL_SCALE as f32;
+                }
+                r
+            })
+            .collect())
+    };
+    let time: Vec<f64> = file
+        .dataset("time")
+        .and_then(|d| d.read_raw::<f64>())
+        .map_err(|e| bad(format!("time: {e}")))?;
+    let state = floats("measured_joint_pos", 7)?;
+    let action = floats("command_joint_pos", 7)?;
+    let cameras = texts(&file, "camera_names").map_err(bad)?;
+    let mut images = Vec::new();
+    for cam in &cameras {
+        let frames = if compact {
+            let (info, frames) = crate::video::read_rgb(&path.join(compact_video_name(cam)))?;
+            CameraFrames::Rgb {
+                width: info.width,
+                height: info.height,
+                frames,
+            }
+        } else {
+            let d = file
+                .dataset(&format!("{cam}_rgb_image"))
+                .map_err(|e| bad(format!("{cam}_rgb_image: {e}")))?;
+            let shape = d.shape();
+            if shape.len() != 4 {
+                return Err(bad(format!("{cam}_rgb_image has shape {shape:?}")));
+            }
+            let raw = d
+                .read_raw::<u8>()
+                .map_err(|e| bad(format!("{cam}_rgb_image: {e}")))?;
+            let per = shape[1] * shape[2] * 3;
+            CameraFrames::Rgb {
+                width: shape[2],
+                height: shape[1],
+                frames: raw.chunks(per.max(1)).map(<[u8]>::to_vec).collect(),
+            }
+        };
+        if frames.len() != time.len() {
+            return Err(bad(format!(
+                "{cam}: {} frames for {} times",
+                frames.len(),
+                time.len()
+            )));
+        }
+        images.push((format!("observation.images.{cam}"), frames));
+    }
+    let n = time.len() as i64;
+    let row = EpisodeRow {
+        index: index as i64,
+        tasks: text(&file, "task_desc").into_iter().collect(),
+        length: n,
+        from: 0,
+        to: n,
+        data_chunk: 0,
+        data_file: 0,
+        material: text(&file, "material").ok(),
+        groove_task: text(&file, "groove_task").ok(),
+        seed: int(&file, "seed"),
+        source: text(&file, "source").ok(),
+        success: match int(&file, "success") {
+            Some(1) => Some(true),
+            Some(0) => Some(false),
+            _ => None,
+        },
+        videos: Vec::new(),
+        file: path.clone(),
+    };
+    Ok(EpisodeData {
+        row,
+        timestamps: time.iter().map(|&t| t as f32).collect(),
+        state,
+        action,
+        images,
+    })
 }
 
 fn size_on_disk(p: &Path) -> u64 {

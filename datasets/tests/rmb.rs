@@ -256,6 +256,32 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
         (sv.episodes, sv.frames, sv.judged, sv.succeeded),
         (1, 9, 1, 1)
     );
+    // Episode 0 (SV, silicone, 9 frames) read back: the state with the gripper in 0–1 again,
+    // the labels, each camera's frames (bit for bit inside HDF5, within the codec's error in a
+    // video).
+    let ep = dlo_datasets::rmb_check::read_episode(&dir, 0).unwrap();
+    assert_eq!(ep.row.material.as_deref(), Some("silicone"));
+    assert_eq!((ep.row.length, ep.row.success), (9, Some(true)));
+    assert_eq!(ep.state.len(), 9);
+    for (k, s) in ep.state.iter().enumerate() {
+        let want = joints(0, k, (0.2 + 0.1 * k as f64).min(1.0));
+        for (got, want) in s.iter().zip(want) {
+            assert!((*got as f64 - want).abs() < 1e-6, "frame {k}: {s:?}");
+        }
+    }
+    for (cam, (_, frames)) in ep.images.iter().enumerate() {
+        let dlo_datasets::lerobot::CameraFrames::Rgb { frames, .. } = frames else {
+            panic!("RMB frames are decoded to RGB");
+        };
+        for (k, f) in frames.iter().enumerate() {
+            assert!(mean_error(f, &pixels(0, k, cam)) <= tolerance, "{cam} {k}");
+        }
+    }
+    let e = dlo_datasets::rmb_check::read_episode(&dir, 5).unwrap_err();
+    assert!(
+        e.to_string().contains("no episode 5: 2 RMB episodes"),
+        "{e}"
+    );
     assert_broken_episodes_are_named(&dir, layout);
 
     let Some(python) = common::venv() else { return };
