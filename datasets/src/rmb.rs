@@ -30,6 +30,7 @@ use ndarray::{Array1, Array2, ArrayView3};
 
 use crate::error::{DatasetError, Result};
 use crate::frame::{EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES};
+use crate::lerobot::read::size_on_disk;
 use crate::video::{Profile, VideoWriter};
 
 /// The Robotiq position register's full scale: RMB stores the gripper as 0 (open) … 255.
@@ -170,14 +171,6 @@ pub struct CommittedRmb {
     pub path: PathBuf,
     /// Its size on disk, every file of a directory counted.
     pub bytes: u64,
-}
-
-/// Bytes of the file at `path`, or of every file under the directory at `path`.
-fn size_on_disk(path: &Path) -> u64 {
-    match fs::read_dir(path) {
-        Ok(entries) => entries.flatten().map(|e| size_on_disk(&e.path())).sum(),
-        Err(_) => fs::metadata(path).map(|m| m.len()).unwrap_or(0),
-    }
 }
 
 fn h5(path: &Path, e: hdf5::Error) -> DatasetError {

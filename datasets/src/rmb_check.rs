@@ -14,6 +14,7 @@ use hdf5::types::{FloatSize, IntSize, TypeDescriptor, VarLenUnicode};
 
 use crate::error::{DatasetError, Result};
 use crate::lerobot::check::CheckReport;
+use crate::lerobot::read::size_on_disk;
 use crate::lerobot::read::{CameraFrames, DatasetSummary, EpisodeData, EpisodeRow};
 use crate::lerobot::write::PARTIAL_SUFFIX;
 use crate::rmb::{COMPACT_MAIN, FORMAT, FORMAT_COMPACT, GRIPPER_FULL_SCALE, compact_video_name};
@@ -267,13 +268,6 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
         action,
         images,
     })
-}
-
-fn size_on_disk(p: &Path) -> u64 {
-    match fs::read_dir(p) {
-        Ok(entries) => entries.flatten().map(|e| size_on_disk(&e.path())).sum(),
-        Err(_) => fs::metadata(p).map_or(0, |m| m.len()),
-    }
 }
 
 /// Checks every RMB episode under `root`; every broken invariant is a line of the report.

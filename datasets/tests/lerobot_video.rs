@@ -73,14 +73,6 @@ fn episode(w: &LerobotWriter, ep: usize, frames: usize) -> lerobot::LerobotEpiso
     e
 }
 
-fn mean_error(a: &[u8], b: &[u8]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(&x, &y)| (x as f64 - y as f64).abs())
-        .sum::<f64>()
-        / a.len() as f64
-}
-
 fn files_under(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
@@ -143,10 +135,13 @@ fn a_video_dataset_reads_back_within_the_codecs_error_at_lerobots_timestamps() {
         };
         assert_eq!((*width, *height, frames.len()), (W, H, 5), "{key}");
         for (k, got) in frames.iter().enumerate() {
-            let e = mean_error(got, &pixels(1, k, cam));
+            let e = common::mean_error(got, &pixels(1, k, cam));
             assert!(e <= TOLERANCE, "{key} frame {k}: {e:.2}");
             for j in (0..5).filter(|&j| j != k) {
-                assert!(mean_error(got, &pixels(1, j, cam)) > e, "{key} {k} ~ {j}");
+                assert!(
+                    common::mean_error(got, &pixels(1, j, cam)) > e,
+                    "{key} {k} ~ {j}"
+                );
             }
         }
     }

@@ -134,14 +134,6 @@ fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
-fn mean_error(a: &[u8], b: &[u8]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(&x, &y)| (x as f64 - y as f64).abs())
-        .sum::<f64>()
-        / a.len() as f64
-}
-
 /// Both layouts in one test, one after the other: the HDF5 library opens its files without
 /// close-on-exec, so a process another test spawned meanwhile (Python) could inherit an open
 /// episode and hold its lock.
@@ -233,10 +225,13 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
             let (info, frames) = dlo_datasets::video::read_rgb(&first.join(name)).unwrap();
             assert_eq!((info.width, info.height, frames.len()), (W, H, 9));
             for (k, got) in frames.iter().enumerate() {
-                let e = mean_error(got, &pixels(0, k, cam));
+                let e = common::mean_error(got, &pixels(0, k, cam));
                 assert!(e <= VIDEO_TOLERANCE, "camera {cam} frame {k}: {e:.2}");
                 for j in (0..9).filter(|&j| j != k) {
-                    assert!(mean_error(got, &pixels(0, j, cam)) > e, "{cam} {k} ~ {j}");
+                    assert!(
+                        common::mean_error(got, &pixels(0, j, cam)) > e,
+                        "{cam} {k} ~ {j}"
+                    );
                 }
             }
         }
@@ -274,7 +269,10 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
             panic!("RMB frames are decoded to RGB");
         };
         for (k, f) in frames.iter().enumerate() {
-            assert!(mean_error(f, &pixels(0, k, cam)) <= tolerance, "{cam} {k}");
+            assert!(
+                common::mean_error(f, &pixels(0, k, cam)) <= tolerance,
+                "{cam} {k}"
+            );
         }
     }
     let e = dlo_datasets::rmb_check::read_episode(&dir, 5).unwrap_err();

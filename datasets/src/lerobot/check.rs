@@ -10,7 +10,8 @@ use arrow_array::{Array, RecordBatch};
 use serde_json::Value;
 
 use super::read::{
-    EpisodeRow, parquet_files, parquet_schema_metadata, read_episodes, read_info, read_parquet,
+    EpisodeRow, files_two_levels, parquet_files, parquet_schema_metadata, read_episodes, read_info,
+    read_parquet,
 };
 use super::write::{PARTIAL_SUFFIX, timestamp};
 use super::{CODEBASE_VERSION, STATS_PATH, TASKS_PATH, data_file};
@@ -587,31 +588,14 @@ fn check_video(
 
 /// The video files under `dir` (`<key>/chunk-*/file-*.mp4`), sorted.
 fn video_files(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    for key in fs::read_dir(dir).into_iter().flatten().flatten() {
-        out.extend(
-            files_two_levels(&key.path(), "mp4")
-                .into_iter()
-                .filter(|p| p.is_file()),
-        );
-    }
+    let mut out: Vec<PathBuf> = fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .flat_map(|key| files_two_levels(&key.path(), "mp4").unwrap_or_default())
+        .filter(|p| p.is_file())
+        .collect();
     out.sort();
-    out
-}
-
-/// The files with extension `ext` two levels under `dir` (`chunk-*/file-*.EXT`).
-fn files_two_levels(dir: &Path, ext: &str) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    for chunk in fs::read_dir(dir).into_iter().flatten().flatten() {
-        if !chunk.path().is_dir() {
-            continue;
-        }
-        for f in fs::read_dir(chunk.path()).into_iter().flatten().flatten() {
-            if f.path().extension().is_some_and(|x| x == ext) {
-                out.push(f.path());
-            }
-        }
-    }
     out
 }
 

@@ -42,6 +42,12 @@ pub fn parquet_schema_metadata(path: &Path) -> Result<std::collections::HashMap<
 /// The parquet files two levels under `dir` (`chunk-*/file-*.parquet`), sorted: the files
 /// LeRobot's reader loads.
 pub fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    files_two_levels(dir, "parquet")
+}
+
+/// The files with extension `ext` two levels under `dir` (`chunk-*/file-*.EXT`), sorted; none
+/// when `dir` does not exist.
+pub fn files_two_levels(dir: &Path, ext: &str) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     let chunks = match fs::read_dir(dir) {
         Ok(c) => c,
@@ -55,7 +61,7 @@ pub fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>> {
         }
         for f in fs::read_dir(&chunk).map_err(|e| DatasetError::io(&chunk, e))? {
             let f = f.map_err(|e| DatasetError::io(&chunk, e))?.path();
-            if f.extension().is_some_and(|x| x == "parquet") {
+            if f.extension().is_some_and(|x| x == ext) {
                 out.push(f);
             }
         }
@@ -299,25 +305,16 @@ pub fn summarise(root: &Path) -> Result<DatasetSummary> {
         frames: rows.iter().map(|r| r.length.max(0) as usize).sum(),
         tasks: info["total_tasks"].as_u64().unwrap_or(0) as usize,
         cells,
-        bytes: dir_bytes(root),
+        bytes: size_on_disk(root),
     })
 }
 
-fn dir_bytes(dir: &Path) -> u64 {
-    let Ok(entries) = fs::read_dir(dir) else {
-        return 0;
-    };
-    entries
-        .flatten()
-        .map(|e| {
-            let p = e.path();
-            if p.is_dir() {
-                dir_bytes(&p)
-            } else {
-                e.metadata().map_or(0, |m| m.len())
-            }
-        })
-        .sum()
+/// Bytes of the file at `path`, or of every file under the directory at `path`.
+pub(crate) fn size_on_disk(path: &Path) -> u64 {
+    match fs::read_dir(path) {
+        Ok(entries) => entries.flatten().map(|e| size_on_disk(&e.path())).sum(),
+        Err(_) => fs::metadata(path).map_or(0, |m| m.len()),
+    }
 }
 
 /// One episode's frames as stored.

@@ -21,6 +21,15 @@ pub fn views(imgs: &[Vec<u8>], w: usize, h: usize) -> Vec<CameraImage<'_>> {
         .collect()
 }
 
+/// Mean absolute difference per byte of two images (0–255): a video codec's error.
+pub fn mean_error(a: &[u8], b: &[u8]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| (x as f64 - y as f64).abs())
+        .sum::<f64>()
+        / a.len() as f64
+}
+
 /// What the checks import.
 const PACKAGES: [&str; 6] = [
     "pyarrow==26.0.1",
