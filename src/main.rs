@@ -20,6 +20,7 @@ mod dataset;
 mod eval;
 mod expert;
 mod faults;
+mod frame_tap;
 mod gripper_link;
 mod inspect;
 mod keep_up;

@@ -38,6 +38,9 @@ pub const SIM_CLOCK_FIFO: i32 = SERVO_FIFO - 10;
 /// How often the supervisor drains the telemetry and event rings into the summary and the
 /// recording (the telemetry ring holds well over this at 500 Hz).
 pub const SUPERVISOR_DRAIN: Duration = Duration::from_millis(20);
+/// How often the supervisor drains while `collect` takes a dataset on the real clock: the bound
+/// on how much older a frame's state is than its images, before the capture itself.
+pub const COLLECT_DRAIN: Duration = Duration::from_millis(4);
 /// How often the progress line (or JSON status) is printed.
 pub const PROGRESS: Duration = Duration::from_secs(1);
 /// How often the gripper link sends the servo's gripper command and reads the position back
@@ -47,7 +50,7 @@ pub const GRIPPER_LINK: Duration = Duration::from_millis(40);
 pub const CONTROLLER_CYCLE: Duration = Duration::from_millis(2);
 
 /// The table, highest priority first.
-pub const TASKS: [Task; 6] = [
+pub const TASKS: [Task; 7] = [
     Task {
         name: "servo tick",
         level: Level::P0,
@@ -89,6 +92,13 @@ pub const TASKS: [Task; 6] = [
         fifo: None,
         placement: "its own thread",
         period: Some(GRIPPER_LINK),
+    },
+    Task {
+        name: "dataset collector (collect on the real clock)",
+        level: Level::P2,
+        fifo: None,
+        placement: "its own thread, fed rows by the supervisor's drain (every 4 ms then)",
+        period: None,
     },
 ];
 

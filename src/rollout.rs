@@ -466,7 +466,7 @@ mod tests {
         }
         let mut sum = crate::supervisor::LogSummary::default();
         sum.command_log = Some(CommandLog::default());
-        crate::supervisor::drain(&mut rings.logger, &mut sum, None, None);
+        crate::supervisor::drain(&mut rings.logger, &mut sum, None, None, None);
         let drained = sum.command_log.expect("kept");
         assert_eq!(
             drained.boundaries(dt, config.servo.workspace.tool_offset),

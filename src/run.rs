@@ -146,9 +146,11 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
             material,
             seed: config.worker.seed,
             tool_offset: config.servo.workspace.tool_offset,
+            vary: 0.0,
         });
     let session = Session {
         models,
+        source: None,
         world,
         recording,
         duration: args.duration.map(Duration::from_secs_f64),
@@ -163,14 +165,18 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
         },
         keep_estimates: false,
         keep_command_log: false,
+        frames: None,
     };
     run_session(&config, session, report)
 }
 
 /// One session of the whole loop: what drives the servo, on which table, until when.
 pub struct Session {
-    /// The worker's models (None: the scripted wave).
+    /// The worker's models (None: the scripted wave, or `source`).
     pub models: Option<worker_setup::Models>,
+    /// A chunk source of the caller's when there are no models (teleoperation): started on the
+    /// worker's rings with the flag that stops it and the pose the servo holds before it arms.
+    pub source: Option<StartSource>,
     /// The DLO world the simulated UR5e holds (ignored for a real robot).
     pub world: Option<WorldSpec>,
     /// Where the run is recorded, if anywhere.
@@ -187,7 +193,24 @@ pub struct Session {
     pub keep_estimates: bool,
     /// Keep the commanded track for the chunk-boundary analysis (`LogSummary::command_log`).
     pub keep_command_log: bool,
+    /// Take a dataset's frames (`collect` on the wall clock): called once the robot is up, with
+    /// the simulated controller's handle when there is one (its cameras are rendered from it),
+    /// it returns the tap the supervisor feeds (`Supervisor::frames`).
+    pub frames: Option<StartFrames>,
 }
+
+/// Starts a caller's chunk source for a session; see [`Session::source`].
+pub type StartSource = Box<
+    dyn FnOnce(
+        rt_core::rings::WorkerRings,
+        std::sync::Arc<std::sync::atomic::AtomicBool>,
+        &ServoStatus,
+    ) -> std::io::Result<std::thread::JoinHandle<()>>,
+>;
+
+/// Starts a dataset's collector for a session; see [`Session::frames`].
+pub type StartFrames =
+    Box<dyn FnOnce(Option<sim::SimHandle>) -> Result<crate::frame_tap::FrameTap, String>>;
 
 /// Brings the loop up in the order the module doc gives (every refusal before arming is a
 /// [`Refused`]), runs it until the session's stop condition, stops it under control, and hands
@@ -232,13 +255,19 @@ pub fn run_session<R>(
     // The worker is built around the pose the servo holds before it arms.
     let first_status = stack.first_status(Duration::from_secs(3))?;
     let want_reports = session.recording.is_some() || session.keep_estimates;
-    let (first_inference_ms, reports) = match session.models {
-        None => {
+    let (first_inference_ms, reports) = match (session.models, session.source) {
+        (None, Some(start)) => {
+            stack.start_source(|rings, stop| {
+                Ok(ChunkSource::Custom(start(rings, stop, &first_status)?))
+            })?;
+            (f64::NAN, None)
+        }
+        (None, None) => {
             tracing::warn!("policy: scripted wave (--scripted)");
             stack.start_source(|rings, stop| Ok(ChunkSource::scripted(rings, config, stop)))?;
             (f64::NAN, None)
         }
-        Some(models) => start_worker(
+        (Some(models), _) => start_worker(
             &mut stack,
             &first_status,
             models,
@@ -264,6 +293,9 @@ pub fn run_session<R>(
     }
     if let Some(g) = &gripper {
         p2.drive_gripper(g);
+    }
+    if let Some(start) = session.frames {
+        p2.take_frames(start(robot.sim().map(sim::SimController::handle))?);
     }
     let mut injections = session.injections;
     if !injections.is_empty() && !robot.is_simulated() {

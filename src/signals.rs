@@ -22,3 +22,9 @@ pub fn install() {
 pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
 }
+
+/// Forgets a stop asked for: on a real robot, Ctrl-C is the operator's end of one episode of a
+/// collection, and the next episode starts afresh.
+pub fn clear() {
+    STOP.store(false, Ordering::SeqCst);
+}

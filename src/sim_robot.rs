@@ -119,6 +119,7 @@ pub fn run(args: SimRobotArgs) -> ExitCode {
                     .servo
                     .workspace
                     .tool_offset,
+                vary: 0.0,
             }),
         ..SimOptions::default()
     };

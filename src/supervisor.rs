@@ -112,6 +112,10 @@ pub struct Supervisor<'a> {
     pub reports: ReportTap,
     /// Stop once the simulated world has judged the DLO.
     until_judged: bool,
+    /// A dataset's frames, taken from every drained sample (`collect` on the wall clock).
+    pub frames: Option<crate::frame_tap::FrameTap>,
+    /// How often the rings are drained.
+    drain_period: Duration,
 }
 
 impl<'a> Supervisor<'a> {
@@ -135,6 +139,8 @@ impl<'a> Supervisor<'a> {
             world: crate::world_log::WorldLog::default(),
             reports: ReportTap::default(),
             until_judged: false,
+            frames: None,
+            drain_period: DRAIN_PERIOD,
         })
     }
 
@@ -149,6 +155,14 @@ impl<'a> Supervisor<'a> {
     /// the release and settling), as an evaluation's trial ends.
     pub fn stop_when_judged(&mut self) {
         self.until_judged = true;
+    }
+
+    /// Takes a dataset's frames with `tap` from every drained sample, draining every
+    /// [`crate::frame_tap::COLLECT_DRAIN`] so that the frames' images follow their state
+    /// closely.
+    pub fn take_frames(&mut self, tap: crate::frame_tap::FrameTap) {
+        self.frames = Some(tap);
+        self.drain_period = crate::frame_tap::COLLECT_DRAIN;
     }
 
     /// Hands the servo's gripper command to `gripper` on every drain.
@@ -169,7 +183,7 @@ impl<'a> Supervisor<'a> {
         let started = Instant::now();
         let runtime = std::sync::Arc::clone(&self.runtime);
         runtime.block_on(async {
-            let mut drain_every = tokio::time::interval(DRAIN_PERIOD);
+            let mut drain_every = tokio::time::interval(self.drain_period);
             drain_every.set_missed_tick_behavior(MissedTickBehavior::Delay);
             let mut progress_every = tokio::time::interval_at(
                 tokio::time::Instant::now() + crate::priorities::PROGRESS,
@@ -234,15 +248,20 @@ impl<'a> Supervisor<'a> {
         })
     }
 
-    /// After a requested stop: drains while the servo brakes, until it holds, faults, or
+    /// After a requested stop: drains while the servo brakes, until it holds (and, while a
+    /// dataset's frames are taken, until the measured arm has come to rest too), faults, or
     /// [`BRAKE_TIMEOUT`] passes.
     pub fn wait_for_hold(&mut self) {
         let runtime = std::sync::Arc::clone(&self.runtime);
         runtime.block_on(async {
-            let mut drain_every = tokio::time::interval(DRAIN_PERIOD);
+            let mut drain_every = tokio::time::interval(self.drain_period);
             let give_up = tokio::time::sleep(BRAKE_TIMEOUT);
             tokio::pin!(give_up);
-            while self.sum.faults.is_empty() && self.sum.state != ServoState::Holding {
+            let at_rest = |s: &Self| {
+                s.sum.state == ServoState::Holding
+                    && s.frames.as_ref().is_none_or(|f| f.arm_still())
+            };
+            while self.sum.faults.is_empty() && !at_rest(self) {
                 tokio::select! {
                     _ = drain_every.tick() => {
                         self.drain_pending();
@@ -266,6 +285,7 @@ impl<'a> Supervisor<'a> {
             &mut self.sum,
             self.recording.as_mut(),
             self.gripper,
+            self.frames.as_mut(),
         );
         self.reports.drain(self.recording.as_mut());
     }
@@ -371,12 +391,14 @@ fn print_progress(
     }
 }
 
-/// Moves everything waiting in the rings into the summary and the recording.
+/// Moves everything waiting in the rings into the summary, the recording and a dataset's
+/// frames.
 pub(crate) fn drain(
     logger: &mut LoggerRings,
     sum: &mut LogSummary,
     mut rec: Option<&mut Recording>,
     gripper: Option<&GripperLink>,
+    mut frames: Option<&mut crate::frame_tap::FrameTap>,
 ) {
     if let Some(r) = rec.as_deref_mut() {
         r.set_drops(
@@ -394,6 +416,9 @@ pub(crate) fn drain(
         }
         if let Some(log) = sum.command_log.as_mut() {
             log.tick(&t);
+        }
+        if let Some(tap) = frames.as_deref_mut() {
+            tap.sample(&t, gripper.and_then(GripperLink::position));
         }
         sum.samples += 1;
         sum.state = t.state;
@@ -421,6 +446,9 @@ pub(crate) fn drain(
             sum.streamed += 1;
             sum.peaks.record(&t);
         }
+    }
+    if let (Some(tap), Some(newest)) = (frames, sum.last_t) {
+        tap.flush(newest);
     }
     while let Some(e) = logger.events.try_pop() {
         if let Some(r) = rec.as_deref_mut() {

@@ -214,6 +214,202 @@ impl TeleopOutcome {
     }
 }
 
+/// Turns SpaceMouse reports into the servo's action chunks, the same way on either clock: each
+/// report's twist moves the TCP target (tool down, inside the workspace box less
+/// [`WORKSPACE_MARGIN`]) and the chunk holds the next [`CHUNK_ACTIONS`] targets at that twist
+/// through the inverse kinematics; a press of `BTN_0` toggles the gripper, of `BTN_1` ends the
+/// episode.
+pub struct TeleopPlanner {
+    kin: Ur5eKinematics,
+    lo: [f64; 3],
+    hi: [f64; 3],
+    target: [f64; 3],
+    q_guess: Joints,
+    closed: bool,
+    buttons: u32,
+    seq: u64,
+}
+
+/// What one report asked for.
+#[derive(Debug)]
+pub struct Planned {
+    /// The chunk to send (None: the servo is not holding or tracking, or the TCP target is
+    /// out of reach tool down).
+    pub chunk: Option<Chunk>,
+    /// The end button was pressed.
+    pub end: bool,
+}
+
+impl TeleopPlanner {
+    /// A planner starting with the TCP at `tcp` (m, tool down) and the joints at `q`, the
+    /// gripper closed on the DLO.
+    pub fn new(config: &Config, tcp: [f64; 3], q: Joints) -> Self {
+        Self {
+            kin: Ur5eKinematics::new(config.servo.workspace.tool_offset),
+            lo: config.servo.workspace.min,
+            hi: config.servo.workspace.max,
+            target: tcp,
+            q_guess: q,
+            closed: true,
+            buttons: 0,
+            seq: 0,
+        }
+    }
+
+    /// Chunks planned so far.
+    pub fn chunks(&self) -> u64 {
+        self.seq
+    }
+
+    /// Plans from `report` at the servo's newest `status` (None: none yet).
+    pub fn plan(
+        &mut self,
+        report: &SpaceMouseState,
+        status: Option<&rt_core::telemetry::ServoStatus>,
+        mapping: &TeleopMapping,
+    ) -> Result<Planned, String> {
+        let pressed = report.buttons & !self.buttons;
+        self.buttons = report.buttons;
+        if pressed & GRIPPER_BUTTON != 0 {
+            self.closed = !self.closed;
+        }
+        if pressed & END_BUTTON != 0 {
+            return Ok(Planned {
+                chunk: None,
+                end: true,
+            });
+        }
+        let Some(status) =
+            status.filter(|s| matches!(s.state, ServoState::Holding | ServoState::Tracking))
+        else {
+            return Ok(Planned {
+                chunk: None,
+                end: false,
+            });
+        };
+        let (lo, hi) = (self.lo, self.hi);
+        let clamp = |p: [f64; 3]| -> [f64; 3] {
+            std::array::from_fn(|i| p[i].clamp(lo[i] + WORKSPACE_MARGIN, hi[i] - WORKSPACE_MARGIN))
+        };
+        let (v, _) = mapping.twist(report);
+        let dt = STEPS_PER_ACTION as f64 * STEP;
+        let mut rows = [[0.0; ACTION_DIM]; CHUNK_ACTIONS];
+        let mut guess = self.q_guess;
+        for (i, row) in rows.iter_mut().enumerate() {
+            let s = (i + 1) as f64 * dt;
+            let p = clamp(std::array::from_fn(|a| self.target[a] + v[a] * s));
+            let Some(q) = sim::ik::tool_down(&self.kin, guess, p) else {
+                return Ok(Planned {
+                    chunk: None,
+                    end: false,
+                });
+            };
+            row[..JOINTS].copy_from_slice(&q);
+            row[JOINTS] = if self.closed { 1.0 } else { 0.0 };
+            guess = q;
+        }
+        self.q_guess = std::array::from_fn(|i| rows[0][i]);
+        self.target = clamp(std::array::from_fn(|a| {
+            self.target[a] + v[a] * STEPS_PER_CHUNK as f64 * STEP
+        }));
+        self.seq += 1;
+        let chunk = Chunk::from_actions(self.seq, status.t, dt, &rows)
+            .map_err(|e| format!("the teleoperation chunk: {e}"))?;
+        Ok(Planned {
+            chunk: Some(chunk),
+            end: false,
+        })
+    }
+}
+
+/// Starts teleoperation as the chunk source of `run`'s loop on the wall clock (`collect --clock
+/// real`): every 100 ms the newest report from `stream` (its time counted from now) is planned
+/// at the servo's newest status and the chunk pushed into `rings`. The TCP starts where `first`,
+/// the pose the servo holds before it arms, puts it (the tool must point down). The device lost
+/// ends the thread at once, and the supervisor, seeing its source end, stops the servo under
+/// control; the end button ends it too when `hold_after_end` is false (a real robot: the
+/// session ends), and otherwise keeps the arm where it is until `stop` (the simulated world
+/// settles and judges the DLO meanwhile). How it ended is left in `ended`.
+pub fn spawn_on_real_clock(
+    config: &Config,
+    mut stream: Box<dyn ReportSource + Send>,
+    mapping: TeleopMapping,
+    hold_after_end: bool,
+    ended: std::sync::Arc<std::sync::Mutex<Option<TeleopEnd>>>,
+) -> crate::run::StartSource {
+    let config = config.clone();
+    Box::new(move |mut rings, stop, first| {
+        let kin = Ur5eKinematics::new(config.servo.workspace.tool_offset);
+        let tcp = kin.tcp(&first.measured_q);
+        let mut planner = TeleopPlanner::new(&config, [tcp.x, tcp.y, tcp.z], first.measured_q);
+        std::thread::Builder::new()
+            .name("teleop".into())
+            .spawn(move || {
+                let period = std::time::Duration::from_secs_f64(STEPS_PER_CHUNK as f64 * STEP);
+                let began = std::time::Instant::now();
+                let end = |e: TeleopEnd| {
+                    *ended.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+                };
+                let (mut status, mut finished) = (None, false);
+                for k in 1u32.. {
+                    if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                        return;
+                    }
+                    std::thread::sleep(
+                        (began + period * k).saturating_duration_since(std::time::Instant::now()),
+                    );
+                    if let Some(s) = rings.latest_status() {
+                        status = Some(s);
+                    }
+                    let t = began.elapsed().as_secs_f64();
+                    let report = if finished {
+                        // After the end button the arm stays where it is, fed still chunks so
+                        // that the servo never runs dry while the world settles.
+                        SpaceMouseState {
+                            buttons: planner.buttons,
+                            ..SpaceMouseState::default()
+                        }
+                    } else {
+                        match stream.at(t) {
+                            Ok(r) => r,
+                            Err(why) => {
+                                tracing::warn!("{why}: stopping the arm");
+                                return end(TeleopEnd::DeviceLost {
+                                    why,
+                                    at: t,
+                                    still_at: None,
+                                });
+                            }
+                        }
+                    };
+                    match planner.plan(&report, status.as_ref(), &mapping) {
+                        Err(why) => {
+                            tracing::error!("{why}: stopping the arm");
+                            return end(TeleopEnd::DeviceLost {
+                                why,
+                                at: t,
+                                still_at: None,
+                            });
+                        }
+                        Ok(planned) => {
+                            if planned.end {
+                                end(TeleopEnd::Ended(None));
+                                if !hold_after_end {
+                                    return;
+                                }
+                                finished = true;
+                            }
+                            if let Some(chunk) = planned.chunk {
+                                // A full ring means the servo has plenty queued.
+                                let _ = rings.chunks.send(chunk);
+                            }
+                        }
+                    }
+                }
+            })
+    })
+}
+
 /// Runs one teleoperated episode of `task` with `material` from the start drawn from `seed`,
 /// calling `observe` every `every` periods as [`sim::expert_episode::run_episode_observed`]
 /// does.
@@ -229,22 +425,15 @@ pub fn run_teleop_episode(
     every: u64,
     observe: &mut sim::expert_episode::Observer,
 ) -> Result<TeleopOutcome, String> {
-    let tool = config.servo.workspace.tool_offset;
     let params = sim::dlo::DloParams::of(material);
     let (mut ls, start) = Lockstep::at_episode_start(config, task, material, params, seed)?;
     ls.arm();
-    let kin = Ur5eKinematics::new(tool);
-    let (lo, hi) = (config.servo.workspace.min, config.servo.workspace.max);
-    let mut target = start.tcp;
-    let mut q_guess: Joints = start.q;
-    let mut closed = true;
-    let mut buttons = 0u32;
+    let mut planner = TeleopPlanner::new(config, start.tcp, start.q);
     let mut ended_at: Option<f64> = None;
     let mut lost: Option<(String, f64)> = None;
     let mut still_since: Option<f64> = None;
-    let (mut seq, mut max_speed_after_loss) = (0u64, 0.0f64);
+    let mut max_speed_after_loss = 0.0f64;
     let limit = (time_limit / STEP) as u64;
-    let dt = STEPS_PER_ACTION as f64 * STEP;
     let began = std::time::Instant::now();
     for k in 0..limit {
         let t = k as f64 * STEP;
@@ -264,52 +453,12 @@ pub fn run_teleop_episode(
                     lost = Some((why, t));
                 }
                 Ok(report) => {
-                    let pressed = report.buttons & !buttons;
-                    buttons = report.buttons;
-                    if pressed & GRIPPER_BUTTON != 0 {
-                        closed = !closed;
-                    }
-                    if pressed & END_BUTTON != 0 {
+                    let planned = planner.plan(&report, ls.latest_status().as_ref(), mapping)?;
+                    if planned.end {
                         ended_at = Some(t);
                     }
-                    if let Some(status) = ls.latest_status()
-                        && matches!(status.state, ServoState::Holding | ServoState::Tracking)
-                        && ended_at.is_none()
-                    {
-                        let (v, _) = mapping.twist(&report);
-                        let clamp = |p: [f64; 3]| -> [f64; 3] {
-                            std::array::from_fn(|i| {
-                                p[i].clamp(lo[i] + WORKSPACE_MARGIN, hi[i] - WORKSPACE_MARGIN)
-                            })
-                        };
-                        let mut rows = [[0.0; ACTION_DIM]; CHUNK_ACTIONS];
-                        let mut ok = true;
-                        let mut guess = q_guess;
-                        for (i, row) in rows.iter_mut().enumerate() {
-                            let s = (i + 1) as f64 * dt;
-                            let p = clamp(std::array::from_fn(|a| target[a] + v[a] * s));
-                            match sim::ik::tool_down(&kin, guess, p) {
-                                Some(q) => {
-                                    row[..JOINTS].copy_from_slice(&q);
-                                    row[JOINTS] = if closed { 1.0 } else { 0.0 };
-                                    guess = q;
-                                }
-                                None => {
-                                    ok = false;
-                                    break;
-                                }
-                            }
-                        }
-                        if ok {
-                            q_guess = std::array::from_fn(|i| rows[0][i]);
-                            target = clamp(std::array::from_fn(|a| {
-                                target[a] + v[a] * STEPS_PER_CHUNK as f64 * STEP
-                            }));
-                            seq += 1;
-                            let chunk = Chunk::from_actions(seq, status.t, dt, &rows)
-                                .map_err(|e| format!("the teleoperation chunk: {e}"))?;
-                            ls.send_chunk(chunk);
-                        }
+                    if let Some(chunk) = planned.chunk {
+                        ls.send_chunk(chunk);
                     }
                 }
             }
@@ -328,7 +477,7 @@ pub fn run_teleop_episode(
                 sim_time: ls.controller.t,
                 fault: Some(why),
                 max_speed_after_loss,
-                chunks: seq,
+                chunks: planner.chunks(),
             });
         }
         let speed = ls.controller.qd.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -346,7 +495,7 @@ pub fn run_teleop_episode(
                         sim_time: ls.controller.t,
                         fault: None,
                         max_speed_after_loss,
-                        chunks: seq,
+                        chunks: planner.chunks(),
                     });
                 }
             } else {
@@ -363,7 +512,7 @@ pub fn run_teleop_episode(
                     sim_time: ls.controller.t,
                     fault: None,
                     max_speed_after_loss,
-                    chunks: seq,
+                    chunks: planner.chunks(),
                 });
             }
         }
@@ -381,7 +530,7 @@ pub fn run_teleop_episode(
         sim_time: ls.controller.t,
         fault: None,
         max_speed_after_loss,
-        chunks: seq,
+        chunks: planner.chunks(),
     })
 }
 

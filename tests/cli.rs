@@ -790,7 +790,16 @@ fn collect_refuses_what_it_cannot_do_before_running() {
         (vec!["--source", "policy:/no/such.ckpt"], "/no/such.ckpt"),
         (
             vec!["--config", real_robot.to_str().unwrap()],
-            "collecting on a real robot",
+            "is a real UR5e)",
+        ),
+        (
+            vec![
+                "--config",
+                real_robot.to_str().unwrap(),
+                "--clock",
+                "lockstep",
+            ],
+            "runs on its own clock (--clock real)",
         ),
         (
             vec!["--format", "rmb-compact", "--image-size", "33x24"],
@@ -1070,6 +1079,18 @@ fn input_event(t: f64, kind: u16, code: u16, value: i32) -> Vec<u8> {
 
 #[test]
 fn collect_replays_a_recorded_spacemouse_session_through_the_servo_into_a_dataset() {
+    replay_a_spacemouse_session(None);
+}
+
+#[test]
+fn collect_replays_a_spacemouse_session_on_the_real_clock_through_rtde_into_a_dataset() {
+    // The teleoperation thread as `run`'s chunk source, the stream replayed on the wall clock.
+    replay_a_spacemouse_session(Some(1800));
+}
+
+/// A recorded session replayed into a dataset: in lock-step (`real_clock` None) or on the real
+/// clock against the simulated UR5e at that port offset.
+fn replay_a_spacemouse_session(real_clock: Option<u16>) {
     // Reports every 20 ms: the cap lifted (device z) for 0.5 s, the gripper button pressed at
     // 1.0 s (the fingers open, the DLO is released), the end button at 1.5 s.
     let mut stream = Vec::new();
@@ -1087,15 +1108,27 @@ fn collect_replays_a_recorded_spacemouse_session_through_the_servo_into_a_datase
         stream.extend(input_event(t, 1, 0x101, i32::from(rel >= 1.5)));
         stream.extend(input_event(t, 0, 0, 0));
     }
-    let base = std::env::temp_dir().join(format!("dlo_collect_teleop_{}", std::process::id()));
+    let base = std::env::temp_dir().join(format!(
+        "dlo_collect_teleop_{}_{}",
+        real_clock.unwrap_or(0),
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&base);
     std::fs::create_dir_all(&base).unwrap();
     let file = base.join("session.bin");
     std::fs::write(&file, &stream).unwrap();
     let dir = base.join("data");
+    let mut clock: Vec<std::ffi::OsString> = vec![];
+    if let Some(offset) = real_clock {
+        clock.push("--clock".into());
+        clock.push("real".into());
+        clock.push("--config".into());
+        clock.push(tiny_sim_config(&format!("teleop-real-{offset}"), offset).into());
+    }
     let out = dlo_servo()
+        .arg("collect")
+        .args(&clock)
         .args([
-            "collect",
             "--task",
             "C",
             "--material",
@@ -1144,13 +1177,77 @@ fn collect_replays_a_recorded_spacemouse_session_through_the_servo_into_a_datase
     assert_eq!(gripper[0], 1.0, "{gripper:?}");
     assert_eq!(*gripper.last().unwrap(), 0.0, "{gripper:?}");
     // It starts to open with the button at 1.0 s (frame 10 at 10 fps), at the servo's gripper
-    // rate limit.
+    // rate limit; on the real clock the stream's time starts with the teleoperation thread, a
+    // little before the servo arms and the frames begin.
     let opening = gripper.iter().position(|g| *g < 1.0).unwrap();
+    let when = if real_clock.is_some() {
+        8..=13
+    } else {
+        10..=12
+    };
     assert!(
-        (10..=12).contains(&opening),
+        when.contains(&opening),
         "opening from frame {opening}: {gripper:?}"
     );
+    // The cap lifted the TCP: the commanded joints moved before the release.
+    let moved = (0..6)
+        .map(|i| (ep.action[opening][i] - ep.action[0][i]).abs())
+        .fold(0.0f32, f32::max);
+    assert!(moved > 1e-3, "{moved} rad");
+    if real_clock.is_some() {
+        // The device lost mid-lift (the stream cut at 0.5 s, no end button): the teleoperation
+        // thread ends, the supervisor stops the servo under control, and the episode's last
+        // frames show the arm at rest.
+        let cut = base.join("cut.bin");
+        std::fs::write(&cut, &stream[..25 * 4 * 24]).unwrap();
+        let lost = base.join("lost");
+        let out = dlo_servo()
+            .arg("collect")
+            .args(&clock)
+            .args([
+                "--task",
+                "C",
+                "--material",
+                "cotton",
+                "--source",
+                "spacemouse",
+                "--episodes",
+                "1",
+                "--fps",
+                "10",
+                "--image-size",
+                "32x24",
+                "--time-limit",
+                "8",
+                "--keep-failed",
+                "--spacemouse-replay",
+            ])
+            .arg(&cut)
+            .arg("--out")
+            .arg(&lost)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{stdout}");
+        assert!(stdout.contains("the arm was stopped"), "{stdout}");
+        let ep = dlo_datasets::lerobot::read_episode(&lost, 0).unwrap();
+        assert_eq!(ep.row.success, Some(false));
+        let n = ep.action.len();
+        assert!(n >= 5, "{n} frames");
+        let still = (0..6)
+            .map(|i| (ep.state[n - 1][i] - ep.state[n - 2][i]).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            still < 1e-4,
+            "the arm still moves {still} rad per frame at the end"
+        );
+    }
     std::fs::remove_dir_all(&base).unwrap();
+    if let Some(offset) = real_clock {
+        let config = tiny_sim_config(&format!("teleop-real-{offset}"), offset);
+        std::fs::remove_dir_all(config.parent().unwrap()).unwrap();
+    }
 }
 
 #[test]
@@ -1218,6 +1315,117 @@ fn collect_records_a_policys_rollout_through_the_worker_and_the_servo() {
         "{}",
         String::from_utf8_lossy(&out.stdout)
     );
+    std::fs::remove_dir_all(config.parent().unwrap()).unwrap();
+}
+
+#[test]
+fn collect_on_the_real_clock_takes_a_rollout_through_rtde_and_the_worker_thread_into_a_dataset() {
+    // `run`'s own loop: the simulated UR5e over RTDE on loopback on its own 500 Hz clock, the
+    // worker on its thread, the frames taken from the servo's telemetry and the cameras
+    // rendered by the collector thread, as on a real UR5e.
+    let config = tiny_sim_config("collect-real", 1790);
+    let dir = config.parent().unwrap().join("data");
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = dlo_servo()
+        .args([
+            "collect",
+            "--clock",
+            "real",
+            "--task",
+            "C",
+            "--material",
+            "cotton",
+            "--source",
+            "policy:random",
+            "--episodes",
+            "1",
+            "--fps",
+            "10",
+            "--image-size",
+            "32x24",
+            "--time-limit",
+            "4",
+            "--keep-failed",
+            "--config",
+        ])
+        .arg(&config)
+        .arg("--out")
+        .arg(&dir)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("after their state"),
+        "the image lag is reported: {stdout}"
+    );
+    let ep = dlo_datasets::lerobot::read_episode(&dir, 0).unwrap();
+    assert_eq!(ep.row.source.as_deref(), Some("policy:random"));
+    assert_eq!(ep.row.success, Some(false), "not laid in 4 s");
+    // From arming to the stop at 4 s, the brake to a hold and the arm at rest, a row every
+    // 100 ms.
+    let n = ep.action.len();
+    assert!((38..=55).contains(&n), "{n} frames");
+    // The worker's chunks moved the arm, and the measured joints followed the command.
+    let first = &ep.action[0];
+    let dist = |a: &[f32], b: &[f32]| (0..6).map(|i| (a[i] - b[i]).abs()).fold(0.0f32, f32::max);
+    let moved = ep
+        .action
+        .iter()
+        .map(|a| dist(a, first))
+        .fold(0.0f32, f32::max);
+    assert!(
+        moved > 1e-3,
+        "the commanded joints never left the start ({moved} rad)"
+    );
+    let gap = ep
+        .state
+        .iter()
+        .zip(&ep.action)
+        .map(|(s, a)| dist(s, a))
+        .fold(0.0f32, f32::max);
+    assert!(gap < 0.05, "measured and commanded joints {gap} rad apart");
+    // The gripper held the DLO throughout: closed in the state as the fingers measure it.
+    assert!(ep.state.iter().all(|s| s[6] > 0.9), "{:?}", ep.state[0]);
+    let out = dlo_servo()
+        .args(["dataset", "check"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    // The expert, which plans from the simulated world's own state, is refused on that clock
+    // before anything runs.
+    let out = dlo_servo()
+        .args([
+            "collect",
+            "--clock",
+            "real",
+            "--task",
+            "C",
+            "--material",
+            "cotton",
+            "--source",
+            "expert",
+        ])
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(config.parent().unwrap().join("refused"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("runs in lock-step only"), "{stderr}");
+    assert!(!config.parent().unwrap().join("refused").exists());
     std::fs::remove_dir_all(config.parent().unwrap()).unwrap();
 }
 

@@ -51,6 +51,14 @@ pub trait CameraSource: Send {
     /// The newest frame of every camera. `status` is the robot state at capture time (a
     /// simulated camera renders it; a real one ignores it).
     fn capture(&mut self, status: &ServoStatus) -> std::result::Result<Vec<RgbImage>, CameraError>;
+
+    /// A second reader of the same frames, for another consumer than the worker (a dataset
+    /// taken during the run), where the source can give one: live cameras, whose capture
+    /// threads leave frames that any number of readers may take. None (the default) for a
+    /// source that makes each frame on demand, as a renderer does.
+    fn share(&self) -> Option<Box<dyn CameraSource>> {
+        None
+    }
 }
 
 /// A source chosen at run time (the simulated scene or real cameras).
@@ -61,6 +69,10 @@ impl CameraSource for Box<dyn CameraSource> {
 
     fn capture(&mut self, status: &ServoStatus) -> std::result::Result<Vec<RgbImage>, CameraError> {
         (**self).capture(status)
+    }
+
+    fn share(&self) -> Option<Box<dyn CameraSource>> {
+        (**self).share()
     }
 }
 

@@ -81,6 +81,9 @@ pub struct WorldSpec {
     pub seed: u64,
     /// Fingertip centre in the flange frame, m.
     pub tool_offset: [f64; 3],
+    /// The DLO's parameters varied by up to this share, drawn from `seed`
+    /// ([`crate::dlo::DloParams::varied`]; 0: the material's own).
+    pub vary: f64,
 }
 
 impl Default for SimOptions {
@@ -209,7 +212,11 @@ impl SimController {
                 })?;
                 let q = start.q;
                 let mut s = SimState::new(q, opts.period);
-                s.place_world(w.task, w.material, w.seed, w.tool_offset);
+                let mut params = crate::dlo::DloParams::of(w.material);
+                if w.vary > 0.0 {
+                    params = params.varied(w.vary, w.seed);
+                }
+                s.place_world_with(w.task, w.material, params, w.seed, w.tool_offset);
                 s
             }
         };

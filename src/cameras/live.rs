@@ -45,7 +45,9 @@ impl FrameSlot {
     }
 }
 
-/// Live cameras by name, each with its slot and the oldest frame it may hand out.
+/// Live cameras by name, each with its slot and the oldest frame it may hand out. A clone reads
+/// the same slots (a second consumer of the same frames).
+#[derive(Clone)]
 pub struct LiveCameras {
     names: Vec<String>,
     slots: Vec<Arc<FrameSlot>>,
@@ -112,6 +114,10 @@ impl CameraSource for LiveCameras {
         }
         Ok(frames)
     }
+
+    fn share(&self) -> Option<Box<dyn CameraSource>> {
+        Some(Box::new(self.clone()))
+    }
 }
 
 #[cfg(test)]
@@ -172,7 +178,16 @@ mod tests {
             "{e}"
         );
 
+        // A shared reader takes the same newest frames from the same slots.
+        let mut other = cams.share().expect("live cameras share their slots");
+        let got = other.capture(&status).unwrap_err();
+        assert_eq!(
+            got.camera, "front",
+            "the same staleness seen by both readers"
+        );
+
         front.put(frame(5, 1_295_000_000, 9));
+        assert_eq!(other.capture(&status).unwrap()[0].data[0], 5);
         assert_eq!(cams.capture(&status).unwrap()[0].data[0], 5);
         hand.fail("VIDIOC_DQBUF: No such device".into());
         let e = cams.capture(&status).unwrap_err();

@@ -105,6 +105,10 @@ impl CameraSource for V4l2Cameras {
     fn capture(&mut self, status: &ServoStatus) -> Result<Vec<RgbImage>, CameraError> {
         self.live.capture(status)
     }
+
+    fn share(&self) -> Option<Box<dyn CameraSource>> {
+        self.live.share()
+    }
 }
 
 /// Opens `cfg.device` as a capture device and sets its format and rate; returns the device, the

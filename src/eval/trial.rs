@@ -463,6 +463,7 @@ impl Runner {
         let keep_estimates = estimator.is_some();
         let action_dt = policy.action_dt();
         let session = crate::run::Session {
+            source: None,
             models: Some(crate::worker_setup::Models {
                 policy: policy.clone(),
                 estimator,
@@ -473,6 +474,7 @@ impl Runner {
                 material: key.material,
                 seed,
                 tool_offset: config.servo.workspace.tool_offset,
+                vary: 0.0,
             }),
             recording,
             duration: Some(std::time::Duration::from_secs_f64(self.time_limit)),
@@ -481,6 +483,7 @@ impl Runner {
             progress: crate::supervisor::Progress::Quiet,
             keep_estimates,
             keep_command_log: true,
+            frames: None,
         };
         crate::run::run_session(config, session, |ended, p2, _gripper, robot| {
             if ended.why == crate::supervisor::StopReason::Signal {

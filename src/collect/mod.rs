@@ -14,8 +14,7 @@ use std::time::Instant;
 
 use clap::{Args, ValueEnum};
 use dlo_config::{Material, Task};
-use dlo_datasets::lerobot::{ImageStorage, LerobotEpisode, LerobotSpec, LerobotWriter};
-use dlo_datasets::{CameraImage, EpisodeMeta, FrameData, STATE_DIM};
+use dlo_datasets::{EpisodeMeta, STATE_DIM};
 use ml_worker::estimator::MaterialEstimator;
 use ml_worker::image::RgbImage;
 use rt_core::JOINTS;
@@ -24,7 +23,13 @@ use sim::expert_episode::{EpisodeOutcome, EpisodeSpec, run_episode_observed};
 use sim::lockstep::PERIOD;
 use sim::scene::SceneRenderer;
 
+use crate::eval::plan::Clock;
+use crate::signals;
 use crate::worker_setup::PolicySource;
+use sink::{Episode, FrameState, Sink};
+
+mod real_clock;
+mod sink;
 
 /// Arguments of `dlo-servo collect`.
 #[derive(Debug, Args)]
@@ -87,17 +92,56 @@ pub struct CollectArgs {
     /// Vary each episode's DLO parameters by up to this share, drawn from its seed.
     #[arg(long, default_value_t = 0.0, value_parser = crate::expert::parse_spread)]
     vary: f64,
-    /// Episodes taken at once, one thread each (default: one per CPU); the dataset does not
-    /// depend on it.
+    /// Episodes taken at once in lock-step, one thread each (default: one per CPU); the
+    /// dataset does not depend on it. The real clock takes one at a time.
     #[arg(long, default_value_t = default_jobs(), value_parser = clap::value_parser!(u16).range(1..=256))]
     jobs: u16,
-    /// Configuration file (default: the built-in sim profile).
+    /// Configuration file (default: the built-in sim profile; a real UR5e's profile, such as
+    /// config/ur5e.toml with robot.host set, collects on that robot with its cameras).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// The clock episodes run on: `lockstep` (the simulated world stepped with the servo, faster
+    /// than real time) or `real` (`run`'s own loop: the robot over RTDE, the servo and the
+    /// worker on the wall clock, the cameras captured as they stream, one episode at a time).
+    /// Default: lockstep in the simulation, real on a real UR5e (the only clock it has).
+    #[arg(long, value_enum)]
+    clock: Option<crate::eval::plan::Clock>,
 }
 
 fn default_jobs() -> u16 {
     std::thread::available_parallelism().map_or(1, |n| n.get().min(256) as u16)
+}
+
+/// What the clock and the robot cannot do, named with the way that can.
+fn check_clock(args: &CollectArgs, simulated: bool, real_clock: bool) -> Result<(), String> {
+    let robot = || {
+        args.config
+            .as_ref()
+            .map_or("the configuration".into(), |p| p.display().to_string())
+    };
+    if !simulated && !real_clock {
+        return Err(format!(
+            "--clock lockstep: {} is a real UR5e, which runs on its own clock (--clock real)",
+            robot()
+        ));
+    }
+    if !real_clock {
+        return Ok(());
+    }
+    match args.source.as_str() {
+        "expert" => Err(format!(
+            "--source expert on the real clock{}: the scripted expert plans from the simulated \
+             world's own state between the controller's periods, so it runs in lock-step only; \
+             on the real clock collect a policy's rollouts (--source policy:CHECKPOINT or \
+             specialists:DIR)",
+            if simulated {
+                String::new()
+            } else {
+                format!(" ({} is a real UR5e)", robot())
+            }
+        )),
+        _ => Ok(()),
+    }
 }
 
 /// Dataset formats.
@@ -167,17 +211,13 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
         ));
     }
     let mut config = crate::load_config(args.config.as_ref(), None)?;
-    if config.robot.kind != dlo_config::RobotKind::Sim {
-        return Err(format!(
-            "{}: a real UR5e (robot.kind = {:?}); collecting on a real robot, in real time \
-             with its cameras, is not built yet: collect runs the simulated world (the built-in \
-             sim profile, or a file with robot.kind = \"sim\")",
-            args.config
-                .as_ref()
-                .map_or("the configuration".into(), |p| p.display().to_string()),
-            config.robot.kind
-        ));
-    }
+    let simulated = config.robot.kind == dlo_config::RobotKind::Sim;
+    let real_clock = args.clock.unwrap_or(if simulated {
+        Clock::Lockstep
+    } else {
+        Clock::Real
+    }) == Clock::Real;
+    check_clock(args, simulated, real_clock)?;
     let cells: Vec<(Task, Material)> = if args.all {
         Task::ALL
             .iter()
@@ -209,10 +249,16 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                     "--source spacemouse: one cell at a time (--task and --material)".into(),
                 );
             }
-            if args.spacemouse_device.is_some() && (args.episodes != 1 || args.jobs != 1) {
-                return Err("--spacemouse-device: one live episode at a time \
-                     (--episodes 1 --jobs 1)"
-                    .into());
+            // On the real clock each episode opens the device again, one at a time.
+            if args.spacemouse_device.is_some()
+                && !real_clock
+                && (args.episodes != 1 || args.jobs != 1)
+            {
+                return Err(
+                    "--spacemouse-device: one live episode at a time in lock-step \
+                     (--episodes 1 --jobs 1), or any number on the real clock (--clock real)"
+                        .into(),
+                );
             }
             streams = args
                 .spacemouse_replay
@@ -261,10 +307,17 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
         })?;
     }
     let renderer = SceneRenderer::new(config.servo.workspace.tool_offset);
-    let mut writer = Sink::create(args, renderer.cameras().to_vec(), width, height)?;
+    // The dataset's cameras: the simulated scene's, or a real robot's `[cameras]` (in the
+    // order their capture returns frames).
+    let cameras = if simulated {
+        renderer.cameras().to_vec()
+    } else {
+        config.cameras.keys().cloned().collect()
+    };
+    let mut writer = Sink::create(args, cameras, width, height)?;
     let every = (1.0 / (PERIOD * args.fps as f64)).round() as u64;
     // A replayed stream is one attempt each; a live device, one episode.
-    let max_attempts = if args.spacemouse_device.is_some() {
+    let max_attempts = if args.spacemouse_device.is_some() && !real_clock {
         1
     } else if streams.is_empty() {
         args.max_attempts.unwrap_or(3 * args.episodes)
@@ -272,7 +325,12 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
         streams.len() as u64
     };
     let began = Instant::now();
-    let (mut sim_total, mut shortfall) = (0.0, false);
+    let (mut sim_total, mut shortfall, mut stopped) = (0.0, false, false);
+    if real_clock {
+        // Ctrl-C ends an episode on a real robot (the operator's signal) and the collection in
+        // the simulation, always as a controlled stop.
+        signals::install();
+    }
     for (task, material) in cells {
         let (mut kept, mut attempts) = (0u64, 0u64);
         while kept < args.episodes && attempts < max_attempts {
@@ -280,7 +338,9 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
             // dataset is the same whatever the number of jobs.
             // With --keep-failed every attempt is kept, so none beyond the episodes asked for is
             // started; otherwise a batch may run past them (which succeed is not known before).
-            let mut batch = (args.jobs as u64).min(max_attempts - attempts);
+            // The real clock takes one episode at a time: it is the wall clock's.
+            let jobs = if real_clock { 1 } else { args.jobs as u64 };
+            let mut batch = jobs.min(max_attempts - attempts);
             if args.keep_failed {
                 batch = batch.min(args.episodes - kept);
             }
@@ -289,53 +349,114 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                 .collect();
             attempts += batch;
             let t0 = Instant::now();
-            let results: Vec<Result<(Episode, Taken), String>> = std::thread::scope(|scope| {
-                let handles: Vec<_> = seeds
-                    .iter()
-                    .map(|&seed| {
-                        let meta = EpisodeMeta {
-                            task,
-                            material,
-                            seed,
-                            source: args.source.clone(),
-                            success: None,
-                        };
-                        let (config, writer, renderer) = (&config, &writer, &renderer);
-                        let acting = policy
-                            .as_ref()
-                            .or_else(|| specialists.get(&(task.index(), material.index())));
-                        let actor = match (acting, streams.get((seed - args.seed) as usize)) {
-                            (Some(p), _) => Actor::Policy(p),
-                            (None, Some(s)) => Actor::Replay(s),
-                            (None, None) => match &args.spacemouse_device {
-                                Some(d) => Actor::Device(d),
-                                None => Actor::Expert,
-                            },
-                        };
-                        scope.spawn(move || {
-                            take_episode(config, writer, renderer, meta, args, every, actor)
+            let results: Vec<Result<real_clock::Ended, String>> = if real_clock {
+                let mut results = vec![];
+                for &seed in &seeds {
+                    if !simulated
+                        && !real_clock::ready_for_next(
+                            &mut std::io::stdin().lock(),
+                            &format!("{} {} seed {seed}", task.name(), material.name()),
+                        )?
+                    {
+                        stopped = true;
+                        break;
+                    }
+                    let meta = EpisodeMeta {
+                        task,
+                        material,
+                        seed,
+                        source: args.source.clone(),
+                        success: None,
+                    };
+                    let acting = policy
+                        .as_ref()
+                        .or_else(|| specialists.get(&(task.index(), material.index())));
+                    let actor = match (acting, streams.get((seed - args.seed) as usize)) {
+                        (Some(p), _) => real_clock::RealActor::Policy(p),
+                        (None, Some(s)) => real_clock::RealActor::Teleop(Box::new(
+                            crate::teleop::RecordedStream::from_bytes(s)?,
+                        )),
+                        (None, None) => match &args.spacemouse_device {
+                            Some(d) => real_clock::RealActor::Teleop(Box::new(
+                                crate::teleop::LiveDevice::open(d)?,
+                            )),
+                            None => unreachable!("the expert is refused on the real clock"),
+                        },
+                    };
+                    results.push(real_clock::take_episode(
+                        &config,
+                        &writer,
+                        meta,
+                        args,
+                        actor,
+                        &mut std::io::stdin().lock(),
+                    ));
+                    signals::clear();
+                }
+                results
+            } else {
+                std::thread::scope(|scope| {
+                    let handles: Vec<_> = seeds
+                        .iter()
+                        .map(|&seed| {
+                            let meta = EpisodeMeta {
+                                task,
+                                material,
+                                seed,
+                                source: args.source.clone(),
+                                success: None,
+                            };
+                            let (config, writer, renderer) = (&config, &writer, &renderer);
+                            let acting = policy
+                                .as_ref()
+                                .or_else(|| specialists.get(&(task.index(), material.index())));
+                            let actor = match (acting, streams.get((seed - args.seed) as usize)) {
+                                (Some(p), _) => Actor::Policy(p),
+                                (None, Some(s)) => Actor::Replay(s),
+                                (None, None) => match &args.spacemouse_device {
+                                    Some(d) => Actor::Device(d),
+                                    None => Actor::Expert,
+                                },
+                            };
+                            scope.spawn(move || {
+                                take_episode(config, writer, renderer, meta, args, every, actor)
+                            })
                         })
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| {
-                        h.join()
-                            .unwrap_or_else(|_| Err("an episode panicked".into()))
-                    })
-                    .collect()
-            });
+                        .collect();
+                    handles
+                        .into_iter()
+                        .map(|h| {
+                            h.join()
+                                .unwrap_or_else(|_| Err("an episode panicked".into()))
+                                .map(|(e, t)| real_clock::Ended::Done(Box::new(e), t))
+                        })
+                        .collect()
+                })
+            };
             let wall = t0.elapsed().as_secs_f64();
             for (seed, result) in seeds.into_iter().zip(results) {
-                let (mut episode, outcome) = result?;
+                let (mut episode, outcome) = match result? {
+                    real_clock::Ended::Done(e, t) => (*e, t),
+                    real_clock::Ended::Dropped(why) => {
+                        println!(
+                            "{} {:<13} seed {seed:<4} discarded ({why})",
+                            task.name(),
+                            material.name()
+                        );
+                        // A signal in the simulation stops the collection; on a real robot it
+                        // ended one episode.
+                        stopped |= simulated && signals::stop_requested();
+                        continue;
+                    }
+                };
                 sim_total += outcome.sim_time;
                 if kept >= args.episodes {
                     // The batch ran past the episodes asked for: the rest is not needed.
                     continue;
                 }
                 let (success, verdict) = (outcome.success, outcome.verdict);
-                episode.set_success(Some(success));
-                if !success && !args.keep_failed {
+                episode.set_success(success);
+                if success == Some(false) && !args.keep_failed {
                     println!(
                         "{} {:<13} seed {seed:<4} discarded ({verdict}; {} frames)",
                         task.name(),
@@ -354,6 +475,14 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                 );
             }
             tracing::debug!("a batch of {batch} episodes in {wall:.1} s");
+            if stopped {
+                break;
+            }
+        }
+        if stopped {
+            shortfall = true;
+            eprintln!("stopped: the episodes committed so far are in the dataset");
+            break;
         }
         if kept < args.episodes {
             shortfall = true;
@@ -383,145 +512,12 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     })
 }
 
-/// Where a collection's episodes go.
-enum Sink {
-    Lerobot(Box<LerobotWriter>),
-    #[cfg(feature = "rmb")]
-    Rmb(dlo_datasets::rmb::RmbWriter),
-}
-
-/// One episode being taken, in the sink's format.
-enum Episode {
-    Lerobot(LerobotEpisode),
-    #[cfg(feature = "rmb")]
-    Rmb(dlo_datasets::rmb::RmbEpisode),
-}
-
-impl Sink {
-    fn create(
-        args: &CollectArgs,
-        cameras: Vec<String>,
-        width: usize,
-        height: usize,
-    ) -> Result<Self, String> {
-        match args.format {
-            Format::Lerobot | Format::LerobotVideo => {
-                let spec = LerobotSpec {
-                    fps: args.fps,
-                    cameras,
-                    width,
-                    height,
-                    robot_type: "ur5e".into(),
-                    images: if args.format == Format::Lerobot {
-                        ImageStorage::Png
-                    } else {
-                        ImageStorage::Video
-                    },
-                };
-                LerobotWriter::create(&args.out, spec)
-                    .map(|w| Sink::Lerobot(Box::new(w)))
-                    .map_err(|e| e.to_string())
-            }
-            #[cfg(feature = "rmb")]
-            Format::Rmb | Format::RmbCompact => {
-                let spec = dlo_datasets::rmb::RmbSpec {
-                    cameras,
-                    width,
-                    height,
-                    demo_name: "DloServoSimUR5eCable".into(),
-                    env: "DloServoSimUR5eCableEnv".into(),
-                    layout: if args.format == Format::Rmb {
-                        dlo_datasets::rmb::RmbLayout::SingleHdf5
-                    } else {
-                        dlo_datasets::rmb::RmbLayout::Compact
-                    },
-                    fps: args.fps,
-                };
-                dlo_datasets::rmb::RmbWriter::create(&args.out, spec)
-                    .map(Sink::Rmb)
-                    .map_err(|e| e.to_string())
-            }
-            #[cfg(not(feature = "rmb"))]
-            Format::Rmb | Format::RmbCompact => unreachable!("refused before"),
-        }
-    }
-
-    fn episode(&self, meta: EpisodeMeta) -> Result<Episode, String> {
-        match self {
-            Sink::Lerobot(w) => w
-                .episode(meta)
-                .map(Episode::Lerobot)
-                .map_err(|e| e.to_string()),
-            #[cfg(feature = "rmb")]
-            Sink::Rmb(w) => w.episode(meta).map(Episode::Rmb).map_err(|e| e.to_string()),
-        }
-    }
-
-    /// Commits `e`: its index, frames and bytes.
-    fn commit(&mut self, e: Episode) -> Result<(usize, usize, u64), String> {
-        match (self, e) {
-            (Sink::Lerobot(w), Episode::Lerobot(e)) => w
-                .commit(e)
-                .map(|c| (c.index, c.frames, c.bytes))
-                .map_err(|e| e.to_string()),
-            #[cfg(feature = "rmb")]
-            (Sink::Rmb(w), Episode::Rmb(e)) => w
-                .commit(e)
-                .map(|c| (c.index, c.frames, c.bytes))
-                .map_err(|e| e.to_string()),
-            #[cfg(feature = "rmb")]
-            _ => unreachable!("an episode goes to the sink that began it"),
-        }
-    }
-
-    fn episodes(&self) -> usize {
-        match self {
-            Sink::Lerobot(w) => w.episodes(),
-            #[cfg(feature = "rmb")]
-            Sink::Rmb(w) => w.episodes(),
-        }
-    }
-
-    fn frames(&self) -> usize {
-        match self {
-            Sink::Lerobot(w) => w.frames(),
-            #[cfg(feature = "rmb")]
-            Sink::Rmb(w) => w.frames(),
-        }
-    }
-}
-
-impl Episode {
-    fn len(&self) -> usize {
-        match self {
-            Episode::Lerobot(e) => e.len(),
-            #[cfg(feature = "rmb")]
-            Episode::Rmb(e) => e.len(),
-        }
-    }
-
-    fn set_success(&mut self, s: Option<bool>) {
-        match self {
-            Episode::Lerobot(e) => e.set_success(s),
-            #[cfg(feature = "rmb")]
-            Episode::Rmb(e) => e.set_success(s),
-        }
-    }
-}
-
-/// The TCP pose of `q` as RMB stores it: x, y, z, qw, qx, qy, qz.
-#[cfg(feature = "rmb")]
-fn tcp_pose(kin: &rt_core::kinematics::Ur5eKinematics, q: &[f64; JOINTS]) -> [f64; 7] {
-    let flange = kin.link_frames(q)[JOINTS - 1];
-    let p = kin.tcp(q);
-    let r = flange.rotation;
-    [p.x, p.y, p.z, r.w, r.i, r.j, r.k]
-}
-
 /// What an episode came to, whoever acted.
 struct Taken {
+    /// Simulated time, or robot time from arming on the real clock, s.
     sim_time: f64,
-    success: bool,
+    /// Whether the DLO was laid (None: not judged, an operator's answer on a real robot).
+    success: Option<bool>,
     verdict: String,
 }
 
@@ -560,10 +556,7 @@ fn take_episode(
     };
     let mut episode = writer.episode(meta)?;
     let (width, height) = args.image_size;
-    #[cfg(feature = "rmb")]
     let kin = rt_core::kinematics::Ur5eKinematics::new(config.servo.workspace.tool_offset);
-    #[cfg(feature = "rmb")]
-    let fps = args.fps as f64;
     let mut observe = |ls: &sim::lockstep::Lockstep, out: &rt_core::servo::ServoOutput| {
         let c = &ls.controller;
         let gripper = c.gripper.position / 255.0;
@@ -587,34 +580,12 @@ fn take_episode(
                     .map_err(|e| e.to_string())
             })
             .collect::<Result<_, _>>()?;
-        let views: Vec<CameraImage> = images
-            .iter()
-            .map(|img| CameraImage {
-                width: img.width,
-                height: img.height,
-                rgb: &img.data,
-            })
-            .collect();
-        let frame = FrameData {
+        let frame = FrameState {
             state,
             action,
-            images: &views,
+            qd: c.qd,
         };
-        match &mut episode {
-            Episode::Lerobot(e) => e.push(&frame).map_err(|e| e.to_string()),
-            #[cfg(feature = "rmb")]
-            Episode::Rmb(e) => {
-                let commanded: [f64; JOINTS] = std::array::from_fn(|i| action[i]);
-                e.push(&dlo_datasets::rmb::RmbFrame {
-                    frame,
-                    time: e.len() as f64 / fps,
-                    joint_velocity: c.qd,
-                    measured_eef: tcp_pose(&kin, &c.q),
-                    command_eef: tcp_pose(&kin, &commanded),
-                })
-                .map_err(|e| e.to_string())
-            }
-        }
+        episode.push_frame(&frame, &images, &kin, args.fps)
     };
     let taken = match actor {
         Actor::Policy((policy, estimator)) => {
@@ -631,7 +602,9 @@ fn take_episode(
             )?;
             Taken {
                 sim_time: out.sim_time,
-                success: out.verdict.as_ref().is_some_and(|v| v.success) && out.fault.is_none(),
+                success: Some(
+                    out.verdict.as_ref().is_some_and(|v| v.success) && out.fault.is_none(),
+                ),
                 verdict: match (&out.verdict, &out.fault) {
                     (_, Some(f)) => format!("servo fault: {f}"),
                     (Some(v), None) => v.to_string(),
@@ -643,7 +616,7 @@ fn take_episode(
             let out: EpisodeOutcome = run_episode_observed(config, &spec, every, &mut observe)?;
             Taken {
                 sim_time: out.sim_time,
-                success: out.success(),
+                success: Some(out.success()),
                 verdict: out
                     .verdict
                     .as_ref()
@@ -670,7 +643,7 @@ fn take_episode(
             let verdict = out.verdict().cloned();
             Taken {
                 sim_time: out.sim_time,
-                success: verdict.as_ref().is_some_and(|v| v.success) && out.fault.is_none(),
+                success: Some(verdict.as_ref().is_some_and(|v| v.success) && out.fault.is_none()),
                 verdict: match (&out.end, &verdict) {
                     (_, Some(v)) => v.to_string(),
                     (crate::teleop::TeleopEnd::DeviceLost { why, .. }, _) => {
