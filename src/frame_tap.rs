@@ -5,13 +5,15 @@
 //! every `1/fps` s of robot time from the servo's arming on: the measured joints, the measured
 //! gripper (the gripper link's newest reading), the servo's command of that tick (what it sent
 //! after its limits) and the joint velocities by differencing the measured positions of
-//! consecutive ticks. The rows go, without ever blocking the supervisor, to a collector thread
-//! that captures the cameras' newest frames for each, brings them to the dataset's size and
-//! writes the frame ([`FrameSink`]). The images are therefore newer than their row's state by
-//! the drain period plus the capture: the collector measures that per frame
-//! ([`Collected::image_lag_ms`]), and `collect` drains at [`COLLECT_DRAIN`] to keep it small.
-//! A row the collector could not take in time (its queue full) is counted as lost, and an
-//! episode with a lost row is never committed: the dataset would have a hole.
+//! consecutive ticks. The rows go, without ever blocking the supervisor, to the collector: a
+//! capture thread takes the cameras' newest frames for each row as it arrives and brings them
+//! to the dataset's size, and a writer thread of lower priority encodes and writes the frame
+//! ([`FrameSink`]). The images are therefore newer than their row's state by the drain period
+//! plus the wait for the capture thread: the collector measures that per frame
+//! ([`Collected::image_lag_ms`]), and `collect` drains at [`COLLECT_DRAIN`] to keep it small. A
+//! frame whose images came too long after its state (`collect --max-image-lag`), or a row the
+//! collector could not take in time (its queue full), makes the episode one that is never
+//! committed: the dataset would pair states with later pictures, or have a hole.
 
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
 use std::time::{Duration, Instant};
@@ -29,6 +31,11 @@ pub const COLLECT_DRAIN: Duration = crate::priorities::COLLECT_DRAIN;
 const STILL_RAD: f64 = 1e-4;
 /// How long the arm must stay so, s.
 const STILL_FOR_S: f64 = 0.2;
+
+/// The collector's writer's nice value: encoding yields the CPU to the worker, the servo and
+/// the capture, so that a collection that cannot keep up loses its episode, never the robot's
+/// chunks or the moment of a frame.
+const COLLECTOR_NICE: libc::c_int = 10;
 
 /// Rows the collector may fall behind by before one is lost (5 s at 50 fps).
 const QUEUE: usize = 256;
@@ -170,7 +177,7 @@ pub trait FrameSink: Send + 'static {
     fn push(&mut self, row: &FrameRow, images: &[RgbImage]) -> Result<(), String>;
 }
 
-/// What the collector thread did.
+/// What the collector did.
 #[derive(Debug, Clone, Default)]
 pub struct Collected {
     /// Frames written.
@@ -181,6 +188,11 @@ pub struct Collected {
 }
 
 impl Collected {
+    /// Frames whose images came more than `bound_ms` after their state.
+    pub fn late_images(&self, bound_ms: f64) -> usize {
+        self.image_lag_ms.iter().filter(|&&l| l > bound_ms).count()
+    }
+
     /// The image lag's median and maximum, ms (None before a frame).
     pub fn lag_p50_max_ms(&self) -> Option<(f64, f64)> {
         if self.image_lag_ms.is_empty() {
@@ -192,14 +204,21 @@ impl Collected {
     }
 }
 
-/// The collector thread of one episode and the tap that feeds it.
+/// The collector of one episode (its capture and writer threads).
 pub struct FrameCollector<S: FrameSink> {
-    thread: std::thread::JoinHandle<(S, Result<Collected, String>)>,
+    capture: std::thread::JoinHandle<Result<Collected, String>>,
+    writer: std::thread::JoinHandle<(S, Result<u64, String>)>,
 }
 
 impl<S: FrameSink> FrameCollector<S> {
     /// Starts the collector writing into `sink` the frames of `camera` brought to
     /// `width`×`height`, and returns it with the tap taking `fps` rows a second for it.
+    ///
+    /// Two threads: the capture thread takes each row's images as soon as the row arrives
+    /// (for live cameras a copy of the newest frame; in the simulation the render), and hands
+    /// them to the writer thread, which encodes and writes at a lower priority
+    /// ([`COLLECTOR_NICE`]), so that neither the encoding's cost nor the worker's delays the
+    /// moment a frame's images are taken.
     pub fn start(
         sink: S,
         camera: Box<dyn CameraSource>,
@@ -207,29 +226,56 @@ impl<S: FrameSink> FrameCollector<S> {
         fps: u32,
     ) -> Result<(Self, FrameTap), String> {
         let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
-        let thread = std::thread::Builder::new()
-            .name("collector".into())
-            .spawn(move || collect(sink, camera, (width, height), rx))
-            .map_err(|e| format!("cannot start the collector thread: {e}"))?;
-        Ok((Self { thread }, FrameTap::new(fps, tx)))
+        let (to_writer, from_capture) = std::sync::mpsc::sync_channel(QUEUE);
+        let writer = std::thread::Builder::new()
+            .name("collector-writer".into())
+            .spawn(move || {
+                // SAFETY: setpriority on the calling thread (who = 0 names it on Linux); only
+                // its nice value changes. Failing leaves it at the default, said once.
+                if unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, COLLECTOR_NICE) } != 0 {
+                    tracing::warn!(
+                        "collector: cannot lower the writer's priority: {}",
+                        std::io::Error::last_os_error()
+                    );
+                }
+                write(sink, from_capture)
+            })
+            .map_err(|e| format!("cannot start the collector's writer thread: {e}"))?;
+        let capture = std::thread::Builder::new()
+            .name("collector-capture".into())
+            .spawn(move || capture(camera, (width, height), rx, to_writer))
+            .map_err(|e| format!("cannot start the collector's capture thread: {e}"))?;
+        Ok((Self { capture, writer }, FrameTap::new(fps, tx)))
     }
 
     /// Waits for the collector to write what it was handed (the tap, dropped before, ends its
     /// queue) and returns the sink with what it did, or the error that stopped it.
     pub fn finish(self) -> (Option<S>, Result<Collected, String>) {
-        match self.thread.join() {
-            Ok((sink, done)) => (Some(sink), done),
-            Err(_) => (None, Err("the collector thread panicked".into())),
-        }
+        let captured = self
+            .capture
+            .join()
+            .unwrap_or_else(|_| Err("the collector's capture thread panicked".into()));
+        let Ok((sink, written)) = self.writer.join() else {
+            return (None, Err("the collector's writer thread panicked".into()));
+        };
+        let done = match (captured, written) {
+            (_, Err(e)) | (Err(e), _) => Err(e),
+            (Ok(c), Ok(n)) if n != c.frames => {
+                Err(format!("{} frames captured but {n} written", c.frames))
+            }
+            (Ok(c), Ok(_)) => Ok(c),
+        };
+        (Some(sink), done)
     }
 }
 
-fn collect<S: FrameSink>(
-    mut sink: S,
+/// The capture thread: each row's images, taken as it arrives, handed to the writer.
+fn capture(
     mut camera: Box<dyn CameraSource>,
     (width, height): (usize, usize),
     rx: Receiver<(FrameRow, Instant)>,
-) -> (S, Result<Collected, String>) {
+    to_writer: SyncSender<(FrameRow, Vec<RgbImage>)>,
+) -> Result<Collected, String> {
     let mut done = Collected::default();
     while let Ok((row, handed)) = rx.recv() {
         // A simulated camera draws the arm at the row's measured pose; a real one gives its
@@ -241,21 +287,37 @@ fn collect<S: FrameSink>(
             gripper: row.state[JOINTS],
             ..ServoStatus::default()
         };
-        let images = match camera.capture(&status) {
-            Ok(frames) => frames
-                .into_iter()
-                .map(|f| f.resize_linear(width, height))
-                .collect::<Vec<_>>(),
-            Err(e) => return (sink, Err(format!("frame {}: {e}", done.frames))),
-        };
-        done.image_lag_ms
-            .push((row.behind_s + handed.elapsed().as_secs_f64()) * 1e3);
-        if let Err(e) = sink.push(&row, &images) {
-            return (sink, Err(format!("frame {}: {e}", done.frames)));
+        let frames = camera
+            .capture(&status)
+            .map_err(|e| format!("frame {}: {e}", done.frames))?;
+        let lag = row.behind_s + handed.elapsed().as_secs_f64();
+        let images = frames
+            .into_iter()
+            .map(|f| f.resize_linear(width, height))
+            .collect::<Vec<_>>();
+        done.image_lag_ms.push(lag * 1e3);
+        if to_writer.send((row, images)).is_err() {
+            // The writer stopped on an error; `finish` reports it.
+            break;
         }
         done.frames += 1;
     }
-    (sink, Ok(done))
+    Ok(done)
+}
+
+/// The writer thread: every captured frame into the sink, in order; the frames written.
+fn write<S: FrameSink>(
+    mut sink: S,
+    from_capture: Receiver<(FrameRow, Vec<RgbImage>)>,
+) -> (S, Result<u64, String>) {
+    let mut written = 0u64;
+    while let Ok((row, images)) = from_capture.recv() {
+        if let Err(e) = sink.push(&row, &images) {
+            return (sink, Err(format!("frame {written}: {e}")));
+        }
+        written += 1;
+    }
+    (sink, Ok(written))
 }
 
 #[cfg(test)]

@@ -1122,6 +1122,8 @@ fn replay_a_spacemouse_session(real_clock: Option<u16>) {
     if let Some(offset) = real_clock {
         clock.push("--clock".into());
         clock.push("real".into());
+        clock.push("--max-image-lag".into());
+        clock.push("5000".into());
         clock.push("--config".into());
         clock.push(tiny_sim_config(&format!("teleop-real-{offset}"), offset).into());
     }
@@ -1346,6 +1348,10 @@ fn collect_on_the_real_clock_takes_a_rollout_through_rtde_and_the_worker_thread_
             "--time-limit",
             "4",
             "--keep-failed",
+            // The tests share two cores: the image lag this machine reaches is measured in
+            // BENCHMARKS.md, not held here.
+            "--max-image-lag",
+            "5000",
             "--config",
         ])
         .arg(&config)
@@ -1401,6 +1407,51 @@ fn collect_on_the_real_clock_takes_a_rollout_through_rtde_and_the_worker_thread_
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stdout)
+    );
+    // A bound on the image lag that no capture meets (1 ms: the render alone takes longer):
+    // the episode is discarded, saying why, and the collection falls short (exit 3).
+    let strict = config.parent().unwrap().join("strict");
+    let out = dlo_servo()
+        .args([
+            "collect",
+            "--clock",
+            "real",
+            "--task",
+            "C",
+            "--material",
+            "cotton",
+            "--source",
+            "policy:random",
+            "--episodes",
+            "1",
+            "--max-attempts",
+            "1",
+            "--fps",
+            "10",
+            "--image-size",
+            "32x24",
+            "--time-limit",
+            "1",
+            "--keep-failed",
+            "--max-image-lag",
+            "1",
+        ])
+        .arg("--config")
+        .arg(&config)
+        .arg("--out")
+        .arg(&strict)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(3), "{stdout}");
+    assert!(
+        stdout.contains("discarded (") && stdout.contains("after their state"),
+        "{stdout}"
+    );
+    assert!(
+        dlo_datasets::lerobot::read_episode(&strict, 0).is_err(),
+        "nothing committed"
     );
     // The expert, which plans from the simulated world's own state, is refused on that clock
     // before anything runs.

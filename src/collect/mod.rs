@@ -106,6 +106,11 @@ pub struct CollectArgs {
     /// Default: lockstep in the simulation, real on a real UR5e (the only clock it has).
     #[arg(long, value_enum)]
     clock: Option<crate::eval::plan::Clock>,
+    /// On the real clock: the most a frame's images may come after its state, ms; an episode
+    /// with a later one is discarded, saying how many (it would pair states with later
+    /// pictures).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    max_image_lag: u64,
 }
 
 fn default_jobs() -> u16 {
@@ -487,8 +492,8 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
         if kept < args.episodes {
             shortfall = true;
             eprintln!(
-                "{} {}: {kept} of {} episodes kept after {attempts} attempts (the expert failed \
-                 the rest; --keep-failed keeps them, --max-attempts allows more)",
+                "{} {}: {kept} of {} episodes kept after {attempts} attempts (the rest failed or \
+                 were discarded; --keep-failed keeps failures, --max-attempts allows more)",
                 task.name(),
                 material.name(),
                 args.episodes

@@ -179,7 +179,7 @@ pub(super) fn take_episode(
     let end = ran.map_err(|crate::run::Refused(e)| e)?;
     let collected: Collected = collected?;
     let sink = sink.ok_or("the collector lost the episode")?;
-    let (rows, lost, late) = end.tap.unwrap_or_default();
+    let (rows, lost, late_rows) = end.tap.unwrap_or_default();
     if lost > 0 {
         return Ok(Ended::Dropped(format!(
             "{lost} of {} frames lost (the collector fell behind the robot: a lower --fps or \
@@ -187,14 +187,23 @@ pub(super) fn take_episode(
             rows + lost
         )));
     }
-    if late > 0 {
-        tracing::warn!("{late} frames taken more than a tick after their time");
+    if late_rows > 0 {
+        tracing::warn!("{late_rows} frames taken more than a tick after their time");
     }
     let lag = collected
         .lag_p50_max_ms()
         .map_or("no frames".into(), |(p50, max)| {
             format!("images {p50:.1} ms after their state (p50), {max:.1} ms at most")
         });
+    let late = collected.late_images(args.max_image_lag as f64);
+    if late > 0 {
+        return Ok(Ended::Dropped(format!(
+            "{late} of {} frames' images came more than {} ms after their state ({lag}): the \
+             collector fell behind the robot; a lower --fps or --image-size, a faster machine, \
+             or a larger --max-image-lag",
+            collected.frames, args.max_image_lag
+        )));
+    }
     tracing::info!("{} frames on the real clock; {lag}", collected.frames);
     let lost = match &*teleop_end.lock().unwrap_or_else(|e| e.into_inner()) {
         Some(crate::teleop::TeleopEnd::DeviceLost { why, .. }) => Some(why.clone()),
