@@ -423,6 +423,27 @@ impl WorkerEnd<'_> {
 }
 
 impl Ended {
+    /// The servo's faults (as the supervisor logged them in `sum`) and the robot link's error,
+    /// each as a line: what a session that judges its episode counts as a fault.
+    pub fn faults(&self, sum: &LogSummary) -> Vec<String> {
+        let mut faults = sum.faults.clone();
+        faults.extend(
+            self.outcome
+                .error
+                .iter()
+                .map(|e| format!("robot link: {e}")),
+        );
+        faults
+    }
+
+    /// The simulated world's verdict on its DLO, once judged (None: not judged, or a real
+    /// robot).
+    pub fn world_verdict(robot: &Robot) -> Option<sim::dlo::success::Verdict> {
+        robot
+            .sim()
+            .and_then(|s| s.with_state(|st| st.world.as_ref().and_then(|w| w.verdict().cloned())))
+    }
+
     /// The worker's end, when the chunk source was the ML worker.
     pub fn worker_end(&self) -> Option<WorkerEnd<'_>> {
         let SourceEnd::Worker { outcome, stats } = &self.source else {

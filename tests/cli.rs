@@ -1085,7 +1085,7 @@ fn collect_replays_a_recorded_spacemouse_session_through_the_servo_into_a_datase
 #[test]
 fn collect_replays_a_spacemouse_session_on_the_real_clock_through_rtde_into_a_dataset() {
     // The teleoperation thread as `run`'s chunk source, the stream replayed on the wall clock.
-    replay_a_spacemouse_session(Some(1800));
+    replay_a_spacemouse_session(Some(1850));
 }
 
 /// A recorded session replayed into a dataset: in lock-step (`real_clock` None) or on the real
@@ -1127,33 +1127,37 @@ fn replay_a_spacemouse_session(real_clock: Option<u16>) {
         clock.push("--config".into());
         clock.push(tiny_sim_config(&format!("teleop-real-{offset}"), offset).into());
     }
-    let out = dlo_servo()
-        .arg("collect")
-        .args(&clock)
-        .args([
-            "--task",
-            "C",
-            "--material",
-            "cotton",
-            "--source",
-            "spacemouse",
-            "--episodes",
-            "1",
-            "--fps",
-            "10",
-            "--image-size",
-            "32x24",
-            "--time-limit",
-            "8",
-            "--keep-failed",
-            "--spacemouse-replay",
-        ])
-        .arg(&file)
-        .arg("--out")
-        .arg(&dir)
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
+    // One episode of the recorded session `file` into the dataset `out`.
+    let replay = |file: &std::path::Path, out: &std::path::Path| {
+        dlo_servo()
+            .arg("collect")
+            .args(&clock)
+            .args([
+                "--task",
+                "C",
+                "--material",
+                "cotton",
+                "--source",
+                "spacemouse",
+                "--episodes",
+                "1",
+                "--fps",
+                "10",
+                "--image-size",
+                "32x24",
+                "--time-limit",
+                "8",
+                "--keep-failed",
+                "--spacemouse-replay",
+            ])
+            .arg(file)
+            .arg("--out")
+            .arg(out)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap()
+    };
+    let out = replay(&file, &dir);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -1203,33 +1207,7 @@ fn replay_a_spacemouse_session(real_clock: Option<u16>) {
         let cut = base.join("cut.bin");
         std::fs::write(&cut, &stream[..25 * 4 * 24]).unwrap();
         let lost = base.join("lost");
-        let out = dlo_servo()
-            .arg("collect")
-            .args(&clock)
-            .args([
-                "--task",
-                "C",
-                "--material",
-                "cotton",
-                "--source",
-                "spacemouse",
-                "--episodes",
-                "1",
-                "--fps",
-                "10",
-                "--image-size",
-                "32x24",
-                "--time-limit",
-                "8",
-                "--keep-failed",
-                "--spacemouse-replay",
-            ])
-            .arg(&cut)
-            .arg("--out")
-            .arg(&lost)
-            .env("RUST_LOG", "warn")
-            .output()
-            .unwrap();
+        let out = replay(&cut, &lost);
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert!(out.status.success(), "{stdout}");
         assert!(stdout.contains("the arm was stopped"), "{stdout}");
@@ -1325,7 +1303,7 @@ fn collect_on_the_real_clock_takes_a_rollout_through_rtde_and_the_worker_thread_
     // `run`'s own loop: the simulated UR5e over RTDE on loopback on its own 500 Hz clock, the
     // worker on its thread, the frames taken from the servo's telemetry and the cameras
     // rendered by the collector thread, as on a real UR5e.
-    let config = tiny_sim_config("collect-real", 1790);
+    let config = tiny_sim_config("collect-real", 1840);
     let dir = config.parent().unwrap().join("data");
     let _ = std::fs::remove_dir_all(&dir);
     let out = dlo_servo()
@@ -1444,7 +1422,12 @@ fn collect_on_the_real_clock_takes_a_rollout_through_rtde_and_the_worker_thread_
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert_eq!(out.status.code(), Some(3), "{stdout}");
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(
         stdout.contains("discarded (") && stdout.contains("after their state"),
         "{stdout}"

@@ -349,6 +349,28 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
             if args.keep_failed {
                 batch = batch.min(args.episodes - kept);
             }
+            let meta_of = |seed| EpisodeMeta {
+                task,
+                material,
+                seed,
+                source: args.source.clone(),
+                success: None,
+            };
+            // Who acts in the attempt of `seed`: one policy for all, the cell's Specialist, the
+            // attempt's recorded stream, the live device, or the expert.
+            let actor_of = |seed: u64| {
+                let acting = policy
+                    .as_ref()
+                    .or_else(|| specialists.get(&(task.index(), material.index())));
+                match (acting, streams.get((seed - args.seed) as usize)) {
+                    (Some(p), _) => Actor::Policy(p),
+                    (None, Some(s)) => Actor::Replay(s),
+                    (None, None) => match &args.spacemouse_device {
+                        Some(d) => Actor::Device(d),
+                        None => Actor::Expert,
+                    },
+                }
+            };
             let seeds: Vec<u64> = (attempts..attempts + batch)
                 .map(|a| args.seed + a)
                 .collect();
@@ -366,34 +388,12 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                         stopped = true;
                         break;
                     }
-                    let meta = EpisodeMeta {
-                        task,
-                        material,
-                        seed,
-                        source: args.source.clone(),
-                        success: None,
-                    };
-                    let acting = policy
-                        .as_ref()
-                        .or_else(|| specialists.get(&(task.index(), material.index())));
-                    let actor = match (acting, streams.get((seed - args.seed) as usize)) {
-                        (Some(p), _) => real_clock::RealActor::Policy(p),
-                        (None, Some(s)) => real_clock::RealActor::Teleop(Box::new(
-                            crate::teleop::RecordedStream::from_bytes(s)?,
-                        )),
-                        (None, None) => match &args.spacemouse_device {
-                            Some(d) => real_clock::RealActor::Teleop(Box::new(
-                                crate::teleop::LiveDevice::open(d)?,
-                            )),
-                            None => unreachable!("the expert is refused on the real clock"),
-                        },
-                    };
                     results.push(real_clock::take_episode(
                         &config,
                         &writer,
-                        meta,
+                        meta_of(seed),
                         args,
-                        actor,
+                        real_clock::RealActor::of(actor_of(seed))?,
                         &mut std::io::stdin().lock(),
                     ));
                     signals::clear();
@@ -404,25 +404,8 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                     let handles: Vec<_> = seeds
                         .iter()
                         .map(|&seed| {
-                            let meta = EpisodeMeta {
-                                task,
-                                material,
-                                seed,
-                                source: args.source.clone(),
-                                success: None,
-                            };
+                            let (meta, actor) = (meta_of(seed), actor_of(seed));
                             let (config, writer, renderer) = (&config, &writer, &renderer);
-                            let acting = policy
-                                .as_ref()
-                                .or_else(|| specialists.get(&(task.index(), material.index())));
-                            let actor = match (acting, streams.get((seed - args.seed) as usize)) {
-                                (Some(p), _) => Actor::Policy(p),
-                                (None, Some(s)) => Actor::Replay(s),
-                                (None, None) => match &args.spacemouse_device {
-                                    Some(d) => Actor::Device(d),
-                                    None => Actor::Expert,
-                                },
-                            };
                             scope.spawn(move || {
                                 take_episode(config, writer, renderer, meta, args, every, actor)
                             })

@@ -60,6 +60,24 @@ pub(super) enum RealActor<'a> {
     Teleop(Box<dyn crate::teleop::ReportSource + Send>),
 }
 
+impl<'a> RealActor<'a> {
+    /// The real clock's way of running `actor`'s episodes (the expert is refused before).
+    pub(super) fn of(actor: super::Actor<'a>) -> Result<Self, String> {
+        Ok(match actor {
+            super::Actor::Policy(p) => RealActor::Policy(p),
+            super::Actor::Replay(bytes) => {
+                RealActor::Teleop(Box::new(crate::teleop::RecordedStream::from_bytes(bytes)?))
+            }
+            super::Actor::Device(path) => {
+                RealActor::Teleop(Box::new(crate::teleop::LiveDevice::open(path)?))
+            }
+            super::Actor::Expert => {
+                return Err("the scripted expert runs in lock-step only (--clock lockstep)".into());
+            }
+        })
+    }
+}
+
 /// Runs one episode of `actor` on the wall clock, taking a frame every `1/fps` s into an
 /// episode of `writer`.
 pub(super) fn take_episode(
@@ -145,17 +163,8 @@ pub(super) fn take_episode(
     };
     let ran = crate::run::run_session(&config, session, |ended, p2, _gripper, robot| {
         let tap = p2.frames.take();
-        let verdict = robot
-            .sim()
-            .and_then(|s| s.with_state(|st| st.world.as_ref().and_then(|w| w.verdict().cloned())));
-        let mut faults = p2.sum.faults.clone();
-        faults.extend(
-            ended
-                .outcome
-                .error
-                .iter()
-                .map(|e| format!("robot link: {e}")),
-        );
+        let verdict = crate::run::Ended::world_verdict(robot);
+        let mut faults = ended.faults(&p2.sum);
         if let Some(w) = ended.worker_end() {
             faults.extend(w.failure());
         }

@@ -491,17 +491,8 @@ impl Runner {
                 return Err("interrupted by a signal".to_string());
             }
             let counters = ended.outcome.servo.counters();
-            let verdict = robot.sim().and_then(|s| {
-                s.with_state(|st| st.world.as_ref().and_then(|w| w.verdict().cloned()))
-            });
-            let mut faults = p2.sum.faults.clone();
-            faults.extend(
-                ended
-                    .outcome
-                    .error
-                    .iter()
-                    .map(|e| format!("robot link: {e}")),
-            );
+            let verdict = crate::run::Ended::world_verdict(robot);
+            let mut faults = ended.faults(&p2.sum);
             // Refused here counts every chunk the worker did not send, too old ones included.
             let (mut refused, mut latency) = (0, None);
             match ended.worker_end() {
