@@ -350,6 +350,16 @@ pub fn spawn_on_real_clock(
                 let end = |e: TeleopEnd| {
                     *ended.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
                 };
+                // The device lost or a chunk that cannot be made: the thread ends, and the
+                // supervisor stops the servo under control.
+                let lost = |why: String, at: f64| {
+                    tracing::warn!("{why}: stopping the arm");
+                    end(TeleopEnd::DeviceLost {
+                        why,
+                        at,
+                        still_at: None,
+                    });
+                };
                 let (mut status, mut finished) = (None, false);
                 for k in 1u32.. {
                     if stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -372,25 +382,11 @@ pub fn spawn_on_real_clock(
                     } else {
                         match stream.at(t) {
                             Ok(r) => r,
-                            Err(why) => {
-                                tracing::warn!("{why}: stopping the arm");
-                                return end(TeleopEnd::DeviceLost {
-                                    why,
-                                    at: t,
-                                    still_at: None,
-                                });
-                            }
+                            Err(why) => return lost(why, t),
                         }
                     };
                     match planner.plan(&report, status.as_ref(), &mapping) {
-                        Err(why) => {
-                            tracing::error!("{why}: stopping the arm");
-                            return end(TeleopEnd::DeviceLost {
-                                why,
-                                at: t,
-                                still_at: None,
-                            });
-                        }
+                        Err(why) => return lost(why, t),
                         Ok(planned) => {
                             if planned.end {
                                 end(TeleopEnd::Ended(None));
