@@ -5,6 +5,52 @@ mod common;
 
 use common::{dlo_servo, dlo_servo_ok, summary_field, tiny_sim_config};
 
+/// The largest difference of the six joints of two rows (state or action), rad.
+fn joints_apart(a: &[f32], b: &[f32]) -> f32 {
+    (0..6).map(|i| (a[i] - b[i]).abs()).fold(0.0f32, f32::max)
+}
+
+/// How far the commanded joints ever got from the episode's first command, rad.
+fn farthest_from_first(rows: &[Vec<f32>]) -> f32 {
+    rows.iter()
+        .map(|a| joints_apart(a, &rows[0]))
+        .fold(0.0f32, f32::max)
+}
+
+/// `dataset check DIR`, asserting that every invariant holds; its stdout.
+fn assert_dataset_checks(dir: &std::path::Path) -> String {
+    let out = dlo_servo()
+        .args(["dataset", "check"])
+        .arg(dir)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success(), "{}: {stdout}", dir.display());
+    assert!(stdout.contains("every invariant holds"), "{stdout}");
+    stdout
+}
+
+/// One episode of the seeded random policy (`--source policy:random`, 10 fps, 32×24 images,
+/// kept whatever its outcome) collected with `config` into `dir`; `cell` adds the task, the
+/// material, the time limit and anything else.
+fn collect_random_policy(
+    config: &std::path::Path,
+    dir: &std::path::Path,
+    cell: &[&str],
+) -> std::process::Output {
+    dlo_servo()
+        .args(["collect", "--source", "policy:random", "--episodes", "1"])
+        .args(["--fps", "10", "--image-size", "32x24", "--keep-failed"])
+        .args(cell)
+        .arg("--config")
+        .arg(config)
+        .arg("--out")
+        .arg(dir)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn run_on_the_embedded_default_tracks_and_stops_cleanly() {
     let cfg = tiny_sim_config("default", 0);
@@ -690,13 +736,7 @@ fn collect_info_check_view(format: &str) {
         "{stdout}"
     );
 
-    let out = dlo_servo()
-        .args(["dataset", "check"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}");
+    let stdout = assert_dataset_checks(&dir);
     assert!(
         stdout.contains("40 images checked: every invariant holds"),
         "{format}: {stdout}"
@@ -971,14 +1011,7 @@ fn a_collection_killed_mid_episode_leaves_every_completed_episode_readable() {
     child.kill().unwrap();
     child.wait().unwrap();
 
-    let out = dlo_servo()
-        .args(["dataset", "check"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}");
-    assert!(stdout.contains("every invariant holds"), "{stdout}");
+    assert_dataset_checks(&dir);
     let info = std::fs::read_to_string(dir.join("meta/info.json")).unwrap();
     let info: serde_json::Value = serde_json::from_str(&info).unwrap();
     assert!(info["total_episodes"].as_u64().unwrap() >= 2, "{info}");
@@ -1165,16 +1198,7 @@ fn replay_a_spacemouse_session(real_clock: Option<u16>) {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.contains("1 episodes"), "{stdout}");
-    let out = dlo_servo()
-        .args(["dataset", "check"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stdout)
-    );
+    assert_dataset_checks(&dir);
     // The episode is the operator's: its source, and the gripper opened by the button in its
     // actions (closed on the DLO at the start).
     let ep = dlo_datasets::lerobot::read_episode(&dir, 0).unwrap();
@@ -1196,9 +1220,7 @@ fn replay_a_spacemouse_session(real_clock: Option<u16>) {
         "opening from frame {opening}: {gripper:?}"
     );
     // The cap lifted the TCP: the commanded joints moved before the release.
-    let moved = (0..6)
-        .map(|i| (ep.action[opening][i] - ep.action[0][i]).abs())
-        .fold(0.0f32, f32::max);
+    let moved = joints_apart(&ep.action[opening], &ep.action[0]);
     assert!(moved > 1e-3, "{moved} rad");
     if real_clock.is_some() {
         // The device lost mid-lift (the stream cut at 0.5 s, no end button): the teleoperation
@@ -1215,9 +1237,7 @@ fn replay_a_spacemouse_session(real_clock: Option<u16>) {
         assert_eq!(ep.row.success, Some(false));
         let n = ep.action.len();
         assert!(n >= 5, "{n} frames");
-        let still = (0..6)
-            .map(|i| (ep.state[n - 1][i] - ep.state[n - 2][i]).abs())
-            .fold(0.0f32, f32::max);
+        let still = joints_apart(&ep.state[n - 1], &ep.state[n - 2]);
         assert!(
             still < 1e-4,
             "the arm still moves {still} rad per frame at the end"
@@ -1235,32 +1255,15 @@ fn collect_records_a_policys_rollout_through_the_worker_and_the_servo() {
     let config = tiny_sim_config("rollout", 0);
     let dir = config.parent().unwrap().join("data");
     let _ = std::fs::remove_dir_all(&dir);
-    let out = dlo_servo()
-        .args([
-            "collect",
-            "--task",
-            "SV",
-            "--material",
-            "silicone",
-            "--source",
-            "policy:random",
-            "--episodes",
-            "1",
-            "--fps",
-            "10",
-            "--image-size",
-            "32x24",
-            "--time-limit",
-            "3",
-            "--keep-failed",
-            "--config",
-        ])
-        .arg(&config)
-        .arg("--out")
-        .arg(&dir)
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
+    let cell = [
+        "--task",
+        "SV",
+        "--material",
+        "silicone",
+        "--time-limit",
+        "3",
+    ];
+    let out = collect_random_policy(&config, &dir, &cell);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -1271,30 +1274,12 @@ fn collect_records_a_policys_rollout_through_the_worker_and_the_servo() {
     assert_eq!(ep.row.source.as_deref(), Some("policy:random"));
     assert_eq!(ep.action.len(), 30);
     // The worker's chunks moved the arm: the commanded joints leave the start pose.
-    let first = &ep.action[0];
-    let moved = ep
-        .action
-        .iter()
-        .map(|a| {
-            (0..6)
-                .map(|i| (a[i] - first[i]).abs())
-                .fold(0.0f32, f32::max)
-        })
-        .fold(0.0f32, f32::max);
+    let moved = farthest_from_first(&ep.action);
     assert!(
         moved > 1e-3,
         "the commanded joints never left the start ({moved} rad)"
     );
-    let out = dlo_servo()
-        .args(["dataset", "check"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stdout)
-    );
+    assert_dataset_checks(&dir);
     std::fs::remove_dir_all(config.parent().unwrap()).unwrap();
 }
 
@@ -1306,38 +1291,11 @@ fn collect_on_the_real_clock_takes_a_rollout_through_rtde_and_the_worker_thread_
     let config = tiny_sim_config("collect-real", 1840);
     let dir = config.parent().unwrap().join("data");
     let _ = std::fs::remove_dir_all(&dir);
-    let out = dlo_servo()
-        .args([
-            "collect",
-            "--clock",
-            "real",
-            "--task",
-            "C",
-            "--material",
-            "cotton",
-            "--source",
-            "policy:random",
-            "--episodes",
-            "1",
-            "--fps",
-            "10",
-            "--image-size",
-            "32x24",
-            "--time-limit",
-            "4",
-            "--keep-failed",
-            // The tests share two cores: the image lag this machine reaches is measured in
-            // BENCHMARKS.md, not held here.
-            "--max-image-lag",
-            "5000",
-            "--config",
-        ])
-        .arg(&config)
-        .arg("--out")
-        .arg(&dir)
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
+    // The tests share two cores: the image lag this machine reaches is measured in
+    // BENCHMARKS.md, not held here.
+    let cell = ["--clock", "real", "--task", "C", "--material", "cotton"];
+    let lax = ["--time-limit", "4", "--max-image-lag", "5000"];
+    let out = collect_random_policy(&config, &dir, &[&cell[..], &lax].concat());
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -1356,13 +1314,7 @@ fn collect_on_the_real_clock_takes_a_rollout_through_rtde_and_the_worker_thread_
     let n = ep.action.len();
     assert!((38..=55).contains(&n), "{n} frames");
     // The worker's chunks moved the arm, and the measured joints followed the command.
-    let first = &ep.action[0];
-    let dist = |a: &[f32], b: &[f32]| (0..6).map(|i| (a[i] - b[i]).abs()).fold(0.0f32, f32::max);
-    let moved = ep
-        .action
-        .iter()
-        .map(|a| dist(a, first))
-        .fold(0.0f32, f32::max);
+    let moved = farthest_from_first(&ep.action);
     assert!(
         moved > 1e-3,
         "the commanded joints never left the start ({moved} rad)"
@@ -1371,56 +1323,24 @@ fn collect_on_the_real_clock_takes_a_rollout_through_rtde_and_the_worker_thread_
         .state
         .iter()
         .zip(&ep.action)
-        .map(|(s, a)| dist(s, a))
+        .map(|(s, a)| joints_apart(s, a))
         .fold(0.0f32, f32::max);
     assert!(gap < 0.05, "measured and commanded joints {gap} rad apart");
     // The gripper held the DLO throughout: closed in the state as the fingers measure it.
     assert!(ep.state.iter().all(|s| s[6] > 0.9), "{:?}", ep.state[0]);
-    let out = dlo_servo()
-        .args(["dataset", "check"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stdout)
-    );
+    assert_dataset_checks(&dir);
     // A bound on the image lag that no capture meets (1 ms: the render alone takes longer):
     // the episode is discarded, saying why, and the collection falls short (exit 3).
     let strict = config.parent().unwrap().join("strict");
-    let out = dlo_servo()
-        .args([
-            "collect",
-            "--clock",
-            "real",
-            "--task",
-            "C",
-            "--material",
-            "cotton",
-            "--source",
-            "policy:random",
-            "--episodes",
-            "1",
-            "--max-attempts",
-            "1",
-            "--fps",
-            "10",
-            "--image-size",
-            "32x24",
-            "--time-limit",
-            "1",
-            "--keep-failed",
-            "--max-image-lag",
-            "1",
-        ])
-        .arg("--config")
-        .arg(&config)
-        .arg("--out")
-        .arg(&strict)
-        .env("RUST_LOG", "warn")
-        .output()
-        .unwrap();
+    let strict_lag = [
+        "--time-limit",
+        "1",
+        "--max-attempts",
+        "1",
+        "--max-image-lag",
+        "1",
+    ];
+    let out = collect_random_policy(&config, &strict, &[&cell[..], &strict_lag].concat());
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_eq!(
         out.status.code(),
@@ -1531,11 +1451,7 @@ fn a_live_spacemouse_drives_an_episode_in_real_time_and_unplugging_it_stops_the_
     // Kept to the wall clock: the second of reports took at least that long to play.
     assert!(wall >= 1.0, "{wall} s");
     let ep = dlo_datasets::lerobot::read_episode(&dir, 0).unwrap();
-    let first = &ep.state[0];
-    let last = ep.state.last().unwrap();
-    let moved = (0..6)
-        .map(|i| (last[i] - first[i]).abs())
-        .fold(0.0f32, f32::max);
+    let moved = joints_apart(ep.state.last().unwrap(), &ep.state[0]);
     assert!(moved > 0.01, "the live pushes moved the arm ({moved} rad)");
     std::fs::remove_dir_all(&base).unwrap();
 }
