@@ -21,6 +21,11 @@ mkdir -p "$out"
 pid=$!
 start=$(date +%s)
 echo "seconds,vm_rss_kib,vm_hwm_kib" > "$out/rss.csv"
+# The first sample once the models are loaded (a sample at second 0 reads the bare process).
+for _ in $(seq 10); do
+  kill -0 "$pid" 2> /dev/null || break
+  sleep 1
+done
 while kill -0 "$pid" 2> /dev/null; do
   rss=$(awk '/^VmRSS:/ {print $2}' "/proc/$pid/status" 2> /dev/null || true)
   hwm=$(awk '/^VmHWM:/ {print $2}' "/proc/$pid/status" 2> /dev/null || true)

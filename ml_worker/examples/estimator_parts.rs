@@ -3,7 +3,8 @@
 //! `tools/bench_policy_torch.py --write DIR` saves, and the update with and without the last
 //! stage's prefetch (`MaterialEstimator::set_prefetch`).
 //!
-//! `cargo run --release -p ml_worker --example estimator_parts -- target/bench_model`
+//! `cargo run --release -p ml_worker --example estimator_parts -- target/bench_model`;
+//! `KERNELS=portable` (or avx512, avx2, library) forces a kernel set.
 
 use std::time::Instant;
 
@@ -26,6 +27,8 @@ fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
+    let kernels = ml_worker::nn::kernel_set::KernelSet::force_from_env("KERNELS").expect("KERNELS");
+    println!("{}", kernels.describe());
     let dir = std::env::args()
         .nth(1)
         .unwrap_or("target/bench_model".into());

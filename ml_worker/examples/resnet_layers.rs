@@ -14,14 +14,8 @@ use ml_worker::nn::layers::conv2d::GemmConv2d;
 type Layer = (usize, usize, usize, usize, usize, usize, usize, usize);
 
 fn main() {
-    if let Ok(name) = std::env::var("KERNELS") {
-        let set = ml_worker::nn::kernel_set::KernelSet::from_name(&name).expect("KERNELS");
-        set.force().expect("KERNELS");
-    }
-    println!(
-        "{}",
-        ml_worker::nn::kernel_set::KernelSet::active().describe()
-    );
+    let kernels = ml_worker::nn::kernel_set::KernelSet::force_from_env("KERNELS").expect("KERNELS");
+    println!("{}", kernels.describe());
     // On a pool thread, as the passes run: a product called from outside the pool pays a
     // cross-thread wake-up (tens of µs in this VM) that the trunk's own calls never see.
     rayon::ThreadPoolBuilder::new()

@@ -147,6 +147,15 @@ impl KernelSet {
         Ok(())
     }
 
+    /// Forces the set named by the environment variable `var` where it is set (the examples'
+    /// `KERNELS=portable`), and returns the set in force either way.
+    pub fn force_from_env(var: &str) -> Result<Self, KernelSetError> {
+        if let Ok(name) = std::env::var(var) {
+            Self::from_name(&name)?.force()?;
+        }
+        Ok(Self::active())
+    }
+
     /// Whether the set's sums are fused multiply-adds, one rounding per step.
     pub fn fused(self) -> bool {
         match self {
