@@ -20,21 +20,21 @@ mkdir -p "$out"
   > "$out/status.jsonl" 2> "$out/summary.txt" &
 pid=$!
 start=$(date +%s)
+# Sleeps up to $1 seconds, waking within a second of the run's end.
+pause() {
+  for _ in $(seq "$1"); do
+    kill -0 "$pid" 2> /dev/null || return 0
+    sleep 1
+  done
+}
 echo "seconds,vm_rss_kib,vm_hwm_kib" > "$out/rss.csv"
 # The first sample once the models are loaded (a sample at second 0 reads the bare process).
-for _ in $(seq 10); do
-  kill -0 "$pid" 2> /dev/null || break
-  sleep 1
-done
+pause 10
 while kill -0 "$pid" 2> /dev/null; do
   rss=$(awk '/^VmRSS:/ {print $2}' "/proc/$pid/status" 2> /dev/null || true)
   hwm=$(awk '/^VmHWM:/ {print $2}' "/proc/$pid/status" 2> /dev/null || true)
   [ -n "$rss" ] && echo "$(( $(date +%s) - start )),$rss,$hwm" >> "$out/rss.csv"
-  # One sample a minute, but notice the end within a second.
-  for _ in $(seq 60); do
-    kill -0 "$pid" 2> /dev/null || break
-    sleep 1
-  done
+  pause 60
 done
 rc=0
 wait "$pid" || rc=$?
