@@ -202,6 +202,17 @@ pub fn portable_madd(a: f32, b: f32, c: f32) -> f32 {
     }
 }
 
+/// [`portable_madd`] on four lanes at once: the same rounding in each lane (`wide` fuses
+/// exactly where [`PORTABLE_FUSED`] holds: x86-64 with FMA in the base set, and aarch64).
+#[inline(always)]
+pub fn portable_madd4(a: wide::f32x4, b: wide::f32x4, c: wide::f32x4) -> wide::f32x4 {
+    if PORTABLE_FUSED {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
 /// `dst = lhs · rhs` on the `gemm` crate's kernels (the library set's products): `dst` is
 /// `m × n` and `rhs` `k × n`, both row-major; `lhs` is `m × k` with row stride `lhs_rs` and
 /// column stride `lhs_cs` (1 and k for row-major, or a packed block's 1 and 16). On rayon's

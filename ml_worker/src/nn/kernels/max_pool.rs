@@ -60,6 +60,7 @@ fn max_pool_plane_on(
     w: usize,
     dst: &mut [f32],
 ) {
+    #[cfg(target_arch = "x86_64")]
     use crate::nn::kernel_set::KernelSet;
     match set {
         #[cfg(target_arch = "x86_64")]

@@ -13,7 +13,7 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape};
 use rayon::prelude::*;
 
-use crate::nn::kernel_set::{KernelSet, portable_madd};
+use crate::nn::kernel_set::{KernelSet, portable_madd4};
 
 /// Rows per block: one AVX-512 register of f32.
 pub const BLOCK: usize = 16;
@@ -118,6 +118,13 @@ impl PackedMatrix {
         let run_block = |b: usize, dst: &mut [f32]| {
             let valid = (rows - b * BLOCK).min(BLOCK);
             let span = b * cols * BLOCK..(b + 1) * cols * BLOCK;
+            if kernel == Kernel::Portable {
+                match &self.values {
+                    Values::F32(v) => block_portable(&v[span], x, n, valid, dst),
+                    Values::Bf16(v) => block_portable(&v[span], x, n, valid, dst),
+                }
+                return;
+            }
             let mut j0 = 0;
             while j0 < n {
                 j0 = match &self.values {
@@ -512,9 +519,59 @@ unsafe fn block_avx2<T: Weight, const N: usize>(
     out
 }
 
+/// Columns of W per pass of the portable kernel: 256 × 16 weights (16 KB as f32), which stay
+/// in L1 while every pair of `x`'s columns reads them.
+const PORTABLE_CHUNK: usize = 256;
+
+/// One block (`valid` rows of `dst`, `valid × n`) in plain arithmetic: a chunk of W's columns
+/// at a time, and in each chunk two columns of `x` at a time ([`block_body`] with N ≤ 2),
+/// continued from the stored partials after the first chunk. A block's 16 rows × 2 columns
+/// are 8 four-lane accumulators, which fit the 16 registers of SSE2 or NEON with the weights
+/// and a broadcast; a wider N is spilled to the stack at every step (the AVX kernels hold N
+/// = 16 in registers, so they read each weight once per product instead). The outputs are
+/// the same in-order sums over the columns.
+fn block_portable<T: Weight>(blk: &[T], x: &[f32], n: usize, valid: usize, dst: &mut [f32]) {
+    let cols = blk.len() / BLOCK;
+    assert!(
+        x.len() >= cols * n && dst.len() >= valid * n && valid <= BLOCK,
+        "packed portable block"
+    );
+    for c0 in (0..cols).step_by(PORTABLE_CHUNK) {
+        let c1 = (c0 + PORTABLE_CHUNK).min(cols);
+        let chunk = &blk[c0 * BLOCK..c1 * BLOCK];
+        // Columns c0 .. c1 of x, from its column j0 on (block_body reads x[c·n + j0 ..]).
+        let xs = &x[c0 * n..c1 * n];
+        let mut j0 = 0;
+        while j0 < n {
+            macro_rules! width {
+                ($N:literal) => {{
+                    // The previous chunks' sums (stored exactly), continued in column order.
+                    let mut acc = [[0f32; BLOCK]; $N];
+                    if c0 > 0 {
+                        for (j, a) in acc.iter_mut().enumerate() {
+                            for (i, ai) in a.iter_mut().enumerate().take(valid) {
+                                *ai = dst[i * n + j0 + j];
+                            }
+                        }
+                    }
+                    let acc = block_sum::<T, $N>(acc, chunk, xs, n, j0);
+                    for (j, a) in acc.iter().enumerate() {
+                        for (i, ai) in a.iter().enumerate().take(valid) {
+                            dst[i * n + j0 + j] = *ai;
+                        }
+                    }
+                    j0 + $N
+                }};
+            }
+            j0 = if n - j0 >= 2 { width!(2) } else { width!(1) };
+        }
+    }
+}
+
 /// One block of 16 rows against columns `j0 .. j0 + N` of `x` (`cols × n`): for each column
 /// of W, its 16 weights times each of the N broadcast values, accumulated in column order with
-/// [`portable_madd`] (the portable kernel; the compiler vectorises the 16 lanes).
+/// [`portable_madd4`] (in plain arithmetic; the portable set runs it through
+/// [`block_portable`], N ≤ 2 at a time).
 #[inline(always)]
 fn block_body<T: Weight, const N: usize>(
     blk: &[T],
@@ -522,18 +579,67 @@ fn block_body<T: Weight, const N: usize>(
     n: usize,
     j0: usize,
 ) -> [[f32; BLOCK]; N] {
-    let mut acc = [[0f32; BLOCK]; N];
-    for (c, wc) in blk.chunks_exact(BLOCK).enumerate() {
-        let wc: &[T; BLOCK] = wc.try_into().expect("block");
-        let wv: [f32; BLOCK] = std::array::from_fn(|i| wc[i].value());
-        let xr = &x[c * n + j0..c * n + j0 + N];
-        for (a, xv) in acc.iter_mut().zip(xr) {
-            for i in 0..BLOCK {
-                a[i] = portable_madd(wv[i], *xv, a[i]);
+    block_sum([[0f32; BLOCK]; N], blk, x, n, j0)
+}
+
+/// [`block_body`] continued from the sums `acc`.
+#[inline(always)]
+fn block_sum<T: Weight, const N: usize>(
+    acc: [[f32; BLOCK]; N],
+    blk: &[T],
+    x: &[f32],
+    n: usize,
+    j0: usize,
+) -> [[f32; BLOCK]; N] {
+    let steps = blk.len() / BLOCK;
+    assert!(
+        steps == 0 || (steps - 1) * n + j0 + N <= x.len(),
+        "packed block: x too short"
+    );
+    // SAFETY: `steps` columns of BLOCK weights lie inside `blk`, and x's values read (column
+    // c, j0 .. j0 + N, for c < steps) inside `x` (asserted).
+    unsafe { block_steps(acc, blk.as_ptr(), x.as_ptr().add(j0), n, steps) }
+}
+
+/// The sums of [`block_sum`] over `steps` columns: column c's 16 weights at `w + 16c`, its N
+/// values of x at `x + c·n`, in four-lane vectors ([`wide::f32x4`]: SSE2 on x86-64, NEON on
+/// aarch64, plain arrays elsewhere). Left to itself, the compiler packed the N columns' values
+/// into one register and shuffled the weights to meet them at every step.
+///
+/// # Safety
+/// Every value read inside its allocation.
+#[inline(always)]
+unsafe fn block_steps<T: Weight, const N: usize>(
+    acc: [[f32; BLOCK]; N],
+    w: *const T,
+    x: *const f32,
+    n: usize,
+    steps: usize,
+) -> [[f32; BLOCK]; N] {
+    use wide::f32x4;
+    let quarter = |a: &[f32; BLOCK], v: usize| {
+        f32x4::from([a[4 * v], a[4 * v + 1], a[4 * v + 2], a[4 * v + 3]])
+    };
+    let mut vacc: [[f32x4; 4]; N] =
+        std::array::from_fn(|j| std::array::from_fn(|v| quarter(&acc[j], v)));
+    for c in 0..steps {
+        // SAFETY: as the caller guarantees.
+        let wc = unsafe { &*(w.add(c * BLOCK) as *const [T; BLOCK]) };
+        let wv: [f32x4; 4] = std::array::from_fn(|v| {
+            f32x4::from(std::array::from_fn::<f32, 4, _>(|i| wc[4 * v + i].value()))
+        });
+        for (j, a) in vacc.iter_mut().enumerate() {
+            // SAFETY: as the caller guarantees.
+            let xj = f32x4::splat(unsafe { *x.add(c * n + j) });
+            for v in 0..4 {
+                a[v] = portable_madd4(wv[v], xj, a[v]);
             }
         }
     }
-    acc
+    std::array::from_fn(|j| {
+        let q = vacc[j].map(|v| v.to_array());
+        std::array::from_fn(|i| q[i / 4][i % 4])
+    })
 }
 
 /// `W · X` as a candle op on `X` (contiguous f32, `cols × n`), with `W` packed.

@@ -99,6 +99,7 @@ impl Lines {
     /// Requests line `i` (< `count`) into the cache. A prefetch never faults and never changes
     /// memory, so any address is sound; the regions are live for the pass (see [`during`]).
     #[inline(always)]
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub fn fetch(self, i: usize) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: a prefetch is a hint: it reads no value into the program and cannot fault.

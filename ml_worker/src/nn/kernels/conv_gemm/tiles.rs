@@ -7,7 +7,7 @@
 use std::ops::Range;
 
 use super::{Epilogue, ROWS, TILE};
-use crate::nn::kernel_set::{KernelSet, portable_madd};
+use crate::nn::kernel_set::{KernelSet, portable_madd4};
 use crate::nn::kernels::prefetch::Lines;
 use crate::nn::kernels::unfold::PhaseSplit;
 
@@ -21,7 +21,8 @@ unsafe impl Send for SharedOut {}
 unsafe impl Sync for SharedOut {}
 
 impl SharedOut {
-    /// The output's first element.
+    /// The output's first element (the vector kernels' masked stores write through it).
+    #[cfg(target_arch = "x86_64")]
     pub(super) fn ptr(self) -> *mut f32 {
         self.0
     }
@@ -57,7 +58,8 @@ pub(super) struct TileOut<'a> {
     /// The chunk ends the sum (the epilogue runs and the final values are stored).
     pub(super) last: bool,
     /// Cache lines to prefetch for a later layer, one per step of the sum (the AVX-512
-    /// kernels; see [`crate::nn::kernels::prefetch`]).
+    /// kernels; see [`crate::nn::kernels::prefetch`]). Only x86-64's kernels prefetch.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(super) prefetch: Lines,
 }
 
@@ -412,35 +414,68 @@ unsafe fn tile_direct_avx512(
 }
 
 /// Rows of a portable sub-tile.
-const SUB_ROWS: usize = 4;
-/// Positions of a portable sub-tile: small enough that its 32 sums stay in registers (eight
-/// SSE or NEON registers), so the compiler's vectorised loop reads each value once per step.
-const SUB_POSITIONS: usize = 8;
+const SUB_ROWS: usize = 2;
+/// Positions of a portable sub-tile (one AVX-512 register's worth). Its 2 × 16 sums are eight
+/// four-lane registers (SSE2 or NEON); with the 4 registers of positions and a broadcast
+/// weight, 13 of the 16 registers those have, so nothing is spilled. Each step broadcasts 2
+/// weights for 8 multiply-adds: the earlier 4 rows × 8 positions broadcast 4, and a broadcast
+/// costs a shuffle on the same units as the arithmetic (one pass on one thread 28.2 → 25.8 ms,
+/// the fastest of 20 runs each).
+const SUB_POSITIONS: usize = 16;
+// Sub-tiles cover a tile's positions and a block's rows exactly.
+const _: () = assert!(
+    TILE.is_multiple_of(SUB_POSITIONS) && SUB_POSITIONS == 16 && ROWS.is_multiple_of(SUB_ROWS)
+);
 
-/// A portable sub-tile's sums: rows `r0 .. r0 + SUB_ROWS` of the block, positions `q0 ..`, at
-/// step k the SUB_POSITIONS values `x(k)` times the block's weights for patch row `k0 + k`.
-/// The sums run on a local copy of the accumulators (written back at the end), so that the
-/// compiler keeps them in registers and vectorises the lanes.
+/// A portable sub-tile's sums: rows `r0 .. r0 + SUB_ROWS` of the block, positions `q0 ..`,
+/// for each of `steps` steps k the SUB_POSITIONS values at `x(k)` times the block's weights for
+/// patch row k (at `w + k·ROWS + r0`). The sums run on a local copy of the accumulators
+/// (written back at the end), so that the compiler keeps them in registers and vectorises the
+/// lanes ([`wide::f32x4`]: SSE2 on x86-64, NEON on aarch64, arrays elsewhere); the reads are
+/// unchecked, because a bounds check and an iterator's end test per step were a quarter of the
+/// loop's instructions.
+///
+/// # Safety
+/// For every k < `steps`, SUB_POSITIONS values readable at `x(k)` and SUB_ROWS weights at
+/// `w + k·ROWS + r0`.
 #[inline(always)]
-fn portable_steps<'x>(
+unsafe fn portable_steps(
     acc_out: &mut [[f32; SUB_POSITIONS]; SUB_ROWS],
-    blk: &[f32],
-    k0: usize,
+    w: *const f32,
     r0: usize,
-    xs: impl Iterator<Item = &'x [f32]>,
+    steps: usize,
+    x: impl Fn(usize) -> *const f32,
 ) {
-    let mut acc = *acc_out;
-    for (k, x) in xs.enumerate() {
-        let x: [f32; SUB_POSITIONS] = x[..SUB_POSITIONS].try_into().expect("sub-tile");
-        let at = (k0 + k) * ROWS + r0;
-        let wk: [f32; SUB_ROWS] = blk[at..at + SUB_ROWS].try_into().expect("sub-tile");
+    use wide::f32x4;
+    const LANES: usize = SUB_POSITIONS / 4;
+    let mut acc: [[f32x4; LANES]; SUB_ROWS] = acc_out.map(|row| {
+        std::array::from_fn(|v| {
+            f32x4::from([row[4 * v], row[4 * v + 1], row[4 * v + 2], row[4 * v + 3]])
+        })
+    });
+    for k in 0..steps {
+        // SAFETY: as the caller guarantees.
+        let (xk, wk) = unsafe {
+            (
+                *(x(k) as *const [f32; SUB_POSITIONS]),
+                *(w.add(k * ROWS + r0) as *const [f32; SUB_ROWS]),
+            )
+        };
+        let xv: [f32x4; LANES] = std::array::from_fn(|v| {
+            f32x4::from([xk[4 * v], xk[4 * v + 1], xk[4 * v + 2], xk[4 * v + 3]])
+        });
         for i in 0..SUB_ROWS {
-            for l in 0..SUB_POSITIONS {
-                acc[i][l] = portable_madd(wk[i], x[l], acc[i][l]);
+            let wi = f32x4::splat(wk[i]);
+            for v in 0..LANES {
+                acc[i][v] = portable_madd4(wi, xv[v], acc[i][v]);
             }
         }
     }
-    *acc_out = acc;
+    for (out, row) in acc_out.iter_mut().zip(&acc) {
+        for (v, lanes) in row.iter().enumerate() {
+            out[4 * v..4 * v + 4].copy_from_slice(&lanes.to_array());
+        }
+    }
 }
 
 /// Stores a portable sub-tile (the epilogue applied when `last`), its valid rows and
@@ -489,18 +524,24 @@ unsafe fn tile_direct_portable(
     bases: [usize; 3],
     out: &TileOut<'_>,
 ) {
-    for r0 in (0..out.valid).step_by(SUB_ROWS) {
-        for q0 in (0..out.n).step_by(SUB_POSITIONS) {
-            // Positions q0 .. q0 + 8 lie in one register of 16 of the AVX-512 layout.
-            let base = bases[q0 / 16] + q0 % 16;
+    assert!(
+        out.n <= TILE && out.valid <= ROWS && offsets.len() * ROWS <= blk.len(),
+        "conv gemm direct tile"
+    );
+    for q0 in (0..out.n).step_by(SUB_POSITIONS) {
+        for r0 in (0..out.valid).step_by(SUB_ROWS) {
+            // Positions q0 .. q0 + 16 are one register of the AVX-512 layout.
+            let base = bases[q0 / 16];
             let mut acc = [[0f32; SUB_POSITIONS]; SUB_ROWS];
+            let (xs, offs) = (data.as_ptr(), offsets.as_ptr());
             // SAFETY: 16 values from each base that holds positions, plus every offset, lie
-            // inside `data` (the caller's guarantee), and these 8 are among them. Unchecked:
-            // a bounds check per step was a third of the loop's instructions.
-            let xs = offsets
-                .iter()
-                .map(|off| unsafe { data.get_unchecked(base + off..base + off + SUB_POSITIONS) });
-            portable_steps(&mut acc, blk, 0, r0, xs);
+            // inside `data` (the caller's guarantee), and these are those 16; k stays
+            // below `offsets.len()`, whose steps' weights lie inside `blk` (asserted).
+            unsafe {
+                portable_steps(&mut acc, blk.as_ptr(), r0, offsets.len(), |k| {
+                    xs.add(base + *offs.add(k))
+                })
+            };
             // SAFETY: as the caller guarantees.
             unsafe { portable_store(&acc, r0, q0, out) };
         }
@@ -514,6 +555,13 @@ unsafe fn tile_direct_portable(
 /// `out`'s tile inside the output and this task's alone.
 #[inline(never)]
 unsafe fn tile_portable(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &TileOut<'_>) {
+    assert!(
+        out.n <= TILE
+            && out.valid <= ROWS
+            && ks.end * ROWS <= blk.len()
+            && chunk.len() >= ks.len() * TILE,
+        "conv gemm tile"
+    );
     for r0 in (0..out.valid).step_by(SUB_ROWS) {
         for q0 in (0..out.n).step_by(SUB_POSITIONS) {
             let mut acc = [[0f32; SUB_POSITIONS]; SUB_ROWS];
@@ -526,8 +574,18 @@ unsafe fn tile_portable(blk: &[f32], chunk: &[f32], ks: Range<usize>, out: &Tile
                     }
                 }
             }
-            let xs = (0..ks.len()).map(|at| &chunk[at * TILE + q0..at * TILE + q0 + SUB_POSITIONS]);
-            portable_steps(&mut acc, blk, ks.start, r0, xs);
+            let xs = chunk.as_ptr();
+            // SAFETY: panel row k holds TILE values, q0 + SUB_POSITIONS ≤ TILE of them, and
+            // the block's columns ks lie inside `blk` (asserted).
+            unsafe {
+                portable_steps(
+                    &mut acc,
+                    blk.as_ptr().add(ks.start * ROWS),
+                    r0,
+                    ks.len(),
+                    |k| xs.add(k * TILE + q0),
+                )
+            };
             // SAFETY: as the caller guarantees.
             unsafe { portable_store(&acc, r0, q0, out) };
         }
