@@ -1,6 +1,7 @@
 //! One physics step of the DLO (60 segments, h = 2 ms) with its held end dragged over the
-//! crank board and the other end clamped, and the same in free space: what the simulated world
-//! spends per controller cycle. Reported, never asserted (BENCHMARKS.md).
+//! crank board and the other end clamped, the same in free space, and with self-contact on:
+//! what the simulated world spends per controller cycle. Reported, never asserted
+//! (BENCHMARKS.md).
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use dlo_config::Material;
@@ -8,10 +9,11 @@ use sim::dlo::{Board, DloParams, FreeSpace, Obstacle, Rod, RodSettings, crank_ce
 
 const H: f64 = 0.002;
 
-fn dragged(material: Material) -> Rod {
+fn dragged(material: Material, self_contact: bool) -> Rod {
     let p = DloParams::of(material);
     let settings = RodSettings {
         segments: 60,
+        self_contact,
         ..RodSettings::default()
     };
     let mut rod = Rod::straight(p, settings, [0.0, 0.0, 0.004], [1.0, 0.0, 0.0]);
@@ -20,8 +22,14 @@ fn dragged(material: Material) -> Rod {
     rod
 }
 
-fn bench_step(c: &mut Criterion, name: &str, material: Material, obstacle: &dyn Obstacle) {
-    let mut rod = dragged(material);
+fn bench_step(
+    c: &mut Criterion,
+    name: &str,
+    material: Material,
+    obstacle: &dyn Obstacle,
+    self_contact: bool,
+) {
+    let mut rod = dragged(material, self_contact);
     let n = rod.nodes().len();
     let mut k = 0u64;
     let drive = |rod: &mut Rod, k: &mut u64| {
@@ -48,13 +56,22 @@ fn rod_step(c: &mut Criterion) {
             &format!("rod step 60 seg, {}, crank board", m.name()),
             m,
             &board,
+            false,
         );
     }
+    bench_step(
+        c,
+        "rod step 60 seg, cotton, crank board, self-contact",
+        Material::Cotton,
+        &board,
+        true,
+    );
     bench_step(
         c,
         "rod step 60 seg, silicone, free space",
         Material::Silicone,
         &FreeSpace,
+        false,
     );
 }
 

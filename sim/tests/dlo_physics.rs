@@ -524,3 +524,105 @@ fn the_groove_distance_matches_brute_force() {
         }
     }
 }
+
+/// A hairpin of `params` on the floor (z = 0): a bottom arm along +x resting on it, a vertical
+/// half turn of radius 2r at x = 0, and a top arm 4r above the bottom one (one diameter of air
+/// between their surfaces), released to fall onto it.
+fn stacked_hairpin(params: DloParams, self_contact: bool) -> Rod {
+    let r = params.radius();
+    let arm = 0.15;
+    let turn = 2.0 * r;
+    let mut p = params;
+    let length = 2.0 * arm + std::f64::consts::PI * turn;
+    let segments = 60;
+    p.length = length;
+    let l = length / segments as f64;
+    let at = |s: f64| -> Vec3 {
+        if s <= arm {
+            [arm - s, 0.0, r]
+        } else if s <= arm + std::f64::consts::PI * turn {
+            let a = (s - arm) / turn;
+            [-turn * a.sin(), 0.0, r + turn - turn * a.cos()]
+        } else {
+            [s - arm - std::f64::consts::PI * turn, 0.0, r + 2.0 * turn]
+        }
+    };
+    let nodes: Vec<Vec3> = (0..=segments).map(|i| at(i as f64 * l)).collect();
+    let settings = RodSettings {
+        self_contact,
+        ..RodSettings::default()
+    };
+    Rod::from_nodes(p, settings, nodes)
+}
+
+/// Mean height of the nodes of the arm that starts at node `from` (`count` of them).
+fn arm_height(rod: &Rod, from: usize, count: usize) -> f64 {
+    rod.nodes()[from..from + count]
+        .iter()
+        .map(|x| x[2])
+        .sum::<f64>()
+        / count as f64
+}
+
+#[test]
+fn with_self_contact_a_strand_falling_onto_another_rests_on_it_and_without_falls_through() {
+    let floor = Slope { angle: 0.0 };
+    let p = DloParams::of(Material::Cotton);
+    let r = p.radius();
+    let mut outcomes = Vec::new();
+    for self_contact in [true, false] {
+        let mut rod = stacked_hairpin(p, self_contact);
+        let n = rod.nodes().len();
+        let mut closest = f64::INFINITY;
+        for _ in 0..(1.5 / H) as usize {
+            rod.step(H, &floor);
+            let gap = sim::dlo::self_contact::first_gap(r, rod.segment_length());
+            closest = closest.min(sim::dlo::self_contact::min_distance(rod.nodes(), gap));
+        }
+        // The arms' first 15 nodes from each end: well away from the turn.
+        let (bottom, top) = (arm_height(&rod, 0, 15), arm_height(&rod, n - 15, 15));
+        outcomes.push((self_contact, closest, bottom, top, rod.report()));
+    }
+    let (_, closest, bottom, top, report) = outcomes[0];
+    // Resting on the bottom arm: one diameter above it, never closer than 90 % of one on the
+    // way down or at rest.
+    assert!(
+        closest > 1.8 * r,
+        "self-contact: the strands came within {closest} m (diameter {})",
+        2.0 * r
+    );
+    assert!(
+        (top - bottom - 2.0 * r).abs() < 0.3 * r,
+        "self-contact: the top arm at {top} m over the bottom one at {bottom} m"
+    );
+    assert!(report.self_contacts > 0, "{report:?}");
+    let (_, closest, bottom, top, report) = outcomes[1];
+    assert!(
+        closest < 0.5 * r && (top - bottom).abs() < 0.3 * r,
+        "without self-contact the top arm falls through to the floor: closest {closest}, \
+         arms at {bottom} and {top}"
+    );
+    assert_eq!((report.self_contacts, report.max_self_overlap), (0, 0.0));
+}
+
+#[test]
+fn self_contact_is_deterministic_and_settles() {
+    let floor = Slope { angle: 0.0 };
+    let run = || {
+        let mut rod = stacked_hairpin(DloParams::of(Material::ThinAcrylic), true);
+        let energy0 = rod.gravity_energy() + rod.bending_energy();
+        settle(&mut rod, 2.0, &floor);
+        let energy = rod.gravity_energy() + rod.bending_energy() + rod.kinetic_energy();
+        let bits: Vec<u64> = rod.nodes().iter().flatten().map(|v| v.to_bits()).collect();
+        (bits, energy0, energy, rod.kinetic_energy())
+    };
+    let (a, e0, e1, kinetic) = run();
+    let (b, ..) = run();
+    assert_eq!(a, b, "the same inputs give the same bits with self-contact");
+    // No energy from nowhere: the strands' contact only dissipates.
+    assert!(e1 < e0, "energy grew from {e0} to {e1} J");
+    assert!(
+        kinetic < 1e-3 * (e0 - e1).max(1e-9),
+        "still moving: {kinetic} J"
+    );
+}

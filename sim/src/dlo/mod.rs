@@ -8,6 +8,7 @@ pub mod board;
 pub mod expert;
 pub mod material;
 pub mod rod;
+pub mod self_contact;
 pub mod success;
 pub mod world;
 

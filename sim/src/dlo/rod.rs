@@ -23,6 +23,7 @@
 
 use super::banded::{Ldlt, Pentadiagonal, solve_tridiagonal};
 use super::material::{DloParams, GRAVITY};
+use super::self_contact;
 
 /// A 3-D point or vector, m.
 pub type Vec3 = [f64; 3];
@@ -84,16 +85,22 @@ pub struct RodSettings {
     pub air_damping: f64,
     /// Gravity on (the tests switch it off to check energy).
     pub gravity: bool,
+    /// The rod collides with itself (segment against segment, frictionless; see
+    /// [`super::self_contact`]). Off by default: no task of the boards needs it, and it costs
+    /// a test of every pair of segments in every pass.
+    pub self_contact: bool,
 }
 
 impl Default for RodSettings {
-    /// 55 segments (9.1 mm for the 0.50 m DLOs), 6 sweeps, air damping 0.2 1/s.
+    /// 55 segments (9.1 mm for the 0.50 m DLOs), 2 sweeps, air damping 0.2 1/s, no
+    /// self-contact.
     fn default() -> Self {
         Self {
             segments: 55,
             sweeps: 2,
             air_damping: 0.2,
             gravity: true,
+            self_contact: false,
         }
     }
 }
@@ -112,6 +119,10 @@ pub struct StepReport {
     pub contacts: usize,
     /// Deepest penetration of a sample's surface into the obstacle after the step, m.
     pub max_penetration: f64,
+    /// With self-contact on: pairs of segments the last pass found closer than a diameter.
+    pub self_contacts: usize,
+    /// With self-contact on: the deepest overlap of two segments the last pass found, m.
+    pub max_self_overlap: f64,
 }
 
 /// The damping ratio's reference: the first bending mode of a clamped cantilever this long.
@@ -322,6 +333,16 @@ impl Rod {
     pub fn set_air_damping(&mut self, per_second: f64) {
         self.settings.air_damping = per_second;
         self.factored = None;
+    }
+
+    /// Turns the rod's contact with itself on or off from the next step
+    /// ([`RodSettings::self_contact`]).
+    pub fn set_self_contact(&mut self, on: bool) {
+        self.settings.self_contact = on;
+        if !on {
+            self.report.self_contacts = 0;
+            self.report.max_self_overlap = 0.0;
+        }
     }
 
     /// Pins node `i` to `at` at the end of every following step (None releases it). The node's
@@ -572,6 +593,7 @@ impl Rod {
         self.over_pull = false;
         let r = self.params.radius();
         let (mu_s, mu_k) = (self.params.friction_static, self.params.friction_kinetic);
+        let self_gap = self_contact::first_gap(r, self.rest_len);
         for _ in 0..self.settings.sweeps {
             self.project_lengths(compliance);
             // Samples: every node, then every segment midpoint (a midpoint stops a segment from
@@ -604,10 +626,18 @@ impl Rod {
                     self.applied[s][ax] += delta[ax];
                 }
             }
+            if self.settings.self_contact {
+                // In the same passes as the lengths and the board, so that each sees the
+                // others' corrections (the next pass's lengths restore what this one bends).
+                let found = self_contact::project(&mut self.p, &self.winv, r, self_gap);
+                self.report.self_contacts = found.pairs;
+                self.report.max_self_overlap = found.deepest;
+            }
         }
         self.apply_friction(mu_s, mu_k);
         // Friction moved samples back independently: restore the lengths once more.
         self.project_lengths(compliance);
+
         if self.over_pull {
             // An over-pulled rod's multipliers are not an equilibrium's: carried into the next
             // prediction (an explicit push of the stiff stretch spring) they would yank the

@@ -415,6 +415,12 @@ impl World {
         &self.board
     }
 
+    /// Turns the DLO's contact with itself on or off (off as placed; see
+    /// [`RodSettings::self_contact`]), e.g. for a limp DLO that may coil on the board.
+    pub fn set_self_contact(&mut self, on: bool) {
+        self.rod.set_self_contact(on);
+    }
+
     /// The DLO.
     pub fn rod(&self) -> &Rod {
         &self.rod
@@ -513,6 +519,40 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_released_limp_dlo_with_self_contact_never_passes_through_itself() {
+        // Cotton released from the SV start (hanging from the gripper) piles on the board and
+        // crosses itself: with self-contact on, no two strands come closer than 90 % of its
+        // diameter; off, they pass through one another.
+        let closest = |on: bool| {
+            let mut w = World::new(Task::SV, Material::Cotton, 1, TCP, DOWN);
+            w.set_self_contact(on);
+            assert_eq!(w.rod().settings().self_contact, on);
+            let r = w.rod().params().radius();
+            let gap = crate::dlo::self_contact::first_gap(r, w.rod().segment_length());
+            let mut closest = f64::INFINITY;
+            for k in 0..(2.0 / STEP) as usize {
+                w.step(TCP, DOWN, k < 100);
+                let now = crate::dlo::self_contact::min_distance(w.rod().nodes(), gap);
+                closest = closest.min(now);
+            }
+            assert!(!w.held());
+            assert!(w.rod().nodes().iter().flatten().all(|v| v.is_finite()));
+            (closest, r)
+        };
+        let (with, r) = closest(true);
+        assert!(
+            with > 1.8 * r,
+            "strands {with} m apart, diameter {}",
+            2.0 * r
+        );
+        let (without, _) = closest(false);
+        assert!(
+            without < r,
+            "without self-contact the strands came within {without} m"
+        );
     }
 
     #[test]
