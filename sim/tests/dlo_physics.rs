@@ -626,3 +626,208 @@ fn self_contact_is_deterministic_and_settles() {
         "still moving: {kinetic} J"
     );
 }
+
+/// A 3-node rod of `params` held bent by pins at all three nodes: its middle node's second
+/// difference is 8 mm along −y.
+fn held_bend(params: DloParams) -> Rod {
+    let nodes = vec![[-0.01, 0.0, 0.0], [0.0, 0.004, 0.0], [0.01, 0.0, 0.0]];
+    let mut p = params;
+    p.length = 2.0 * (0.01f64.powi(2) + 0.004f64.powi(2)).sqrt();
+    let settings = RodSettings {
+        gravity: false,
+        plastic_set: true,
+        ..RodSettings::default()
+    };
+    let mut rod = Rod::from_nodes(p, settings, nodes.clone());
+    for (i, at) in nodes.into_iter().enumerate() {
+        rod.pin(i, Some(at));
+    }
+    rod
+}
+
+#[test]
+fn a_bend_held_beyond_the_yield_creeps_towards_it_by_the_flow_law() {
+    let l = (0.01f64.powi(2) + 0.004f64.powi(2)).sqrt();
+    // Yield at a second difference of 2 mm (of the 8 mm held), τ = 0.5 s, held for 1 s.
+    let (yield_bend, tau, steps) = (0.002, 0.5, 500);
+    let mut p = DloParams::of(Material::Cotton);
+    p.plastic = Some(sim::dlo::PlasticSet {
+        yield_curvature: yield_bend / (l * l),
+        creep_time: tau,
+    });
+    let mut rod = held_bend(p);
+    for _ in 0..steps {
+        rod.step(H, &FreeSpace);
+    }
+    // The excess over the rest bend falls as (1 − h/τ) per step towards the yield:
+    // yield + 6 mm × (1 − h/τ)^N, within 0.2 % of yield + 6 mm × e^(−t/τ).
+    let excess = yield_bend + 0.006 * (1.0 - H / tau).powi(steps);
+    let rest = rod.rest_bends()[1];
+    assert!(rest[0].abs() < 1e-15 && rest[2].abs() < 1e-15, "{rest:?}");
+    assert!(
+        (-rest[1] - (0.008 - excess)).abs() < 1e-9,
+        "rest bend {rest:?}, want {} along −y",
+        0.008 - excess
+    );
+    let continuous = yield_bend + 0.006 * (-(steps as f64) * H / tau).exp();
+    assert!((excess / continuous - 1.0).abs() < 0.002);
+    // Below the yield nothing flows; without plastic set nothing does either.
+    p.plastic = Some(sim::dlo::PlasticSet {
+        yield_curvature: 0.009 / (l * l),
+        creep_time: tau,
+    });
+    for (params, on) in [(p, true), (DloParams::of(Material::Cotton), false)] {
+        let mut rod = held_bend(params);
+        rod.set_plastic_set(on);
+        for _ in 0..steps {
+            rod.step(H, &FreeSpace);
+        }
+        assert!(rod.rest_bends().iter().all(|r| *r == [0.0; 3]));
+    }
+}
+
+/// A 10 cm DLO of `material` held bent 90° around a pin of 1 cm radius (its centreline on a
+/// 1 cm + r arc, 3 cm straight before it) for `hold` seconds, then released but for its clamped
+/// first two nodes, without gravity: the angle between its first and last segments once settled,
+/// degrees.
+fn residual_angle(material: Material, plastic: bool, hold: f64) -> f64 {
+    let mut p = DloParams::of(material);
+    p.length = 0.1;
+    let radius = 0.01 + p.radius();
+    let (straight, arc) = (0.03, std::f64::consts::FRAC_PI_2 * radius);
+    let at = |s: f64| -> Vec3 {
+        if s <= straight {
+            [s, 0.0, 0.0]
+        } else if s <= straight + arc {
+            let a = (s - straight) / radius;
+            [straight + radius * a.sin(), radius * (1.0 - a.cos()), 0.0]
+        } else {
+            [straight + radius, radius + s - straight - arc, 0.0]
+        }
+    };
+    let segments = 40;
+    let nodes: Vec<Vec3> = (0..=segments)
+        .map(|i| at(i as f64 * 0.1 / segments as f64))
+        .collect();
+    let settings = RodSettings {
+        gravity: false,
+        plastic_set: plastic,
+        ..RodSettings::default()
+    };
+    let mut rod = Rod::from_nodes(p, settings, nodes.clone());
+    for (i, at) in nodes.iter().enumerate() {
+        rod.pin(i, Some(*at));
+    }
+    settle(&mut rod, hold, &FreeSpace);
+    for i in 2..nodes.len() {
+        rod.pin(i, None);
+    }
+    // Damped by air so that even cotton, limp and without gravity to pull it, has sprung back
+    // as far as it will within the 10 s.
+    rod.set_air_damping(5.0);
+    settle(&mut rod, 10.0, &FreeSpace);
+    let x = rod.nodes();
+    let first = [x[1][0] - x[0][0], x[1][1] - x[0][1], x[1][2] - x[0][2]];
+    let k = x.len() - 1;
+    let last = [
+        x[k][0] - x[k - 1][0],
+        x[k][1] - x[k - 1][1],
+        x[k][2] - x[k - 1][2],
+    ];
+    let dot: f64 = (0..3).map(|a| first[a] * last[a]).sum();
+    let norm = |v: Vec3| (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    (dot / (norm(first) * norm(last)))
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees()
+}
+
+#[test]
+fn the_pin_test_cotton_keeps_its_bend_the_cords_a_little_and_elastic_dlos_none() {
+    // The identification procedure of docs/dlo_world.md on the data file's estimates: held 10 s,
+    // cotton keeps (κ − κ_y)(1 − e^(−10/τ))/κ of 90° ≈ 84°, the thick cord ≈ 13°; silicone has no
+    // plastic set, and without the setting nothing keeps a bend. (Measured: 83.1°, 11.1°, and
+    // 22.0° after a 30 s hold, where the law says 25°; the arc's ends, bent less, keep less.)
+    let cotton = residual_angle(Material::Cotton, true, 10.0);
+    assert!((78.0..88.0).contains(&cotton), "cotton kept {cotton}°");
+    let thick = residual_angle(Material::ThickAcrylic, true, 10.0);
+    assert!((9.0..15.0).contains(&thick), "thick acrylic kept {thick}°");
+    // A longer hold sets more.
+    let thick_longer = residual_angle(Material::ThickAcrylic, true, 30.0);
+    assert!(
+        thick_longer > thick + 7.0,
+        "{thick_longer}° after 30 s, {thick}° after 10 s"
+    );
+    let silicone = residual_angle(Material::Silicone, true, 10.0);
+    let elastic = residual_angle(Material::Cotton, false, 10.0);
+    assert!(silicone < 1.0 && elastic < 1.0, "{silicone}°, {elastic}°");
+}
+
+#[test]
+fn a_set_bend_turns_with_the_dlo_and_plastic_flow_only_dissipates() {
+    // A half circle of 5 cm radius made its own rest shape, spun about its plane's normal at
+    // 2 rad/s for a second without gravity: it keeps its shape (the rest bends turn with it),
+    // with the energy of its deviation from the rest shape below 1 % of what straightening it
+    // would cost.
+    let mut p = DloParams::of(Material::Cotton);
+    let radius = 0.05;
+    p.length = std::f64::consts::PI * radius;
+    let segments = 40;
+    let nodes: Vec<Vec3> = (0..=segments)
+        .map(|i| {
+            let a = std::f64::consts::PI * i as f64 / segments as f64;
+            [radius * a.cos(), radius * a.sin(), 0.3]
+        })
+        .collect();
+    let settings = RodSettings {
+        gravity: false,
+        plastic_set: true,
+        air_damping: 0.0,
+        ..RodSettings::default()
+    };
+    let mut rod = Rod::from_nodes(p, settings, nodes.clone());
+    let straightening = rod.bending_energy();
+    rod.set_rest_shape_to_current();
+    assert!(rod.bending_energy() < 1e-12 * straightening);
+    // Spin about the centre of the circle (0, 0), ω = 2 rad/s about +z: v = ω × x.
+    let mut spun = Rod::from_nodes(p, settings, nodes.clone());
+    spun.set_rest_shape_to_current();
+    let moving: Vec<Vec3> = nodes
+        .iter()
+        .map(|x| [-2.0 * x[1], 2.0 * x[0], 0.0])
+        .collect();
+    spun.set_velocities(&moving);
+    let chord = |r: &Rod| {
+        let x = r.nodes();
+        let (a, b) = (x[0], x[x.len() - 1]);
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    let mut worst: f64 = 0.0;
+    for _ in 0..500 {
+        spun.step(H, &FreeSpace);
+        worst = worst.max(spun.bending_energy());
+    }
+    assert!(
+        worst < 0.01 * straightening,
+        "deviation energy {worst} J against {straightening} J"
+    );
+    assert!(
+        (chord(&spun) / (2.0 * radius) - 1.0).abs() < 0.01,
+        "{}",
+        chord(&spun)
+    );
+    // Released from a bend beyond its yield, free, without gravity: the energy of the deviation
+    // from the rest shape plus the kinetic energy never grows while the bend flows.
+    let mut bent = Rod::from_nodes(p, settings, nodes);
+    let mut last = bent.bending_energy() + bent.kinetic_energy();
+    for k in 0..1000 {
+        bent.step(H, &FreeSpace);
+        let e = bent.bending_energy() + bent.kinetic_energy();
+        assert!(
+            e <= last * (1.0 + 1e-9) + 1e-15,
+            "step {k}: energy {last} → {e}"
+        );
+        last = e;
+    }
+    assert!(bent.rest_bends().iter().any(|r| *r != [0.0; 3]));
+}

@@ -27,6 +27,22 @@ pub struct DloParams {
     pub friction_static: f64,
     /// Kinetic friction coefficient on the board.
     pub friction_kinetic: f64,
+    /// How the DLO keeps a bend (plastic set), where it does; the rod applies it only with
+    /// [`super::RodSettings::plastic_set`] on.
+    #[serde(default)]
+    pub plastic: Option<PlasticSet>,
+}
+
+/// Plastic set: a bend held beyond the yield creeps into the DLO's rest shape, so that it
+/// keeps part of the bend when let go (viscoplastic flow of the rest curvature).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlasticSet {
+    /// Curvature beyond its rest curvature (1/m) that the DLO bears without flowing.
+    pub yield_curvature: f64,
+    /// Time constant of the flow, s: a bend held beyond the yield creeps towards it as
+    /// `exp(−t / creep_time)`.
+    pub creep_time: f64,
 }
 
 /// The four parameter sets as the data file holds them.
@@ -109,6 +125,20 @@ impl DloParams {
         for (name, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("{name} = {v}: must be zero or positive"));
+            }
+        }
+        if let Some(set) = self.plastic {
+            if !(set.yield_curvature.is_finite() && set.yield_curvature >= 0.0) {
+                return Err(format!(
+                    "plastic.yield_curvature = {}: must be zero or positive (1/m)",
+                    set.yield_curvature
+                ));
+            }
+            if !(set.creep_time.is_finite() && set.creep_time > 0.0) {
+                return Err(format!(
+                    "plastic.creep_time = {}: must be a positive number of seconds",
+                    set.creep_time
+                ));
             }
         }
         if self.friction_kinetic > self.friction_static {

@@ -14,6 +14,6 @@ pub mod world;
 
 pub use board::{Board, Profile, crank_centreline, s_centreline};
 pub use expert::{Expert, ExpertCommand, ExpertPhase, ExpertSettings, LookAhead};
-pub use material::DloParams;
+pub use material::{DloParams, PlasticSet};
 pub use rod::{FreeSpace, Locale, Obstacle, Rod, RodSettings, StepReport, Vec3};
 pub use world::{InitialState, World, WorldEvent};

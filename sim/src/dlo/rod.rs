@@ -89,6 +89,9 @@ pub struct RodSettings {
     /// [`super::self_contact`]). Off by default: no task of the boards needs it, and it costs
     /// a test of every pair of segments in every pass.
     pub self_contact: bool,
+    /// The DLO keeps bends held beyond its yield ([`super::material::PlasticSet`], where its
+    /// parameters have one). Off by default: the tasks' results are for elastic DLOs.
+    pub plastic_set: bool,
 }
 
 impl Default for RodSettings {
@@ -101,6 +104,7 @@ impl Default for RodSettings {
             air_damping: 0.2,
             gravity: true,
             self_contact: false,
+            plastic_set: false,
         }
     }
 }
@@ -147,6 +151,12 @@ pub struct Rod {
     pins: Vec<Option<Vec3>>,
     /// Rayleigh stiffness-proportional damping, s.
     beta: f64,
+    /// Per node, the second difference `x_{i−1} − 2x_i + x_{i+1}` of the rest shape (zero for a
+    /// straight DLO; the ends' entries unused), m: where plastic set has moved it, or a
+    /// pre-curved rest shape.
+    rest_bend: Vec<Vec3>,
+    /// Whether any rest bend is not zero (they then turn with the rod every step).
+    curved: bool,
     // Scratch, kept so that a step allocates nothing.
     full: Pentadiagonal,
     system: Pentadiagonal,
@@ -259,6 +269,8 @@ impl Rod {
             mass,
             pins: vec![None; n],
             beta,
+            rest_bend: vec![[0.0; 3]; n],
+            curved: false,
             full: Pentadiagonal::zeros(n),
             system: Pentadiagonal::zeros(n),
             factor: Ldlt::default(),
@@ -296,6 +308,8 @@ impl Rod {
         let mut rod = Rod::from_nodes(params, self.settings, self.x.clone());
         rod.v.clone_from(&self.v);
         rod.pins.clone_from(&self.pins);
+        rod.rest_bend.clone_from(&self.rest_bend);
+        rod.curved = self.curved;
         rod
     }
 
@@ -317,6 +331,15 @@ impl Rod {
     /// Node velocities, m/s.
     pub fn velocities(&self) -> &[Vec3] {
         &self.v
+    }
+
+    /// Sets every node's velocity (m/s), e.g. to start a test in motion.
+    ///
+    /// # Panics
+    /// When `v` does not have one velocity per node.
+    pub fn set_velocities(&mut self, v: &[Vec3]) {
+        assert_eq!(v.len(), self.v.len(), "one velocity per node");
+        self.v.copy_from_slice(v);
     }
 
     /// Rest length of a segment, m.
@@ -345,6 +368,32 @@ impl Rod {
         }
     }
 
+    /// Turns plastic set on or off from the next step ([`RodSettings::plastic_set`]); the rest
+    /// shape it has set so far stays.
+    pub fn set_plastic_set(&mut self, on: bool) {
+        self.settings.plastic_set = on;
+    }
+
+    /// Per node, the second difference of the rest shape (`x_{i−1} − 2x_i + x_{i+1}`, m; the
+    /// ends' entries are zero): about the rest curvature times the segment length squared.
+    pub fn rest_bends(&self) -> &[Vec3] {
+        &self.rest_bend
+    }
+
+    /// Makes the present shape the rest shape (a pre-curved DLO, or one set on its spool).
+    pub fn set_rest_shape_to_current(&mut self) {
+        let n = self.x.len();
+        for c in 1..n - 1 {
+            let (a, b, d) = (self.x[c - 1], self.x[c], self.x[c + 1]);
+            self.rest_bend[c] = [
+                a[0] - 2.0 * b[0] + d[0],
+                a[1] - 2.0 * b[1] + d[1],
+                a[2] - 2.0 * b[2] + d[2],
+            ];
+        }
+        self.curved = self.rest_bend.iter().any(|r| *r != [0.0; 3]);
+    }
+
     /// Pins node `i` to `at` at the end of every following step (None releases it). The node's
     /// velocity over a step is then (at − position)/h: moving the pin drives the node.
     pub fn pin(&mut self, i: usize, at: Option<Vec3>) {
@@ -365,16 +414,17 @@ impl Rod {
             .sum()
     }
 
-    /// Bending energy, J.
+    /// Bending energy relative to the rest shape, J.
     pub fn bending_energy(&self) -> f64 {
         let k = self.params.bending_stiffness / self.rest_len.powi(3);
         (1..self.x.len() - 1)
             .map(|i| {
                 let (a, b, c) = (self.x[i - 1], self.x[i], self.x[i + 1]);
+                let rest = self.rest_bend[i];
                 let dd = [
-                    a[0] - 2.0 * b[0] + c[0],
-                    a[1] - 2.0 * b[1] + c[1],
-                    a[2] - 2.0 * b[2] + c[2],
+                    a[0] - 2.0 * b[0] + c[0] - rest[0],
+                    a[1] - 2.0 * b[1] + c[1] - rest[1],
+                    a[2] - 2.0 * b[2] + c[2] - rest[2],
                 ];
                 0.5 * k * dot(dd, dd)
             })
@@ -467,8 +517,9 @@ impl Rod {
         let hk = h * k;
         for c in 1..n - 1 {
             let (a, b, d) = (self.x[c - 1], self.x[c], self.x[c + 1]);
+            let rest = self.rest_bend[c];
             for (ax, r) in [&mut *rx, &mut *ry, &mut *rz].into_iter().enumerate() {
-                let dd = hk * (a[ax] - 2.0 * b[ax] + d[ax]);
+                let dd = hk * (a[ax] - 2.0 * b[ax] + d[ax] - rest[ax]);
                 r[c - 1] -= dd;
                 r[c] += 2.0 * dd;
                 r[c + 1] -= dd;
@@ -572,6 +623,10 @@ impl Rod {
         let (deepest, contacts) = self.finish_contacts(obstacle);
         self.report.max_penetration = deepest;
         self.report.contacts = contacts;
+        let set = self.params.plastic.filter(|_| self.settings.plastic_set);
+        if self.curved || set.is_some() {
+            self.follow_rest_shape(h, set);
+        }
         for i in 0..n {
             for ax in 0..3 {
                 self.v[i][ax] = (self.p[i][ax] - self.x[i][ax]) / h;
@@ -889,4 +944,78 @@ impl Rod {
         }
         (worst, contacts)
     }
+
+    /// The rest shape over one step, from the shape before it (`x`) to the one after (`p`):
+    /// each node's rest bend turns with the rod's tangent there (the smallest rotation taking
+    /// the old tangent to the new one, so that a set or pre-curved bend moves with the DLO
+    /// rather than stay fixed in space; without twist the rod cannot follow a spin about its own
+    /// tangent), then, with plastic set, flows towards the present bend by `h/τ` of its excess
+    /// over the yield.
+    fn follow_rest_shape(&mut self, h: f64, set: Option<super::material::PlasticSet>) {
+        let n = self.p.len();
+        let l2 = self.rest_len * self.rest_len;
+        // Curvature × l² is the second difference of a circle's nodes l apart.
+        let (yield_bend, rate) = match set {
+            Some(set) => (set.yield_curvature * l2, (h / set.creep_time).min(1.0)),
+            None => (f64::INFINITY, 0.0),
+        };
+        let mut curved = false;
+        for c in 1..n - 1 {
+            let mut rest = self.rest_bend[c];
+            if rest != [0.0; 3] {
+                let before = sub(self.x[c + 1], self.x[c - 1]);
+                let after = sub(self.p[c + 1], self.p[c - 1]);
+                rest = rotate_with(before, after, rest);
+            }
+            let (a, b, d) = (self.p[c - 1], self.p[c], self.p[c + 1]);
+            let excess = [
+                a[0] - 2.0 * b[0] + d[0] - rest[0],
+                a[1] - 2.0 * b[1] + d[1] - rest[1],
+                a[2] - 2.0 * b[2] + d[2] - rest[2],
+            ];
+            let size = norm(excess);
+            if size > yield_bend {
+                let flow = rate * (size - yield_bend) / size;
+                for ax in 0..3 {
+                    rest[ax] += flow * excess[ax];
+                }
+            }
+            self.rest_bend[c] = rest;
+            curved |= rest != [0.0; 3];
+        }
+        self.curved = curved;
+    }
+}
+
+/// `v` turned by the smallest rotation that takes the direction of `from` to that of `to`
+/// (unchanged when either is zero or they are parallel or opposite).
+fn rotate_with(from: Vec3, to: Vec3, v: Vec3) -> Vec3 {
+    let (lf, lt) = (norm(from), norm(to));
+    if lf == 0.0 || lt == 0.0 {
+        return v;
+    }
+    let a = [from[0] / lf, from[1] / lf, from[2] / lf];
+    let b = [to[0] / lt, to[1] / lt, to[2] / lt];
+    let k = [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ];
+    let s2 = dot(k, k);
+    let c = dot(a, b);
+    if s2 < 1e-24 || c <= -1.0 + 1e-12 {
+        return v;
+    }
+    // Rodrigues: v·c + k × v + k·(k·v)·(1 − c)/|k|², with |k| = sin θ and c = cos θ.
+    let kv = [
+        k[1] * v[2] - k[2] * v[1],
+        k[2] * v[0] - k[0] * v[2],
+        k[0] * v[1] - k[1] * v[0],
+    ];
+    let f = dot(k, v) * (1.0 - c) / s2;
+    [
+        v[0] * c + kv[0] + k[0] * f,
+        v[1] * c + kv[1] + k[1] * f,
+        v[2] * c + kv[2] + k[2] * f,
+    ]
 }

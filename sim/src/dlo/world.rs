@@ -421,6 +421,12 @@ impl World {
         self.rod.set_self_contact(on);
     }
 
+    /// Turns the DLO's plastic set on or off (off as placed; see
+    /// [`RodSettings::plastic_set`]): with it, cotton keeps the bends the groove gave it.
+    pub fn set_plastic_set(&mut self, on: bool) {
+        self.rod.set_plastic_set(on);
+    }
+
     /// The DLO.
     pub fn rod(&self) -> &Rod {
         &self.rod
@@ -553,6 +559,32 @@ mod tests {
             without < r,
             "without self-contact the strands came within {without} m"
         );
+    }
+
+    #[test]
+    fn with_plastic_set_cotton_takes_on_the_bends_it_is_held_in_and_without_it_none() {
+        // The C start holds cotton bent between the groove's start and the gripper.
+        for on in [true, false] {
+            let mut w = World::new(Task::C, Material::Cotton, 1, TCP, DOWN);
+            w.set_plastic_set(on);
+            for _ in 0..(2.0 / STEP) as usize {
+                w.step(TCP, DOWN, true);
+            }
+            let l2 = w.rod().segment_length().powi(2);
+            let set = w
+                .rod()
+                .rest_bends()
+                .iter()
+                .map(|b| (b[0] * b[0] + b[1] * b[1] + b[2] * b[2]).sqrt() / l2)
+                .fold(0.0, f64::max);
+            assert!(w.rod().rest_bends().iter().flatten().all(|v| v.is_finite()));
+            if on {
+                // Set beyond cotton's 5 1/m yield somewhere along it.
+                assert!(set > 5.0, "largest rest curvature {set} 1/m");
+            } else {
+                assert_eq!(set, 0.0);
+            }
+        }
     }
 
     #[test]
