@@ -186,6 +186,8 @@ pub struct Rod {
     /// when it was not touching), carried into the next prediction as an impulse.
     carry: Vec<Vec3>,
     edges: EdgeScratch,
+    /// Scratch of the self-contact passes.
+    self_bounds: self_contact::Bounds,
     report: StepReport,
 }
 
@@ -294,6 +296,7 @@ impl Rod {
                 rhs: vec![0.0; n - 1],
                 tmp: vec![0.0; n - 1],
             },
+            self_bounds: self_contact::Bounds::for_nodes(n),
             report: StepReport::default(),
         }
     }
@@ -684,7 +687,13 @@ impl Rod {
             if self.settings.self_contact {
                 // In the same passes as the lengths and the board, so that each sees the
                 // others' corrections (the next pass's lengths restore what this one bends).
-                let found = self_contact::project(&mut self.p, &self.winv, r, self_gap);
+                let found = self_contact::project(
+                    &mut self.p,
+                    &self.winv,
+                    r,
+                    self_gap,
+                    &mut self.self_bounds,
+                );
                 self.report.self_contacts = found.pairs;
                 self.report.max_self_overlap = found.deepest;
             }

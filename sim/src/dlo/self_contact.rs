@@ -69,27 +69,64 @@ pub fn closest_parameters(a0: Vec3, a1: Vec3, b0: Vec3, b1: Vec3) -> (f64, f64) 
     (s, t)
 }
 
+/// Each segment's midpoint and half length, as the broad test of [`project`] reads them
+/// (kept by the rod, so that a pass allocates nothing).
+#[derive(Debug, Clone, Default)]
+pub struct Bounds {
+    mid: Vec<Vec3>,
+    half: Vec<f64>,
+}
+
+impl Bounds {
+    /// Room for a rod of `nodes` nodes.
+    pub fn for_nodes(nodes: usize) -> Self {
+        let segments = nodes.saturating_sub(1);
+        Self {
+            mid: vec![[0.0; 3]; segments],
+            half: vec![0.0; segments],
+        }
+    }
+}
+
 /// One Gauss–Seidel pass of every self-contact of the rod at `p` (nodes, inverse masses `w`,
 /// 0 for pinned ones): each pair of segments closer than `2·radius` is pushed apart to exactly
-/// that distance. `gap` is [`first_gap`]'s offset.
-pub fn project(p: &mut [Vec3], w: &[f64], radius: f64, gap: usize) -> SelfContacts {
+/// that distance. `gap` is [`first_gap`]'s offset; `bounds` is scratch for `p.len()` nodes.
+pub fn project(
+    p: &mut [Vec3],
+    w: &[f64],
+    radius: f64,
+    gap: usize,
+    bounds: &mut Bounds,
+) -> SelfContacts {
     let n = p.len();
     let mut found = SelfContacts::default();
     if n < 2 {
         return found;
     }
     let segments = n - 1;
+    assert!(
+        bounds.mid.len() >= segments && bounds.half.len() >= segments,
+        "self-contact bounds for {n} nodes"
+    );
     let touch = 2.0 * radius;
+    // The pass moves nodes, so a pair's bounds may be a moment old: a segment moved by the
+    // pass can only have been pushed apart from another, and the narrow test below always
+    // uses the present positions. The margin covers what a push moves a neighbour.
+    for e in 0..segments {
+        bounds.mid[e] = mid(p[e], p[e + 1]);
+        bounds.half[e] = 0.5 * norm(sub(p[e + 1], p[e]));
+    }
+    let margin = touch;
     for e in 0..segments {
         for f in (e + gap)..segments {
-            let (a0, a1, b0, b1) = (p[e], p[e + 1], p[f], p[f + 1]);
             // Broad test: two segments farther apart at their midpoints than their half
-            // lengths plus a diameter cannot touch.
-            let reach = 0.5 * (norm(sub(a1, a0)) + norm(sub(b1, b0))) + touch;
-            let dm = sub(mid(a0, a1), mid(b0, b1));
+            // lengths plus a diameter (and the margin) cannot touch.
+            let reach = bounds.half[e] + bounds.half[f] + touch + margin;
+            let dm = sub(bounds.mid[e], bounds.mid[f]);
             if dot(dm, dm) >= reach * reach {
                 continue;
             }
+            let (a0, a1, b0, b1) = (p[e], p[e + 1], p[f], p[f + 1]);
             let (s, t) = closest_parameters(a0, a1, b0, b1);
             let ca = lerp(a0, a1, s);
             let cb = lerp(b0, b1, t);
@@ -250,7 +287,7 @@ mod tests {
         ];
         let w = vec![1.0; p.len()];
         let before: Vec3 = centre(&p);
-        let found = project(&mut p, &w, 0.002, 2);
+        let found = project(&mut p, &w, 0.002, 2, &mut Bounds::for_nodes(5));
         assert_eq!(found.pairs, 1, "{found:?}");
         assert!((found.deepest - 0.003).abs() < 1e-12, "{found:?}");
         let after = centre(&p);
@@ -271,7 +308,7 @@ mod tests {
         ];
         let pinned = [0.0, 0.0, 1.0, 1.0, 1.0];
         let (a, b) = (q[0], q[1]);
-        project(&mut q, &pinned, 0.002, 2);
+        project(&mut q, &pinned, 0.002, 2, &mut Bounds::for_nodes(5));
         assert_eq!((q[0], q[1]), (a, b));
         assert!((q[3][2] - 0.004).abs() < 1e-9 && (q[4][2] - 0.004).abs() < 1e-9);
     }
@@ -285,7 +322,7 @@ mod tests {
         // A tight zigzag of adjacent segments: no pair is tested, nothing moves.
         let mut p = vec![[0.0, 0.0, 0.0], [0.009, 0.0, 0.0], [0.0, 0.001, 0.0]];
         let before = p.clone();
-        let found = project(&mut p, &[1.0; 3], 0.002, 2);
+        let found = project(&mut p, &[1.0; 3], 0.002, 2, &mut Bounds::for_nodes(3));
         assert_eq!(found, SelfContacts::default());
         assert_eq!(p, before);
     }
