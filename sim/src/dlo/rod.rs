@@ -201,15 +201,15 @@ struct EdgeScratch {
     tmp: Vec<f64>,
 }
 
-fn sub(a: Vec3, b: Vec3) -> Vec3 {
+pub(super) fn sub(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
-fn dot(a: Vec3, b: Vec3) -> f64 {
+pub(super) fn dot(a: Vec3, b: Vec3) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-fn norm(a: Vec3) -> f64 {
+pub(super) fn norm(a: Vec3) -> f64 {
     dot(a, a).sqrt()
 }
 
@@ -218,7 +218,7 @@ fn sample_nodes(s: usize, n: usize) -> (usize, usize) {
     if s < n { (s, s) } else { (s - n, s - n + 1) }
 }
 
-fn mid(a: Vec3, b: Vec3) -> Vec3 {
+pub(super) fn mid(a: Vec3, b: Vec3) -> Vec3 {
     [
         0.5 * (a[0] + b[0]),
         0.5 * (a[1] + b[1]),

@@ -13,7 +13,7 @@
 //! a contact. Every other pair is tested brute force (1 378 pairs for 55 segments) behind a test
 //! on the midpoints' distance, in a fixed order, so a step stays deterministic.
 
-use super::rod::Vec3;
+use super::rod::{Vec3, dot, mid, norm, sub};
 
 /// What a pass of self-contact found.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -179,22 +179,6 @@ pub fn min_distance(p: &[Vec3], gap: usize) -> f64 {
         }
     }
     best
-}
-
-fn sub(a: Vec3, b: Vec3) -> Vec3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn dot(a: Vec3, b: Vec3) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn norm(a: Vec3) -> f64 {
-    dot(a, a).sqrt()
-}
-
-fn mid(a: Vec3, b: Vec3) -> Vec3 {
-    lerp(a, b, 0.5)
 }
 
 fn lerp(a: Vec3, b: Vec3, s: f64) -> Vec3 {
