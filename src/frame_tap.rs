@@ -6,10 +6,13 @@
 //! gripper (the gripper link's newest reading), the servo's command of that tick (what it sent
 //! after its limits) and the joint velocities by differencing the measured positions of
 //! consecutive ticks. The rows go, without ever blocking the supervisor, to the collector: a
-//! capture thread takes the cameras' newest frames for each row as it arrives and brings them
-//! to the dataset's size, and a writer thread of lower priority encodes and writes the frame
-//! ([`FrameSink`]). The images are therefore newer than their row's state by the drain period
-//! plus the wait for the capture thread: the collector measures that per frame
+//! capture thread takes each row's images and brings them to the dataset's size, and a writer
+//! thread of lower priority encodes and writes the frame ([`FrameSink`]). Live cameras keep a
+//! short history of stamped frames, and a row takes from each the frame captured nearest the
+//! tick's time on the host's clock ([`FrameRow::host_ns`]), so that the drain period and the wait
+//! for the capture thread do not move the pictures away from their state; frames made on demand
+//! (the simulation's renders) are made from the row's state when the capture thread gets to it.
+//! The collector measures how far each frame's images are from its state
 //! ([`Collected::image_lag_ms`]), and `collect` drains at [`COLLECT_DRAIN`] to keep it small. A
 //! frame whose images came too long after its state (`collect --max-image-lag`), or a row the
 //! collector could not take in time (its queue full), makes the episode one that is never
@@ -55,6 +58,10 @@ pub struct FrameRow {
     pub qd: Joints,
     /// How much robot time the newest sample of the drain that took this row was past it, s.
     pub behind_s: f64,
+    /// When the tick happened on this host's CLOCK_MONOTONIC, ns: the drain's time less
+    /// `behind_s` (the drain takes the newest sample as it arrives). Live cameras' frames are
+    /// paired with it by their own capture times.
+    pub host_ns: u64,
 }
 
 /// Picks a dataset's rows from the servo's telemetry; see the module doc.
@@ -62,7 +69,9 @@ pub struct FrameTap {
     period: f64,
     next_t: Option<f64>,
     prev: Option<(f64, Joints)>,
-    pending: Vec<(FrameRow, Instant)>,
+    /// This drain's rows, each with the host's CLOCK_MONOTONIC (ns) and its `Instant` when
+    /// it was taken.
+    pending: Vec<(FrameRow, u64, Instant)>,
     tx: SyncSender<(FrameRow, Instant)>,
     /// Where the measured joints last moved by more than [`STILL_RAD`], and when: the arm is
     /// still once [`STILL_FOR_S`] has passed since.
@@ -141,7 +150,9 @@ impl FrameTap {
                 action,
                 qd,
                 behind_s: 0.0,
+                host_ns: 0,
             },
+            rt_core::rt_thread::now_ns(),
             Instant::now(),
         ));
         self.rows += 1;
@@ -161,8 +172,9 @@ impl FrameTap {
     /// Hands this drain's rows to the collector; `newest_t` is the robot time of the drain's
     /// newest sample.
     pub fn flush(&mut self, newest_t: f64) {
-        for (mut row, at) in self.pending.drain(..) {
+        for (mut row, taken_ns, at) in self.pending.drain(..) {
             row.behind_s = (newest_t - row.t).max(0.0);
+            row.host_ns = taken_ns.saturating_sub((row.behind_s * 1e9) as u64);
             match self.tx.try_send((row, at)) {
                 Ok(()) => {}
                 Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.lost += 1,
@@ -182,8 +194,10 @@ pub trait FrameSink: Send + 'static {
 pub struct Collected {
     /// Frames written.
     pub frames: u64,
-    /// Per frame, how much newer its images are than its state, ms: the robot time the
-    /// drain was past the row, plus the wall time from the drain to the images captured.
+    /// Per frame, how far from its state's moment its images were taken, ms: for cameras that
+    /// stamp their frames, the largest distance of a camera's frame (the one nearest the row's
+    /// `host_ns`) from it; for images made on demand (the simulation's renders), the robot time
+    /// the drain was past the row plus the wall time from the drain to the images made.
     pub image_lag_ms: Vec<f64>,
 }
 
@@ -269,7 +283,8 @@ impl<S: FrameSink> FrameCollector<S> {
     }
 }
 
-/// The capture thread: each row's images, taken as it arrives, handed to the writer.
+/// The capture thread: each row's images (live cameras' frames taken nearest its moment,
+/// renders of its state), handed to the writer.
 fn capture(
     mut camera: Box<dyn CameraSource>,
     (width, height): (usize, usize),
@@ -287,10 +302,16 @@ fn capture(
             gripper: row.state[JOINTS],
             ..ServoStatus::default()
         };
-        let frames = camera
-            .capture(&status)
+        let (frames, offsets) = camera
+            .capture_near(&status, row.host_ns)
             .map_err(|e| format!("frame {}: {e}", done.frames))?;
-        let lag = row.behind_s + handed.elapsed().as_secs_f64();
+        let lag = match offsets {
+            Some(offsets) => offsets
+                .iter()
+                .map(|o| o.unsigned_abs() as f64 * 1e-9)
+                .fold(0.0, f64::max),
+            None => row.behind_s + handed.elapsed().as_secs_f64(),
+        };
         let images = frames
             .into_iter()
             .map(|f| f.resize_linear(width, height))
@@ -353,6 +374,26 @@ mod tests {
         tap.flush(1.078);
         let rows: Vec<FrameRow> = rx.try_iter().map(|(r, _)| r).collect();
         assert_eq!(rows.len(), 6, "ticks 10, 15, …, 35");
+        // Their host times: when each was taken, less how far the drain's newest tick was
+        // past it; so, taken within one drain, later rows are no earlier.
+        let now = rt_core::rt_thread::now_ns();
+        for w in rows.windows(2) {
+            assert!(
+                w[1].host_ns >= w[0].host_ns,
+                "{} then {}",
+                w[0].host_ns,
+                w[1].host_ns
+            );
+        }
+        assert!(
+            rows.iter()
+                .all(|r| r.host_ns <= now && r.host_ns + 100_000_000 > now)
+        );
+        let spread = rows[5].host_ns - rows[0].host_ns;
+        assert!(
+            (45_000_000..60_000_000).contains(&spread),
+            "{spread} ns for 50 ms of ticks"
+        );
         for (i, r) in rows.iter().enumerate() {
             let k = 10 + 5 * i;
             assert!(
@@ -450,6 +491,50 @@ mod tests {
                 2
             ])
         }
+    }
+
+    /// Cameras that stamp their frames: each row gets the frames nearest its host time, 3 ms
+    /// after it and 7 ms before it.
+    struct Stamped(Vec<u64>);
+
+    impl CameraSource for Stamped {
+        fn cameras(&self) -> &[String] {
+            Flat.cameras()
+        }
+
+        fn capture(
+            &mut self,
+            status: &ServoStatus,
+        ) -> Result<Vec<RgbImage>, ml_worker::worker::CameraError> {
+            Flat.capture(status)
+        }
+
+        fn capture_near(
+            &mut self,
+            status: &ServoStatus,
+            t_ns: u64,
+        ) -> Result<(Vec<RgbImage>, Option<Vec<i64>>), ml_worker::worker::CameraError> {
+            self.0.push(t_ns);
+            Ok((self.capture(status)?, Some(vec![3_000_000, -7_000_000])))
+        }
+    }
+
+    #[test]
+    fn stamped_frames_are_asked_for_at_the_rows_moment_and_their_lag_is_their_distance_from_it() {
+        let (collector, mut tap) =
+            FrameCollector::start(Frames(vec![]), Box::new(Stamped(vec![])), (32, 24), 500)
+                .unwrap();
+        tap.sample(&tick(0.0, 0.01, ServoState::Holding, true), None);
+        tap.sample(&tick(0.002, 0.02, ServoState::Holding, true), None);
+        tap.flush(0.002);
+        drop(tap);
+        let (sink, done) = collector.finish();
+        let done = done.unwrap();
+        // The largest distance of a camera's frame from the row: 7 ms, however late the
+        // capture thread got to it.
+        assert_eq!(done.image_lag_ms, vec![7.0, 7.0]);
+        let rows: Vec<FrameRow> = sink.unwrap().0.into_iter().map(|(r, _)| r).collect();
+        assert!(rows[0].host_ns > 0 && rows[1].host_ns > rows[0].host_ns);
     }
 
     #[test]

@@ -59,6 +59,20 @@ pub trait CameraSource: Send {
     fn share(&self) -> Option<Box<dyn CameraSource>> {
         None
     }
+
+    /// The frame of every camera taken nearest `t_ns` (CLOCK_MONOTONIC), with how far from it
+    /// each was taken (frame time − `t_ns`, ns), where the source keeps a history of stamped
+    /// frames (live cameras): a dataset then pairs a state with the pictures of its moment, not
+    /// with those of whenever it got to them. The default, for a source that makes each frame
+    /// on demand from `status` (a renderer), is [`CameraSource::capture`] and no offsets.
+    fn capture_near(
+        &mut self,
+        status: &ServoStatus,
+        t_ns: u64,
+    ) -> std::result::Result<(Vec<RgbImage>, Option<Vec<i64>>), CameraError> {
+        let _ = t_ns;
+        Ok((self.capture(status)?, None))
+    }
 }
 
 /// A source chosen at run time (the simulated scene or real cameras).
@@ -73,6 +87,14 @@ impl CameraSource for Box<dyn CameraSource> {
 
     fn share(&self) -> Option<Box<dyn CameraSource>> {
         (**self).share()
+    }
+
+    fn capture_near(
+        &mut self,
+        status: &ServoStatus,
+        t_ns: u64,
+    ) -> std::result::Result<(Vec<RgbImage>, Option<Vec<i64>>), CameraError> {
+        (**self).capture_near(status, t_ns)
     }
 }
 

@@ -1,7 +1,10 @@
 //! The newest frame of each live camera, as the worker takes it: capture threads put frames in
 //! one slot per camera as they arrive; an observation takes the newest of each and refuses one
-//! that is too old (a stalled or unplugged camera), naming the camera.
+//! that is too old (a stalled or unplugged camera), naming the camera. Each slot also keeps the
+//! last [`HISTORY`] frames with their capture times, so that a dataset can pair a state with the
+//! frames taken nearest its moment ([`CameraSource::capture_near`]).
 
+use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use ml_worker::image::RgbImage;
@@ -19,9 +22,14 @@ pub struct StampedFrame {
     pub sequence: u32,
 }
 
+/// Frames each slot keeps: 0.27 s at 30 fps, more than a collection's drain and capture
+/// thread fall behind a state (tens of ms) and a few frames' worth of copies.
+pub const HISTORY: usize = 8;
+
 #[derive(Debug, Default)]
 struct SlotState {
-    newest: Option<StampedFrame>,
+    /// The last [`HISTORY`] frames, oldest first (the newest last).
+    frames: VecDeque<StampedFrame>,
     failed: Option<String>,
 }
 
@@ -34,9 +42,13 @@ impl FrameSlot {
         self.0.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Replaces the newest frame.
+    /// Adds the newest frame (the oldest of the history goes when it is full).
     pub fn put(&self, frame: StampedFrame) {
-        self.state().newest = Some(frame);
+        let mut state = self.state();
+        if state.frames.len() == HISTORY {
+            state.frames.pop_front();
+        }
+        state.frames.push_back(frame);
     }
 
     /// The capture failed for good (the device went away): every later observation says so.
@@ -85,8 +97,32 @@ impl CameraSource for LiveCameras {
     }
 
     fn capture(&mut self, _status: &ServoStatus) -> Result<Vec<RgbImage>, CameraError> {
+        self.pick(None).map(|(frames, _)| frames)
+    }
+
+    fn share(&self) -> Option<Box<dyn CameraSource>> {
+        Some(Box::new(self.clone()))
+    }
+
+    fn capture_near(
+        &mut self,
+        _status: &ServoStatus,
+        t_ns: u64,
+    ) -> Result<(Vec<RgbImage>, Option<Vec<i64>>), CameraError> {
+        self.pick(Some(t_ns))
+            .map(|(frames, offsets)| (frames, Some(offsets)))
+    }
+}
+
+impl LiveCameras {
+    /// Per camera, the newest frame (`near` None) or the one of its history taken nearest
+    /// `near` (the earlier of two as near), with its capture time less `near` (ns); refused,
+    /// naming the camera, when the camera failed, has sent nothing, or its newest frame is
+    /// older than its bound (it stalled: a history is no excuse for a dead camera).
+    fn pick(&self, near: Option<u64>) -> Result<(Vec<RgbImage>, Vec<i64>), CameraError> {
         let now = (self.clock)();
         let mut frames = Vec::with_capacity(self.slots.len());
+        let mut offsets = Vec::with_capacity(self.slots.len());
         for (i, slot) in self.slots.iter().enumerate() {
             let err = |what: String| CameraError {
                 camera: self.names[i].clone(),
@@ -98,25 +134,30 @@ impl CameraSource for LiveCameras {
                     "capture stopped: {why} (unplugged? `dmesg` tells)"
                 )));
             }
-            let Some(f) = &state.newest else {
+            let Some(newest) = state.frames.back() else {
                 return Err(err("no frame has arrived yet".into()));
             };
-            let age = now.saturating_sub(f.t_ns);
+            let age = now.saturating_sub(newest.t_ns);
             if age > self.max_age_ns[i] {
                 return Err(err(format!(
                     "the newest frame (#{}) is {:.3} s old, more than max_frame_age_s = {:.3}: the camera stalled or was unplugged",
-                    f.sequence,
+                    newest.sequence,
                     age as f64 * 1e-9,
                     self.max_age_ns[i] as f64 * 1e-9
                 )));
             }
+            let f = match near {
+                None => newest,
+                Some(t) => state
+                    .frames
+                    .iter()
+                    .min_by_key(|f| f.t_ns.abs_diff(t))
+                    .unwrap_or(newest),
+            };
+            offsets.push(f.t_ns as i64 - near.unwrap_or(f.t_ns) as i64);
             frames.push((*f.image).clone());
         }
-        Ok(frames)
-    }
-
-    fn share(&self) -> Option<Box<dyn CameraSource>> {
-        Some(Box::new(self.clone()))
+        Ok((frames, offsets))
     }
 }
 
@@ -139,7 +180,8 @@ mod tests {
     }
 
     #[test]
-    fn the_newest_fresh_frame_of_each_camera_is_taken_and_a_stale_one_is_named() {
+    fn the_newest_fresh_frame_of_each_camera_is_taken_or_the_nearest_in_time_and_a_stale_one_is_named()
+     {
         let (front, hand) = (
             Arc::new(FrameSlot::default()),
             Arc::new(FrameSlot::default()),
@@ -189,6 +231,20 @@ mod tests {
         front.put(frame(5, 1_295_000_000, 9));
         assert_eq!(other.capture(&status).unwrap()[0].data[0], 5);
         assert_eq!(cams.capture(&status).unwrap()[0].data[0], 5);
+        // Paired by time: the frame of each camera's history taken nearest the moment asked
+        // for, with its offset; the earlier of two as near.
+        let (got, offsets) = cams.capture_near(&status, 1_292_000_000).unwrap();
+        assert_eq!((got[0].data[0], got[1].data[0]), (5, 4));
+        assert_eq!(offsets, Some(vec![3_000_000, -2_000_000]));
+        let (got, offsets) = cams.capture_near(&status, 925_000_000).unwrap();
+        assert_eq!((got[0].data[0], got[1].data[0]), (1, 3));
+        assert_eq!(offsets, Some(vec![-25_000_000, 65_000_000]));
+        // The history keeps the last HISTORY frames: the first one put is gone.
+        for k in 0..HISTORY as u32 {
+            front.put(frame(10 + k as u8, 1_296_000_000 + u64::from(k), 10 + k));
+        }
+        let (got, _) = cams.capture_near(&status, 0).unwrap();
+        assert_eq!(got[0].data[0], 10, "the oldest kept");
         hand.fail("VIDIOC_DQBUF: No such device".into());
         let e = cams.capture(&status).unwrap_err();
         assert_eq!(e.camera, "hand");
