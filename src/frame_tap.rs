@@ -59,7 +59,8 @@ pub struct FrameRow {
     /// How much robot time the newest sample of the drain that took this row was past it, s.
     pub behind_s: f64,
     /// When the tick happened on this host's CLOCK_MONOTONIC, ns: the drain's time less
-    /// `behind_s` (the drain takes the newest sample as it arrives). Live cameras' frames are
+    /// `behind_s`, so later than the tick by the age of the drain's newest sample (under one
+    /// drain period, 4 ms while collecting) plus the link's delivery. Live cameras' frames are
     /// paired with it by their own capture times.
     pub host_ns: u64,
 }
