@@ -202,6 +202,20 @@ pub fn portable_madd(a: f32, b: f32, c: f32) -> f32 {
     }
 }
 
+/// Four lanes from `a[at .. at + 4]` (the portable kernels' loads and accumulators).
+#[inline(always)]
+pub fn lanes4(a: &[f32], at: usize) -> wide::f32x4 {
+    wide::f32x4::from([a[at], a[at + 1], a[at + 2], a[at + 3]])
+}
+
+/// Writes `lanes` into `out`, four values each, in order ([`lanes4`]'s inverse).
+#[inline(always)]
+pub fn store_lanes(lanes: &[wide::f32x4], out: &mut [f32]) {
+    for (chunk, l) in out.chunks_exact_mut(4).zip(lanes) {
+        chunk.copy_from_slice(&l.to_array());
+    }
+}
+
 /// [`portable_madd`] on four lanes at once: the same rounding in each lane (`wide` fuses
 /// exactly where [`PORTABLE_FUSED`] holds: x86-64 with FMA in the base set, and aarch64).
 #[inline(always)]

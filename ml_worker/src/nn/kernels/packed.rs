@@ -13,7 +13,7 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape};
 use rayon::prelude::*;
 
-use crate::nn::kernel_set::{KernelSet, portable_madd4};
+use crate::nn::kernel_set::{KernelSet, lanes4, portable_madd4, store_lanes};
 
 /// Rows per block: one AVX-512 register of f32.
 pub const BLOCK: usize = 16;
@@ -524,7 +524,7 @@ unsafe fn block_avx2<T: Weight, const N: usize>(
 const PORTABLE_CHUNK: usize = 256;
 
 /// One block (`valid` rows of `dst`, `valid × n`) in plain arithmetic: a chunk of W's columns
-/// at a time, and in each chunk two columns of `x` at a time ([`block_body`] with N ≤ 2),
+/// at a time, and in each chunk two columns of `x` at a time ([`block_sum`] with N ≤ 2),
 /// continued from the stored partials after the first chunk. A block's 16 rows × 2 columns
 /// are 8 four-lane accumulators, which fit the 16 registers of SSE2 or NEON with the weights
 /// and a broadcast; a wider N is spilled to the stack at every step (the AVX kernels hold N
@@ -539,7 +539,7 @@ fn block_portable<T: Weight>(blk: &[T], x: &[f32], n: usize, valid: usize, dst: 
     for c0 in (0..cols).step_by(PORTABLE_CHUNK) {
         let c1 = (c0 + PORTABLE_CHUNK).min(cols);
         let chunk = &blk[c0 * BLOCK..c1 * BLOCK];
-        // Columns c0 .. c1 of x, from its column j0 on (block_body reads x[c·n + j0 ..]).
+        // Rows c0 .. c1 of x (block_sum reads row c's columns j0 .. j0 + N).
         let xs = &x[c0 * n..c1 * n];
         let mut j0 = 0;
         while j0 < n {
@@ -617,11 +617,8 @@ unsafe fn block_steps<T: Weight, const N: usize>(
     steps: usize,
 ) -> [[f32; BLOCK]; N] {
     use wide::f32x4;
-    let quarter = |a: &[f32; BLOCK], v: usize| {
-        f32x4::from([a[4 * v], a[4 * v + 1], a[4 * v + 2], a[4 * v + 3]])
-    };
     let mut vacc: [[f32x4; 4]; N] =
-        std::array::from_fn(|j| std::array::from_fn(|v| quarter(&acc[j], v)));
+        std::array::from_fn(|j| std::array::from_fn(|v| lanes4(&acc[j], 4 * v)));
     for c in 0..steps {
         // SAFETY: as the caller guarantees.
         let wc = unsafe { &*(w.add(c * BLOCK) as *const [T; BLOCK]) };
@@ -636,10 +633,11 @@ unsafe fn block_steps<T: Weight, const N: usize>(
             }
         }
     }
-    std::array::from_fn(|j| {
-        let q = vacc[j].map(|v| v.to_array());
-        std::array::from_fn(|i| q[i / 4][i % 4])
-    })
+    let mut out = [[0f32; BLOCK]; N];
+    for (row, lanes) in out.iter_mut().zip(&vacc) {
+        store_lanes(lanes, row);
+    }
+    out
 }
 
 /// `W · X` as a candle op on `X` (contiguous f32, `cols × n`), with `W` packed.

@@ -7,7 +7,7 @@
 use std::ops::Range;
 
 use super::{Epilogue, ROWS, TILE};
-use crate::nn::kernel_set::{KernelSet, portable_madd4};
+use crate::nn::kernel_set::{KernelSet, lanes4, portable_madd4, store_lanes};
 use crate::nn::kernels::prefetch::Lines;
 use crate::nn::kernels::unfold::PhaseSplit;
 
@@ -448,11 +448,8 @@ unsafe fn portable_steps(
 ) {
     use wide::f32x4;
     const LANES: usize = SUB_POSITIONS / 4;
-    let mut acc: [[f32x4; LANES]; SUB_ROWS] = acc_out.map(|row| {
-        std::array::from_fn(|v| {
-            f32x4::from([row[4 * v], row[4 * v + 1], row[4 * v + 2], row[4 * v + 3]])
-        })
-    });
+    let mut acc: [[f32x4; LANES]; SUB_ROWS] =
+        acc_out.map(|row| std::array::from_fn(|v| lanes4(&row, 4 * v)));
     for k in 0..steps {
         // SAFETY: as the caller guarantees.
         let (xk, wk) = unsafe {
@@ -461,9 +458,7 @@ unsafe fn portable_steps(
                 *(w.add(k * ROWS + r0) as *const [f32; SUB_ROWS]),
             )
         };
-        let xv: [f32x4; LANES] = std::array::from_fn(|v| {
-            f32x4::from([xk[4 * v], xk[4 * v + 1], xk[4 * v + 2], xk[4 * v + 3]])
-        });
+        let xv: [f32x4; LANES] = std::array::from_fn(|v| lanes4(&xk, 4 * v));
         for i in 0..SUB_ROWS {
             let wi = f32x4::splat(wk[i]);
             for v in 0..LANES {
@@ -471,10 +466,8 @@ unsafe fn portable_steps(
             }
         }
     }
-    for (out, row) in acc_out.iter_mut().zip(&acc) {
-        for (v, lanes) in row.iter().enumerate() {
-            out[4 * v..4 * v + 4].copy_from_slice(&lanes.to_array());
-        }
+    for (out, lanes) in acc_out.iter_mut().zip(&acc) {
+        store_lanes(lanes, out);
     }
 }
 
