@@ -69,6 +69,13 @@ pub fn closest_parameters(a0: Vec3, a1: Vec3, b0: Vec3, b1: Vec3) -> (f64, f64) 
     (s, t)
 }
 
+/// The closest points of segments `a0 a1` and `b0 b1` ([`closest_parameters`]) and the vector
+/// from the second to the first.
+pub fn closest_gap(a0: Vec3, a1: Vec3, b0: Vec3, b1: Vec3) -> (f64, f64, Vec3) {
+    let (s, t) = closest_parameters(a0, a1, b0, b1);
+    (s, t, sub(lerp(a0, a1, s), lerp(b0, b1, t)))
+}
+
 /// Each segment's midpoint and half length, as the broad test of [`project`] reads them
 /// (kept by the rod, so that a pass allocates nothing).
 #[derive(Debug, Clone, Default)]
@@ -109,9 +116,10 @@ pub fn project(
         "self-contact bounds for {n} nodes"
     );
     let touch = 2.0 * radius;
-    // The pass moves nodes, so a pair's bounds may be a moment old: a segment moved by the
-    // pass can only have been pushed apart from another, and the narrow test below always
-    // uses the present positions. The margin covers what a push moves a neighbour.
+    // The bounds are taken once, at the start of the pass, while its pushes move nodes: the
+    // narrow test always reads the present positions, and the margin of one diameter covers
+    // what pushes (each under an overlap) move a segment within the pass. A pair it still
+    // misses is found by the next pass or step.
     for e in 0..segments {
         bounds.mid[e] = mid(p[e], p[e + 1]);
         bounds.half[e] = 0.5 * norm(sub(p[e + 1], p[e]));
@@ -127,10 +135,7 @@ pub fn project(
                 continue;
             }
             let (a0, a1, b0, b1) = (p[e], p[e + 1], p[f], p[f + 1]);
-            let (s, t) = closest_parameters(a0, a1, b0, b1);
-            let ca = lerp(a0, a1, s);
-            let cb = lerp(b0, b1, t);
-            let d = sub(ca, cb);
+            let (s, t, d) = closest_gap(a0, a1, b0, b1);
             let dist = norm(d);
             if dist >= touch {
                 continue;
@@ -173,9 +178,7 @@ pub fn min_distance(p: &[Vec3], gap: usize) -> f64 {
     let segments = p.len().saturating_sub(1);
     for e in 0..segments {
         for f in (e + gap)..segments {
-            let (s, t) = closest_parameters(p[e], p[e + 1], p[f], p[f + 1]);
-            let d = norm(sub(lerp(p[e], p[e + 1], s), lerp(p[f], p[f + 1], t)));
-            best = best.min(d);
+            best = best.min(norm(closest_gap(p[e], p[e + 1], p[f], p[f + 1]).2));
         }
     }
     best
@@ -207,8 +210,7 @@ mod tests {
     use super::*;
 
     fn dist(a0: Vec3, a1: Vec3, b0: Vec3, b1: Vec3) -> f64 {
-        let (s, t) = closest_parameters(a0, a1, b0, b1);
-        norm(sub(lerp(a0, a1, s), lerp(b0, b1, t)))
+        norm(closest_gap(a0, a1, b0, b1).2)
     }
 
     #[test]
