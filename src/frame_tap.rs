@@ -70,9 +70,8 @@ pub struct FrameTap {
     period: f64,
     next_t: Option<f64>,
     prev: Option<(f64, Joints)>,
-    /// This drain's rows, each with the host's CLOCK_MONOTONIC (ns) and its `Instant` when
-    /// it was taken.
-    pending: Vec<(FrameRow, u64, Instant)>,
+    /// This drain's rows, each with the `Instant` it was taken.
+    pending: Vec<(FrameRow, Instant)>,
     tx: SyncSender<(FrameRow, Instant)>,
     /// Where the measured joints last moved by more than [`STILL_RAD`], and when: the arm is
     /// still once [`STILL_FOR_S`] has passed since.
@@ -151,9 +150,9 @@ impl FrameTap {
                 action,
                 qd,
                 behind_s: 0.0,
-                host_ns: 0,
+                // The drain's time; `flush` moves it back to the tick's.
+                host_ns: rt_core::rt_thread::now_ns(),
             },
-            rt_core::rt_thread::now_ns(),
             Instant::now(),
         ));
         self.rows += 1;
@@ -173,9 +172,9 @@ impl FrameTap {
     /// Hands this drain's rows to the collector; `newest_t` is the robot time of the drain's
     /// newest sample.
     pub fn flush(&mut self, newest_t: f64) {
-        for (mut row, taken_ns, at) in self.pending.drain(..) {
+        for (mut row, at) in self.pending.drain(..) {
             row.behind_s = (newest_t - row.t).max(0.0);
-            row.host_ns = taken_ns.saturating_sub((row.behind_s * 1e9) as u64);
+            row.host_ns = row.host_ns.saturating_sub((row.behind_s * 1e9) as u64);
             match self.tx.try_send((row, at)) {
                 Ok(()) => {}
                 Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.lost += 1,
