@@ -213,6 +213,16 @@ pub(super) fn norm(a: Vec3) -> f64 {
     dot(a, a).sqrt()
 }
 
+/// `x_{c−1} − 2x_c + x_{c+1}`: node c's bend (about its curvature times l²).
+fn second_difference(x: &[Vec3], c: usize) -> Vec3 {
+    let (a, b, d) = (x[c - 1], x[c], x[c + 1]);
+    [
+        a[0] - 2.0 * b[0] + d[0],
+        a[1] - 2.0 * b[1] + d[1],
+        a[2] - 2.0 * b[2] + d[2],
+    ]
+}
+
 /// The nodes of contact sample `s` of a rod of `n` nodes: nodes first, then segment midpoints.
 fn sample_nodes(s: usize, n: usize) -> (usize, usize) {
     if s < n { (s, s) } else { (s - n, s - n + 1) }
@@ -385,14 +395,8 @@ impl Rod {
 
     /// Makes the present shape the rest shape (a pre-curved DLO, or one set on its spool).
     pub fn set_rest_shape_to_current(&mut self) {
-        let n = self.x.len();
-        for c in 1..n - 1 {
-            let (a, b, d) = (self.x[c - 1], self.x[c], self.x[c + 1]);
-            self.rest_bend[c] = [
-                a[0] - 2.0 * b[0] + d[0],
-                a[1] - 2.0 * b[1] + d[1],
-                a[2] - 2.0 * b[2] + d[2],
-            ];
+        for c in 1..self.x.len() - 1 {
+            self.rest_bend[c] = second_difference(&self.x, c);
         }
         self.curved = self.rest_bend.iter().any(|r| *r != [0.0; 3]);
     }
@@ -422,13 +426,7 @@ impl Rod {
         let k = self.params.bending_stiffness / self.rest_len.powi(3);
         (1..self.x.len() - 1)
             .map(|i| {
-                let (a, b, c) = (self.x[i - 1], self.x[i], self.x[i + 1]);
-                let rest = self.rest_bend[i];
-                let dd = [
-                    a[0] - 2.0 * b[0] + c[0] - rest[0],
-                    a[1] - 2.0 * b[1] + c[1] - rest[1],
-                    a[2] - 2.0 * b[2] + c[2] - rest[2],
-                ];
+                let dd = sub(second_difference(&self.x, i), self.rest_bend[i]);
                 0.5 * k * dot(dd, dd)
             })
             .sum()
@@ -964,10 +962,7 @@ impl Rod {
         let n = self.p.len();
         let l2 = self.rest_len * self.rest_len;
         // Curvature × l² is the second difference of a circle's nodes l apart.
-        let (yield_bend, rate) = match set {
-            Some(set) => (set.yield_curvature * l2, (h / set.creep_time).min(1.0)),
-            None => (f64::INFINITY, 0.0),
-        };
+        let flow = set.map(|set| (set.yield_curvature * l2, (h / set.creep_time).min(1.0)));
         let mut curved = false;
         for c in 1..n - 1 {
             let mut rest = self.rest_bend[c];
@@ -976,17 +971,14 @@ impl Rod {
                 let after = sub(self.p[c + 1], self.p[c - 1]);
                 rest = rotate_with(before, after, rest);
             }
-            let (a, b, d) = (self.p[c - 1], self.p[c], self.p[c + 1]);
-            let excess = [
-                a[0] - 2.0 * b[0] + d[0] - rest[0],
-                a[1] - 2.0 * b[1] + d[1] - rest[1],
-                a[2] - 2.0 * b[2] + d[2] - rest[2],
-            ];
-            let size = norm(excess);
-            if size > yield_bend {
-                let flow = rate * (size - yield_bend) / size;
-                for ax in 0..3 {
-                    rest[ax] += flow * excess[ax];
+            if let Some((yield_bend, rate)) = flow {
+                let excess = sub(second_difference(&self.p, c), rest);
+                let size = norm(excess);
+                if size > yield_bend {
+                    let flow = rate * (size - yield_bend) / size;
+                    for ax in 0..3 {
+                        rest[ax] += flow * excess[ax];
+                    }
                 }
             }
             self.rest_bend[c] = rest;
