@@ -147,6 +147,7 @@ fn run_checked(args: RunArgs) -> Result<ExitCode, Refused> {
             seed: config.worker.seed,
             tool_offset: config.servo.workspace.tool_offset,
             vary: 0.0,
+            physics: config.world,
         });
     let session = Session {
         models,

@@ -47,6 +47,13 @@ pub struct SimRobotArgs {
     /// The seed of the world's start.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// The DLO collides with itself (the `[world]` option `self_contact`; needs --task).
+    #[arg(long, requires = "task")]
+    self_contact: bool,
+    /// The DLO keeps bends held beyond its yield (the `[world]` option `plastic_set`; needs
+    /// --task).
+    #[arg(long, requires = "task")]
+    plastic_set: bool,
 }
 
 /// Parses `NAME[=VALUE]@SECONDS`.
@@ -120,6 +127,10 @@ pub fn run(args: SimRobotArgs) -> ExitCode {
                     .workspace
                     .tool_offset,
                 vary: 0.0,
+                physics: dlo_config::WorldConfig {
+                    self_contact: args.self_contact,
+                    plastic_set: args.plastic_set,
+                },
             }),
         ..SimOptions::default()
     };

@@ -21,6 +21,23 @@ pub struct Config {
     /// real UR5e; the simulated robot renders its own.
     #[serde(default)]
     pub cameras: std::collections::BTreeMap<String, CameraConfig>,
+    /// The simulated DLO world's optional physics (a real robot ignores it).
+    #[serde(default)]
+    pub world: WorldConfig,
+}
+
+/// `[world]`: physics of the simulated DLO world that the tasks do not need and that are off
+/// by default, so that every result measured without them stands. A real robot ignores it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldConfig {
+    /// The DLO collides with itself, segment against segment (a limp DLO that coils or piles
+    /// on the board then never passes through itself); about 40 % more time per world step.
+    pub self_contact: bool,
+    /// The DLO keeps bends held beyond its yield curvature (plastic set, the materials'
+    /// `plastic` estimates: cotton keeps most of a bend, the acrylic cords a little of a long
+    /// one, silicone none).
+    pub plastic_set: bool,
 }
 
 /// One V4L2 camera (`[cameras.NAME]`). RealSense D4xx colour streams and other UVC cameras

@@ -449,3 +449,22 @@ fn an_invalid_merged_value_is_refused_naming_the_file_the_base_and_the_key() {
     let e = parse_error_of("[servo.limits]\nvelocity = [1.0, 1.0]\n");
     assert!(e.contains("velocity") && e.contains("length"), "{e}");
 }
+
+#[test]
+fn the_world_options_are_off_by_default_settable_and_checked_by_name() {
+    let c = Config::builtin(Profile::Sim);
+    assert!(!c.world.self_contact && !c.world.plastic_set);
+    // A file without `[world]` (a real robot's, an older one) gets them off.
+    let without = SIM_PROFILE.split("[world]").next().unwrap();
+    let c = Config::from_toml_str(without, "test.toml").unwrap();
+    assert_eq!(c.world, dlo_config::WorldConfig::default());
+    let on = with("plastic_set = false", "plastic_set = true");
+    let c = Config::from_toml_str(&on, "test.toml").unwrap();
+    assert!(c.world.plastic_set && !c.world.self_contact);
+    let typo = with("plastic_set = false", "plastic = true");
+    let e = parse_error_of(&typo);
+    assert!(
+        e.contains("unknown field `plastic`") && e.contains("world"),
+        "{e}"
+    );
+}

@@ -50,7 +50,7 @@ impl std::fmt::Debug for Lockstep {
 impl Lockstep {
     /// The servo of `config` on a simulated UR5e standing at `q`, our servo program running on
     /// it; the DLO world of `world` (task, material, its parameters, seed) placed around its
-    /// TCP, the gripper closed on the DLO.
+    /// TCP, the gripper closed on the DLO, with the optional physics of `config.world`.
     pub fn new(
         config: &Config,
         q: Joints,
@@ -65,6 +65,9 @@ impl Lockstep {
         if let Some((task, material, params, seed)) = world {
             let tool = config.servo.workspace.tool_offset;
             controller.place_world_with(task, material, params, seed, tool);
+            if let Some(w) = controller.world.as_mut() {
+                w.set_physics(&config.world);
+            }
         }
         let gripper = controller.gripper.position / 255.0;
         let program = ServoProgramParams::default();

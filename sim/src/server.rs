@@ -84,6 +84,8 @@ pub struct WorldSpec {
     /// The DLO's parameters varied by up to this share, drawn from `seed`
     /// ([`crate::dlo::DloParams::varied`]; 0: the material's own).
     pub vary: f64,
+    /// The world's optional physics (a configuration's `[world]`).
+    pub physics: dlo_config::WorldConfig,
 }
 
 impl Default for SimOptions {
@@ -217,6 +219,9 @@ impl SimController {
                     params = params.varied(w.vary, w.seed);
                 }
                 s.place_world_with(w.task, w.material, params, w.seed, w.tool_offset);
+                if let Some(world) = s.world.as_mut() {
+                    world.set_physics(&w.physics);
+                }
                 s
             }
         };

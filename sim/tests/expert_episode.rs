@@ -54,3 +54,53 @@ fn an_episode_runs_through_the_servo_to_a_verdict() {
         }
     }
 }
+
+/// A configuration's `[world]` options reach the world the lock-step harness and the simulated
+/// controller place (off as the built-in profile has them).
+#[test]
+fn the_configurations_world_physics_reach_the_placed_world() {
+    let mut config = Config::builtin(Profile::Sim);
+    let params = sim::dlo::DloParams::of(Material::Cotton);
+    let settings = |c: &Config| {
+        let (ls, _) =
+            sim::lockstep::Lockstep::at_episode_start(c, Task::C, Material::Cotton, params, 0)
+                .expect("the start is reachable");
+        *ls.controller
+            .world
+            .as_ref()
+            .expect("a world")
+            .rod()
+            .settings()
+    };
+    let off = settings(&config);
+    assert!(!off.plastic_set && !off.self_contact);
+    config.world.plastic_set = true;
+    let on = settings(&config);
+    assert!(on.plastic_set && !on.self_contact);
+    config.world = dlo_config::WorldConfig {
+        self_contact: true,
+        plastic_set: false,
+    };
+    let on = settings(&config);
+    assert!(!on.plastic_set && on.self_contact);
+
+    let physics = dlo_config::WorldConfig {
+        self_contact: true,
+        plastic_set: true,
+    };
+    let sim = sim::SimController::start(sim::SimOptions {
+        port_offset: 2350,
+        world: Some(sim::WorldSpec {
+            task: Task::SV,
+            material: Material::Cotton,
+            seed: 0,
+            tool_offset: config.servo.workspace.tool_offset,
+            vary: 0.0,
+            physics,
+        }),
+        ..sim::SimOptions::default()
+    })
+    .expect("the simulated UR5e starts");
+    let placed = sim.with_state(|s| *s.world.as_ref().expect("a world").rod().settings());
+    assert!(placed.plastic_set && placed.self_contact);
+}

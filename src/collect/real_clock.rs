@@ -151,6 +151,7 @@ pub(super) fn take_episode(
             seed: meta.seed,
             tool_offset: tool,
             vary: args.vary,
+            physics: config.world,
         }),
         recording: None,
         duration: Some(std::time::Duration::from_secs_f64(args.time_limit)),

@@ -475,6 +475,7 @@ impl Runner {
                 seed,
                 tool_offset: config.servo.workspace.tool_offset,
                 vary: 0.0,
+                physics: config.world,
             }),
             recording,
             duration: Some(std::time::Duration::from_secs_f64(self.time_limit)),

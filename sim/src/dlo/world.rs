@@ -18,7 +18,7 @@
 //! air damping)
 //! before the episode starts, so the first state a policy sees is at rest.
 
-use dlo_config::{Material, Task};
+use dlo_config::{Material, Task, WorldConfig};
 use rt_core::contract::{JOINTS, Joints};
 use rt_core::kinematics::Ur5eKinematics;
 
@@ -425,6 +425,12 @@ impl World {
     /// [`RodSettings::plastic_set`]): with it, cotton keeps the bends the groove gave it.
     pub fn set_plastic_set(&mut self, on: bool) {
         self.rod.set_plastic_set(on);
+    }
+
+    /// Sets both optional physics as a configuration's `[world]` says.
+    pub fn set_physics(&mut self, physics: &WorldConfig) {
+        self.set_self_contact(physics.self_contact);
+        self.set_plastic_set(physics.plastic_set);
     }
 
     /// The DLO.
