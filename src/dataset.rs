@@ -76,6 +76,9 @@ pub fn run(cmd: DatasetCommand) -> ExitCode {
                         c.episodes, c.frames
                     );
                 }
+                for (world, n) in &s.worlds {
+                    println!("  {n} episodes: {world}");
+                }
                 ExitCode::SUCCESS
             }
             Err(e) => {

@@ -190,7 +190,8 @@ fn note_estimate(
 }
 
 /// Runs `policy` (with `estimator`, as `config.worker` says) on `task` with `material` from the
-/// start drawn from `seed`, calling `observe` every `every` periods.
+/// start drawn from `seed` (its parameters varied by up to `vary`, drawn from the seed: 0, the
+/// material's own), calling `observe` every `every` periods.
 #[allow(clippy::too_many_arguments)]
 pub fn run_policy_episode(
     config: &Config,
@@ -199,6 +200,7 @@ pub fn run_policy_episode(
     task: Task,
     material: Material,
     seed: u64,
+    vary: f64,
     time_limit: f64,
     every: u64,
     observe: &mut sim::expert_episode::Observer,
@@ -211,6 +213,7 @@ pub fn run_policy_episode(
         task,
         material,
         seed,
+        vary,
         time_limit,
         every,
         false,
@@ -229,13 +232,14 @@ pub fn run_policy_episode_watched(
     task: Task,
     material: Material,
     seed: u64,
+    vary: f64,
     time_limit: f64,
     every: u64,
     record: bool,
     observe: &mut sim::expert_episode::Observer,
 ) -> Result<RolloutOutcome, String> {
     let tool = config.servo.workspace.tool_offset;
-    let params = sim::dlo::DloParams::of(material);
+    let params = sim::dlo::DloParams::of(material).varied(vary, seed);
     let (mut ls, start) = Lockstep::at_episode_start(config, task, material, params, seed)?;
     // Kept for the boundary analysis at the end (and for a recording).
     ls.keep_telemetry(true);
@@ -378,6 +382,47 @@ mod tests {
     use super::*;
     use rt_core::chunk::Chunk;
     use rt_core::contract::ACTION_DIM;
+
+    /// A policy's episode holds the DLO varied as asked (`collect --vary` with a policy
+    /// source), and the material's own at 0.
+    #[test]
+    fn a_policy_episode_varies_the_dlo_as_asked() {
+        let mut config = crate::load_config(None, None).expect("the built-in profile");
+        config.worker.synthetic_size = dlo_config::SyntheticSize::Tiny;
+        config.worker.material = Some(Material::Cotton);
+        let models = crate::worker_setup::load(&config).expect("the tiny synthetic model");
+        let own = sim::dlo::DloParams::of(Material::Cotton);
+        for vary in [0.0, 0.2] {
+            let mut held = Vec::new();
+            run_policy_episode(
+                &config,
+                models.policy.clone(),
+                None,
+                Task::C,
+                Material::Cotton,
+                3,
+                vary,
+                0.05,
+                10,
+                &mut |ls, _| {
+                    held.push(
+                        *ls.controller
+                            .world
+                            .as_ref()
+                            .expect("a world")
+                            .rod()
+                            .params(),
+                    );
+                    Ok(())
+                },
+            )
+            .expect("the episode runs");
+            assert!(!held.is_empty());
+            let want = own.varied(vary, 3);
+            assert!(held.iter().all(|p| *p == want), "vary {vary}: {held:?}");
+            assert_eq!(want == own, vary == 0.0);
+        }
+    }
 
     /// Four chunks along one steady joint motion, their conditions one-hot silicone, silicone,
     /// silicone nudged by 0.1, cotton: three boundaries, classed still, within, switched, with

@@ -406,22 +406,23 @@ pub fn spawn_on_real_clock(
     })
 }
 
-/// Runs one teleoperated episode of `task` with `material` from the start drawn from `seed`,
-/// calling `observe` every `every` periods as [`sim::expert_episode::run_episode_observed`]
-/// does.
+/// Runs one teleoperated episode of `task` with `material` from the start drawn from `seed`
+/// (its parameters varied by up to `vary`, drawn from the seed), calling `observe` every
+/// `every` periods as [`sim::expert_episode::run_episode_observed`] does.
 #[allow(clippy::too_many_arguments)]
 pub fn run_teleop_episode(
     config: &Config,
     task: Task,
     material: Material,
     seed: u64,
+    vary: f64,
     stream: &mut dyn ReportSource,
     mapping: &TeleopMapping,
     time_limit: f64,
     every: u64,
     observe: &mut sim::expert_episode::Observer,
 ) -> Result<TeleopOutcome, String> {
-    let params = sim::dlo::DloParams::of(material);
+    let params = sim::dlo::DloParams::of(material).varied(vary, seed);
     let (mut ls, start) = Lockstep::at_episode_start(config, task, material, params, seed)?;
     ls.arm();
     let mut planner = TeleopPlanner::new(config, start.tcp, start.q);
@@ -574,6 +575,7 @@ mod tests {
             Task::SH,
             Material::Cotton,
             2,
+            0.0,
             &mut stream,
             &TeleopMapping::default(),
             10.0,
@@ -625,6 +627,7 @@ mod tests {
             Task::C,
             Material::ThinAcrylic,
             0,
+            0.0,
             &mut stream,
             &TeleopMapping::default(),
             10.0,

@@ -763,6 +763,12 @@ fn collect_info_check_view(format: &str) {
     );
     assert!(stdout.contains("SH    thin_acrylic"), "{stdout}");
     assert!(stdout.contains("0/1"), "{stdout}");
+    assert!(
+        stdout.contains(
+            "1 episodes: simulated, parameters varied by up to 0 %, self-contact off, plastic set off"
+        ),
+        "{format}: {stdout}"
+    );
 
     // The episode into a recording; an episode the dataset does not have is refused by name.
     let rrd = dir.with_extension("rrd");
@@ -1653,6 +1659,7 @@ fn a_policy_and_an_estimator_trained_from_collected_data_run_through_the_worker_
                 "1",
             ])
             .args(["--fps", "10", "--image-size", "32x24", "--time-limit", "2"])
+            .args(["--vary", "0.1"])
             .args(["--keep-failed", "--source", &source, "--config"])
             .arg(&config)
             .arg("--out")
@@ -1670,6 +1677,7 @@ fn a_policy_and_an_estimator_trained_from_collected_data_run_through_the_worker_
     );
     let info = dlo_servo_ok(&[os("dataset"), os("info"), p(&rollouts)]);
     assert!(info.contains("1 episode"), "{info}");
+    assert!(info.contains("parameters varied by up to 10 %"), "{info}");
     // A cell without its Specialist is refused by name, with the command that trains it.
     let out = collect("SV", &root.join("no_specialist"));
     assert_eq!(out.status.code(), Some(1), "collect's error exit");

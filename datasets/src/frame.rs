@@ -52,6 +52,36 @@ pub struct EpisodeMeta {
     pub source: String,
     /// Whether the success test passed (None: not judged).
     pub success: Option<bool>,
+    /// How the simulated world was set beyond task, material and seed (None: a real robot,
+    /// or a dataset that did not record it).
+    pub sim: Option<SimWorld>,
+}
+
+/// How the simulated world of an episode was set beyond its task, material and seed: with
+/// those, what it takes to take the same episode again.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimWorld {
+    /// The DLO's parameters were varied by up to this share, drawn from the seed (0: the
+    /// material's own).
+    pub vary: f64,
+    /// The DLO collided with itself (the configuration's `[world] self_contact`).
+    pub self_contact: bool,
+    /// The DLO kept bends held beyond its yield (`[world] plastic_set`).
+    pub plastic_set: bool,
+}
+
+impl SimWorld {
+    /// In words, as `dataset info` lists it.
+    pub fn describe(&self) -> String {
+        let on = |b: bool| if b { "on" } else { "off" };
+        format!(
+            "simulated, parameters varied by up to {} %, self-contact {}, plastic set {}",
+            // A share such as 0.07 is 7.000000000000001 % in floats.
+            (self.vary * 1e5).round() / 1e3,
+            on(self.self_contact),
+            on(self.plastic_set)
+        )
+    }
 }
 
 impl EpisodeMeta {

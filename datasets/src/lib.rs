@@ -26,4 +26,4 @@ pub mod stats;
 pub mod video;
 
 pub use error::{DatasetError, Result};
-pub use frame::{CameraImage, EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES};
+pub use frame::{CameraImage, EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES, SimWorld};

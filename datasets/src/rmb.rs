@@ -587,5 +587,14 @@ fn write_attributes(file: &hdf5::File, meta: &EpisodeMeta, spec: &RmbSpec, p: &P
     text("source", &meta.source)?;
     int("seed", meta.seed as i64)?;
     int("success", meta.success.map_or(-1, i64::from))?;
+    if let Some(w) = meta.sim {
+        file.new_attr::<f64>()
+            .shape(())
+            .create("sim_vary")
+            .and_then(|a| a.write_scalar(&w.vary))
+            .map_err(|e| h5(p, e))?;
+        int("sim_self_contact", i64::from(w.self_contact))?;
+        int("sim_plastic_set", i64::from(w.plastic_set))?;
+    }
     Ok(())
 }

@@ -93,6 +93,22 @@ fn int(f: &hdf5::File, name: &str) -> Option<i64> {
     f.attr(name).ok()?.read_scalar::<i64>().ok()
 }
 
+/// The simulated world's settings (`sim_vary`, `sim_self_contact`, `sim_plastic_set`), when
+/// the episode has all three.
+fn sim_world(f: &hdf5::File) -> Option<crate::SimWorld> {
+    let vary = f.attr("sim_vary").ok()?.read_scalar::<f64>().ok()?;
+    let flag = |name: &str| match int(f, name) {
+        Some(0) => Some(false),
+        Some(1) => Some(true),
+        _ => None,
+    };
+    Some(crate::SimWorld {
+        vary,
+        self_contact: flag("sim_self_contact")?,
+        plastic_set: flag("sim_plastic_set")?,
+    })
+}
+
 fn texts(f: &hdf5::File, name: &str) -> std::result::Result<Vec<String>, String> {
     let a = f.attr(name).map_err(|_| format!("no attribute {name:?}"))?;
     a.read_1d::<VarLenUnicode>()
@@ -129,6 +145,7 @@ pub fn summarise(root: &Path) -> Result<DatasetSummary> {
         tasks: 0,
         cells: BTreeMap::new(),
         bytes: paths.iter().map(|p| size_on_disk(p)).sum(),
+        worlds: BTreeMap::new(),
     };
     let mut tasks = BTreeSet::new();
     for p in &paths {
@@ -158,6 +175,9 @@ pub fn summarise(root: &Path) -> Result<DatasetSummary> {
             Some(0) => c.judged += 1,
             _ => {}
         }
+        *s.worlds
+            .entry(crate::lerobot::read::world_of(sim_world(&file).as_ref()))
+            .or_default() += 1;
         s.episodes += 1;
         s.frames += time.len();
     }
@@ -258,6 +278,7 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
             Some(0) => Some(false),
             _ => None,
         },
+        sim: sim_world(&file),
         videos: Vec::new(),
         file: path.clone(),
     };

@@ -43,6 +43,12 @@ fn state(ep: usize, k: usize) -> [f64; 7] {
     std::array::from_fn(|i| ep as f64 + 0.001 * k as f64 + 0.1 * i as f64)
 }
 
+const SIM_WORLD: dlo_datasets::SimWorld = dlo_datasets::SimWorld {
+    vary: 0.1,
+    self_contact: false,
+    plastic_set: true,
+};
+
 fn write_episode(w: &mut LerobotWriter, ep: usize, frames: usize, task: Task, material: Material) {
     let mut e = w
         .episode(EpisodeMeta {
@@ -51,6 +57,8 @@ fn write_episode(w: &mut LerobotWriter, ep: usize, frames: usize, task: Task, ma
             seed: ep as u64,
             source: "test".into(),
             success: None,
+            // Odd episodes as the simulated world takes them, even ones as a real robot.
+            sim: (ep % 2 == 1).then_some(SIM_WORLD),
         })
         .unwrap();
     for k in 0..frames {
@@ -109,6 +117,8 @@ fn a_written_dataset_reads_back_bit_for_bit_and_passes_the_check() {
     assert_eq!(rows[1].material.as_deref(), Some("silicone"));
     assert_eq!(rows[1].groove_task.as_deref(), Some("SV"));
     assert_eq!(rows[1].success, Some(false));
+    assert_eq!(rows[1].sim, Some(SIM_WORLD));
+    assert_eq!((rows[0].sim, rows[2].sim), (None, None));
     let batches = read_parquet(&lerobot::data_file(&dir, 0, 1)).unwrap();
     let b = &batches[0];
     assert_eq!(b.num_rows(), 5);
@@ -146,6 +156,19 @@ fn a_written_dataset_reads_back_bit_for_bit_and_passes_the_check() {
 
     let summary = lerobot::summarise(&dir).unwrap();
     assert_eq!(summary.episodes, 3);
+    assert_eq!(
+        summary.worlds,
+        [
+            (
+                "simulated, parameters varied by up to 10 %, self-contact off, plastic set on"
+                    .to_string(),
+                1
+            ),
+            (lerobot::read::NO_SIM_WORLD.to_string(), 2)
+        ]
+        .into_iter()
+        .collect()
+    );
     let cotton = summary.cells[&("C".to_string(), "cotton".to_string())];
     assert_eq!(
         (
@@ -191,6 +214,7 @@ fn bad_frames_and_an_existing_directory_are_refused_with_the_reason() {
         seed: 0,
         source: "test".into(),
         success: None,
+        sim: None,
     };
     let mut e = w.episode(meta.clone()).unwrap();
     let mut s = [0.0; 7];

@@ -83,6 +83,7 @@ fn python_reads(python: &Path, images: ImageStorage) {
                 seed: ep as u64,
                 source: "test".into(),
                 success: Some(true),
+                sim: None,
             })
             .unwrap();
         for k in 0..frames {

@@ -55,6 +55,7 @@ fn meta(ep: usize, task: Task, material: Material) -> EpisodeMeta {
         seed: ep as u64,
         source: "test".into(),
         success: Some(true),
+        sim: None,
     }
 }
 

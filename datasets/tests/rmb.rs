@@ -54,8 +54,16 @@ fn meta(task: Task, material: Material, seed: u64) -> EpisodeMeta {
         seed,
         source: "test".into(),
         success: Some(true),
+        // The first episode as the simulated world takes one, the others as a real robot.
+        sim: (seed == 0).then_some(SIM_WORLD),
     }
 }
+
+const SIM_WORLD: dlo_datasets::SimWorld = dlo_datasets::SimWorld {
+    vary: 0.1,
+    self_contact: true,
+    plastic_set: false,
+};
 
 fn push(ep: &mut dlo_datasets::rmb::RmbEpisode, e: usize, k: usize) {
     let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(e, k, c)).collect();
@@ -254,7 +262,24 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
     // Episode 0 (SV, silicone, 9 frames) read back: the state with the gripper in 0–1 again,
     // the labels, each camera's frames (bit for bit inside HDF5, within the codec's error in a
     // video).
+    assert_eq!(
+        summary.worlds,
+        [
+            (SIM_WORLD.describe(), 1),
+            (dlo_datasets::lerobot::read::NO_SIM_WORLD.to_string(), 1)
+        ]
+        .into_iter()
+        .collect()
+    );
     let ep = dlo_datasets::rmb_check::read_episode(&dir, 0).unwrap();
+    assert_eq!(ep.row.sim, Some(SIM_WORLD));
+    assert_eq!(
+        dlo_datasets::rmb_check::read_episode(&dir, 1)
+            .unwrap()
+            .row
+            .sim,
+        None
+    );
     assert_eq!(ep.row.material.as_deref(), Some("silicone"));
     assert_eq!((ep.row.length, ep.row.success), (9, Some(true)));
     assert_eq!(ep.state.len(), 9);

@@ -19,6 +19,7 @@ fn episode(w: &LerobotWriter, frames: usize) -> dlo_datasets::lerobot::LerobotEp
             seed: 0,
             source: "test".into(),
             success: Some(true),
+            sim: None,
         })
         .unwrap();
     // Noise-like pixels, so that PNG cannot shrink them: each frame is about 2 × 9 kB.

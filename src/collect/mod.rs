@@ -355,6 +355,11 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                 seed,
                 source: args.source.clone(),
                 success: None,
+                sim: simulated.then_some(dlo_datasets::SimWorld {
+                    vary: args.vary,
+                    self_contact: config.world.self_contact,
+                    plastic_set: config.world.plastic_set,
+                }),
             };
             // Who acts in the attempt of `seed`: one policy for all, the cell's Specialist, the
             // attempt's recorded stream, the live device, or the expert.
@@ -584,6 +589,7 @@ fn take_episode(
                 spec.task,
                 spec.material,
                 spec.seed,
+                spec.vary,
                 args.time_limit,
                 every,
                 &mut observe,
@@ -622,6 +628,7 @@ fn take_episode(
                 spec.task,
                 spec.material,
                 spec.seed,
+                spec.vary,
                 source.as_mut(),
                 &crate::spacemouse::TeleopMapping::default(),
                 args.time_limit,

@@ -390,6 +390,7 @@ impl Runner {
             key.task,
             key.material,
             seed,
+            0.0,
             self.time_limit,
             0,
             self.record.is_some(),

@@ -97,6 +97,9 @@ pub struct EpisodeRow {
     pub source: Option<String>,
     /// `success` (None: not judged, or not recorded).
     pub success: Option<bool>,
+    /// `sim_vary`, `sim_self_contact`, `sim_plastic_set` (None: a real robot's episode, or a
+    /// dataset written before they were recorded).
+    pub sim: Option<crate::SimWorld>,
     /// Where each video feature's frames of the episode are (video storage; empty with PNG).
     pub videos: Vec<VideoRef>,
     /// The file the row came from.
@@ -168,9 +171,19 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRow>> {
                     .collect(),
                 None => vec![None; batch.num_rows()],
             };
-            let success: Vec<Option<bool>> = match batch
-                .column_by_name("success")
-                .and_then(|c| c.as_boolean_opt())
+            let flag = |name: &str| -> Vec<Option<bool>> {
+                match batch.column_by_name(name).and_then(|c| c.as_boolean_opt()) {
+                    Some(a) => (0..a.len())
+                        .map(|i| a.is_valid(i).then(|| a.value(i)))
+                        .collect(),
+                    None => vec![None; batch.num_rows()],
+                }
+            };
+            let success = flag("success");
+            let (self_contact, plastic_set) = (flag("sim_self_contact"), flag("sim_plastic_set"));
+            let vary: Vec<Option<f64>> = match batch
+                .column_by_name("sim_vary")
+                .and_then(|c| c.as_primitive_opt::<arrow_array::types::Float64Type>())
             {
                 Some(a) => (0..a.len())
                     .map(|i| a.is_valid(i).then(|| a.value(i)))
@@ -242,6 +255,16 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRow>> {
                     seed: seed[r],
                     source: source[r].clone(),
                     success: success[r],
+                    sim: match (vary[r], self_contact[r], plastic_set[r]) {
+                        (Some(vary), Some(self_contact), Some(plastic_set)) => {
+                            Some(crate::SimWorld {
+                                vary,
+                                self_contact,
+                                plastic_set,
+                            })
+                        }
+                        _ => None,
+                    },
                     videos: std::mem::take(&mut videos[r]),
                     file: file.clone(),
                 });
@@ -266,7 +289,18 @@ pub struct DatasetSummary {
     pub cells: BTreeMap<(String, String), CellCount>,
     /// Bytes of every file in the dataset.
     pub bytes: u64,
+    /// Episodes by how their world was set ([`crate::SimWorld::describe`], or "a real robot,
+    /// or not recorded").
+    pub worlds: BTreeMap<String, usize>,
 }
+
+/// What [`DatasetSummary::worlds`] counts an episode under.
+pub fn world_of(sim: Option<&crate::SimWorld>) -> String {
+    sim.map_or_else(|| NO_SIM_WORLD.to_string(), |w| w.describe())
+}
+
+/// [`world_of`] an episode without simulated-world settings.
+pub const NO_SIM_WORLD: &str = "a real robot, or not recorded";
 
 /// Episode counts of one cell.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -286,7 +320,9 @@ pub fn summarise(root: &Path) -> Result<DatasetSummary> {
     let info = read_info(root)?;
     let rows = read_episodes(root)?;
     let mut cells: BTreeMap<(String, String), CellCount> = BTreeMap::new();
+    let mut worlds: BTreeMap<String, usize> = BTreeMap::new();
     for r in &rows {
+        *worlds.entry(world_of(r.sim.as_ref())).or_default() += 1;
         let key = (
             r.groove_task.clone().unwrap_or_else(|| "?".into()),
             r.material.clone().unwrap_or_else(|| "?".into()),
@@ -306,6 +342,7 @@ pub fn summarise(root: &Path) -> Result<DatasetSummary> {
         tasks: info["total_tasks"].as_u64().unwrap_or(0) as usize,
         cells,
         bytes: size_on_disk(root),
+        worlds,
     })
 }
 

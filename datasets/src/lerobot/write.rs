@@ -589,7 +589,8 @@ pub(crate) fn encode_png(
 
 /// The episode's row of `meta/episodes`: what LeRobot's reader needs (frame range, files,
 /// tasks, and for each of `video_keys` its file and time range in it), then this project's
-/// labels (material, task, seed, source, success).
+/// labels (material, task, seed, source, success, and the simulated world's settings, null on
+/// a real robot).
 fn episode_row(
     meta: &EpisodeMeta,
     task: &str,
@@ -621,6 +622,18 @@ fn episode_row(
         ("seed", Arc::new(Int64Array::from(vec![meta.seed as i64]))),
         ("source", text(&meta.source)),
         ("success", Arc::new(BooleanArray::from(vec![meta.success]))),
+        (
+            "sim_vary",
+            Arc::new(Float64Array::from(vec![meta.sim.map(|w| w.vary)])),
+        ),
+        (
+            "sim_self_contact",
+            Arc::new(BooleanArray::from(vec![meta.sim.map(|w| w.self_contact)])),
+        ),
+        (
+            "sim_plastic_set",
+            Arc::new(BooleanArray::from(vec![meta.sim.map(|w| w.plastic_set)])),
+        ),
     ]
     .into_iter()
     .map(|(name, c)| (name.to_string(), c))

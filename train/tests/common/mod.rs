@@ -82,6 +82,7 @@ pub fn write_dataset_stored(
                 seed: n as u64,
                 source: "test".into(),
                 success: Some(true),
+                sim: None,
             })
             .unwrap();
         for k in 0..len {
