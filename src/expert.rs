@@ -62,11 +62,12 @@ pub(crate) fn parse_spread(s: &str) -> Result<f64, String> {
     let v: f64 = s
         .parse()
         .map_err(|_| format!("`{s}` is not a number (a share from 0 to 0.5, e.g. 0.2)"))?;
-    if (0.0..=0.5).contains(&v) {
+    if (0.0..=dlo_datasets::MAX_SIM_VARY).contains(&v) {
         Ok(v)
     } else {
         Err(format!(
-            "{v} is outside 0 to 0.5 (0.2 varies each parameter by up to ±20 %)"
+            "{v} is outside 0 to {} (0.2 varies each parameter by up to ±20 %)",
+            dlo_datasets::MAX_SIM_VARY
         ))
     }
 }

@@ -57,6 +57,9 @@ pub struct EpisodeMeta {
     pub sim: Option<SimWorld>,
 }
 
+/// The largest share by which `collect --vary` varies a DLO's parameters.
+pub const MAX_SIM_VARY: f64 = 0.5;
+
 /// How the simulated world of an episode was set beyond its task, material and seed: with
 /// those, what it takes to take the same episode again.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -26,4 +26,6 @@ pub mod stats;
 pub mod video;
 
 pub use error::{DatasetError, Result};
-pub use frame::{CameraImage, EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES, SimWorld};
+pub use frame::{
+    CameraImage, EpisodeMeta, FrameData, MAX_SIM_VARY, STATE_DIM, STATE_NAMES, SimWorld,
+};

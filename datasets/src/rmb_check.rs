@@ -363,6 +363,19 @@ fn check_episode(path: &Path, r: &mut CheckReport) {
         r.problems
             .push(at("no integer attribute \"world_idx\"".into()));
     }
+    let sim_keys = ["sim_vary", "sim_self_contact", "sim_plastic_set"];
+    match sim_world(&file) {
+        Some(w) if !(0.0..=crate::MAX_SIM_VARY).contains(&w.vary) => r.problems.push(at(format!(
+            "sim_vary {} is not a share from 0 to {} (how far the DLO's parameters were varied)",
+            w.vary,
+            crate::MAX_SIM_VARY
+        ))),
+        None if sim_keys.iter().any(|k| file.attr(k).is_ok()) => r.problems.push(at(format!(
+            "the simulated world's attributes {sim_keys:?} are there only in part, or not as \
+             a float and two 0-or-1 integers"
+        ))),
+        _ => {}
+    }
     let cameras = match texts(&file, "camera_names") {
         Ok(c) if !c.is_empty() => c,
         Ok(_) => {

@@ -319,3 +319,43 @@ fn what_an_interrupted_write_leaves_is_found_by_the_check() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_simulated_variation_beyond_what_collect_takes_is_found_by_the_check() {
+    let dir = scratch("bad_vary");
+    let mut w = LerobotWriter::create(&dir, spec()).unwrap();
+    let mut e = w
+        .episode(EpisodeMeta {
+            task: Task::C,
+            material: Material::Cotton,
+            seed: 0,
+            source: "test".into(),
+            success: None,
+            sim: Some(dlo_datasets::SimWorld {
+                vary: 0.7,
+                ..SIM_WORLD
+            }),
+        })
+        .unwrap();
+    let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(0, 0, c)).collect();
+    let views = common::views(&imgs, W, H);
+    e.push(&FrameData {
+        state: state(0, 0),
+        action: state(0, 0),
+        images: &views,
+    })
+    .unwrap();
+    w.commit(e).unwrap();
+    drop(w);
+    let report = check(&dir).unwrap();
+    assert!(
+        report
+            .problems
+            .iter()
+            .any(|p| p.contains("sim_vary 0.7 is not a share from 0 to 0.5")),
+        "{:#?}",
+        report.problems
+    );
+    assert_eq!(report.problems.len(), 1, "{:#?}", report.problems);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -110,14 +110,40 @@ fn assert_broken_episodes_are_named(dir: &Path, layout: RmbLayout) {
             std::fs::remove_file(second.join("hand_rgb_image.rmb.mp4")).unwrap();
         }
     }
+    // The first episode's simulated world: a variation beyond collect's range (single file),
+    // one of its three attributes lost (compact).
+    let first = broken.join(format!(
+        "DloServoSimUR5eCable_000_SV_silicone.{}",
+        layout.extension()
+    ));
+    let main = match layout {
+        RmbLayout::SingleHdf5 => first,
+        RmbLayout::Compact => first.join(dlo_datasets::rmb::COMPACT_MAIN),
+    };
+    {
+        let f = hdf5::File::open_rw(&main).unwrap();
+        match layout {
+            RmbLayout::SingleHdf5 => f.attr("sim_vary").unwrap().write_scalar(&0.7f64).unwrap(),
+            RmbLayout::Compact => f.delete_attr("sim_plastic_set").unwrap(),
+        }
+    }
     std::fs::create_dir(broken.join("x_C_cotton_seed9.rmb.partial")).unwrap();
     let all = dlo_datasets::rmb_check::check(&broken)
         .unwrap()
         .problems
         .join("\n");
     match layout {
-        RmbLayout::SingleHdf5 => assert!(all.contains("a 0–1 fraction"), "{all}"),
-        RmbLayout::Compact => assert!(all.contains("hand_rgb_image.rmb.mp4"), "{all}"),
+        RmbLayout::SingleHdf5 => {
+            assert!(all.contains("a 0–1 fraction"), "{all}");
+            assert!(
+                all.contains("sim_vary 0.7 is not a share from 0 to 0.5"),
+                "{all}"
+            );
+        }
+        RmbLayout::Compact => {
+            assert!(all.contains("hand_rgb_image.rmb.mp4"), "{all}");
+            assert!(all.contains("there only in part"), "{all}");
+        }
     }
     assert!(
         all.contains("seed9.rmb.partial: left by an interrupted"),
