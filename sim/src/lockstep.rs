@@ -64,10 +64,7 @@ impl Lockstep {
         let mut controller = SimState::new(q, PERIOD);
         if let Some((task, material, params, seed)) = world {
             let tool = config.servo.workspace.tool_offset;
-            controller.place_world_with(task, material, params, seed, tool);
-            if let Some(w) = controller.world.as_mut() {
-                w.set_physics(&config.world);
-            }
+            controller.place_world_with(task, material, params, seed, tool, &config.world);
         }
         let gripper = controller.gripper.position / 255.0;
         let program = ServoProgramParams::default();

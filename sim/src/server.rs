@@ -218,10 +218,14 @@ impl SimController {
                 if w.vary > 0.0 {
                     params = params.varied(w.vary, w.seed);
                 }
-                s.place_world_with(w.task, w.material, params, w.seed, w.tool_offset);
-                if let Some(world) = s.world.as_mut() {
-                    world.set_physics(&w.physics);
-                }
+                s.place_world_with(
+                    w.task,
+                    w.material,
+                    params,
+                    w.seed,
+                    w.tool_offset,
+                    &w.physics,
+                );
                 s
             }
         };

@@ -272,10 +272,12 @@ impl SimState {
         tool_offset: [f64; 3],
     ) {
         let params = crate::dlo::DloParams::of(material);
-        self.place_world_with(task, material, params, seed, tool_offset);
+        let physics = dlo_config::WorldConfig::default();
+        self.place_world_with(task, material, params, seed, tool_offset, &physics);
     }
 
-    /// As [`SimState::place_world`] with the DLO's parameters given (`material`'s varied, say).
+    /// As [`SimState::place_world`] with the DLO's parameters given (`material`'s varied, say)
+    /// and the world's optional physics (a configuration's `[world]`).
     pub fn place_world_with(
         &mut self,
         task: Task,
@@ -283,10 +285,13 @@ impl SimState {
         params: crate::dlo::DloParams,
         seed: u64,
         tool_offset: [f64; 3],
+        physics: &dlo_config::WorldConfig,
     ) {
         self.world_tool = Ur5eKinematics::new(tool_offset);
         let (tcp, z) = self.tool();
-        self.world = Some(World::with_params(task, material, params, seed, tcp, z));
+        let mut world = World::with_params(task, material, params, seed, tcp, z);
+        world.set_physics(physics);
+        self.world = Some(world);
         self.gripper.active = true;
         self.gripper.go = true;
         self.gripper.target = 255;
