@@ -28,7 +28,17 @@ start = time.time()
 while time.time() - start < 1.0:
     stamps.add(recv.getTimestamp())
     time.sleep(0.0005)
+wall = time.time() - start
 out["distinct_timestamps_per_s"] = len(stamps)
+# What the stream itself did, whatever share of its packets this polling loop saw on a loaded
+# machine: how far the controller's clock advanced in the wall time sampled, the smallest step
+# between two stamps seen (one period when packets come every period), and stamps off the
+# 2 ms grid.
+ordered = sorted(stamps)
+out["timestamp_span_per_wall_s"] = (ordered[-1] - ordered[0]) / wall if len(ordered) > 1 else 0.0
+steps = [b - a for a, b in zip(ordered, ordered[1:])]
+out["smallest_timestamp_step_s"] = min(steps) if steps else 0.0
+out["timestamps_off_grid"] = sum(1 for t in ordered if abs(t / 0.002 - round(t / 0.002)) > 1e-3)
 out["q_start"] = recv.getActualQ()
 out["safety_mode"] = recv.getSafetyMode()
 out["robot_mode"] = recv.getRobotMode()

@@ -80,9 +80,25 @@ fn python_ur_rtde_client_runs_unchanged_against_the_simulator() {
             .trim()
             .to_string()
     };
-    // The receive interface streamed its 58-variable default recipe at 500 Hz.
-    let rate: u32 = field("distinct_timestamps_per_s").parse().unwrap();
-    assert!(rate >= 450, "{rate} timestamps/s");
+    // The receive interface streamed its 58-variable default recipe at 500 Hz: the controller's
+    // clock kept up with the wall clock, every stamp is a 2 ms period, and two stamps one period
+    // apart arrived. (How many distinct stamps the client's polling loop saw, 500 on an idle
+    // machine, depends on how often a loaded machine runs it: printed, not asserted.)
+    let pace: f64 = field("timestamp_span_per_wall_s").parse().unwrap();
+    assert!(
+        pace > 0.9 && pace < 1.1,
+        "controller time {pace} s per wall s: {line}"
+    );
+    assert_eq!(field("timestamps_off_grid"), "0", "{line}");
+    let step: f64 = field("smallest_timestamp_step_s").parse().unwrap();
+    assert!(
+        (step - 0.002).abs() < 1e-6,
+        "smallest step {step} s: {line}"
+    );
+    eprintln!(
+        "distinct timestamps seen in 1 s: {}",
+        field("distinct_timestamps_per_s")
+    );
     assert_eq!(field("robot_mode"), "7");
     assert_eq!(field("safety_mode"), "1");
     assert_eq!(field("robotmode"), "\"Robotmode: RUNNING\"");
