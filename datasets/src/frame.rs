@@ -67,10 +67,8 @@ pub struct SimWorld {
     /// The DLO's parameters were varied by up to this share, drawn from the seed (0: the
     /// material's own).
     pub vary: f64,
-    /// The DLO collided with itself (the configuration's `[world] self_contact`).
-    pub self_contact: bool,
-    /// The DLO kept bends held beyond its yield (`[world] plastic_set`).
-    pub plastic_set: bool,
+    /// The world's optional physics, as the configuration's `[world]` set them.
+    pub physics: dlo_config::WorldConfig,
 }
 
 impl SimWorld {
@@ -81,9 +79,20 @@ impl SimWorld {
             "simulated, parameters varied by up to {} %, self-contact {}, plastic set {}",
             // A share such as 0.07 is 7.000000000000001 % in floats.
             (self.vary * 1e5).round() / 1e3,
-            on(self.self_contact),
-            on(self.plastic_set)
+            on(self.physics.self_contact),
+            on(self.physics.plastic_set)
         )
+    }
+
+    /// What a reader should refuse: a variation outside what `collect --vary` takes.
+    pub fn problem(&self) -> Option<String> {
+        (!(0.0..=MAX_SIM_VARY).contains(&self.vary)).then(|| {
+            format!(
+                "sim_vary {} is not a share from 0 to {MAX_SIM_VARY} (how far the DLO's \
+                 parameters were varied)",
+                self.vary
+            )
+        })
     }
 }
 

@@ -593,8 +593,8 @@ fn write_attributes(file: &hdf5::File, meta: &EpisodeMeta, spec: &RmbSpec, p: &P
             .create("sim_vary")
             .and_then(|a| a.write_scalar(&w.vary))
             .map_err(|e| h5(p, e))?;
-        int("sim_self_contact", i64::from(w.self_contact))?;
-        int("sim_plastic_set", i64::from(w.plastic_set))?;
+        int("sim_self_contact", i64::from(w.physics.self_contact))?;
+        int("sim_plastic_set", i64::from(w.physics.plastic_set))?;
     }
     Ok(())
 }

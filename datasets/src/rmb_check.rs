@@ -104,8 +104,10 @@ fn sim_world(f: &hdf5::File) -> Option<crate::SimWorld> {
     };
     Some(crate::SimWorld {
         vary,
-        self_contact: flag("sim_self_contact")?,
-        plastic_set: flag("sim_plastic_set")?,
+        physics: dlo_config::WorldConfig {
+            self_contact: flag("sim_self_contact")?,
+            plastic_set: flag("sim_plastic_set")?,
+        },
     })
 }
 
@@ -365,11 +367,7 @@ fn check_episode(path: &Path, r: &mut CheckReport) {
     }
     let sim_keys = ["sim_vary", "sim_self_contact", "sim_plastic_set"];
     match sim_world(&file) {
-        Some(w) if !(0.0..=crate::MAX_SIM_VARY).contains(&w.vary) => r.problems.push(at(format!(
-            "sim_vary {} is not a share from 0 to {} (how far the DLO's parameters were varied)",
-            w.vary,
-            crate::MAX_SIM_VARY
-        ))),
+        Some(w) => r.problems.extend(w.problem().map(at)),
         None if sim_keys.iter().any(|k| file.attr(k).is_ok()) => r.problems.push(at(format!(
             "the simulated world's attributes {sim_keys:?} are there only in part, or not as \
              a float and two 0-or-1 integers"

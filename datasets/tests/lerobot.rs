@@ -45,11 +45,27 @@ fn state(ep: usize, k: usize) -> [f64; 7] {
 
 const SIM_WORLD: dlo_datasets::SimWorld = dlo_datasets::SimWorld {
     vary: 0.1,
-    self_contact: false,
-    plastic_set: true,
+    physics: dlo_config::WorldConfig {
+        self_contact: false,
+        plastic_set: true,
+    },
 };
 
 fn write_episode(w: &mut LerobotWriter, ep: usize, frames: usize, task: Task, material: Material) {
+    // Odd episodes as the simulated world takes them, even ones as a real robot.
+    let sim = (ep % 2 == 1).then_some(SIM_WORLD);
+    write_episode_in(w, ep, frames, task, material, sim);
+}
+
+/// [`write_episode`] with the simulated world's settings given.
+fn write_episode_in(
+    w: &mut LerobotWriter,
+    ep: usize,
+    frames: usize,
+    task: Task,
+    material: Material,
+    sim: Option<dlo_datasets::SimWorld>,
+) {
     let mut e = w
         .episode(EpisodeMeta {
             task,
@@ -57,8 +73,7 @@ fn write_episode(w: &mut LerobotWriter, ep: usize, frames: usize, task: Task, ma
             seed: ep as u64,
             source: "test".into(),
             success: None,
-            // Odd episodes as the simulated world takes them, even ones as a real robot.
-            sim: (ep % 2 == 1).then_some(SIM_WORLD),
+            sim,
         })
         .unwrap();
     for k in 0..frames {
@@ -324,28 +339,11 @@ fn what_an_interrupted_write_leaves_is_found_by_the_check() {
 fn a_simulated_variation_beyond_what_collect_takes_is_found_by_the_check() {
     let dir = scratch("bad_vary");
     let mut w = LerobotWriter::create(&dir, spec()).unwrap();
-    let mut e = w
-        .episode(EpisodeMeta {
-            task: Task::C,
-            material: Material::Cotton,
-            seed: 0,
-            source: "test".into(),
-            success: None,
-            sim: Some(dlo_datasets::SimWorld {
-                vary: 0.7,
-                ..SIM_WORLD
-            }),
-        })
-        .unwrap();
-    let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(0, 0, c)).collect();
-    let views = common::views(&imgs, W, H);
-    e.push(&FrameData {
-        state: state(0, 0),
-        action: state(0, 0),
-        images: &views,
-    })
-    .unwrap();
-    w.commit(e).unwrap();
+    let beyond = dlo_datasets::SimWorld {
+        vary: 0.7,
+        ..SIM_WORLD
+    };
+    write_episode_in(&mut w, 0, 2, Task::C, Material::Cotton, Some(beyond));
     drop(w);
     let report = check(&dir).unwrap();
     assert!(

@@ -61,8 +61,10 @@ fn meta(task: Task, material: Material, seed: u64) -> EpisodeMeta {
 
 const SIM_WORLD: dlo_datasets::SimWorld = dlo_datasets::SimWorld {
     vary: 0.1,
-    self_contact: true,
-    plastic_set: false,
+    physics: dlo_config::WorldConfig {
+        self_contact: true,
+        plastic_set: false,
+    },
 };
 
 fn push(ep: &mut dlo_datasets::rmb::RmbEpisode, e: usize, k: usize) {

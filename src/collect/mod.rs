@@ -357,8 +357,7 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                 success: None,
                 sim: simulated.then_some(dlo_datasets::SimWorld {
                     vary: args.vary,
-                    self_contact: config.world.self_contact,
-                    plastic_set: config.world.plastic_set,
+                    physics: config.world,
                 }),
             };
             // Who acts in the attempt of `seed`: one policy for all, the cell's Specialist, the

@@ -15,7 +15,6 @@ use super::read::{
 };
 use super::write::{PARTIAL_SUFFIX, timestamp};
 use super::{CODEBASE_VERSION, STATS_PATH, TASKS_PATH, data_file};
-use crate::MAX_SIM_VARY;
 use crate::error::Result;
 
 /// What [`check`] found.
@@ -292,14 +291,8 @@ fn check_episode_table(info: &Value, eps: &[EpisodeRow], tasks: &[String], r: &m
                 p.push(format!("{at}: task {t:?} is not in {TASKS_PATH}"));
             }
         }
-        if let Some(w) = e.sim
-            && !(0.0..=MAX_SIM_VARY).contains(&w.vary)
-        {
-            p.push(format!(
-                "{at}: sim_vary {} is not a share from 0 to {MAX_SIM_VARY} (how far the DLO's \
-                 parameters were varied)",
-                w.vary
-            ));
+        if let Some(problem) = e.sim.and_then(|w| w.problem()) {
+            p.push(format!("{at}: {problem}"));
         }
         next = e.to;
     }

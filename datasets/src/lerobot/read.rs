@@ -128,6 +128,18 @@ impl VideoRef {
     }
 }
 
+/// A nullable column's values; all None where the batch has no such column of type `T`
+/// (a dataset written without it).
+fn optional_primitive<T: arrow_array::ArrowPrimitiveType>(
+    batch: &RecordBatch,
+    name: &str,
+) -> Vec<Option<T::Native>> {
+    batch
+        .column_by_name(name)
+        .and_then(|c| c.as_primitive_opt::<T>())
+        .map_or_else(|| vec![None; batch.num_rows()], |a| a.iter().collect())
+}
+
 /// Every row of `meta/episodes`, in file order.
 pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRow>> {
     let mut rows = Vec::new();
@@ -162,34 +174,16 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRow>> {
             let material = text("material");
             let groove = text("groove_task");
             let source = text("source");
-            let seed: Vec<Option<i64>> = match batch
-                .column_by_name("seed")
-                .and_then(|c| c.as_primitive_opt::<Int64Type>())
-            {
-                Some(a) => (0..a.len())
-                    .map(|i| a.is_valid(i).then(|| a.value(i)))
-                    .collect(),
-                None => vec![None; batch.num_rows()],
-            };
+            let seed = optional_primitive::<Int64Type>(&batch, "seed");
             let flag = |name: &str| -> Vec<Option<bool>> {
-                match batch.column_by_name(name).and_then(|c| c.as_boolean_opt()) {
-                    Some(a) => (0..a.len())
-                        .map(|i| a.is_valid(i).then(|| a.value(i)))
-                        .collect(),
-                    None => vec![None; batch.num_rows()],
-                }
+                batch
+                    .column_by_name(name)
+                    .and_then(|c| c.as_boolean_opt())
+                    .map_or_else(|| vec![None; batch.num_rows()], |a| a.iter().collect())
             };
             let success = flag("success");
             let (self_contact, plastic_set) = (flag("sim_self_contact"), flag("sim_plastic_set"));
-            let vary: Vec<Option<f64>> = match batch
-                .column_by_name("sim_vary")
-                .and_then(|c| c.as_primitive_opt::<arrow_array::types::Float64Type>())
-            {
-                Some(a) => (0..a.len())
-                    .map(|i| a.is_valid(i).then(|| a.value(i)))
-                    .collect(),
-                None => vec![None; batch.num_rows()],
-            };
+            let vary = optional_primitive::<arrow_array::types::Float64Type>(&batch, "sim_vary");
             // Every video feature the rows name, by its `videos/<key>/chunk_index` column.
             let float = |name: &str| -> Result<Vec<f64>> {
                 let a = batch
@@ -259,8 +253,10 @@ pub fn read_episodes(root: &Path) -> Result<Vec<EpisodeRow>> {
                         (Some(vary), Some(self_contact), Some(plastic_set)) => {
                             Some(crate::SimWorld {
                                 vary,
-                                self_contact,
-                                plastic_set,
+                                physics: dlo_config::WorldConfig {
+                                    self_contact,
+                                    plastic_set,
+                                },
                             })
                         }
                         _ => None,

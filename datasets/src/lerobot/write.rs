@@ -628,11 +628,15 @@ fn episode_row(
         ),
         (
             "sim_self_contact",
-            Arc::new(BooleanArray::from(vec![meta.sim.map(|w| w.self_contact)])),
+            Arc::new(BooleanArray::from(vec![
+                meta.sim.map(|w| w.physics.self_contact),
+            ])),
         ),
         (
             "sim_plastic_set",
-            Arc::new(BooleanArray::from(vec![meta.sim.map(|w| w.plastic_set)])),
+            Arc::new(BooleanArray::from(vec![
+                meta.sim.map(|w| w.physics.plastic_set),
+            ])),
         ),
     ]
     .into_iter()
