@@ -237,6 +237,7 @@ fn view(dir: &std::path::Path, index: usize, target: &SinkTarget) -> Result<usiz
                 t: ep.timestamps[k] as f64,
                 state: ep.state[k].clone(),
                 action: ep.action[k].clone(),
+                wrench: ep.wrench.as_ref().map(|w| w[k].clone()),
                 // Video frames are logged as PNG too: Rerun then shows both storages alike.
                 png: ep
                     .images
@@ -250,6 +251,7 @@ fn view(dir: &std::path::Path, index: usize, target: &SinkTarget) -> Result<usiz
     let episode = DatasetEpisode {
         description,
         names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
+        wrench_names: dlo_datasets::WRENCH_NAMES.map(String::from).to_vec(),
         cameras,
         frames,
     };

@@ -56,6 +56,8 @@ pub struct FrameRow {
     /// Measured joint velocities, rad/s: the difference of the measured positions of this tick
     /// and the one before, over their robot times.
     pub qd: Joints,
+    /// The tool's force/torque sensor at the tick (`actual_TCP_force`: N, N·m, base frame).
+    pub wrench: [f64; 6],
     /// How much robot time the newest sample of the drain that took this row was past it, s.
     pub behind_s: f64,
     /// When the tick happened on this host's CLOCK_MONOTONIC, ns: the drain's time less
@@ -149,6 +151,7 @@ impl FrameTap {
                 state,
                 action,
                 qd,
+                wrench: t.tcp_force,
                 behind_s: 0.0,
                 // The drain's time; `flush` moves it back to the tick's.
                 host_ns: rt_core::rt_thread::now_ns(),
@@ -350,6 +353,7 @@ mod tests {
             t,
             state,
             measured_q: [q; JOINTS],
+            tcp_force: [0.0, 0.0, -q, 0.0, 0.0, 0.0],
             cmd_q: [q + 0.5; JOINTS],
             gripper: 0.9,
             streaming,
@@ -403,6 +407,7 @@ mod tests {
             );
             assert_eq!(r.state[0], k as f64 * 0.001);
             assert_eq!(r.state[JOINTS], 0.75, "the measured gripper");
+            assert_eq!(r.wrench[2], -r.state[0], "the tick's force/torque reading");
             if k >= 20 {
                 assert_eq!(r.action[0], r.state[0] + 0.5, "the command while streaming");
                 assert_eq!(r.action[JOINTS], 0.9);

@@ -741,6 +741,17 @@ fn collect_info_check_view(format: &str) {
         stdout.contains("40 images checked: every invariant holds"),
         "{format}: {stdout}"
     );
+    // The simulated controller's `actual_TCP_force`, frame by frame: the DLO held throughout
+    // (cut at 2 s, before any release) weighs on the fingers.
+    let ep = dlo_datasets::lerobot::read_episode(&dir, 0).unwrap();
+    let wrench = ep.wrench.expect("eef_wrench recorded");
+    assert_eq!(wrench.len(), 20);
+    assert!(
+        wrench
+            .iter()
+            .all(|w| w.iter().all(|x| x.is_finite()) && w[..3].iter().any(|f| *f != 0.0)),
+        "{format}: a held DLO's force on the tool in every frame: {wrench:?}"
+    );
     if format == "lerobot-video" {
         let video = dir.join("videos/observation.images.front/chunk-000/file-000.mp4");
         let info = dlo_datasets::video::probe(&video).unwrap();
@@ -1315,6 +1326,16 @@ fn collect_on_the_real_clock_takes_a_rollout_through_rtde_and_the_worker_thread_
     let ep = dlo_datasets::lerobot::read_episode(&dir, 0).unwrap();
     assert_eq!(ep.row.source.as_deref(), Some("policy:random"));
     assert_eq!(ep.row.success, Some(false), "not laid in 4 s");
+    // The tool's force/torque sensor over RTDE (`actual_TCP_force`) into every frame: at
+    // arming the rope hangs from the closed fingers and pulls them down.
+    let wrench = ep.wrench.as_ref().expect("eef_wrench recorded");
+    assert_eq!(wrench.len(), ep.action.len());
+    assert!(wrench.iter().flatten().all(|x| x.is_finite()));
+    assert!(
+        wrench[0][2] < 0.0,
+        "cotton held at arming weighs on the gripper: {:?}",
+        wrench[0]
+    );
     // From arming to the stop at 4 s, the brake to a hold and the arm at rest, a row every
     // 100 ms.
     let n = ep.action.len();

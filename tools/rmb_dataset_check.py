@@ -55,6 +55,7 @@ JOINT_KEYS = {
     "command_joint_pos_rel": 7,
     "measured_gripper_joint_pos_rel": 1,
     "command_gripper_joint_pos_rel": 1,
+    "measured_eef_wrench": 6,
 }
 seen = []
 for path in files:

@@ -16,6 +16,13 @@ pub const STATE_NAMES: [&str; STATE_DIM] = [
     "gripper",
 ];
 
+/// Width of the wrench: the force and the moment the tool's sensor reads.
+pub const WRENCH_DIM: usize = 6;
+
+/// The names of the wrench's elements: force (N), then moment (N·m), in the robot's base
+/// frame, the moment about the TCP (RTDE `actual_TCP_force`'s order).
+pub const WRENCH_NAMES: [&str; WRENCH_DIM] = ["fx", "fy", "fz", "tx", "ty", "tz"];
+
 /// One camera's image of a frame: RGB, 8 bits per channel, rows top to bottom (HWC).
 #[derive(Debug, Clone, Copy)]
 pub struct CameraImage<'a> {
@@ -35,6 +42,10 @@ pub struct FrameData<'a> {
     /// Commanded joints (rad) and gripper (0 open … 1 closed) at the frame's instant: what the
     /// servo sent after its limits, so the data shows what the robot was told to do.
     pub action: [f64; STATE_DIM],
+    /// What the tool's force/torque sensor read ([`WRENCH_NAMES`]): on a UR5e its built-in
+    /// sensor, the payload compensated; in the simulated world what the held DLO puts on
+    /// the fingers.
+    pub wrench: [f64; WRENCH_DIM],
     /// One image per camera, in the dataset's camera order.
     pub images: &'a [CameraImage<'a>],
 }

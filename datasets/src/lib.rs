@@ -1,8 +1,9 @@
 //! Demonstrations as datasets the trainers read.
 //!
 //! An episode is a sequence of frames taken at a fixed rate: the measured joints and gripper
-//! (`observation.state`), what the servo commanded at that instant (`action`), one image per
-//! camera, and the episode's task and material. [`lerobot`] writes them as a LeRobot v3.0
+//! (`observation.state`), what the servo commanded at that instant (`action`), what the tool's
+//! force/torque sensor read (`eef_wrench`), one image per camera, and the episode's task and
+//! material. [`lerobot`] writes them as a LeRobot v3.0
 //! dataset (the layout `LeRobotDataset` loads offline), reads that layout back and checks every
 //! invariant a reader relies on; [`rmb`] (feature `rmb`) writes RoboManipBaselines episodes and
 //! [`rmb_check`] reads them back and checks them;
@@ -28,4 +29,5 @@ pub mod video;
 pub use error::{DatasetError, Result};
 pub use frame::{
     CameraImage, EpisodeMeta, FrameData, MAX_SIM_VARY, STATE_DIM, STATE_NAMES, SimWorld,
+    WRENCH_DIM, WRENCH_NAMES,
 };

@@ -29,7 +29,7 @@ use hdf5::types::VarLenUnicode;
 use ndarray::{Array1, Array2, ArrayView3};
 
 use crate::error::{DatasetError, Result};
-use crate::frame::{EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES};
+use crate::frame::{EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES, WRENCH_DIM, WRENCH_NAMES};
 use crate::lerobot::read::size_on_disk;
 use crate::video::{Profile, VideoWriter};
 
@@ -158,6 +158,7 @@ pub struct RmbEpisode {
     command: Vec<[f64; STATE_DIM]>,
     measured_eef: Vec<[f64; 7]>,
     command_eef: Vec<[f64; 7]>,
+    wrench: Vec<[f64; WRENCH_DIM]>,
 }
 
 /// What committing an RMB episode wrote.
@@ -286,6 +287,7 @@ impl RmbWriter {
             command: Vec::new(),
             measured_eef: Vec::new(),
             command_eef: Vec::new(),
+            wrench: Vec::new(),
         })
     }
 
@@ -382,6 +384,7 @@ impl RmbEpisode {
         if let Some(e) = [
             named("state", &fr.state, Some(&STATE_NAMES)),
             named("action", &fr.action, Some(&STATE_NAMES)),
+            named("wrench", &fr.wrench, Some(&WRENCH_NAMES)),
             named("joint velocity", &f.joint_velocity, None),
             named("measured TCP pose", &f.measured_eef, None),
             named("commanded TCP pose", &f.command_eef, None),
@@ -439,6 +442,7 @@ impl RmbEpisode {
         self.velocity.push(f.joint_velocity);
         self.measured_eef.push(f.measured_eef);
         self.command_eef.push(f.command_eef);
+        self.wrench.push(fr.wrench);
         Ok(())
     }
 }
@@ -514,6 +518,8 @@ fn write_arrays(file: &hdf5::File, ep: &RmbEpisode, p: &Path) -> Result<()> {
         "measured_eef_pose",
         table(&ep.measured_eef).into_dyn().view(),
     )?;
+    // RMB's UR5e environments record the TCP force/torque sensor (`getActualTCPForce`).
+    put("measured_eef_wrench", table(&ep.wrench).into_dyn().view())?;
     put("command_joint_pos", table(&ep.command).into_dyn().view())?;
     put(
         "command_gripper_joint_pos",

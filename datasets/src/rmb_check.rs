@@ -19,6 +19,10 @@ use crate::lerobot::read::{CameraFrames, DatasetSummary, EpisodeData, EpisodeRow
 use crate::lerobot::write::PARTIAL_SUFFIX;
 use crate::rmb::{COMPACT_MAIN, FORMAT, FORMAT_COMPACT, GRIPPER_FULL_SCALE, compact_video_name};
 
+/// The TCP force/torque sensor's key (float64 `(T, 6)`): written with every episode since
+/// 2026-12-25, checked where present (an older episode lacks it).
+pub const WRENCH_KEY: (&str, usize) = ("measured_eef_wrench", crate::frame::WRENCH_DIM);
+
 /// The per-frame keys RMB's loader reads, with their widths (float64, `(T, width)`).
 pub const FRAME_KEYS: [(&str, usize); 11] = [
     ("measured_joint_pos", 7),
@@ -225,6 +229,10 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
         .map_err(|e| bad(format!("time: {e}")))?;
     let state = floats("measured_joint_pos", 7)?;
     let action = floats("command_joint_pos", 7)?;
+    let wrench = match file.dataset(WRENCH_KEY.0) {
+        Ok(_) => Some(floats(WRENCH_KEY.0, WRENCH_KEY.1)?),
+        Err(_) => None,
+    };
     let cameras = texts(&file, "camera_names").map_err(bad)?;
     let mut images = Vec::new();
     for cam in &cameras {
@@ -289,6 +297,7 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
         timestamps: time.iter().map(|&t| t as f32).collect(),
         state,
         action,
+        wrench,
         images,
     })
 }
@@ -405,7 +414,8 @@ fn check_episode(path: &Path, r: &mut CheckReport) {
             "time ({t} frames) must be non-empty and increasing"
         )));
     }
-    for (key, width) in FRAME_KEYS {
+    let wrench = file.dataset(WRENCH_KEY.0).is_ok().then_some(WRENCH_KEY);
+    for (key, width) in FRAME_KEYS.into_iter().chain(wrench) {
         let Ok(d) = file.dataset(key) else {
             r.problems.push(at(format!("no dataset {key:?}")));
             continue;

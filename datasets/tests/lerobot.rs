@@ -39,6 +39,11 @@ fn pixels(ep: usize, k: usize, cam: usize) -> Vec<u8> {
         .collect()
 }
 
+/// A distinct sensor reading per episode and frame.
+fn wrench(ep: usize, k: usize) -> [f64; 6] {
+    std::array::from_fn(|i| 0.01 * (ep * 100 + k * 10 + i) as f64 - 0.3)
+}
+
 fn state(ep: usize, k: usize) -> [f64; 7] {
     std::array::from_fn(|i| ep as f64 + 0.001 * k as f64 + 0.1 * i as f64)
 }
@@ -85,6 +90,7 @@ fn write_episode_in(
         e.push(&FrameData {
             state: s,
             action: a,
+            wrench: wrench(ep, k),
             images: &views,
         })
         .unwrap();
@@ -157,6 +163,13 @@ fn a_written_dataset_reads_back_bit_for_bit_and_passes_the_check() {
             assert_eq!(v.value(k * 7 + i), state(1, k)[i] as f32);
         }
     }
+    let back = lerobot::read::read_episode(&dir, 1).unwrap();
+    let w = back.wrench.expect("recorded");
+    assert_eq!(w.len(), 5);
+    for (k, row) in w.iter().enumerate() {
+        let want: Vec<f32> = wrench(1, k).iter().map(|&x| x as f32).collect();
+        assert_eq!(row, &want, "the wrench of frame {k} as float32");
+    }
     let m = b.column_by_name("material").unwrap().as_fixed_size_list();
     let mv = m.values().as_primitive::<Float32Type>();
     assert_eq!(&mv.values()[..4], &[1.0, 0.0, 0.0, 0.0]);
@@ -200,6 +213,8 @@ fn a_written_dataset_reads_back_bit_for_bit_and_passes_the_check() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("meta/stats.json")).unwrap())
             .unwrap();
     assert_eq!(stats["observation.state"]["count"][0], 15);
+    assert_eq!(stats["eef_wrench"]["count"][0], 15);
+    assert_eq!(stats["eef_wrench"]["min"][0], wrench(0, 0)[0] as f32 as f64);
     assert_eq!(stats["index"]["max"][0], 14.0);
     assert_eq!(stats["action"]["min"][6], 1.0);
     assert_eq!(
@@ -238,6 +253,7 @@ fn bad_frames_and_an_existing_directory_are_refused_with_the_reason() {
         .push(&FrameData {
             state: s,
             action: [0.0; 7],
+            wrench: [0.0; 6],
             images: &good,
         })
         .unwrap_err();
@@ -245,10 +261,25 @@ fn bad_frames_and_an_existing_directory_are_refused_with_the_reason() {
         err.to_string().contains("state element 2 (elbow) is NaN"),
         "{err}"
     );
+    let mut torn = [0.0; 6];
+    torn[4] = f64::INFINITY;
     let err = e
         .push(&FrameData {
             state: [0.0; 7],
             action: [0.0; 7],
+            wrench: torn,
+            images: &good,
+        })
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("wrench element 4 (ty) is inf"),
+        "{err}"
+    );
+    let err = e
+        .push(&FrameData {
+            state: [0.0; 7],
+            action: [0.0; 7],
+            wrench: [0.0; 6],
             images: &good[..1],
         })
         .unwrap_err();
@@ -269,6 +300,7 @@ fn bad_frames_and_an_existing_directory_are_refused_with_the_reason() {
         .push(&FrameData {
             state: [0.0; 7],
             action: [0.0; 7],
+            wrench: [0.0; 6],
             images: &wrong,
         })
         .unwrap_err();

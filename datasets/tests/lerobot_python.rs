@@ -92,6 +92,7 @@ fn python_reads(python: &Path, images: ImageStorage) {
             e.push(&FrameData {
                 state: state(ep, k),
                 action: state(ep, k + 1),
+                wrench: [0.0; 6],
                 images: &views,
             })
             .unwrap();

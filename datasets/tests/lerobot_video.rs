@@ -67,6 +67,7 @@ fn episode(w: &LerobotWriter, ep: usize, frames: usize) -> lerobot::LerobotEpiso
         e.push(&FrameData {
             state: state(ep, k),
             action: state(ep, k + 1),
+            wrench: [0.0; 6],
             images: &views,
         })
         .unwrap();

@@ -67,6 +67,11 @@ const SIM_WORLD: dlo_datasets::SimWorld = dlo_datasets::SimWorld {
     },
 };
 
+/// A distinct sensor reading per episode and frame.
+fn wrench(e: usize, k: usize) -> [f64; 6] {
+    std::array::from_fn(|i| 0.01 * (e * 100 + k * 10 + i) as f64 - 0.3)
+}
+
 fn push(ep: &mut dlo_datasets::rmb::RmbEpisode, e: usize, k: usize) {
     let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(e, k, c)).collect();
     let views = common::views(&imgs, W, H);
@@ -76,6 +81,7 @@ fn push(ep: &mut dlo_datasets::rmb::RmbEpisode, e: usize, k: usize) {
         frame: FrameData {
             state: joints(e, k, g.min(1.0)),
             action: joints(e, k + 1, 1.0),
+            wrench: wrench(e, k),
             images: &views,
         },
         time: 0.02 * k as f64,
@@ -207,6 +213,7 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
                 frame: FrameData {
                     state: bad,
                     action: bad,
+                    wrench: [0.0; 6],
                     images: &[],
                 },
                 time: 1.0,
@@ -311,6 +318,11 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
     assert_eq!(ep.row.material.as_deref(), Some("silicone"));
     assert_eq!((ep.row.length, ep.row.success), (9, Some(true)));
     assert_eq!(ep.state.len(), 9);
+    let w = ep.wrench.as_ref().expect("measured_eef_wrench");
+    for (k, row) in w.iter().enumerate() {
+        let want: Vec<f32> = wrench(0, k).iter().map(|&x| x as f32).collect();
+        assert_eq!(row, &want, "measured_eef_wrench frame {k}");
+    }
     for (k, s) in ep.state.iter().enumerate() {
         let want = joints(0, k, (0.2 + 0.1 * k as f64).min(1.0));
         for (got, want) in s.iter().zip(want) {

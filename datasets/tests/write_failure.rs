@@ -39,6 +39,7 @@ fn episode(w: &LerobotWriter, frames: usize) -> dlo_datasets::lerobot::LerobotEp
         e.push(&FrameData {
             state: [0.1; 7],
             action: [0.2; 7],
+            wrench: [0.0; 6],
             images: &views,
         })
         .unwrap();

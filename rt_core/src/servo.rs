@@ -83,6 +83,10 @@ pub struct RobotFeedback {
     /// advances its commanded state the same way, so its next command continues from where the
     /// robot really is instead of jumping back.
     pub extrapolated_cycles: u32,
+    /// What the tool's force/torque sensor reads, `[fx, fy, fz, tx, ty, tz]`: N and N·m in the
+    /// base frame, the moment about the TCP, the payload compensated (RTDE `actual_TCP_force`).
+    /// Recorded with a dataset's frames; the servo never moves by it.
+    pub tcp_force: [f64; 6],
 }
 
 /// What to tell the robot this cycle.
@@ -742,6 +746,7 @@ impl Servo {
             speed_scale: self.scale,
             state: self.state,
             measured_q: fb.q,
+            tcp_force: fb.tcp_force,
             cmd_q,
             cmd_v,
             cmd_a: std::array::from_fn(|i| self.cmd[i].a),

@@ -232,6 +232,9 @@ pub struct TickTelemetry {
     pub state: ServoState,
     /// Measured joint positions, rad.
     pub measured_q: Joints,
+    /// The tool's force/torque sensor as the robot reported it with `measured_q`
+    /// ([`crate::servo::RobotFeedback::tcp_force`]).
+    pub tcp_force: [f64; 6],
     /// Commanded position, rad.
     pub cmd_q: Joints,
     /// Commanded velocity, rad/s.

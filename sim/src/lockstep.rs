@@ -181,6 +181,7 @@ impl Lockstep {
             },
             speed_scale: crate::state::SPEED_SCALING * c.speed_slider,
             extrapolated_cycles: 0,
+            tcp_force: c.tcp_force(),
         }
     }
 

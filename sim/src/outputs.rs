@@ -25,6 +25,10 @@ pub enum OutField {
     TargetQdd,
     /// `actual_TCP_pose` / `target_TCP_pose`.
     TcpPose,
+    /// `actual_TCP_force`: what the held DLO puts on the tool.
+    TcpForce,
+    /// `tcp_force_scalar`: the magnitude of its force.
+    TcpForceScalar,
     /// `robot_mode`.
     RobotMode,
     /// `safety_mode` / `safety_status`.
@@ -68,6 +72,8 @@ impl OutField {
             "target_qd" => OutField::TargetQd,
             "target_qdd" => OutField::TargetQdd,
             "actual_TCP_pose" | "target_TCP_pose" => OutField::TcpPose,
+            "actual_TCP_force" => OutField::TcpForce,
+            "tcp_force_scalar" => OutField::TcpForceScalar,
             "robot_mode" => OutField::RobotMode,
             "safety_mode" | "safety_status" => OutField::SafetyMode,
             "runtime_state" => OutField::RuntimeState,
@@ -105,6 +111,11 @@ impl OutField {
             OutField::TargetQd => Value::Vector6d(s.qd),
             OutField::TargetQdd => Value::Vector6d(s.qdd),
             OutField::TcpPose => Value::Vector6d(s.tcp),
+            OutField::TcpForce => Value::Vector6d(s.tcp_force),
+            OutField::TcpForceScalar => {
+                let f = &s.tcp_force;
+                Value::Double((f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt())
+            }
             OutField::RobotMode => Value::Int32(s.robot_mode),
             OutField::SafetyMode => Value::Int32(s.safety_mode),
             OutField::RuntimeState => Value::Uint32(s.runtime_state),

@@ -137,6 +137,8 @@ pub struct Snapshot {
     pub target_q: Joints,
     /// Flange pose.
     pub tcp: [f64; 6],
+    /// `actual_TCP_force`: what the held DLO puts on the tool, [`SimState::tcp_force`].
+    pub tcp_force: [f64; 6],
     /// `robot_mode`.
     pub robot_mode: i32,
     /// `safety_mode`.
@@ -320,6 +322,7 @@ impl SimState {
             qdd: self.qdd,
             target_q: self.target_q,
             tcp: self.tcp_pose(),
+            tcp_force: self.tcp_force(),
             robot_mode: self.robot_mode,
             safety_mode: self.safety_mode,
             runtime_state: self.runtime_state,
@@ -346,6 +349,30 @@ impl SimState {
             r.x,
             r.y,
             r.z,
+        ]
+    }
+
+    /// `actual_TCP_force` `[fx, fy, fz, tx, ty, tz]`, N and N·m, base frame: what the DLO held
+    /// between the fingers puts on the tool (the tool's own weight is the payload the
+    /// controller compensates), the moment about the point `actual_TCP_pose` reports (the
+    /// flange: no TCP offset is set here). Zero without a world or once the DLO is released,
+    /// as the UR5e's tool force/torque sensor reads with nothing in the gripper.
+    pub fn tcp_force(&self) -> [f64; 6] {
+        let Some(w) = self.world.as_ref().and_then(|w| w.grip_wrench()) else {
+            return [0.0; 6];
+        };
+        // The world's moment is about the fingertips; about the flange it gains r × F.
+        let (tcp, _) = self.tool();
+        let flange = self.tcp_pose();
+        let r = [tcp[0] - flange[0], tcp[1] - flange[1], tcp[2] - flange[2]];
+        let f = [w[0], w[1], w[2]];
+        [
+            f[0],
+            f[1],
+            f[2],
+            w[3] + r[1] * f[2] - r[2] * f[1],
+            w[4] + r[2] * f[0] - r[0] * f[2],
+            w[5] + r[0] * f[1] - r[1] * f[0],
         ]
     }
 
@@ -961,6 +988,50 @@ mod tests {
         let v = s.upload_script(&ServoProgramParams::default().render());
         assert_eq!(v, ScriptVerdict::DloServoStarted);
         s
+    }
+
+    #[test]
+    fn actual_tcp_force_reads_what_the_held_dlo_puts_on_the_tool_and_zero_without_one() {
+        use crate::outputs::OutField;
+        use ur_link::rtde::types::Value;
+        let mut s = SimState::new(HOME, 0.002);
+        s.advance();
+        let (force, _) = OutField::resolve("actual_TCP_force").expect("a standard output");
+        assert_eq!(force, OutField::TcpForce);
+        assert_eq!(force.value(&s.snapshot()), Value::Vector6d([0.0; 6]));
+        let tool = [0.0, 0.0, 0.15];
+        s.place_world(Task::C, Material::Cotton, 0, tool);
+        for _ in 0..50 {
+            s.advance();
+        }
+        let w = s
+            .world
+            .as_ref()
+            .and_then(|w| w.grip_wrench())
+            .expect("held");
+        let snap = s.snapshot();
+        assert_eq!(snap.tcp_force[..3], w[..3], "the force as the world has it");
+        assert!(w[2] < 0.0, "cotton hangs from the gripper: {w:?}");
+        // About the flange the moment gains (fingertips − flange) × F: 15 cm along the tool
+        // axis, so for a force across the tool the moment grows by about 0.15·|F|.
+        let (tcp, _) = s.tool();
+        let flange = s.tcp_pose();
+        let r = [tcp[0] - flange[0], tcp[1] - flange[1], tcp[2] - flange[2]];
+        let expected_tx = w[3] + r[1] * w[2] - r[2] * w[1];
+        assert!((snap.tcp_force[3] - expected_tx).abs() < 1e-12);
+        let (scalar, _) = OutField::resolve("tcp_force_scalar").expect("a standard output");
+        let Value::Double(magnitude) = scalar.value(&snap) else {
+            panic!("tcp_force_scalar is a double")
+        };
+        let norm = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+        assert!((magnitude - norm).abs() < 1e-15 && magnitude > 0.0);
+        // Open the fingers: the DLO falls free and the tool carries nothing.
+        s.gripper.target = 0;
+        for _ in 0..500 {
+            s.advance();
+        }
+        assert!(!s.world.as_ref().expect("placed").held());
+        assert_eq!(s.snapshot().tcp_force, [0.0; 6]);
     }
 
     #[test]

@@ -576,6 +576,7 @@ fn take_episode(
             state,
             action,
             qd: c.qd,
+            wrench: c.tcp_force(),
         };
         episode.push_frame(&frame, &images, &kin, args.fps)
     };

@@ -37,6 +37,7 @@ impl FrameSink for EpisodeSink {
             state: row.state,
             action: row.action,
             qd: row.qd,
+            wrench: row.wrench,
         };
         self.episode.push_frame(&frame, images, &self.kin, self.fps)
     }

@@ -151,6 +151,8 @@ pub(super) struct FrameState {
     pub action: [f64; STATE_DIM],
     /// Measured joint velocities, rad/s (RMB keeps them).
     pub qd: Joints,
+    /// The tool's force/torque sensor (`actual_TCP_force`): N, N·m, base frame.
+    pub wrench: [f64; 6],
 }
 
 impl Episode {
@@ -174,6 +176,7 @@ impl Episode {
         let frame = FrameData {
             state: f.state,
             action: f.action,
+            wrench: f.wrench,
             images: &views,
         };
         match self {

@@ -44,10 +44,12 @@ enum Out {
     ProgramState,
     /// The speed slider.
     SpeedFraction,
+    /// The tool's force/torque sensor.
+    TcpForce,
 }
 
 /// The output recipe the servo reads every cycle, indexed by [`Out`].
-pub const OUTPUTS: [&str; 10] = [
+pub const OUTPUTS: [&str; 11] = [
     "timestamp",
     "actual_q",
     "actual_qd",
@@ -58,6 +60,7 @@ pub const OUTPUTS: [&str; 10] = [
     "output_int_register_24",
     "output_int_register_25",
     "target_speed_fraction",
+    "actual_TCP_force",
 ];
 
 /// The input recipe the servo writes every cycle: counter, mode, targets, velocities.
@@ -127,6 +130,7 @@ const SPEED_SCALING: usize = Out::SpeedScaling as usize;
 const ECHO: usize = Out::Echo as usize;
 const PROGRAM: usize = Out::ProgramState as usize;
 const SPEED_FRACTION: usize = Out::SpeedFraction as usize;
+const TCP_FORCE: usize = Out::TcpForce as usize;
 
 /// The controller's program is playing and ours says it runs.
 fn servo_program_running(v: &[Value]) -> bool {
@@ -294,6 +298,8 @@ impl RobotBackend for RtdeBackend {
             safety,
             speed_scale,
             extrapolated_cycles: 0,
+            // Missing reads as NaN: a dataset then shows it was not measured, never a zero.
+            tcp_force: v[TCP_FORCE].as_vec6().unwrap_or([f64::NAN; 6]),
         }))
     }
 
@@ -338,7 +344,7 @@ mod tests {
 
     #[test]
     fn the_output_recipe_and_its_positions_are_one_list() {
-        assert_eq!(OUTPUTS.len(), Out::SpeedFraction as usize + 1);
+        assert_eq!(OUTPUTS.len(), Out::TcpForce as usize + 1);
         assert_eq!(
             OUTPUTS[ECHO],
             format!("output_int_register_{}", urscript::OUT_ECHO)
@@ -356,6 +362,7 @@ mod tests {
             (SAFETY_BITS, "safety_status_bits"),
             (SPEED_SCALING, "speed_scaling"),
             (SPEED_FRACTION, "target_speed_fraction"),
+            (TCP_FORCE, "actual_TCP_force"),
         ] {
             assert_eq!(OUTPUTS[i], name);
         }

@@ -8,6 +8,7 @@
 //! | `dataset/camera/<name>` | EncodedImage | the stored PNG of each frame |
 //! | `dataset/state/<element>` | Scalars | the measured state |
 //! | `dataset/action/<element>` | Scalars | the commanded action |
+//! | `dataset/wrench/<fx…tz>` | Scalars | the tool's force/torque sensor, where recorded |
 //! | `dataset/info` | TextLog (static) | the episode's labels |
 //!
 //! Timelines: `episode_time` (the frames' timestamps, s) and `frame`.
@@ -26,6 +27,8 @@ pub struct DatasetFrame {
     pub state: Vec<f32>,
     /// The action, element by element.
     pub action: Vec<f32>,
+    /// The tool's force/torque sensor, `fx fy fz tx ty tz` (None: not recorded).
+    pub wrench: Option<Vec<f32>>,
     /// Each camera's image as stored (PNG), in the episode's camera order.
     pub png: Vec<Vec<u8>>,
 }
@@ -37,6 +40,8 @@ pub struct DatasetEpisode {
     pub description: String,
     /// The names of the state's and the action's elements.
     pub names: Vec<String>,
+    /// The names of the wrench's elements.
+    pub wrench_names: Vec<String>,
     /// The cameras' names.
     pub cameras: Vec<String>,
     /// Its frames.
@@ -67,6 +72,10 @@ pub fn log_dataset_episode(
                 rec.log(format!("dataset/{what}/{name}"), &Scalars::new([*v as f64]))
                     .map_err(rerun_err)?;
             }
+        }
+        for (name, v) in episode.wrench_names.iter().zip(f.wrench.iter().flatten()) {
+            rec.log(format!("dataset/wrench/{name}"), &Scalars::new([*v as f64]))
+                .map_err(rerun_err)?;
         }
     }
     Ok(episode.frames.len())

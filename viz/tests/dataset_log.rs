@@ -1,5 +1,5 @@
 //! A dataset's episode logged to a recording and decoded back: every frame's stored PNG, bit for
-//! bit, at its frame, and every state element's value.
+//! bit, at its frame, every state element's value and the wrench's.
 
 use re_chunk::{Chunk, ComponentIdentifier, TimelineName};
 use viz::dataset::{DatasetEpisode, DatasetFrame, log_dataset_episode};
@@ -13,12 +13,16 @@ fn an_episode_reads_back_frame_by_frame() {
             t: 0.02 * k as f64,
             state: vec![k as f32, 10.0 + k as f32],
             action: vec![0.5, 0.25],
+            wrench: Some(vec![0.0, 0.0, -0.1 * k as f32, 0.0, 0.0, 0.0]),
             png: vec![vec![0x89, b'P', b'N', b'G', k as u8], vec![k as u8; 3]],
         })
         .collect();
     let episode = DatasetEpisode {
         description: "test episode".into(),
         names: vec!["elbow".into(), "gripper".into()],
+        wrench_names: ["fx", "fy", "fz", "tx", "ty", "tz"]
+            .map(String::from)
+            .to_vec(),
         cameras: vec!["front".into(), "hand".into()],
         frames: frames.clone(),
     };
@@ -34,6 +38,7 @@ fn an_episode_reads_back_frame_by_frame() {
     .unwrap();
     let mut blobs: Vec<(i64, Vec<u8>)> = Vec::new();
     let mut gripper: Vec<(i64, f64)> = Vec::new();
+    let mut fz: Vec<(i64, f64)> = Vec::new();
     let frame = TimelineName::from_static_str("frame");
     for msg in decoder {
         let re_log_types::LogMsg::ArrowMsg(_, arrow) = msg.unwrap() else {
@@ -48,20 +53,28 @@ fn an_episode_reads_back_frame_by_frame() {
                 blobs.push((k.as_i64(), b[0].0.to_vec()));
             }
         }
-        if entity.ends_with("dataset/state/gripper") {
-            let id = ComponentIdentifier::from_static_str("Scalars:scalars");
-            let idx = chunk.iter_component_indices(frame, id);
-            for ((k, _), v) in idx.zip(chunk.iter_slices::<f64>(id)) {
-                gripper.push((k.as_i64(), v[0]));
+        for (path, into) in [
+            ("dataset/state/gripper", &mut gripper),
+            ("dataset/wrench/fz", &mut fz),
+        ] {
+            if entity.ends_with(path) {
+                let id = ComponentIdentifier::from_static_str("Scalars:scalars");
+                let idx = chunk.iter_component_indices(frame, id);
+                for ((k, _), v) in idx.zip(chunk.iter_slices::<f64>(id)) {
+                    into.push((k.as_i64(), v[0]));
+                }
             }
         }
     }
     blobs.sort();
     gripper.sort_by_key(|g| g.0);
+    fz.sort_by_key(|g| g.0);
     assert_eq!(blobs.len(), 4);
     for (k, f) in frames.iter().enumerate() {
         assert_eq!(blobs[k], (k as i64, f.png[0].clone()));
         assert_eq!(gripper[k], (k as i64, f.state[1] as f64));
+        let want = f.wrench.as_ref().unwrap()[2] as f64;
+        assert_eq!(fz[k], (k as i64, want), "the wrench's fz of frame {k}");
     }
     std::fs::remove_file(&path).unwrap();
 }

@@ -361,6 +361,8 @@ pub struct EpisodeData {
     pub state: Vec<Vec<f32>>,
     /// `action` of each frame.
     pub action: Vec<Vec<f32>>,
+    /// `eef_wrench` of each frame (None: a dataset written before it was recorded).
+    pub wrench: Option<Vec<Vec<f32>>>,
     /// Per camera (its feature's name, its frames), in `info.json`'s order.
     pub images: Vec<(String, CameraFrames)>,
 }
@@ -442,6 +444,7 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
         timestamps: Vec::new(),
         state: Vec::new(),
         action: Vec::new(),
+        wrench: None,
         images: Vec::new(),
     };
     let mut pngs_of: Vec<Vec<Vec<u8>>> = vec![Vec::new(); cameras.len()];
@@ -469,6 +472,10 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
         };
         let state = vectors(super::schema::STATE_KEY)?;
         let action = vectors(super::schema::ACTION_KEY)?;
+        let wrench = match batch.column_by_name(super::schema::WRENCH_KEY) {
+            Some(_) => Some(vectors(super::schema::WRENCH_KEY)?),
+            None => None,
+        };
         let mut pngs = Vec::new();
         for cam in &cameras {
             let st = batch
@@ -486,6 +493,9 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
             out.timestamps.push(ts.value(r));
             out.state.push(state[r].clone());
             out.action.push(action[r].clone());
+            if let Some(w) = &wrench {
+                out.wrench.get_or_insert_with(Vec::new).push(w[r].clone());
+            }
             for (c, b) in pngs.iter().enumerate() {
                 pngs_of[c].push(b.value(r).to_vec());
             }

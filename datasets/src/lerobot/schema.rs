@@ -4,12 +4,17 @@ use dlo_config::{Material, Task};
 use serde_json::{Value, json};
 
 use super::{CHUNKS_SIZE, CODEBASE_VERSION, DATA_PATH, VIDEO_PATH, image_key};
-use crate::frame::STATE_NAMES;
+use crate::frame::{STATE_NAMES, WRENCH_NAMES};
 
 /// The measured state's column.
 pub const STATE_KEY: &str = "observation.state";
 /// The commanded action's column.
 pub const ACTION_KEY: &str = "action";
+/// The tool's force/torque sensor's column ([`WRENCH_NAMES`]: N, N·m, base frame). Named after
+/// RoboManipBaselines' `measured_eef_wrench` (LeRobot has no convention for it), and not under
+/// `observation.`: LeRobot's policies take every `observation.*` vector as a state input, and
+/// none of the method's networks reads a force.
+pub const WRENCH_KEY: &str = "eef_wrench";
 /// The material's column: a one-hot over [`Material::ALL`] (the oracle's conditioning and the
 /// estimator's label). Not under `observation.`, so that no policy takes it as an input unasked.
 pub const MATERIAL_KEY: &str = "material";
@@ -60,6 +65,7 @@ impl LerobotSpec {
             |names: Vec<&str>| json!({"dtype": "float32", "shape": [names.len()], "names": names});
         f.insert(STATE_KEY.into(), vector(STATE_NAMES.to_vec()));
         f.insert(ACTION_KEY.into(), vector(STATE_NAMES.to_vec()));
+        f.insert(WRENCH_KEY.into(), vector(WRENCH_NAMES.to_vec()));
         for cam in &self.cameras {
             let mut image = json!({
                 "dtype": "image",

@@ -17,12 +17,14 @@ use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde_json::Value;
 
-use super::schema::{ACTION_KEY, ImageStorage, LerobotSpec, MATERIAL_KEY, STATE_KEY, TASK_KEY};
+use super::schema::{
+    ACTION_KEY, ImageStorage, LerobotSpec, MATERIAL_KEY, STATE_KEY, TASK_KEY, WRENCH_KEY,
+};
 use super::{
     INFO_PATH, STATS_PATH, TASKS_PATH, data_file, episodes_file, file_of, image_key, video_file,
 };
 use crate::error::{DatasetError, Result};
-use crate::frame::{EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES};
+use crate::frame::{EpisodeMeta, FrameData, STATE_DIM, STATE_NAMES, WRENCH_DIM, WRENCH_NAMES};
 use crate::stats::{ImageStats, VectorStats};
 use crate::video::{Profile, VideoWriter};
 
@@ -45,6 +47,7 @@ pub struct LerobotWriter {
 struct DatasetStats {
     state: VectorStats,
     action: VectorStats,
+    wrench: VectorStats,
     material: VectorStats,
     task: VectorStats,
     /// timestamp, frame_index, episode_index, index, task_index.
@@ -57,6 +60,7 @@ impl DatasetStats {
         Self {
             state: VectorStats::new(STATE_DIM),
             action: VectorStats::new(STATE_DIM),
+            wrench: VectorStats::new(WRENCH_DIM),
             material: VectorStats::new(Material::ALL.len()),
             task: VectorStats::new(Task::ALL.len()),
             defaults: std::array::from_fn(|_| VectorStats::new(1)),
@@ -83,11 +87,13 @@ pub struct LerobotEpisode {
     cameras: usize,
     state: Vec<f32>,
     action: Vec<f32>,
+    wrench: Vec<f32>,
     frames: Frames,
     /// The partial videos being written (video storage), removed unless committed.
     partial_videos: Vec<PathBuf>,
     state_stats: VectorStats,
     action_stats: VectorStats,
+    wrench_stats: VectorStats,
     image_stats: Vec<ImageStats>,
 }
 
@@ -196,10 +202,12 @@ impl LerobotWriter {
             cameras: cams,
             state: Vec::new(),
             action: Vec::new(),
+            wrench: Vec::new(),
             frames,
             partial_videos,
             state_stats: VectorStats::new(STATE_DIM),
             action_stats: VectorStats::new(STATE_DIM),
+            wrench_stats: VectorStats::new(WRENCH_DIM),
             image_stats: vec![ImageStats::default(); cams],
         })
     }
@@ -340,6 +348,7 @@ impl LerobotWriter {
         let s = &mut self.stats;
         s.state.extend(&e.state_stats);
         s.action.extend(&e.action_stats);
+        s.wrench.extend(&e.wrench_stats);
         let material = one_hot(e.meta.material.index(), Material::ALL.len());
         let task = one_hot(e.meta.task.index(), Task::ALL.len());
         for k in 0..e.len() {
@@ -376,6 +385,7 @@ impl LerobotWriter {
         };
         put(STATE_KEY, s.state.to_json());
         put(ACTION_KEY, s.action.to_json());
+        put(WRENCH_KEY, s.wrench.to_json());
         put(MATERIAL_KEY, s.material.to_json());
         put(TASK_KEY, s.task.to_json());
         for ((key, _), st) in super::schema::DEFAULT_COLUMNS.iter().zip(&s.defaults) {
@@ -414,11 +424,15 @@ impl LerobotEpisode {
     pub fn push(&mut self, frame: &FrameData) -> Result<()> {
         let k = self.len();
         let bad = |what: String| DatasetError::Frame { frame: k, what };
-        for (what, v) in [("state", &frame.state), ("action", &frame.action)] {
+        for (what, v, names) in [
+            ("state", &frame.state[..], &STATE_NAMES[..]),
+            ("action", &frame.action[..], &STATE_NAMES[..]),
+            ("wrench", &frame.wrench[..], &WRENCH_NAMES[..]),
+        ] {
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
                 return Err(bad(format!(
                     "{what} element {i} ({}) is {}: a frame with a non-finite value is never written",
-                    STATE_NAMES[i], v[i]
+                    names[i], v[i]
                 )));
             }
         }
@@ -467,10 +481,12 @@ impl LerobotEpisode {
         }
         self.state.extend(frame.state.iter().map(|&x| x as f32));
         self.action.extend(frame.action.iter().map(|&x| x as f32));
+        self.wrench.extend(frame.wrench.iter().map(|&x| x as f32));
         // The statistics are of the values as stored (float32).
-        let f32s = |v: &[f64; STATE_DIM]| v.map(|x| x as f32 as f64);
+        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32 as f64).collect::<Vec<_>>();
         self.state_stats.push(&f32s(&frame.state));
         self.action_stats.push(&f32s(&frame.action));
+        self.wrench_stats.push(&f32s(&frame.wrench));
         Ok(())
     }
 
@@ -491,6 +507,7 @@ impl LerobotEpisode {
         };
         add(STATE_KEY, vector_column(&self.state, STATE_DIM)?);
         add(ACTION_KEY, vector_column(&self.action, STATE_DIM)?);
+        add(WRENCH_KEY, vector_column(&self.wrench, WRENCH_DIM)?);
         // Video features are not columns: their frames are in the videos.
         if let Frames::Png(png) = &self.frames {
             for (cam, png) in spec.cameras.iter().zip(png) {

@@ -181,6 +181,8 @@ impl RobotBackend for VirtualUr5e {
             qd: self.qd,
             safety: self.safety,
             speed_scale: self.speed_scale,
+            // Nothing in the virtual arm's gripper.
+            tcp_force: [0.0; 6],
         })
     }
 

@@ -188,6 +188,9 @@ pub struct Rod {
     edges: EdgeScratch,
     /// Scratch of the self-contact passes.
     self_bounds: self_contact::Bounds,
+    /// Per node, the force it puts on whatever pins it at the end of the last step (zero for a
+    /// free node), N: see [`Rod::pin_forces`].
+    pin_force: Vec<Vec3>,
     report: StepReport,
 }
 
@@ -307,6 +310,7 @@ impl Rod {
                 tmp: vec![0.0; n - 1],
             },
             self_bounds: self_contact::Bounds::for_nodes(n),
+            pin_force: vec![[0.0; 3]; n],
             report: StepReport::default(),
         }
     }
@@ -610,6 +614,7 @@ impl Rod {
             self.located[smp] = locale;
             self.locales[smp] = locale.filter(|l| a == b || !obstacle.is_flat(*l));
         }
+        self.pin_forces_at_prediction(h, g);
         self.project(h, obstacle);
         let (mut max_strain, mut max_stretch): (f64, f64) = (0.0, 0.0);
         for e in 0..n - 1 {
@@ -633,6 +638,93 @@ impl Rod {
                 self.v[i][ax] = (self.p[i][ax] - self.x[i][ax]) / h;
             }
             self.x[i] = self.p[i];
+        }
+    }
+
+    /// Per node, the force it put on whatever pinned it over the last step, N (zero for a free
+    /// node): its weight, the pull of its edges, the bending forces of the stencils it is in
+    /// (with their stiffness-proportional damping), less what accelerating it took. Summed over
+    /// the nodes a gripper holds, it is what a force sensor in the gripper reads of the DLO.
+    /// Contact with the obstacle at a pinned node is not included (the holder, not the node,
+    /// touches it).
+    pub fn pin_forces(&self) -> &[Vec3] {
+        &self.pin_force
+    }
+
+    /// Starts [`Rod::pin_forces`] for this step from the prediction `p` (the implicit solve's
+    /// positions, before the projection): each pinned node's weight, less what moving it as
+    /// its pin does takes, and the bending forces the solve applied to it, which are those of
+    /// the predicted shape (the linearly implicit scheme evaluates K at x + h·v⁺) with their
+    /// stiffness-proportional damping.
+    fn pin_forces_at_prediction(&mut self, h: f64, g: f64) {
+        let n = self.x.len();
+        let k = self.params.bending_stiffness / self.rest_len.powi(3);
+        let vel = |p: &[Vec3], x: &[Vec3], j: usize, ax: usize| (p[j][ax] - x[j][ax]) / h;
+        for i in 0..n {
+            if self.pins[i].is_none() {
+                self.pin_force[i] = [0.0; 3];
+                continue;
+            }
+            let m = self.mass[i];
+            let mut f = [0.0, 0.0, -m * g];
+            for (ax, fa) in f.iter_mut().enumerate() {
+                let a = (vel(&self.p, &self.x, i, ax) - self.v[i][ax]) / h;
+                *fa -= m * a;
+            }
+            // E = k/2·Σ_c |s_c|², s_c the second difference at c less its rest value: node i
+            // feels −k·Σ_c w_ci·s_c, w = −2 at the stencil's centre and 1 beside it.
+            for c in i.saturating_sub(1).max(1)..=(i + 1).min(n - 2) {
+                let w = if c == i { -2.0 } else { 1.0 };
+                for (ax, fa) in f.iter_mut().enumerate() {
+                    let s = self.p[c - 1][ax] - 2.0 * self.p[c][ax] + self.p[c + 1][ax]
+                        - self.rest_bend[c][ax];
+                    let sv = vel(&self.p, &self.x, c - 1, ax) - 2.0 * vel(&self.p, &self.x, c, ax)
+                        + vel(&self.p, &self.x, c + 1, ax);
+                    *fa -= k * w * (s + self.beta * sv);
+                }
+            }
+            self.pin_force[i] = f;
+        }
+    }
+
+    /// Adds to [`Rod::pin_forces`] what the edges of each pinned node pulled it with over the
+    /// step: an edge's multiplier after the projection is its whole impulse of the step times
+    /// h (the part carried into the prediction plus the projection's corrections), acting on
+    /// its two nodes in opposite directions along it. Called before an over-pull discards the
+    /// multipliers. A rod held farther apart than its length (or still stretched from it) is
+    /// relaxed edge by edge from zero multipliers every step, which neither reaches its stretch
+    /// equilibrium nor spreads the stretch evenly; its ends are pulled with the constitutive
+    /// law's tension of its mean stretch, EA·(length now / rest length − 1), instead.
+    fn add_pin_tensions(&mut self, h: f64) {
+        let n = self.p.len();
+        let over_pulled_tension = if self.recovering {
+            let now: f64 = (0..n - 1)
+                .map(|e| norm(sub(self.p[e + 1], self.p[e])))
+                .sum();
+            self.params.stretch_stiffness * (now / (self.rest_len * (n - 1) as f64) - 1.0)
+        } else {
+            0.0
+        };
+        for i in 0..n {
+            if self.pins[i].is_none() {
+                continue;
+            }
+            for (e, sign) in [(i.wrapping_sub(1), 1.0), (i, -1.0)] {
+                if e >= n - 1 {
+                    continue;
+                }
+                let d = sub(self.p[e + 1], self.p[e]);
+                let len = norm(d).max(1e-12);
+                let f = if self.recovering {
+                    // Tension pulls node i towards the edge's other node.
+                    -sign * over_pulled_tension / len
+                } else {
+                    sign * self.lambda[e] / (h * h * len)
+                };
+                for ax in 0..3 {
+                    self.pin_force[i][ax] += f * d[ax];
+                }
+            }
         }
     }
 
@@ -700,6 +792,7 @@ impl Rod {
         // Friction moved samples back independently: restore the lengths once more.
         self.project_lengths(compliance);
 
+        self.add_pin_tensions(h);
         if self.over_pull {
             // An over-pulled rod's multipliers are not an equilibrium's: carried into the next
             // prediction (an explicit push of the stiff stretch spring) they would yank the

@@ -410,6 +410,42 @@ impl World {
         &self.initial
     }
 
+    /// What the DLO puts on the gripper while the fingers hold it: `[fx, fy, fz, tx, ty, tz]`,
+    /// N and N·m, in the base frame, the moment about the TCP (where the held end is): the
+    /// force the UR5e's tool force/torque sensor reads of the DLO (`actual_TCP_force`, the
+    /// gripper's own weight compensated as the payload). A DLO hanging still weighs `fz = −m·g`
+    /// on it. None once the fingers have let go.
+    pub fn grip_wrench(&self) -> Option<[f64; 6]> {
+        if !self.held {
+            return None;
+        }
+        let nodes = self.rod.nodes();
+        let forces = self.rod.pin_forces();
+        let n = nodes.len();
+        let tcp = nodes[n - 1];
+        let mut w = [0.0; 6];
+        for i in [n - 2, n - 1] {
+            let (r, f) = (
+                [
+                    nodes[i][0] - tcp[0],
+                    nodes[i][1] - tcp[1],
+                    nodes[i][2] - tcp[2],
+                ],
+                forces[i],
+            );
+            let t = [
+                r[1] * f[2] - r[2] * f[1],
+                r[2] * f[0] - r[0] * f[2],
+                r[0] * f[1] - r[1] * f[0],
+            ];
+            for ax in 0..3 {
+                w[ax] += f[ax];
+                w[3 + ax] += t[ax];
+            }
+        }
+        Some(w)
+    }
+
     /// The board.
     pub fn board(&self) -> &Board {
         &self.board

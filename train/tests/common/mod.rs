@@ -114,6 +114,7 @@ pub fn write_dataset_stored(
             ep.push(&FrameData {
                 state,
                 action,
+                wrench: [0.0; 6],
                 images: &views,
             })
             .unwrap();
