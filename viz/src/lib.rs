@@ -26,6 +26,7 @@
 //! | `robot/arm` | LineStrips3D | the arm's links from UR5e forward kinematics of the measured pose, 25 Hz |
 //! | `robot/links/<i>` | Transform3D + TransformAxes3D | each link's frame (DH, measured pose) as axes, 25 Hz |
 //! | `robot/tcp` | Points3D | TCP position (commanded), 50 Hz: the TCP path over a time range |
+//! | `robot/tcp_force` | Scalars ×6 | the tool's force/torque sensor (`actual_TCP_force`: N, N·m, base frame; in the simulated world what the held DLO puts on the fingers), every tick |
 //! | `robot/chunks/predicted` | LineStrips3D | the last 4 chunks' predicted TCP paths, newest brightest |
 //! | `robot/chunks/committed` | LineStrips3D | the committed prefix a chunk was inpainted with |
 //! | `worker/camera/<name>` | Image | each camera as the worker saw it, at the observation rate |

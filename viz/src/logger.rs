@@ -62,6 +62,7 @@ struct TickColumns {
     chunk_seq: Vec<f64>,
     t_traj: Vec<f64>,
     speed_scale: Vec<f64>,
+    tcp_force: Vec<f64>,
     period_us: Vec<f64>,
     period_t: Vec<f64>,
     period_tick: Vec<i64>,
@@ -156,6 +157,11 @@ impl RolloutLogger {
             .map_err(rerun_err)?;
         }
         rec.log_static(
+            "robot/tcp_force",
+            &SeriesLines::new().with_names(["fx N", "fy N", "fz N", "tx N·m", "ty N·m", "tz N·m"]),
+        )
+        .map_err(rerun_err)?;
+        rec.log_static(
             "worker/material/probabilities",
             &SeriesLines::new().with_names(materials.iter().map(|m| m.to_string())),
         )
@@ -204,6 +210,7 @@ impl RolloutLogger {
         c.chunk_seq.push(s.chunk_seq as f64);
         c.t_traj.push(s.t_traj);
         c.speed_scale.push(s.speed_scale);
+        c.tcp_force.extend_from_slice(&s.tcp_force);
         if let Some(last) = self.last_t {
             let us = (s.t - last) * 1e6;
             c.period_us.push(us);
@@ -313,6 +320,7 @@ impl RolloutLogger {
         six("servo/joints/velocity", &cols.velocity)?;
         six("servo/joints/acceleration", &cols.acceleration)?;
         six("servo/joints/jerk", &cols.jerk)?;
+        six("robot/tcp_force", &cols.tcp_force)?;
         let one = |path: &str, values: &[f64]| -> Result<(), VizError> {
             self.rec
                 .send_columns(

@@ -142,6 +142,7 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
         "/servo/chunk_seq",
         "/servo/trajectory_time_s",
         "/servo/speed_scale",
+        "/robot/tcp_force",
     ] {
         assert_eq!(count(p), 1000, "{p}: one row per tick");
     }
@@ -184,6 +185,7 @@ fn a_recording_reads_back_with_every_entity_and_its_samples() {
     for p in [
         "/worker/task",
         "/servo/joints/measured",
+        "/robot/tcp_force",
         "/servo/limits/velocity",
         "/worker/material/probabilities",
         "/robot",
