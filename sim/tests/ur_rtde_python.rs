@@ -1,6 +1,7 @@
 //! SDU's ur_rtde (the Python client from PyPI, unmodified) against the simulated controller:
-//! the receive interface with its default recipe at 500 Hz, the dashboard client, and the
-//! control interface (script upload, 1000 × servoJ at 500 Hz, servoStop, moveJ, stopScript).
+//! the receive interface with its default recipe at 500 Hz, the dashboard client, the
+//! control interface (script upload, 1000 × servoJ at 500 Hz, servoStop, moveJ, stopScript),
+//! and `getActualTCPForce` with a DLO held.
 //!
 //! The test installs `ur-rtde==1.6.5` into `target/pyenv` on first use. It is skipped, saying
 //! so, only where `python3` is absent. ur_rtde has no port options, so this simulator uses the
@@ -115,4 +116,53 @@ fn python_ur_rtde_client_runs_unchanged_against_the_simulator() {
     assert!(back.abs() < 1e-3, "moveJ home left joint 0 at {back}");
     assert_eq!(field("program_running_after_stop"), "false");
     sim.shutdown();
+
+    // `getActualTCPForce` with a DLO between the fingers: the simulator answers
+    // `actual_TCP_force` with what the held rope puts on the tool (in the same test: ur_rtde
+    // knows only the standard ports).
+    let tool_offset = [0.0, 0.0, 0.15];
+    let world = sim::WorldSpec {
+        task: dlo_config::Task::C,
+        material: dlo_config::Material::Cotton,
+        seed: 0,
+        tool_offset,
+        vary: 0.0,
+        physics: dlo_config::WorldConfig::default(),
+    };
+    let sim = SimController::start(SimOptions {
+        world: Some(world),
+        ..SimOptions::default()
+    })
+    .expect("standard UR ports free again");
+    let read = "import sys, json, time, rtde_receive\n\
+                r = rtde_receive.RTDEReceiveInterface(sys.argv[1])\n\
+                time.sleep(0.3)\n\
+                print(json.dumps(r.getActualTCPForce()))\n\
+                r.disconnect()";
+    let out = Command::new(venv().expect("installed above"))
+        .args(["-c", read, "127.0.0.1"])
+        .output()
+        .unwrap();
+    sim.shutdown();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let wrench: Vec<f64> = stdout
+        .trim()
+        .trim_start_matches('[')
+        .trim_end_matches(']')
+        .split(',')
+        .map(|x| x.trim().parse().expect("a number"))
+        .collect();
+    let p = sim::dlo::DloParams::of(dlo_config::Material::Cotton);
+    let weight = p.linear_density * p.length * sim::dlo::material::GRAVITY;
+    eprintln!("getActualTCPForce with cotton held: {wrench:?} (its weight {weight:.4} N)");
+    assert_eq!(wrench.len(), 6);
+    assert!(
+        wrench[2] < 0.0 && -wrench[2] < weight,
+        "the rope pulls the fingers down by part of its {weight:.3} N: {wrench:?}"
+    );
 }
