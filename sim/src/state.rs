@@ -361,19 +361,13 @@ impl SimState {
         let Some(w) = self.world.as_ref().and_then(|w| w.grip_wrench()) else {
             return [0.0; 6];
         };
-        // The world's moment is about the fingertips; about the flange it gains r × F.
-        let (tcp, _) = self.tool();
-        let flange = self.tcp_pose();
-        let r = [tcp[0] - flange[0], tcp[1] - flange[1], tcp[2] - flange[2]];
-        let f = [w[0], w[1], w[2]];
-        [
-            f[0],
-            f[1],
-            f[2],
-            w[3] + r[1] * f[2] - r[2] * f[1],
-            w[4] + r[2] * f[0] - r[0] * f[2],
-            w[5] + r[0] * f[1] - r[1] * f[0],
-        ]
+        // The world's moment is about the fingertips; about the flange it gains r × F, r the
+        // tool offset turned into the base frame (one forward kinematics).
+        let flange = self.world_tool.link_frames(&self.q)[JOINTS - 1];
+        let r = flange.rotation * nalgebra::Vector3::from(self.world_tool.tool_offset);
+        let f = nalgebra::Vector3::new(w[0], w[1], w[2]);
+        let m = nalgebra::Vector3::new(w[3], w[4], w[5]) + r.cross(&f);
+        [f.x, f.y, f.z, m.x, m.y, m.z]
     }
 
     /// `robot_status_bits`: bit 0 power on, bit 1 program running.

@@ -483,7 +483,9 @@ impl LerobotEpisode {
         self.action.extend(frame.action.iter().map(|&x| x as f32));
         self.wrench.extend(frame.wrench.iter().map(|&x| x as f32));
         // The statistics are of the values as stored (float32).
-        let f32s = |v: &[f64]| v.iter().map(|&x| x as f32 as f64).collect::<Vec<_>>();
+        fn f32s<const N: usize>(v: &[f64; N]) -> [f64; N] {
+            v.map(|x| x as f32 as f64)
+        }
         self.state_stats.push(&f32s(&frame.state));
         self.action_stats.push(&f32s(&frame.action));
         self.wrench_stats.push(&f32s(&frame.wrench));

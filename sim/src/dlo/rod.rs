@@ -659,7 +659,8 @@ impl Rod {
     fn pin_forces_at_prediction(&mut self, h: f64, g: f64) {
         let n = self.x.len();
         let k = self.params.bending_stiffness / self.rest_len.powi(3);
-        let vel = |p: &[Vec3], x: &[Vec3], j: usize, ax: usize| (p[j][ax] - x[j][ax]) / h;
+        let (p, x) = (&self.p, &self.x);
+        let vel = |j: usize, ax: usize| (p[j][ax] - x[j][ax]) / h;
         for i in 0..n {
             if self.pins[i].is_none() {
                 self.pin_force[i] = [0.0; 3];
@@ -668,7 +669,7 @@ impl Rod {
             let m = self.mass[i];
             let mut f = [0.0, 0.0, -m * g];
             for (ax, fa) in f.iter_mut().enumerate() {
-                let a = (vel(&self.p, &self.x, i, ax) - self.v[i][ax]) / h;
+                let a = (vel(i, ax) - self.v[i][ax]) / h;
                 *fa -= m * a;
             }
             // E = k/2·Σ_c |s_c|², s_c the second difference at c less its rest value: node i
@@ -676,10 +677,8 @@ impl Rod {
             for c in i.saturating_sub(1).max(1)..=(i + 1).min(n - 2) {
                 let w = if c == i { -2.0 } else { 1.0 };
                 for (ax, fa) in f.iter_mut().enumerate() {
-                    let s = self.p[c - 1][ax] - 2.0 * self.p[c][ax] + self.p[c + 1][ax]
-                        - self.rest_bend[c][ax];
-                    let sv = vel(&self.p, &self.x, c - 1, ax) - 2.0 * vel(&self.p, &self.x, c, ax)
-                        + vel(&self.p, &self.x, c + 1, ax);
+                    let s = p[c - 1][ax] - 2.0 * p[c][ax] + p[c + 1][ax] - self.rest_bend[c][ax];
+                    let sv = vel(c - 1, ax) - 2.0 * vel(c, ax) + vel(c + 1, ax);
                     *fa -= k * w * (s + self.beta * sv);
                 }
             }

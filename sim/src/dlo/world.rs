@@ -419,31 +419,18 @@ impl World {
         if !self.held {
             return None;
         }
+        use nalgebra::Vector3;
         let nodes = self.rod.nodes();
         let forces = self.rod.pin_forces();
         let n = nodes.len();
-        let tcp = nodes[n - 1];
-        let mut w = [0.0; 6];
+        let tcp = Vector3::from(nodes[n - 1]);
+        let (mut force, mut moment) = (Vector3::zeros(), Vector3::zeros());
         for i in [n - 2, n - 1] {
-            let (r, f) = (
-                [
-                    nodes[i][0] - tcp[0],
-                    nodes[i][1] - tcp[1],
-                    nodes[i][2] - tcp[2],
-                ],
-                forces[i],
-            );
-            let t = [
-                r[1] * f[2] - r[2] * f[1],
-                r[2] * f[0] - r[0] * f[2],
-                r[0] * f[1] - r[1] * f[0],
-            ];
-            for ax in 0..3 {
-                w[ax] += f[ax];
-                w[3 + ax] += t[ax];
-            }
+            let f = Vector3::from(forces[i]);
+            force += f;
+            moment += (Vector3::from(nodes[i]) - tcp).cross(&f);
         }
-        Some(w)
+        Some([force.x, force.y, force.z, moment.x, moment.y, moment.z])
     }
 
     /// The board.
