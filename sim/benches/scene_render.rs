@@ -1,7 +1,7 @@
-//! One observation of the simulated cameras: both views (`front`, `hand`) rendered at 160×120
+//! One observation of the simulated cameras: both views (`front`, `hand`) rendered at the sensors' 640×480
 //! with the DLO world of each task on the table, as the worker's camera source does per capture
-//! (the world copied out of the simulator's state once, then both views). Reported, never
-//! asserted (BENCHMARKS.md).
+//! (the world copied out of the simulator's state once, then both views), and the same with
+//! their depth maps (what `collect --depth` renders). Reported, never asserted (BENCHMARKS.md).
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use dlo_config::{Material, Task};
@@ -23,6 +23,17 @@ fn scene_render(c: &mut Criterion) {
                 (a.rgb.len(), h.rgb.len())
             })
         });
+        c.bench_function(
+            &format!("both cameras with depth, {} world", task.name()),
+            |b| {
+                b.iter(|| {
+                    let w = world.clone();
+                    let a = cam.render_with_depth(0, &q, 1.0, Some(&w));
+                    let h = cam.render_with_depth(1, &q, 1.0, Some(&w));
+                    (a.1.metres.len(), h.1.metres.len())
+                })
+            },
+        );
     }
 }
 

@@ -6,6 +6,12 @@
 //! shading and a depth buffer, but every pixel follows the simulated state, so the encoders see
 //! the arm and the DLO move. The binary hands the frames to the worker as its camera source.
 //!
+//! On request a view also comes with the depth map a depth camera (a RealSense, MuJoCo's depth
+//! render, both of which RMB records) would report: the z-depth of the surface each pixel shows,
+//! ray-cast onto the same geometry (the table's and the boards' planes, the groove's floor, the
+//! capsules of the DLO, the links and the fingers), 0 where nothing is hit. Asking for it never
+//! changes the colours.
+//!
 //! With a DLO world ([`crate::dlo::World`]) the board, its groove and the DLO are the world's, and
 //! the front camera looks at that board; without one a fixed crank board is drawn. All four
 //! materials are drawn in the same colour by default: telling them apart from how they respond,
@@ -30,6 +36,52 @@ pub struct Frame {
     pub rgb: Vec<u8>,
 }
 
+/// One rendered depth map, as a depth camera reports it: per pixel the distance along the
+/// optical axis (z-depth, m) to the nearest surface, 0 where the ray meets nothing (a RealSense's
+/// "no return"), rows top to bottom.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthMap {
+    /// Width, pixels.
+    pub width: usize,
+    /// Height, pixels.
+    pub height: usize,
+    /// `height · width` depths, m.
+    pub metres: Vec<f32>,
+}
+
+/// How a drawn capsule's surface stands relative to its axis, for the depth map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Surface {
+    /// A solid tube (a link, a finger, the DLO): its near side is nearer than its axis by up to
+    /// its radius.
+    Tube,
+    /// A channel cut into a surface (the groove): seen at the depth of its floor, this plane.
+    Channel(Plane),
+}
+
+/// A plane in camera coordinates, `n·X = d`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Plane {
+    n: Vector3<f64>,
+    d: f64,
+}
+
+impl Plane {
+    /// The plane through three world points, seen from `cam`.
+    fn through(cam: &Pinhole, p: [&Point3<f64>; 3]) -> Self {
+        let c = p.map(|p| (cam.world_to_cam * p).coords);
+        let n = (c[1] - c[0]).cross(&(c[2] - c[0]));
+        Self { n, d: n.dot(&c[0]) }
+    }
+
+    /// The z-depth at which the ray through pixel (x, y) of a `w`×`h` image meets the plane,
+    /// `X = z·((x − w/2)/f, (y − h/2)/f, 1)`; 0 where it meets it behind the camera or never.
+    fn depth_at(&self, cam: &Pinhole, w: usize, h: usize, x: usize, y: usize) -> f64 {
+        let z = self.d / self.n.dot(&cam.ray(w, h, x, y));
+        if z.is_finite() && z > 0.0 { z } else { 0.0 }
+    }
+}
+
 /// A pinhole camera.
 #[derive(Debug, Clone, Copy)]
 struct Pinhole {
@@ -50,6 +102,16 @@ impl Pinhole {
         }
     }
 
+    /// The ray through the centre of pixel (x, y) of a `w`×`h` image, in camera coordinates,
+    /// scaled to z = 1 (so a distance along it is a z-depth).
+    fn ray(&self, w: usize, h: usize, x: usize, y: usize) -> Vector3<f64> {
+        Vector3::new(
+            (x as f64 + 0.5 - w as f64 / 2.0) / self.f,
+            (y as f64 + 0.5 - h as f64 / 2.0) / self.f,
+            1.0,
+        )
+    }
+
     /// Pixel coordinates and depth of `p`, or None behind the camera.
     fn project(&self, p: &Point3<f64>, w: usize, h: usize) -> Option<(f64, f64, f64)> {
         let c = self.world_to_cam * p;
@@ -63,34 +125,100 @@ impl Pinhole {
     }
 }
 
-/// An RGB canvas with a depth buffer.
+/// Where the ray `t·ray` (from the camera's centre) first meets the capsule of radius `r`
+/// around segment ab, as its `t`; None if it misses it or meets it behind the camera.
+fn ray_capsule(ray: &Vector3<f64>, a: &Vector3<f64>, b: &Vector3<f64>, r: f64) -> Option<f64> {
+    // The smaller root of A·t² + B·t + C = 0, if real and ahead.
+    let first = |qa: f64, qb: f64, qc: f64| -> Option<f64> {
+        let disc = qb * qb - 4.0 * qa * qc;
+        (qa > 0.0 && disc >= 0.0)
+            .then(|| (-qb - disc.sqrt()) / (2.0 * qa))
+            .filter(|t| *t > 0.0)
+    };
+    let sphere = |c: &Vector3<f64>| first(ray.dot(ray), -2.0 * ray.dot(c), c.dot(c) - r * r);
+    let axis = b - a;
+    let len = axis.norm();
+    let cylinder = (len > 0.0).then_some(()).and_then(|_| {
+        let u = axis / len;
+        // The ray and the offset of the camera's centre from a, less their parts along the axis.
+        let dp = ray - ray.dot(&u) * u;
+        let w0 = -a;
+        let wp = w0 - w0.dot(&u) * u;
+        let t = first(dp.dot(&dp), 2.0 * dp.dot(&wp), wp.dot(&wp) - r * r)?;
+        let along = (t * ray - a).dot(&u);
+        (0.0..=len).contains(&along).then_some(t)
+    });
+    [cylinder, sphere(a), sphere(b)]
+        .into_iter()
+        .flatten()
+        .min_by(f64::total_cmp)
+}
+
+/// An RGB canvas with a depth buffer, and optionally the depth map a depth camera would report.
 struct Canvas {
     w: usize,
     h: usize,
     rgb: Vec<u8>,
-    /// Depth per pixel, m (f32: half the memory to clear and touch per frame).
+    /// Depth per pixel of what is drawn with depth (the capsules' axes), m: decides what hides
+    /// what (f32: half the memory to clear and touch per frame).
     depth: Vec<f32>,
+    /// The depth map, when asked for: the visible surface's z-depth per pixel, m, 0 for none.
+    /// Kept apart from `depth` so that asking for it never changes the colours drawn.
+    range: Option<Vec<f32>>,
+    /// Per pixel, whether its depth map value is a tube's (an exact ray cast).
+    tube_seen: Vec<bool>,
 }
 
 impl Canvas {
-    fn new(w: usize, h: usize, sky: [u8; 3]) -> Self {
+    fn new(w: usize, h: usize, sky: [u8; 3], with_range: bool) -> Self {
         Self {
             w,
             h,
             rgb: sky.repeat(w * h),
             depth: vec![f32::INFINITY; w * h],
+            range: with_range.then(|| vec![0.0; w * h]),
+            tube_seen: if with_range {
+                vec![false; w * h]
+            } else {
+                Vec::new()
+            },
         }
     }
 
-    fn plot(&mut self, x: isize, y: isize, z: f64, c: [u8; 3]) {
+    /// Draws pixel (x, y) at axis depth `z` in colour `c` if nothing nearer is there. `seen`
+    /// gives the depth map's depth there (only called when a depth map is kept), `tube` whether
+    /// that is a ray cast onto a tube: the colours go by the capsules' axes, which at the joints
+    /// of a bent DLO can pick a segment whose surface lies inside its neighbour's, so where the
+    /// pixel shows one object (one colour) the depth map keeps the nearest of its tubes' exact
+    /// hits.
+    fn plot(
+        &mut self,
+        x: isize,
+        y: isize,
+        z: f64,
+        c: [u8; 3],
+        tube: bool,
+        seen: impl FnOnce() -> f64,
+    ) {
         if x < 0 || y < 0 || x as usize >= self.w || y as usize >= self.h {
             return;
         }
         let i = y as usize * self.w + x as usize;
-        let z = z as f32;
-        if z < self.depth[i] {
-            self.depth[i] = z;
+        let zf = z as f32;
+        let won = zf < self.depth[i];
+        // Whether the pixel already shows this same tube-drawn object (one colour).
+        let same =
+            self.range.is_some() && tube && self.tube_seen[i] && self.rgb[3 * i..3 * i + 3] == c;
+        if won {
+            self.depth[i] = zf;
             self.rgb[3 * i..3 * i + 3].copy_from_slice(&c);
+        }
+        if let Some(r) = self.range.as_mut()
+            && (won || same)
+        {
+            let v = seen().max(0.0) as f32;
+            r[i] = if same { r[i].min(v) } else { v };
+            self.tube_seen[i] = tube;
         }
     }
 
@@ -101,6 +229,7 @@ impl Canvas {
     fn fill(&mut self, cam: &Pinhole, pts: &[Point3<f64>], c: [u8; 3]) {
         let proj: Option<Vec<_>> = pts.iter().map(|p| cam.project(p, self.w, self.h)).collect();
         let Some(proj) = proj else { return };
+        let plane = (pts.len() >= 3).then(|| Plane::through(cam, [&pts[0], &pts[1], &pts[2]]));
         let (y0, y1) = proj
             .iter()
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
@@ -122,6 +251,9 @@ impl Canvas {
                     let i = y * self.w + x;
                     if self.depth[i] == f32::INFINITY {
                         self.rgb[3 * i..3 * i + 3].copy_from_slice(&c);
+                        if let (Some(r), Some(p)) = (self.range.as_mut(), plane) {
+                            r[i] = p.depth_at(cam, self.w, self.h, x, y) as f32;
+                        }
                     }
                 }
             }
@@ -131,14 +263,29 @@ impl Canvas {
     /// Draws the capsule of radius `radius_m` (m) around segment ab: every pixel whose centre
     /// lies within the projected radius of the projected segment, at the depth interpolated
     /// along it. The segment is cut into pieces about as long as they are wide, each filled over
-    /// its own bounding box, so the work is proportional to the area drawn.
-    fn line(&mut self, cam: &Pinhole, a: &Point3<f64>, b: &Point3<f64>, radius_m: f64, c: [u8; 3]) {
+    /// its own bounding box, so the work is proportional to the area drawn. `surface` says what
+    /// the depth map sees there.
+    #[allow(clippy::too_many_arguments)]
+    fn line(
+        &mut self,
+        cam: &Pinhole,
+        a: &Point3<f64>,
+        b: &Point3<f64>,
+        radius_m: f64,
+        c: [u8; 3],
+        surface: Surface,
+    ) {
         let (Some(pa), Some(pb)) = (
             cam.project(a, self.w, self.h),
             cam.project(b, self.w, self.h),
         ) else {
             return;
         };
+        // The axis in camera coordinates, for the depth map's ray casts.
+        let axis = self
+            .range
+            .is_some()
+            .then(|| ((cam.world_to_cam * a).coords, (cam.world_to_cam * b).coords));
         let limit = 0.25 * self.w.max(self.h) as f64;
         let ra = (cam.f * radius_m / pa.2).clamp(0.5, limit);
         let rb = (cam.f * radius_m / pb.2).clamp(0.5, limit);
@@ -172,8 +319,26 @@ impl Canvas {
                     let t = (((px - p0.0) * dx + (py - p0.1) * dy) / d2).clamp(0.0, 1.0);
                     let (qx, qy) = (p0.0 + t * dx, p0.1 + t * dy);
                     let rr = p0.3 + t * (p1.3 - p0.3);
-                    if (px - qx).powi(2) + (py - qy).powi(2) <= rr * rr {
-                        self.plot(x as isize, y as isize, p0.2 + t * (p1.2 - p0.2), c);
+                    let dist2 = (px - qx).powi(2) + (py - qy).powi(2);
+                    if dist2 <= rr * rr {
+                        let z = p0.2 + t * (p1.2 - p0.2);
+                        let (w, h) = (self.w, self.h);
+                        let tube = surface == Surface::Tube;
+                        self.plot(x as isize, y as isize, z, c, tube, || match surface {
+                            // The capsule itself where the pixel's ray meets it; where the
+                            // image-plane drawing covers a pixel whose ray just misses it (at
+                            // its silhouette), the axis at that pixel (perspective-correct)
+                            // less the radius.
+                            Surface::Tube => {
+                                let ray = cam.ray(w, h, x, y);
+                                let (ca, cb) = axis.expect("kept with a depth map");
+                                ray_capsule(&ray, &ca, &cb, radius_m).unwrap_or_else(|| {
+                                    let u = u0 + t * (u1 - u0);
+                                    1.0 / (1.0 / pa.2 + u * (1.0 / pb.2 - 1.0 / pa.2)) - radius_m
+                                })
+                            }
+                            Surface::Channel(floor) => floor.depth_at(cam, w, h, x, y),
+                        });
                     }
                 }
             }
@@ -295,6 +460,13 @@ impl SceneRenderer {
         c.fill(cam, &corners, BOARD_COLOUR);
         // The groove: a band of its width at its bottom (the DLO lying in it is in front).
         let bottom = -b.profile.depth;
+        let floor = {
+            let p = |x: f64, y: f64| {
+                let q = b.to_base([x, y, bottom]);
+                Point3::new(q[0], q[1], q[2])
+            };
+            Plane::through(cam, [&p(0.0, 0.0), &p(1.0, 0.0), &p(0.0, 1.0)])
+        };
         for k in 0..pts.len() - 1 {
             let a = b.to_base([pts[k][0], pts[k][1], bottom]);
             let e = b.to_base([pts[k + 1][0], pts[k + 1][1], bottom]);
@@ -304,6 +476,7 @@ impl SceneRenderer {
                 &Point3::new(e[0], e[1], e[2]),
                 b.profile.half_width,
                 GROOVE_COLOUR,
+                Surface::Channel(floor),
             );
         }
         // The DLO: a tube of its radius along its nodes.
@@ -316,6 +489,7 @@ impl SceneRenderer {
                 &Point3::new(pair[1][0], pair[1][1], pair[1][2]),
                 r,
                 self.dlo_colour,
+                Surface::Tube,
             );
         }
     }
@@ -328,9 +502,39 @@ impl SceneRenderer {
     /// Renders the scene at joint positions `q` and gripper opening `gripper` (0 open) through
     /// camera `which` (0 front, 1 hand), with the DLO world `world` on the table if there is one.
     pub fn render(&self, which: usize, q: &[f64; 6], gripper: f64, world: Option<&World>) -> Frame {
-        let links = self.kin.link_frames(q);
-        let flange = links[5];
-        let cam = if which == 0 {
+        self.draw(which, q, gripper, world, false).0
+    }
+
+    /// As [`render`](Self::render), with the depth map the same camera would report as a depth
+    /// camera (its colours identical to `render`'s). The table and the boards are at their
+    /// planes' depth, the DLO, the links and the fingers at their tubes' near sides, the groove
+    /// at its floor's depth across its width (its inclined walls are not modelled), and what
+    /// no surface meets (above the horizon) is 0.
+    pub fn render_with_depth(
+        &self,
+        which: usize,
+        q: &[f64; 6],
+        gripper: f64,
+        world: Option<&World>,
+    ) -> (Frame, DepthMap) {
+        let (frame, depth) = self.draw(which, q, gripper, world, true);
+        (frame, depth.expect("asked for"))
+    }
+
+    /// Camera `which`'s vertical field of view, degrees (what RMB stores as
+    /// `<camera>_depth_image_fovy`, from which a point cloud is made from the depth map).
+    pub fn fovy_degrees(&self, which: usize) -> f64 {
+        let f = if which == 0 {
+            self.front_f
+        } else {
+            self.hand_f
+        };
+        (2.0 * (self.height as f64 / 2.0 / f).atan()).to_degrees()
+    }
+
+    /// Camera `which` (0 front, 1 hand) with the arm's flange at `flange`.
+    fn camera(&self, which: usize, flange: &Isometry3<f64>, world: Option<&World>) -> Pinhole {
+        if which == 0 {
             match world {
                 Some(w) => self.front_for(w),
                 None => self.front,
@@ -343,8 +547,21 @@ impl SceneRenderer {
             let eye = flange * Point3::new(0.0, -0.07, 0.0);
             let target = flange * Point3::new(0.0, 0.0, 0.5);
             Pinhole::look_at(eye, target, flange * Vector3::x(), self.hand_f)
-        };
-        let mut c = Canvas::new(self.width, self.height, [178, 190, 205]);
+        }
+    }
+
+    fn draw(
+        &self,
+        which: usize,
+        q: &[f64; 6],
+        gripper: f64,
+        world: Option<&World>,
+        with_depth: bool,
+    ) -> (Frame, Option<DepthMap>) {
+        let links = self.kin.link_frames(q);
+        let flange = links[5];
+        let cam = self.camera(which, &flange, world);
+        let mut c = Canvas::new(self.width, self.height, [178, 190, 205], with_depth);
         let on_table = |x: f64, y: f64, z: f64| Point3::new(x, y, z);
         c.fill(
             &cam,
@@ -362,6 +579,14 @@ impl SceneRenderer {
                 let board: Vec<Point3<f64>> =
                     BOARD.iter().map(|p| on_table(p[0], p[1], 0.002)).collect();
                 c.fill(&cam, &board, BOARD_COLOUR);
+                let floor = Plane::through(
+                    &cam,
+                    [
+                        &on_table(0.0, 0.0, 0.004),
+                        &on_table(1.0, 0.0, 0.004),
+                        &on_table(0.0, 1.0, 0.004),
+                    ],
+                );
                 for k in 0..GROOVE.len() - 1 {
                     let (a, b) = (GROOVE[k], GROOVE[k + 1]);
                     c.line(
@@ -370,6 +595,7 @@ impl SceneRenderer {
                         &on_table(b[0], b[1], 0.004),
                         0.006,
                         GROOVE_COLOUR,
+                        Surface::Channel(floor),
                     );
                 }
             }
@@ -379,7 +605,7 @@ impl SceneRenderer {
         for (i, f) in links.iter().enumerate() {
             let p = f * Point3::origin();
             let shade = [70 + 20 * i as u8, 110, 160];
-            c.line(&cam, &prev, &p, 0.045, shade);
+            c.line(&cam, &prev, &p, 0.045, shade, Surface::Tube);
             prev = p;
         }
         // Gripper: palm and two fingers whose gap follows the command (85 mm stroke).
@@ -388,14 +614,164 @@ impl SceneRenderer {
         for side in [-1.0, 1.0] {
             let base = flange * Point3::new(side * (gap + 0.01), 0.0, 0.08);
             let tip = flange * Point3::new(side * (gap + 0.005), 0.0, self.kin.tool_offset.z);
-            c.line(&cam, &palm, &base, 0.012, [30, 30, 30]);
-            c.line(&cam, &base, &tip, 0.008, [30, 30, 30]);
+            c.line(&cam, &palm, &base, 0.012, [30, 30, 30], Surface::Tube);
+            c.line(&cam, &base, &tip, 0.008, [30, 30, 30], Surface::Tube);
         }
-        c.line(&cam, &prev, &palm, 0.03, [50, 50, 55]);
-        Frame {
+        c.line(&cam, &prev, &palm, 0.03, [50, 50, 55], Surface::Tube);
+        let depth = c.range.map(|metres| DepthMap {
             width: self.width,
             height: self.height,
-            rgb: c.rgb,
+            metres,
+        });
+        (
+            Frame {
+                width: self.width,
+                height: self.height,
+                rgb: c.rgb,
+            },
+            depth,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dlo_config::{Material, Task};
+
+    use crate::dlo::world::EpisodeStart;
+
+    const TOOL: [f64; 3] = [0.0, 0.0, 0.15];
+
+    /// The world point that pixel (x, y) at depth `z` is, through `cam`.
+    fn unproject(cam: &Pinhole, w: usize, h: usize, x: usize, y: usize, z: f64) -> Point3<f64> {
+        let c = Point3::new(
+            (x as f64 + 0.5 - w as f64 / 2.0) / cam.f * z,
+            (y as f64 + 0.5 - h as f64 / 2.0) / cam.f * z,
+            z,
+        );
+        cam.world_to_cam.inverse() * c
+    }
+
+    /// Distance from `p` to the polyline through `nodes`.
+    fn to_polyline(p: &Point3<f64>, nodes: &[[f64; 3]]) -> f64 {
+        nodes
+            .windows(2)
+            .map(|s| {
+                let (a, b) = (Vector3::from(s[0]), Vector3::from(s[1]));
+                let t = ((p.coords - a).dot(&(b - a)) / (b - a).norm_squared()).clamp(0.0, 1.0);
+                (p.coords - (a + t * (b - a))).norm()
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    #[test]
+    fn the_depth_map_leaves_the_colours_as_they_are() {
+        let cam = SceneRenderer::new(TOOL);
+        let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+        let s = EpisodeStart::find(Task::C, Material::Cotton, 3, TOOL, home).expect("reachable");
+        let world = World::new(Task::C, Material::Cotton, 3, s.tcp, s.tool_z);
+        for which in 0..2 {
+            for w in [None, Some(&world)] {
+                let plain = cam.render(which, &s.q, 1.0, w);
+                let (with, depth) = cam.render_with_depth(which, &s.q, 1.0, w);
+                assert_eq!(plain, with, "camera {which}");
+                assert_eq!(depth.metres.len(), 640 * 480);
+                assert_eq!((depth.width, depth.height), (640, 480));
+            }
+        }
+    }
+
+    /// Every pixel's depth, back through the camera, lands on the surface its colour says it
+    /// sees: the table's and the board's planes, the groove's floor, the DLO's tube; the sky
+    /// reports nothing.
+    #[test]
+    fn every_pixel_of_the_depth_map_lies_on_the_surface_it_shows() {
+        let r = SceneRenderer::new(TOOL);
+        let home = rt_core::robot::virtual_ur5e::VirtualUr5e::home();
+        for task in Task::ALL {
+            let m = Material::ThickAcrylic;
+            let s = EpisodeStart::find(task, m, 5, TOOL, home).expect("reachable");
+            let world = World::new(task, m, 5, s.tcp, s.tool_z);
+            for which in 0..2 {
+                let flange = r.kin.link_frames(&s.q)[5];
+                let cam = r.camera(which, &flange, Some(&world));
+                let (f, d) = r.render_with_depth(which, &s.q, 1.0, Some(&world));
+                let board = world.board();
+                let radius = world.rod().params().radius();
+                let (mut seen, mut worst_dlo, mut dlo_offs) = ([0usize; 5], 0.0f64, Vec::new());
+                for y in 0..f.height {
+                    for x in 0..f.width {
+                        let i = y * f.width + x;
+                        let colour = [f.rgb[3 * i], f.rgb[3 * i + 1], f.rgb[3 * i + 2]];
+                        let z = d.metres[i] as f64;
+                        let p = unproject(&cam, f.width, f.height, x, y, z);
+                        let on_board = board.to_board([p.x, p.y, p.z]);
+                        match colour {
+                            [178, 190, 205] => {
+                                assert_eq!(z, 0.0, "sky at ({x}, {y})");
+                                seen[0] += 1;
+                            }
+                            [120, 96, 72] => {
+                                assert!(p.z.abs() < 1e-4, "table at ({x}, {y}): z {}", p.z);
+                                seen[1] += 1;
+                            }
+                            BOARD_COLOUR => {
+                                assert!(on_board[2].abs() < 1e-4, "board ({x}, {y}): {on_board:?}");
+                                seen[2] += 1;
+                            }
+                            GROOVE_COLOUR => {
+                                let below = on_board[2] + board.profile.depth;
+                                assert!(below.abs() < 1e-3, "groove ({x}, {y}): {below}");
+                                seen[3] += 1;
+                            }
+                            c if c == DLO_COLOUR => {
+                                let off = to_polyline(&p, world.rod().nodes()) - radius;
+                                // In pixels of this depth (a pixel is z/f wide there).
+                                let px = off.abs() / (z / cam.f);
+                                worst_dlo = worst_dlo.max(px);
+                                dlo_offs.push(px);
+                                seen[4] += 1;
+                            }
+                            _ => {}
+                        }
+                    }
+                }
+                // Both views see the board and the DLO; the front view the table, the sky and
+                // the groove too.
+                let wanted: &[usize] = if which == 0 {
+                    &[0, 1, 2, 3, 4]
+                } else {
+                    &[2, 4]
+                };
+                assert!(
+                    wanted.iter().all(|&k| seen[k] > 100),
+                    "{task:?} camera {which}: pixels seen (sky, table, board, groove, DLO) {seen:?}"
+                );
+                // On the tube's surface: the depth map ray-casts the capsules, so what is left is
+                // float32 rounding (a 20th of a pixel at most; its width at that depth is z/f).
+                dlo_offs.sort_by(f64::total_cmp);
+                let median = dlo_offs[dlo_offs.len() / 2];
+                assert!(
+                    worst_dlo < 0.05,
+                    "{task:?} camera {which}: a DLO pixel {worst_dlo} pixels off its surface"
+                );
+                assert!(
+                    median < 1e-3,
+                    "{task:?} camera {which}: the median DLO pixel {median} pixels off"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_fields_of_view_are_the_cameras_and_keep_with_the_size() {
+        let r = SceneRenderer::new(TOOL);
+        assert!((r.fovy_degrees(0) - 2.0 * (240.0f64 / 560.0).atan().to_degrees()).abs() < 1e-12);
+        assert!((r.fovy_degrees(1) - 2.0 * (240.0f64 / 440.0).atan().to_degrees()).abs() < 1e-12);
+        let small = SceneRenderer::with_size(TOOL, 160, 120);
+        for which in 0..2 {
+            assert!((small.fovy_degrees(which) - r.fovy_degrees(which)).abs() < 1e-12);
         }
     }
 }
