@@ -127,8 +127,13 @@ pub fn run(cmd: DatasetCommand) -> ExitCode {
                 for p in &r.problems {
                     println!("PROBLEM {p}");
                 }
+                let depth = if r.depth_images > 0 {
+                    format!(" and {} depth images", r.depth_images)
+                } else {
+                    String::new()
+                };
                 println!(
-                    "{}: {} episodes, {} frames, {} images checked: {}",
+                    "{}: {} episodes, {} frames, {} images{depth} checked: {}",
                     dir.display(),
                     r.episodes,
                     r.frames,

@@ -7,7 +7,11 @@ directories and `*.hdf5` files, without `*.rmb.hdf5`), then per episode: the roo
 the first axis), the gripper in the Robotiq's 0–255 register units, each camera's images —
 `(T, H, W, 3)` uint8 inside a single-file episode, or `<camera>_rgb_image.rmb.mp4` beside a
 `.rmb` directory's `main.rmb.hdf5`, decoded by frame index as RMB's reader does (torchcodec
-there, PyAV's libav here), with exactly T frames — and RMB's default sub-sampling (`[::3]`).
+there, PyAV's libav here), with exactly T frames — and RMB's default sub-sampling (`[::3]`);
+where an episode has depth, each camera's `<camera>_depth_image` — float32 `(T, H, W)` metres
+inside a single-file episode, or `<camera>_depth_image.rmb.mp4` (lossless yuv444p H.264, the
+millimetres unfolded from its planes as `videoio.uint16read` does, × 1e-3 as RMB's reader) —
+with its `<camera>_depth_image_fovy`.
 Used by `datasets/tests/rmb.rs`; by hand: `python rmb_dataset_check.py DIR [EXPECTED.json]`.
 Prints one JSON line; exits non-zero on the first broken expectation.
 """
@@ -42,6 +46,22 @@ def video_frames(path):
     """Every frame of the video at `path` as (T, H, W, 3) uint8, in frame-index order."""
     with av.open(path) as c:
         return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
+
+
+def depth_video_m(path):
+    """Every frame of the depth video at `path` as (T, H, W) float32 metres: the low byte in Y
+    (mirrored where the high byte is odd), the high byte in V, as videoio's uint16read reads
+    them, then RMB's 1e-3 factor."""
+    frames = []
+    with av.open(path) as c:
+        for f in c.decode(video=0):
+            if f.format.name != "yuv444p":
+                fail(f"{path}: {f.format.name} frames, RMB's depth videos are yuv444p")
+            planes = f.to_ndarray(format="yuv444p")
+            high, low = planes[2].astype(np.uint16), planes[0].astype(np.uint16)
+            low = np.where(high % 2 == 1, 255 - low, low)
+            frames.append(1e-3 * (high * 256 + low))
+    return np.stack(frames).astype(np.float32)
 
 JOINT_KEYS = {
     "measured_joint_pos": 7,
@@ -92,6 +112,7 @@ for path in files:
             fail(f"{path}: command_joint_pos_rel is not the step difference")
         shapes = {}
         images = {}
+        depths = {}
         for cam in cams:
             if compact:
                 if f"{cam}_rgb_image" in f:
@@ -106,10 +127,22 @@ for path in files:
             if img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != T or img.shape[3] != 3:
                 fail(f"{path}: {cam}_rgb_image is {img.dtype} {img.shape}, RMB reads uint8 ({T}, H, W, 3)")
             shapes[cam] = list(img.shape[1:3])
+            depth_video = os.path.join(path, f"{cam}_depth_image.rmb.mp4") if compact else None
+            if (compact and os.path.isfile(depth_video)) or (not compact and f"{cam}_depth_image" in f):
+                d = depth_video_m(depth_video) if compact else f[f"{cam}_depth_image"][()]
+                if d.dtype != np.float32 or d.shape != (T,) + img.shape[1:3]:
+                    fail(f"{path}: {cam}_depth_image is {d.dtype} {d.shape}, RMB reads float32 ({T}, H, W)")
+                if not (np.isfinite(d).all() and (d >= 0).all()):
+                    fail(f"{path}: {cam}_depth_image holds a non-finite or negative depth")
+                fovy = a[f"{cam}_depth_image_fovy"]
+                if not (isinstance(fovy, (float, np.floating)) and 0 < fovy < 180):
+                    fail(f"{path}: {cam}_depth_image_fovy is {fovy!r}, not degrees")
+                depths[cam] = d
             # RMB's default skip of 3, images and keys alike.
             if img[::3].shape[0] != len(t[::3]):
                 fail(f"{path}: sub-sampled images and times differ in length")
         seen.append({"file": os.path.basename(path), "frames": T, "cameras": cams, "image_hw": shapes,
+                     "depth_cameras": sorted(depths),
                      "material": a["material"], "success": int(a["success"]),
                      "gripper_max": float(f["measured_joint_pos"][:, 6].max())})
         if expected:
@@ -122,6 +155,12 @@ for path in files:
                 err = np.abs(img.astype(np.float64) - want).mean()
                 if err > e.get("tolerance", 0.0):
                     fail(f"{path}: {e['key']} frame {e['frame']} differs (mean error {err:.2f})")
+                if "depth" in e:
+                    cam = e["key"].removesuffix("_rgb_image")
+                    want = np.array(e["depth"], dtype=np.float32).reshape(depths[cam].shape[1:])
+                    if not np.array_equal(depths[cam][e["frame"]], want):
+                        diff = np.abs(depths[cam][e["frame"]] - want).max()
+                        fail(f"{path}: {cam}_depth_image frame {e['frame']} differs (by {diff} m)")
                 if not np.array_equal(f["measured_joint_pos"][e["frame"]], np.array(e["measured"])):
                     fail(f"{path}: measured_joint_pos frame {e['frame']} {f['measured_joint_pos'][e['frame']]}")
 

@@ -32,6 +32,10 @@ pub struct CameraImage<'a> {
     pub height: usize,
     /// `height · width · 3` bytes.
     pub rgb: &'a [u8],
+    /// The same view's depth map, if the camera gives one: `height · width` z-depths (the
+    /// distance along the optical axis), m, 0 where nothing returned. Only RMB's layouts
+    /// record it (LeRobot's v3.0 features are RGB).
+    pub depth: Option<&'a [f32]>,
 }
 
 /// One frame: what the robot measured, what the servo commanded, what the cameras saw.

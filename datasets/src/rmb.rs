@@ -76,8 +76,24 @@ pub fn compact_video_name(camera: &str) -> String {
     format!("{}_rgb_image.rmb.mp4", camera.to_lowercase())
 }
 
+/// The depth video of `camera` inside a `.rmb` directory, named as RMB's data manager names it.
+pub fn compact_depth_video_name(camera: &str) -> String {
+    format!("{}_depth_image.rmb.mp4", camera.to_lowercase())
+}
+
+/// The key of `camera`'s depth images (float32 `(T, H, W)`, m) in a single-file episode.
+pub fn depth_key(camera: &str) -> String {
+    format!("{}_depth_image", camera.to_lowercase())
+}
+
+/// The root attribute with `camera`'s vertical field of view (float64, degrees), which RMB
+/// writes beside every depth stream (a point cloud is made from the depth and it).
+pub fn fovy_attribute(camera: &str) -> String {
+    format!("{}_depth_image_fovy", camera.to_lowercase())
+}
+
 /// How a collection's episodes are named and what they hold.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct RmbSpec {
     /// Camera names, in the order of a frame's images.
     pub cameras: Vec<String>,
@@ -93,6 +109,10 @@ pub struct RmbSpec {
     pub layout: RmbLayout,
     /// Frames per second (the videos' rate in the compact layout).
     pub fps: u32,
+    /// Whether every camera's depth is recorded too, and if so each camera's vertical field
+    /// of view, degrees, in camera order (RMB records depth with every camera; nothing here
+    /// trains on it, so a collection asks for it).
+    pub depth_fovy: Option<Vec<f64>>,
 }
 
 /// What one frame adds for RMB beyond the common [`FrameData`].
@@ -150,6 +170,8 @@ pub struct RmbEpisode {
     /// commit).
     file: Option<hdf5::File>,
     images: Images,
+    /// Where the depth images go (none: depth is not recorded).
+    depths: Images,
     width: usize,
     height: usize,
     time: Vec<f64>,
@@ -230,7 +252,7 @@ impl RmbWriter {
             crate::lerobot::write::PARTIAL_SUFFIX
         ));
         let (w, h) = (self.spec.width, self.spec.height);
-        let (file, images) = match layout {
+        let (file, images, depths) = match layout {
             RmbLayout::SingleHdf5 => {
                 let file = hdf5::File::create(&partial).map_err(|e| h5(&partial, e))?;
                 let mut images = Vec::new();
@@ -245,7 +267,21 @@ impl RmbWriter {
                             .map_err(|e| h5(&partial, e))?,
                     );
                 }
-                (Some(file), Images::Inside(images))
+                let mut depths = Vec::new();
+                if self.spec.depth_fovy.is_some() {
+                    for cam in &self.spec.cameras {
+                        let mut b = file.new_dataset::<f32>().chunk((1, h, w));
+                        if hdf5::filters::deflate_available() {
+                            b = b.deflate(1);
+                        }
+                        depths.push(
+                            b.shape((0.., h, w))
+                                .create(depth_key(cam).as_str())
+                                .map_err(|e| h5(&partial, e))?,
+                        );
+                    }
+                }
+                (Some(file), Images::Inside(images), Images::Inside(depths))
             }
             RmbLayout::Compact => {
                 // A leftover of a killed run with this seed is the same episode's, never
@@ -265,7 +301,19 @@ impl RmbWriter {
                             VideoWriter::create(&path, w, h, self.spec.fps, Profile::Rmb)
                         })
                         .collect::<Result<Vec<_>>>()?;
-                    Ok::<_, DatasetError>((None, Images::Videos(videos)))
+                    let depths = match self.spec.depth_fovy {
+                        Some(_) => self
+                            .spec
+                            .cameras
+                            .iter()
+                            .map(|cam| {
+                                let path = partial.join(compact_depth_video_name(cam));
+                                VideoWriter::create(&path, w, h, self.spec.fps, Profile::RmbDepth)
+                            })
+                            .collect::<Result<Vec<_>>>()?,
+                        None => Vec::new(),
+                    };
+                    Ok::<_, DatasetError>((None, Images::Videos(videos), Images::Videos(depths)))
                 })();
                 if started.is_err() {
                     let _ = fs::remove_dir_all(&partial);
@@ -279,6 +327,7 @@ impl RmbWriter {
             uncommitted: true,
             file,
             images,
+            depths,
             width: w,
             height: h,
             time: Vec::new(),
@@ -304,9 +353,13 @@ impl RmbWriter {
         ep.uncommitted = false;
         let p = ep.partial.clone();
         let images = std::mem::replace(&mut ep.images, Images::Inside(Vec::new()));
+        let depths = std::mem::replace(&mut ep.depths, Images::Inside(Vec::new()));
         let file = ep.file.take();
         let result = (|| {
-            if let Images::Videos(videos) = images {
+            for streams in [images, depths] {
+                let Images::Videos(videos) = streams else {
+                    continue;
+                };
                 for v in videos {
                     let path = v.path().to_path_buf();
                     let frames = v.finish()?;
@@ -414,6 +467,33 @@ impl RmbEpisode {
                 )));
             }
         }
+        let depth_wanted = self.depths.cameras() > 0;
+        if depth_wanted {
+            for (c, img) in fr.images.iter().enumerate() {
+                let Some(d) = img.depth else {
+                    return Err(bad(format!(
+                        "camera {c}: no depth image, and this collection records depth"
+                    )));
+                };
+                if d.len() != self.width * self.height {
+                    return Err(bad(format!(
+                        "camera {c}: {} depths for a {}×{} image",
+                        d.len(),
+                        self.width,
+                        self.height
+                    )));
+                }
+                // A camera reports "no return" as 0; a non-finite or negative depth is a
+                // fault upstream, refused rather than stored as 0.
+                if let Some(i) = d.iter().position(|z| !(z.is_finite() && *z >= 0.0)) {
+                    return Err(bad(format!(
+                        "camera {c}: depth at pixel {i} is {}: a depth is a distance in metres, \
+                         0 for no return",
+                        d[i]
+                    )));
+                }
+            }
+        }
         match &mut self.images {
             Images::Inside(datasets) => {
                 for (ds, img) in datasets.iter().zip(fr.images) {
@@ -429,6 +509,23 @@ impl RmbEpisode {
                 // discards it (its partial directory goes with it).
                 for (v, img) in videos.iter_mut().zip(fr.images) {
                     v.push(img.rgb)?;
+                }
+            }
+        }
+        match &mut self.depths {
+            Images::Inside(datasets) => {
+                for (ds, img) in datasets.iter().zip(fr.images) {
+                    let d = img.depth.expect("checked above");
+                    let view = ndarray::ArrayView2::from_shape((self.height, self.width), d)
+                        .expect("the size was checked");
+                    ds.resize((k + 1, self.height, self.width))
+                        .and_then(|_| ds.write_slice(view, (k, .., ..)))
+                        .map_err(|e| h5(&self.partial, e))?;
+                }
+            }
+            Images::Videos(videos) => {
+                for (v, img) in videos.iter_mut().zip(fr.images) {
+                    v.push_depth(img.depth.expect("checked above"))?;
                 }
             }
         }
@@ -453,6 +550,7 @@ impl Drop for RmbEpisode {
         if self.uncommitted {
             // The encoders are stopped and the file closed before they are removed.
             self.images = Images::Inside(Vec::new());
+            self.depths = Images::Inside(Vec::new());
             drop(self.file.take());
             remove_partial(&self.partial);
         }
@@ -587,6 +685,15 @@ fn write_attributes(file: &hdf5::File, meta: &EpisodeMeta, spec: &RmbSpec, p: &P
     texts("rgb_tactile_names", &[])?;
     texts("pointcloud_camera_names", &[])?;
     text("format", spec.layout.format_name())?;
+    if let Some(fovy) = &spec.depth_fovy {
+        for (cam, f) in spec.cameras.iter().zip(fovy) {
+            file.new_attr::<f64>()
+                .shape(())
+                .create(fovy_attribute(cam).as_str())
+                .and_then(|a| a.write_scalar(f))
+                .map_err(|e| h5(p, e))?;
+        }
+    }
     // This project's labels.
     text("material", meta.material.name())?;
     text("groove_task", meta.task.name())?;

@@ -15,9 +15,12 @@ use hdf5::types::{FloatSize, IntSize, TypeDescriptor, VarLenUnicode};
 use crate::error::{DatasetError, Result};
 use crate::lerobot::check::CheckReport;
 use crate::lerobot::read::size_on_disk;
-use crate::lerobot::read::{CameraFrames, DatasetSummary, EpisodeData, EpisodeRow};
+use crate::lerobot::read::{CameraFrames, DatasetSummary, DepthFrames, EpisodeData, EpisodeRow};
 use crate::lerobot::write::PARTIAL_SUFFIX;
-use crate::rmb::{COMPACT_MAIN, FORMAT, FORMAT_COMPACT, GRIPPER_FULL_SCALE, compact_video_name};
+use crate::rmb::{
+    COMPACT_MAIN, FORMAT, FORMAT_COMPACT, GRIPPER_FULL_SCALE, compact_depth_video_name,
+    compact_video_name, depth_key, fovy_attribute,
+};
 
 /// The TCP force/torque sensor's key (float64 `(T, 6)`): written with every episode since
 /// 2026-12-25, checked where present (an older episode lacks it).
@@ -235,6 +238,7 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
     };
     let cameras = texts(&file, "camera_names").map_err(bad)?;
     let mut images = Vec::new();
+    let mut depth = Vec::new();
     for cam in &cameras {
         let frames = if compact {
             let (info, frames) = crate::video::read_rgb(&path.join(compact_video_name(cam)))?;
@@ -269,6 +273,16 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
             )));
         }
         images.push((format!("observation.images.{cam}"), frames));
+        if let Some(d) = read_depth(&file, path, cam, compact)? {
+            if d.frames.len() != time.len() {
+                return Err(bad(format!(
+                    "{cam}: {} depth frames for {} times",
+                    d.frames.len(),
+                    time.len()
+                )));
+            }
+            depth.push((cam.clone(), d));
+        }
     }
     let n = time.len() as i64;
     let row = EpisodeRow {
@@ -299,7 +313,60 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
         action,
         wrench,
         images,
+        depth,
     })
+}
+
+/// `cam`'s depth maps in metres, if the episode recorded them: a single-file episode's float32
+/// `<cam>_depth_image` as stored, a `.rmb` directory's depth video as RMB reads it (its
+/// millimetres × 1e-3).
+fn read_depth(
+    file: &hdf5::File,
+    path: &Path,
+    cam: &str,
+    compact: bool,
+) -> Result<Option<DepthFrames>> {
+    let bad = |what: String| DatasetError::invalid(path, what);
+    let fovy_degrees = file
+        .attr(&fovy_attribute(cam))
+        .and_then(|a| a.read_scalar::<f64>())
+        .ok();
+    if compact {
+        let video = path.join(compact_depth_video_name(cam));
+        if !video.exists() {
+            return Ok(None);
+        }
+        let (info, mm) = crate::video::read_depth_mm(&video)?;
+        return Ok(Some(DepthFrames {
+            width: info.width,
+            height: info.height,
+            fovy_degrees,
+            frames: mm
+                .iter()
+                .map(|f| f.iter().map(|&d| (d as f64 * 1e-3) as f32).collect())
+                .collect(),
+        }));
+    }
+    let key = depth_key(cam);
+    let Ok(d) = file.dataset(&key) else {
+        return Ok(None);
+    };
+    let shape = d.shape();
+    if shape.len() != 3 {
+        return Err(bad(format!(
+            "{key} has shape {shape:?}; RMB's is (T, H, W)"
+        )));
+    }
+    let raw = d
+        .read_raw::<f32>()
+        .map_err(|e| bad(format!("{key}: {e}")))?;
+    let per = (shape[1] * shape[2]).max(1);
+    Ok(Some(DepthFrames {
+        width: shape[2],
+        height: shape[1],
+        fovy_degrees,
+        frames: raw.chunks(per).map(<[f32]>::to_vec).collect(),
+    }))
 }
 
 /// Checks every RMB episode under `root`; every broken invariant is a line of the report.
@@ -337,6 +404,91 @@ fn leftovers(dir: &Path) -> Vec<PathBuf> {
     }
     out.sort();
     out
+}
+
+/// Checks `cam`'s depth images where the episode has them: a single-file episode's float32
+/// `(T, H, W)` of finite, non-negative metres, a `.rmb` directory's lossless 4:4:4 H.264 video
+/// of T frames; either with the camera's field of view beside it, as RMB writes it.
+fn check_depth(
+    file: &hdf5::File,
+    path: &Path,
+    cam: &str,
+    compact: bool,
+    t: usize,
+    r: &mut CheckReport,
+) {
+    let at = |what: String| format!("{}: {what}", path.display());
+    let key = depth_key(cam);
+    let video = path.join(compact_depth_video_name(cam));
+    let present = if compact {
+        if file.dataset(&key).is_ok() {
+            r.problems.push(at(format!(
+                "{key} inside {COMPACT_MAIN}: the .rmb layout keeps depth in videos"
+            )));
+        }
+        video.exists()
+    } else {
+        file.dataset(&key).is_ok()
+    };
+    let fovy = fovy_attribute(cam);
+    if !present {
+        if file.attr(&fovy).is_ok() {
+            r.problems.push(at(format!(
+                "{fovy} without {cam}'s depth images (RMB writes the two together)"
+            )));
+        }
+        return;
+    }
+    match file.attr(&fovy).and_then(|a| a.read_scalar::<f64>()) {
+        Ok(f) if f > 0.0 && f < 180.0 => {}
+        Ok(f) => r
+            .problems
+            .push(at(format!("{fovy} is {f}, not a field of view in degrees"))),
+        Err(_) => r.problems.push(at(format!(
+            "no float attribute {fovy:?}: RMB keeps each depth camera's vertical field of view"
+        ))),
+    }
+    if compact {
+        match crate::video::probe(&video) {
+            Ok(info) if info.pix_fmt != "yuv444p" => r.problems.push(format!(
+                "{}: {} frames; RMB's depth videos are lossless yuv444p (videoio's uint16save)",
+                video.display(),
+                info.pix_fmt
+            )),
+            Ok(info) if info.timestamps.len() == t => r.depth_images += t,
+            Ok(info) => r.problems.push(format!(
+                "{}: {} frames for an episode of {t}",
+                video.display(),
+                info.timestamps.len()
+            )),
+            Err(e) => r.problems.push(e.to_string()),
+        }
+        return;
+    }
+    let d = file.dataset(&key).expect("present");
+    let s = d.shape();
+    let is_f32 = matches!(
+        d.dtype().and_then(|t| t.to_descriptor()),
+        Ok(TypeDescriptor::Float(FloatSize::U4))
+    );
+    if !is_f32 || s.len() != 3 || s[0] != t {
+        r.problems.push(at(format!(
+            "{key} is {:?} {s:?}; RMB reads float32 ({t}, H, W) metres",
+            d.dtype().and_then(|t| t.to_descriptor()).ok()
+        )));
+        return;
+    }
+    match d.read_raw::<f32>() {
+        Ok(v) => match v.iter().position(|z| !(z.is_finite() && *z >= 0.0)) {
+            Some(i) => r.problems.push(at(format!(
+                "{key} frame {} holds {} (a depth is metres, 0 for no return)",
+                i / (s[1] * s[2]).max(1),
+                v[i]
+            ))),
+            None => r.depth_images += t,
+        },
+        Err(e) => r.problems.push(at(format!("{key}: {e}"))),
+    }
 }
 
 fn check_episode(path: &Path, r: &mut CheckReport) {
@@ -496,6 +648,7 @@ fn check_episode(path: &Path, r: &mut CheckReport) {
                 ))),
             }
         }
+        check_depth(&file, path, cam, compact, t, r);
     }
     r.frames += t;
 }

@@ -33,12 +33,36 @@ pub enum Profile {
     /// LeRobot's layout with H.264 (one of the codecs its writer offers): yuv420p, a key frame
     /// every 2 frames, no B-frames, so a frame decodes by its timestamp alone.
     Lerobot,
+    /// RoboManipBaselines' depth stream (`videoio.uint16save`): millimetres as 16 bits folded
+    /// into the planes of a lossless 4:4:4 H.264 stream, see [`fold_depth_mm`].
+    RmbDepth,
 }
 
 impl Profile {
+    /// The raw frames the encoder is fed: RGB, or the three planes of a depth stream.
+    fn input_pix_fmt(self) -> &'static str {
+        match self {
+            Profile::Rmb | Profile::Lerobot => "rgb24",
+            Profile::RmbDepth => "yuv444p",
+        }
+    }
+
     fn encoder_args(self) -> &'static [&'static str] {
         match self {
             Profile::Rmb => &["-c:v", "libx264", "-preset", "slow", "-pix_fmt", "yuv420p"],
+            // CRF 0 is lossless in 8 bits: every millimetre comes back.
+            Profile::RmbDepth => &[
+                "-c:v",
+                "libx264",
+                "-preset",
+                "slow",
+                "-profile:v",
+                "high444",
+                "-crf",
+                "0",
+                "-pix_fmt",
+                "yuv444p",
+            ],
             Profile::Lerobot => &[
                 "-c:v", "libx264", "-preset", "medium", "-crf", "23", "-g", "2", "-bf", "0",
                 "-pix_fmt", "yuv420p",
@@ -145,6 +169,49 @@ pub struct VideoWriter {
     child: Child,
     stdin: Option<ChildStdin>,
     stderr: Option<JoinHandle<String>>,
+    /// A depth frame's planes, kept between frames.
+    planes: Vec<u8>,
+}
+
+/// A depth in metres as RMB stores it: whole millimetres, `(1e3 · depth).astype(uint16)`, so
+/// truncated (a stored value is at most 1 mm under the depth); what no 16 bits hold (over
+/// 65.535 m) saturates, and a non-finite or negative depth (no return) is 0.
+pub fn depth_to_mm(metres: f32) -> u16 {
+    let mm = 1e3 * metres as f64;
+    if mm.is_finite() && mm > 0.0 {
+        mm.min(u16::MAX as f64) as u16
+    } else {
+        0
+    }
+}
+
+/// Folds millimetres into the three planes of a yuv444p frame as `videoio`'s `uint16save` does,
+/// so that its `uint16read` (RMB's reader) gets them back: the low byte in Y, mirrored
+/// (`255 − low`) where the high byte is odd so that neighbouring values stay neighbours across
+/// a carry, U zero, the high byte in V. `planes` is `3 · n` bytes for `n` depths.
+pub fn fold_depth_mm(mm: impl Iterator<Item = u16>, planes: &mut [u8]) {
+    let n = planes.len() / 3;
+    let (y, rest) = planes.split_at_mut(n);
+    let (u, v) = rest.split_at_mut(n);
+    u.fill(0);
+    for (k, d) in mm.take(n).enumerate() {
+        let (high, low) = ((d >> 8) as u8, (d & 0xff) as u8);
+        y[k] = if high % 2 == 1 { 255 - low } else { low };
+        v[k] = high;
+    }
+}
+
+/// The inverse of [`fold_depth_mm`]: millimetres from a yuv444p frame's planes.
+pub fn unfold_depth_mm(planes: &[u8]) -> Vec<u16> {
+    let n = planes.len() / 3;
+    let (y, v) = (&planes[..n], &planes[2 * n..3 * n]);
+    y.iter()
+        .zip(v)
+        .map(|(&low, &high)| {
+            let low = if high % 2 == 1 { 255 - low } else { low };
+            u16::from(high) << 8 | u16::from(low)
+        })
+        .collect()
 }
 
 impl VideoWriter {
@@ -167,7 +234,14 @@ impl VideoWriter {
         let rate = fps.to_string();
         let mut child = command(FFMPEG)
             .args(["-hide_banner", "-nostdin", "-loglevel", "error", "-y"])
-            .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-s", &size])
+            .args([
+                "-f",
+                "rawvideo",
+                "-pix_fmt",
+                profile.input_pix_fmt(),
+                "-s",
+                &size,
+            ])
             .args(["-framerate", &rate, "-i", "pipe:0"])
             .args(profile.encoder_args())
             .args(["-r", &rate, "-f", "mp4"])
@@ -187,7 +261,31 @@ impl VideoWriter {
             child,
             stdin,
             stderr,
+            planes: Vec::new(),
         })
+    }
+
+    /// Appends one depth frame (a [`Profile::RmbDepth`] stream): `height · width` depths in
+    /// metres, stored as RMB stores them, whole millimetres ([`depth_to_mm`]).
+    pub fn push_depth(&mut self, metres: &[f32]) -> Result<()> {
+        let n = self.width * self.height;
+        if metres.len() != n {
+            return Err(DatasetError::Frame {
+                frame: self.frames,
+                what: format!(
+                    "{} depths for a {}×{} depth video ({n} expected)",
+                    metres.len(),
+                    self.width,
+                    self.height
+                ),
+            });
+        }
+        let mut planes = std::mem::take(&mut self.planes);
+        planes.resize(3 * n, 0);
+        fold_depth_mm(metres.iter().map(|&m| depth_to_mm(m)), &mut planes);
+        let r = self.push(&planes);
+        self.planes = planes;
+        r
     }
 
     /// Frames written so far.
@@ -353,11 +451,16 @@ pub fn probe(path: &Path) -> Result<VideoInfo> {
 /// Every frame of `path` decoded to RGB (`height · width · 3` bytes each, rows top to bottom),
 /// with the stream's parameters.
 pub fn read_rgb(path: &Path) -> Result<(VideoInfo, Vec<Vec<u8>>)> {
+    decode(path, "rgb24", 3)
+}
+
+/// Every frame of `path` decoded to raw `pix_fmt` frames of `bytes_per_pixel · width · height`.
+fn decode(path: &Path, pix_fmt: &str, bytes_per_pixel: usize) -> Result<(VideoInfo, Vec<Vec<u8>>)> {
     let info = probe(path)?;
     let out = command(FFMPEG)
         .args(["-hide_banner", "-nostdin", "-loglevel", "error", "-i"])
         .arg(path)
-        .args(["-map", "0:v:0", "-f", "rawvideo", "-pix_fmt", "rgb24"])
+        .args(["-map", "0:v:0", "-f", "rawvideo", "-pix_fmt", pix_fmt])
         .args(["-vsync", "passthrough", "pipe:1"])
         .stdin(Stdio::null())
         .output()
@@ -371,7 +474,7 @@ pub fn read_rgb(path: &Path) -> Result<(VideoInfo, Vec<Vec<u8>>)> {
             ),
         ));
     }
-    let frame = info.width * info.height * 3;
+    let frame = info.width * info.height * bytes_per_pixel;
     if out.stdout.len() % frame != 0 {
         return Err(DatasetError::invalid(
             path,
@@ -385,6 +488,13 @@ pub fn read_rgb(path: &Path) -> Result<(VideoInfo, Vec<Vec<u8>>)> {
     }
     let frames = out.stdout.chunks_exact(frame).map(<[u8]>::to_vec).collect();
     Ok((info, frames))
+}
+
+/// Every frame of a depth video ([`Profile::RmbDepth`], or RMB's own) decoded to millimetres
+/// (`height · width` each), with the stream's parameters.
+pub fn read_depth_mm(path: &Path) -> Result<(VideoInfo, Vec<Vec<u16>>)> {
+    let (info, frames) = decode(path, "yuv444p", 3)?;
+    Ok((info, frames.iter().map(|f| unfold_depth_mm(f)).collect()))
 }
 
 #[cfg(test)]
@@ -461,6 +571,69 @@ mod tests {
                 }
             }
         }
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn the_depth_folding_is_videoios_and_undoes_itself() {
+        // Worked by hand from uint16save: 0x0102 (high 1, odd) → Y 255 − 2 = 253, V 1;
+        // 0x0203 (high 2, even) → Y 3, V 2.
+        let mut planes = vec![9; 6];
+        fold_depth_mm([0x0102u16, 0x0203].into_iter(), &mut planes);
+        assert_eq!(planes, [253, 3, 0, 0, 1, 2]);
+        let all: Vec<u16> = (0..=u16::MAX).collect();
+        let mut planes = vec![0; 3 * all.len()];
+        fold_depth_mm(all.iter().copied(), &mut planes);
+        assert_eq!(unfold_depth_mm(&planes), all);
+        // Neighbouring values stay neighbours in Y across a carry (255 → 256).
+        assert_eq!((planes[255], planes[256]), (255, 255));
+        assert_eq!(depth_to_mm(1.2345), 1234, "truncated, as astype(uint16)");
+        assert_eq!(depth_to_mm(0.0), 0);
+        assert_eq!(depth_to_mm(f32::NAN), 0);
+        assert_eq!(depth_to_mm(-1.0), 0);
+        assert_eq!(depth_to_mm(1e6), u16::MAX);
+    }
+
+    #[test]
+    fn a_depth_stream_is_lossless_to_the_millimetre() {
+        let d = tmp("depth");
+        let (w, h, n) = (48, 32, 12);
+        let path = d.join("front_depth_image.rmb.mp4");
+        let mut v = VideoWriter::create(&path, w, h, 10, Profile::RmbDepth).unwrap();
+        // Every high byte's parity and carries between neighbours: a ramp from 0 to 6.5 m
+        // that moves each frame, and pixels with no return.
+        let sent: Vec<Vec<f32>> = (0..n)
+            .map(|k| {
+                (0..w * h)
+                    .map(|i| {
+                        if i % 17 == 0 {
+                            0.0
+                        } else {
+                            ((i * 4243 + k * 977) % 6500) as f32 * 1e-3 + 0.0004
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        for f in &sent {
+            v.push_depth(f).unwrap();
+        }
+        assert_eq!(v.finish().unwrap(), n);
+        let (info, got) = read_depth_mm(&path).unwrap();
+        assert_eq!(
+            (info.codec.as_str(), info.pix_fmt.as_str()),
+            ("h264", "yuv444p")
+        );
+        assert_eq!(got.len(), n);
+        for (g, s) in got.iter().zip(&sent) {
+            let want: Vec<u16> = s.iter().map(|&m| depth_to_mm(m)).collect();
+            assert_eq!(g, &want, "every millimetre back");
+        }
+        let e = VideoWriter::create(&d.join("x.mp4"), w, h, 10, Profile::RmbDepth)
+            .unwrap()
+            .push_depth(&[1.0; 3])
+            .unwrap_err();
+        assert!(e.to_string().contains("3 depths"), "{e}");
         let _ = std::fs::remove_dir_all(&d);
     }
 

@@ -237,6 +237,7 @@ fn bad_frames_and_an_existing_directory_are_refused_with_the_reason() {
         width: W,
         height: H,
         rgb: &rgb,
+        depth: None,
     }; 2];
     let meta = EpisodeMeta {
         task: Task::SH,
@@ -294,6 +295,7 @@ fn bad_frames_and_an_existing_directory_are_refused_with_the_reason() {
             width: 4,
             height: 4,
             rgb: &small,
+            depth: None,
         },
     ];
     let err = e

@@ -25,6 +25,32 @@ fn pixels(ep: usize, k: usize, cam: usize) -> Vec<u8> {
         .collect()
 }
 
+/// A depth map per episode, frame and camera, m: a ramp from 0.3 m past 0.256 m's and
+/// 0.512 m's byte carries of the millimetres, with pixels of no return (0).
+fn depth(ep: usize, k: usize, cam: usize) -> Vec<f32> {
+    (0..W * H)
+        .map(|i| {
+            if i % 13 == 5 {
+                0.0
+            } else {
+                0.3 + 0.0017 * i as f32 + 0.011 * k as f32 + 0.1 * cam as f32 + 0.2 * ep as f32
+            }
+        })
+        .collect()
+}
+
+/// What a depth reads back as: itself inside HDF5 (float32), its whole millimetres from a
+/// `.rmb` video (RMB's `astype(uint16)` of 1e3 × it, then × 1e-3).
+fn depth_back(v: f32, layout: RmbLayout) -> f32 {
+    match layout {
+        RmbLayout::SingleHdf5 => v,
+        RmbLayout::Compact => (dlo_datasets::video::depth_to_mm(v) as f64 * 1e-3) as f32,
+    }
+}
+
+/// The cameras' vertical fields of view recorded with their depth, degrees.
+const FOVY: [f64; 2] = [46.4, 57.2];
+
 /// The codec's error the video layout is held to: mean absolute difference per byte (0–255).
 const VIDEO_TOLERANCE: f64 = 3.0;
 
@@ -44,6 +70,7 @@ fn spec(layout: RmbLayout) -> RmbSpec {
         env: "DloServoSimUR5eCableEnv".into(),
         layout,
         fps: 10,
+        depth_fovy: Some(FOVY.to_vec()),
     }
 }
 
@@ -74,7 +101,8 @@ fn wrench(e: usize, k: usize) -> [f64; 6] {
 
 fn push(ep: &mut dlo_datasets::rmb::RmbEpisode, e: usize, k: usize) {
     let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(e, k, c)).collect();
-    let views = common::views(&imgs, W, H);
+    let depths: Vec<Vec<f32>> = (0..2).map(|c| depth(e, k, c)).collect();
+    let views = common::views_with_depth(&imgs, &depths, W, H);
     // The gripper closes over the episode: 0.2 → 1 of its stroke.
     let g = 0.2 + 0.1 * k as f64;
     ep.push(&RmbFrame {
@@ -112,10 +140,13 @@ fn assert_broken_episodes_are_named(dir: &Path, layout: RmbLayout) {
                 row[6] *= 1.0 / 255.0;
             }
             d.write_raw(&v).unwrap();
+            // And a depth camera's field of view lost.
+            f.delete_attr("front_depth_image_fovy").unwrap();
         }
-        // A camera's video lost.
+        // A camera's video lost, and another's depth video.
         RmbLayout::Compact => {
             std::fs::remove_file(second.join("hand_rgb_image.rmb.mp4")).unwrap();
+            std::fs::remove_file(second.join("front_depth_image.rmb.mp4")).unwrap();
         }
     }
     // The first episode's simulated world: a variation beyond collect's range (single file),
@@ -144,12 +175,20 @@ fn assert_broken_episodes_are_named(dir: &Path, layout: RmbLayout) {
         RmbLayout::SingleHdf5 => {
             assert!(all.contains("a 0–1 fraction"), "{all}");
             assert!(
+                all.contains("no float attribute \"front_depth_image_fovy\""),
+                "{all}"
+            );
+            assert!(
                 all.contains("sim_vary 0.7 is not a share from 0 to 0.5"),
                 "{all}"
             );
         }
         RmbLayout::Compact => {
             assert!(all.contains("hand_rgb_image.rmb.mp4"), "{all}");
+            assert!(
+                all.contains("front_depth_image_fovy without front's depth images"),
+                "{all}"
+            );
             assert!(all.contains("there only in part"), "{all}");
         }
     }
@@ -223,6 +262,33 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
             })
             .unwrap_err();
         assert!(err.to_string().contains("(shoulder_lift) is NaN"), "{err}");
+        // So is a frame whose depth is not a distance, or that has none.
+        let imgs: Vec<Vec<u8>> = (0..2).map(|c| pixels(e, 0, c)).collect();
+        let mut depths: Vec<Vec<f32>> = (0..2).map(|c| depth(e, 0, c)).collect();
+        depths[1][7] = f32::NAN;
+        for (views, said) in [
+            (
+                common::views_with_depth(&imgs, &depths, W, H),
+                "camera 1: depth at pixel 7 is NaN",
+            ),
+            (common::views(&imgs, W, H), "camera 0: no depth image"),
+        ] {
+            let err = ep
+                .push(&RmbFrame {
+                    frame: FrameData {
+                        state: joints(e, 0, 0.0),
+                        action: joints(e, 0, 0.0),
+                        wrench: [0.0; 6],
+                        images: &views,
+                    },
+                    time: 1.0,
+                    joint_velocity: [0.0; 6],
+                    measured_eef: [0.0; 7],
+                    command_eef: [0.0; 7],
+                })
+                .unwrap_err();
+            assert!(err.to_string().contains(said), "{err}");
+        }
         assert_eq!(ep.len(), n);
         let c = w.commit(ep).unwrap();
         assert_eq!(c.frames, n);
@@ -235,6 +301,7 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
             "rgb_hex": hex(&pixels(e, 3, 1)),
             "tolerance": tolerance,
             "measured": m,
+            "depth": depth(e, 3, 1).iter().map(|&v| depth_back(v, layout)).collect::<Vec<_>>(),
         }));
     }
     // A discarded episode leaves no file behind.
@@ -284,6 +351,7 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
     let report = dlo_datasets::rmb_check::check(&dir).unwrap();
     assert!(report.ok(), "{layout:?}: {:#?}", report.problems);
     assert_eq!((report.episodes, report.frames, report.images), (2, 14, 28));
+    assert_eq!(report.depth_images, 28);
     let summary = dlo_datasets::rmb_check::summarise(&dir).unwrap();
     assert_eq!(
         (summary.episodes, summary.frames, summary.fps),
@@ -318,6 +386,20 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
     assert_eq!(ep.row.material.as_deref(), Some("silicone"));
     assert_eq!((ep.row.length, ep.row.success), (9, Some(true)));
     assert_eq!(ep.state.len(), 9);
+    // Each camera's depth: bit for bit inside HDF5, to the millimetre RMB keeps in a video.
+    assert_eq!(ep.depth.len(), 2);
+    for (cam, (name, d)) in ep.depth.iter().enumerate() {
+        assert_eq!(name, ["front", "hand"][cam]);
+        assert_eq!((d.width, d.height, d.frames.len()), (W, H, 9));
+        assert_eq!(d.fovy_degrees, Some(FOVY[cam]));
+        for (k, f) in d.frames.iter().enumerate() {
+            let want: Vec<f32> = depth(0, k, cam)
+                .iter()
+                .map(|&v| depth_back(v, layout))
+                .collect();
+            assert_eq!(f, &want, "{layout:?} camera {cam} depth frame {k}");
+        }
+    }
     let w = ep.wrench.as_ref().expect("measured_eef_wrench");
     for (k, row) in w.iter().enumerate() {
         let want: Vec<f32> = wrench(0, k).iter().map(|&x| x as f32).collect();
@@ -371,5 +453,9 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
     assert_eq!(eps[0]["cameras"], serde_json::json!(["front", "hand"]));
     assert_eq!(eps[0]["image_hw"]["front"], serde_json::json!([H, W]));
     assert_eq!(eps[0]["gripper_max"], 255.0);
+    assert_eq!(
+        eps[0]["depth_cameras"],
+        serde_json::json!(["front", "hand"])
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

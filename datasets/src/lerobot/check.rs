@@ -26,6 +26,8 @@ pub struct CheckReport {
     pub frames: usize,
     /// Images decoded.
     pub images: usize,
+    /// Depth images checked (RMB's layouts; a LeRobot dataset has none).
+    pub depth_images: usize,
     /// Every broken invariant, each naming its file and the fix where there is one.
     pub problems: Vec<String>,
 }

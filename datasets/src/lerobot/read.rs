@@ -365,6 +365,22 @@ pub struct EpisodeData {
     pub wrench: Option<Vec<Vec<f32>>>,
     /// Per camera (its feature's name, its frames), in `info.json`'s order.
     pub images: Vec<(String, CameraFrames)>,
+    /// Per camera that recorded depth (its name, its depth maps): RMB's layouts; a LeRobot
+    /// dataset has none.
+    pub depth: Vec<(String, DepthFrames)>,
+}
+
+/// One camera's depth maps of an episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthFrames {
+    /// Width, pixels.
+    pub width: usize,
+    /// Height, pixels.
+    pub height: usize,
+    /// The camera's vertical field of view, degrees, if the episode has it.
+    pub fovy_degrees: Option<f64>,
+    /// Each frame's `height · width` z-depths, m (0: no return).
+    pub frames: Vec<Vec<f32>>,
 }
 
 /// One camera's frames of an episode, as the dataset keeps them.
@@ -446,6 +462,7 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
         action: Vec::new(),
         wrench: None,
         images: Vec::new(),
+        depth: Vec::new(),
     };
     let mut pngs_of: Vec<Vec<Vec<u8>>> = vec![Vec::new(); cameras.len()];
     for batch in read_parquet(&file)? {

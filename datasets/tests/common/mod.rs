@@ -17,6 +17,25 @@ pub fn views(imgs: &[Vec<u8>], w: usize, h: usize) -> Vec<CameraImage<'_>> {
             width: w,
             height: h,
             rgb,
+            depth: None,
+        })
+        .collect()
+}
+
+/// As [`views`], each with its depth map from `depths` (m).
+pub fn views_with_depth<'a>(
+    imgs: &'a [Vec<u8>],
+    depths: &'a [Vec<f32>],
+    w: usize,
+    h: usize,
+) -> Vec<CameraImage<'a>> {
+    imgs.iter()
+        .zip(depths)
+        .map(|(rgb, d)| CameraImage {
+            width: w,
+            height: h,
+            rgb,
+            depth: Some(d),
         })
         .collect()
 }
