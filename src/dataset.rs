@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use clap::Subcommand;
 use dlo_datasets::{STATE_NAMES, lerobot};
-use viz::dataset::{DatasetEpisode, DatasetFrame, log_dataset_episode};
+use viz::dataset::{DatasetEpisode, DatasetFrame, DepthFrame, log_dataset_episode};
 use viz::sink::SinkTarget;
 
 /// `dlo-servo dataset` subcommands.
@@ -250,6 +250,15 @@ fn view(dir: &std::path::Path, index: usize, target: &SinkTarget) -> Result<usiz
                     .map(|(_, f)| f.png(k))
                     .collect::<Result<_, _>>()
                     .map_err(|e| e.to_string())?,
+                depth: ep
+                    .depth
+                    .iter()
+                    .map(|(_, d)| DepthFrame {
+                        width: d.width,
+                        height: d.height,
+                        metres: d.frames[k].clone(),
+                    })
+                    .collect(),
             })
         })
         .collect::<Result<Vec<_>, String>>()?;
@@ -258,6 +267,7 @@ fn view(dir: &std::path::Path, index: usize, target: &SinkTarget) -> Result<usiz
         names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
         wrench_names: dlo_datasets::WRENCH_NAMES.map(String::from).to_vec(),
         cameras,
+        depth_cameras: ep.depth.iter().map(|(c, _)| c.clone()).collect(),
         frames,
     };
     let rec = viz::sink::open("dlo-servo-dataset", target).map_err(|e| e.to_string())?;

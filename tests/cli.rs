@@ -866,6 +866,24 @@ fn collect_refuses_what_it_cannot_do_before_running() {
                 "build with `--features rmb`"
             },
         ),
+        (
+            vec!["--depth"],
+            "depth images go into RoboManipBaselines' formats only",
+        ),
+        (
+            vec![
+                "--depth",
+                "--format",
+                "rmb",
+                "--config",
+                real_robot.to_str().unwrap(),
+            ],
+            if cfg!(feature = "rmb") {
+                "V4L2 RGB streams, which give no depth"
+            } else {
+                "build with `--features rmb`"
+            },
+        ),
     ] {
         let out = dlo_servo()
             .args(["collect", "--task", "C", "--material", "cotton", "--out"])
@@ -902,6 +920,7 @@ fn collect_writes_rmb_episodes_in_a_build_with_the_rmb_feature_and_refuses_them_
                 "--time-limit",
                 "1",
                 "--keep-failed",
+                "--depth",
                 "--format",
                 format,
                 "--out",
@@ -936,7 +955,9 @@ fn collect_writes_rmb_episodes_in_a_build_with_the_rmb_feature_and_refuses_them_
                 assert_eq!(
                     names(&episode),
                     [
+                        "front_depth_image.rmb.mp4",
                         "front_rgb_image.rmb.mp4",
+                        "hand_depth_image.rmb.mp4",
                         "hand_rgb_image.rmb.mp4",
                         "main.rmb.hdf5"
                     ]
@@ -965,9 +986,30 @@ fn collect_writes_rmb_episodes_in_a_build_with_the_rmb_feature_and_refuses_them_
                 dir.as_os_str(),
             ]);
             assert!(
-                check.contains("50 images checked: every invariant holds"),
+                check.contains("50 images and 50 depth images checked: every invariant holds"),
                 "{format}: {check}"
             );
+            // Each camera's depth: the scene's z-depths at the dataset's size, with the
+            // camera's field of view; the front camera sees the board 0.9–1.5 m away, the
+            // wrist camera the DLO and the board within a metre.
+            #[cfg(feature = "rmb")]
+            {
+                let ep = dlo_datasets::rmb_check::read_episode(&dir, 0).unwrap();
+                assert_eq!(ep.depth.len(), 2, "{format}");
+                for (cam, d) in &ep.depth {
+                    assert_eq!((d.width, d.height, d.frames.len()), (32, 24, 25), "{cam}");
+                    let fovy = d.fovy_degrees.unwrap();
+                    assert!(fovy > 40.0 && fovy < 60.0, "{cam}: {fovy}");
+                    let hit: Vec<f32> = d.frames[0].iter().copied().filter(|&z| z > 0.0).collect();
+                    assert!(
+                        hit.len() > 32 * 24 / 2,
+                        "{cam}: {} of 768 pixels hit",
+                        hit.len()
+                    );
+                    let far = hit.iter().copied().fold(0.0f32, f32::max);
+                    assert!(far < 3.0, "{format} {cam}: {far} m");
+                }
+            }
             let rrd = dir.with_extension("rrd");
             let view = dlo_servo_ok(&[
                 std::ffi::OsStr::new("dataset"),

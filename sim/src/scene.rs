@@ -49,6 +49,28 @@ pub struct DepthMap {
     pub metres: Vec<f32>,
 }
 
+impl DepthMap {
+    /// The map at `width`×`height` by nearest sampling (each pixel takes the depth at its
+    /// centre): a depth camera's own lower resolution, never a blend of a near edge with the
+    /// surface behind it, which no camera would report.
+    pub fn resize_nearest(&self, width: usize, height: usize) -> DepthMap {
+        if (width, height) == (self.width, self.height) {
+            return self.clone();
+        }
+        let at = |i: usize, to: usize, from: usize| ((2 * i + 1) * from / (2 * to)).min(from - 1);
+        let mut metres = Vec::with_capacity(width * height);
+        for y in 0..height {
+            let row = at(y, height, self.height) * self.width;
+            metres.extend((0..width).map(|x| self.metres[row + at(x, width, self.width)]));
+        }
+        DepthMap {
+            width,
+            height,
+            metres,
+        }
+    }
+}
+
 /// How a drawn capsule's surface stands relative to its axis, for the depth map.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Surface {
@@ -762,6 +784,26 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_depth_map_is_resized_by_taking_the_depth_at_each_pixels_centre() {
+        let d = DepthMap {
+            width: 4,
+            height: 2,
+            metres: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0],
+        };
+        // Halved: each output pixel's centre lies in the second of its two source pixels.
+        let h = d.resize_nearest(2, 1);
+        assert_eq!(
+            (h.width, h.height, h.metres.clone()),
+            (2, 1, vec![6.0, 8.0])
+        );
+        // Doubled: each source pixel twice in each direction.
+        let u = d.resize_nearest(8, 4);
+        assert_eq!(&u.metres[..8], &[1.0, 1.0, 2.0, 2.0, 3.0, 3.0, 4.0, 4.0]);
+        assert_eq!(&u.metres[24..], &[5.0, 5.0, 6.0, 6.0, 7.0, 7.0, 8.0, 8.0]);
+        assert_eq!(d.resize_nearest(4, 2), d);
     }
 
     #[test]

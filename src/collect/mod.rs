@@ -4,7 +4,9 @@
 //! real time, through the same servo and limiter as a policy's chunks: a frame every `1/fps` s
 //! holds the measured joints and gripper, the servo's command of that period and both cameras'
 //! images (rendered at the sensors' 640×480 and brought to the dataset's size by the same
-//! OpenCV-compatible bilinear resize the worker's pipeline uses). An episode ends after release
+//! OpenCV-compatible bilinear resize the worker's pipeline uses; with `--depth` their depth maps
+//! too, brought to that size by nearest sampling, which never blends a near edge with the far
+//! surface behind it). An episode ends after release
 //! and settling; it is committed to the dataset (written, then renamed into place) only when it
 //! succeeded, or with `--keep-failed`, marked as failed.
 
@@ -74,6 +76,11 @@ pub struct CollectArgs {
     /// real time.
     #[arg(long, conflicts_with = "spacemouse_replay")]
     spacemouse_device: Option<PathBuf>,
+    /// Record each camera's depth map too, as RMB records it (`<camera>_depth_image` with its
+    /// `_fovy`): the simulated cameras' z-depth, ray-cast onto the scene. RMB's formats only
+    /// (LeRobot v3.0's image features are RGB); a real UR5e's V4L2 cameras give none.
+    #[arg(long)]
+    depth: bool,
     /// Keep failed episodes too (marked `success = false`).
     #[arg(long)]
     keep_failed: bool,
@@ -215,8 +222,22 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                 .get_name()
         ));
     }
+    if args.depth && matches!(args.format, Format::Lerobot | Format::LerobotVideo) {
+        return Err(
+            "--depth: depth images go into RoboManipBaselines' formats only (LeRobot v3.0's \
+             image features are RGB): choose --format rmb or rmb-compact"
+                .into(),
+        );
+    }
     let mut config = crate::load_config(args.config.as_ref(), None)?;
     let simulated = config.robot.kind == dlo_config::RobotKind::Sim;
+    if args.depth && !simulated {
+        return Err(
+            "--depth: a real UR5e's cameras here are V4L2 RGB streams, which give no depth; \
+             collect without --depth"
+                .into(),
+        );
+    }
     let real_clock = args.clock.unwrap_or(if simulated {
         Clock::Lockstep
     } else {
@@ -319,7 +340,12 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     } else {
         config.cameras.keys().cloned().collect()
     };
-    let mut writer = Sink::create(args, cameras, width, height)?;
+    let depth_fovy = args.depth.then(|| {
+        (0..renderer.cameras().len())
+            .map(|i| renderer.fovy_degrees(i))
+            .collect()
+    });
+    let mut writer = Sink::create(args, cameras, width, height, depth_fovy)?;
     let every = (1.0 / (PERIOD * args.fps as f64)).round() as u64;
     // A replayed stream is one attempt each; a live device, one episode.
     let max_attempts = if args.spacemouse_device.is_some() && !real_clock {
@@ -564,9 +590,16 @@ fn take_episode(
                 action[JOINTS] = out.gripper;
             }
         }
+        let mut depths = Vec::new();
         let images: Vec<RgbImage> = (0..renderer.cameras().len())
             .map(|i| {
-                let f = renderer.render(i, &c.q, gripper, c.world.as_ref());
+                let f = if args.depth {
+                    let (f, d) = renderer.render_with_depth(i, &c.q, gripper, c.world.as_ref());
+                    depths.push(d.resize_nearest(width, height).metres);
+                    f
+                } else {
+                    renderer.render(i, &c.q, gripper, c.world.as_ref())
+                };
                 RgbImage::new(f.width, f.height, f.rgb)
                     .map(|img| img.resize_linear(width, height))
                     .map_err(|e| e.to_string())
@@ -578,7 +611,7 @@ fn take_episode(
             qd: c.qd,
             wrench: c.tcp_force(),
         };
-        episode.push_frame(&frame, &images, &kin, args.fps)
+        episode.push_frame(&frame, &images, &depths, &kin, args.fps)
     };
     let taken = match actor {
         Actor::Policy((policy, estimator)) => {

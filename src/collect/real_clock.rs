@@ -39,7 +39,8 @@ impl FrameSink for EpisodeSink {
             qd: row.qd,
             wrench: row.wrench,
         };
-        self.episode.push_frame(&frame, images, &self.kin, self.fps)
+        self.episode
+            .push_frame(&frame, images, &[], &self.kin, self.fps)
     }
 }
 

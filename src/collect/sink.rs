@@ -28,9 +28,11 @@ impl Sink {
         cameras: Vec<String>,
         width: usize,
         height: usize,
+        depth_fovy: Option<Vec<f64>>,
     ) -> Result<Self, String> {
         match args.format {
             Format::Lerobot | Format::LerobotVideo => {
+                debug_assert!(depth_fovy.is_none(), "--depth with LeRobot is refused before");
                 let spec = LerobotSpec {
                     fps: args.fps,
                     cameras,
@@ -61,6 +63,7 @@ impl Sink {
                         dlo_datasets::rmb::RmbLayout::Compact
                     },
                     fps: args.fps,
+                    depth_fovy,
                 };
                 dlo_datasets::rmb::RmbWriter::create(&args.out, spec)
                     .map(Sink::Rmb)
@@ -156,21 +159,25 @@ pub(super) struct FrameState {
 }
 
 impl Episode {
-    /// Appends one frame: `images` one per camera at the dataset's size, `kin` the UR5e's
-    /// kinematics with the configured tool (RMB's TCP poses), `fps` the dataset's rate.
+    /// Appends one frame: `images` one per camera at the dataset's size, `depths` their depth
+    /// maps (m) where the collection records depth (else empty), `kin` the UR5e's kinematics
+    /// with the configured tool (RMB's TCP poses), `fps` the dataset's rate.
     pub(super) fn push_frame(
         &mut self,
         f: &FrameState,
         images: &[RgbImage],
+        depths: &[Vec<f32>],
         kin: &rt_core::kinematics::Ur5eKinematics,
         fps: u32,
     ) -> Result<(), String> {
         let views: Vec<CameraImage> = images
             .iter()
-            .map(|img| CameraImage {
+            .enumerate()
+            .map(|(i, img)| CameraImage {
                 width: img.width,
                 height: img.height,
                 rgb: &img.data,
+                depth: depths.get(i).map(Vec::as_slice),
             })
             .collect();
         let frame = FrameData {

@@ -6,6 +6,7 @@
 //! | entity path | archetype | what |
 //! |---|---|---|
 //! | `dataset/camera/<name>` | EncodedImage | the stored PNG of each frame |
+//! | `dataset/depth/<name>` | DepthImage (float32, metres) | each frame's depth map, where recorded |
 //! | `dataset/state/<element>` | Scalars | the measured state |
 //! | `dataset/action/<element>` | Scalars | the commanded action |
 //! | `dataset/wrench/<fx…tz>` | Scalars | the tool's force/torque sensor, where recorded |
@@ -14,7 +15,8 @@
 //! Timelines: `episode_time` (the frames' timestamps, s) and `frame`.
 
 use rerun::components::MediaType;
-use rerun::{EncodedImage, RecordingStream, Scalars, TextLog};
+use rerun::datatypes::ChannelDatatype;
+use rerun::{DepthImage, EncodedImage, RecordingStream, Scalars, TextLog};
 
 use crate::sink::VizError;
 
@@ -31,6 +33,19 @@ pub struct DatasetFrame {
     pub wrench: Option<Vec<f32>>,
     /// Each camera's image as stored (PNG), in the episode's camera order.
     pub png: Vec<Vec<u8>>,
+    /// Each depth camera's map, in [`DatasetEpisode::depth_cameras`]' order (empty: none).
+    pub depth: Vec<DepthFrame>,
+}
+
+/// One camera's depth map of a frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthFrame {
+    /// Width, pixels.
+    pub width: usize,
+    /// Height, pixels.
+    pub height: usize,
+    /// `height · width` z-depths, m (0: no return).
+    pub metres: Vec<f32>,
 }
 
 /// A dataset's episode.
@@ -44,6 +59,8 @@ pub struct DatasetEpisode {
     pub wrench_names: Vec<String>,
     /// The cameras' names.
     pub cameras: Vec<String>,
+    /// The names of the cameras whose depth was recorded.
+    pub depth_cameras: Vec<String>,
     /// Its frames.
     pub frames: Vec<DatasetFrame>,
 }
@@ -65,6 +82,17 @@ pub fn log_dataset_episode(
         for (cam, png) in episode.cameras.iter().zip(&f.png) {
             let img = EncodedImage::new(png.clone()).with_media_type(MediaType::png());
             rec.log(format!("dataset/camera/{cam}"), &img)
+                .map_err(rerun_err)?;
+        }
+        for (cam, d) in episode.depth_cameras.iter().zip(&f.depth) {
+            let bytes: Vec<u8> = d.metres.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let img = DepthImage::from_data_type_and_bytes(
+                bytes,
+                [d.width as u32, d.height as u32],
+                ChannelDatatype::F32,
+            )
+            .with_meter(1.0);
+            rec.log(format!("dataset/depth/{cam}"), &img)
                 .map_err(rerun_err)?;
         }
         for (what, values) in [("state", &f.state), ("action", &f.action)] {

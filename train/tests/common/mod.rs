@@ -109,6 +109,7 @@ pub fn write_dataset_stored(
                     width: W,
                     height: H,
                     rgb,
+                    depth: None,
                 })
                 .collect();
             ep.push(&FrameData {
