@@ -270,9 +270,12 @@ impl RmbWriter {
                 let mut depths = Vec::new();
                 if self.spec.depth_fovy.is_some() {
                     for cam in &self.spec.cameras {
+                        // Byte-shuffled before deflating: a float's exponent bytes vary
+                        // little over a depth map, and grouped they compress (h5py reads both
+                        // filters transparently).
                         let mut b = file.new_dataset::<f32>().chunk((1, h, w));
                         if hdf5::filters::deflate_available() {
-                            b = b.deflate(1);
+                            b = b.shuffle().deflate(1);
                         }
                         depths.push(
                             b.shape((0.., h, w))

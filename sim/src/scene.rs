@@ -187,8 +187,11 @@ struct Canvas {
     /// The depth map, when asked for: the visible surface's z-depth per pixel, m, 0 for none.
     /// Kept apart from `depth` so that asking for it never changes the colours drawn.
     range: Option<Vec<f32>>,
-    /// Per pixel, whether its depth map value is a tube's (an exact ray cast).
-    tube_seen: Vec<bool>,
+    /// Per pixel, which capsule's exact ray cast its depth map value is (0: none, a plane's):
+    /// each capsule is cast at a pixel once, however many of its pieces cover it.
+    cast_by: Vec<u32>,
+    /// The id the next capsule drawn gets.
+    next_capsule: u32,
 }
 
 impl Canvas {
@@ -199,27 +202,28 @@ impl Canvas {
             rgb: sky.repeat(w * h),
             depth: vec![f32::INFINITY; w * h],
             range: with_range.then(|| vec![0.0; w * h]),
-            tube_seen: if with_range {
-                vec![false; w * h]
+            cast_by: if with_range {
+                vec![0; w * h]
             } else {
                 Vec::new()
             },
+            next_capsule: 1,
         }
     }
 
     /// Draws pixel (x, y) at axis depth `z` in colour `c` if nothing nearer is there. `seen`
-    /// gives the depth map's depth there (only called when a depth map is kept), `tube` whether
-    /// that is a ray cast onto a tube: the colours go by the capsules' axes, which at the joints
-    /// of a bent DLO can pick a segment whose surface lies inside its neighbour's, so where the
-    /// pixel shows one object (one colour) the depth map keeps the nearest of its tubes' exact
-    /// hits.
+    /// gives the depth map's depth there (only called when a depth map is kept); `tube` is the
+    /// id of the capsule whose exact ray cast that is, 0 for none: the colours go by the
+    /// capsules' axes, which at the joints of a bent DLO can pick a segment whose surface lies
+    /// inside its neighbour's, so where the pixel shows one object (one colour) the depth map
+    /// keeps the nearest of its tubes' exact hits.
     fn plot(
         &mut self,
         x: isize,
         y: isize,
         z: f64,
         c: [u8; 3],
-        tube: bool,
+        tube: u32,
         seen: impl FnOnce() -> f64,
     ) {
         if x < 0 || y < 0 || x as usize >= self.w || y as usize >= self.h {
@@ -228,19 +232,23 @@ impl Canvas {
         let i = y as usize * self.w + x as usize;
         let zf = z as f32;
         let won = zf < self.depth[i];
+        let before = self.cast_by.get(i).copied().unwrap_or(0);
         // Whether the pixel already shows this same tube-drawn object (one colour).
-        let same =
-            self.range.is_some() && tube && self.tube_seen[i] && self.rgb[3 * i..3 * i + 3] == c;
+        let same = tube != 0 && before != 0 && self.rgb[3 * i..3 * i + 3] == c;
         if won {
             self.depth[i] = zf;
             self.rgb[3 * i..3 * i + 3].copy_from_slice(&c);
+        }
+        // This capsule's cast is already there (another of its pieces covered the pixel).
+        if tube != 0 && before == tube {
+            return;
         }
         if let Some(r) = self.range.as_mut()
             && (won || same)
         {
             let v = seen().max(0.0) as f32;
             r[i] = if same { r[i].min(v) } else { v };
-            self.tube_seen[i] = tube;
+            self.cast_by[i] = tube;
         }
     }
 
@@ -269,12 +277,25 @@ impl Canvas {
                 }
             }
             if xl <= xr && xr >= 0.0 && xl <= self.w as f64 - 1.0 {
+                // 1/z is linear across the image: n·ray / d, ray = ((x + ½ − w/2)/f, (y + ½ − h/2)/f, 1).
+                let row = plane.map(|p| {
+                    let ray = cam.ray(self.w, self.h, 0, y);
+                    (
+                        p.n.x / cam.f / p.d,
+                        (p.n.x * ray.x + p.n.y * ray.y + p.n.z) / p.d,
+                    )
+                });
                 for x in (xl.max(0.0) as usize)..=(xr.min(self.w as f64 - 1.0) as usize) {
                     let i = y * self.w + x;
                     if self.depth[i] == f32::INFINITY {
                         self.rgb[3 * i..3 * i + 3].copy_from_slice(&c);
-                        if let (Some(r), Some(p)) = (self.range.as_mut(), plane) {
-                            r[i] = p.depth_at(cam, self.w, self.h, x, y) as f32;
+                        if let (Some(r), Some((step, first))) = (self.range.as_mut(), row) {
+                            let z = 1.0 / (first + step * x as f64);
+                            r[i] = if z.is_finite() && z > 0.0 {
+                                z as f32
+                            } else {
+                                0.0
+                            };
                         }
                     }
                 }
@@ -303,6 +324,8 @@ impl Canvas {
         ) else {
             return;
         };
+        let capsule = self.next_capsule;
+        self.next_capsule += 1;
         // The axis in camera coordinates, for the depth map's ray casts.
         let axis = self
             .range
@@ -345,7 +368,7 @@ impl Canvas {
                     if dist2 <= rr * rr {
                         let z = p0.2 + t * (p1.2 - p0.2);
                         let (w, h) = (self.w, self.h);
-                        let tube = surface == Surface::Tube;
+                        let tube = if surface == Surface::Tube { capsule } else { 0 };
                         self.plot(x as isize, y as isize, z, c, tube, || match surface {
                             // The capsule itself where the pixel's ray meets it; where the
                             // image-plane drawing covers a pixel whose ray just misses it (at

@@ -32,7 +32,10 @@ impl Sink {
     ) -> Result<Self, String> {
         match args.format {
             Format::Lerobot | Format::LerobotVideo => {
-                debug_assert!(depth_fovy.is_none(), "--depth with LeRobot is refused before");
+                debug_assert!(
+                    depth_fovy.is_none(),
+                    "--depth with LeRobot is refused before"
+                );
                 let spec = LerobotSpec {
                     fps: args.fps,
                     cameras,
