@@ -79,6 +79,9 @@ pub fn run(cmd: DatasetCommand) -> ExitCode {
                 for (world, n) in &s.worlds {
                     println!("  {n} episodes: {world}");
                 }
+                if s.depth_episodes > 0 {
+                    println!("  {} episodes with depth images", s.depth_episodes);
+                }
                 ExitCode::SUCCESS
             }
             Err(e) => {

@@ -980,6 +980,10 @@ fn collect_writes_rmb_episodes_in_a_build_with_the_rmb_feature_and_refuses_them_
                 info.contains("RoboManipBaselines episodes, 1 episodes, 25 frames at 25 fps"),
                 "{format}: {info}"
             );
+            assert!(
+                info.contains("1 episodes with depth images"),
+                "{format}: {info}"
+            );
             let check = dlo_servo_ok(&[
                 std::ffi::OsStr::new("dataset"),
                 "check".as_ref(),

@@ -155,10 +155,21 @@ pub fn summarise(root: &Path) -> Result<DatasetSummary> {
         cells: BTreeMap::new(),
         bytes: paths.iter().map(|p| size_on_disk(p)).sum(),
         worlds: BTreeMap::new(),
+        depth_episodes: 0,
     };
     let mut tasks = BTreeSet::new();
     for p in &paths {
-        let Opened { file, .. } = open(p)?;
+        let Opened { file, compact } = open(p)?;
+        let cameras = texts(&file, "camera_names").unwrap_or_default();
+        if cameras.iter().any(|c| {
+            if compact {
+                p.join(compact_depth_video_name(c)).exists()
+            } else {
+                file.dataset(&depth_key(c)).is_ok()
+            }
+        }) {
+            s.depth_episodes += 1;
+        }
         let time: Vec<f64> = file
             .dataset("time")
             .and_then(|d| d.read_raw::<f64>())

@@ -357,6 +357,7 @@ fn episodes_read_back_as_rmbs_trainer_reads_them(layout: RmbLayout) {
         (summary.episodes, summary.frames, summary.fps),
         (2, 14, 50.0)
     );
+    assert_eq!(summary.depth_episodes, 2);
     let sv = &summary.cells[&("SV".to_string(), "silicone".to_string())];
     assert_eq!(
         (sv.episodes, sv.frames, sv.judged, sv.succeeded),

@@ -288,6 +288,8 @@ pub struct DatasetSummary {
     /// Episodes by how their world was set ([`crate::SimWorld::describe`], or "a real robot,
     /// or not recorded").
     pub worlds: BTreeMap<String, usize>,
+    /// Episodes with depth images (RMB's layouts; a LeRobot dataset has none).
+    pub depth_episodes: usize,
 }
 
 /// What [`DatasetSummary::worlds`] counts an episode under.
@@ -339,6 +341,7 @@ pub fn summarise(root: &Path) -> Result<DatasetSummary> {
         cells,
         bytes: size_on_disk(root),
         worlds,
+        depth_episodes: 0,
     })
 }
 
