@@ -34,7 +34,7 @@ pub struct CameraImage<'a> {
     pub rgb: &'a [u8],
     /// The same view's depth map, if the camera gives one: `height · width` z-depths (the
     /// distance along the optical axis), m, 0 where nothing returned. Only RMB's layouts
-    /// record it (LeRobot's v3.0 features are RGB).
+    /// record it (the LeRobot writer's features are RGB).
     pub depth: Option<&'a [f32]>,
 }
 

@@ -78,7 +78,8 @@ pub struct CollectArgs {
     spacemouse_device: Option<PathBuf>,
     /// Record each camera's depth map too, as RMB records it (`<camera>_depth_image` with its
     /// `_fovy`): the simulated cameras' z-depth, ray-cast onto the scene. RMB's formats only
-    /// (LeRobot v3.0's image features are RGB); a real UR5e's V4L2 cameras give none.
+    /// (the LeRobot layout written here has RGB features only); a real UR5e's V4L2 cameras give
+    /// none.
     #[arg(long)]
     depth: bool,
     /// Keep failed episodes too (marked `success = false`).
@@ -224,8 +225,8 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     }
     if args.depth && matches!(args.format, Format::Lerobot | Format::LerobotVideo) {
         return Err(
-            "--depth: depth images go into RoboManipBaselines' formats only (LeRobot v3.0's \
-             image features are RGB): choose --format rmb or rmb-compact"
+            "--depth: depth images go into RoboManipBaselines' formats only (the LeRobot \
+             layout written here has RGB features only): choose --format rmb or rmb-compact"
                 .into(),
         );
     }
