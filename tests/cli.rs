@@ -871,6 +871,14 @@ fn collect_refuses_what_it_cannot_do_before_running() {
             "depth images go into RoboManipBaselines' formats only",
         ),
         (
+            vec!["--depth", "--format", "rmb", "--clock", "real"],
+            if cfg!(feature = "rmb") {
+                "--depth on the real clock"
+            } else {
+                "build with `--features rmb`"
+            },
+        ),
+        (
             vec![
                 "--depth",
                 "--format",

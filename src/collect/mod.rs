@@ -245,6 +245,14 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
         Clock::Real
     }) == Clock::Real;
     check_clock(args, simulated, real_clock)?;
+    if args.depth && real_clock {
+        return Err(
+            "--depth on the real clock: the frames come from the camera stream then, which \
+             carries RGB only; the simulated cameras' depth is rendered in lock-step (leave \
+             --clock at lockstep)"
+                .into(),
+        );
+    }
     let cells: Vec<(Task, Material)> = if args.all {
         Task::ALL
             .iter()
