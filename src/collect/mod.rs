@@ -244,7 +244,6 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
     } else {
         Clock::Real
     }) == Clock::Real;
-    check_clock(args, simulated, real_clock)?;
     if args.depth && real_clock {
         return Err(
             "--depth on the real clock: the frames come from the camera stream then, which \
@@ -253,6 +252,7 @@ fn collect(args: &CollectArgs) -> Result<ExitCode, String> {
                 .into(),
         );
     }
+    check_clock(args, simulated, real_clock)?;
     let cells: Vec<(Task, Material)> = if args.all {
         Task::ALL
             .iter()
