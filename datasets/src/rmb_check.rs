@@ -161,13 +161,7 @@ pub fn summarise(root: &Path) -> Result<DatasetSummary> {
     for p in &paths {
         let Opened { file, compact } = open(p)?;
         let cameras = texts(&file, "camera_names").unwrap_or_default();
-        if cameras.iter().any(|c| {
-            if compact {
-                p.join(compact_depth_video_name(c)).exists()
-            } else {
-                file.dataset(&depth_key(c)).is_ok()
-            }
-        }) {
+        if cameras.iter().any(|c| has_depth(&file, p, c, compact)) {
             s.depth_episodes += 1;
         }
         let time: Vec<f64> = file
@@ -328,6 +322,16 @@ pub fn read_episode(root: &Path, index: usize) -> Result<EpisodeData> {
     })
 }
 
+/// Whether the episode at `path` recorded `cam`'s depth: its depth video beside a `.rmb`
+/// directory's main file, its depth key inside a single-file episode.
+fn has_depth(file: &hdf5::File, path: &Path, cam: &str, compact: bool) -> bool {
+    if compact {
+        path.join(compact_depth_video_name(cam)).exists()
+    } else {
+        file.dataset(&depth_key(cam)).is_ok()
+    }
+}
+
 /// `cam`'s depth maps in metres, if the episode recorded them: a single-file episode's float32
 /// `<cam>_depth_image` as stored, a `.rmb` directory's depth video as RMB reads it (its
 /// millimetres × 1e-3).
@@ -431,16 +435,12 @@ fn check_depth(
     let at = |what: String| format!("{}: {what}", path.display());
     let key = depth_key(cam);
     let video = path.join(compact_depth_video_name(cam));
-    let present = if compact {
-        if file.dataset(&key).is_ok() {
-            r.problems.push(at(format!(
-                "{key} inside {COMPACT_MAIN}: the .rmb layout keeps depth in videos"
-            )));
-        }
-        video.exists()
-    } else {
-        file.dataset(&key).is_ok()
-    };
+    if compact && file.dataset(&key).is_ok() {
+        r.problems.push(at(format!(
+            "{key} inside {COMPACT_MAIN}: the .rmb layout keeps depth in videos"
+        )));
+    }
+    let present = has_depth(file, path, cam, compact);
     let fovy = fovy_attribute(cam);
     if !present {
         if file.attr(&fovy).is_ok() {
